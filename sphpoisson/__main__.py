@@ -1,0 +1,4 @@
+
+from .cli import entry
+
+entry()

@@ -1,0 +1,347 @@
+"""Case files: TOML parsing, ``--set`` overrides, defaults and validation.
+
+A case is resolved into a plain nested ``dict`` (JSON-serialisable, written back into
+``summary.json``) in which every key of :data:`SCHEMA` is present.  Validation is strict: an
+unknown key, a wrong type or an out-of-range value raises :class:`~sphpoisson.errors.CaseError`
+whose message starts with the dotted key, so that a user can find the line at once.
+
+Decisions written down here (nobody answers questions mid-issue):
+
+* ``particles.n`` may be one integer (the same count on every axis) or one integer per axis.
+* ``particles.eta`` is only meaningful with ``distribution = "perturbed"``; a non-zero value with
+  another distribution is an error rather than silently ignored.
+* ``--set`` values are TOML values; a bare word such as ``mea`` is accepted as the string
+  ``"mea"`` for convenience, anything else that is not valid TOML is an error.
+* ``output.dir`` defaults to ``out/<name>`` where ``name`` defaults to the case file's stem.
+"""
+
+import difflib
+import math
+import os
+import re
+import tomllib
+
+from .errors import CaseError
+
+# --------------------------------------------------------------------------------------------
+# Schema: dotted key -> (default, checker).  A checker takes (key, value, case) and returns the
+# normalised value or raises CaseError.  Defaults that depend on other keys are ``None`` and are
+# filled in by ``_derive``.
+# --------------------------------------------------------------------------------------------
+
+
+def _fail(key, msg):
+    raise CaseError(f"{key}: {msg}")
+
+
+def _describe(value):
+    kind = {bool: "boolean", int: "integer", float: "number", str: "string",
+            list: "array", dict: "table"}.get(type(value), type(value).__name__)
+    return f"{kind} {value!r}"
+
+
+def _number(lo=None, hi=None, lo_open=False, hi_open=False):
+    def check(key, v, case):
+        if isinstance(v, bool) or not isinstance(v, (int, float)):
+            _fail(key, f"expected a number, got {_describe(v)}")
+        v = float(v)
+        if not math.isfinite(v):
+            _fail(key, f"must be finite (got {v})")
+        if lo is not None and (v < lo or (lo_open and v == lo)):
+            _fail(key, f"must be {'>' if lo_open else '>='} {lo} (got {v:g})")
+        if hi is not None and (v > hi or (hi_open and v == hi)):
+            _fail(key, f"must be {'<' if hi_open else '<='} {hi} (got {v:g})")
+        return v
+    return check
+
+
+def _integer(lo=None, hi=None):
+    def check(key, v, case):
+        if isinstance(v, bool) or not isinstance(v, int):
+            _fail(key, f"expected an integer, got {_describe(v)}")
+        if lo is not None and v < lo:
+            _fail(key, f"must be >= {lo} (got {v})")
+        if hi is not None and v > hi:
+            _fail(key, f"must be <= {hi} (got {v})")
+        return v
+    return check
+
+
+def _string(choices=None):
+    def check(key, v, case):
+        if not isinstance(v, str):
+            _fail(key, f"expected a string, got {_describe(v)}")
+        opts = choices() if callable(choices) else choices
+        if opts is not None and v not in opts:
+            hint = difflib.get_close_matches(v, list(opts), n=1)
+            extra = f" (did you mean {hint[0]!r}?)" if hint else ""
+            _fail(key, f"unknown value {v!r}{extra}; choose one of: {', '.join(sorted(opts))}")
+        return v
+    return check
+
+
+def _boolean(key, v, case):
+    if not isinstance(v, bool):
+        _fail(key, f"expected true or false, got {_describe(v)}")
+    return v
+
+
+def _dim(case):
+    return case["domain"]["dim"]
+
+
+def _box(key, v, case):
+    dim = _dim(case)
+    if not isinstance(v, list) or len(v) != dim:
+        _fail(key, f"expected {dim} pairs [lo, hi] (one per axis, domain.dim = {dim}), got {v!r}")
+    out = []
+    for a, pair in enumerate(v):
+        if (not isinstance(pair, list) or len(pair) != 2
+                or any(isinstance(x, bool) or not isinstance(x, (int, float)) for x in pair)):
+            _fail(key, f"axis {a}: expected a pair of numbers [lo, hi], got {pair!r}")
+        lo, hi = float(pair[0]), float(pair[1])
+        if not (math.isfinite(lo) and math.isfinite(hi)) or not lo < hi:
+            _fail(key, f"axis {a}: need lo < hi, both finite (got [{lo:g}, {hi:g}])")
+        out.append([lo, hi])
+    return out
+
+
+MAX_CELLS_PER_AXIS = 1 << 21   # Morton keys use 21 bits per axis in 3D
+
+
+def _counts(key, v, case):
+    dim = _dim(case)
+    if isinstance(v, int) and not isinstance(v, bool):
+        v = [v] * dim
+    if not isinstance(v, list) or len(v) != dim:
+        _fail(key, f"expected {dim} integers (one per axis, domain.dim = {dim}) or one integer, got {v!r}")
+    for a, n in enumerate(v):
+        if isinstance(n, bool) or not isinstance(n, int):
+            _fail(key, f"axis {a}: expected an integer, got {_describe(n)}")
+        if n < 1 or n > MAX_CELLS_PER_AXIS:
+            _fail(key, f"axis {a}: must be between 1 and {MAX_CELLS_PER_AXIS} (got {n})")
+    return list(v)
+
+
+def _expression(key, v, case):
+    from .expressions import compile_expression
+    if not isinstance(v, str):
+        _fail(key, f"expected a math expression in x, y, z as a string, got {_describe(v)}")
+    compile_expression(v, key)      # raises CaseError naming the key
+    return v
+
+
+_PETSC_KEY = re.compile(r"^[A-Za-z][A-Za-z0-9_]*$")
+
+
+def _petsc_table(key, v, case):
+    if not isinstance(v, dict):
+        _fail(key, f"expected a table of PETSc options, got {_describe(v)}")
+    out = {}
+    for k, val in v.items():
+        if not _PETSC_KEY.match(k):
+            _fail(f"{key}.{k}", "PETSc option names are written without the leading '-', "
+                  "letters, digits and '_' only")
+        if isinstance(val, bool):
+            val = "true" if val else "false"
+        elif isinstance(val, (int, float, str)):
+            val = str(val)
+        else:
+            _fail(f"{key}.{k}", f"expected a string, number or boolean, got {_describe(val)}")
+        out[k] = val
+    return out
+
+
+def _kernel_names():
+    from . import kernels
+    return kernels.names()
+
+
+def _laplacian_names():
+    from . import laplacian
+    return laplacian.names()
+
+
+def _boundary_names():
+    from . import boundary
+    return boundary.names()
+
+
+SCHEMA = {
+    "name": (None, _string()),
+    "method": ("sph", _string({"sph", "fd"})),
+    "domain.dim": (2, _integer(1, 3)),
+    "domain.box": (None, _box),
+    "particles.n": (None, _counts),
+    "particles.distribution": ("uniform", _string({"uniform", "perturbed", "chaotic"})),
+    "particles.eta": (0.0, _number(0.0, 0.5, hi_open=True)),
+    "particles.seed": (0, _integer(0, 2**63 - 1)),
+    "sph.kernel": ("cubic_spline", _string(_kernel_names)),
+    "sph.h_over_dx": (1.3, _number(0.5, 4.0)),
+    "sph.laplacian": ("mcg", _string(_laplacian_names)),
+    "sph.regularization": (0.01, _number(0.0, 1.0, lo_open=True)),
+    "boundary.method": ("dummy", _string(_boundary_names)),
+    "boundary.layers": (0, _integer(0, 64)),
+    "problem.exact": (None, _expression),
+    "problem.source": (None, _expression),
+    "solver.rtol": (1e-8, _number(0.0, 1.0, lo_open=True, hi_open=True)),
+    "solver.atol": (0.0, _number(0.0)),
+    "solver.max_it": (10000, _integer(1, 10**7)),
+    "solver.ksp_type": ("auto", _string()),
+    "solver.pc_type": ("hypre", _string()),
+    "solver.petsc": ({}, _petsc_table),
+    "output.dir": (None, _string()),
+    "output.vtu": (True, _boolean),
+}
+
+REQUIRED = ("problem.exact", "problem.source")
+TABLES = sorted({k.rsplit(".", 1)[0] for k in SCHEMA if "." in k})
+
+
+# --------------------------------------------------------------------------------------------
+# Reading and overriding
+# --------------------------------------------------------------------------------------------
+
+
+def read_toml(path):
+    """Parse a case file; raise CaseError for a missing file or a TOML syntax error."""
+    try:
+        with open(path, "rb") as fh:
+            return tomllib.load(fh)
+    except FileNotFoundError:
+        raise CaseError(f"{path}: no such case file") from None
+    except IsADirectoryError:
+        raise CaseError(f"{path}: is a directory, not a case file") from None
+    except tomllib.TOMLDecodeError as exc:
+        raise CaseError(f"{path}: invalid TOML: {exc}") from None
+    except UnicodeDecodeError:
+        raise CaseError(f"{path}: not a UTF-8 text file") from None
+
+
+_BARE_WORD = re.compile(r"^[A-Za-z_][A-Za-z0-9_]*$")
+
+
+def parse_override(item):
+    """Split ``KEY=VALUE`` (VALUE in TOML syntax) into ``(dotted_key, value)``."""
+    key, sep, text = item.partition("=")
+    key = key.strip()
+    if not sep or not key:
+        raise CaseError(f"--set {item}: expected KEY=VALUE, e.g. --set sph.h_over_dx=1.5")
+    if not re.match(r"^[A-Za-z_][A-Za-z0-9_]*(\.[A-Za-z_][A-Za-z0-9_]*)*$", key):
+        raise CaseError(f"--set {item}: {key!r} is not a dotted key such as sph.kernel")
+    text = text.strip()
+    try:
+        value = tomllib.loads(f"v = {text}")["v"]
+    except tomllib.TOMLDecodeError:
+        if _BARE_WORD.match(text):
+            value = text
+        else:
+            raise CaseError(f"--set {key}: {text!r} is not a TOML value "
+                            f"(strings need quotes: --set {key}='\"{text}\"')") from None
+    return key, value
+
+
+def apply_overrides(raw, overrides):
+    """Return a copy of the raw case table with the dotted ``(key, value)`` overrides applied."""
+    import copy
+    raw = copy.deepcopy(raw)
+    for key, value in overrides:
+        node = raw
+        parts = key.split(".")
+        for p in parts[:-1]:
+            nxt = node.setdefault(p, {})
+            if not isinstance(nxt, dict):
+                raise CaseError(f"--set {key}: {p!r} is a value, not a table")
+            node = nxt
+        node[parts[-1]] = value
+    return raw
+
+
+# --------------------------------------------------------------------------------------------
+# Validation
+# --------------------------------------------------------------------------------------------
+
+
+def _flatten(raw):
+    flat = {}
+    for k, v in raw.items():
+        if k in TABLES:
+            if not isinstance(v, dict):
+                _fail(k, f"expected a table [{k}], got {_describe(v)}")
+            for kk, vv in v.items():
+                flat[f"{k}.{kk}"] = vv
+        else:
+            flat[k] = v
+    return flat
+
+
+def _unknown(key):
+    hint = difflib.get_close_matches(key, list(SCHEMA), n=1, cutoff=0.6)
+    extra = f" (did you mean {hint[0]!r}?)" if hint else ""
+    raise CaseError(f"{key}: unknown key{extra}")
+
+
+def resolve(raw, name="case"):
+    """Validate a raw case table and return the resolved case with every key present.
+
+    Not collective.  Raises :class:`CaseError` naming the first offending key.
+    """
+    flat = _flatten(raw)
+    for key in flat:
+        if key not in SCHEMA:
+            _unknown(key)
+    for key in REQUIRED:
+        if key not in flat and flat.get("method", "sph") in ("sph", "fd"):
+            _fail(key, "is required")
+    case = {t: {} for t in TABLES}
+    case["name"] = name
+    # Order matters: domain.dim before the keys whose shape depends on it.
+    for key, (default, check) in SCHEMA.items():
+        value = flat.get(key, default)
+        table, _, leaf = key.rpartition(".")
+        if value is None:
+            value = _derived_default(key, case)
+        else:
+            value = check(key, value, case)
+        (case[table] if table else case)[leaf] = value
+    _cross_checks(case, flat)
+    return case
+
+
+def _derived_default(key, case):
+    if key == "name":
+        return case["name"]
+    dim = case["domain"]["dim"]
+    if key == "domain.box":
+        return [[0.0, 1.0] for _ in range(dim)]
+    if key == "particles.n":
+        return [64] * dim
+    if key == "output.dir":
+        return os.path.join("out", case["name"])
+    raise AssertionError(key)
+
+
+def _cross_checks(case, flat):
+    p = case["particles"]
+    if p["distribution"] != "perturbed" and p["eta"] != 0.0:
+        _fail("particles.eta", f"is only used with particles.distribution = \"perturbed\" "
+              f"(distribution is {p['distribution']!r})")
+    if case["method"] == "fd":
+        if p["distribution"] != "uniform":
+            _fail("particles.distribution", "method = \"fd\" solves on a uniform grid; "
+                  "use distribution = \"uniform\"")
+    n_total = math.prod(p["n"])
+    if n_total < 2:
+        _fail("particles.n", f"needs at least 2 particles in all (got {p['n']})")
+
+
+def load_case(path, overrides=()):
+    """Read, override and validate a case file; return the resolved case dict.
+
+    Not collective (every rank may call it; the result is the same everywhere).
+    """
+    raw = read_toml(path)
+    raw = apply_overrides(raw, [parse_override(o) if isinstance(o, str) else o for o in overrides])
+    stem = os.path.splitext(os.path.basename(path))[0]
+    name = raw.get("name", stem) if isinstance(raw.get("name", stem), str) else stem
+    return resolve(raw, name=name)

@@ -1,0 +1,192 @@
+"""Command line: ``sphpoisson run | check | info``.
+
+``mpirun -n N sphpoisson run CASE.toml [--out DIR] [--set KEY=VALUE ...] [PETSc options]``
+
+PETSc options (single dash, e.g. ``-sph_ksp_monitor``, ``-log_view``, ``-sph_pc_type gamg``) are
+split off before argparse sees the line: a single-dash token starts a PETSc option and the next
+token is its value unless it starts with ``-`` or ends in ``.toml``.  Unknown ``--`` options are
+our own misspelt options and are an error (exit 2).  The SPH solve uses the options prefix
+``sph_``, the finite-difference reference ``fd_``.
+
+Exit statuses: 0 success, 2 bad case/arguments, 3 solver did not converge, 1 anything else.
+Errors that every rank sees (validation, divergence) end every rank with the same message
+printed once by rank 0; an unexpected error on one rank prints its message and aborts the MPI
+job, so no rank is left waiting in a collective.
+"""
+
+import argparse
+import os
+import sys
+import time
+
+from .errors import CaseError, SolverDiverged, SphPoissonError
+
+OUR_OPTIONS = {"--out", "--set", "--help", "-h", "--quiet"}
+
+
+def split_petsc_args(argv):
+    """Split ``argv`` into (our arguments, PETSc options)."""
+    ours, petsc = [], []
+    k = 0
+    while k < len(argv):
+        tok = argv[k]
+        if tok.startswith("-") and not tok.startswith("--") and tok not in OUR_OPTIONS and len(tok) > 1:
+            petsc.append(tok)
+            nxt = argv[k + 1] if k + 1 < len(argv) else None
+            if nxt is not None and not nxt.startswith("-") and not nxt.endswith(".toml"):
+                petsc.append(nxt)
+                k += 1
+        else:
+            ours.append(tok)
+        k += 1
+    return ours, petsc
+
+
+class _Parser(argparse.ArgumentParser):
+    def error(self, message):
+        raise CaseError(message)
+
+
+def build_parser():
+    p = _Parser(prog="sphpoisson", allow_abbrev=False,
+                description="MPI-parallel SPH Poisson solver (PETSc + hypre).")
+    sub = p.add_subparsers(dest="command", required=True, parser_class=_Parser)
+    for name, text in (("run", "solve a case and write its output directory"),
+                       ("check", "validate a case file and print the resolved case")):
+        s = sub.add_parser(name, help=text, allow_abbrev=False)
+        s.add_argument("case", help="case file (TOML)")
+        s.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
+                       help="override a case key with a TOML value, e.g. --set particles.n=[128,128]")
+        if name == "run":
+            s.add_argument("--out", metavar="DIR", help="output directory (default: output.dir)")
+            s.add_argument("--quiet", action="store_true", help="print nothing on success")
+    sub.add_parser("info", help="versions, PETSc configuration, kernels and operators")
+    return p
+
+
+def _say(comm, *lines, stream=None):
+    if comm is None or comm.Get_rank() == 0:
+        print(*lines, sep="\n", file=stream or sys.stdout, flush=True)
+
+
+def _agree(comm, exc):
+    """Make an error seen by some ranks an error on all ranks.  Collective."""
+    msgs = comm.allgather(None if exc is None else (type(exc).__name__, str(exc)))
+    for m in msgs:
+        if m is not None:
+            cls = CaseError if m[0] == "CaseError" else SphPoissonError
+            raise cls(m[1])
+
+
+def _check_out_dir(path):
+    """Fail early (exit 2) when the output directory cannot be created or written."""
+    parent = os.path.dirname(os.path.abspath(path)) or "."
+    probe = parent
+    while not os.path.exists(probe):
+        probe = os.path.dirname(probe)
+    if not os.path.isdir(probe) or not os.access(probe, os.W_OK | os.X_OK):
+        raise CaseError(f"--out/output.dir: cannot create {path!r} ({probe!r} is not a writable directory)")
+    if os.path.exists(path) and not os.path.isdir(path):
+        raise CaseError(f"--out/output.dir: {path!r} exists and is not a directory")
+
+
+def _format_summary(s):
+    t = s["timings"]
+    order = [k for k in t if k != "total"]
+    lines = [f"sphpoisson {s['method']} '{s['name']}' on {s['ranks']} rank(s): "
+             f"{s['n_particles']} unknowns, nnz {s['nnz']}",
+             f"  ksp {s['ksp']['ksp_type']}+{s['ksp']['pc_type']}: {s['ksp']['iterations']} iterations, "
+             f"{s['ksp']['reason_name']} ({s['ksp']['reason']})",
+             f"  error: L2 {s['error']['l2']:.3e}  Linf {s['error']['linf']:.3e}"
+             + ("" if s["error"]["relative"] else " (absolute: exact solution is zero)"),
+             "  time [s]: " + "  ".join(f"{k} {t[k]:.3f}" for k in order) + f"  total {t['total']:.3f}",
+             f"  memory: {s['memory']['bytes_per_unknown']:.0f} B/unknown (peak RSS over ranks)",
+             f"  output: {s['output_dir']}"]
+    return lines
+
+
+def _info():
+    from . import boundary, kernels, laplacian
+    from . import solver
+    from petsc4py import PETSc
+    from .pipeline import versions
+    lines = ["sphpoisson " + " ".join(f"{k}={v}" for k, v in versions().items())]
+    has = getattr(PETSc.Sys, "hasExternalPackage", None)
+    pkgs = [p for p in ("hypre", "mumps", "superlu_dist", "ptscotch") if has and has(p)]
+    lines.append(f"PETSc: scalar {PETSc.ScalarType.__name__}, PetscInt {PETSc.IntType.__name__}, "
+                 f"external packages: {', '.join(pkgs) or 'unknown'}, "
+                 f"COO assembly: {'yes' if hasattr(PETSc.Mat, 'setPreallocationCOO') else 'no (CSR path)'}")
+    lines.append("kernels: " + "; ".join(f"{n} (support {kernels.REGISTRY[n].support}h, "
+                                          f"dims {sorted(kernels.REGISTRY[n].sigma)}): {kernels.REGISTRY[n].doc}"
+                                          for n in kernels.names()))
+    lines.append("laplacians: " + "; ".join(f"{n}: {laplacian.REGISTRY[n]['doc']}" for n in laplacian.names()))
+    lines.append("boundary methods: " + "; ".join(f"{n}: {boundary.REGISTRY[n]['doc']}" for n in boundary.names()))
+    lines.append("methods: sph (default), fd (finite-difference reference on a PETSc DMDA)")
+    del solver
+    return lines
+
+
+def main(argv=None):
+    """Entry point; returns the exit status (also used by ``python -m sphpoisson``)."""
+    t_start = time.perf_counter()
+    argv = list(sys.argv[1:] if argv is None else argv)
+    ours, petsc_args = split_petsc_args(argv)
+    comm = None
+    try:
+        try:
+            args = build_parser().parse_args(ours)
+        except SystemExit as exc:        # --help
+            return int(exc.code or 0)
+        bad = [t for t in ours if t.startswith("--") and t.split("=")[0] not in OUR_OPTIONS]
+        if bad:
+            raise CaseError(f"unknown option {bad[0]}")
+        import petsc4py
+        petsc4py.init([sys.argv[0]] + petsc_args)
+        from mpi4py import MPI
+        comm = MPI.COMM_WORLD
+        if args.command == "info":
+            _say(comm, *_info())
+            return 0
+        from .case import load_case
+        err, case = None, None
+        try:
+            case = load_case(args.case, args.set)
+            if args.command == "run":
+                _check_out_dir(args.out or case["output"]["dir"])
+        except CaseError as exc:
+            err = exc
+        _agree(comm, err)
+        if args.command == "check":
+            import json
+            _say(comm, json.dumps(case, indent=2))
+            return 0
+        from .pipeline import run
+        summary = run(comm, case, out_dir=args.out, argv=["sphpoisson"] + argv, t_start=t_start)
+        if not args.quiet:
+            _say(comm, *_format_summary(summary))
+        if not summary["ksp"]["converged"]:
+            raise SolverDiverged(f"solver did not converge: {summary['ksp']['reason_name']} "
+                                 f"(reason {summary['ksp']['reason']}) after "
+                                 f"{summary['ksp']['iterations']} iterations; summary written to "
+                                 f"{summary['output_dir']}")
+        return 0
+    except SphPoissonError as exc:
+        _say(comm, f"sphpoisson: error: {exc}", stream=sys.stderr)
+        return exc.exit_status
+    except KeyboardInterrupt:
+        return 130
+    except Exception as exc:  # noqa: BLE001 - last resort: one message, then end every rank
+        if os.environ.get("SPHPOISSON_DEBUG"):
+            import traceback
+            traceback.print_exc()
+        rank = comm.Get_rank() if comm is not None else 0
+        print(f"sphpoisson: internal error on rank {rank}: {type(exc).__name__}: {exc}",
+              file=sys.stderr, flush=True)
+        if comm is not None and comm.Get_size() > 1:
+            comm.Abort(1)
+        return 1
+
+
+def entry():
+    """Console-script entry point."""
+    sys.exit(main())

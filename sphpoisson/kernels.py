@@ -1,0 +1,112 @@
+"""SPH smoothing kernels behind one small API.
+
+``get(name, dim)`` returns a :class:`Kernel` with ``support`` (the support radius in units of
+h) and numpy-vectorised ``W(r, h)``, ``dW(r, h)`` (= dW/dr) and ``d2W(r, h)``.  Every kernel is
+written as ``W = sigma_d h^-d f(q)`` with ``q = r/h``; a new kernel is one entry in
+:data:`REGISTRY` giving ``f``, ``f'``, ``f''``, the support and ``sigma_d`` per dimension.
+Normalisation constants are the exact ones of shared/research/sph-math.md §0.2 and are checked by
+quadrature in the tests.
+"""
+
+from dataclasses import dataclass
+from typing import Callable, Dict
+
+import numpy as np
+
+
+@dataclass(frozen=True)
+class KernelSpec:
+    """Shape of a kernel: ``f(q)`` and its derivatives, support radius, normalisation per dim."""
+
+    f: Callable
+    df: Callable
+    d2f: Callable
+    support: float
+    sigma: Dict[int, float]
+    doc: str = ""
+
+
+class Kernel:
+    """A kernel in a given dimension.  All methods accept arrays and broadcast."""
+
+    def __init__(self, name, dim, spec):
+        self.name = name
+        self.dim = dim
+        self.support = spec.support
+        self.sigma = spec.sigma[dim]
+        self.doc = spec.doc
+        self._spec = spec
+
+    def _q(self, r, h):
+        q = np.asarray(r, dtype=float) / h
+        return q, q < self.support
+
+    def f(self, q):
+        q = np.asarray(q, dtype=float)
+        return np.where(q < self.support, self._spec.f(np.minimum(q, self.support)), 0.0)
+
+    def W(self, r, h):
+        """Kernel value."""
+        q, inside = self._q(r, h)
+        return np.where(inside, self.sigma * h**-self.dim * self._spec.f(np.minimum(q, self.support)), 0.0)
+
+    def dW(self, r, h):
+        """Radial derivative dW/dr (<= 0 for a monotone kernel)."""
+        q, inside = self._q(r, h)
+        return np.where(inside, self.sigma * h ** (-self.dim - 1) * self._spec.df(np.minimum(q, self.support)), 0.0)
+
+    def d2W(self, r, h):
+        """Second radial derivative d²W/dr²."""
+        q, inside = self._q(r, h)
+        return np.where(inside, self.sigma * h ** (-self.dim - 2) * self._spec.d2f(np.minimum(q, self.support)), 0.0)
+
+    def F(self, r, h):
+        """``(dW/dr)/r`` for r > 0, finite at r = 0 (its limit ``W''(0)``); used by Laplacians."""
+        r = np.asarray(r, dtype=float)
+        safe = np.where(r > 0, r, 1.0)
+        return np.where(r > 0, self.dW(r, h) / safe, self.d2W(np.zeros_like(r), h))
+
+    def __repr__(self):
+        return f"Kernel({self.name!r}, dim={self.dim}, support={self.support}h)"
+
+
+def _piecewise(q, pieces):
+    """Sum of ``coef * (a - q)**p`` over the pieces with ``q < a`` (B-spline style)."""
+    out = np.zeros_like(q, dtype=float)
+    for a, coef, p in pieces:
+        out = out + np.where(q < a, coef * np.clip(a - q, 0.0, None) ** p, 0.0)
+    return out
+
+
+def _bspline(pieces):
+    """f, f', f'' of a truncated-power B-spline ``sum coef (a-q)_+^p``."""
+    f = lambda q: _piecewise(q, pieces)                                      # noqa: E731
+    df = lambda q: _piecewise(q, [(a, -c * p, p - 1) for a, c, p in pieces])  # noqa: E731
+    d2f = lambda q: _piecewise(q, [(a, c * p * (p - 1), p - 2) for a, c, p in pieces])  # noqa: E731
+    return f, df, d2f
+
+
+# Cubic B-spline M4 (Monaghan & Lattanzio 1985): (1/6)(2-q)^3 - (4/6)(1-q)^3, support 2h.
+_cubic = _bspline([(2.0, 1.0 / 6.0, 3), (1.0, -4.0 / 6.0, 3)])
+
+REGISTRY = {
+    "cubic_spline": KernelSpec(
+        *_cubic, support=2.0, sigma={1: 1.0, 2: 15.0 / (7.0 * np.pi), 3: 3.0 / (2.0 * np.pi)},
+        doc="Cubic B-spline M4 (Monaghan & Lattanzio 1985), C2, support 2h."),
+}
+
+
+def names():
+    """Names of the available kernels."""
+    return sorted(REGISTRY)
+
+
+def get(name, dim):
+    """Return the kernel ``name`` in dimension ``dim`` (1, 2 or 3)."""
+    try:
+        spec = REGISTRY[name]
+    except KeyError:
+        raise ValueError(f"unknown kernel {name!r}; available: {', '.join(names())}") from None
+    if dim not in spec.sigma:
+        raise ValueError(f"kernel {name!r} is not defined in {dim}D")
+    return Kernel(name, dim, spec)

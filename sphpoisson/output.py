@@ -1,0 +1,327 @@
+"""Parallel VTK output (one ``.vtu`` piece per rank plus ``.pvtu``/``.pvd`` indices) and
+crash-safe output directories.
+
+Every file is written under a temporary name in its final directory, fsynced and renamed into
+place, so a reader never sees a truncated file; :func:`staged_output` extends the guarantee to a
+whole directory.
+"""
+
+import contextlib
+import json
+import os
+import secrets
+import shutil
+import tempfile
+import xml.etree.ElementTree as ET
+from pathlib import Path
+from xml.sax.saxutils import quoteattr
+
+import meshio
+import numpy as np
+
+# numpy dtype name -> VTK XML type name, spelled exactly as meshio writes it in the pieces.
+VTK_TYPES = {"float64": "Float64", "float32": "Float32", "int8": "Int8", "uint8": "UInt8",
+             "int32": "Int32", "int64": "Int64"}
+_NUMPY_TYPES = {v: k for k, v in VTK_TYPES.items()}
+
+
+def _atomic_write(path, write):
+    """Run ``write(tmp)`` on a temp file beside ``path``, fsync it and rename it over ``path``."""
+    path = Path(path)
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+    os.close(fd)
+    try:
+        write(tmp)
+        fd = os.open(tmp, os.O_RDONLY)
+        try:
+            os.fsync(fd)  # the data must be on disk before the rename makes it visible
+        finally:
+            os.close(fd)
+        os.chmod(tmp, 0o644)  # mkstemp creates 0600; outputs are meant to be shared
+        os.replace(tmp, path)
+    except BaseException:
+        with contextlib.suppress(FileNotFoundError):
+            os.unlink(tmp)
+        raise
+
+
+def atomic_write_text(path, text):
+    """Write ``text`` (UTF-8) to ``path`` atomically: temp file, fsync, ``os.replace``.
+
+    Not collective.
+    """
+    _atomic_write(path, lambda tmp: Path(tmp).write_text(text, encoding="utf-8"))
+
+
+def _json_default(obj):
+    if isinstance(obj, np.ndarray):
+        return obj.tolist()
+    if isinstance(obj, np.generic):
+        return obj.item()
+    if isinstance(obj, os.PathLike):
+        return os.fspath(obj)
+    raise TypeError(f"{type(obj).__name__} is not JSON serialisable")
+
+
+def atomic_write_json(path, obj):
+    """Write ``obj`` as indented JSON to ``path`` atomically; numpy scalars and arrays are allowed.
+
+    Not collective.  ``obj`` is serialised before any file is touched, so a ``TypeError``
+    leaves an existing ``path`` unchanged.
+    """
+    atomic_write_text(path, json.dumps(obj, indent=2, default=_json_default) + "\n")
+
+
+def _check_all(comm, error, what, exc_type=RuntimeError):
+    """Collective: raise ``exc_type`` on every rank if any rank passes a non-None ``error``."""
+    messages = comm.allgather(None if error is None else f"{type(error).__name__}: {error}")
+    failed = [f"rank {r}: {m}" for r, m in enumerate(messages) if m is not None]
+    if failed:
+        raise exc_type(f"{what} failed on " + "; ".join(failed)) from error
+
+
+def _prepare(name, points, point_data):
+    """Validate this rank's input; return padded points, arrays and [(name, vtk type, ncomp)]."""
+    if not isinstance(name, str) or not name or "/" in name or os.sep in name:
+        raise ValueError(f"name must be a non-empty file name, got {name!r}")
+    pts = np.asarray(points, dtype=np.float64)
+    if pts.ndim != 2 or not 1 <= pts.shape[1] <= 3:
+        raise ValueError(f"points must have shape (n, d) with d in 1..3, got {pts.shape}")
+    n = len(pts)
+    pts = np.pad(pts, ((0, 0), (0, 3 - pts.shape[1])))  # VTK points always have 3 components
+    arrays, specs = {}, []
+    for key, value in point_data.items():
+        a = np.asarray(value)
+        if not isinstance(key, str) or a.dtype.name not in VTK_TYPES:
+            raise ValueError(f"point_data[{key!r}]: need a str name and one of "
+                             f"{sorted(VTK_TYPES)}, got dtype {a.dtype}")
+        if a.shape not in ((n,), (n, 3)):
+            raise ValueError(f"point_data[{key!r}]: shape {a.shape}, expected ({n},) or ({n}, 3)")
+        arrays[key] = np.ascontiguousarray(a, dtype=a.dtype.name)  # native byte order
+        specs.append((key, VTK_TYPES[a.dtype.name], 1 if a.ndim == 1 else 3))
+    return pts, arrays, specs
+
+
+def _empty_vtu(specs):
+    # meshio 5.3 writes zero-point files that its own reader rejects, so such a piece is written
+    # by hand; empty ascii arrays with NumberOfPoints="0" are valid VTK XML.
+    def array(vtk_type, ncomp, name):
+        return (f'<DataArray type="{vtk_type}" Name={quoteattr(name)} '
+                f'NumberOfComponents="{ncomp}" format="ascii"></DataArray>')
+    return "\n".join([
+        '<?xml version="1.0"?>',
+        '<VTKFile type="UnstructuredGrid" version="0.1" byte_order="LittleEndian">',
+        '<UnstructuredGrid>', '<Piece NumberOfPoints="0" NumberOfCells="0">',
+        '<Points>', array("Float64", 3, "Points"), '</Points>',
+        '<Cells>', array("Int64", 1, "connectivity"), array("Int64", 1, "offsets"),
+        array("UInt8", 1, "types"), '</Cells>',
+        '<PointData>', *(array(t, c, n) for n, t, c in specs), '</PointData>',
+        '</Piece>', '</UnstructuredGrid>', '</VTKFile>', ''])
+
+
+def _pvtu_xml(name, specs, size):
+    scalars = next((n for n, _, c in specs if c == 1), None)
+    return "\n".join([
+        '<?xml version="1.0"?>',
+        '<VTKFile type="PUnstructuredGrid" version="0.1" byte_order="LittleEndian">',
+        '  <PUnstructuredGrid GhostLevel="0">',
+        "    <PPointData" + (f" Scalars={quoteattr(scalars)}" if scalars else "") + ">",
+        *(f'      <PDataArray type="{t}" Name={quoteattr(n)} NumberOfComponents="{c}"/>'
+          for n, t, c in specs),
+        '    </PPointData>',
+        '    <PPoints>', '      <PDataArray type="Float64" NumberOfComponents="3"/>',
+        '    </PPoints>',
+        *(f"    <Piece Source={quoteattr(f'{name}/piece_{r:04d}.vtu')}/>" for r in range(size)),
+        '  </PUnstructuredGrid>', '</VTKFile>', ''])
+
+
+def _pvd_xml(file):
+    return "\n".join([
+        '<?xml version="1.0"?>',
+        '<VTKFile type="Collection" version="0.1" byte_order="LittleEndian">',
+        '  <Collection>', f'    <DataSet timestep="0" group="" part="0" file={quoteattr(file)}/>',
+        '  </Collection>', '</VTKFile>', ''])
+
+
+def write_pvtu(comm, directory, name, points, point_data):
+    """Write this rank's particles as one piece of a parallel VTK unstructured grid.
+
+    Collective.  Rank ``r`` writes ``<directory>/<name>/piece_<r:04d>.vtu`` (one vertex cell
+    per point); rank 0 then writes ``<directory>/<name>.pvtu`` listing the pieces in rank order
+    and ``<directory>/<name>.pvd`` referencing it.  Every file is written atomically.
+
+    Parameters
+    ----------
+    comm : mpi4py.MPI.Comm
+    directory : str or path-like
+        Existing or new output directory, the same on every rank.
+    name : str
+        Base name of the data set, the same on every rank.
+    points : (n, d) array_like
+        This rank's coordinates, ``d`` in 1..3 (padded to 3 with zeros); ``n`` may be 0.
+    point_data : dict of str -> ndarray
+        Arrays of shape ``(n,)`` or ``(n, 3)`` and dtype float64, float32, int8, uint8, int32
+        or int64.  Every rank must pass the same names, dtypes and component counts.
+
+    Returns
+    -------
+    pathlib.Path
+        The ``.pvtu`` path, on every rank.
+
+    Raises
+    ------
+    ValueError
+        On every rank, before anything is written, if any rank's input is invalid or the ranks
+        disagree on the arrays.
+    RuntimeError
+        On every rank if writing failed on any rank.
+    """
+    directory = Path(directory)
+    specs, error = None, None
+    try:
+        pts, arrays, specs = _prepare(name, points, point_data)
+    except ValueError as exc:
+        error = exc
+    _check_all(comm, error, "write_pvtu input validation", ValueError)
+    all_specs = comm.allgather(sorted(specs))  # order-insensitive: pieces are matched by name
+    if any(s != all_specs[0] for s in all_specs):
+        raise ValueError("ranks disagree on point_data (name, type, components): "
+                         + "; ".join(f"rank {r}: {s}" for r, s in enumerate(all_specs)))
+
+    piece, error = directory / name / f"piece_{comm.rank:04d}.vtu", None
+    try:
+        piece.parent.mkdir(parents=True, exist_ok=True)
+        if len(pts):
+            cells = [("vertex", np.arange(len(pts)).reshape(-1, 1))]
+            mesh = meshio.Mesh(pts, cells, point_data=arrays)
+            _atomic_write(piece, lambda tmp: meshio.write(
+                tmp, mesh, file_format="vtu", binary=True, compression="zlib"))
+        else:
+            atomic_write_text(piece, _empty_vtu(specs))
+    except Exception as exc:  # reported collectively so the other ranks do not hang
+        error = exc
+    # The allgather is also the barrier: every piece exists before the index names it.
+    _check_all(comm, error, f"writing the pieces of {name!r}")
+
+    pvtu, error = directory / f"{name}.pvtu", None
+    if comm.rank == 0:
+        try:
+            atomic_write_text(pvtu, _pvtu_xml(name, specs, comm.size))
+            atomic_write_text(directory / f"{name}.pvd", _pvd_xml(pvtu.name))
+        except Exception as exc:
+            error = exc
+    _check_all(comm, error, f"writing {pvtu}")
+    return pvtu
+
+
+def _piece_size(path):
+    with open(path, "rb") as f:  # only the header is parsed, not the (large) data arrays
+        for _, elem in ET.iterparse(f, events=("start",)):
+            if elem.tag == "Piece":
+                return int(elem.get("NumberOfPoints"))
+    raise ValueError(f"{path}: no <Piece> element")
+
+
+def read_pvtu(path):
+    """Read a ``.pvtu`` written by :func:`write_pvtu`, concatenating the pieces in order.
+
+    Not collective (a serial reader for tests and tools).
+
+    Returns
+    -------
+    points : (N, 3) float64 ndarray
+    point_data : dict of str -> ndarray
+        Shape ``(N,)`` or ``(N, ncomp)``, dtype as declared in the ``.pvtu``.
+    """
+    path = Path(path)
+    root = ET.parse(path).getroot()
+    grid = root.find("PUnstructuredGrid")
+    if root.get("type") != "PUnstructuredGrid" or grid is None:
+        raise ValueError(f"{path}: not a PUnstructuredGrid file")
+    specs = [(a.get("Name"), np.dtype(_NUMPY_TYPES[a.get("type")]),
+              int(a.get("NumberOfComponents", "1")))
+             for a in grid.iterfind("PPointData/PDataArray")]
+    points, chunks = [], {n: [] for n, _, _ in specs}
+    for piece in grid.iterfind("Piece"):
+        source = path.parent / piece.get("Source")
+        if _piece_size(source) == 0:
+            continue  # meshio cannot read zero-point pieces, and they contribute nothing
+        mesh = meshio.read(source, file_format="vtu")
+        points.append(mesh.points)
+        for n in chunks:
+            chunks[n].append(mesh.point_data[n])
+
+    def cat(parts, dtype, tail):
+        if not parts:
+            return np.empty((0, *tail), dtype)
+        return np.concatenate(parts).astype(dtype, copy=False)
+
+    data = {n: cat(chunks[n], dt, () if c == 1 else (c,)) for n, dt, c in specs}
+    return cat(points, np.float64, (3,)), data
+
+
+def read_pvd(path):
+    """Return the ``(timestep, file)`` entries of a ``.pvd`` collection, in file order.
+
+    Not collective.
+    """
+    root = ET.parse(path).getroot()
+    return [(float(d.get("timestep", "0")), d.get("file"))
+            for d in root.iterfind("Collection/DataSet")]
+
+
+@contextlib.contextmanager
+def staged_output(comm, final_dir):
+    """Build an output directory under a temporary name and publish it only on success.
+
+    Collective on entry and on normal exit.  Yields (on every rank) a fresh, empty staging
+    directory ``<final_dir>.partial-<token>``.  On normal exit rank 0 moves any existing
+    ``final_dir`` aside to ``<final_dir>.old-<token>``, renames the staging directory to
+    ``final_dir`` and removes the old one, so readers see either the previous complete result
+    or the new one.  On an exception no collective call is made (other ranks may never get
+    here); rank 0 removes the staging directory and the exception propagates.
+
+    Parameters
+    ----------
+    comm : mpi4py.MPI.Comm
+    final_dir : str or path-like
+        The same path on every rank; parent directories are created.
+
+    Yields
+    ------
+    pathlib.Path
+        The staging directory.
+    """
+    final = Path(final_dir)
+    token = comm.bcast(secrets.token_hex(6) if comm.rank == 0 else None, root=0)
+    staging = final.with_name(f"{final.name}.partial-{token}")
+    error = None
+    if comm.rank == 0:
+        try:
+            staging.mkdir(parents=True)
+        except OSError as exc:
+            error = exc
+    _check_all(comm, error, f"creating {staging}")
+    try:
+        yield staging
+    except BaseException:
+        if comm.rank == 0:
+            shutil.rmtree(staging, ignore_errors=True)
+        raise
+    comm.Barrier()  # every rank has finished writing into the staging directory
+    error = None
+    if comm.rank == 0:
+        old = final.with_name(f"{final.name}.old-{token}")
+        try:
+            if final.exists():
+                os.rename(final, old)
+            try:
+                os.rename(staging, final)
+            except OSError:
+                if old.exists():
+                    os.rename(old, final)  # put the previous complete result back
+                raise
+            shutil.rmtree(old, ignore_errors=True)
+        except OSError as exc:
+            error = exc
+    _check_all(comm, error, f"publishing {final}")

@@ -1,0 +1,128 @@
+"""Partition particles over ranks along a Morton (Z-order) space-filling curve.
+
+All particles are ordered by ``(morton key, global id)``; this order does not depend on the
+number of ranks.  Each rank receives a contiguous segment of it, cut so that every rank owns about
+the same number of interior particles, and the unknowns are numbered in that order.  So the
+assembled matrix is the same matrix on every rank count (only its distribution changes), and
+rank r owns the contiguous block of unknowns that starts at the prefix sum of the counts below r.
+
+The cut uses a global histogram of the top key bits (one ``Allreduce``), and the particles move
+to their owners with one ``Alltoallv``.
+"""
+
+import numpy as np
+from mpi4py import MPI
+
+from .particles import INTERIOR, Particles
+
+HIST_BITS = 16
+
+
+def _spread_bits(v, dim):
+    """Insert ``dim - 1`` zero bits between the bits of ``v`` (uint64, vectorised)."""
+    v = v.astype(np.uint64)
+    if dim == 1:
+        return v
+    if dim == 2:       # 32 -> 64 bits
+        masks = [(16, 0x0000FFFF0000FFFF), (8, 0x00FF00FF00FF00FF), (4, 0x0F0F0F0F0F0F0F0F),
+                 (2, 0x3333333333333333), (1, 0x5555555555555555)]
+        v &= np.uint64(0xFFFFFFFF)
+    else:              # 21 -> 63 bits
+        masks = [(32, 0x1F00000000FFFF), (16, 0x1F0000FF0000FF), (8, 0x100F00F00F00F00F),
+                 (4, 0x10C30C30C30C30C3), (2, 0x1249249249249249)]
+        v &= np.uint64(0x1FFFFF)
+    for shift, mask in masks:
+        v = (v | (v << np.uint64(shift))) & np.uint64(mask)
+    return v
+
+
+def key_bits(dim):
+    """Bits of the Morton key per axis (the key has ``dim * key_bits(dim)`` bits)."""
+    return {1: 62, 2: 31, 3: 21}[dim]
+
+
+def morton_keys(x, lo, hi):
+    """Morton keys of positions ``x`` (n, d) on a ``2**bits`` grid over the box [lo, hi]."""
+    dim = x.shape[1]
+    bits = key_bits(dim)
+    scale = (2.0**bits - 1) / np.maximum(hi - lo, 1e-300)
+    cells = np.clip(np.floor((x - lo) * scale), 0, 2.0**bits - 1).astype(np.uint64)
+    key = np.zeros(len(x), dtype=np.uint64)
+    for a in range(dim):
+        key |= _spread_bits(cells[:, a], dim) << np.uint64(a)
+    return key
+
+
+def _pack(p, extra=()):
+    """Pack particles into one float64 matrix; ids travel bit-exactly as float64 views."""
+    cols = [p.x, p.volume[:, None], p.kind.astype(np.float64)[:, None], p.gid.view(np.float64)[:, None]]
+    cols += [c.view(np.float64)[:, None] if c.dtype == np.int64 else c[:, None] for c in extra]
+    return np.ascontiguousarray(np.hstack(cols)) if len(p) else np.empty((0, sum(c.shape[1] for c in cols)))
+
+
+def _unpack(buf, dim, n_extra=0):
+    p = Particles(np.ascontiguousarray(buf[:, :dim]), buf[:, dim].copy(),
+                  buf[:, dim + 1].astype(np.int8), np.ascontiguousarray(buf[:, dim + 2]).view(np.int64).copy())
+    extra = [np.ascontiguousarray(buf[:, dim + 3 + k]) for k in range(n_extra)]
+    return p, extra
+
+
+def exchange(comm, buf, dest):
+    """Send row ``k`` of ``buf`` to rank ``dest[k]``; return the rows received, in source-rank order.
+
+    Collective.
+    """
+    size, ncol = comm.Get_size(), buf.shape[1]
+    order = np.argsort(dest, kind="stable")
+    send = np.ascontiguousarray(buf[order])
+    counts = np.bincount(dest, minlength=size).astype(np.int64)
+    recv_counts = np.empty(size, dtype=np.int64)
+    comm.Alltoall(counts, recv_counts)
+    recv = np.empty((int(recv_counts.sum()), ncol), dtype=np.float64)
+    sc, rc = counts * ncol, recv_counts * ncol
+    comm.Alltoallv([send, (sc, np.concatenate([[0], np.cumsum(sc)[:-1]])), MPI.DOUBLE],
+                   [recv, (rc, np.concatenate([[0], np.cumsum(rc)[:-1]])), MPI.DOUBLE])
+    return recv
+
+
+class Partition:
+    """The particles a rank owns, in curve order, with the global numbering of the unknowns.
+
+    Attributes
+    ----------
+    particles : Particles   owned particles (interior and boundary), sorted by (key, gid)
+    unknown : ndarray       global unknown number of each owned particle (-1 for boundary ones)
+    n_local, n_global : int owned and total unknowns; ``row0`` the first owned unknown
+    """
+
+    def __init__(self, particles, unknown, n_local, n_global, row0):
+        self.particles, self.unknown = particles, unknown
+        self.n_local, self.n_global, self.row0 = n_local, n_global, row0
+
+
+def partition(comm, particles, lo, hi):
+    """Distribute ``particles`` (any subset on each rank) along the Morton curve.
+
+    Collective.  ``lo``/``hi`` bound every particle position (the extended box).
+    """
+    size, dim = comm.Get_size(), particles.x.shape[1]
+    key = morton_keys(particles.x, lo, hi)
+    shift = np.uint64(dim * key_bits(dim) - HIST_BITS)
+    bins = (key >> shift).astype(np.int64)
+    hist = np.bincount(bins[particles.kind == INTERIOR], minlength=1 << HIST_BITS).astype(np.int64)
+    comm.Allreduce(MPI.IN_PLACE, hist, op=MPI.SUM)
+    total = int(hist.sum())
+    # Owner of a bin by the position of its midpoint in the cumulative count: monotone in the bin
+    # index, so every rank gets a contiguous range of the curve.
+    mid = np.cumsum(hist) - 0.5 * hist
+    owner_of_bin = np.minimum((mid * size / max(total, 1)).astype(np.int64), size - 1)
+    recv = exchange(comm, _pack(particles), owner_of_bin[bins])
+    mine, _ = _unpack(recv, dim)
+    order = np.lexsort((mine.gid, morton_keys(mine.x, lo, hi)))
+    mine = mine.take(order)
+    interior = mine.kind == INTERIOR
+    n_local = int(interior.sum())
+    row0 = int(comm.scan(n_local)) - n_local
+    unknown = np.full(len(mine), -1, dtype=np.int64)
+    unknown[interior] = row0 + np.arange(n_local)
+    return Partition(mine, unknown, n_local, total, row0)

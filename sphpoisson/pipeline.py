@@ -1,0 +1,212 @@
+"""The run pipeline: case -> particles -> partition -> halo -> rows -> PETSc solve -> errors -> output.
+
+``run(comm, case)`` drives one case (``method = "sph"`` or the finite-difference reference
+``method = "fd"``) and returns the summary dict; :mod:`sphpoisson.cli` turns errors into exit
+statuses.  Every stage is timed; the summary reports, per stage, the maximum over ranks.
+"""
+
+import os
+import platform
+import resource
+import sys
+import time
+
+import numpy as np
+from mpi4py import MPI
+
+from . import __version__, boundary, kernels
+from .diagnostics import relative_errors
+from .expressions import compile_expression
+from .halo import gather_halo
+from .partition import partition
+from .particles import INTERIOR, Lattice, Particles, generate_interior, id_slice
+from .timing import StageTimer
+
+SPH_STAGES = ("particles", "partition", "halo", "assembly", "ksp_setup", "ksp_solve", "errors", "output")
+FD_STAGES = ("grid", "assembly", "ksp_setup", "ksp_solve", "errors", "output")
+
+
+def compile_problem(case):
+    """The case's expressions, compiled once."""
+    return {k: compile_expression(case["problem"][k], f"problem.{k}") for k in ("exact", "source")}
+
+
+def smoothing_length(case, lattice):
+    return case["sph"]["h_over_dx"] * lattice.spacing
+
+
+def discretise_sph(comm, case, timer):
+    """Generate, partition and assemble the SPH system of a case.
+
+    Collective.  Returns a dict with the owned particles, the rows (CSR, rhs) and metadata; the
+    matrix itself is created by the caller (:func:`solve_sph`), so tests can inspect the rows.
+    """
+    from .assembly import assemble_rows
+    rank, size = comm.Get_rank(), comm.Get_size()
+    problem = compile_problem(case)
+    lattice = Lattice.from_case(case)
+    dim = lattice.dim
+    kernel = kernels.get(case["sph"]["kernel"], dim)
+    h = smoothing_length(case, lattice)
+    radius = kernel.support * h
+    with timer.stage("particles"):
+        nlayers = boundary.layers(case, lattice, radius)
+        interior = generate_interior(case, lattice, *id_slice(lattice.count, rank, size))
+        wall = boundary.generate_boundary(lattice, nlayers, *id_slice(
+            boundary.extended_count(lattice, nlayers), rank, size))
+        local = Particles.concat([interior, wall], dim)
+    with timer.stage("partition"):
+        pad = np.asarray(nlayers) * lattice.dx
+        part = partition(comm, local, lattice.lo - pad, lattice.hi + pad)
+    with timer.stage("halo"):
+        # A relative margin so that pairs exactly at the support radius are never lost.
+        ghosts, ghost_unknown = gather_halo(comm, part, radius * (1 + 1e-9))
+        held = Particles.concat([part.particles, ghosts], dim)
+        unknown = np.concatenate([part.unknown, ghost_unknown])
+    with timer.stage("assembly"):
+        bvalue = np.zeros(len(held))
+        is_b = held.kind != INTERIOR
+        if is_b.any():
+            bvalue[is_b] = boundary.values(case, problem, held.x[is_b])
+        rows = np.flatnonzero(part.unknown >= 0)
+        f = problem["source"].at(part.particles.x[rows])
+        sys_rows = assemble_rows(held, unknown, bvalue, rows, part.row0, part.n_global, kernel, h,
+                                 case["sph"], f)
+    return {"problem": problem, "lattice": lattice, "kernel": kernel, "h": h, "layers": nlayers,
+            "part": part, "rows": rows, "system": sys_rows, "n_ghosts": len(ghosts),
+            "bvalue_owned": bvalue[:len(part.particles)]}
+
+
+def solve_sph(comm, case, timer):
+    """Discretise and solve an SPH case.  Collective.  Returns (fields, summary-part)."""
+    from . import solver
+    d = discretise_sph(comm, case, timer)
+    part, s = d["part"], d["system"]
+    with timer.stage("assembly"):
+        A = solver.create_matrix(comm, part.n_local, part.n_global, s.indptr, s.indices, s.data,
+                                 symmetric=s.symmetric)
+        b = solver.vector(comm, s.rhs, part.n_global)
+    u, info = solver.solve(comm, A, b, case["solver"], symmetric=s.symmetric, prefix="sph_")
+    timer.seconds["ksp_setup"] = info.pop("setup_seconds")
+    timer.seconds["ksp_solve"] = info.pop("solve_seconds")
+    A.destroy()
+    b.destroy()
+    with timer.stage("errors"):
+        owned = part.particles
+        rows = d["rows"]
+        u_exact_all = d["problem"]["exact"].at(owned.x)
+        errors = relative_errors(comm, u, u_exact_all[rows], owned.volume[rows])
+    u_all = d["bvalue_owned"].copy()
+    u_all[rows] = u
+    neigh = np.zeros(len(owned), dtype=np.int32)
+    neigh[rows] = s.neighbours
+    fields = {
+        "points": owned.x,
+        "arrays": {"u": u_all, "u_exact": u_exact_all, "error": u_all - u_exact_all,
+                   "rank": np.full(len(owned), comm.Get_rank(), dtype=np.int32),
+                   "kind": owned.kind.astype(np.int32), "global_id": owned.gid,
+                   "volume": owned.volume, "neighbours": neigh},
+    }
+    nb = _minmeanmax(comm, s.neighbours)
+    nnz = comm.allreduce(s.nnz)
+    n_boundary = comm.allreduce(int(np.sum(owned.kind != INTERIOR)))
+    loads = comm.allgather(part.n_local)
+    out = {
+        "n_particles": part.n_global, "n_boundary_particles": n_boundary,
+        "h": d["h"], "dx": d["lattice"].spacing, "boundary_layers": list(d["layers"]),
+        "kernel": {"name": d["kernel"].name, "support": d["kernel"].support},
+        "nnz": nnz, "neighbours": nb, "ksp": info, "error": _error_keys(errors),
+        "partition": {"unknowns_per_rank": loads,
+                      "imbalance": max(loads) / (sum(loads) / len(loads)) if sum(loads) else 1.0,
+                      "halo_copies": comm.allreduce(d["n_ghosts"])},
+    }
+    return fields, out
+
+
+def solve_fd_case(comm, case, timer):
+    """The finite-difference reference solve of the same size.  Collective."""
+    from .fd import solve_fd
+    r = solve_fd(comm, case, timer)
+    n = len(r["u"])
+    fields = {"points": r["points"],
+              "arrays": {"u": r["u"], "u_exact": r["u_exact"], "error": r["u"] - r["u_exact"],
+                         "rank": np.full(n, comm.Get_rank(), dtype=np.int32),
+                         "kind": np.zeros(n, dtype=np.int32), "global_id": r["global_id"],
+                         "volume": r["volume"]}}
+    return fields, {"n_particles": r["n_unknowns"], "nnz": r["nnz"], "ksp": r["ksp"],
+                    "error": _error_keys(r["errors"])}
+
+
+def _error_keys(errors):
+    return {"l2": errors["l2"], "linf": errors["linf"], "relative": errors["relative"]}
+
+
+def _minmeanmax(comm, values):
+    values = np.asarray(values)
+    n = comm.allreduce(len(values))
+    s = comm.allreduce(float(values.sum()))
+    lo = comm.allreduce(float(values.min()) if len(values) else np.inf, op=MPI.MIN)
+    hi = comm.allreduce(float(values.max()) if len(values) else -np.inf, op=MPI.MAX)
+    return {"min": lo, "mean": s / max(n, 1), "max": hi}
+
+
+def peak_memory(comm, n_unknowns):
+    """Peak resident memory per rank and in all (ru_maxrss).  Collective."""
+    rss = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024
+    per_rank = comm.allgather(int(rss))
+    return {"peak_rss_bytes_per_rank": per_rank, "peak_rss_bytes_total": sum(per_rank),
+            "bytes_per_unknown": sum(per_rank) / max(n_unknowns, 1)}
+
+
+def versions():
+    import scipy
+    from . import solver
+    v = {"sphpoisson": __version__, "python": platform.python_version(), "numpy": np.__version__,
+         "scipy": scipy.__version__, "mpi4py": __import__("mpi4py").__version__,
+         "mpi": MPI.Get_library_version().splitlines()[0].strip()}
+    v.update(solver.versions())
+    return v
+
+
+def run(comm, case, out_dir=None, argv=None, t_start=None):
+    """Run one case end to end and write its output directory; return the summary.
+
+    Collective.  The output directory is staged and appears complete or not at all.  A solver
+    that did not converge still gets its summary and fields written; the caller maps
+    ``summary["ksp"]["converged"] == False`` to exit status 3.
+    """
+    from . import output, solver
+    timer = StageTimer()
+    t_start = time.perf_counter() if t_start is None else t_start
+    final_dir = out_dir or case["output"]["dir"]
+    if case["method"] == "fd":
+        fields, result = solve_fd_case(comm, case, timer)
+        stages = FD_STAGES
+    else:
+        fields, result = solve_sph(comm, case, timer)
+        stages = SPH_STAGES
+    summary = {"name": case["name"], "method": case["method"], "ranks": comm.Get_size(), **result}
+    with timer.stage("output"):
+        with output.staged_output(comm, final_dir) as stage_dir:
+            files = []
+            if case["output"]["vtu"]:
+                output.write_pvtu(comm, str(stage_dir), "solution", fields["points"], fields["arrays"])
+                files = ["solution.pvtu", "solution.pvd", "solution/"]
+            local = np.array([timer.seconds.get(k, 0.0) for k in stages])
+            worst = np.empty_like(local)
+            comm.Allreduce(local, worst, op=MPI.MAX)
+            timings = dict(zip(stages, worst.tolist()))
+            timings["total"] = comm.allreduce(time.perf_counter() - t_start, op=MPI.MAX)
+            summary.update({
+                "timings": timings,
+                "memory": peak_memory(comm, summary["n_particles"]),
+                "versions": versions(), "petsc_options": solver.options_used(),
+                "command": argv if argv is not None else sys.argv,
+                "host": platform.node(), "files": files + ["summary.json"],
+                "output_dir": os.path.abspath(final_dir), "case": case,
+            })
+            if comm.Get_rank() == 0:
+                output.atomic_write_json(os.path.join(str(stage_dir), "summary.json"), summary)
+    # The output stage itself is timed after the summary was written; report it on stdout only.
+    summary["timings"]["output"] = comm.allreduce(timer.seconds["output"], op=MPI.MAX)
+    return summary
