@@ -126,9 +126,24 @@ def _info():
     return lines
 
 
+def _return_freed_memory_to_os():
+    """Make glibc serve large blocks by mmap, so freed pair arrays go back to the OS.
+
+    glibc's dynamic mmap threshold otherwise grows to 32 MB after the first large free, and the
+    chunked pair arrays of the assembly then stay in the heap: the peak resident memory measured
+    (and seen by a batch system) would be that of every chunk at once.
+    """
+    try:
+        import ctypes
+        ctypes.CDLL("libc.so.6").mallopt(-3, 1 << 20)    # M_MMAP_THRESHOLD = 1 MiB
+    except (OSError, AttributeError):
+        pass
+
+
 def main(argv=None):
     """Entry point; returns the exit status (also used by ``python -m sphpoisson``)."""
     t_start = time.perf_counter()
+    _return_freed_memory_to_os()
     argv = list(sys.argv[1:] if argv is None else argv)
     ours, petsc_args = split_petsc_args(argv)
     comm = None

@@ -37,28 +37,22 @@ class Kernel:
         self.doc = spec.doc
         self._spec = spec
 
-    def _q(self, r, h):
-        q = np.asarray(r, dtype=float) / h
-        return q, q < self.support
-
+    # The shape functions vanish for q >= support by construction (truncated powers), so no
+    # masking pass is needed: these are on the hot path of assembly (one call per pair).
     def f(self, q):
-        q = np.asarray(q, dtype=float)
-        return np.where(q < self.support, self._spec.f(np.minimum(q, self.support)), 0.0)
+        return self._spec.f(np.asarray(q, dtype=float))
 
     def W(self, r, h):
         """Kernel value."""
-        q, inside = self._q(r, h)
-        return np.where(inside, self.sigma * h**-self.dim * self._spec.f(np.minimum(q, self.support)), 0.0)
+        return (self.sigma * h**-self.dim) * self._spec.f(np.asarray(r, dtype=float) / h)
 
     def dW(self, r, h):
         """Radial derivative dW/dr (<= 0 for a monotone kernel)."""
-        q, inside = self._q(r, h)
-        return np.where(inside, self.sigma * h ** (-self.dim - 1) * self._spec.df(np.minimum(q, self.support)), 0.0)
+        return (self.sigma * h ** (-self.dim - 1)) * self._spec.df(np.asarray(r, dtype=float) / h)
 
     def d2W(self, r, h):
         """Second radial derivative d²W/dr²."""
-        q, inside = self._q(r, h)
-        return np.where(inside, self.sigma * h ** (-self.dim - 2) * self._spec.d2f(np.minimum(q, self.support)), 0.0)
+        return (self.sigma * h ** (-self.dim - 2)) * self._spec.d2f(np.asarray(r, dtype=float) / h)
 
     def F(self, r, h):
         """``(dW/dr)/r`` for r > 0, finite at r = 0 (its limit ``W''(0)``); used by Laplacians."""
@@ -86,8 +80,24 @@ def _bspline(pieces):
     return f, df, d2f
 
 
-# Cubic B-spline M4 (Monaghan & Lattanzio 1985): (1/6)(2-q)^3 - (4/6)(1-q)^3, support 2h.
-_cubic = _bspline([(2.0, 1.0 / 6.0, 3), (1.0, -4.0 / 6.0, 3)])
+# Cubic B-spline M4 (Monaghan & Lattanzio 1985): (1/6)(2-q)_+^3 - (4/6)(1-q)_+^3, support 2h.
+# Written out (rather than through _bspline) because it is the default kernel: two branches,
+# few array passes.  The tests check it against the truncated-power form.
+def _cubic_f(q):
+    t = np.clip(2.0 - q, 0.0, None)
+    return np.where(q < 1.0, 2.0 / 3.0 - q * q * (1.0 - 0.5 * q), t * t * t * (1.0 / 6.0))
+
+
+def _cubic_df(q):
+    t = np.clip(2.0 - q, 0.0, None)
+    return np.where(q < 1.0, q * (1.5 * q - 2.0), -0.5 * t * t)
+
+
+def _cubic_d2f(q):
+    return np.where(q < 1.0, 3.0 * q - 2.0, np.clip(2.0 - q, 0.0, None))
+
+
+_cubic = (_cubic_f, _cubic_df, _cubic_d2f)
 
 REGISTRY = {
     "cubic_spline": KernelSpec(

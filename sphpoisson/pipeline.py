@@ -22,7 +22,7 @@ from .partition import partition
 from .particles import INTERIOR, Lattice, Particles, generate_interior, id_slice
 from .timing import StageTimer
 
-SPH_STAGES = ("particles", "partition", "halo", "assembly", "ksp_setup", "ksp_solve", "errors", "output")
+SPH_STAGES = ("particles", "partition", "halo", "neighbours", "assembly", "ksp_setup", "ksp_solve", "errors", "output")
 FD_STAGES = ("grid", "assembly", "ksp_setup", "ksp_solve", "errors", "output")
 
 
@@ -72,6 +72,9 @@ def discretise_sph(comm, case, timer):
         f = problem["source"].at(part.particles.x[rows])
         sys_rows = assemble_rows(held, unknown, bvalue, rows, part.row0, part.n_global, kernel, h,
                                  case["sph"], f)
+    # Report the neighbour search on its own: the benchmark compares search + assembly with KSP.
+    timer.seconds["assembly"] -= sys_rows.search_seconds
+    timer.seconds["neighbours"] = sys_rows.search_seconds
     return {"problem": problem, "lattice": lattice, "kernel": kernel, "h": h, "layers": nlayers,
             "part": part, "rows": rows, "system": sys_rows, "n_ghosts": len(ghosts),
             "bvalue_owned": bvalue[:len(part.particles)]}
