@@ -1,0 +1,46 @@
+"""Small helpers shared by the tests that drive the pipeline in-process."""
+
+import petsc4py
+
+petsc4py.init([])
+
+from sphpoisson.case import load_case  # noqa: E402
+from sphpoisson.pipeline import discretise_sph, solve_sph  # noqa: E402
+from sphpoisson.timing import StageTimer  # noqa: E402
+
+import os  # noqa: E402
+
+DEFAULT_CASE = os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))),
+                            "cases", "poisson2d.toml")
+
+
+def case_with(*overrides):
+    """The default case with ``KEY=VALUE`` overrides."""
+    return load_case(DEFAULT_CASE, list(overrides))
+
+
+def solve(comm, *overrides):
+    """Solve the default case with overrides on ``comm``; return (fields, summary part)."""
+    return solve_sph(comm, case_with(*overrides), StageTimer())
+
+
+def discretise(comm, *overrides):
+    return discretise_sph(comm, case_with(*overrides), StageTimer())
+
+
+def gather_by_id(comm, ids, values):
+    """On rank 0: values ordered by id (all ranks' entries); None elsewhere.  Collective."""
+    import numpy as np
+    parts = comm.gather((np.asarray(ids), np.asarray(values)), root=0)
+    if comm.Get_rank() != 0:
+        return None
+    ids = np.concatenate([p[0] for p in parts])
+    vals = np.concatenate([p[1] for p in parts])
+    order = np.argsort(ids)
+    return ids[order], vals[order]
+
+
+def collective_assert(comm, ok, message=""):
+    """Assert on every rank that ``ok`` (evaluated on rank 0) holds.  Collective."""
+    ok = comm.bcast(bool(ok) if comm.Get_rank() == 0 else None, root=0)
+    assert ok, message

@@ -1,0 +1,62 @@
+"""Partition and halo: ownership, rank-count-independent numbering, complete neighbourhoods."""
+
+import numpy as np
+import pytest
+from mpi4py import MPI
+from scipy.spatial import cKDTree
+
+from sph_helpers import collective_assert, discretise, gather_by_id
+from sphpoisson.particles import INTERIOR, uniform01
+from sphpoisson.partition import morton_keys
+
+CASE = ("particles.n=[37,23]", "particles.distribution=perturbed", "particles.eta=0.4999")
+
+
+@pytest.mark.mpi
+def test_ownership_and_numbering_match_one_rank(comm):
+    d = discretise(comm, *CASE)
+    p, part = d["part"].particles, d["part"]
+    rows = p.kind == INTERIOR
+    # contiguous block of unknowns starting at the prefix sum
+    starts = comm.allgather(part.row0)
+    counts = comm.allgather(part.n_local)
+    assert starts == list(np.concatenate([[0], np.cumsum(counts)[:-1]]))
+    assert np.array_equal(part.unknown[rows], part.row0 + np.arange(part.n_local))
+    world = gather_by_id(comm, p.gid, part.unknown)
+    ok = True
+    if comm.Get_rank() == 0:
+        s = discretise(MPI.COMM_SELF, *CASE)["part"]
+        order = np.argsort(s.particles.gid)
+        # every particle owned exactly once, and the same unknown number as on one rank
+        ok = (np.array_equal(world[0], s.particles.gid[order])
+              and np.array_equal(world[1], s.unknown[order]))
+    collective_assert(comm, ok, "numbering depends on the rank count")
+
+
+@pytest.mark.mpi
+def test_halo_gives_every_row_its_full_neighbourhood(comm):
+    d = discretise(comm, *CASE)
+    p, part = d["part"].particles, d["part"]
+    radius = d["kernel"].support * d["h"]
+    allx = np.concatenate(comm.allgather(p.x))
+    tree = cKDTree(allx)
+    rows_x = p.x[d["rows"]]
+    brute = np.array([len(n) - 1 for n in tree.query_ball_point(rows_x, radius * (1 - 1e-12))])
+    ok = np.array_equal(d["system"].neighbours, brute)
+    assert comm.allreduce(ok, op=MPI.LAND)
+
+
+def test_morton_keys_order_quadrants():
+    x = np.array([[0.1, 0.1], [0.9, 0.1], [0.1, 0.9], [0.9, 0.9]])
+    k = morton_keys(x, np.zeros(2), np.ones(2))
+    assert list(np.argsort(k)) == [0, 1, 2, 3]
+
+
+def test_random_numbers_depend_only_on_seed_and_id():
+    ids = np.arange(1000, dtype=np.int64)
+    a = uniform01(7, ids, 2)
+    b = uniform01(7, ids[500:], 2)
+    assert np.array_equal(a[500:], b)
+    assert not np.array_equal(a, uniform01(8, ids, 2))
+    assert 0.0 <= a.min() and a.max() < 1.0
+    assert abs(a.mean() - 0.5) < 0.02

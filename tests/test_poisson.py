@@ -1,0 +1,124 @@
+"""The SPH Poisson solve against theory, and its independence of the rank count.
+
+Theory used (shared/research/sph-math.md §4, sph-corrections-bc-poisson.md §6): on a uniform
+lattice a pair-weight Laplacian reproduces ``kappa * lap(u)`` with the lattice constant
+``kappa = sum_j w_ij r_ij^2 / (2 d)`` (1 in the continuum).  With dummy particles carrying the exact
+solution, refining at fixed h/dx therefore converges to ``u / kappa`` for the eigenfunction
+``sin(pi x) sin(pi y)``: the error stalls at the floor ``|1/kappa - 1|`` plus an O(h^2) smoothing
+term.  MCG has a large lattice constant error (~1 %); MEA's regulariser nearly cancels it, so its
+error first falls at second order and then stalls at a much lower floor.
+"""
+
+import numpy as np
+import pytest
+from mpi4py import MPI
+
+from sph_helpers import collective_assert, discretise, gather_by_id, solve
+from sphpoisson import kernels, laplacian
+
+
+def lattice_kappa(form, h_over_dx=1.3):
+    """``sum_j w_ij r_ij^2 / (2 d)`` for an interior particle of the unit 2D lattice."""
+    k = kernels.get("cubic_spline", 2)
+    a = np.arange(-4, 5)
+    off = np.array([(p, q) for p in a for q in a if (p, q) != (0, 0)], dtype=float)
+    r = np.hypot(off[:, 0], off[:, 1])
+    w = laplacian.weights(form, k, r, h_over_dx, 1.0, {"regularization": 0.01})
+    return float(np.sum(w * r**2) / 4.0)
+
+
+def errors(comm, form, ns):
+    return np.array([solve(comm, f"particles.n=[{n},{n}]", f"sph.laplacian={form}",
+                           "solver.rtol=1e-12")[1]["error"]["l2"] for n in ns])
+
+
+@pytest.mark.mpi
+def test_mcg_stalls_at_the_lattice_floor(comm):
+    floor = abs(1.0 / lattice_kappa("mcg") - 1.0)
+    assert 0.005 < floor < 0.02            # cubic spline, h = 1.3 dx: about 1 %
+    e = errors(comm, "mcg", [32, 64, 128])
+    order = np.log2(e[1] / e[2])
+    assert abs(order) < 0.1, f"MCG should stall, observed order {order:.2f}, errors {e}"
+    assert abs(e[2] / floor - 1.0) < 0.02, f"floor {floor:.4e} predicted, {e[2]:.4e} measured"
+
+
+@pytest.mark.mpi
+def test_mea_converges_at_second_order_to_its_floor(comm):
+    floor = abs(1.0 / lattice_kappa("mea") - 1.0)
+    assert floor < 5e-4
+    e = errors(comm, "mea", [32, 64, 128])
+    excess = e - floor
+    orders = np.log2(excess[:-1] / excess[1:])
+    assert np.all((orders > 1.8) & (orders < 2.2)), f"orders of (error - floor): {orders}, errors {e}"
+    assert e[-1] > floor
+
+
+@pytest.mark.mpi
+@pytest.mark.parametrize("form", ["mcg", "mea"])
+def test_linear_field_is_exact_on_a_lattice(comm, form):
+    # Interior and dummy particles form one full lattice: sum_j w_ij (x_j - x_i) = 0 by symmetry.
+    _, s = solve(comm, "particles.n=[24,24]", f"sph.laplacian={form}", 'problem.exact="1 + x + 2*y"',
+                 'problem.source="0"', "solver.rtol=1e-13")
+    assert s["error"]["linf"] < 1e-9
+
+
+@pytest.mark.mpi
+def test_linear_field_is_not_exact_under_disorder(comm):
+    # The failure theory predicts (C^1_1 != 0 on a perturbed set) must show, not be hidden.
+    _, s = solve(comm, "particles.n=[24,24]", "particles.distribution=perturbed", "particles.eta=0.3215",
+                 'problem.exact="1 + x + 2*y"', 'problem.source="0"', "solver.rtol=1e-12")
+    assert s["error"]["linf"] > 1e-4
+
+
+@pytest.mark.mpi
+@pytest.mark.parametrize("form", ["mcg", "mea"])
+@pytest.mark.parametrize("dist", ["uniform", "perturbed", "chaotic"])
+def test_matrix_symmetric_positive_definite(comm, form, dist):
+    from sphpoisson import solver
+    eta = ["particles.eta=0.4999"] if dist == "perturbed" else []
+    d = discretise(comm, "particles.n=[20,20]", f"particles.distribution={dist}", f"sph.laplacian={form}", *eta)
+    s, part = d["system"], d["part"]
+    A = solver.create_matrix(comm, part.n_local, part.n_global, s.indptr, s.indices, s.data)
+    assert A.isSymmetric(1e-12)
+    diag = A.getDiagonal()
+    assert diag.min()[1] > 0
+    # -V L has zero row sums except for the couplings to the known boundary values.
+    ones = A.createVecRight()
+    ones.set(1.0)
+    y = A.createVecLeft()
+    A.mult(ones, y)
+    assert y.min()[1] > -1e-12 * diag.max()[1]
+    for v in (diag, ones, y, A):
+        v.destroy()
+
+
+def _local_vs_serial(comm, *overrides):
+    fields, summary = solve(comm, *overrides, "solver.rtol=1e-12")
+    a = fields["arrays"]
+    world = gather_by_id(comm, a["global_id"], a["u"])
+    serial = None
+    if comm.Get_rank() == 0:
+        f1, _ = solve(MPI.COMM_SELF, *overrides, "solver.rtol=1e-12")
+        serial = (f1["arrays"]["global_id"], f1["arrays"]["u"])
+    ok = True
+    if comm.Get_rank() == 0:
+        order = np.argsort(serial[0])
+        ok = np.array_equal(world[0], serial[0][order]) and \
+            np.max(np.abs(world[1] - serial[1][order])) <= 1e-8 * np.max(np.abs(serial[1]))
+    collective_assert(comm, ok, f"solution on {comm.Get_size()} ranks differs from 1 rank")
+    return summary
+
+
+@pytest.mark.mpi
+@pytest.mark.parametrize("overrides", [
+    ("particles.n=[40,40]",),
+    ("particles.n=[40,32]", "particles.distribution=perturbed", "particles.eta=0.4999", "sph.laplacian=mea"),
+    ("particles.n=[30,30]", "particles.distribution=chaotic", "sph.h_over_dx=2.0"),
+    ("domain.dim=1", "domain.box=[[0,2]]", "particles.n=[200]", 'problem.exact="sin(x)"',
+     'problem.source="-sin(x)"'),
+    ("domain.dim=3", "domain.box=[[0,1],[0,1],[0,1]]", "particles.n=[10,10,10]",
+     'problem.exact="sin(pi*x)*sin(pi*y)*sin(pi*z)"', 'problem.source="-3*pi^2*sin(pi*x)*sin(pi*y)*sin(pi*z)"'),
+], ids=["uniform2d", "perturbed2d-mea", "chaotic2d", "uniform1d", "uniform3d"])
+def test_same_solution_on_any_number_of_ranks(comm, overrides):
+    s = _local_vs_serial(comm, *overrides)
+    assert s["ksp"]["converged"]
