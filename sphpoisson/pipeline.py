@@ -89,6 +89,9 @@ def solve_sph(comm, case, timer):
         A = solver.create_matrix(comm, part.n_local, part.n_global, s.indptr, s.indices, s.data,
                                  symmetric=s.symmetric)
         b = solver.vector(comm, s.rhs, part.n_global)
+        # PETSc holds its own copy: free ours before hypre builds its hierarchy (the memory peak).
+        local_nnz = s.nnz
+        s.indptr = s.indices = s.data = None
     u, info = solver.solve(comm, A, b, case["solver"], symmetric=s.symmetric, prefix="sph_")
     timer.seconds["ksp_setup"] = info.pop("setup_seconds")
     timer.seconds["ksp_solve"] = info.pop("solve_seconds")
@@ -111,7 +114,7 @@ def solve_sph(comm, case, timer):
                    "volume": owned.volume, "neighbours": neigh},
     }
     nb = _minmeanmax(comm, s.neighbours)
-    nnz = comm.allreduce(s.nnz)
+    nnz = comm.allreduce(local_nnz)
     n_boundary = comm.allreduce(int(np.sum(owned.kind != INTERIOR)))
     loads = comm.allgather(part.n_local)
     out = {
@@ -189,27 +192,27 @@ def run(comm, case, out_dir=None, argv=None, t_start=None):
         fields, result = solve_sph(comm, case, timer)
         stages = SPH_STAGES
     summary = {"name": case["name"], "method": case["method"], "ranks": comm.Get_size(), **result}
-    with timer.stage("output"):
-        with output.staged_output(comm, final_dir) as stage_dir:
-            files = []
-            if case["output"]["vtu"]:
-                output.write_pvtu(comm, str(stage_dir), "solution", fields["points"], fields["arrays"])
-                files = ["solution.pvtu", "solution.pvd", "solution/"]
-            local = np.array([timer.seconds.get(k, 0.0) for k in stages])
-            worst = np.empty_like(local)
-            comm.Allreduce(local, worst, op=MPI.MAX)
-            timings = dict(zip(stages, worst.tolist()))
-            timings["total"] = comm.allreduce(time.perf_counter() - t_start, op=MPI.MAX)
-            summary.update({
-                "timings": timings,
-                "memory": peak_memory(comm, summary["n_particles"]),
-                "versions": versions(), "petsc_options": solver.options_used(),
-                "command": argv if argv is not None else sys.argv,
-                "host": platform.node(), "files": files + ["summary.json"],
-                "output_dir": os.path.abspath(final_dir), "case": case,
-            })
-            if comm.Get_rank() == 0:
-                output.atomic_write_json(os.path.join(str(stage_dir), "summary.json"), summary)
-    # The output stage itself is timed after the summary was written; report it on stdout only.
-    summary["timings"]["output"] = comm.allreduce(timer.seconds["output"], op=MPI.MAX)
+    with output.staged_output(comm, final_dir) as stage_dir:
+        files = []
+        t_out = time.perf_counter()
+        if case["output"]["vtu"]:
+            output.write_pvtu(comm, str(stage_dir), "solution", fields["points"], fields["arrays"])
+            files = ["solution.pvtu", "solution.pvd", "solution/"]
+        # "output" in the summary: the field files (the summary itself is written after).
+        timer.seconds["output"] = time.perf_counter() - t_out
+        local = np.array([timer.seconds.get(k, 0.0) for k in stages])
+        worst = np.empty_like(local)
+        comm.Allreduce(local, worst, op=MPI.MAX)
+        timings = dict(zip(stages, worst.tolist()))
+        timings["total"] = comm.allreduce(time.perf_counter() - t_start, op=MPI.MAX)
+        summary.update({
+            "timings": timings,
+            "memory": peak_memory(comm, summary["n_particles"]),
+            "versions": versions(), "petsc_options": solver.options_used(),
+            "command": argv if argv is not None else sys.argv,
+            "host": platform.node(), "files": files + ["summary.json"],
+            "output_dir": os.path.abspath(final_dir), "case": case,
+        })
+        if comm.Get_rank() == 0:
+            output.atomic_write_json(os.path.join(str(stage_dir), "summary.json"), summary)
     return summary

@@ -10,6 +10,9 @@ import numpy as np
 from petsc4py import PETSc
 
 
+HAS_COO = hasattr(PETSc.Mat, "setPreallocationCOO")
+
+
 def reason_name(reason):
     """Name of a KSP converged reason (built at run time: the names changed after 3.18)."""
     names = {v: k for k, v in vars(PETSc.KSP.ConvergedReason).items()
@@ -29,12 +32,27 @@ def create_matrix(comm, n_local, n_global, indptr, indices, data, symmetric=Fals
         Owned rows (and columns) on this rank, and in all.  Rank r owns the contiguous block of
         global numbers that starts at the exclusive prefix sum of ``n_local``.
     indptr, indices, data : arrays
-        Local row pointers, *global* column indices (sorted within a row, no duplicates) and
-        values.
+        Local row pointers, *global* column indices (no duplicates; any order within a row:
+        PETSc's CSR preallocation inserts row by row) and values.
     symmetric : bool
         Flag the matrix symmetric (CG, and the transpose null space falls back on the null space).
     """
     it = PETSc.IntType
+    if HAS_COO:
+        # petsc4py >= 3.23.5: COO assembly (global rows and columns; PETSc sums duplicates and
+        # keeps the pattern for refills).  Not exercised on Debian 12's 3.18, which has no wrapper.
+        row0 = comm.scan(n_local) - n_local
+        counts = np.diff(np.asarray(indptr))
+        A = PETSc.Mat().create(comm=comm)
+        A.setSizes(((n_local, n_global), (n_local, n_global)))
+        A.setType(PETSc.Mat.Type.AIJ)
+        A.setPreallocationCOO(np.repeat(np.arange(row0, row0 + n_local, dtype=it), counts),
+                              np.ascontiguousarray(indices, dtype=it))
+        A.setValuesCOO(np.ascontiguousarray(data, dtype=PETSc.ScalarType))
+        A.assemble()
+        if symmetric:
+            A.setOption(PETSc.Mat.Option.SYMMETRIC, True)
+        return A
     A = PETSc.Mat().createAIJ(size=((n_local, n_global), (n_local, n_global)), comm=comm,
                               csr=(np.ascontiguousarray(indptr, dtype=it),
                                    np.ascontiguousarray(indices, dtype=it),

@@ -1,0 +1,78 @@
+"""Benchmark: SPH Poisson solve against the finite-difference solve of the same size, same run.
+
+Prints the time per stage of both, the ratio of totals, whether neighbour search + assembly take
+no longer than KSP setup + solve, peak memory per unknown, and the wall time of the 14,400-particle
+default case end to end under mpirun.  Targets (issue 2): SPH/FD total <= 2.0; search + assembly
+<= KSP setup + solve; peak memory <= 1 KB per unknown; 14,400-particle case < 1.5 s wall.
+Figures are measured here, in this run; nothing is compared with stored numbers.
+"""
+
+import argparse
+import json
+import os
+import shutil
+import statistics
+import subprocess
+import sys
+import tempfile
+import time
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+CASE = os.path.join(ROOT, "cases", "poisson2d.toml")
+
+
+def run(ranks, out, *sets, extra=()):
+    cmd = [shutil.which("mpirun"), "-n", str(ranks), shutil.which("sphpoisson"), "run", CASE,
+           "--out", out, "--quiet", "--set", "output.vtu=false", *[a for s in sets for a in ("--set", s)],
+           *extra]
+    t = time.perf_counter()
+    proc = subprocess.run(cmd, capture_output=True, text=True)
+    wall = time.perf_counter() - t
+    if proc.returncode != 0:
+        sys.exit(f"bench: {' '.join(cmd)} failed ({proc.returncode}):\n{proc.stderr}")
+    with open(os.path.join(out, "summary.json")) as fh:
+        return json.load(fh), wall
+
+
+def main():
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--n", type=int, default=1024, help="cells per axis of the large case (default 1024)")
+    ap.add_argument("--ranks", type=int, default=2)
+    ap.add_argument("--repeat", type=int, default=3, help="repetitions of each timing (best is kept)")
+    ap.add_argument("--small-n", type=int, default=120, help="cells per axis of the end-to-end case")
+    args = ap.parse_args()
+    tmp = tempfile.mkdtemp(prefix="sphpoisson-bench-")
+    try:
+        size = f"particles.n=[{args.n},{args.n}]"
+        common = (size, "solver.rtol=1e-8", 'sph.kernel="cubic_spline"', "sph.h_over_dx=1.3",
+                  'sph.laplacian="mcg"', 'boundary.method="dummy"')
+        sph = min((run(args.ranks, os.path.join(tmp, "sph"), *common)[0] for _ in range(args.repeat)),
+                  key=lambda s: s["timings"]["total"])
+        fd = min((run(args.ranks, os.path.join(tmp, "fd"), *common, 'method="fd"')[0]
+                  for _ in range(args.repeat)), key=lambda s: s["timings"]["total"])
+        print(f"# sphpoisson benchmark, {args.ranks} ranks, {args.n}x{args.n} = {sph['n_particles']} unknowns, "
+              f"cubic spline h/dx=1.3, MCG, dummy boundaries, rtol 1e-8 (best of {args.repeat})")
+        for label, s in (("SPH", sph), ("FD", fd)):
+            t = s["timings"]
+            print(f"{label:4s} " + "  ".join(f"{k} {v:.3f}" for k, v in t.items()) +
+                  f"   | iterations {s['ksp']['iterations']}, nnz {s['nnz']}, L2 error {s['error']['l2']:.3e}")
+        ratio = sph["timings"]["total"] / fd["timings"]["total"]
+        build = sph["timings"]["neighbours"] + sph["timings"]["assembly"]
+        solve = sph["timings"]["ksp_setup"] + sph["timings"]["ksp_solve"]
+        mem = sph["memory"]["bytes_per_unknown"]
+        print(f"ratio SPH total / FD total: {ratio:.2f} (target <= 2.0: {'yes' if ratio <= 2.0 else 'no'})")
+        print(f"neighbour search + assembly {build:.3f} s vs KSP setup + solve {solve:.3f} s "
+              f"(target: no longer: {'yes' if build <= solve else 'no'})")
+        print(f"peak memory per unknown: {mem:.0f} B (sum of peak RSS over ranks / unknowns; "
+              f"target <= 1024: {'yes' if mem <= 1024 else 'no'}); FD: {fd['memory']['bytes_per_unknown']:.0f} B")
+        walls = [run(args.ranks, os.path.join(tmp, "small"), f"particles.n=[{args.small_n},{args.small_n}]")[1]
+                 for _ in range(max(args.repeat, 3))]
+        print(f"end to end, {args.small_n}x{args.small_n} = {args.small_n**2} particles, mpirun -n {args.ranks}: "
+              f"best {min(walls):.3f} s, median {statistics.median(walls):.3f} s wall "
+              f"(target < 1.5 s: {'yes' if min(walls) < 1.5 else 'no'})")
+    finally:
+        shutil.rmtree(tmp, ignore_errors=True)
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,395 @@
+"""Exit statuses and error messages of the command line, run as ``mpirun -n 2 sphpoisson ...``.
+
+The contract (PRODUCT.md, "The interface"): exit 0 on success; 2 for a bad case file or bad
+arguments, with one clear message naming the key and the problem, on every rank count, with no
+traceback and nothing half-written; 3 when the solver did not converge (the summary still says
+why); 1 for anything else.
+
+These tests start their own ``mpirun`` from the serial pytest run, so they are not marked
+``mpi``.  Every mpirun costs about half a second, so a module-scoped fixture runs all of them
+at once on a thread pool and caches the results; each test only inspects its own.  Every run
+has a 60 s timeout, so a hang fails its test instead of the whole suite.
+"""
+
+import concurrent.futures
+import json
+import math
+import os
+import shutil
+import signal
+import subprocess
+import sys
+import time
+import tomllib
+from dataclasses import dataclass, field
+
+import pytest
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+DEFAULT_CASE = os.path.join(ROOT, "cases", "poisson2d.toml")
+MPIRUN = shutil.which("mpirun")
+TIMEOUT = 60
+WORKERS = max(2, min(6, 2 * (os.cpu_count() or 1)))
+ERROR_PREFIX = "sphpoisson: error:"
+
+pytestmark = pytest.mark.skipif(MPIRUN is None, reason="mpirun not found")
+
+
+def _sphpoisson():
+    exe = shutil.which("sphpoisson") or os.path.join(os.path.dirname(sys.executable), "sphpoisson")
+    return [exe] if os.path.exists(exe) else [sys.executable, "-m", "sphpoisson"]
+
+
+# --------------------------------------------------------------------------------------------
+# Case files: the default case with particles.n = [16, 16], changed by dotted keys
+# --------------------------------------------------------------------------------------------
+
+DELETE = object()
+
+
+def _base_case():
+    with open(DEFAULT_CASE, "rb") as fh:
+        raw = tomllib.load(fh)
+    raw["particles"]["n"] = [16, 16]
+    return raw
+
+
+def _toml_key(k):
+    return k if k and all(c.isalnum() or c in "_-" for c in k) and k.isascii() else json.dumps(k)
+
+
+def _toml_value(v):
+    if isinstance(v, bool):
+        return "true" if v else "false"
+    if isinstance(v, int):
+        return str(v)
+    if isinstance(v, float):
+        if math.isnan(v):
+            return "nan"
+        if math.isinf(v):
+            return "inf" if v > 0 else "-inf"
+        return repr(v)
+    if isinstance(v, str):
+        return json.dumps(v)      # JSON's escapes (\" \\ \n \uXXXX) are TOML basic-string escapes
+    if isinstance(v, list):
+        return "[" + ", ".join(_toml_value(x) for x in v) + "]"
+    if isinstance(v, dict):
+        return "{" + ", ".join(f"{_toml_key(k)} = {_toml_value(x)}" for k, x in v.items()) + "}"
+    raise TypeError(type(v))
+
+
+def dump_toml(raw):
+    lines = [f"{_toml_key(k)} = {_toml_value(v)}" for k, v in raw.items() if not isinstance(v, dict)]
+    for k, v in raw.items():
+        if isinstance(v, dict):
+            lines.append(f"\n[{_toml_key(k)}]")
+            lines += [f"{_toml_key(kk)} = {_toml_value(vv)}" for kk, vv in v.items()]
+    return "\n".join(lines) + "\n"
+
+
+def make_case(changes):
+    raw = _base_case()
+    for dotted, value in changes.items():
+        *tables, leaf = dotted.split(".")
+        node = raw
+        for t in tables:
+            node = node.setdefault(t, {})
+        if value is DELETE:
+            node.pop(leaf, None)
+        else:
+            node[leaf] = value
+    return dump_toml(raw)
+
+
+# --------------------------------------------------------------------------------------------
+# The runs
+# --------------------------------------------------------------------------------------------
+
+
+@dataclass
+class Spec:
+    id: str
+    changes: dict = field(default_factory=dict)   # dotted key -> value (DELETE removes it)
+    args: list = field(default_factory=list)      # after the case; "{tmp}" is substituted
+    expect: list = field(default_factory=list)    # fragments of stderr, each exactly once
+    raw: str = None                               # case file text instead of `changes`
+    case: str = "{tmp}/case.toml"                 # None: no case argument at all
+    out: str = "{tmp}/out"                        # None: no --out
+    ranks: int = 2
+    status: int = 2
+    command: str = "run"
+    mpirun: bool = True
+    setup: object = None                          # callable(tmp) run before the command
+    env: dict = field(default_factory=dict)
+
+
+def _regular_file(tmp):
+    (tmp / "afile").write_text("not a directory\n")
+
+
+PWNED = "__import__('os').system('touch PWNED')"
+LONG_SUM = "x" + "+x" * 999            # 1999 characters, under expressions.MAX_LENGTH (2000)
+
+BAD = [
+    Spec("unknown-top-level-key", {"colour": "red"}, expect=["colour: unknown key"]),
+    Spec("unknown-key-did-you-mean", {"sph.kernal": "cubic_spline"},
+         expect=["sph.kernal: unknown key (did you mean 'sph.kernel'?)"]),
+    Spec("unknown-table", {"solvr.rtol": 1e-8}, expect=["solvr: unknown key"]),
+    Spec("wrong-type-string-for-number", {"sph.h_over_dx": "1.3"},
+         expect=["sph.h_over_dx: expected a number, got string '1.3'"]),
+    Spec("h_over_dx-too-large", {"sph.h_over_dx": 5.0}, expect=["sph.h_over_dx: must be <= 4"]),
+    Spec("h_over_dx-too-small", {"sph.h_over_dx": 0.25}, expect=["sph.h_over_dx: must be >= 0.5"]),
+    Spec("eta-0.5", {"particles.distribution": "perturbed", "particles.eta": 0.5},
+         expect=["particles.eta: must be < 0.5"]),
+    Spec("eta-with-uniform", {"particles.distribution": "uniform", "particles.eta": 0.2},
+         expect=['particles.eta: is only used with particles.distribution = "perturbed"']),
+    Spec("kernel-unknown", {"sph.kernel": "cubic_splin"},
+         expect=["sph.kernel: unknown value 'cubic_splin' (did you mean 'cubic_spline'?)"]),
+    Spec("laplacian-unknown", {"sph.laplacian": "brookshaw"},
+         expect=["sph.laplacian: unknown value 'brookshaw'"]),
+    Spec("boundary-method-unknown", {"boundary.method": "mirror"},
+         expect=["boundary.method: unknown value 'mirror'"]),
+    Spec("box-wrong-number-of-axes", {"domain.box": [[0.0, 1.0]]},
+         expect=["domain.box: expected 2 pairs"]),
+    Spec("box-lo-ge-hi", {"domain.box": [[0.0, 1.0], [1.0, 1.0]]},
+         expect=["domain.box: axis 1: need lo < hi"]),
+    Spec("n-negative", {"particles.n": [16, -4]}, expect=["particles.n: axis 1: must be between 1"]),
+    Spec("n-wrong-length", {"particles.n": [16, 16, 16]}, expect=["particles.n: expected 2 integers"]),
+    Spec("exact-missing", {"problem.exact": DELETE}, expect=["problem.exact: is required"]),
+    Spec("expression-unknown-name", {"problem.exact": "sin(pi*q)*y"},
+         expect=["problem.exact: unknown name 'q'"]),
+    Spec("malicious-import-system", {"problem.exact": PWNED},
+         expect=["problem.exact: function", "is not allowed"]),
+    Spec("malicious-attribute", {"problem.source": "x.__class__"},
+         expect=["problem.source: Attribute is not allowed"]),
+    Spec("malicious-eval-via-set", args=["--set", f'problem.exact="eval(\\"{PWNED}\\")"'],
+         expect=["problem.exact: function 'eval' is not allowed"]),
+    Spec("invalid-toml", raw="[domain\ndim = 2\n", expect=["{tmp}/case.toml: invalid TOML"]),
+    Spec("missing-case-file", case="{tmp}/missing.toml",
+         expect=["{tmp}/missing.toml: no such case file"]),
+    Spec("case-is-a-directory", case="{tmp}", expect=["{tmp}: is a directory"]),
+    Spec("set-without-equals", args=["--set", "sph.kernel"],
+         expect=["--set sph.kernel: expected KEY=VALUE"]),
+    Spec("set-unknown-key", args=["--set", "sph.kernal=cubic_spline"],
+         expect=["sph.kernal: unknown key (did you mean 'sph.kernel'?)"]),
+    Spec("set-not-a-toml-value", args=["--set", "particles.n=[16,"],
+         expect=["--set particles.n: '[16,' is not a TOML value"]),
+    Spec("set-wrong-type", args=["--set", "solver.rtol=abc"],
+         expect=["solver.rtol: expected a number, got string 'abc'"]),
+    Spec("unknown-option", args=["--outt", "x"], expect=["--outt"]),
+    Spec("missing-case-argument", case=None, expect=["case"]),
+    Spec("out-under-regular-file", out="{tmp}/afile/out", setup=_regular_file,
+         expect=["--out/output.dir: cannot create '{tmp}/afile/out'"]),
+    Spec("out-is-regular-file", out="{tmp}/afile", setup=_regular_file,
+         expect=["--out/output.dir: '{tmp}/afile' exists and is not a directory"]),
+    Spec("rtol-zero", {"solver.rtol": 0.0}, expect=["solver.rtol: must be > 0"]),
+    Spec("rtol-zero-via-set", args=["--set", "solver.rtol=0"], expect=["solver.rtol: must be > 0"]),
+    # the same message on other rank counts
+    Spec("h_over_dx-too-large-1-rank", {"sph.h_over_dx": 5.0}, ranks=1,
+         expect=["sph.h_over_dx: must be <= 4"]),
+    Spec("h_over_dx-too-large-3-ranks", {"sph.h_over_dx": 5.0}, ranks=3,
+         expect=["sph.h_over_dx: must be <= 4"]),
+    Spec("set-without-equals-3-ranks", args=["--set", "sph.kernel"], ranks=3,
+         expect=["--set sph.kernel: expected KEY=VALUE"]),
+    Spec("unknown-option-3-ranks", args=["--outt", "x"], ranks=3, expect=["--outt"]),
+    # inputs that get past validation today and then fail with exit 1 ("internal error")
+    Spec("expression-long-sum", {"problem.exact": LONG_SUM}, expect=["problem.exact:"]),
+    Spec("expression-many-unary-minus", {"problem.exact": "-" * 1500 + "x"}, expect=["problem.exact:"]),
+    Spec("expression-huge-integer", {"problem.exact": "1" + "0" * 400}, expect=["problem.exact:"]),
+    Spec("expression-nul-byte", {"problem.source": "x\x00"}, expect=["problem.source:"]),
+    Spec("set-non-utf8-byte", args=["--set", b'problem.exact="x\xff"'], expect=["problem.exact"]),
+    Spec("output-dir-empty", {"output.dir": ""}, out=None, expect=["output.dir:"]),
+    Spec("ksp-type-unknown", {"solver.ksp_type": "nonsense"}, expect=["solver.ksp_type:"]),
+    Spec("pc-type-unknown", {"solver.pc_type": "nonsense"}, expect=["solver.pc_type:"]),
+    # `check` is validated the same way
+    Spec("check-bad-case", {"sph.h_over_dx": 5.0}, command="check", out=None,
+         expect=["sph.h_over_dx: must be <= 4"]),
+]
+
+GOOD = Spec("good-run", status=0)
+CHECK = Spec("check-default", case=DEFAULT_CASE, command="check", out=None, mpirun=False, status=0)
+CHECK_MPI = Spec("check-default-2-ranks", case=DEFAULT_CASE, command="check", out=None, status=0)
+DIVERGED = Spec("diverged", args=["--set", "solver.rtol=1e-12", "-sph_ksp_max_it", "1",
+                                  "-sph_ksp_type", "cg", "-sph_pc_type", "none"], status=3)
+ALL = BAD + [GOOD, CHECK, CHECK_MPI, DIVERGED]
+assert len({s.id for s in ALL}) == len(ALL)
+
+
+@dataclass
+class Result:
+    spec: Spec
+    tmp: object
+    cmd: list
+    returncode: int
+    stdout: str
+    stderr: str
+    seconds: float
+    before: set
+    after: set
+    timed_out: bool
+
+    def sub(self, text):
+        return _sub(text, self.tmp)
+
+    def describe(self):
+        return (f"command: {self.cmd}\nexit status: {self.returncode}"
+                f"{' (timed out)' if self.timed_out else ''}\n--- stdout\n{self.stdout[-3000:]}"
+                f"\n--- stderr\n{self.stderr[-3000:]}")
+
+
+def _sub(text, tmp):
+    if isinstance(text, bytes):
+        return text.replace(b"{tmp}", os.fsencode(str(tmp)))
+    return text.replace("{tmp}", str(tmp))
+
+
+def _run(spec, tmp):
+    if spec.setup is not None:
+        spec.setup(tmp)
+    if spec.raw is not None:
+        (tmp / "case.toml").write_text(spec.raw)
+    elif spec.case == Spec.case:
+        (tmp / "case.toml").write_text(make_case(spec.changes))
+    cmd = [MPIRUN, "-n", str(spec.ranks)] if spec.mpirun else []
+    cmd += _sphpoisson() + [spec.command]
+    if spec.case is not None:
+        cmd.append(_sub(spec.case, tmp))
+    cmd += [_sub(a, tmp) for a in spec.args]
+    if spec.out is not None:
+        cmd += ["--out", _sub(spec.out, tmp)]
+    env = dict(os.environ, **spec.env)
+    env.pop("SPHPOISSON_DEBUG", None)
+    before = set(os.listdir(tmp))
+    t0 = time.perf_counter()
+    proc = subprocess.Popen(cmd, cwd=tmp, env=env, stdin=subprocess.DEVNULL, stdout=subprocess.PIPE,
+                            stderr=subprocess.PIPE, start_new_session=True)
+    timed_out = False
+    try:
+        out, err = proc.communicate(timeout=TIMEOUT)
+    except subprocess.TimeoutExpired:
+        timed_out = True
+        try:
+            os.killpg(proc.pid, signal.SIGKILL)     # mpirun and its ranks: our own session
+        except ProcessLookupError:
+            pass
+        out, err = proc.communicate()
+    return Result(spec, tmp, cmd, proc.returncode, out.decode(errors="replace"),
+                  err.decode(errors="replace"), time.perf_counter() - t0, before,
+                  set(os.listdir(tmp)), timed_out)
+
+
+@pytest.fixture(scope="module")
+def results(tmp_path_factory):
+    """Run every command of this module at once; {id: Result}."""
+    dirs = {s.id: tmp_path_factory.mktemp(s.id) for s in ALL}
+    with concurrent.futures.ThreadPoolExecutor(max_workers=WORKERS) as pool:
+        futures = {s.id: pool.submit(_run, s, dirs[s.id]) for s in ALL}
+        return {k: f.result() for k, f in futures.items()}
+
+
+# --------------------------------------------------------------------------------------------
+# Bad input: exit 2, one message, no traceback, nothing written
+# --------------------------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize("spec", BAD, ids=[s.id for s in BAD])
+def test_bad_input(results, spec):
+    r = results[spec.id]
+    info = r.describe()
+    assert not r.timed_out, "hung\n" + info
+    assert r.returncode == 2, info
+    both = r.stdout + r.stderr
+    assert "Traceback" not in both, info
+    assert "internal error" not in both, info
+    assert both.count(ERROR_PREFIX) == 1, "the error must be printed once (by rank 0 only)\n" + info
+    for fragment in spec.expect:
+        fragment = r.sub(fragment)
+        assert r.stderr.count(fragment) == 1, f"expected {fragment!r} exactly once on stderr\n" + info
+    err_line = next(line for line in r.stderr.splitlines() if line.startswith(ERROR_PREFIX))
+    assert len(err_line) < 1000 or "problem." in err_line, "message too long\n" + info
+    if spec.out is not None:
+        assert not os.path.exists(r.sub(spec.out)) or spec.id == "out-is-regular-file", info
+    # nothing half-written: no output directory, no staging directory, no PWNED, no other file
+    assert r.after == r.before, f"files appeared: {sorted(r.after - r.before)}\n" + info
+    assert not (r.tmp / "PWNED").exists()
+    assert not os.path.exists(os.path.join(ROOT, "PWNED"))
+
+
+def test_at_least_18_bad_inputs():
+    assert len(BAD) >= 18
+
+
+# --------------------------------------------------------------------------------------------
+# Success and non-convergence
+# --------------------------------------------------------------------------------------------
+
+
+def _summary(r):
+    path = r.tmp / "out" / "summary.json"
+    assert path.is_file(), r.describe()
+    with open(path) as fh:
+        return json.load(fh)
+
+
+def test_check_default_case(results):
+    r = results[CHECK.id]
+    assert not r.timed_out and r.returncode == 0, r.describe()
+    assert "Traceback" not in r.stderr
+    case = json.loads(r.stdout)
+    assert case["particles"]["n"] == [120, 120]
+    assert case["problem"]["exact"] == "sin(pi*x)*sin(pi*y)"
+    assert r.after == r.before          # check writes nothing
+
+
+def test_check_default_case_on_2_ranks_prints_once(results):
+    r = results[CHECK_MPI.id]
+    assert not r.timed_out and r.returncode == 0, r.describe()
+    assert json.loads(r.stdout) == json.loads(results[CHECK.id].stdout), r.describe()
+
+
+def test_good_run(results):
+    r = results[GOOD.id]
+    assert not r.timed_out and r.returncode == 0, r.describe()
+    assert "Traceback" not in r.stdout + r.stderr
+    assert ERROR_PREFIX not in r.stdout + r.stderr
+    s = _summary(r)
+    for key in ("n_particles", "ranks", "error", "ksp", "timings", "case"):
+        assert key in s, key
+    assert s["ranks"] == 2
+    assert s["n_particles"] == 16 * 16
+    assert s["ksp"]["converged"] is True
+    assert isinstance(s["ksp"]["iterations"], int) and s["ksp"]["iterations"] >= 1
+    assert isinstance(s["ksp"]["reason"], int) and s["ksp"]["reason"] > 0
+    for key in ("l2", "linf"):
+        assert math.isfinite(s["error"][key]) and 0 <= s["error"][key] < 0.05, s["error"]
+    assert s["timings"]["total"] > 0
+    assert s["case"]["particles"]["n"] == [16, 16]
+    assert s["case"]["domain"]["dim"] == 2
+    assert (r.tmp / "out" / "solution.pvtu").is_file()
+    assert (r.tmp / "out" / "solution.pvd").is_file()
+    # only the case file and the published output directory: no staging leftovers
+    assert r.after - r.before == {"out"}, sorted(r.after)
+
+
+def test_not_converged_exits_3(results):
+    r = results[DIVERGED.id]
+    assert not r.timed_out, r.describe()
+    assert r.returncode == 3, r.describe()
+    assert "Traceback" not in r.stdout + r.stderr
+    assert (r.stdout + r.stderr).count(ERROR_PREFIX) == 1, r.describe()
+    s = _summary(r)
+    assert s["ksp"]["converged"] is False
+    assert s["ksp"]["reason"] < 0
+    name = s["ksp"]["reason_name"]
+    assert name in ("DIVERGED_ITS", "DIVERGED_MAX_IT"), name
+    assert r.stderr.count(name) == 1, r.describe()
+    assert "did not converge" in r.stderr
+    assert s["ksp"]["iterations"] <= 1
+    assert s["case"]["solver"]["rtol"] == 1e-12
+    assert r.after - r.before == {"out"}, sorted(r.after)
+
+
+def test_timing(results):
+    """Not a correctness check: keeps the per-run cost visible when the file gets slow."""
+    slow = {k: round(r.seconds, 1) for k, r in results.items() if r.seconds > 20}
+    assert not slow, f"runs slower than 20 s: {slow}"
