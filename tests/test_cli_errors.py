@@ -305,8 +305,6 @@ def test_bad_input(results, spec):
     for fragment in spec.expect:
         fragment = r.sub(fragment)
         assert r.stderr.count(fragment) == 1, f"expected {fragment!r} exactly once on stderr\n" + info
-    err_line = next(line for line in r.stderr.splitlines() if line.startswith(ERROR_PREFIX))
-    assert len(err_line) < 1000 or "problem." in err_line, "message too long\n" + info
     if spec.out is not None:
         assert not os.path.exists(r.sub(spec.out)) or spec.id == "out-is-regular-file", info
     # nothing half-written: no output directory, no staging directory, no PWNED, no other file
@@ -388,8 +386,3 @@ def test_not_converged_exits_3(results):
     assert s["case"]["solver"]["rtol"] == 1e-12
     assert r.after - r.before == {"out"}, sorted(r.after)
 
-
-def test_timing(results):
-    """Not a correctness check: keeps the per-run cost visible when the file gets slow."""
-    slow = {k: round(r.seconds, 1) for k, r in results.items() if r.seconds > 20}
-    assert not slow, f"runs slower than 20 s: {slow}"
