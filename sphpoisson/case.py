@@ -67,10 +67,12 @@ def _integer(lo=None, hi=None):
     return check
 
 
-def _string(choices=None):
+def _string(choices=None, nonempty=False):
     def check(key, v, case):
         if not isinstance(v, str):
             _fail(key, f"expected a string, got {_describe(v)}")
+        if nonempty and not v.strip():
+            _fail(key, "must not be empty")
         opts = choices() if callable(choices) else choices
         if opts is not None and v not in opts:
             hint = difflib.get_close_matches(v, list(opts), n=1)
@@ -152,6 +154,16 @@ def _petsc_table(key, v, case):
     return out
 
 
+def _petsc_types(kind):
+    """Solver/preconditioner type names this PETSc knows (plus our "auto")."""
+    def names():
+        from petsc4py import PETSc
+        cls = PETSc.KSP.Type if kind == "ksp" else PETSc.PC.Type
+        found = {v for k, v in vars(cls).items() if not k.startswith("_") and isinstance(v, str)}
+        return found | ({"auto"} if kind == "ksp" else set())
+    return names
+
+
 def _kernel_names():
     from . import kernels
     return kernels.names()
@@ -187,10 +199,10 @@ SCHEMA = {
     "solver.rtol": (1e-8, _number(0.0, 1.0, lo_open=True, hi_open=True)),
     "solver.atol": (0.0, _number(0.0)),
     "solver.max_it": (10000, _integer(1, 10**7)),
-    "solver.ksp_type": ("auto", _string()),
-    "solver.pc_type": ("hypre", _string()),
+    "solver.ksp_type": ("auto", _string(_petsc_types("ksp"))),
+    "solver.pc_type": ("hypre", _string(_petsc_types("pc"))),
     "solver.petsc": ({}, _petsc_table),
-    "output.dir": (None, _string()),
+    "output.dir": (None, _string(nonempty=True)),
     "output.vtu": (True, _boolean),
 }
 
@@ -276,7 +288,8 @@ def _flatten(raw):
 
 
 def _unknown(key):
-    hint = difflib.get_close_matches(key, list(SCHEMA), n=1, cutoff=0.6)
+    known = list(SCHEMA) if "." in key else [k for k in SCHEMA if "." not in k] + TABLES
+    hint = difflib.get_close_matches(key, known, n=1, cutoff=0.6)
     extra = f" (did you mean {hint[0]!r}?)" if hint else ""
     raise CaseError(f"{key}: unknown key{extra}")
 

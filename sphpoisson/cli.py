@@ -64,8 +64,17 @@ def build_parser():
     return p
 
 
+def _launcher_rank():
+    """This process's rank as the MPI launcher tells it, before MPI is initialised."""
+    for var in ("OMPI_COMM_WORLD_RANK", "PMI_RANK", "PMIX_RANK", "MV2_COMM_WORLD_RANK"):
+        if os.environ.get(var, "").isdigit():
+            return int(os.environ[var])
+    return 0
+
+
 def _say(comm, *lines, stream=None):
-    if comm is None or comm.Get_rank() == 0:
+    rank = comm.Get_rank() if comm is not None else _launcher_rank()
+    if rank == 0:
         print(*lines, sep="\n", file=stream or sys.stdout, flush=True)
 
 
@@ -155,6 +164,8 @@ def main(argv=None):
         bad = [t for t in ours if t.startswith("--") and t.split("=")[0] not in OUR_OPTIONS]
         if bad:
             raise CaseError(f"unknown option {bad[0]}")
+        if getattr(args, "out", None) is not None and not args.out.strip():
+            raise CaseError("--out: empty directory name")
         import petsc4py
         petsc4py.init([sys.argv[0]] + petsc_args)
         from mpi4py import MPI

@@ -25,6 +25,7 @@ FUNCTIONS = {
 CONSTANTS = {"pi": np.pi, "e": np.e}
 VARIABLES = ("x", "y", "z")
 MAX_LENGTH = 2000
+MAX_DEPTH = 100     # nesting of the expression tree (keeps validation and evaluation off the recursion limit)
 
 _BINOPS = {ast.Add: np.add, ast.Sub: np.subtract, ast.Mult: np.multiply,
            ast.Div: np.divide, ast.Pow: np.power, ast.Mod: np.mod}
@@ -77,19 +78,35 @@ def compile_expression(text, key="expression"):
         raise CaseError(f"{key}: expression longer than {MAX_LENGTH} characters")
     if not text.strip():
         raise CaseError(f"{key}: empty expression")
+    if "\x00" in text:
+        raise CaseError(f"{key}: the expression contains a NUL character")
     try:
+        text.encode("utf-8")
         tree = ast.parse(text.replace("^", "**"), mode="eval").body
     except SyntaxError as exc:
         raise CaseError(f"{key}: invalid expression {text!r}: {exc.msg}") from None
+    except UnicodeError:
+        raise CaseError(f"{key}: the expression is not valid UTF-8 text") from None
+    except (RecursionError, MemoryError, ValueError):
+        raise CaseError(f"{key}: expression too deeply nested (more than {MAX_DEPTH} levels)") from None
     _check(tree, key, text)
     return Expression(text, tree, key)
 
 
-def _check(node, key, text):
+def _check(node, key, text, depth=0):
     bad = None
+    if depth > MAX_DEPTH:
+        raise CaseError(f"{key}: expression too deeply nested (more than {MAX_DEPTH} levels) in {text[:60]!r}...")
     if isinstance(node, ast.Constant):
         if isinstance(node.value, bool) or not isinstance(node.value, (int, float)):
             bad = f"only numbers are allowed as constants, not {node.value!r}"
+        else:
+            try:
+                finite = np.isfinite(float(node.value))
+            except OverflowError:
+                finite = False
+            if not finite:
+                bad = "number too large for a float"
     elif isinstance(node, ast.Name):
         if node.id not in VARIABLES and node.id not in CONSTANTS:
             allowed = ", ".join(VARIABLES + tuple(CONSTANTS))
@@ -98,13 +115,13 @@ def _check(node, key, text):
         if type(node.op) not in _BINOPS:
             bad = f"operator {type(node.op).__name__} is not allowed"
         else:
-            _check(node.left, key, text)
-            _check(node.right, key, text)
+            _check(node.left, key, text, depth + 1)
+            _check(node.right, key, text, depth + 1)
     elif isinstance(node, ast.UnaryOp):
         if type(node.op) not in _UNARY:
             bad = f"operator {type(node.op).__name__} is not allowed"
         else:
-            _check(node.operand, key, text)
+            _check(node.operand, key, text, depth + 1)
     elif isinstance(node, ast.Call):
         if not isinstance(node.func, ast.Name) or node.func.id not in FUNCTIONS:
             what = node.func.id if isinstance(node.func, ast.Name) else ast.unparse(node.func)
@@ -116,7 +133,7 @@ def _check(node, key, text):
             if len(node.args) != nargs:
                 bad = f"{node.func.id}() takes {nargs} argument{'s' if nargs > 1 else ''}"
             for a in node.args:
-                _check(a, key, text)
+                _check(a, key, text, depth + 1)
     else:
         bad = f"{type(node).__name__} is not allowed in a math expression"
     if bad:

@@ -12,6 +12,18 @@ import pytest
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
+# The environment before MPI starts in this process: once mpi4py initialises (as a singleton),
+# Open MPI adds OMPI_*/PMIX_* variables that make an mpirun started from a test fail.
+CLEAN_ENV = dict(os.environ)
+
+
+def subprocess_env(**extra):
+    """Environment for commands (mpirun ...) that tests start."""
+    env = dict(CLEAN_ENV)
+    env.pop("SPHPOISSON_DEBUG", None)
+    env.update(extra)
+    return env
+
 
 def _world():
     from mpi4py import MPI

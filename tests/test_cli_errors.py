@@ -25,6 +25,8 @@ from dataclasses import dataclass, field
 
 import pytest
 
+from conftest import subprocess_env
+
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 DEFAULT_CASE = os.path.join(ROOT, "cases", "poisson2d.toml")
 MPIRUN = shutil.which("mpirun")
@@ -257,8 +259,7 @@ def _run(spec, tmp):
     cmd += [_sub(a, tmp) for a in spec.args]
     if spec.out is not None:
         cmd += ["--out", _sub(spec.out, tmp)]
-    env = dict(os.environ, **spec.env)
-    env.pop("SPHPOISSON_DEBUG", None)
+    env = subprocess_env(**spec.env)
     before = set(os.listdir(tmp))
     t0 = time.perf_counter()
     proc = subprocess.Popen(cmd, cwd=tmp, env=env, stdin=subprocess.DEVNULL, stdout=subprocess.PIPE,

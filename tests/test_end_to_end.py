@@ -9,6 +9,7 @@ import sys
 import numpy as np
 import pytest
 
+from conftest import subprocess_env
 from sphpoisson.output import read_pvd, read_pvtu
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
@@ -20,7 +21,7 @@ ARRAYS = {"u", "u_exact", "error", "rank", "kind", "global_id", "volume", "neigh
 
 def run(ranks, out, *args):
     cmd = [MPIRUN, "-n", str(ranks), SPH, "run", CASE, "--out", str(out), *args]
-    proc = subprocess.run(cmd, capture_output=True, text=True, timeout=120)
+    proc = subprocess.run(cmd, capture_output=True, text=True, timeout=120, env=subprocess_env())
     assert proc.returncode == 0, proc.stderr
     with open(os.path.join(out, "summary.json")) as fh:
         return json.load(fh), proc
@@ -91,7 +92,7 @@ def test_finite_difference_reference_from_the_command_line(tmp_path):
 
 
 def test_info_lists_what_is_available():
-    proc = subprocess.run([SPH, "info"], capture_output=True, text=True, timeout=60)
+    proc = subprocess.run([SPH, "info"], capture_output=True, text=True, timeout=60, env=subprocess_env())
     assert proc.returncode == 0, proc.stderr
     for word in ("cubic_spline", "mcg", "mea", "dummy", "PETSc", "hypre"):
         assert word in proc.stdout
