@@ -70,6 +70,8 @@ def discretise_sph(comm, case, timer):
             bvalue[is_b] = boundary.values(case, problem, held.x[is_b])
         rows = np.flatnonzero(part.unknown >= 0)
         f = problem["source"].at(part.particles.x[rows])
+        _require_finite(comm, "problem.source", part.particles.x[rows], f)
+        _require_finite(comm, "problem.exact", held.x[is_b], bvalue[is_b])
         sys_rows = assemble_rows(held, unknown, bvalue, rows, part.row0, part.n_global, kernel, h,
                                  case["sph"], f)
     # Report the neighbour search on its own: the benchmark compares search + assembly with KSP.
@@ -78,6 +80,21 @@ def discretise_sph(comm, case, timer):
     return {"problem": problem, "lattice": lattice, "kernel": kernel, "h": h, "layers": nlayers,
             "part": part, "rows": rows, "system": sys_rows, "n_ghosts": len(ghosts),
             "bvalue_owned": bvalue[:len(part.particles)]}
+
+
+def _require_finite(comm, key, x, values):
+    """Stop every rank with one message if an expression is not finite somewhere.  Collective.
+
+    The bad points may all sit on one rank; the count and a first example are agreed on by all.
+    """
+    from .errors import CaseError
+    bad = ~np.isfinite(values)
+    first = tuple(np.round(x[np.argmax(bad)], 6).tolist()) if bad.any() else None
+    counts = comm.allgather((int(bad.sum()), first))
+    total = sum(c for c, _ in counts)
+    if total:
+        where = next(p for c, p in counts if c)
+        raise CaseError(f"{key}: not a finite number at {total} particle(s), e.g. at {where}")
 
 
 def solve_sph(comm, case, timer):

@@ -96,3 +96,14 @@ def test_info_lists_what_is_available():
     assert proc.returncode == 0, proc.stderr
     for word in ("cubic_spline", "mcg", "mea", "dummy", "PETSc", "hypre"):
         assert word in proc.stdout
+
+
+def test_non_finite_data_on_one_rank_stops_every_rank(tmp_path):
+    # log(y - 0.5) is NaN only on the lower half, which one rank owns: all ranks must stop cleanly.
+    cmd = [MPIRUN, "-n", "2", SPH, "run", CASE, "--out", str(tmp_path / "o"), "--set", "particles.n=[16,16]",
+           "--set", 'problem.source="log(y - 0.5)"']
+    proc = subprocess.run(cmd, capture_output=True, text=True, timeout=60, env=subprocess_env())
+    assert proc.returncode == 2
+    assert proc.stderr.count("problem.source: not a finite number at") == 1
+    assert "Traceback" not in proc.stderr
+    assert not (tmp_path / "o").exists()
