@@ -39,9 +39,6 @@ class Kernel:
 
     # The shape functions vanish for q >= support by construction (truncated powers), so no
     # masking pass is needed: these are on the hot path of assembly (one call per pair).
-    def f(self, q):
-        return self._spec.f(np.asarray(q, dtype=float))
-
     def W(self, r, h):
         """Kernel value."""
         return (self.sigma * h**-self.dim) * self._spec.f(np.asarray(r, dtype=float) / h)
@@ -53,12 +50,6 @@ class Kernel:
     def d2W(self, r, h):
         """Second radial derivative d²W/dr²."""
         return (self.sigma * h ** (-self.dim - 2)) * self._spec.d2f(np.asarray(r, dtype=float) / h)
-
-    def F(self, r, h):
-        """``(dW/dr)/r`` for r > 0, finite at r = 0 (its limit ``W''(0)``); used by Laplacians."""
-        r = np.asarray(r, dtype=float)
-        safe = np.where(r > 0, r, 1.0)
-        return np.where(r > 0, self.dW(r, h) / safe, self.d2W(np.zeros_like(r), h))
 
     def __repr__(self):
         return f"Kernel({self.name!r}, dim={self.dim}, support={self.support}h)"
