@@ -151,8 +151,117 @@ def _bincount_into(target, index, weights=None):
         target[:len(add)] += add
 
 
+@dataclass
+class Numbering:
+    """The held particles renumbered for the assembly (step 1 of the module docstring).
+
+    Interior particles come first, by global unknown number, then the boundary ones; the rows
+    are the block ``[g_lo, g_hi)``.  ``x``/``vol`` are in this order, ``column[a]`` is the global
+    column of interior index ``a``, ``bvalue[a - n_int]`` the value of boundary index ``a``,
+    ``order[a]`` the held index of ``a``.
+    """
+
+    x: np.ndarray
+    vol: np.ndarray
+    column: np.ndarray
+    bvalue: np.ndarray
+    order: np.ndarray
+    n_int: int
+    g_lo: int
+    g_hi: int
+
+    @property
+    def uniform(self):
+        """Equal volumes (every lattice-based set): the pair volumes are one number."""
+        return len(self.vol) > 0 and self.vol.min() == self.vol.max()
+
+
+def number_held(held, unknown, boundary_value, rows, row0, n_global):
+    """The :class:`Numbering` of the held particles.  Not collective."""
+    m = len(rows)
+    unknown = np.asarray(unknown)
+    rows = np.asarray(rows)
+    interior = unknown >= 0
+    n_int = int(np.count_nonzero(interior))
+    order = np.argsort(np.where(interior, unknown, n_global), kind="stable")
+    number = unknown[order[:n_int]]                     # increasing global unknown numbers
+    g_lo = int(np.searchsorted(number, row0))
+    g_hi = g_lo + m
+    if g_hi > n_int or not np.array_equal(order[g_lo:g_hi], rows) or \
+            (m and (number[g_lo] != row0 or number[g_hi - 1] != row0 + m - 1)):
+        raise ValueError("assemble_rows: rows must be the held interior particles numbered "
+                         "row0, row0 + 1, ... in that order")
+    column = number.astype(index_type(max(n_global, 1)))
+    return Numbering(held.x[order], np.ascontiguousarray(held.volume[order]), column,
+                     np.asarray(boundary_value)[order[n_int:]], order, n_int, g_lo, g_hi)
+
+
+def row_pairs(num, radius, chunk, seconds=None):
+    """The pairs ``a < b`` that touch a row, in the chunks of :func:`unique_pair_chunks`.
+
+    Yields ``(start, a, b, r, n_inside)`` (``n_inside``: the leading pairs whose ``b`` lies in the
+    chunk).  Coincident particles raise :class:`CoincidentParticles`.  The time spent searching
+    is added to ``seconds[0]`` if given.  Not collective.
+    """
+    clock = time.perf_counter
+    g_lo, g_hi = num.g_lo, num.g_hi
+    chunks = unique_pair_chunks(num.x, radius, chunk, stop=g_hi)
+    while True:
+        t = clock()
+        item = next(chunks, None)
+        if seconds is not None:
+            seconds[0] += clock() - t
+        if item is None:
+            return
+        start, a, b, r, n_in = item
+        if start < g_lo or start + chunk > g_hi:
+            # The block reaches beyond the rows: keep the pairs that touch a row (a < b, so
+            # a may not lie above the rows nor b below them, and a lower halo copy a needs a
+            # row b).  The common block (rows only) skips these passes.
+            keep = (b >= g_lo) & (a < g_hi) & ((a >= g_lo) | (b < g_hi))
+            n_in = int(np.count_nonzero(keep[:n_in]))
+            a, b, r = a[keep], b[keep], r[keep]
+            del keep
+        if len(r) and not r.all():
+            raise CoincidentParticles(f"{len(r) - int(np.count_nonzero(r))} pairs of coincident particles")
+        yield start, a, b, r, n_in
+
+
+class PairForm:
+    """The weights of a pair-weight Laplacian (:mod:`sphpoisson.laplacian`) for the assembly.
+
+    A form whose weights depend on per-row tensors (:mod:`sphpoisson.corrected`) has the same
+    two methods: :meth:`prepare` may consume the pair stream (and hand back a replay of it)
+    once the numbering is known, :meth:`weights` gives both entries of a pair.
+    """
+
+    def __init__(self, kernel, h, sph):
+        self.kernel, self.h, self.sph = kernel, h, sph
+        self.form = sph["laplacian"]
+        self.symmetric = laplacian.is_symmetric(self.form)
+
+    def prepare(self, num, pairs):
+        """Return the pair chunks to assemble from (here: ``pairs`` itself)."""
+        self.v0 = float(num.vol[0]) if num.uniform else None
+        return pairs
+
+    def weights(self, num, a, b, r):
+        """``(V_a w_ab, V_b w_ba)`` of the pairs (one array twice where the form is symmetric)."""
+        if self.v0 is not None:                        # read-only views, no copies
+            vol_a = vol_b = np.broadcast_to(np.float64(self.v0), r.shape)
+        else:
+            vol_a, vol_b = num.vol[a], num.vol[b]
+        s = laplacian.weights(self.form, self.kernel, r, self.h, vol_b, self.sph)
+        s *= self.v0 if self.v0 is not None else vol_a
+        if self.symmetric:
+            return s, s
+        t = laplacian.weights(self.form, self.kernel, r, self.h, vol_a, self.sph)
+        t *= self.v0 if self.v0 is not None else vol_b
+        return s, t
+
+
 def assemble_rows(held, unknown, boundary_value, rows, row0, n_global, kernel, h, sph, source,
-                  chunk=None):
+                  chunk=None, form=None):
     """Build the CSR rows of the owned interior particles.  Not collective.
 
     Parameters
@@ -172,71 +281,28 @@ def assemble_rows(held, unknown, boundary_value, rows, row0, n_global, kernel, h
         ``f`` at the rows.
     chunk : int, optional
         Particles per chunk of the pair search (bounds the pair arrays in memory).
+    form : optional
+        The pair weights (default: :class:`PairForm` of ``sph``); see :class:`PairForm`.
     """
     chunk = chunk or DEFAULT_CHUNK
-    clock = time.perf_counter
-    form = sph["laplacian"]
-    symmetric = laplacian.is_symmetric(form)
+    form = form or PairForm(kernel, h, sph)
+    symmetric = form.symmetric
     m = len(rows)
-    radius = kernel.support * h
-    unknown = np.asarray(unknown)
-    rows = np.asarray(rows)
-
-    # 1. Interior particles by unknown number, then boundary ones; rows = [g_lo, g_hi).
-    interior = unknown >= 0
-    n_int = int(np.count_nonzero(interior))
-    order = np.argsort(np.where(interior, unknown, n_global), kind="stable")
-    number = unknown[order[:n_int]]                     # increasing global unknown numbers
-    g_lo = int(np.searchsorted(number, row0))
-    g_hi = g_lo + m
-    if g_hi > n_int or not np.array_equal(order[g_lo:g_hi], rows) or \
-            (m and (number[g_lo] != row0 or number[g_hi - 1] != row0 + m - 1)):
-        raise ValueError("assemble_rows: rows must be the held interior particles numbered "
-                         "row0, row0 + 1, ... in that order")
-    col_type = index_type(max(n_global, 1))
-    column = number.astype(col_type)                     # global column of interior index a
-    del number
-    x = held.x[order]
-    vol = np.ascontiguousarray(held.volume[order])
-    # Equal volumes (every lattice-based set): the pair volumes are one number, no gathers.
-    uniform = len(vol) > 0 and vol.min() == vol.max()
-    v0 = float(vol[0]) if uniform else None
-    bvalue = np.asarray(boundary_value)[order[n_int:]]   # by (index - n_int)
-    del order
+    num = number_held(held, unknown, boundary_value, rows, row0, n_global)
+    n_int, g_lo, g_hi, column, bvalue = num.n_int, num.g_lo, num.g_hi, num.column, num.bvalue
+    col_type = column.dtype
+    n_held = len(num.x)
+    search = [0.0]
+    chunks = form.prepare(num, row_pairs(num, kernel.support * h, chunk, search))
 
     rhs = -held.volume[rows] * source
     boundary_diag = np.zeros(m)            # sum of V_i w_ij over the boundary partners j of row i
     neighbours = np.zeros(m, dtype=np.int32)
     out = _Output(m, col_type)
     pending = []           # lower couplings (row, column index, value) of rows in later chunks
-    t_search = 0.0
-    chunks = unique_pair_chunks(x, radius, chunk, stop=g_hi)
-    while True:
-        t = clock()
-        item = next(chunks, None)
-        t_search += clock() - t
-        if item is None:
-            break
-        start, a, b, r, n_in = item
+    for start, a, b, r, n_in in chunks:
         block_end = start + chunk
-        if start < g_lo or block_end > g_hi:
-            # The block reaches beyond the rows: keep the pairs that touch a row (a < b, so
-            # a may not lie above the rows nor b below them, and a lower halo copy a needs a
-            # row b).  The common block (rows only) skips these passes.
-            keep = (b >= g_lo) & (a < g_hi) & ((a >= g_lo) | (b < g_hi))
-            n_in = int(np.count_nonzero(keep[:n_in]))
-            a, b, r = a[keep], b[keep], r[keep]
-            del keep
-        if len(r) and not r.all():
-            raise CoincidentParticles(f"{len(r) - int(np.count_nonzero(r))} pairs of coincident particles")
-        if uniform:                                    # read-only views, no copies
-            vol_a = vol_b = np.broadcast_to(vol[:1], r.shape)
-        else:
-            vol_a, vol_b = vol[a], vol[b]
-        s = laplacian.weights(form, kernel, r, h, vol_b, sph)
-        s *= v0 if uniform else vol_a                  # V_a w_ab: row a, column b
-        t_ba = s if symmetric else laplacian.weights(form, kernel, r, h, vol_a, sph) * (v0 if uniform else vol_b)
-        del vol_a, vol_b
+        s, t_ba = form.weights(num, a, b, r)
         del r
         np.negative(s, out=s)                          # the off-diagonal entry -V_a w_ab
         if t_ba is not s:
@@ -299,7 +365,7 @@ def assemble_rows(held, unknown, boundary_value, rows, row0, n_global, kernel, h
         c_hi = max([c1 + g_lo] + [int(u_col.max()) + 1 if len(u_col) else 0])
         n_off = sum(len(p[0]) for p in pieces)
         e_row = np.empty(n_off + nrow, dtype=np.int32)
-        e_col = np.empty(n_off + nrow, dtype=np.int32 if len(x) < 2**31 - 1 else np.int64)
+        e_col = np.empty(n_off + nrow, dtype=np.int32 if n_held < 2**31 - 1 else np.int64)
         e_val = np.empty(n_off + nrow)
         pos = 0
         for pr, pc, pv in pieces:
@@ -326,8 +392,8 @@ def assemble_rows(held, unknown, boundary_value, rows, row0, n_global, kernel, h
         del ptr, idx, val
     if any(len(p[0]) for p in pending):                  # pragma: no cover - internal invariant
         raise RuntimeError("assemble_rows: couplings left for rows that were never completed")
-    del pending, x, vol, bvalue, column
+    del pending, num, bvalue, column
 
     indptr, indices, data = out.finish()
     del out
-    return Rows(indptr, indices, data, rhs, neighbours, symmetric, t_search)
+    return Rows(indptr, indices, data, rhs, neighbours, symmetric, search[0])

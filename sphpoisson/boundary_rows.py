@@ -27,8 +27,11 @@ def linked(held, links):
     return np.flatnonzero((links.link >= 0) & (held.kind != INTERIOR))
 
 
-def add_couplings(indptr, indices, data, n_global, held, links, rows, kernel, h, sph):
+def add_couplings(indptr, indices, data, n_global, held, links, rows, kernel, h, sph, weights=None):
     """Return ``(indptr, indices, data)`` with the couplings of the linked boundary particles.
+
+    ``weights(i, j, r)`` gives ``w_ij`` of row ``rows[i]`` and held particle ``j`` for a form
+    whose weights are not a function of the pair alone (default: the pair form ``sph``).
 
     Not collective.  Columns come back sorted within each row, duplicates summed.
     """
@@ -41,7 +44,8 @@ def add_couplings(indptr, indices, data, n_global, held, links, rows, kernel, h,
     r = pairs["v"]
     keep = r > 0          # an image exactly at its own source is a wall particle: no direction
     jb, i, r = b[pairs["i"][keep]], pairs["j"][keep], r[keep]
-    w = laplacian.weights(sph["laplacian"], kernel, r, h, held.volume[jb], sph)
+    w = weights(i, jb, r) if weights is not None else laplacian.weights(sph["laplacian"], kernel, r, h,
+                                                                      held.volume[jb], sph)
     vals = -held.volume[rows][i] * w * links.scale[jb]
     base = sp.csr_matrix((data, indices, indptr), shape=(m, n_global))
     extra = sp.csr_matrix((vals, (i, links.link[jb])), shape=(m, n_global))

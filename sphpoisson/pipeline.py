@@ -5,6 +5,7 @@
 statuses.  Every stage is timed; the summary reports, per stage, the maximum over ranks.
 """
 
+import functools
 import os
 import platform
 import resource
@@ -146,22 +147,22 @@ def discretise_sph(comm, case, timer):
         from . import boundary_rows, corrected, laplacian
         form = laplacian.kind(case["sph"]["laplacian"])
         fallback = np.zeros(len(rows), dtype=bool)
+        pair_form, couplings = None, None
         if form == "corrected":
-            indptr, indices, data, rhs, neigh, fallback = corrected.assemble_fm_rows(
-                held, links, rows, part.n_global, d["kernel"], d["h"], case["sph"], f)
-            from .assembly import Rows
-            sys_rows = Rows(indptr, indices, data, rhs, neigh, False, 0.0)
-        else:
-            if form == "renormalized":
-                # (s_i L u)_i = f_i is assembled as (L u)_i = f_i / s_i: the matrix stays MCG's.
-                scale, fallback = corrected.renormalisation(held, rows, d["kernel"], d["h"], case["sph"])
-                f = f / scale
-            column = np.where(held.kind == INTERIOR, links.link, -1)
-            sys_rows = assemble_rows(held, column, links.offset, rows, part.row0, part.n_global, d["kernel"],
-                                     d["h"], case["sph"], f)
-            sys_rows.indptr, sys_rows.indices, sys_rows.data = boundary_rows.add_couplings(
-                sys_rows.indptr, sys_rows.indices, sys_rows.data, part.n_global, held, links, rows, d["kernel"],
-                d["h"], case["sph"])
+            pair_form = corrected.FatehiManzariForm(d["kernel"], d["h"], case["sph"])
+            couplings = functools.partial(pair_form.coupling_weights, held, rows)
+        elif form == "renormalized":
+            # (s_i L u)_i = f_i is assembled as (L u)_i = f_i / s_i: the matrix stays MCG's.
+            scale, fallback = corrected.renormalisation(held, rows, d["kernel"], d["h"], case["sph"])
+            f = f / scale
+        column = np.where(held.kind == INTERIOR, links.link, -1)
+        sys_rows = assemble_rows(held, column, links.offset, rows, part.row0, part.n_global, d["kernel"],
+                                 d["h"], case["sph"], f, form=pair_form)
+        if pair_form is not None:
+            fallback = pair_form.rows.fallback
+        sys_rows.indptr, sys_rows.indices, sys_rows.data = boundary_rows.add_couplings(
+            sys_rows.indptr, sys_rows.indices, sys_rows.data, part.n_global, held, links, rows, d["kernel"],
+            d["h"], case["sph"], weights=couplings)
         d["fallback_rows"] = fallback
     # Report the neighbour search on its own: the benchmark compares search + assembly with KSP.
     timer.seconds["assembly"] -= sys_rows.search_seconds

@@ -13,7 +13,7 @@ from mpi4py import MPI
 
 import sph_helpers  # noqa: F401  (initialises petsc4py)
 from sph_helpers import case_with
-from sphpoisson import assembly, laplacian
+from sphpoisson import assembly, corrected, laplacian
 from sphpoisson.neighbours import CoincidentParticles, pair_chunks
 from sphpoisson.particles import INTERIOR, Particles
 from sphpoisson.pipeline import discretise_sph
@@ -28,10 +28,17 @@ def reference_rows(held, unknown, boundary_value, rows, row0, n_global, kernel, 
     rhs = -vol_i * source
     neighbours = np.zeros(m, dtype=np.int64)
     ri, cj, vals = [], [], []
+    # Row-dependent forms: tensors from every row's full neighbourhood (the operators path).
+    tensors = corrected.fm_tensors(held, rows, kernel, h) if laplacian.kind(form) == "corrected" else None
     for start, i, j, r in pair_chunks(held.x[rows], held.x, kernel.support * h, 64):
         other = j != rows[start + i]
         i, j, r = i[other], j[other], r[other]
-        a = laplacian.weights(form, kernel, r, h, held.volume[j], sph) * vol_i[start + i]
+        w = laplacian.weights(form, kernel, r, h, held.volume[j], sph)    # fallback of corrected forms
+        if tensors is not None:
+            e = [(held.x[rows[start + i], k] - held.x[j, k]) / r for k in range(held.x.shape[1])]
+            fm = tensors.weights(start + i, r, e, kernel.dW(r, h), held.volume[j])
+            w = np.where(tensors.fallback[start + i], w, fm)
+        a = w * vol_i[start + i]
         row = start + i
         neighbours += np.bincount(row, minlength=m)
         inner = unknown[j] >= 0
@@ -51,7 +58,7 @@ def _assembled(comm, *overrides, chunks=(None,)):
     original = assembly.assemble_rows
 
     def spy(*args, **kwargs):
-        seen["args"] = args
+        seen["args"], seen["form"] = args, kwargs.get("form")
         return original(*args, **kwargs)
 
     assembly.assemble_rows = spy
@@ -59,8 +66,10 @@ def _assembled(comm, *overrides, chunks=(None,)):
         discretise_sph(comm, case_with(*overrides), StageTimer())
     finally:
         assembly.assemble_rows = original
-    args = seen["args"]
-    return args, [original(*args, chunk=c) for c in chunks]
+    args, form = seen["args"], seen["form"]
+    # A row-dependent form keeps state from its first pass: a fresh one per assembly.
+    fresh = (lambda: None) if form is None else (lambda: type(form)(*args[6:9]))
+    return args, [original(*args, chunk=c, form=fresh()) for c in chunks]
 
 
 def _is_canonical(rows, n_global):
@@ -96,6 +105,17 @@ CASES = {
                                     "particles.eta=0.3", "sph.laplacian=second_derivative"),
     "disk-ghost2": ("particles.n=[24,24]", "domain.shape=disk", "boundary.method=ghost2",
                     "particles.distribution=perturbed", "particles.eta=0.3215"),
+    # Fatehi-Manzari: weights from both rows' tensors, moments summed over pairs seen once.
+    "perturbed-fatehi-manzari": ("particles.n=[23,19]", "particles.distribution=perturbed", "particles.eta=0.4999",
+                                 "sph.laplacian=fatehi_manzari"),
+    "chaotic-fatehi-manzari-h2": ("particles.n=[21,21]", "particles.distribution=chaotic", "sph.h_over_dx=2.0",
+                                  "sph.laplacian=fatehi_manzari"),
+    "disk-ghost2-fatehi-manzari": ("particles.n=[24,24]", "domain.shape=disk", "boundary.method=ghost2",
+                                   "particles.distribution=perturbed", "particles.eta=0.4999",
+                                   "sph.laplacian=fatehi_manzari"),
+    "3d-fatehi-manzari": ("domain.dim=3", "domain.box=[[0,1],[0,1],[0,1]]", "particles.n=[8,7,9]",
+                          "particles.distribution=perturbed", "particles.eta=0.4999", 'problem.exact="x*y*z"',
+                          'problem.source="0"', "sph.laplacian=fatehi_manzari"),
     "3d-chaotic": ("domain.dim=3", "domain.box=[[0,1],[0,1],[0,1]]", "particles.n=[8,7,9]",
                    "particles.distribution=chaotic", 'problem.exact="x*y*z"', 'problem.source="0"'),
 }
