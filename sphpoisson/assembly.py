@@ -240,8 +240,9 @@ class PairForm:
         self.form = sph["laplacian"]
         self.symmetric = laplacian.is_symmetric(self.form)
 
-    def prepare(self, num, pairs):
-        """Return the pair chunks to assemble from (here: ``pairs`` itself)."""
+    def prepare(self, num, pairs, chunk):
+        """Return the pair chunks to assemble from (here: ``pairs`` itself); ``chunk`` is the
+        number of particles per chunk of :func:`row_pairs`."""
         self.v0 = float(num.vol[0]) if num.uniform else None
         return pairs
 
@@ -293,7 +294,7 @@ def assemble_rows(held, unknown, boundary_value, rows, row0, n_global, kernel, h
     col_type = column.dtype
     n_held = len(num.x)
     search = [0.0]
-    chunks = form.prepare(num, row_pairs(num, kernel.support * h, chunk, search))
+    chunks = form.prepare(num, row_pairs(num, kernel.support * h, chunk, search), chunk)
 
     rhs = -held.volume[rows] * source
     boundary_diag = np.zeros(m)            # sum of V_i w_ij over the boundary partners j of row i

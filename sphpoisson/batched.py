@@ -11,6 +11,13 @@ import numpy as np
 SINGULAR_CONDITION = 1e10
 
 
+def singular(det, frobenius, k):
+    """The test of :func:`singular_rows` from each matrix's determinant and Frobenius norm."""
+    with np.errstate(all="ignore"):
+        proxy = frobenius ** k / np.abs(det)
+    return ~np.isfinite(proxy) | (proxy > SINGULAR_CONDITION)
+
+
 def singular_rows(A):
     """Rows of the stack ``A`` (m, k, k) singular to working precision, or not finite.
 
@@ -20,7 +27,4 @@ def singular_rows(A):
     """
     if len(A) == 0:
         return np.zeros(0, dtype=bool)
-    k = A.shape[1]
-    with np.errstate(all="ignore"):
-        proxy = np.linalg.norm(A.reshape(len(A), -1), axis=1) ** k / np.abs(np.linalg.det(A))
-    return ~np.isfinite(proxy) | (proxy > SINGULAR_CONDITION)
+    return singular(np.linalg.det(A), np.linalg.norm(A.reshape(len(A), -1), axis=1), A.shape[1])

@@ -38,7 +38,7 @@ import numpy as np
 
 from . import laplacian
 from .neighbours import DEFAULT_CHUNK, pair_chunks
-from .batched import SINGULAR_CONDITION, singular_rows as _singular  # noqa: F401
+from .batched import SINGULAR_CONDITION, singular  # noqa: F401
 
 
 def _pairs(held, rows, kernel, h, chunk):
@@ -68,81 +68,85 @@ def _monomials(d, k):
     return list(combinations_with_replacement(range(d), k))
 
 
-def _full(sym, d, k):
-    """The full ``(m,) + (d,) * k`` tensor of its distinct components ``sym`` (m, n_k)."""
-    col = {mono: c for c, mono in enumerate(_monomials(d, k))}
-    index = np.empty((d,) * k, dtype=np.intp)
-    for multi in np.ndindex(*index.shape):
-        index[multi] = col[tuple(sorted(multi))]
-    return sym[:, index]
+def _add_bins(target, lo, n, idx, w, sign):
+    """``target[lo + idx] += sign * w`` summed over repeated indices (``0 <= idx < n``)."""
+    if len(idx):
+        add = np.bincount(idx, weights=w, minlength=n)
+        if sign < 0:
+            target[lo:lo + n] -= add
+        else:
+            target[lo:lo + n] += add
 
 
 class Moments:
     """The distinct components of ``S``, ``U`` and ``R`` for ``m`` rows, summed pair by pair."""
 
     def __init__(self, m, d):
-        self.d = d
+        self.d, self.m = d, m
         self.odd = _monomials(d, 3)
         self.even = _monomials(d, 4)
         self.S = np.zeros((len(self.odd), m))
         self.U = np.zeros((len(self.odd), m))
         self.R = np.zeros((len(self.even), m))
 
-    def add(self, lo, i, kv, r, e, sign=1.0):
-        """Add the pairs of rows ``lo + i`` (``kv = V_j dW``, ``e`` the d direction columns
-        from neighbour to row, or their negatives with ``sign = -1``)."""
+    def add(self, lo, n, i, kv, r, e, sign=1.0, mirror=None):
+        """Add pairs to rows ``lo + i`` (``0 <= i < n``).
+
+        ``kv = V_j dW`` and ``e`` (d columns) is the direction from neighbour to row, or its
+        negative with ``sign = -1``.  ``mirror = (i2, k)`` adds the first ``k`` pairs to rows
+        ``lo + i2`` as well, seen from the other end (``e -> -e``, same ``kv``: equal volumes),
+        sharing the products.
+        """
         if not len(i):
             return
-        n = int(i.max()) + 1
         kr = kv * r
         kr2 = kr * r
         cache = {}
 
-        def power(mono):          # e_a e_b ... of a monomial, from shorter ones when possible
+        def power(mono):          # e_a e_b ... of a monomial, from shorter ones
             if mono not in cache:
                 cache[mono] = e[mono[0]] if len(mono) == 1 else power(mono[:-1]) * e[mono[-1]]
             return cache[mono]
 
+        def scatter(target, w, odd):          # e -> -e flips the odd moments only
+            _add_bins(target, lo, n, i, w, sign if odd else 1.0)
+            if mirror is not None:
+                _add_bins(target, lo, n, mirror[0], w[:mirror[1]], -sign if odd else 1.0)
+
         for c, mono in enumerate(self.odd):
             p = power(mono)
-            for target, w in ((self.S, kv), (self.U, kr2)):
-                add = np.bincount(i, weights=w * p, minlength=n)
-                if sign < 0:
-                    target[c, lo:lo + n] -= add
-                else:
-                    target[c, lo:lo + n] += add
+            scatter(self.S[c], kv * p, True)
+            scatter(self.U[c], kr2 * p, True)
         for c, mono in enumerate(self.even):
-            self.R[c, lo:lo + n] += np.bincount(i, weights=kr * power(mono), minlength=n)
+            scatter(self.R[c], kr * power(mono), False)
 
 
 @dataclass
 class RowTensors:
-    """Per-row tensors of the Fatehi-Manzari Laplacian and the rows that fall back to MCG.
+    """Per-row coefficients of the Fatehi-Manzari weights and the rows that fall back to MCG.
 
     The weight of a pair is ``w_ik = -V_k dW [2 (e . B_i e) / r + c_i . e]`` with ``e = e_ik``
     and ``c_i = L_i^T gamma_i``; ``q`` holds the distinct components of ``B_i`` as the
-    coefficients of the quadratic ``e . B_i e`` (off-diagonal ones doubled).
+    coefficients of the quadratic ``e . B_i e`` (off-diagonal ones doubled), ``c`` the d
+    components of ``c_i``: one array per component, over the rows.
     """
 
-    L: np.ndarray
-    B: np.ndarray
-    c: np.ndarray
-    q: np.ndarray
+    q: list
+    c: list
     fallback: np.ndarray
 
     def quadratic(self, rows, e):
         """``e . B_i e`` of the pairs of ``rows`` (``e``: d direction columns)."""
-        d = len(e)
         out = np.zeros(len(rows))
-        for col, (o, p) in enumerate(_monomials(d, 2)):
-            out += self.q[rows, col] * (e[o] * e[p])
+        for col, (o, p) in enumerate(_monomials(len(e), 2)):
+            out += self.q[col][rows] * (e[o] * e[p])
         return out
 
     def linear(self, rows, e):
         """``c_i . e`` of the pairs of ``rows``."""
         out = np.zeros(len(rows))
         for o in range(len(e)):
-            out += self.c[rows, o] * e[o]
+            out += self.c[o][rows] * e[o]
         return out
 
     def weights(self, rows, r, e, dW, vol_j):
@@ -150,64 +154,81 @@ class RowTensors:
         return -vol_j * dW * (2.0 * self.quadratic(rows, e) / r + self.linear(rows, e))
 
 
-def _inverse(M):
-    """Batched inverse of small matrices; closed form for 2x2 and 3x3 (``M`` regular)."""
-    d = M.shape[1]
-    if d == 2:
-        det = M[:, 0, 0] * M[:, 1, 1] - M[:, 0, 1] * M[:, 1, 0]
-        inv = np.empty_like(M)
-        inv[:, 0, 0], inv[:, 1, 1] = M[:, 1, 1] / det, M[:, 0, 0] / det
-        inv[:, 0, 1], inv[:, 1, 0] = -M[:, 0, 1] / det, -M[:, 1, 0] / det
-        return inv
-    if d == 3:
-        adj = np.empty_like(M)
+def _det_inv(A):
+    """Determinant and inverse of a batch of small matrices given as a k x k list of (m,) arrays.
+
+    Closed form (cofactors) up to 3x3, numpy beyond; singular rows give inf/nan (the caller
+    tests them with :func:`sphpoisson.batched.singular`).
+    """
+    k = len(A)
+    if k == 1:
+        return A[0][0], [[1.0 / A[0][0]]]
+    if k == 2:
+        det = A[0][0] * A[1][1] - A[0][1] * A[1][0]
+        return det, [[A[1][1] / det, -A[0][1] / det], [-A[1][0] / det, A[0][0] / det]]
+    if k == 3:
+        cof = [[None] * 3 for _ in range(3)]
         for a in range(3):
+            r0, r1 = [x for x in range(3) if x != a]
             for b in range(3):
-                r0, r1 = [k for k in range(3) if k != b]
-                c0, c1 = [k for k in range(3) if k != a]
-                adj[:, a, b] = (-1) ** (a + b) * (M[:, r0, c0] * M[:, r1, c1] - M[:, r0, c1] * M[:, r1, c0])
-        det = np.einsum("ka,ka->k", M[:, 0, :], adj[:, :, 0])
-        return adj / det[:, None, None]
-    return np.linalg.inv(M)
+                c0, c1 = [x for x in range(3) if x != b]
+                cof[a][b] = (A[r0][c0] * A[r1][c1] - A[r0][c1] * A[r1][c0]) * (1.0 if (a + b) % 2 == 0 else -1.0)
+        det = A[0][0] * cof[0][0] + A[0][1] * cof[0][1] + A[0][2] * cof[0][2]
+        return det, [[cof[b][a] / det for b in range(3)] for a in range(3)]
+    stack = np.stack([np.stack(row, axis=-1) for row in A], axis=-2)      # (m, k, k)
+    det = np.linalg.det(stack)
+    inv = np.full_like(stack, np.nan)
+    ok = np.isfinite(det) & (det != 0.0)
+    inv[ok] = np.linalg.inv(stack[ok])
+    return det, [[inv[:, a, b] for b in range(k)] for a in range(k)]
+
+
+def _frobenius(A):
+    return np.sqrt(sum(x * x for row in A for x in row))
 
 
 def row_tensors(moments):
-    """:class:`RowTensors` from the summed moments.  Not collective."""
+    """:class:`RowTensors` from the summed moments (vectorised over rows, one array per tensor
+    component).  Not collective."""
     d = moments.d
-    m = moments.S.shape[1]
-    S = _full(moments.S.T, d, 3)
-    U = _full(moments.U.T, d, 3)
-    R = _full(moments.R.T, d, 4)
-    M = -np.einsum("koomn->kmn", R)
-    bad = _singular(M)
-    ok = ~bad
-    L = np.zeros_like(M)
-    L[ok] = _inverse(M[ok])
-    T = np.einsum("kab,kbmn->kamn", L, U)
-    A = R + np.einsum("kopa,kamn->kopmn", S, T)
+    odd3 = dict(zip(moments.odd, moments.S))
+    odd3u = dict(zip(moments.odd, moments.U))
+    even4 = dict(zip(moments.even, moments.R))
+
+    def S(*idx):
+        return odd3[tuple(sorted(idx))]
+
+    def U(*idx):
+        return odd3u[tuple(sorted(idx))]
+
+    def R(*idx):
+        return even4[tuple(sorted(idx))]
+
     pairs = _monomials(d, 2)
-    # Unknowns B_op (o <= p); equations (m <= n).  A is symmetric in (m, n) (R and T are).
-    C = np.empty((m, len(pairs), len(pairs)))
-    for row, (mm, nn) in enumerate(pairs):
-        for col, (o, p) in enumerate(pairs):
-            C[:, row, col] = A[:, o, p, mm, nn] + (A[:, p, o, mm, nn] if o != p else 0.0)
-    rhs = np.array([-1.0 if mm == nn else 0.0 for mm, nn in pairs])
-    bad |= _singular(C)
-    ok = ~bad
-    B = np.zeros((m, d, d))
-    if ok.any():
-        sol = np.linalg.solve(C[ok], np.broadcast_to(rhs, (int(ok.sum()), len(pairs)))[:, :, None])[:, :, 0]
-        for col, (o, p) in enumerate(pairs):
-            B[ok, o, p] = sol[:, col]
-            B[ok, p, o] = sol[:, col]
-    # gamma_a = sum_j beta_ij e_a = 2 sum_j V_j e_a e_o g_p B_op = 2 S_oap B_op.
-    gamma = 2.0 * np.einsum("koap,kop->ka", S, B)
-    c = np.einsum("kba,kb->ka", L, gamma)
-    bad |= ~(np.all(np.isfinite(B.reshape(m, -1)), axis=1) & np.all(np.isfinite(c), axis=1))
-    B[bad] = 0.0
-    c[bad] = 0.0
-    q = np.stack([B[:, o, p] * (1.0 if o == p else 2.0) for o, p in pairs], axis=1) if m else np.zeros((0, len(pairs)))
-    return RowTensors(L, B, c, q, bad)
+    with np.errstate(all="ignore"):
+        M = [[-sum(R(o, o, a, b) for o in range(d)) for b in range(d)] for a in range(d)]
+        det_m, L = _det_inv(M)
+        bad = singular(det_m, _frobenius(M), d)
+        T = {(a, mn): sum(L[a][b] * U(b, *mn) for b in range(d)) for a in range(d) for mn in pairs}
+        # Equations (m <= n) for the unknowns B_op (o <= p): sum_op B_op A_opmn = -delta_mn, with
+        # A_opmn = R_opmn + S_opa T_amn symmetric in (o, p) and in (m, n).
+        C = [[(R(*op, *mn) + sum(S(*op, a) * T[a, mn] for a in range(d))) * (1.0 if op[0] == op[1] else 2.0)
+              for op in pairs] for mn in pairs]
+        det_c, C_inv = _det_inv(C)
+        bad |= singular(det_c, _frobenius(C), len(pairs))
+        diagonal = [k for k, (a, b) in enumerate(pairs) if a == b]
+        b_sym = [-sum(C_inv[col][row] for row in diagonal) for col in range(len(pairs))]
+        B = {op: b_sym[k] for k, op in enumerate(pairs)}
+        # gamma_a = sum_j beta_ij e_a = 2 sum_j V_j e_a e_o g_p B_op = 2 S_oap B_op.
+        gamma = [2.0 * sum(S(o, a, p) * B[min(o, p), max(o, p)] for o in range(d) for p in range(d))
+                 for a in range(d)]
+        c = [sum(L[b][a] * gamma[b] for b in range(d)) for a in range(d)]
+        q = [b_sym[k] * (1.0 if o == p else 2.0) for k, (o, p) in enumerate(pairs)]
+        for x in q + c:
+            bad |= ~np.isfinite(x)
+    for x in q + c:
+        x[bad] = 0.0
+    return RowTensors(q, c, bad)
 
 
 def fm_tensors(held, rows, kernel, h, chunk=DEFAULT_CHUNK):
@@ -216,7 +237,7 @@ def fm_tensors(held, rows, kernel, h, chunk=DEFAULT_CHUNK):
     d = held.x.shape[1]
     moments = Moments(len(rows), d)
     for start, m, i, j, r, x_ij, e, g in _pairs(held, rows, kernel, h, chunk):
-        moments.add(start, i, held.volume[j] * kernel.dW(r, h), r, [e[:, k] for k in range(d)])
+        moments.add(start, m, i, held.volume[j] * kernel.dW(r, h), r, [e[:, k] for k in range(d)])
     return row_tensors(moments)
 
 
@@ -256,41 +277,43 @@ class FatehiManzariForm:
     def _directions(self, num, a, b, r):
         return [(col[a] - col[b]) / r for col in self.cols]
 
-    def prepare(self, num, pairs):
+    def prepare(self, num, pairs, chunk):
         d = num.x.shape[1]
         g_lo, g_hi = num.g_lo, num.g_hi
         self.cols = [np.ascontiguousarray(num.x[:, k]) for k in range(d)]
         self.g_lo = g_lo
         moments = Moments(g_hi - g_lo, d)
+        uniform = num.uniform
         kept, later = [], []
         for start, a, b, r, n_in in pairs:
             kept.append((start, a, b, r, n_in))
             dW = self.kernel.dW(r, self.h)
             e = self._directions(num, a, b, r)
-            lo = max(start - g_lo, 0)          # the chunk's first row: bins from there
+            lo = max(start - g_lo, 0)                   # the chunk's rows: [lo, lo + n)
+            n = min(start + chunk, g_hi) - g_lo - lo
+            # Row b when b is in this chunk too (b > a >= start, and b a row), seen from b.
+            nb = b[:n_in]
+            near_rows = n_in > 0 and int(nb.max()) < g_hi
             # Row a (after the filter of row_pairs a < g_hi; lower halo copies are no rows).
             if start >= g_lo:
-                moments.add(lo, a - (g_lo + lo), num.vol[b] * dW, r, e)
+                kv = num.vol[b] * dW if not uniform else dW * num.vol[0]
+                mirror = (nb - (g_lo + lo), n_in) if uniform and near_rows else None
+                moments.add(lo, n, a - (g_lo + lo), kv, r, e, mirror=mirror)
             else:
-                sel = a >= g_lo
-                moments.add(lo, a[sel] - (g_lo + lo), num.vol[b[sel]] * dW[sel], r[sel], [x[sel] for x in e])
-            # Row b with b in this chunk (b > a >= start): e -> -e.
-            nb = b[:n_in]
-            if n_in and int(nb.max()) < g_hi:
-                moments.add(lo, nb - (g_lo + lo), num.vol[a[:n_in]] * dW[:n_in], r[:n_in],
-                            [x[:n_in] for x in e], -1.0)
-            elif n_in:
-                sel = np.flatnonzero(nb < g_hi)
-                moments.add(lo, nb[sel] - (g_lo + lo), num.vol[a[sel]] * dW[sel], r[sel], [x[sel] for x in e], -1.0)
+                sel = np.flatnonzero(a >= g_lo)
+                moments.add(lo, n, a[sel] - (g_lo + lo), num.vol[b[sel]] * dW[sel], r[sel], [x[sel] for x in e])
+                mirror = None
+            if mirror is None and n_in:
+                sel = slice(0, n_in) if near_rows else np.flatnonzero(nb < g_hi)
+                moments.add(lo, n, b[sel] - (g_lo + lo), num.vol[a[sel]] * dW[sel], r[sel], [x[sel] for x in e], -1.0)
             # Row b in a later chunk: once all chunks are seen (bins over every row).
-            fb = b[n_in:]
-            far = np.flatnonzero(fb < g_hi) + n_in
+            far = np.flatnonzero(b[n_in:] < g_hi) + n_in
             if len(far):
                 later.append((b[far] - g_lo, a[far], r[far]))
         if later:
             ib, a, r = (np.concatenate(x) for x in zip(*later))
             del later
-            moments.add(0, ib, num.vol[a] * self.kernel.dW(r, self.h), r,
+            moments.add(0, g_hi - g_lo, ib, num.vol[a] * self.kernel.dW(r, self.h), r,
                         [(col[ib + g_lo] - col[a]) / r for col in self.cols])
         self.rows = row_tensors(moments)
         self.v0 = float(num.vol[0]) if num.uniform else None

@@ -183,18 +183,11 @@ def test_sorted_csr_is_the_canonical_csr():
     assert np.array_equal(ptr, ref.indptr) and np.array_equal(idx, ref.indices) and np.array_equal(val, ref.data)
 
 
-@pytest.mark.parametrize("symmetric", [True, False])
-@pytest.mark.parametrize("chunk", [None, 16, 90])
-def test_uneven_volumes_and_a_form_that_is_not_pair_symmetric(monkeypatch, symmetric, chunk):
-    """Rows get ``V_i w(r, V_j)``: with uneven volumes and ``w`` not linear in ``V_j`` the two
-    rows of a pair differ, so a non-symmetric form must evaluate both (a symmetric one shares)."""
+def _uneven_set(sph):
+    """300 interior particles at random, uneven volumes, 60 boundary particles around a corner,
+    kinds interleaved in held order: the arguments of assemble_rows."""
     from sphpoisson import kernels
     from sphpoisson.particles import DUMMY, uniform01
-
-    def weird(kernel, r, h, vol_j, params):
-        return -vol_j ** (1.0 if symmetric else 2.0) * kernel.dW(r, h) / r
-
-    monkeypatch.setitem(laplacian.REGISTRY, "test_form", {"weights": weird, "symmetric": symmetric})
     n, nb = 300, 60
     x = uniform01(9, np.arange(n + nb, dtype=np.int64), 2)
     x[n:] = x[n:] * 0.1 - 0.05                       # boundary particles around one corner
@@ -208,11 +201,33 @@ def test_uneven_volumes_and_a_form_that_is_not_pair_symmetric(monkeypatch, symme
     bvalue = np.where(unknown < 0, np.sin(7 * held.x[:, 0]), 0.0)
     k = kernels.get("cubic_spline", 2)
     h = 1.3 / np.sqrt(n)
-    sph = {"laplacian": "test_form", "regularization": 0.01}
     f = np.cos(held.x[inner, 1])
-    args = (held, unknown, bvalue, inner, 0, n, k, h, sph, f)
+    return (held, unknown, bvalue, inner, 0, n, k, h, sph, f)
+
+
+@pytest.mark.parametrize("symmetric", [True, False])
+@pytest.mark.parametrize("chunk", [None, 16, 90])
+def test_uneven_volumes_and_a_form_that_is_not_pair_symmetric(monkeypatch, symmetric, chunk):
+    """Rows get ``V_i w(r, V_j)``: with uneven volumes and ``w`` not linear in ``V_j`` the two
+    rows of a pair differ, so a non-symmetric form must evaluate both (a symmetric one shares)."""
+
+    def weird(kernel, r, h, vol_j, params):
+        return -vol_j ** (1.0 if symmetric else 2.0) * kernel.dW(r, h) / r
+
+    monkeypatch.setitem(laplacian.REGISTRY, "test_form", {"weights": weird, "symmetric": symmetric})
+    args = _uneven_set({"laplacian": "test_form", "regularization": 0.01})
+    n = args[5]
     fast = assembly.assemble_rows(*args, chunk=chunk)
     assert fast.symmetric == symmetric
     assert _compare(args, fast)
     A = sp.csr_matrix((fast.data, fast.indices, fast.indptr), shape=(n, n))
     assert (abs(A - A.T).max() <= 1e-12 * abs(A).max()) == symmetric
+
+
+@pytest.mark.parametrize("chunk", [None, 16, 90])
+def test_fatehi_manzari_rows_with_uneven_volumes(chunk):
+    """The moments of both rows of a pair take the other particle's volume (no shared products)."""
+    args = _uneven_set({"laplacian": "fatehi_manzari", "regularization": 0.01})
+    fast = assembly.assemble_rows(*args, chunk=chunk, form=corrected.FatehiManzariForm(*args[6:9]))
+    assert not fast.symmetric
+    assert _compare(args, fast)
