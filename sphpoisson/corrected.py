@@ -28,7 +28,10 @@ the weights.  Notation of sph-math.md §0.1: ``x_ij = x_i - x_j``, ``e = x_ij / 
 
 Rows whose small systems are singular to working precision (condition estimate
 ``||M||_F^k / |det M|`` above :data:`SINGULAR_CONDITION`: too few neighbours, a lone particle of a
-chaotic set) fall back to the MCG weights; they are counted and flagged (``fallback`` rows).
+chaotic set), or whose Fatehi-Manzari matrix cancels to round-off (``||C||`` below
+:data:`CANCELLED` times the norm of its ``R`` part: a particle with two neighbours in 2D, where
+every entry of ``C`` is ~1e-16 and the condition test, being scale-free, sees nothing), fall back
+to the MCG weights; they are counted and flagged (``fallback`` rows).
 """
 
 from dataclasses import dataclass
@@ -66,6 +69,9 @@ def _pairs(held, rows, kernel, h, chunk):
 
 def _monomials(d, k):
     return list(combinations_with_replacement(range(d), k))
+
+
+CANCELLED = 1e-8   # ||C|| below this fraction of its R part: cancelled to round-off (singular)
 
 
 def _add_bins(target, lo, n, idx, w, sign):
@@ -212,10 +218,14 @@ def row_tensors(moments):
         T = {(a, mn): sum(L[a][b] * U(b, *mn) for b in range(d)) for a in range(d) for mn in pairs}
         # Equations (m <= n) for the unknowns B_op (o <= p): sum_op B_op A_opmn = -delta_mn, with
         # A_opmn = R_opmn + S_opa T_amn symmetric in (o, p) and in (m, n).
-        C = [[(R(*op, *mn) + sum(S(*op, a) * T[a, mn] for a in range(d))) * (1.0 if op[0] == op[1] else 2.0)
-              for op in pairs] for mn in pairs]
+        factor = {op: 1.0 if op[0] == op[1] else 2.0 for op in pairs}
+        C = [[(R(*op, *mn) + sum(S(*op, a) * T[a, mn] for a in range(d))) * factor[op] for op in pairs]
+             for mn in pairs]
         det_c, C_inv = _det_inv(C)
         bad |= singular(det_c, _frobenius(C), len(pairs))
+        # With too few neighbours (two, in 2D) the two terms of A cancel: C is round-off, which
+        # the scale-free condition test cannot see.
+        bad |= _frobenius(C) <= CANCELLED * _frobenius([[R(*op, *mn) * factor[op] for op in pairs] for mn in pairs])
         diagonal = [k for k, (a, b) in enumerate(pairs) if a == b]
         b_sym = [-sum(C_inv[col][row] for row in diagonal) for col in range(len(pairs))]
         B = {op: b_sym[k] for k, op in enumerate(pairs)}
@@ -315,28 +325,51 @@ class FatehiManzariForm:
             del later
             moments.add(0, g_hi - g_lo, ib, num.vol[a] * self.kernel.dW(r, self.h), r,
                         [(col[ib + g_lo] - col[a]) / r for col in self.cols])
-        self.rows = row_tensors(moments)
-        self.v0 = float(num.vol[0]) if num.uniform else None
+        self.rows = t = row_tensors(moments)
+        # The coefficients by numbered index (zero off the rows), so pairs index them directly.
+        n_held = len(num.x)
+
+        def padded(x):
+            out = np.zeros(n_held, dtype=x.dtype)
+            out[g_lo:g_hi] = x
+            return out
+
+        self.q = [padded(x) for x in t.q]
+        self.c = [padded(x) for x in t.c]
+        self.fallback = padded(t.fallback) if t.fallback.any() else None
+        self.v0 = float(num.vol[0]) if uniform else None
         return kept
 
-    def _local(self, idx):
-        """Row numbers of numbered indices (clipped: pairs of non-rows are never used)."""
-        return np.clip(idx - self.g_lo, 0, max(len(self.rows.fallback) - 1, 0))
-
     def weights(self, num, a, b, r):
-        t = self.rows
+        d = len(self.cols)
         dW = self.kernel.dW(r, self.h)
         e = self._directions(num, a, b, r)
-        ra, rb = self._local(a), self._local(b)
-        vol_a, vol_b = num.vol[a], num.vol[b]
+        qa, qb = np.zeros(len(r)), np.zeros(len(r))
+        for col, (o, p) in enumerate(_monomials(d, 2)):
+            ee = e[o] * e[p]                            # shared by both rows
+            qa += self.q[col][a] * ee
+            qb += self.q[col][b] * ee
+        la, lb = np.zeros(len(r)), np.zeros(len(r))
+        for o in range(d):
+            la += self.c[o][a] * e[o]
+            lb += self.c[o][b] * e[o]
         two_r = 2.0 / r
-        s = -vol_a * vol_b * dW * (t.quadratic(ra, e) * two_r + t.linear(ra, e))
-        w_ba = -vol_a * vol_b * dW * (t.quadratic(rb, e) * two_r - t.linear(rb, e))
-        for side, rows, vol_row, vol_nbr in ((s, ra, vol_a, vol_b), (w_ba, rb, vol_b, vol_a)):
-            fb = t.fallback[rows] if len(rows) else np.zeros(0, dtype=bool)
-            if fb.any():
-                side[fb] = vol_row[fb] * laplacian.weights("mcg", self.kernel, r[fb], self.h, vol_nbr[fb], self.sph)
-        return s, w_ba
+        # V_a w_ab = -V_a V_b dW [2 q_a / r + c_a . e],  V_b w_ba = -V_a V_b dW [2 q_b / r - c_b . e]
+        f = dW * (self.v0 * self.v0) if self.v0 is not None else dW * num.vol[a] * num.vol[b]
+        np.negative(f, out=f)
+        qa *= two_r
+        qa += la
+        qa *= f
+        qb *= two_r
+        qb -= lb
+        qb *= f
+        if self.fallback is not None:
+            for side, row, nbr in ((qa, a, b), (qb, b, a)):
+                fb = np.flatnonzero(self.fallback[row])
+                if len(fb):
+                    side[fb] = num.vol[row[fb]] * laplacian.weights("mcg", self.kernel, r[fb], self.h,
+                                                                   num.vol[nbr[fb]], self.sph)
+        return qa, qb
 
     def coupling_weights(self, held, rows, i, j, r):
         """``w_ij`` of row ``rows[i]`` and held particle ``j`` (not scaled by ``V_i``)."""

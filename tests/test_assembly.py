@@ -46,6 +46,10 @@ def reference_rows(held, unknown, boundary_value, rows, row0, n_global, kernel, 
         cj += [unknown[j][inner], row0 + row]
         vals += [-a[inner], a]                          # coupling, and its share of the diagonal
         np.add.at(rhs, row[~inner], a[~inner] * boundary_value[j[~inner]])
+    # Every row has its diagonal entry, even a lone particle's (zero).
+    ri.append(np.arange(m))
+    cj.append(row0 + np.arange(m))
+    vals.append(np.zeros(m))
     A = sp.csr_matrix((np.concatenate(vals), (np.concatenate(ri), np.concatenate(cj))), shape=(m, n_global))
     A.sum_duplicates()
     A.sort_indices()
@@ -87,10 +91,14 @@ def _compare(args, fast):
     n_global = args[5]
     B = sp.csr_matrix((fast.data, fast.indices, fast.indptr), shape=A.shape)
     scale = max(abs(A).max(), 1e-300) if A.nnz else 1.0
+    # Corrected forms solve a small system per row, summed in another order here: round-off
+    # amplified by its conditioning (up to batched.SINGULAR_CONDITION; 2e-12 measured on the
+    # chaotic h = 0.8 dx set).
+    rtol = 1e-10 if laplacian.kind(args[8]["laplacian"]) == "corrected" else 1e-12
     return (_is_canonical(fast, n_global)
             and np.array_equal(A.indptr, B.indptr) and np.array_equal(A.indices, B.indices)
-            and np.max(np.abs(A.data - B.data), initial=0.0) <= 1e-12 * scale
-            and np.max(np.abs(rhs - fast.rhs), initial=0.0) <= 1e-12 * max(np.abs(rhs).max(initial=0.0), 1e-300)
+            and np.max(np.abs(A.data - B.data), initial=0.0) <= rtol * scale
+            and np.max(np.abs(rhs - fast.rhs), initial=0.0) <= rtol * max(np.abs(rhs).max(initial=0.0), 1e-300)
             and np.array_equal(neighbours, fast.neighbours)
             and fast.indices.dtype == np.int32 and len(fast.rhs) == len(args[3]))
 
@@ -110,6 +118,9 @@ CASES = {
                                  "sph.laplacian=fatehi_manzari"),
     "chaotic-fatehi-manzari-h2": ("particles.n=[21,21]", "particles.distribution=chaotic", "sph.h_over_dx=2.0",
                                   "sph.laplacian=fatehi_manzari"),
+    # h = 0.8 dx on a chaotic set: some rows' systems are singular and take MCG's weights.
+    "chaotic-fatehi-manzari-fallback": ("particles.n=[20,20]", "particles.distribution=chaotic", "sph.h_over_dx=0.8",
+                                        "sph.laplacian=fatehi_manzari"),
     "disk-ghost2-fatehi-manzari": ("particles.n=[24,24]", "domain.shape=disk", "boundary.method=ghost2",
                                    "particles.distribution=perturbed", "particles.eta=0.4999",
                                    "sph.laplacian=fatehi_manzari"),
