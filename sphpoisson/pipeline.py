@@ -217,7 +217,7 @@ def _require_finite(comm, key, x, values):
 
 def solve_sph(comm, case, timer):
     """Discretise and solve an SPH case.  Collective.  Returns (fields, summary-part)."""
-    from . import solver
+    from . import laplacian, solver
     d = discretise_sph(comm, case, timer)
     part, s = d["part"], d["system"]
     diag_fields, diag_summary = {}, {}
@@ -245,7 +245,9 @@ def solve_sph(comm, case, timer):
         local_nnz = s.nnz
         s.indptr = s.indices = s.data = None
     nullspace = solver.constant_nullspace(comm) if singular and dropped is None else None
-    u, info = solver.solve(comm, A, b, case["solver"], symmetric=s.symmetric, prefix="sph_", nullspace=nullspace)
+    corrected = laplacian.kind(case["sph"]["laplacian"]) == "corrected"
+    u, info = solver.solve(comm, A, b, case["solver"], symmetric=s.symmetric, prefix="sph_", nullspace=nullspace,
+                           amg_defaults=solver.BOOMERAMG_CORRECTED_DEFAULTS if corrected else None)
     timer.seconds["ksp_setup"] = info.pop("setup_seconds")
     timer.seconds["ksp_solve"] = info.pop("solve_seconds")
     A.destroy()

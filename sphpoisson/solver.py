@@ -130,8 +130,8 @@ def create_matrix(comm, n_local, n_global, indptr, indices, data, symmetric=Fals
 
 
 # BoomerAMG settings that differ from hypre's defaults, for every symmetric positive definite
-# solve, SPH and FD alike (each group is left out as a whole when any of its options is given;
-# GMRES solves of the other forms keep hypre's defaults).  Measured on the benchmark
+# solve, SPH and FD alike (each group is left out as a whole when any of its options is given).
+# Measured on the benchmark
 # (1024^2, 2 ranks; KSP setup + solve: SPH 1.82 s -> 0.96 s, FD 0.89 s -> 0.73 s, same CG
 # iteration counts give or take one) and checked on perturbed/chaotic sets, MEA, h/dx = 2, 3D and
 # the GMRES forms:
@@ -146,37 +146,58 @@ BOOMERAMG_DEFAULTS = (
     {"pc_hypre_boomeramg_coarsen_type": "modifiedRuge-Stueben"},
     {"pc_hypre_boomeramg_interp_type": "direct"},
 )
-_DEFAULTED = set()      # options database keys that hold one of our defaults
+# The same for the GMRES solves of the corrected Laplacians (``fatehi_manzari``; the other
+# matrices that are not SPD keep hypre's defaults: the indefinite second-derivative form, for
+# one, stops converging in 10,000 iterations with these).  Measured on the issue-5 benchmark
+# (Fatehi-Manzari, eta = 0.4999, 1024^2, 2 ranks; KSP setup + solve, GMRES iterations):
+# hypre's defaults 4.84 s (11), HMIS + ext+i (P_max 4) + the hybrid Gauss-Seidel above 2.30 s
+# (9), plus one level of aggressive coarsening 1.91 s (16), PMIS with two paths 1.81 s (15):
+#  * PMIS coarsening with extended+i interpolation truncated to 4 entries per row: sparse
+#    coarse grids for a matrix with ~21 entries per row;
+#  * aggressive coarsening on the finest level (two paths): a much cheaper setup, a few more
+#    iterations.
+BOOMERAMG_CORRECTED_DEFAULTS = (
+    BOOMERAMG_DEFAULTS[0],
+    BOOMERAMG_DEFAULTS[1],
+    {"pc_hypre_boomeramg_coarsen_type": "PMIS"},
+    {"pc_hypre_boomeramg_interp_type": "ext+i", "pc_hypre_boomeramg_P_max": "4"},
+    {"pc_hypre_boomeramg_agg_nl": "1", "pc_hypre_boomeramg_agg_num_paths": "2"},
+)
+_OURS = set()      # options database keys set by a case or by our defaults (not the command line)
 
 
-def _push_defaults(prefix, apply=True):
-    """Put :data:`BOOMERAMG_DEFAULTS` into the options database where nothing else is given.
+def _clear_ours(prefix):
+    """Take the previous solve's case options and defaults under ``prefix`` out of the database,
+    so that they never leak into the next solve of the same process (a study)."""
+    opts = PETSc.Options()
+    for key in [k for k in _OURS if k.startswith(prefix)]:
+        opts.delValue(key)
+        _OURS.discard(key)
 
-    With ``apply`` false (a solve that is not symmetric positive definite, for which these
-    settings were not measured), hypre's own defaults are used: our earlier defaults under this
-    prefix are taken out again.
+
+def _push_defaults(prefix, groups):
+    """Put BoomerAMG defaults (a table such as :data:`BOOMERAMG_DEFAULTS`) into the options
+    database where nothing else is given: a group of options is left out as a whole when the
+    command line or the case gave any of its keys.
     """
     opts = PETSc.Options()
-    for group in BOOMERAMG_DEFAULTS:
-        keys = [prefix + k for k in group]
-        if not apply or any(opts.hasName(k) and k not in _DEFAULTED for k in keys):
-            for k in keys:           # the user set this group: drop our earlier defaults of it
-                if k in _DEFAULTED:
-                    opts.delValue(k)
-                    _DEFAULTED.discard(k)
-            continue
+    for group in groups:
+        if any(opts.hasName(prefix + k) for k in group):
+            continue                 # the user set this group: their choice stands
         for key, value in group.items():
             if value is not None:
                 opts[prefix + key] = value
-                _DEFAULTED.add(prefix + key)
+                _OURS.add(prefix + key)
 
 
 def _push_case_options(prefix, solver_case):
-    """Put the case's solver keys into the options database unless already given."""
+    """Put the case's ``[solver.petsc]`` keys into the options database unless the command line
+    gave them."""
     opts = PETSc.Options()
     for key, value in solver_case.get("petsc", {}).items():
         if not opts.hasName(prefix + key):
             opts[prefix + key] = value
+            _OURS.add(prefix + key)
 
 
 def _hypre_operator(A, pc):
@@ -184,7 +205,8 @@ def _hypre_operator(A, pc):
     return pc.getType() == "hypre" and A.getType() in ("seqaij", "mpiaij")
 
 
-def solve(comm, A, b, solver_case, symmetric, prefix="sph_", nullspace=None, keep_matrix=False):
+def solve(comm, A, b, solver_case, symmetric, prefix="sph_", nullspace=None, keep_matrix=False,
+          amg_defaults=None):
     """Solve ``A x = b`` with KSP; return ``(x_local, info)``.
 
     Collective.  ``x_local`` is a numpy copy of this rank's entries; ``info`` holds the
@@ -197,10 +219,14 @@ def solve(comm, A, b, solver_case, symmetric, prefix="sph_", nullspace=None, kee
     copies of the matrix at the memory peak).  Unless ``keep_matrix`` is true, ``A`` is then
     destroyed, so the caller may only call ``A.destroy()`` (a no-op) after the solve.  The
     conversion is timed as part of the setup, where PCHYPRE does it too.
+
+    ``amg_defaults`` is the table of BoomerAMG defaults (default: :data:`BOOMERAMG_DEFAULTS` for
+    a symmetric matrix, none, i.e. hypre's own, otherwise).
     """
     import time
+    _clear_ours(prefix)
     _push_case_options(prefix, solver_case)
-    _push_defaults(prefix, apply=symmetric)
+    _push_defaults(prefix, (BOOMERAMG_DEFAULTS if symmetric else ()) if amg_defaults is None else amg_defaults)
     ksp = PETSc.KSP().create(comm)
     ksp.setOptionsPrefix(prefix)
     ksp.setOperators(A)

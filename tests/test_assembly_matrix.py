@@ -143,7 +143,7 @@ def test_boomeramg_defaults_yield_to_given_options(comm):
     for key in list(opts.getAll()):
         if key.startswith("tdef_"):
             opts.delValue(key)
-    solver._DEFAULTED.difference_update({k for k in solver._DEFAULTED if k.startswith("tdef_")})
+    solver._OURS.difference_update({k for k in solver._OURS if k.startswith("tdef_")})
     for o in (A, b, b2):
         o.destroy()
 
@@ -164,10 +164,33 @@ def test_rows_sorted_check_against_brute_force():
             assert solver._rows_sorted(ip, ix, block=block) == want
 
 
-def test_boomeramg_defaults_only_for_spd_solves():
-    solver._push_defaults("tspd_", apply=True)
+def test_boomeramg_defaults_switch_with_the_solve_and_never_override_the_user():
     opts = PETSc.Options()
+    solver._clear_ours("tspd_")
+    solver._push_defaults("tspd_", solver.BOOMERAMG_DEFAULTS)
     assert opts.getString("tspd_pc_hypre_boomeramg_coarsen_type") == "modifiedRuge-Stueben"
-    solver._push_defaults("tspd_", apply=False)
+    assert not opts.hasName("tspd_pc_hypre_boomeramg_agg_nl")
+    solver._clear_ours("tspd_")                      # a corrected-form solve next: its own table only
+    solver._push_defaults("tspd_", solver.BOOMERAMG_CORRECTED_DEFAULTS)
+    assert opts.getString("tspd_pc_hypre_boomeramg_coarsen_type") == "PMIS"
+    assert opts.getString("tspd_pc_hypre_boomeramg_agg_nl") == "1"
+    assert opts.getString("tspd_pc_hypre_boomeramg_interp_type") == "ext+i"
+    # A case's option wins over its group's defaults, and is gone again for the next case.
+    solver._clear_ours("tspd_")
+    solver._push_case_options("tspd_", {"petsc": {"pc_hypre_boomeramg_P_max": "2"}})
+    solver._push_defaults("tspd_", solver.BOOMERAMG_CORRECTED_DEFAULTS)
+    assert opts.getString("tspd_pc_hypre_boomeramg_P_max") == "2"
+    assert not opts.hasName("tspd_pc_hypre_boomeramg_interp_type")
+    solver._clear_ours("tspd_")
+    solver._push_case_options("tspd_", {"petsc": {}})
+    solver._push_defaults("tspd_", solver.BOOMERAMG_CORRECTED_DEFAULTS)
+    assert opts.getString("tspd_pc_hypre_boomeramg_P_max") == "4"
+    # The command line (in the database before any solve, not ours) is never touched.
+    solver._clear_ours("tspd_")
+    opts["tspd_pc_hypre_boomeramg_agg_nl"] = "0"
+    solver._push_defaults("tspd_", solver.BOOMERAMG_CORRECTED_DEFAULTS)
+    assert opts.getString("tspd_pc_hypre_boomeramg_agg_nl") == "0"
+    solver._clear_ours("tspd_")
+    assert opts.getString("tspd_pc_hypre_boomeramg_agg_nl") == "0"
+    opts.delValue("tspd_pc_hypre_boomeramg_agg_nl")
     assert not any(k.startswith("tspd_") for k in opts.getAll())
-    assert not any(k.startswith("tspd_") for k in solver._DEFAULTED)
