@@ -2,7 +2,7 @@
 
 Every particle ``j`` a rank holds carries an affine *link* to the unknowns,
 
-    u_j = scale_j * u[link_j] + offset_j        (link_j = -1: u_j = offset_j, a known value),
+    u_j = sum_k scale_jk * u[link_jk] + offset_j     (no link: u_j = offset_j, a known value),
 
 interior particles being ``link = own unknown, scale = 1, offset = 0``.  A treatment only decides
 which boundary particles exist and what their links are; the assembly substitutes the links
@@ -17,8 +17,8 @@ Treatments (``boundary.method``, one entry of :data:`REGISTRY` each):
   values (kind ``PINNED``); Neumann data are not imposed at all (the truncated operator's own
   zero-flux behaviour).  This is "no treatment", to be compared with the others.
 * ``ghost1`` - Liu & Liu's type I particles: one layer ON the wall at spacing dx (kind
-  ``WALL``), support truncated beyond them.  Dirichlet: the wall value; Neumann: extrapolated
-  from the nearest interior particle ``k``, ``u_b = u_k + q n.(x_b - x_k)``.  Our reading: the
+  ``WALL``), support truncated beyond them.  Dirichlet: the wall value; Neumann: the
+  second-order one-sided rule from MLS values one and two spacings inside (:func:`_extrapolated`).  Our reading: the
   type I repulsive force of the book has no role in a scalar solve; the particles carry data.
 * ``ghost2`` - Liu & Liu's type II particles: mirror images of the interior particles across the
   walls (kind ``IMAGE``), generated on the fly and never partitioned.  Dirichlet (antisymmetric
@@ -27,9 +27,10 @@ Treatments (``boundary.method``, one entry of :data:`REGISTRY` each):
   along the normal; at the L-shape's re-entrant corner each outside point gets the image from
   its nearest wall only (see :mod:`sphpoisson.domain`).
 * ``dummy`` - fixed lattice layers outside the walls covering the support (kind ``DUMMY``).
-  Dirichlet: the condition's value at the dummy's own position (exact data); Neumann:
-  extrapolated from the interior particle ``k`` nearest to the dummy's mirror point,
-  ``u_d = u_k + q n.(x_d - x_k)`` (first order).
+  Dirichlet: the condition's value at the dummy's own position (exact data); Neumann: the value
+  at the dummy's mirror point plus ``2 delta q`` (``delta`` its distance beyond the wall), the
+  mirror value a quadratic moving-least-squares interpolant of the interior particles nearby,
+  so a link to several unknowns (:func:`_extrapolated`).
 
 Conditions (``boundary.conditions.<part>``): Dirichlet value ``g`` (default ``problem.exact``) or
 Neumann value ``q`` = outward normal derivative (default: that of ``problem.exact``, by automatic
@@ -43,7 +44,6 @@ extrapolation, curved mirrors and the re-entrant-corner filter make it non-symme
 """
 
 import math
-from dataclasses import dataclass
 
 import numpy as np
 
@@ -106,35 +106,207 @@ class Conditions:
 # --------------------------------------------------------------------------------------------
 
 
-@dataclass
-class Links:
-    """``u_j = scale_j * u[link_j] + offset_j`` for every held particle."""
+def _ranges(starts, counts):
+    """The concatenated index ranges ``[starts[k], starts[k] + counts[k])``."""
+    counts = np.asarray(counts, dtype=np.int64)
+    total = int(counts.sum())
+    if total == 0:
+        return np.zeros(0, dtype=np.int64)
+    first = np.cumsum(counts) - counts                     # position of each range's start
+    return np.repeat(np.asarray(starts, dtype=np.int64) - first, counts) + np.arange(total, dtype=np.int64)
 
-    link: np.ndarray
-    scale: np.ndarray
-    offset: np.ndarray
+
+class Links:
+    """``u_j = sum_e scale[e] * u[link[e]] + offset_j`` over the terms ``e`` of particle ``j``.
+
+    The terms are stored like CSR rows: those of particle ``j`` are ``ptr[j]:ptr[j + 1]``.
+    ``Links(link, scale, offset)`` with 1D arrays builds one term per particle (none where
+    ``link < 0``); :meth:`padded` builds them from (n, K) arrays.  Interior particles have one
+    term, their own unknown with scale 1.
+    """
+
+    def __init__(self, link, scale, offset, ptr=None):
+        self.offset = np.asarray(offset, dtype=np.float64)
+        link = np.asarray(link, dtype=np.int64)
+        scale = np.broadcast_to(np.asarray(scale, dtype=np.float64), link.shape)
+        if ptr is None:
+            has = link >= 0
+            ptr = np.zeros(len(link) + 1, dtype=np.int64)
+            np.cumsum(has, out=ptr[1:])
+            link, scale = link[has], scale[has]
+        self.ptr = np.asarray(ptr, dtype=np.int64)
+        self.link = np.ascontiguousarray(link)
+        self.scale = np.ascontiguousarray(scale)
+
+    @staticmethod
+    def padded(link, scale, offset):
+        """Links from (n, K) arrays; slots with ``link < 0`` or ``scale == 0`` are dropped."""
+        keep = (link >= 0) & (scale != 0.0)
+        ptr = np.zeros(len(link) + 1, dtype=np.int64)
+        np.cumsum(keep.sum(axis=1), out=ptr[1:])
+        return Links(link[keep], scale[keep], offset, ptr)
+
+    def __len__(self):
+        return len(self.offset)
+
+    @property
+    def counts(self):
+        return np.diff(self.ptr)
+
+    @property
+    def own(self):
+        """The first term's unknown (an interior particle's own), -1 for a particle without one."""
+        first = np.minimum(self.ptr[:-1], max(len(self.link) - 1, 0))
+        return np.where(self.counts > 0, self.link[first] if len(self.link) else -1, -1)
+
+    def linked(self):
+        """Whether each particle's value depends on some unknown."""
+        return self.counts > 0
+
+    def term_particle(self):
+        """The particle of every term."""
+        return np.repeat(np.arange(len(self), dtype=np.int64), self.counts)
+
+    def terms(self, idx):
+        """``(k, e)``: for particles ``idx``, the position ``k`` in ``idx`` and the term ``e`` of
+        each of their terms."""
+        idx = np.asarray(idx, dtype=np.int64)
+        c = self.counts[idx]
+        return np.repeat(np.arange(len(idx), dtype=np.int64), c), _ranges(self.ptr[idx], c)
+
+    def take(self, idx):
+        idx = np.arange(len(self), dtype=np.int64)[idx]
+        k, e = self.terms(idx)
+        ptr = np.zeros(len(idx) + 1, dtype=np.int64)
+        np.cumsum(self.counts[idx], out=ptr[1:])
+        return Links(self.link[e], self.scale[e], self.offset[idx], ptr)
+
+    def replaced(self, rows, other):
+        """These links with those of particles ``rows`` replaced by ``other`` (``len(rows)``)."""
+        rows = np.asarray(rows, dtype=np.int64)
+        keep = np.ones(len(self), dtype=bool)
+        keep[rows] = False
+        mine = np.flatnonzero(keep)
+        k_old, e_old = self.terms(mine)
+        k_new, e_new = other.terms(np.arange(len(other)))
+        particle = np.concatenate([mine[k_old], rows[k_new]])
+        order = np.argsort(particle, kind="stable")
+        counts = np.bincount(particle, minlength=len(self))
+        ptr = np.zeros(len(self) + 1, dtype=np.int64)
+        np.cumsum(counts, out=ptr[1:])
+        offset = self.offset.copy()
+        offset[rows] = other.offset
+        return Links(np.concatenate([self.link[e_old], other.link[e_new]])[order],
+                     np.concatenate([self.scale[e_old], other.scale[e_new]])[order], offset, ptr)
 
     @staticmethod
     def interior(unknown):
         unknown = np.asarray(unknown, dtype=np.int64)
-        return Links(unknown.copy(), (unknown >= 0).astype(float), np.zeros(len(unknown)))
+        return Links(unknown.copy(), np.ones(len(unknown)), np.zeros(len(unknown)))
+
+    @staticmethod
+    def empty():
+        return Links(np.empty(0, np.int64), np.empty(0), np.empty(0))
 
     @staticmethod
     def concat(parts):
-        return Links(*(np.concatenate([getattr(p, k) for p in parts]) for k in ("link", "scale", "offset")))
+        parts = list(parts) or [Links.empty()]
+        ptr = [np.zeros(1, dtype=np.int64)]
+        base = 0
+        for p in parts:
+            ptr.append(p.ptr[1:] + base)
+            base += len(p.link)
+        return Links(np.concatenate([p.link for p in parts]), np.concatenate([p.scale for p in parts]),
+                     np.concatenate([p.offset for p in parts]), np.concatenate(ptr))
 
 
-def _extrapolated(cond, domain, x, part, targets, layer_x, layer_unknown):
-    """``u = u_k + q n.(x - x_k)`` with ``k`` the interior layer particle nearest to ``targets``."""
+# Quadratic moving least squares for the Neumann links: the interior layer particles within
+# MLS_RADIUS spacings of the target, so that even a target next to the wall sees three distinct
+# offsets along every axis (0, 1 and 2 spacings) and the quadratic fit is determined.
+MLS_RADIUS = 2.6
+
+
+def mls_coefficients(xs, targets, dx):
+    """``u(target) ~ sum_k c_k u(xs[idx_k])``, exact for quadratics.  Not collective.
+
+    Weighted least squares over the points within ``R = MLS_RADIUS * dx``, weight
+    ``(1 - (r / R)^2)^3``, monomials in ``(x - target) / dx``.  A target whose quadratic system
+    is singular (too few or badly placed points) falls back to the linear fit, then to the
+    nearest point.  Returns ``(idx, c)``, (n_targets, K) arrays (unused slots: ``c = 0``).
+    """
     from scipy.spatial import cKDTree
+    from .batched import SINGULAR_CONDITION
+    d = xs.shape[1]
+    R = MLS_RADIUS * dx
+    # Enough slots for the points of a ball of radius R at the mean density, with room to spare.
+    ball = math.pi ** (d / 2) / math.gamma(d / 2 + 1) * MLS_RADIUS ** d
+    k = int(min(len(xs), math.ceil(2.0 * ball) + 8))
+    tree = cKDTree(xs)
+    dist, idx = tree.query(targets, k=k, distance_upper_bound=R)
+    dist, idx = dist.reshape(len(targets), k), idx.reshape(len(targets), k)
+    inside = idx < len(xs)
+    idx = np.where(inside, idx, 0)
+    w = np.where(inside, (1.0 - (np.minimum(dist, R) / R) ** 2) ** 3, 0.0)
+    y = (xs[idx] - targets[:, None, :]) / dx                          # (n, k, d)
+    quadratic = [np.ones_like(w)] + [y[:, :, a] for a in range(d)] + \
+        [y[:, :, a] * y[:, :, b] for a in range(d) for b in range(a, d)]
+    coef = np.zeros_like(w)
+    nearest = tree.query(targets)[1]
+    todo = np.ones(len(targets), dtype=bool)
+    for basis in (quadratic, quadratic[:1 + d]):
+        P = np.stack(basis, axis=2)                                  # (n, k, p)
+        G = np.einsum("nk,nkp,nkq->npq", w, P, P)
+        # G is symmetric positive semi-definite: its eigenvalues give the condition number
+        # (the determinant proxy of batched.singular_rows is far too pessimistic at 10 x 10).
+        lam = np.linalg.eigvalsh(G)
+        with np.errstate(all="ignore"):
+            ok = todo & (lam[:, 0] > lam[:, -1] / SINGULAR_CONDITION)
+        if ok.any():
+            # c_k = w_k P_k . G^-1 e_0: the fit's value at the target (its constant term).
+            e0 = np.zeros((int(ok.sum()), P.shape[2], 1))
+            e0[:, 0] = 1.0
+            g = np.linalg.solve(G[ok], e0)[:, :, 0]
+            coef[ok] = w[ok] * np.einsum("nkp,np->nk", P[ok], g)
+            todo &= ~ok
+    if todo.any():                                                    # the nearest point
+        idx[todo] = 0
+        idx[todo, 0] = nearest[todo]
+        coef[todo, 0] = 1.0
+    return idx, coef
+
+
+def _extrapolated(cond, domain, x, part, kind, layer_x, layer_unknown, dx):
+    """Neumann links of boundary particles at ``x``, from quadratic MLS of the interior layer.
+
+    A particle outside the wall at depth ``delta`` (foot ``w``, normal ``n``) takes the value at
+    its mirror point ``m = x - 2 delta n`` plus ``2 delta q(w)``: ``u(w + delta n) - u(w - delta n)
+    = 2 delta u_n(w) + O(delta^3)`` along the normal, curved walls included.  A particle on the
+    wall takes the second-order one-sided rule ``u(w) = (4 u(w - s n) - u(w - 2 s n) + 2 s q) / 3``
+    with ``s = dx``.  The values at ``m``, ``w - s n``, ``w - 2 s n`` are MLS interpolants,
+    exact for quadratics on any particle set.
+    """
     foot, normal, _ = domain.closest(x)
     q = cond.flux(part, foot, normal)
     inner = layer_unknown >= 0
     if not inner.any():
         raise ValueError("no interior particle near a Neumann wall")
     xs, us = layer_x[inner], layer_unknown[inner]
-    _, k = cKDTree(xs).query(targets)
-    return Links(us[k], np.ones(len(x)), q * np.einsum("na,na->n", normal, x - xs[k]))
+    n = len(x)
+    on_wall = kind == WALL
+    delta = np.where(on_wall, 0.0, np.maximum(domain.sdf(x), 0.0))
+    mirror_idx, mirror_c = mls_coefficients(xs, x - 2.0 * delta[:, None] * normal, dx)
+    link, scale = us[mirror_idx], mirror_c
+    offset = 2.0 * delta * q
+    if on_wall.any():
+        w = np.flatnonzero(on_wall)
+        i1, c1 = mls_coefficients(xs, foot[w] - dx * normal[w], dx)
+        i2, c2 = mls_coefficients(xs, foot[w] - 2.0 * dx * normal[w], dx)
+        link = np.hstack([link, np.full((n, i1.shape[1] + i2.shape[1]), -1, np.int64)])
+        scale = np.hstack([scale, np.zeros((n, c1.shape[1] + c2.shape[1]))])
+        link[w] = np.hstack([us[i1], us[i2], np.full((len(w), mirror_idx.shape[1]), -1, np.int64)])
+        scale[w] = np.hstack([4.0 / 3.0 * c1, -1.0 / 3.0 * c2, np.zeros((len(w), mirror_c.shape[1]))])
+        offset[w] = 2.0 * dx * q[w] / 3.0
+    return Links.padded(link, scale, offset)
 
 
 def boundary_links(case, cond, domain, held, unknown, layer, dx):
@@ -148,16 +320,13 @@ def boundary_links(case, cond, domain, held, unknown, layer, dx):
     neumann = cond.neumann[part]
     # Dirichlet: the condition's value at the particle's own position (exact data).
     d = ~neumann
-    links.offset[b[d]] = cond.dirichlet(part[d], x[d])
-    links.link[b[d]], links.scale[b[d]] = -1, 0.0
+    nd = int(np.count_nonzero(d))
+    links = links.replaced(b[d], Links(np.full(nd, -1), np.zeros(nd), cond.dirichlet(part[d], x[d])))
     if neumann.any():
         n_idx = b[neumann]
         xn = x[neumann]
-        # Mirror point of a dummy inside the domain; a wall particle is its own target.
-        target = np.where((held.kind[n_idx] == WALL)[:, None], xn,
-                          xn - 2.0 * np.maximum(domain.sdf(xn), 0.0)[:, None] * normal[neumann])
-        ext = _extrapolated(cond, domain, xn, part[neumann], target, layer["x"], layer["unknown"])
-        links.link[n_idx], links.scale[n_idx], links.offset[n_idx] = ext.link, ext.scale, ext.offset
+        ext = _extrapolated(cond, domain, xn, part[neumann], held.kind[n_idx], layer["x"], layer["unknown"], dx)
+        links = links.replaced(n_idx, ext)
     return links
 
 
@@ -214,7 +383,7 @@ def mirror_images(cond, domain, layer, radius):
 def periodic_images(domain, axes, particles, links, radius):
     """Shifted copies across the periodic faces (corners: every combination of axes)."""
     if not axes:
-        return Particles.concat([], domain.dim), Links.concat([Links(np.empty(0, np.int64), np.empty(0), np.empty(0))])
+        return Particles.concat([], domain.dim), Links.empty()
     length = domain.hi - domain.lo
     out_p, out_l = [], []
     x = particles.x
@@ -230,7 +399,7 @@ def periodic_images(domain, axes, particles, links, radius):
         idx = np.flatnonzero(keep)
         out_p.append(Particles(x[idx] + shift[idx], particles.volume[idx], np.full(len(idx), IMAGE, np.int8),
                                np.full(len(idx), -1, np.int64)))
-        out_l.append(Links(links.link[idx], links.scale[idx], links.offset[idx]))
+        out_l.append(links.take(idx))
     return Particles.concat(out_p, domain.dim), Links.concat(out_l)
 
 
@@ -255,7 +424,7 @@ def build_images(case, cond, walls, domain, layer, radius, dx):
         parts.append(p)
         links.append(l)
     if not parts:
-        return Particles.concat([], domain.dim), Links(np.empty(0, np.int64), np.empty(0), np.empty(0))
+        return Particles.concat([], domain.dim), Links.empty()
     return Particles.concat(parts, domain.dim), Links.concat(links)
 
 

@@ -24,7 +24,7 @@ from .particles import INTERIOR
 
 def linked(held, links):
     """Indices of the held boundary particles whose value depends on an unknown."""
-    return np.flatnonzero((links.link >= 0) & (held.kind != INTERIOR))
+    return np.flatnonzero(links.linked() & (held.kind != INTERIOR))
 
 
 def add_couplings(indptr, indices, data, n_global, held, links, rows, kernel, h, sph, weights=None):
@@ -46,9 +46,10 @@ def add_couplings(indptr, indices, data, n_global, held, links, rows, kernel, h,
     jb, i, r = b[pairs["i"][keep]], pairs["j"][keep], r[keep]
     w = weights(i, jb, r) if weights is not None else laplacian.weights(sph["laplacian"], kernel, r, h,
                                                                       held.volume[jb], sph)
-    vals = -held.volume[rows][i] * w * links.scale[jb]
+    a = -held.volume[rows][i] * w
+    pair, term = links.terms(jb)                    # every term of every pair's particle
     base = sp.csr_matrix((data, indices, indptr), shape=(m, n_global))
-    extra = sp.csr_matrix((vals, (i, links.link[jb])), shape=(m, n_global))
+    extra = sp.csr_matrix((a[pair] * links.scale[term], (i[pair], links.link[term])), shape=(m, n_global))
     total = (base + extra).tocsr()
     total.sum_duplicates()
     total.sort_indices()

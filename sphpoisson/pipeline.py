@@ -92,7 +92,7 @@ def build_particles(comm, case, timer, exact=None):
                                                                               lattice.spacing))
             keep = _near_rows(part, images.x, radius * (1 + 1e-9))
             images = images.take(keep)
-            image_links = boundary.Links(image_links.link[keep], image_links.scale[keep], image_links.offset[keep])
+            image_links = image_links.take(keep)
             held = Particles.concat([held, images], dim)
             links = boundary.Links.concat([links, image_links])
             n_images = len(images)
@@ -155,7 +155,7 @@ def discretise_sph(comm, case, timer):
             # (s_i L u)_i = f_i is assembled as (L u)_i = f_i / s_i: the matrix stays MCG's.
             scale, fallback = corrected.renormalisation(held, rows, d["kernel"], d["h"], case["sph"])
             f = f / scale
-        column = np.where(held.kind == INTERIOR, links.link, -1)
+        column = np.where(held.kind == INTERIOR, links.own, -1)
         sys_rows = assemble_rows(held, column, links.offset, rows, part.row0, part.n_global, d["kernel"],
                                  d["h"], case["sph"], f, form=pair_form)
         if pair_form is not None:
@@ -224,8 +224,7 @@ def solve_sph(comm, case, timer):
     if case["diagnostics"]["consistency"]:
         diag_fields, diag_summary = consistency_diagnostics(comm, case, d, timer)
     owned = part.particles
-    owned_links = boundary.Links(*(a[:len(owned)].copy() for a in (d["links"].link, d["links"].scale,
-                                                                   d["links"].offset)))
+    owned_links = d["links"].take(np.arange(len(owned)))       # copies: the held arrays are freed below
     cond = d["conditions"]
     singular = cond.pure_neumann      # no Dirichlet part: defined up to a constant
     neumann = _compatibility(comm, d, s) if singular else None
@@ -379,15 +378,12 @@ def _fetch(comm, part, u, index):
 
 
 def _owned_values(comm, part, u, links):
-    """``scale * u[link] + offset`` for every owned particle (links may point to other ranks).
+    """``sum_k scale_k * u[link_k] + offset`` for every owned particle (links may point to other ranks).
 
     Collective: the unknowns a rank needs from others are fetched from their owners.
     """
-    out = links.offset.copy()
-    has = links.link >= 0
-    values = _fetch(comm, part, u, links.link[has])
-    out[has] += links.scale[has] * values
-    return out
+    values = _fetch(comm, part, u, links.link)
+    return links.offset + np.bincount(links.term_particle(), weights=links.scale * values, minlength=len(links))
 
 
 def _on_rows(arrays, rows, n):

@@ -228,7 +228,7 @@ def test_boundary_treatments_give_the_same_solution_on_any_number_of_ranks(comm,
 WALL_NEUMANN = ('boundary.conditions={}', 'boundary.conditions.wall={type="neumann"}')
 
 
-@pytest.mark.parametrize("shape,method,lo", [("lshape", "dummy", 1.3), ("lshape", "ghost2", 1.5),
+@pytest.mark.parametrize("shape,method,lo", [("lshape", "dummy", 1.6), ("lshape", "ghost2", 1.5),
                                              ("disk", "ghost2", 0.8), ("box", "dummy", 1.9)])
 def test_pure_neumann_on_any_domain(shape, method, lo):
     """Non-symmetric singular systems: the equation of unknown 0 is dropped and that unknown
@@ -247,17 +247,16 @@ def test_pure_neumann_on_any_domain(shape, method, lo):
     assert p > lo, f"{shape}/{method}: fitted order {p:.2f}, errors {e}"
 
 
-def test_dummy_neumann_on_a_curved_wall_does_not_converge():
-    """The failure the extrapolation predicts, shown rather than hidden: a dummy's value comes from
-    the interior particle nearest its mirror point, whose tangential offset (up to ~dx/2 on a
-    curved wall) leaves an O(dx |grad u|) error in the dummy, i.e. O(1/h) in the rows next to the
-    wall.  On the box the mirror points are lattice sites and the error vanishes."""
+def test_dummy_neumann_on_a_curved_wall_converges():
+    """A dummy's value is the quadratic MLS value at its mirror point plus ``2 delta q``: no
+    tangential offset survives, so a curved wall converges like the box (1.90 and 1.84
+    measured; with the old nearest-particle rule the errors grew: 0.068, 0.065, 0.110)."""
     e = []
     for n in (16, 32, 64):
         _, s = solve(MPI.COMM_SELF, f"particles.n=[{n},{n}]", "sph.laplacian=mea", "domain.shape=disk",
                      "boundary.method=dummy", *NEUMANN, *WALL_NEUMANN)
         e.append(s["error"]["l2"])
-    assert e[2] > 0.9 * e[1] and e[2] > 0.05, e
+    assert np.all(orders(np.array(e)) > 1.6), e
 
 
 @pytest.mark.parametrize("shape", ["lshape", "disk"])
@@ -273,3 +272,65 @@ def test_truncated_support_does_not_impose_neumann_data(shape, method):
         assert s["ksp"]["converged"]
         e.append(s["error"]["l2"])
     assert min(e) > 0.1 and e[2] > 0.5 * e[1], e
+
+
+@pytest.mark.parametrize("dim", [1, 2, 3])
+def test_mls_interpolation_is_exact_for_quadratics_next_to_a_wall(dim):
+    """The Neumann links' interpolant: exact for every quadratic at targets whose neighbours all
+    lie on one side (a mirror point half a spacing from the wall), on disordered points."""
+    from sphpoisson.boundary import mls_coefficients
+    rng = np.random.default_rng(dim)
+    n = {1: 40, 2: 20, 3: 10}[dim]
+    dx = 1.0 / n
+    cells = np.stack(np.meshgrid(*[np.arange(n)] * dim, indexing="ij"), -1).reshape(-1, dim)
+    xs = (cells + 0.5 + rng.uniform(-0.49, 0.49, cells.shape)) * dx      # perturbed, inside [0, 1]^d
+    targets = rng.uniform(0.2, 0.8, (30, dim))
+    targets[:, 0] = rng.uniform(0.0, 1.5, 30) * dx                     # within 1.5 dx of x = 0
+    idx, c = mls_coefficients(xs, targets, dx)
+    y = rng.normal(size=(dim, dim))
+    quad = lambda x: 1.0 + x @ np.arange(1, dim + 1) + np.einsum("na,ab,nb->n", x, y, x)  # noqa: E731
+    assert np.max(np.abs((c * quad(xs)[idx]).sum(axis=1) - quad(targets))) < 1e-10
+    # A smooth field: interpolation error O(dx^3).
+    f = lambda x: np.sin(2 * x[:, 0]) * np.cos(x[:, -1])  # noqa: E731
+    assert np.max(np.abs((c * f(xs)[idx]).sum(axis=1) - f(targets))) < 5 * dx ** 3
+
+
+def test_mls_falls_back_to_linear_then_nearest():
+    from sphpoisson.boundary import mls_coefficients
+    dx = 0.1
+    # Two rows of points: y^2 is not determined (no quadratic), a plane is.
+    rows = np.array([[i * dx, j * dx] for i in range(10) for j in (0, 1)])
+    idx, c = mls_coefficients(rows, np.array([[0.33, 0.02]]), dx)
+    plane = lambda x: 2.0 + 3.0 * x[:, 0] - x[:, 1]  # noqa: E731
+    assert abs((c * plane(rows)[idx]).sum() - plane(np.array([[0.33, 0.02]]))[0]) < 1e-12
+    assert abs((c * (rows[:, 0] ** 2)[idx]).sum() - 0.33 ** 2) > 1e-6       # linear only
+    lone = np.array([[0.0, 0.0], [5.0, 5.0]])                           # nothing within reach
+    idx, c = mls_coefficients(lone, np.array([[0.05, 0.0]]), dx)
+    assert idx[0, 0] == 0 and c[0, 0] == 1.0 and np.all(c[0, 1:] == 0.0)
+
+
+def test_links_take_replace_concat_agree_with_a_dense_reference():
+    from sphpoisson.boundary import Links
+    rng = np.random.default_rng(3)
+    n, n_unknowns, K = 30, 12, 4
+    link = rng.integers(-1, n_unknowns, (n, K))
+    scale = rng.normal(size=(n, K))
+    links = Links.padded(link, scale, rng.normal(size=n))
+    u = rng.normal(size=n_unknowns)
+
+    def dense(lk):                        # u_j = sum_e scale_e u[link_e] + offset_j
+        return lk.offset + np.bincount(lk.term_particle(), weights=lk.scale * u[lk.link], minlength=len(lk))
+
+    want = links.offset + np.where(link >= 0, scale * u[np.maximum(link, 0)], 0.0).sum(axis=1)
+    assert np.allclose(dense(links), want)
+    idx = rng.permutation(n)[:17]
+    assert np.allclose(dense(links.take(idx)), want[idx])
+    other = Links(rng.integers(-1, n_unknowns, 5), rng.normal(size=5), rng.normal(size=5))
+    rows = np.array([3, 0, 29, 11, 7])
+    replaced = links.replaced(rows, other)
+    expect = want.copy()
+    expect[rows] = dense(other)
+    assert np.allclose(dense(replaced), expect)
+    both = Links.concat([links, other])
+    assert np.allclose(dense(both), np.r_[want, dense(other)])
+    assert np.array_equal(Links.interior(np.array([4, -1, 2])).own, [4, -1, 2])

@@ -80,8 +80,9 @@ def slope(ns, e):
     return -np.polyfit(np.log(ns), np.log(e), 1)[0]
 
 
-@pytest.mark.parametrize("problem", [("boundary.method=dummy", *SIN), ("boundary.method=ghost2", *MIXED)],
-                         ids=["dirichlet", "mixed-neumann"])
+@pytest.mark.parametrize("problem", [("boundary.method=dummy", *SIN), ("boundary.method=ghost2", *MIXED),
+                                     ("boundary.method=dummy", *MIXED)],
+                         ids=["dirichlet", "mixed-neumann", "mixed-neumann-dummy"])
 @pytest.mark.parametrize("particle_set", [ETA, CHAOTIC], ids=["eta0.4999-h1.3", "chaotic-h2"])
 def test_fatehi_manzari_solution_converges_at_second_order_where_mcg_and_mea_stall(particle_set, problem):
     ns = [16, 32, 64]
