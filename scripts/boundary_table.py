@@ -6,7 +6,7 @@ Solves the shipped cases ``cases/poisson2d.toml`` (Dirichlet), ``cases/boundary_
 errors, the observed order between them, the Krylov method chosen and its iterations to
 ``docs/boundary.md``.  Usage (any number of ranks)::
 
-    scripts/boundary_table [--n 32 64] [--laplacian mea] [--out docs]
+    scripts/boundary_table [--n 32 64] [--laplacian mea fatehi_manzari] [--out docs]
 
 Every figure is measured in this run.
 """
@@ -54,44 +54,54 @@ def run(comm, name, method, eta, n, lap):
 def main():
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--n", type=int, nargs=2, default=[32, 64], help="two resolutions (particles per side)")
-    ap.add_argument("--laplacian", default="mea")
+    ap.add_argument("--laplacian", nargs="+", default=["mea", "fatehi_manzari"],
+                    help="Laplacian forms, one section each (default: mea fatehi_manzari)")
     ap.add_argument("--out", default=os.path.join(ROOT, "docs"))
     args = ap.parse_args()
     comm = MPI.COMM_WORLD
     t0 = time.perf_counter()
-    res = {(p, m, e, n): run(comm, p, m, e, n, args.laplacian)
-           for p, _ in PROBLEMS for m in METHODS for e in ETAS for n in args.n}
+    res = {(lap, p, m, e, n): run(comm, p, m, e, n, lap)
+           for lap in args.laplacian for p, _ in PROBLEMS for m in METHODS for e in ETAS for n in args.n}
     if comm.Get_rank() != 0:
         return
     n1, n2 = args.n
+    laps = " ".join(args.laplacian)
     lines = ["# Boundary treatments compared", "",
-             f"Relative L2 error of the Poisson solution (cubic spline, h = 1.3 dx, `sph.laplacian = \"{args.laplacian}\"`, "
-             f"rtol 1e-10) at n = {n1} and {n2} particles per side, the observed order between them, and the "
+             "Relative L2 error of the Poisson solution (cubic spline, h = 1.3 dx, rtol 1e-10) at "
+             f"n = {n1} and {n2} particles per side, the observed order between them, and the "
              "Krylov method the solver chose (CG where the matrix is symmetric, GMRES otherwise) with its "
-             f"iterations at n = {n2}. Regenerate with `scripts/boundary_table --n {n1} {n2} --laplacian {args.laplacian}` "
+             f"iterations at n = {n2}, for each Laplacian form. Regenerate with "
+             f"`scripts/boundary_table --n {n1} {n2} --laplacian {laps}` "
              f"({time.perf_counter() - t0:.0f} s on {comm.Get_size()} rank(s) when this was written).", ""]
-    for p, title in PROBLEMS:
-        lines += [f"## {title} (`cases/{p}.toml`)", "",
-                  "| method | " + " | ".join(f"eta = {e:g}" for e in ETAS) + " |", "|---|" + "---|" * len(ETAS)]
-        for m in METHODS:
-            cells = []
-            for e in ETAS:
-                a, b = res[(p, m, e, n1)], res[(p, m, e, n2)]
-                if "refused" in a or "refused" in b:
-                    cells.append("refused: " + (a.get("refused") or b.get("refused")).split(":")[0])
-                    continue
-                e1, e2 = a["error"]["l2"], b["error"]["l2"]
-                order = math.log(e1 / e2) / math.log(n2 / n1) if e1 > 0 and e2 > 0 else float("nan")
-                ksp = b["ksp"]
-                conv = "" if ksp["converged"] else f" **{ksp['reason_name']}**"
-                cells.append(f"{e1:.2e} → {e2:.2e} (order {order:.2f}; {ksp['ksp_type']} {ksp['iterations']}){conv}")
-            lines.append(f"| {m} | " + " | ".join(cells) + " |")
-        lines.append("")
-    lines += ["What it shows: on the lattice (eta = 0) the treatments that cover the support with exact data or an "
-              "exact mirror (dummy; ghost2 on planar walls) converge at second order to the Laplacian's lattice "
-              "floor, while a truncated support (none, ghost1) is first order; curved mirrors (ghost2 on the disk) "
-              "fall in between. Under disorder every uncorrected Laplacian (MCG, MEA) stalls whatever the "
-              "boundary treatment: its own 1/h consistency error dominates (corrected Laplacians are issue 5).", ""]
+    for lap in args.laplacian:
+        lines += [f"## `sph.laplacian = \"{lap}\"`", ""]
+        for p, title in PROBLEMS:
+            lines += [f"### {title} (`cases/{p}.toml`)", "",
+                      "| method | " + " | ".join(f"eta = {e:g}" for e in ETAS) + " |", "|---|" + "---|" * len(ETAS)]
+            for m in METHODS:
+                cells = []
+                for e in ETAS:
+                    a, b = res[(lap, p, m, e, n1)], res[(lap, p, m, e, n2)]
+                    if "refused" in a or "refused" in b:
+                        cells.append("refused: " + (a.get("refused") or b.get("refused")).split(":")[0])
+                        continue
+                    e1, e2 = a["error"]["l2"], b["error"]["l2"]
+                    order = math.log(e1 / e2) / math.log(n2 / n1) if e1 > 0 and e2 > 0 else float("nan")
+                    ksp = b["ksp"]
+                    conv = "" if ksp["converged"] else f" **{ksp['reason_name']}**"
+                    cells.append(f"{e1:.2e} → {e2:.2e} (order {order:.2f}; {ksp['ksp_type']} {ksp['iterations']}){conv}")
+                lines.append(f"| {m} | " + " | ".join(cells) + " |")
+            lines.append("")
+    lines += ["What it shows: with MEA, on the lattice (eta = 0) the treatments that cover the support with exact "
+              "data or an exact mirror (dummy; ghost2 on planar walls) converge at second order to the Laplacian's "
+              "lattice floor, while a truncated support (none, ghost1) is first order; curved mirrors (ghost2 on "
+              "the disk) fall in between. Under disorder MEA stalls whatever the boundary treatment: its own 1/h "
+              "consistency error dominates. The Fatehi-Manzari Laplacian is exact for quadratics on any set, "
+              "truncated supports included, so it should converge at second order under disorder with every "
+              "treatment that imposes the data to that order: the Dirichlet walls of none and ghost1 as well as "
+              "dummy and ghost2, and the Neumann walls of ghost1 (one-sided rule), ghost2 (mirror) and dummy "
+              "(MLS mirror value). `none` imposes no Neumann data at all: with a corrected Laplacian nothing then "
+              "ties the rows at a Neumann wall to the flux, and the table shows whether GMRES still converges.", ""]
     os.makedirs(args.out, exist_ok=True)
     with open(os.path.join(args.out, "boundary.md"), "w") as fh:
         fh.write("\n".join(lines) + "\n")

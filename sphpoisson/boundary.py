@@ -557,7 +557,12 @@ def pin(case, cond, domain, lattice, particles):
         x = lattice_sites(lattice, particles.gid)
     sd = domain.sdf(x)
     _, _, part = domain.closest(x)
-    pinned = (sd > -0.5 * lattice.spacing * (1 + 1e-9)) & ~cond.neumann[part] & (particles.kind == INTERIOR)
+    # The links take a boundary particle's condition from the wall closest to its actual position
+    # (boundary_links): near a corner between a Dirichlet and a Neumann wall that may differ from
+    # its lattice site's, so only particles that are Dirichlet by both are pinned.
+    _, _, part_here = domain.closest(particles.x)
+    pinned = (sd > -0.5 * lattice.spacing * (1 + 1e-9)) & ~cond.neumann[part] & ~cond.neumann[part_here] & \
+        (particles.kind == INTERIOR)
     kind = particles.kind.copy()
     kind[pinned] = PINNED
     return Particles(particles.x, particles.volume, kind, particles.gid)

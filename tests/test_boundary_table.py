@@ -14,6 +14,6 @@ def test_boundary_table_regenerates(tmp_path):
     text = (tmp_path / "boundary.md").read_text()
     for method in ("none", "ghost1", "ghost2", "dummy"):
         rows = [ln for ln in text.splitlines() if ln.startswith(f"| {method} |")]
-        assert len(rows) == 4, method                          # one per problem
+        assert len(rows) == 8, method                          # one per problem and Laplacian
         assert all(r.count("order") == 3 for r in rows), rows  # one cell per eta, none refused
     assert "gmres" in text and "cg" in text                    # the solver choice is shown
