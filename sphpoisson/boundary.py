@@ -235,13 +235,23 @@ def mls_coefficients(xs, targets, dx):
     nearest point.  Returns ``(idx, c)``, (n_targets, K) arrays (unused slots: ``c = 0``).
     """
     from scipy.spatial import cKDTree
-    from .batched import SINGULAR_CONDITION
     d = xs.shape[1]
-    R = MLS_RADIUS * dx
     # Enough slots for the points of a ball of radius R at the mean density, with room to spare.
     ball = math.pi ** (d / 2) / math.gamma(d / 2 + 1) * MLS_RADIUS ** d
     k = int(min(len(xs), math.ceil(2.0 * ball) + 8))
     tree = cKDTree(xs)
+    # Blocks of targets bound the (targets, k, monomials) arrays (3D: ~12 KB per target).
+    block = 4096
+    parts = [_mls_block(tree, xs, targets[s:s + block], dx, k) for s in range(0, len(targets), block)]
+    if not parts:
+        return np.zeros((0, k), dtype=np.int64), np.zeros((0, k))
+    return np.concatenate([p[0] for p in parts]), np.concatenate([p[1] for p in parts])
+
+
+def _mls_block(tree, xs, targets, dx, k):
+    from .batched import SINGULAR_CONDITION
+    d = xs.shape[1]
+    R = MLS_RADIUS * dx
     dist, idx = tree.query(targets, k=k, distance_upper_bound=R)
     dist, idx = dist.reshape(len(targets), k), idx.reshape(len(targets), k)
     inside = idx < len(xs)

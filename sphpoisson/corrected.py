@@ -72,6 +72,7 @@ def _monomials(d, k):
 
 
 CANCELLED = 1e-8   # ||C|| below this fraction of its R part: cancelled to round-off (singular)
+PAIR_BLOCK = 1 << 16   # pairs per block of the moment sums
 
 
 def _add_bins(target, lo, n, idx, w, sign):
@@ -105,14 +106,22 @@ class Moments:
         """
         if not len(i):
             return
+        if len(i) > PAIR_BLOCK:         # bound the monomial arrays (3D: 34 per pair)
+            for s in range(0, len(i), PAIR_BLOCK):
+                t = slice(s, s + PAIR_BLOCK)
+                mirror_t = None
+                if mirror is not None and s < mirror[1]:
+                    mirror_t = (mirror[0][s:min(s + PAIR_BLOCK, mirror[1])], min(PAIR_BLOCK, mirror[1] - s))
+                self.add(lo, n, i[t], kv[t], r[t], [x[t] for x in e], sign, mirror_t)
+            return
         kr = kv * r
         kr2 = kr * r
-        cache = {}
-
-        def power(mono):          # e_a e_b ... of a monomial, from shorter ones
-            if mono not in cache:
-                cache[mono] = e[mono[0]] if len(mono) == 1 else power(mono[:-1]) * e[mono[-1]]
-            return cache[mono]
+        # e_a e_b ... of every monomial up to degree 4, each from the one a factor shorter.  (No
+        # recursive closure here: a closure that refers to itself is a reference cycle, and the
+        # arrays it holds would wait for the garbage collector.)
+        power = {(a,): e[a] for a in range(self.d)}
+        for mono in _monomials(self.d, 2) + self.odd + self.even:
+            power[mono] = power[mono[:-1]] * e[mono[-1]]
 
         def scatter(target, w, odd):          # e -> -e flips the odd moments only
             _add_bins(target, lo, n, i, w, sign if odd else 1.0)
@@ -120,11 +129,10 @@ class Moments:
                 _add_bins(target, lo, n, mirror[0], w[:mirror[1]], -sign if odd else 1.0)
 
         for c, mono in enumerate(self.odd):
-            p = power(mono)
-            scatter(self.S[c], kv * p, True)
-            scatter(self.U[c], kr2 * p, True)
+            scatter(self.S[c], kv * power[mono], True)
+            scatter(self.U[c], kr2 * power[mono], True)
         for c, mono in enumerate(self.even):
-            scatter(self.R[c], kr * power(mono), False)
+            scatter(self.R[c], kr * power[mono], False)
 
 
 @dataclass
