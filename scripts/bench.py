@@ -81,9 +81,10 @@ def main():
               f"best {min(walls):.3f} s, median {statistics.median(walls):.3f} s wall "
               f"(target < 1.5 s: {'yes' if min(walls) < 1.5 else 'no'})")
         if args.corrected:
-            # Issue 5: the Fatehi-Manzari Laplacian on the most disordered perturbed set, same size.
-            fm = min((run(args.ranks, os.path.join(tmp, "fm"), *common, 'sph.laplacian="fatehi_manzari"',
-                          'particles.distribution="perturbed"', "particles.eta=0.4999")[0]
+            # Issue 5: the Fatehi-Manzari Laplacian on the most disordered perturbed set, same size,
+            # and every other solvable form on the same set for comparison (one run each).
+            disorder = ('particles.distribution="perturbed"', "particles.eta=0.4999")
+            fm = min((run(args.ranks, os.path.join(tmp, "fm"), *common, 'sph.laplacian="fatehi_manzari"', *disorder)[0]
                       for _ in range(max(1, min(args.repeat, 2)))), key=lambda s: s["timings"]["total"])
             t = fm["timings"]
             its = fm["ksp"]["iterations"]
@@ -93,6 +94,16 @@ def main():
             print(f"corrected Laplacian (fatehi_manzari, eta = 0.4999): {its} iterations "
                   f"(target <= 20: {'yes' if its <= 20 else 'no'}), total / FD total {r:.2f} "
                   f"(target <= 4: {'yes' if r <= 4 else 'no'}), {fm['memory']['bytes_per_unknown']:.0f} B/unknown")
+            print("every form at eta = 0.4999, same size (one run each; the indefinite second_derivative form "
+                  "is left out: thousands of iterations):")
+            print("  form             ksp    iterations  KSP setup+solve [s]  total [s]  total/FD  L2 error")
+            for form in ("mcg", "mea", "renormalized", "fatehi_manzari"):
+                s = fm if form == "fatehi_manzari" else \
+                    run(args.ranks, os.path.join(tmp, form), *common, f'sph.laplacian="{form}"', *disorder)[0]
+                t = s["timings"]
+                print(f"  {form:16s} {s['ksp']['ksp_type']:6s} {s['ksp']['iterations']:10d}  "
+                      f"{t['ksp_setup'] + t['ksp_solve']:19.3f}  {t['total']:9.3f}  "
+                      f"{t['total'] / fd['timings']['total']:8.2f}  {s['error']['l2']:.3e}")
     finally:
         shutil.rmtree(tmp, ignore_errors=True)
 
