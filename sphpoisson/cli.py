@@ -284,9 +284,10 @@ def main(argv=None):
         if not args.quiet:
             _say(comm, *_format_summary(summary))
         if "ksp" in summary and not summary["ksp"]["converged"]:
+            why = f" ({summary['ksp']['failure']})" if summary["ksp"].get("failure") else ""
             raise SolverDiverged(f"solver did not converge: {summary['ksp']['reason_name']} "
                                  f"(reason {summary['ksp']['reason']}) after "
-                                 f"{summary['ksp']['iterations']} iterations; summary written to "
+                                 f"{summary['ksp']['iterations']} iterations{why}; summary written to "
                                  f"{summary['output_dir']}")
         return 0
     except SphPoissonError as exc:

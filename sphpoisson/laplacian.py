@@ -62,7 +62,24 @@ REGISTRY = {
     "fatehi_manzari": {"weights": _mcg, "symmetric": False, "kind": "corrected",
                        "doc": "Fatehi & Manzari 2011, exact for every quadratic on any particle set "
                               "(non-symmetric: GMRES)"},
+    # Per-particle moment systems (sphpoisson/row_systems.py).
+    "fpm": {"weights": _mcg, "symmetric": False, "kind": "corrected",
+            "doc": "second-order FPM (MSPH): derivative test functions, exact for every quadratic "
+                   "on any set (GMRES)"},
+    "cspm": {"weights": _mcg, "symmetric": False, "kind": "corrected",
+             "doc": "CSPM second derivatives (Chen & Beraun 2000), per-direction normalisation: "
+                    "exact on lattice interiors only (GMRES)"},
+    "inverse_kernel": {"weights": _mcg, "symmetric": False, "kind": "corrected",
+                       "doc": "Laplacian of the inverse-kernel fit (1, x, |x|^2; our reconstruction): exact "
+                              "for span{1, x, |x|^2} (GMRES)"},
 }
+
+
+def row_form(name):
+    """The assembly form (``prepare``/``weights``, :mod:`sphpoisson.assembly`) of a corrected
+    Laplacian ``name``."""
+    from . import corrected, row_systems
+    return corrected.FatehiManzariForm if name == "fatehi_manzari" else row_systems.FORMS[name]
 
 
 def kind(name):

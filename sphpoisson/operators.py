@@ -113,12 +113,19 @@ def _renormalized(held, rows, kernel, h, params, field):
     return s * out, bad
 
 
-def _fatehi_manzari(held, rows, kernel, h, params, field):
-    from .corrected import fm_apply
-    return fm_apply(held, rows, kernel, h, params, field)
+def _corrected(form):
+    def whole(held, rows, kernel, h, params, field):
+        if form == "fatehi_manzari":
+            from .corrected import fm_apply
+            return fm_apply(held, rows, kernel, h, params, field)
+        return laplacian.row_form(form)(kernel, h, params).apply(held, rows, field)
+    return whole
 
 
-_WHOLE = {"renormalized": _renormalized, "corrected": _fatehi_manzari}
+def _whole(form):
+    """The whole-set evaluation of a Laplacian whose weights need per-row tensors, or None."""
+    k = laplacian.kind(form)
+    return _renormalized if k == "renormalized" else _corrected(form) if k == "corrected" else None
 
 
 def _correction(name):
@@ -140,7 +147,7 @@ _CORRECTION_DOCS = {
     "inverse_kernel_laplacian": "inverse-kernel Laplacian (our reconstruction)",
 }
 REGISTRY.update({f"laplacian_{form}": Operator(_laplacian(form), "laplacian", laplacian.REGISTRY[form]["doc"],
-                                               _WHOLE.get(laplacian.kind(form)))
+                                               _whole(form))
                  for form in laplacian.names()})
 
 

@@ -149,7 +149,7 @@ def discretise_sph(comm, case, timer):
         fallback = np.zeros(len(rows), dtype=bool)
         pair_form, couplings = None, None
         if form == "corrected":
-            pair_form = corrected.FatehiManzariForm(d["kernel"], d["h"], case["sph"])
+            pair_form = laplacian.row_form(case["sph"]["laplacian"])(d["kernel"], d["h"], case["sph"])
             couplings = functools.partial(pair_form.coupling_weights, held, rows)
         elif form == "renormalized":
             # (s_i L u)_i = f_i is assembled as (L u)_i = f_i / s_i: the matrix stays MCG's.

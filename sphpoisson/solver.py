@@ -239,6 +239,7 @@ def solve(comm, A, b, solver_case, symmetric, prefix="sph_", nullspace=None, kee
     atol = solver_case.get("atol", 0.0) or PETSc.DEFAULT
     ksp.setTolerances(rtol=solver_case.get("rtol", 1e-8), atol=atol,
                       max_it=solver_case.get("max_it", 10000))
+    b_norm = b.norm()          # of the data as given (the projection below may remove most of it)
     if nullspace is not None:
         # Singular system: project the right-hand side on the range (the least-squares solution
         # for incompatible data; the caller reports the compatibility it measured).
@@ -262,18 +263,38 @@ def solve(comm, A, b, solver_case, symmetric, prefix="sph_", nullspace=None, kee
     ksp.solve(b, x)
     t2 = time.perf_counter()
     reason = int(ksp.getConvergedReason())
+    # The true residual: left-preconditioned GMRES stops on the preconditioned one, which a broken
+    # preconditioner (BoomerAMG on a matrix far from an M-matrix) can make tiny while the solution
+    # is garbage.  A solve stopped by rtol whose true relative residual exceeds sqrt(rtol) is
+    # reported as not converged (DIVERGED_TRUE_RESIDUAL, PETSc's own reason kept alongside).
+    res = b.duplicate()
+    op.mult(x, res)
+    res.aypx(-1.0, b)                        # b - A x
+    true_rel = res.norm() / b_norm if b_norm > 0 else res.norm()
+    res.destroy()
+    rtol_used = float(ksp.getTolerances()[0])
+    converged = reason > 0
+    failure = None
+    if converged and reason == int(PETSc.KSP.ConvergedReason.CONVERGED_RTOL) and true_rel > rtol_used ** 0.5:
+        converged = False
+        failure = (f"true relative residual {true_rel:.2e} > sqrt(rtol) = {rtol_used ** 0.5:.0e} although PETSc "
+                   f"reports {reason_name(reason)} on the preconditioned residual")
     info = {
         "iterations": int(ksp.getIterationNumber()),
         "reason": reason,
-        "reason_name": reason_name(reason),
-        "converged": reason > 0,
+        "reason_name": reason_name(reason) if failure is None else "DIVERGED_TRUE_RESIDUAL",
+        "petsc_reason_name": reason_name(reason),
+        "converged": converged,
+        "true_residual_relative": float(true_rel),
         "residual_norm": float(ksp.getResidualNorm()),
         "ksp_type": ksp.getType(),
         "pc_type": ksp.getPC().getType(),
-        "rtol": float(ksp.getTolerances()[0]),
+        "rtol": rtol_used,
         "setup_seconds": t1 - t0,
         "solve_seconds": t2 - t1,
     }
+    if failure is not None:
+        info["failure"] = failure
     if info["pc_type"] == "hypre":
         info["hypre_type"] = ksp.getPC().getHYPREType()
     out = x.getArray().copy()

@@ -29,7 +29,12 @@ def reference_rows(held, unknown, boundary_value, rows, row0, n_global, kernel, 
     neighbours = np.zeros(m, dtype=np.int64)
     ri, cj, vals = [], [], []
     # Row-dependent forms: tensors from every row's full neighbourhood (the operators path).
-    tensors = corrected.fm_tensors(held, rows, kernel, h) if laplacian.kind(form) == "corrected" else None
+    tensors = moment = None
+    if form == "fatehi_manzari":
+        tensors = corrected.fm_tensors(held, rows, kernel, h)
+    elif laplacian.kind(form) == "corrected":
+        moment = laplacian.row_form(form)(kernel, h, sph)
+        g, bad = moment.row_coefficients(held, rows)
     for start, i, j, r in pair_chunks(held.x[rows], held.x, kernel.support * h, 64):
         other = j != rows[start + i]
         i, j, r = i[other], j[other], r[other]
@@ -38,6 +43,10 @@ def reference_rows(held, unknown, boundary_value, rows, row0, n_global, kernel, 
             e = [(held.x[rows[start + i], k] - held.x[j, k]) / r for k in range(held.x.shape[1])]
             fm = tensors.weights(start + i, r, e, kernel.dW(r, h), held.volume[j])
             w = np.where(tensors.fallback[start + i], w, fm)
+        elif moment is not None:
+            xi = [held.x[j, k] - held.x[rows[start + i], k] for k in range(held.x.shape[1])]
+            mw = moment.pair_weights([g[start + i, c] for c in range(g.shape[1])], r, xi, held.volume[j])
+            w = np.where(bad[start + i], w, mw)
         a = w * vol_i[start + i]
         row = start + i
         neighbours += np.bincount(row, minlength=m)
@@ -127,6 +136,15 @@ CASES = {
     "3d-fatehi-manzari": ("domain.dim=3", "domain.box=[[0,1],[0,1],[0,1]]", "particles.n=[8,7,9]",
                           "particles.distribution=perturbed", "particles.eta=0.4999", 'problem.exact="x*y*z"',
                           'problem.source="0"', "sph.laplacian=fatehi_manzari"),
+    # The moment-system forms (sphpoisson/row_systems.py), 2D and 3D.
+    "perturbed-fpm": ("particles.n=[17,15]", "particles.distribution=perturbed", "particles.eta=0.4999",
+                      "sph.laplacian=fpm"),
+    "chaotic-cspm": ("particles.n=[17,15]", "particles.distribution=chaotic", "sph.h_over_dx=2.0", "sph.laplacian=cspm"),
+    "perturbed-inverse-kernel": ("particles.n=[17,15]", "particles.distribution=perturbed", "particles.eta=0.4999",
+                                 "sph.laplacian=inverse_kernel"),
+    "3d-fpm": ("domain.dim=3", "domain.box=[[0,1],[0,1],[0,1]]", "particles.n=[6,7,6]",
+               "particles.distribution=perturbed", "particles.eta=0.4999", 'problem.exact="x*y*z"',
+               'problem.source="0"', "sph.laplacian=fpm"),
     "3d-chaotic": ("domain.dim=3", "domain.box=[[0,1],[0,1],[0,1]]", "particles.n=[8,7,9]",
                    "particles.distribution=chaotic", 'problem.exact="x*y*z"', 'problem.source="0"'),
 }
