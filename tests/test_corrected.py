@@ -95,7 +95,8 @@ def test_fatehi_manzari_solution_converges_at_second_order_where_mcg_and_mea_sta
         assert slope(ns, e) < 1.0 and e[-1] > 10 * fm[-1], f"{form} should stall: {e}"
 
 
-@pytest.mark.parametrize("problem", [SIN3, ("boundary.method=ghost2", *MIXED3)], ids=["dirichlet", "mixed-neumann"])
+@pytest.mark.parametrize("problem", [SIN3, ("boundary.method=ghost2", *MIXED3), ("boundary.method=dummy", *MIXED3)],
+                         ids=["dirichlet", "mixed-neumann", "mixed-neumann-dummy"])
 def test_fatehi_manzari_in_3d(problem):
     ns = [8, 16, 24]
     fm = errors(ns, "fatehi_manzari", *ETA, *problem, dim=3)
