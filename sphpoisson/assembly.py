@@ -227,6 +227,43 @@ def row_pairs(num, radius, chunk, seconds=None):
         yield start, a, b, r, n_in
 
 
+@dataclass
+class Sides:
+    """How one chunk of pairs ``a < b`` touches the rows (for sums over both rows of a pair).
+
+    ``lo, n``: the chunk's rows are ``[lo, lo + n)`` (numbered from ``g_lo``); ``a_rows``: the
+    pairs whose ``a`` is a row (``slice(None)``: all); ``b_near``: those whose ``b`` is a row of
+    this chunk (``slice(0, k)``: all of the first ``k``).
+    """
+
+    lo: int
+    n: int
+    a_rows: object
+    b_near: object
+
+
+def pair_sides(num, pairs, chunk, kept, later):
+    """Yield ``(start, a, b, r, sides)`` per chunk of :func:`row_pairs` (:class:`Sides`).
+
+    Every chunk is appended to ``kept`` (to be replayed to the assembly); the pairs whose ``b``
+    is a row of a later chunk go to ``later`` as ``(b - g_lo, a, r)``, for the caller to add once
+    all chunks are seen (bins over every row).  Not collective.
+    """
+    g_lo, g_hi = num.g_lo, num.g_hi
+    for start, a, b, r, n_in in pairs:
+        kept.append((start, a, b, r, n_in))
+        lo = max(start - g_lo, 0)
+        n = min(start + chunk, g_hi) - g_lo - lo
+        # After the filter of row_pairs a < g_hi; lower halo copies a < g_lo are no rows.
+        a_rows = slice(None) if start >= g_lo else np.flatnonzero(a >= g_lo)
+        nb = b[:n_in]
+        b_near = slice(0, n_in) if n_in == 0 or int(nb.max()) < g_hi else np.flatnonzero(nb < g_hi)
+        far = np.flatnonzero(b[n_in:] < g_hi) + n_in
+        if len(far):
+            later.append((b[far] - g_lo, a[far], r[far]))
+        yield start, a, b, r, Sides(lo, n, a_rows, b_near)
+
+
 class PairForm:
     """The weights of a pair-weight Laplacian (:mod:`sphpoisson.laplacian`) for the assembly.
 

@@ -40,6 +40,7 @@ from itertools import combinations_with_replacement
 import numpy as np
 
 from . import laplacian
+from .assembly import pair_sides
 from .neighbours import DEFAULT_CHUNK, pair_chunks
 from .batched import SINGULAR_CONDITION, singular  # noqa: F401
 
@@ -303,31 +304,17 @@ class FatehiManzariForm:
         moments = Moments(g_hi - g_lo, d)
         uniform = num.uniform
         kept, later = [], []
-        for start, a, b, r, n_in in pairs:
-            kept.append((start, a, b, r, n_in))
+        for start, a, b, r, sides in pair_sides(num, pairs, chunk, kept, later):
             dW = self.kernel.dW(r, self.h)
             e = self._directions(num, a, b, r)
-            lo = max(start - g_lo, 0)                   # the chunk's rows: [lo, lo + n)
-            n = min(start + chunk, g_hi) - g_lo - lo
-            # Row b when b is in this chunk too (b > a >= start, and b a row), seen from b.
-            nb = b[:n_in]
-            near_rows = n_in > 0 and int(nb.max()) < g_hi
-            # Row a (after the filter of row_pairs a < g_hi; lower halo copies are no rows).
-            if start >= g_lo:
-                kv = num.vol[b] * dW if not uniform else dW * num.vol[0]
-                mirror = (nb - (g_lo + lo), n_in) if uniform and near_rows else None
-                moments.add(lo, n, a - (g_lo + lo), kv, r, e, mirror=mirror)
-            else:
-                sel = np.flatnonzero(a >= g_lo)
-                moments.add(lo, n, a[sel] - (g_lo + lo), num.vol[b[sel]] * dW[sel], r[sel], [x[sel] for x in e])
-                mirror = None
-            if mirror is None and n_in:
-                sel = slice(0, n_in) if near_rows else np.flatnonzero(nb < g_hi)
-                moments.add(lo, n, b[sel] - (g_lo + lo), num.vol[a[sel]] * dW[sel], r[sel], [x[sel] for x in e], -1.0)
-            # Row b in a later chunk: once all chunks are seen (bins over every row).
-            far = np.flatnonzero(b[n_in:] < g_hi) + n_in
-            if len(far):
-                later.append((b[far] - g_lo, a[far], r[far]))
+            lo, n, sa, sb = sides.lo, sides.n, sides.a_rows, sides.b_near
+            rel = g_lo + lo
+            if uniform and isinstance(sa, slice) and isinstance(sb, slice):
+                # Equal volumes, every a a row, row b's pairs a prefix: one product serves both.
+                moments.add(lo, n, a - rel, dW * num.vol[0], r, e, mirror=(b[sb] - rel, sb.stop))
+                continue
+            moments.add(lo, n, a[sa] - rel, num.vol[b[sa]] * dW[sa], r[sa], [x[sa] for x in e])
+            moments.add(lo, n, b[sb] - rel, num.vol[a[sb]] * dW[sb], r[sb], [x[sb] for x in e], -1.0)
         if later:
             ib, a, r = (np.concatenate(x) for x in zip(*later))
             del later

@@ -39,6 +39,7 @@ import numpy as np
 
 from . import laplacian
 from .batched import SINGULAR_CONDITION
+from .assembly import pair_sides
 from .corrected import PAIR_BLOCK
 from .neighbours import DEFAULT_CHUNK, pair_chunks
 
@@ -140,21 +141,12 @@ class MomentForm:
         K = len(self.tests(self._pairs(np.ones(1), [np.zeros(1)] * d)))
         M = np.zeros((m, K, K))
         kept, later = [], []
-        for start, a, b, r, n_in in pairs:
-            kept.append((start, a, b, r, n_in))
+        for start, a, b, r, sides in pair_sides(num, pairs, chunk, kept, later):
             xi = [col[b] - col[a] for col in self.cols]          # from row a to its neighbour b
-            lo = max(start - g_lo, 0)                           # this chunk's rows: [lo, lo + n)
-            n = min(start + chunk, g_hi) - g_lo - lo
-            # Row a (a < g_hi after the filter of row_pairs; lower halo copies are no rows).
-            sel = slice(None) if start >= g_lo else np.flatnonzero(a >= g_lo)
-            self._accumulate(M, lo, n, a[sel] - (g_lo + lo), num.vol[b[sel]], r[sel], [x[sel] for x in xi], 1.0)
-            # Row b in this chunk (the first n_in pairs), seen from b: xi -> -xi.
-            near = np.flatnonzero(b[:n_in] < g_hi)
-            self._accumulate(M, lo, n, b[near] - (g_lo + lo), num.vol[a[near]], r[near], [x[near] for x in xi], -1.0)
-            # Row b in a later chunk: at the end, with bins over every row.
-            far = np.flatnonzero(b[n_in:] < g_hi) + n_in
-            if len(far):
-                later.append((b[far] - g_lo, a[far], r[far]))
+            lo, n, sa, sb = sides.lo, sides.n, sides.a_rows, sides.b_near
+            self._accumulate(M, lo, n, a[sa] - (g_lo + lo), num.vol[b[sa]], r[sa], [x[sa] for x in xi], 1.0)
+            # Row b seen from b: xi -> -xi.
+            self._accumulate(M, lo, n, b[sb] - (g_lo + lo), num.vol[a[sb]], r[sb], [x[sb] for x in xi], -1.0)
         if later:
             ib, a, r = (np.concatenate(x) for x in zip(*later))
             del later
