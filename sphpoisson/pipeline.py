@@ -244,9 +244,13 @@ def solve_sph(comm, case, timer):
         local_nnz = s.nnz
         s.indptr = s.indices = s.data = None
     nullspace = solver.constant_nullspace(comm) if singular and dropped is None else None
-    corrected = laplacian.kind(case["sph"]["laplacian"]) == "corrected"
+    # BoomerAMG defaults (solver.py): the PMIS table for the corrected forms and for CG on a
+    # disordered set, the lattice table for CG on a lattice, hypre's own for the other GMRES solves.
+    p = case["particles"]
+    disordered = p["distribution"] == "chaotic" or (p["distribution"] == "perturbed" and p["eta"] > 0)
+    pmis = laplacian.kind(case["sph"]["laplacian"]) == "corrected" or (s.symmetric and disordered)
     u, info = solver.solve(comm, A, b, case["solver"], symmetric=s.symmetric, prefix="sph_", nullspace=nullspace,
-                           amg_defaults=solver.BOOMERAMG_CORRECTED_DEFAULTS if corrected else None)
+                           amg_defaults=solver.BOOMERAMG_PMIS_DEFAULTS if pmis else None)
     timer.seconds["ksp_setup"] = info.pop("setup_seconds")
     timer.seconds["ksp_solve"] = info.pop("solve_seconds")
     A.destroy()

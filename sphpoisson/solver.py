@@ -146,7 +146,7 @@ BOOMERAMG_DEFAULTS = (
     {"pc_hypre_boomeramg_coarsen_type": "modifiedRuge-Stueben"},
     {"pc_hypre_boomeramg_interp_type": "direct"},
 )
-# The same for the GMRES solves of the corrected Laplacians (``fatehi_manzari``; the other
+# For the GMRES solves of the corrected Laplacians (``fatehi_manzari`` and the others; the other
 # matrices that are not SPD keep hypre's defaults: the indefinite second-derivative form, for
 # one, stops converging in 10,000 iterations with these).  Measured on the issue-5 benchmark
 # (Fatehi-Manzari, eta = 0.4999, 1024^2, 2 ranks; KSP setup + solve, GMRES iterations):
@@ -156,7 +156,12 @@ BOOMERAMG_DEFAULTS = (
 #    coarse grids for a matrix with ~21 entries per row;
 #  * aggressive coarsening on the finest level (two paths): a much cheaper setup, a few more
 #    iterations.
-BOOMERAMG_CORRECTED_DEFAULTS = (
+# The same table serves the CG solves of disordered particle sets (perturbed with eta > 0,
+# chaotic), where it beats the lattice table (MCG, KSP setup + solve, 2 ranks): eta = 0.4999
+# 1024^2 2.51 s -> 1.62 s, eta = 0.3215 512^2 0.59 -> 0.47 s, chaotic h = 2 dx 512^2 1.14 ->
+# 0.94 s; on the lattice it loses (0.96 s -> 1.45 s), so the lattice keeps BOOMERAMG_DEFAULTS.
+# The smoother stays the symmetric forward/backward pair, so the V-cycle suits CG.
+BOOMERAMG_PMIS_DEFAULTS = (
     BOOMERAMG_DEFAULTS[0],
     BOOMERAMG_DEFAULTS[1],
     {"pc_hypre_boomeramg_coarsen_type": "PMIS"},

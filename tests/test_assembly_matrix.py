@@ -171,26 +171,41 @@ def test_boomeramg_defaults_switch_with_the_solve_and_never_override_the_user():
     assert opts.getString("tspd_pc_hypre_boomeramg_coarsen_type") == "modifiedRuge-Stueben"
     assert not opts.hasName("tspd_pc_hypre_boomeramg_agg_nl")
     solver._clear_ours("tspd_")                      # a corrected-form solve next: its own table only
-    solver._push_defaults("tspd_", solver.BOOMERAMG_CORRECTED_DEFAULTS)
+    solver._push_defaults("tspd_", solver.BOOMERAMG_PMIS_DEFAULTS)
     assert opts.getString("tspd_pc_hypre_boomeramg_coarsen_type") == "PMIS"
     assert opts.getString("tspd_pc_hypre_boomeramg_agg_nl") == "1"
     assert opts.getString("tspd_pc_hypre_boomeramg_interp_type") == "ext+i"
     # A case's option wins over its group's defaults, and is gone again for the next case.
     solver._clear_ours("tspd_")
     solver._push_case_options("tspd_", {"petsc": {"pc_hypre_boomeramg_P_max": "2"}})
-    solver._push_defaults("tspd_", solver.BOOMERAMG_CORRECTED_DEFAULTS)
+    solver._push_defaults("tspd_", solver.BOOMERAMG_PMIS_DEFAULTS)
     assert opts.getString("tspd_pc_hypre_boomeramg_P_max") == "2"
     assert not opts.hasName("tspd_pc_hypre_boomeramg_interp_type")
     solver._clear_ours("tspd_")
     solver._push_case_options("tspd_", {"petsc": {}})
-    solver._push_defaults("tspd_", solver.BOOMERAMG_CORRECTED_DEFAULTS)
+    solver._push_defaults("tspd_", solver.BOOMERAMG_PMIS_DEFAULTS)
     assert opts.getString("tspd_pc_hypre_boomeramg_P_max") == "4"
     # The command line (in the database before any solve, not ours) is never touched.
     solver._clear_ours("tspd_")
     opts["tspd_pc_hypre_boomeramg_agg_nl"] = "0"
-    solver._push_defaults("tspd_", solver.BOOMERAMG_CORRECTED_DEFAULTS)
+    solver._push_defaults("tspd_", solver.BOOMERAMG_PMIS_DEFAULTS)
     assert opts.getString("tspd_pc_hypre_boomeramg_agg_nl") == "0"
     solver._clear_ours("tspd_")
     assert opts.getString("tspd_pc_hypre_boomeramg_agg_nl") == "0"
     opts.delValue("tspd_pc_hypre_boomeramg_agg_nl")
     assert not any(k.startswith("tspd_") for k in opts.getAll())
+
+
+@pytest.mark.parametrize("overrides,coarsening", [
+    ((), "modifiedRuge-Stueben"),                                              # CG, lattice
+    (("particles.distribution=perturbed", "particles.eta=0.3215"), "PMIS"),    # CG, disordered
+    (("particles.distribution=chaotic", "sph.h_over_dx=2.0"), "PMIS"),
+    (("sph.laplacian=fatehi_manzari",), "PMIS"),                               # GMRES, corrected form
+    (("boundary.conditions.ymin={type=\"neumann\"}",), None),                  # GMRES, MCG: hypre's own
+], ids=["lattice", "perturbed", "chaotic", "corrected", "gmres-mcg"])
+def test_the_boomeramg_defaults_each_solve_gets(overrides, coarsening):
+    from sph_helpers import solve
+    _, s = solve(MPI.COMM_SELF, "particles.n=[16,16]", *overrides)
+    assert s["ksp"]["converged"]
+    used = solver.options_used().get("sph_pc_hypre_boomeramg_coarsen_type")
+    assert used == coarsening, (used, s["ksp"]["ksp_type"])
