@@ -333,7 +333,8 @@ def assemble_rows(held, unknown, boundary_value, rows, row0, n_global, kernel, h
     search = [0.0]
     chunks = form.prepare(num, row_pairs(num, kernel.support * h, chunk, search), chunk)
 
-    rhs = -held.volume[rows] * source
+    divisor = getattr(form, "source_divisor", None)     # (s_i L u)_i = f_i assembled as (L u)_i = f_i / s_i
+    rhs = -held.volume[rows] * (source if divisor is None else source / divisor)
     boundary_diag = np.zeros(m)            # sum of V_i w_ij over the boundary partners j of row i
     neighbours = np.zeros(m, dtype=np.int32)
     out = _Output(m, col_type)

@@ -40,7 +40,7 @@ from itertools import combinations_with_replacement
 import numpy as np
 
 from . import laplacian
-from .assembly import pair_sides
+from .assembly import PairForm, pair_sides
 from .neighbours import DEFAULT_CHUNK, pair_chunks
 from .batched import SINGULAR_CONDITION, singular  # noqa: F401
 
@@ -375,6 +375,44 @@ class FatehiManzariForm:
         if fb.any():
             w[fb] = laplacian.weights("mcg", self.kernel, r[fb], self.h, held.volume[j][fb], self.sph)
         return w
+
+
+class RenormalizedForm(PairForm):
+    """``renormalized`` in the assembly: MCG's weights, the source divided by ``s_i``.
+
+    :meth:`prepare` sums ``sum_j w_ij r_ij^2`` over the unordered pairs (both rows of each) and
+    keeps them for the assembly, so the pairs are searched once.
+    """
+
+    def prepare(self, num, pairs, chunk):
+        super().prepare(num, pairs, chunk)
+        d = num.x.shape[1]
+        g_lo, g_hi = num.g_lo, num.g_hi
+        acc = np.zeros(g_hi - g_lo)
+        kept, later = [], []
+        for start, a, b, r, sides in pair_sides(num, pairs, chunk, kept, later):
+            # w_ij r^2 = -2 V_j (dW/dr) r: symmetric in the pair but for the volume.
+            t = -2.0 * self.kernel.dW(r, self.h) * r
+            lo, n = sides.lo, sides.n
+            for rows, other, sel in ((a, b, sides.a_rows), (b, a, sides.b_near)):
+                idx = rows[sel] - (g_lo + lo)
+                if len(idx):
+                    acc[lo:lo + n] += np.bincount(idx, weights=t[sel] * num.vol[other[sel]], minlength=n)
+        if later:
+            ib, a, r = (np.concatenate(x) for x in zip(*later))
+            acc += np.bincount(ib, weights=-2.0 * self.kernel.dW(r, self.h) * r * num.vol[a], minlength=len(acc))
+        with np.errstate(divide="ignore"):
+            s = 2.0 * d / acc
+        bad = ~np.isfinite(s) | (acc <= 0)
+        s[bad] = 1.0
+        self.source_divisor = s
+        self.rows = _Fallback(bad)
+        return kept
+
+
+class _Fallback:
+    def __init__(self, fallback):
+        self.fallback = fallback
 
 
 def renormalisation(held, rows, kernel, h, sph, chunk=DEFAULT_CHUNK):

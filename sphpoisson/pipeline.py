@@ -153,8 +153,7 @@ def discretise_sph(comm, case, timer):
             couplings = functools.partial(pair_form.coupling_weights, held, rows)
         elif form == "renormalized":
             # (s_i L u)_i = f_i is assembled as (L u)_i = f_i / s_i: the matrix stays MCG's.
-            scale, fallback = corrected.renormalisation(held, rows, d["kernel"], d["h"], case["sph"])
-            f = f / scale
+            pair_form = corrected.RenormalizedForm(d["kernel"], d["h"], case["sph"])
         column = np.where(held.kind == INTERIOR, links.own, -1)
         sys_rows = assemble_rows(held, column, links.offset, rows, part.row0, part.n_global, d["kernel"],
                                  d["h"], case["sph"], f, form=pair_form)

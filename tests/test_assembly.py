@@ -25,6 +25,8 @@ def reference_rows(held, unknown, boundary_value, rows, row0, n_global, kernel, 
     form = sph["laplacian"]
     m = len(rows)
     vol_i = held.volume[rows]
+    if laplacian.kind(form) == "renormalized":      # the source divided by s_i (row by row here)
+        source = source / corrected.renormalisation(held, rows, kernel, h, sph)[0]
     rhs = -vol_i * source
     neighbours = np.zeros(m, dtype=np.int64)
     ri, cj, vals = [], [], []
@@ -136,6 +138,8 @@ CASES = {
     "3d-fatehi-manzari": ("domain.dim=3", "domain.box=[[0,1],[0,1],[0,1]]", "particles.n=[8,7,9]",
                           "particles.distribution=perturbed", "particles.eta=0.4999", 'problem.exact="x*y*z"',
                           'problem.source="0"', "sph.laplacian=fatehi_manzari"),
+    "perturbed-renormalized": ("particles.n=[23,19]", "particles.distribution=perturbed", "particles.eta=0.4999",
+                               "sph.laplacian=renormalized"),
     # The moment-system forms (sphpoisson/row_systems.py), 2D and 3D.
     "perturbed-fpm": ("particles.n=[17,15]", "particles.distribution=perturbed", "particles.eta=0.4999",
                       "sph.laplacian=fpm"),
