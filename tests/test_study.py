@@ -327,3 +327,19 @@ def test_operator_study_reports_the_chosen_operator(comm, mpi_tmp_path):
     disordered = [r for r in records if r["values"]["particles.eta"] > 0 and r["values"]["sph.h_over_dx"] == 1.3]
     assert len(disordered) == 6
     assert all(r["operators"]["fpm_gradient"]["l2"] < 0.5 * r["operators"]["gminus"]["l2"] for r in disordered)
+
+
+@pytest.mark.mpi
+def test_moment_system_study_shows_consistency_is_not_stability(comm, mpi_tmp_path):
+    """The shipped study of the moment-system Laplacians (direct LU): FPM and the inverse kernel
+    converge on the lattice, CSPM does not; under disorder FPM's errors jump about (its matrix is
+    unstable although exact for quadratics) while Fatehi-Manzari keeps second order."""
+    out = _run_shipped(comm, mpi_tmp_path, "moment_systems")
+    if comm.rank != 0:
+        return
+    orders = _orders((out / "report.md").read_text())
+    assert orders["eta=0, laplacian=fpm"][0] >= 1.8
+    assert orders["eta=0, laplacian=inverse_kernel"][0] >= 1.8
+    assert orders["eta=0, laplacian=cspm"][0] < 0.5 and orders["eta=0, laplacian=cspm"][2] is not None
+    assert orders["eta=0.4999, laplacian=fatehi_manzari"][0] >= 1.8
+    assert orders["eta=0.4999, laplacian=fpm"][2] is not None          # not converging: a floor is reported
