@@ -15,6 +15,11 @@ assembles ``-V_i L`` as a symmetric positive definite matrix for CG.  Neither fo
 any polynomial under disorder; on a lattice both reproduce ``c * lap(u)`` with a lattice
 constant ``c`` close to 1, which is why their solutions stall at a floor under refinement at
 fixed ``h/dx`` (the tests measure it against the lattice second moment).
+
+The forms whose weights need per-row tensors are registered here too (``kind``: renormalized or
+corrected; ``weights`` is then their fallback for singular rows): ``renormalized`` and
+``fatehi_manzari`` live in :mod:`sphpoisson.corrected`, ``fpm``, ``cspm`` and ``inverse_kernel`` in
+:mod:`sphpoisson.row_systems`; :func:`row_form` gives the assembly object of each.
 """
 
 import numpy as np
