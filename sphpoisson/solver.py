@@ -270,8 +270,9 @@ def solve(comm, A, b, solver_case, symmetric, prefix="sph_", nullspace=None, kee
     reason = int(ksp.getConvergedReason())
     # The true residual: left-preconditioned GMRES stops on the preconditioned one, which a broken
     # preconditioner (BoomerAMG on a matrix far from an M-matrix) can make tiny while the solution
-    # is garbage.  A solve stopped by rtol whose true relative residual exceeds sqrt(rtol) is
-    # reported as not converged (DIVERGED_TRUE_RESIDUAL, PETSc's own reason kept alongside).
+    # is garbage.  A solve stopped by rtol whose true relative residual exceeds sqrt(rtol), or is
+    # not finite (a singular matrix under LU), is reported as not converged
+    # (DIVERGED_TRUE_RESIDUAL, PETSc's own reason kept alongside).
     res = b.duplicate()
     op.mult(x, res)
     res.aypx(-1.0, b)                        # b - A x
@@ -280,7 +281,7 @@ def solve(comm, A, b, solver_case, symmetric, prefix="sph_", nullspace=None, kee
     rtol_used = float(ksp.getTolerances()[0])
     converged = reason > 0
     failure = None
-    if converged and reason == int(PETSc.KSP.ConvergedReason.CONVERGED_RTOL) and true_rel > rtol_used ** 0.5:
+    if converged and reason == int(PETSc.KSP.ConvergedReason.CONVERGED_RTOL) and not true_rel <= rtol_used ** 0.5:
         converged = False
         failure = (f"true relative residual {true_rel:.2e} > sqrt(rtol) = {rtol_used ** 0.5:.0e} although PETSc "
                    f"reports {reason_name(reason)} on the preconditioned residual")

@@ -123,3 +123,15 @@ def test_moment_system_solutions_do_not_depend_on_the_rank_count(comm, overrides
         ref = gather_by_id(MPI.COMM_SELF, f1["arrays"]["global_id"], f1["arrays"]["u"])
         ok = np.array_equal(world[0], ref[0]) and np.max(np.abs(world[1] - ref[1])) <= 1e-8 * np.max(np.abs(ref[1]))
     collective_assert(comm, ok and s["ksp"]["converged"])
+
+
+@pytest.mark.parametrize("form", ["fpm", "cspm", "inverse_kernel"])
+def test_near_singular_rows_fall_back_and_are_counted(form):
+    # A chaotic set at h = 0.8 dx leaves some particles with too few neighbours for the system.
+    fields, s = solve(MPI.COMM_SELF, "particles.n=[24,24]", f"sph.laplacian={form}", "particles.distribution=chaotic",
+                      "sph.h_over_dx=0.8", "solver.pc_type=lu", *SIN)
+    assert s["laplacian"]["fallback_rows"] > 0
+    assert int(np.sum(fields["arrays"]["laplacian_fallback"])) == s["laplacian"]["fallback_rows"]
+    # A particle with no neighbour at all leaves an empty row: the matrix is singular whatever
+    # the form, and a direct solve must say so rather than return inf as converged.
+    assert s["ksp"]["converged"] == bool(np.isfinite(s["error"]["l2"])), s["ksp"]
