@@ -277,6 +277,16 @@ def fm_apply(held, rows, kernel, h, sph, field, chunk=DEFAULT_CHUNK):
     return out, t.fallback
 
 
+def mcg_fallback(form, num, fallback, a, b, r, s, t):
+    """Put MCG's ``V_a w_ab`` / ``V_b w_ba`` into ``s`` / ``t`` where row ``a`` / ``b`` falls back
+    (``fallback`` by numbered index).  For the row-dependent assembly forms."""
+    for side, row, nbr in ((s, a, b), (t, b, a)):
+        fb = np.flatnonzero(fallback[row])
+        if len(fb):
+            side[fb] = num.vol[row[fb]] * laplacian.weights("mcg", form.kernel, r[fb], form.h, num.vol[nbr[fb]],
+                                                           form.sph)
+
+
 class FatehiManzariForm:
     """The Fatehi-Manzari weights for :func:`sphpoisson.assembly.assemble_rows`.
 
@@ -359,11 +369,7 @@ class FatehiManzariForm:
         qb -= lb
         qb *= f
         if self.fallback is not None:
-            for side, row, nbr in ((qa, a, b), (qb, b, a)):
-                fb = np.flatnonzero(self.fallback[row])
-                if len(fb):
-                    side[fb] = num.vol[row[fb]] * laplacian.weights("mcg", self.kernel, r[fb], self.h,
-                                                                   num.vol[nbr[fb]], self.sph)
+            mcg_fallback(self, num, self.fallback, a, b, r, qa, qb)
         return qa, qb
 
     def coupling_weights(self, held, rows, i, j, r):

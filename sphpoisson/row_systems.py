@@ -40,7 +40,7 @@ import numpy as np
 from . import laplacian
 from .batched import SINGULAR_CONDITION
 from .assembly import pair_sides
-from .corrected import PAIR_BLOCK
+from .corrected import PAIR_BLOCK, mcg_fallback
 from .neighbours import DEFAULT_CHUNK, pair_chunks
 
 
@@ -170,11 +170,7 @@ class MomentForm:
         vol_a, vol_b = num.vol[a], num.vol[b]
         s = self._weights([g[a] for g in self.g], r, xi, vol_b) * vol_a
         t = self._weights([g[b] for g in self.g], r, xi, vol_a, -1.0) * vol_b
-        for side, row, nbr in ((s, a, b), (t, b, a)):
-            fb = np.flatnonzero(self._fallback[row])
-            if len(fb):
-                side[fb] = num.vol[row[fb]] * laplacian.weights("mcg", self.kernel, r[fb], self.h,
-                                                               num.vol[nbr[fb]], self.sph)
+        mcg_fallback(self, num, self._fallback, a, b, r, s, t)
         return s, t
 
     def coupling_weights(self, held, rows, i, j, r):

@@ -63,3 +63,11 @@ def same_solution_on_any_ranks(comm, *overrides):
             np.max(np.abs(world[1] - serial[1])) <= 1e-8 * np.max(np.abs(serial[1]))
     collective_assert(comm, ok, f"solution on {comm.Get_size()} ranks differs from 1 rank")
     return summary
+
+
+def operator_errors(*overrides, case="operators_quadratic.toml"):
+    """``summary["operators"]`` of a shipped operators case with overrides, on one rank."""
+    from mpi4py import MPI
+    from sphpoisson.pipeline import evaluate_operators
+    c = load_case(os.path.join(os.path.dirname(DEFAULT_CASE), case), list(overrides))
+    return evaluate_operators(MPI.COMM_SELF, c, StageTimer())[1]["operators"]

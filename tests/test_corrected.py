@@ -14,7 +14,7 @@ import numpy as np
 import pytest
 from mpi4py import MPI
 
-from sph_helpers import collective_assert, gather_by_id, solve
+from sph_helpers import collective_assert, gather_by_id, operator_errors, solve
 from sphpoisson.case import load_case
 from sphpoisson.pipeline import evaluate_operators
 from sphpoisson.timing import StageTimer
@@ -32,9 +32,7 @@ ETA = ("particles.distribution=perturbed", "particles.eta=0.4999")
 CHAOTIC = ("particles.distribution=chaotic", "sph.h_over_dx=2.0")
 
 
-def ops(*overrides):
-    case = load_case(os.path.join(CASES, "operators_quadratic.toml"), list(overrides))
-    return evaluate_operators(MPI.COMM_SELF, case, StageTimer())[1]["operators"]
+ops = operator_errors
 
 
 @pytest.mark.parametrize("wall", ["none", "dummy"])

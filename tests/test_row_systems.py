@@ -8,26 +8,16 @@ stability: measured here, FPM's solution converges on the lattice but its matrix
 under disorder, and BoomerAMG breaks down on it - which the true-residual check must report.
 """
 
-import os
-
 import numpy as np
 import pytest
 from mpi4py import MPI
 
-from sph_helpers import collective_assert, gather_by_id, solve
-from sphpoisson.case import load_case
-from sphpoisson.pipeline import evaluate_operators
-from sphpoisson.timing import StageTimer
+from sph_helpers import collective_assert, gather_by_id, operator_errors, solve
 
-CASES = os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))), "cases")
 SIN = ('problem.exact="sin(pi*x)*sin(pi*y)"', 'problem.source="-2*pi^2*sin(pi*x)*sin(pi*y)"')
 ETA = ("particles.distribution=perturbed", "particles.eta=0.4999")
 CHAOTIC = ("particles.distribution=chaotic", "sph.h_over_dx=2.0")
-
-
-def ops(*overrides):
-    case = load_case(os.path.join(CASES, "operators_quadratic.toml"), list(overrides))
-    return evaluate_operators(MPI.COMM_SELF, case, StageTimer())[1]["operators"]
+ops = operator_errors
 
 
 @pytest.mark.parametrize("wall", ["none", "dummy"])
