@@ -412,11 +412,13 @@ class RenormalizedForm(PairForm):
         bad = ~np.isfinite(s) | (acc <= 0)
         s[bad] = 1.0
         self.source_divisor = s
-        self.rows = _Fallback(bad)
+        self.rows = FallbackRows(bad)
         return kept
 
 
-class _Fallback:
+class FallbackRows:
+    """The per-row outcome the pipeline reads from an assembly form: which rows fell back to MCG."""
+
     def __init__(self, fallback):
         self.fallback = fallback
 

@@ -40,7 +40,7 @@ import numpy as np
 from . import laplacian
 from .batched import SINGULAR_CONDITION
 from .assembly import pair_sides
-from .corrected import PAIR_BLOCK, mcg_fallback
+from .corrected import PAIR_BLOCK, FallbackRows, mcg_fallback
 from .neighbours import DEFAULT_CHUNK, pair_chunks
 
 
@@ -159,7 +159,7 @@ class MomentForm:
             col = np.zeros(n_held)
             col[g_lo:g_hi] = g[:, c]
             self.g.append(col)
-        self.rows = _Rows(bad)
+        self.rows = FallbackRows(bad)
         self._fallback = np.zeros(n_held, dtype=bool)
         self._fallback[g_lo:g_hi] = bad
         self.g_lo = g_lo
@@ -222,13 +222,6 @@ class MomentForm:
             n = min(chunk, m - start)
             out[start:start + n] += np.bincount(i, weights=w * (field[j] - f_rows[rr]), minlength=n)
         return out, bad
-
-
-class _Rows:
-    """The per-row outcome the pipeline reads: which rows fell back to MCG."""
-
-    def __init__(self, fallback):
-        self.fallback = fallback
 
 
 def _svd_singular(M):
