@@ -162,7 +162,8 @@ def _format_summary(s):
     lines = [f"sphpoisson {s['method']} '{s['name']}' on {s['ranks']} rank(s): "
              f"{s['n_particles']} unknowns, nnz {s['nnz']}",
              f"  ksp {s['ksp']['ksp_type']}+{s['ksp']['pc_type']}: {s['ksp']['iterations']} iterations, "
-             f"{s['ksp']['reason_name']} ({s['ksp']['reason']})",
+             f"{s['ksp']['reason_name']} ({s['ksp']['reason']}), true relative residual "
+             f"{s['ksp'].get('true_residual_relative', float('nan')):.1e}",
              f"  error: L2 {s['error']['l2']:.3e}  Linf {s['error']['linf']:.3e}"
              + ("" if s["error"]["relative"] else " (absolute: exact solution is zero)"),
              times,
