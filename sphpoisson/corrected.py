@@ -269,22 +269,34 @@ def fm_apply(held, rows, kernel, h, sph, field, chunk=DEFAULT_CHUNK):
     for start, m, i, j, r, x_ij, e, g in _pairs(held, rows, kernel, h, chunk):
         rr = start + i
         vol_j = held.volume[j]
-        w = t.weights(rr, r, [e[:, k] for k in range(d)], kernel.dW(r, h), vol_j)
-        fb = t.fallback[rr]
-        if fb.any():
-            w[fb] = laplacian.weights("mcg", kernel, r[fb], h, vol_j[fb], sph)
+        w = mcg_where(t.fallback[rr], t.weights(rr, r, [e[:, k] for k in range(d)], kernel.dW(r, h), vol_j),
+                      kernel, h, sph, r, vol_j)
         out[start:start + m] += np.bincount(i, weights=w * (field[j] - f_rows[rr]), minlength=m)
     return out, t.fallback
+
+
+def mcg_where(fallback, w, kernel, h, sph, r, vol_j, vol_i=None):
+    """``w`` with MCG's weights (times ``vol_i`` if given) at the pairs where ``fallback``: the
+    substitution every row-dependent form makes for its singular rows."""
+    fb = np.flatnonzero(fallback)
+    if len(fb):
+        mcg = laplacian.weights("mcg", kernel, r[fb], h, vol_j[fb], sph)
+        w[fb] = mcg if vol_i is None else vol_i[fb] * mcg
+    return w
 
 
 def mcg_fallback(form, num, fallback, a, b, r, s, t):
     """Put MCG's ``V_a w_ab`` / ``V_b w_ba`` into ``s`` / ``t`` where row ``a`` / ``b`` falls back
     (``fallback`` by numbered index).  For the row-dependent assembly forms."""
     for side, row, nbr in ((s, a, b), (t, b, a)):
-        fb = np.flatnonzero(fallback[row])
-        if len(fb):
-            side[fb] = num.vol[row[fb]] * laplacian.weights("mcg", form.kernel, r[fb], form.h, num.vol[nbr[fb]],
-                                                           form.sph)
+        mcg_where(fallback[row], side, form.kernel, form.h, form.sph, r, num.vol[nbr], num.vol[row])
+
+
+class FallbackRows:
+    """The per-row outcome the pipeline reads from an assembly form: which rows fell back to MCG."""
+
+    def __init__(self, fallback):
+        self.fallback = fallback
 
 
 class FatehiManzariForm:
@@ -330,7 +342,8 @@ class FatehiManzariForm:
             del later
             moments.add(0, g_hi - g_lo, ib, num.vol[a] * self.kernel.dW(r, self.h), r,
                         [(col[ib + g_lo] - col[a]) / r for col in self.cols])
-        self.rows = t = row_tensors(moments)
+        t = row_tensors(moments)
+        self.rows = FallbackRows(t.fallback)
         # The coefficients by numbered index (zero off the rows), so pairs index them directly.
         n_held = len(num.x)
 
@@ -374,13 +387,10 @@ class FatehiManzariForm:
 
     def coupling_weights(self, held, rows, i, j, r):
         """``w_ij`` of row ``rows[i]`` and held particle ``j`` (not scaled by ``V_i``)."""
-        t = self.rows
         e = [(held.x[rows[i], k] - held.x[j, k]) / r for k in range(held.x.shape[1])]
-        w = t.weights(i, r, e, self.kernel.dW(r, self.h), held.volume[j])
-        fb = t.fallback[i]
-        if fb.any():
-            w[fb] = laplacian.weights("mcg", self.kernel, r[fb], self.h, held.volume[j][fb], self.sph)
-        return w
+        t = RowTensors(self.q, self.c, None)                 # by numbered index: row i is g_lo + i
+        w = t.weights(self.g_lo + i, r, e, self.kernel.dW(r, self.h), held.volume[j])
+        return mcg_where(self.rows.fallback[i], w, self.kernel, self.h, self.sph, r, held.volume[j])
 
 
 class RenormalizedForm(PairForm):
@@ -414,13 +424,6 @@ class RenormalizedForm(PairForm):
         self.source_divisor = s
         self.rows = FallbackRows(bad)
         return kept
-
-
-class FallbackRows:
-    """The per-row outcome the pipeline reads from an assembly form: which rows fell back to MCG."""
-
-    def __init__(self, fallback):
-        self.fallback = fallback
 
 
 def renormalisation(held, rows, kernel, h, sph, chunk=DEFAULT_CHUNK):

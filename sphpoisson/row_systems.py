@@ -37,10 +37,9 @@ sign), and both rows' weights come from one evaluation.
 
 import numpy as np
 
-from . import laplacian
 from .batched import SINGULAR_CONDITION
 from .assembly import pair_sides
-from .corrected import PAIR_BLOCK, FallbackRows, mcg_fallback
+from .corrected import PAIR_BLOCK, FallbackRows, mcg_fallback, mcg_where
 from .neighbours import DEFAULT_CHUNK, pair_chunks
 
 
@@ -177,10 +176,7 @@ class MomentForm:
         """``w_ij`` of row ``rows[i]`` and held particle ``j`` (not scaled by ``V_i``)."""
         xi = [held.x[j, k] - held.x[rows[i], k] for k in range(held.x.shape[1])]
         w = self._weights([g[self.g_lo + i] for g in self.g], r, xi, held.volume[j])
-        fb = self.rows.fallback[i]
-        if fb.any():
-            w[fb] = laplacian.weights("mcg", self.kernel, r[fb], self.h, held.volume[j][fb], self.sph)
-        return w
+        return mcg_where(self.rows.fallback[i], w, self.kernel, self.h, self.sph, r, held.volume[j])
 
     # --- operator evaluation (every neighbour of a row seen from the row) ---------------------
     def row_coefficients(self, held, rows, chunk=DEFAULT_CHUNK):
@@ -215,10 +211,8 @@ class MomentForm:
             i, j, r = i[keep], j[keep], r[keep]
             rr = start + i
             xi = [held.x[j, k] - row_x[rr, k] for k in range(d)]
-            w = self._weights([g[rr, c] for c in range(g.shape[1])], r, xi, held.volume[j])
-            fb = bad[rr]
-            if fb.any():
-                w[fb] = laplacian.weights("mcg", self.kernel, r[fb], self.h, held.volume[j][fb], self.sph)
+            w = mcg_where(bad[rr], self._weights([g[rr, c] for c in range(g.shape[1])], r, xi, held.volume[j]),
+                          self.kernel, self.h, self.sph, r, held.volume[j])
             n = min(chunk, m - start)
             out[start:start + n] += np.bincount(i, weights=w * (field[j] - f_rows[rr]), minlength=n)
         return out, bad
