@@ -67,10 +67,10 @@ def build_parser():
                        allow_abbrev=False)
     s.add_argument("study", help="study file (TOML)")
     s.add_argument("--out", metavar="DIR", help="study directory (default: output.dir of the study)")
-    s = sub.add_parser("render", help="a PNG of a field of a run's solution.pvtu (headless)", allow_abbrev=False)
+    s = sub.add_parser("render", help="a PNG of a field of a run's solution.pvtu (off screen, VTK)", allow_abbrev=False)
     s.add_argument("run_dir", metavar="OUTDIR", help="a run's output directory (holding solution.pvtu)")
     s.add_argument("--field", default="error", help="point array to colour by (default: error)")
-    s.add_argument("--png", metavar="PATH", help="image to write (default: OUTDIR/<field>.png)")
+    s.add_argument("--png", metavar="PATH", help="image to write, or a directory for <field>.png (default: OUTDIR/<field>.png)")
     return p
 
 

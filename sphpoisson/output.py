@@ -25,8 +25,12 @@ VTK_TYPES = {"float64": "Float64", "float32": "Float32", "int8": "Int8", "uint8"
 _NUMPY_TYPES = {v: k for k, v in VTK_TYPES.items()}
 
 
-def _atomic_write(path, write):
-    """Run ``write(tmp)`` on a temp file beside ``path``, fsync it and rename it over ``path``."""
+def atomic_write(path, write):
+    """Run ``write(tmp)`` on a temp file beside ``path``, fsync it and rename it over ``path``.
+
+    Not collective.  ``write`` must write the file named ``tmp`` (its name ends in ``.tmp``: pass
+    the format explicitly); on any exception the temp file is removed and ``path`` is unchanged.
+    """
     path = Path(path)
     fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
     os.close(fd)
@@ -50,7 +54,7 @@ def atomic_write_text(path, text):
 
     Not collective.
     """
-    _atomic_write(path, lambda tmp: Path(tmp).write_text(text, encoding="utf-8"))
+    atomic_write(path, lambda tmp: Path(tmp).write_text(text, encoding="utf-8"))
 
 
 def _json_default(obj):
@@ -194,7 +198,7 @@ def write_pvtu(comm, directory, name, points, point_data):
         if len(pts):
             cells = [("vertex", np.arange(len(pts)).reshape(-1, 1))]
             mesh = meshio.Mesh(pts, cells, point_data=arrays)
-            _atomic_write(piece, lambda tmp: meshio.write(
+            atomic_write(piece, lambda tmp: meshio.write(
                 tmp, mesh, file_format="vtu", binary=True, compression="zlib"))
         else:
             atomic_write_text(piece, _empty_vtu(specs))

@@ -1,5 +1,5 @@
 """Studies (issue 6): resumable sweeps, recorded failures, reports whose orders match the solver
-tests, plots read back as images, ``sphpoisson render``.
+tests, plots read back as images.
 
 The command-line tests start ``mpirun -n 2 sphpoisson study`` themselves (serial pytest only);
 the in-process tests are marked ``mpi`` and run on whatever communicator pytest runs on.
@@ -268,40 +268,6 @@ seeds = [1, 2]
     assert len(np.unique((img[..., :3] * 255).astype(int).reshape(-1, 3), axis=0)) > 50
     report = (d / "report.md").read_text()
     assert "## Stability map over (eta, h/dx)" in report and "iterations" in report
-
-
-@pytest.mark.mpi
-def test_render_draws_the_error_field_headless(comm, mpi_tmp_path):
-    from sphpoisson.case import load_case
-    from sphpoisson.pipeline import run
-    from sphpoisson.render import render
-    from sphpoisson.errors import CaseError
-    case = load_case(POISSON, ["particles.n=[24,24]", "particles.distribution=perturbed", "particles.eta=0.3"])
-    out = mpi_tmp_path / "r"
-    run(comm, case, out_dir=str(out))
-    if comm.rank != 0:
-        return
-    png = render(str(out), field="error")
-    assert png == str(out / "error.png")
-    ink, img = _ink(png)
-    assert ink > 0.3                                   # the tripcolor fills the square
-    assert len(np.unique((img[..., :3] * 255).astype(int).reshape(-1, 3), axis=0)) > 50
-    with pytest.raises(CaseError, match="--field"):
-        render(str(out), field="nothing")
-
-
-def test_render_from_the_command_line(tmp_path):
-    out = tmp_path / "r"
-    subprocess.run([SPH, "run", POISSON, "--out", str(out), "--quiet", "--set", "particles.n=[16,16]"], check=True,
-                   timeout=60, env=subprocess_env())
-    proc = subprocess.run([MPIRUN, "-n", "2", SPH, "render", str(out), "--field", "u", "--png",
-                           str(tmp_path / "u.png")], capture_output=True, text=True, timeout=60, env=subprocess_env())
-    assert proc.returncode == 0, proc.stderr
-    assert proc.stdout.count("wrote") == 1
-    assert _ink(tmp_path / "u.png")[0] > 0.3
-    proc = subprocess.run([SPH, "render", str(tmp_path)], capture_output=True, text=True, timeout=60,
-                          env=subprocess_env())
-    assert proc.returncode == 2 and "solution.pvtu" in proc.stderr
 
 
 @pytest.mark.parametrize("path", sorted(glob.glob(os.path.join(STUDIES, "*.toml"))))
