@@ -1,6 +1,6 @@
 """Draw docs/poisson2d.png from a run's output: u, and the error on the particles.
 
-Usage: python scripts/figure.py out/poisson2d docs/poisson2d.png   (needs matplotlib: pip install '.[plot]')
+Usage: python scripts/figure.py out/poisson2d docs/poisson2d.png
 """
 
 import os
