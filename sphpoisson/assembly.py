@@ -33,7 +33,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from . import laplacian
+from . import console, laplacian
 from .neighbours import CoincidentParticles, index_type, unique_pair_chunks
 
 DEFAULT_CHUNK = 1 << 14   # particles per chunk of the pair search: its entries stay in cache
@@ -214,6 +214,7 @@ def row_pairs(num, radius, chunk, seconds=None):
         if item is None:
             return
         start, a, b, r, n_in = item
+        console.advance(start / max(g_hi, 1), "of the pairs")
         if start < g_lo or start + chunk > g_hi:
             # The block reaches beyond the rows: keep the pairs that touch a row (a < b, so
             # a may not lie above the rows nor b below them, and a lower halo copy a needs a

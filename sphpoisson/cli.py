@@ -23,7 +23,8 @@ import time
 
 from .errors import CaseError, SolverDiverged, SphPoissonError
 
-OUR_OPTIONS = {"--out", "--set", "--help", "-h", "--quiet", "--field", "--png"}
+OUR_OPTIONS = {"--out", "--set", "--help", "-h", "--quiet", "--field", "--png", "--version", "--progress",
+               "--no-progress"}
 
 
 def split_petsc_args(argv):
@@ -49,9 +50,23 @@ class _Parser(argparse.ArgumentParser):
         raise CaseError(message)
 
 
+class _Version(argparse.Action):
+    """``--version``: print the version (launcher rank 0 only) and exit 0."""
+
+    def __init__(self, option_strings, dest, **kwargs):
+        super().__init__(option_strings, dest, nargs=0, default=argparse.SUPPRESS, **kwargs)
+
+    def __call__(self, parser, namespace, values, option_string=None):
+        from . import __version__
+        if _launcher_rank() == 0:
+            print(f"sphpoisson {__version__}", flush=True)
+        parser.exit(0)
+
+
 def build_parser():
     p = _Parser(prog="sphpoisson", allow_abbrev=False,
                 description="MPI-parallel SPH Poisson solver (PETSc + hypre).")
+    p.add_argument("--version", action=_Version, help="print the version and exit")
     sub = p.add_subparsers(dest="command", required=True, parser_class=_Parser)
     for name, text in (("run", "solve a case and write its output directory"),
                        ("check", "validate a case file and print the resolved case")):
@@ -62,6 +77,9 @@ def build_parser():
         if name == "run":
             s.add_argument("--out", metavar="DIR", help="output directory (default: output.dir)")
             s.add_argument("--quiet", action="store_true", help="print nothing on success")
+            s.add_argument("--progress", action=argparse.BooleanOptionalAction, default=None,
+                           help="show each stage, the fraction done and the time left on stderr "
+                                "(default: on when the console is a terminal)")
     sub.add_parser("info", help="versions, PETSc configuration, kernels and operators")
     s = sub.add_parser("study", help="run a sweep of a base case (resumable); write the table, report and plots",
                        allow_abbrev=False)
@@ -135,42 +153,6 @@ def _check_out_dir(path):
         raise CaseError(f"--out/output.dir: cannot create {path!r} ({probe!r} is not a writable directory)")
     if os.path.exists(path) and not os.path.isdir(path):
         raise CaseError(f"--out/output.dir: {path!r} exists and is not a directory")
-
-
-def _boundary_lines(s):
-    c = s.get("boundary", {}).get("compatibility")
-    if not c:
-        return []
-    verdict = "compatible" if c["compatible"] else "INCOMPATIBLE: the solution is the least-squares one"
-    return [f"  pure Neumann: int f = {c['source_integral']:.4e}, flux = {c['boundary_flux']:.4e}, "
-            f"mismatch {c['mismatch_relative']:.2e} of int|f| + int|q| ({verdict})"]
-
-
-def _format_summary(s):
-    t = s["timings"]
-    order = [k for k in t if k != "total"]
-    times = "  time [s]: " + "  ".join(f"{k} {t[k]:.3f}" for k in order) + f"  total {t['total']:.3f}"
-    if s.get("task") == "operators":
-        width = max(len(n) for n in s["operators"])
-        return ([f"sphpoisson operators '{s['name']}' on {s['ranks']} rank(s): {s['n_particles']} particles, "
-                 f"field {s['case']['operators']['field']}",
-                 f"  {'operator':{width}s}  {'L2 error':>10s}  {'Linf error':>10s}"]
-                + [f"  {n:{width}s}  {e['l2']:10.3e}  {e['linf']:10.3e}" + ("" if e["relative"] else "  (absolute)")
-                   for n, e in s["operators"].items()]
-                + ["  consistency (rms): " + "  ".join(f"{k} {v['rms']:.3e}" for k, v in s["consistency"].items()),
-                   times, f"  output: {s['output_dir']}"])
-    lines = [f"sphpoisson {s['method']} '{s['name']}' on {s['ranks']} rank(s): "
-             f"{s['n_particles']} unknowns, nnz {s['nnz']}",
-             f"  ksp {s['ksp']['ksp_type']}+{s['ksp']['pc_type']}: {s['ksp']['iterations']} iterations, "
-             f"{s['ksp']['reason_name']} ({s['ksp']['reason']}), true relative residual "
-             f"{s['ksp'].get('true_residual_relative', float('nan')):.1e}",
-             f"  error: L2 {s['error']['l2']:.3e}  Linf {s['error']['linf']:.3e}"
-             + ("" if s["error"]["relative"] else " (absolute: exact solution is zero)"),
-             times,
-             *_boundary_lines(s),
-             f"  memory: {s['memory']['bytes_per_unknown']:.0f} B/unknown (peak RSS over ranks)",
-             f"  output: {s['output_dir']}"]
-    return lines
 
 
 def _info():
@@ -280,10 +262,13 @@ def main(argv=None):
             import json
             _say(comm, json.dumps(case, indent=2))
             return 0
+        from .console import Progress, console_is_terminal, format_summary
         from .pipeline import run
-        summary = run(comm, case, out_dir=args.out, argv=["sphpoisson"] + argv, t_start=t_start)
+        show = not args.quiet and (console_is_terminal() if args.progress is None else args.progress)
+        summary = run(comm, case, out_dir=args.out, argv=["sphpoisson"] + argv, t_start=t_start,
+                      progress=Progress(comm, show=show, t0=t_start))
         if not args.quiet:
-            _say(comm, *_format_summary(summary))
+            _say(comm, *format_summary(summary))
         if "ksp" in summary and not summary["ksp"]["converged"]:
             why = f" ({summary['ksp']['failure']})" if summary["ksp"].get("failure") else ""
             raise SolverDiverged(f"solver did not converge: {summary['ksp']['reason_name']} "

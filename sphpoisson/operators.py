@@ -32,7 +32,7 @@ from typing import Callable
 
 import numpy as np
 
-from . import laplacian
+from . import console, laplacian
 from .batched import SINGULAR_CONDITION, singular_rows  # noqa: F401 (re-exported)
 from .neighbours import DEFAULT_CHUNK, pair_chunks
 
@@ -217,6 +217,7 @@ def evaluate(held, rows, kernel, h, params, names, field, gradient, chunk=DEFAUL
     results = {n: np.zeros((m, d)) if REGISTRY[n].exact == "gradient" else np.zeros(m) for n in names}
     sums = {"m0": np.zeros(m), "m1": np.zeros((m, d)), "g0": np.zeros((m, d)), "M": np.zeros((m, d, d))}
     for start, p in pair_stream(held, rows, kernel, h, params, field, gradient, chunk):
+        console.advance(start / max(m, 1), "of the particles")
         block = slice(start, start + p.m)
         for key, value in moments(p).items():
             sums[key][block] += value

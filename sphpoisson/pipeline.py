@@ -505,17 +505,61 @@ def versions():
     return v
 
 
-def run(comm, case, out_dir=None, argv=None, t_start=None):
+def _header(comm, case):
+    """The line a run starts with: what is solved, how, on how many ranks."""
+    n = case["particles"]["n"]
+    what = f"{case['domain']['dim']}D {case['domain']['shape']}, lattice {' x '.join(map(str, n))}"
+    if case["method"] == "fd":
+        how = "finite differences"
+    else:
+        sph, p = case["sph"], case["particles"]
+        how = (f"{p['distribution']}{' eta ' + format(p['eta'], 'g') if p['distribution'] == 'perturbed' else ''}, "
+               f"{sph['kernel']} h/dx {sph['h_over_dx']:g}, {sph['laplacian']}, {case['boundary']['method']} boundary")
+    return f"sphpoisson {__version__} {case['task']} '{case['name']}' on {comm.Get_size()} rank(s): {what}; {how}"
+
+
+def _petsc_log_view(comm, directory):
+    """PETSc's ``-log_view`` report of the run so far, as text on rank 0 (None elsewhere), when
+    the user asked for it.  Collective."""
+    from petsc4py import PETSc
+    if not PETSc.Options().hasName("log_view"):
+        return None
+    path = os.path.join(str(directory), ".log_view.txt")
+    viewer = PETSc.Viewer().createASCII(path, comm=comm)
+    PETSc.Log.view(viewer)
+    viewer.destroy()
+    comm.Barrier()
+    text = None
+    if comm.Get_rank() == 0:
+        with open(path) as f:
+            text = f.read()
+        os.unlink(path)
+    return text
+
+
+def run(comm, case, out_dir=None, argv=None, t_start=None, progress=None):
     """Run one case end to end and write its output directory; return the summary.
 
     Collective.  The output directory is staged and appears complete or not at all.  A solver
     that did not converge still gets its summary and fields written; the caller maps
-    ``summary["ksp"]["converged"] == False`` to exit status 3.
+    ``summary["ksp"]["converged"] == False`` to exit status 3.  ``progress``
+    (:class:`~sphpoisson.console.Progress`) shows the stages as they run; without it they are
+    only kept for the run's log, ``run.log``: those lines, the summary lines and, when the PETSc
+    option ``-log_view`` is given, PETSc's performance report.
     """
+    from .console import Progress
+    progress = Progress(comm, show=False) if progress is None else progress
+    with progress:
+        return _run(comm, case, out_dir, argv, t_start, progress)
+
+
+def _run(comm, case, out_dir, argv, t_start, progress):
     from . import output, solver
+    from .console import format_summary
     timer = StageTimer()
     t_start = time.perf_counter() if t_start is None else t_start
     final_dir = out_dir or case["output"]["dir"]
+    progress.line(_header(comm, case))
     if case["method"] == "fd":
         fields, result = solve_fd_case(comm, case, timer)
         stages = FD_STAGES
@@ -530,11 +574,13 @@ def run(comm, case, out_dir=None, argv=None, t_start=None):
     with output.staged_output(comm, final_dir) as stage_dir:
         files = []
         t_out = time.perf_counter()
+        progress.stage_started("output")
         if case["output"]["vtu"]:
             output.write_pvtu(comm, str(stage_dir), "solution", fields["points"], fields["arrays"])
             files = ["solution.pvtu", "solution.pvd", "solution/"]
         # "output" in the summary: the field files (the summary itself is written after).
         timer.seconds["output"] = time.perf_counter() - t_out
+        progress.stage_done("output", timer.seconds["output"])
         local = np.array([timer.seconds.get(k, 0.0) for k in stages])
         worst = np.empty_like(local)
         comm.Allreduce(local, worst, op=MPI.MAX)
@@ -545,9 +591,14 @@ def run(comm, case, out_dir=None, argv=None, t_start=None):
             "memory": peak_memory(comm, summary["n_particles"]),
             "versions": versions(), "petsc_options": solver.options_used(),
             "command": argv if argv is not None else sys.argv,
-            "host": platform.node(), "files": files + ["summary.json"],
+            "host": platform.node(), "files": files + ["run.log", "summary.json"], "log": "run.log",
             "output_dir": os.path.abspath(final_dir), "case": case,
         })
+        log_view = _petsc_log_view(comm, stage_dir)
         if comm.Get_rank() == 0:
+            log = progress.lines + format_summary(summary)
+            if log_view:
+                log += ["", "PETSc -log_view:", log_view.rstrip("\n")]
+            output.atomic_write_text(os.path.join(str(stage_dir), "run.log"), "\n".join(log) + "\n")
             output.atomic_write_json(os.path.join(str(stage_dir), "summary.json"), summary)
     return summary

@@ -10,6 +10,8 @@ the prefix ``sph_`` for the SPH solve and ``fd_`` for the finite-difference refe
 import numpy as np
 from petsc4py import PETSc
 
+from . import console
+
 
 
 
@@ -253,6 +255,7 @@ def solve(comm, A, b, solver_case, symmetric, prefix="sph_", nullspace=None, kee
     ksp.setFromOptions()
     x = b.duplicate()
     t0 = time.perf_counter()
+    console.started("ksp_setup")
     op = A
     if _hypre_operator(A, pc):
         op = A.convert("hypre", PETSc.Mat())
@@ -265,8 +268,14 @@ def solve(comm, A, b, solver_case, symmetric, prefix="sph_", nullspace=None, kee
             A.destroy()
     ksp.setUp()
     t1 = time.perf_counter()
+    console.done("ksp_setup", t1 - t0)
+    monitor = console.ksp_monitor(solver_case.get("rtol", 1e-8))
+    if monitor is not None:
+        ksp.setMonitor(monitor)
+    console.started("ksp_solve")
     ksp.solve(b, x)
     t2 = time.perf_counter()
+    console.done("ksp_solve", t2 - t1)
     reason = int(ksp.getConvergedReason())
     # The true residual: left-preconditioned GMRES stops on the preconditioned one, which a broken
     # preconditioner (BoomerAMG on a matrix far from an M-matrix) can make tiny while the solution
@@ -323,10 +332,32 @@ def options_used():
     return {k: str(v) for k, v in PETSc.Options().getAll().items()}
 
 
+def hypre_version():
+    """The version of the hypre library PETSc loaded ("2.26.0"), or None if it cannot be told.
+
+    Not collective.  hypre's own ``HYPRE_VersionNumber`` (hypre >= 2.20), asked through ctypes
+    of the library this process mapped (petsc4py does not expose it).
+    """
+    import ctypes
+    try:
+        with open("/proc/self/maps") as f:
+            path = next((line.split()[-1] for line in f if "libHYPRE" in line), None)
+        if path is None:
+            return None
+        lib = ctypes.CDLL(path)
+        parts = [ctypes.c_int() for _ in range(3)]
+        if lib.HYPRE_VersionNumber(*(ctypes.byref(p) for p in parts), None) != 0:
+            return None
+        return ".".join(str(p.value) for p in parts)
+    except (OSError, AttributeError):
+        return None
+
+
 def versions():
-    """PETSc/petsc4py/hypre-related version strings.  Not collective."""
+    """PETSc/petsc4py/hypre version strings.  Not collective."""
     import petsc4py
-    return {"petsc": ".".join(map(str, PETSc.Sys.getVersion())), "petsc4py": petsc4py.__version__}
+    return {"petsc": ".".join(map(str, PETSc.Sys.getVersion())), "petsc4py": petsc4py.__version__,
+            "hypre": hypre_version()}
 
 
 def constant_nullspace(comm):
