@@ -1,8 +1,9 @@
-"""Command line: ``sphpoisson run | check | info | study | render``.
+"""Command line: ``sphpoisson run | check | info | study | render | compare``.
 
 ``mpirun -n N sphpoisson run CASE.toml [--out DIR] [--set KEY=VALUE ...] [PETSc options]``
 ``mpirun -n N sphpoisson study STUDY.toml [--out DIR]`` (a sweep: :mod:`sphpoisson.study`)
 ``sphpoisson render OUTDIR [--field error] [--png PATH]`` (a PNG of a field: :mod:`sphpoisson.render`)
+``sphpoisson compare RUN_A RUN_B [...] [--field u] [--vtu PATH]`` (runs side by side: :mod:`sphpoisson.compare`)
 
 PETSc options (single dash, e.g. ``-sph_ksp_monitor``, ``-log_view``, ``-sph_pc_type gamg``) are
 split off before argparse sees the line: a single-dash token starts a PETSc option and the next
@@ -24,7 +25,7 @@ import time
 from .errors import CaseError, SolverDiverged, SphPoissonError
 
 OUR_OPTIONS = {"--out", "--set", "--help", "-h", "--quiet", "--field", "--png", "--version", "--progress",
-               "--no-progress"}
+               "--no-progress", "--vtu"}
 
 
 def split_petsc_args(argv):
@@ -89,6 +90,11 @@ def build_parser():
     s.add_argument("run_dir", metavar="OUTDIR", help="a run's output directory (holding solution.pvtu)")
     s.add_argument("--field", default="error", help="point array to colour by (default: error)")
     s.add_argument("--png", metavar="PATH", help="image to write, or a directory for <field>.png (default: OUTDIR/<field>.png)")
+    s = sub.add_parser("compare", help="runs side by side: case differences, errors, iterations, times, "
+                       "memory, ratios to the first; --field: the difference of two solutions", allow_abbrev=False)
+    s.add_argument("runs", nargs="+", metavar="RUN", help="run output directories (holding summary.json)")
+    s.add_argument("--field", help="point array to difference between two runs on the same particles (e.g. u)")
+    s.add_argument("--vtu", metavar="PATH", help="VTU file of the difference (default: <field>_difference.vtu)")
     return p
 
 
@@ -207,6 +213,20 @@ def _render(comm, args):
     return 0
 
 
+def _compare(comm, args):
+    """``sphpoisson compare``: rank 0 compares; an error there is reported once by every rank."""
+    err, lines = None, []
+    if comm.Get_rank() == 0:
+        from .compare import compare
+        try:
+            lines = compare(args.runs, field=args.field, vtu=args.vtu)
+        except CaseError as exc:
+            err = exc
+    _agree(comm, err)
+    _say(comm, *lines)
+    return 0
+
+
 def _return_freed_memory_to_os():
     """Make glibc serve large blocks by mmap, so freed pair arrays go back to the OS.
 
@@ -249,6 +269,8 @@ def main(argv=None):
             return _study(comm, args, argv)
         if args.command == "render":
             return _render(comm, args)
+        if args.command == "compare":
+            return _compare(comm, args)
         from .case import load_case
         err, case = None, None
         try:
