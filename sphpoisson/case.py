@@ -26,8 +26,18 @@ from .errors import CaseError
 # --------------------------------------------------------------------------------------------
 # Schema: dotted key -> (default, checker).  A checker takes (key, value, case) and returns the
 # normalised value or raises CaseError.  Defaults that depend on other keys are ``None`` and are
-# filled in by ``_derive``.
+# filled in by ``_derive``.  Each checker carries the JSON Schema of the values it accepts in its
+# ``json`` attribute (a dict, or a function returning one where it depends on a registry), from
+# which :mod:`sphpoisson.schema` publishes the case file's schema.
 # --------------------------------------------------------------------------------------------
+
+
+def _json(fragment):
+    """Attach the JSON Schema ``fragment`` (dict or callable) to a checker."""
+    def attach(check):
+        check.json = fragment
+        return check
+    return attach
 
 
 def _fail(key, msg):
@@ -52,6 +62,9 @@ def _number(lo=None, hi=None, lo_open=False, hi_open=False):
         if hi is not None and (v > hi or (hi_open and v == hi)):
             _fail(key, f"must be {'<' if hi_open else '<='} {hi} (got {v:g})")
         return v
+    check.json = {"type": "number",
+                  **({} if lo is None else {"exclusiveMinimum" if lo_open else "minimum": lo}),
+                  **({} if hi is None else {"exclusiveMaximum" if hi_open else "maximum": hi})}
     return check
 
 
@@ -64,6 +77,8 @@ def _integer(lo=None, hi=None):
         if hi is not None and v > hi:
             _fail(key, f"must be <= {hi} (got {v})")
         return v
+    check.json = {"type": "integer", **({} if lo is None else {"minimum": lo}),
+                  **({} if hi is None else {"maximum": hi})}
     return check
 
 
@@ -79,9 +94,16 @@ def _string(choices=None, nonempty=False):
             extra = f" (did you mean {hint[0]!r}?)" if hint else ""
             _fail(key, f"unknown value {v!r}{extra}; choose one of: {', '.join(sorted(opts))}")
         return v
+    if choices is None:
+        check.json = {"type": "string", **({"minLength": 1} if nonempty else {})}
+    elif callable(choices):
+        check.json = lambda: {"type": "string", "enum": sorted(choices())}
+    else:
+        check.json = {"type": "string", "enum": sorted(choices)}
     return check
 
 
+@_json({"type": "boolean"})
 def _boolean(key, v, case):
     if not isinstance(v, bool):
         _fail(key, f"expected true or false, got {_describe(v)}")
@@ -92,6 +114,8 @@ def _dim(case):
     return case["domain"]["dim"]
 
 
+@_json({"type": "array", "items": {"type": "array", "items": {"type": "number"}, "minItems": 2, "maxItems": 2},
+        "minItems": 1, "maxItems": 3})
 def _box(key, v, case):
     dim = _dim(case)
     if not isinstance(v, list) or len(v) != dim:
@@ -111,6 +135,9 @@ def _box(key, v, case):
 MAX_CELLS_PER_AXIS = 1 << 21   # Morton keys use 21 bits per axis in 3D
 
 
+@_json({"oneOf": [{"type": "integer", "minimum": 1, "maximum": MAX_CELLS_PER_AXIS},
+                  {"type": "array", "items": {"type": "integer", "minimum": 1, "maximum": MAX_CELLS_PER_AXIS},
+                   "minItems": 1, "maxItems": 3}]})
 def _counts(key, v, case):
     dim = _dim(case)
     if isinstance(v, int) and not isinstance(v, bool):
@@ -125,6 +152,7 @@ def _counts(key, v, case):
     return list(v)
 
 
+@_json({"type": "string", "description": "a math expression in x, y, z"})
 def _expression(key, v, case):
     from .expressions import compile_expression
     if not isinstance(v, str):
@@ -136,6 +164,8 @@ def _expression(key, v, case):
 _PETSC_KEY = re.compile(r"^[A-Za-z][A-Za-z0-9_]*$")
 
 
+@_json({"type": "object", "propertyNames": {"pattern": _PETSC_KEY.pattern},
+        "additionalProperties": {"type": ["string", "number", "boolean"]}})
 def _petsc_table(key, v, case):
     if not isinstance(v, dict):
         _fail(key, f"expected a table of PETSc options, got {_describe(v)}")
@@ -164,6 +194,14 @@ def _petsc_types(kind):
     return names
 
 
+def _petsc_type(kind):
+    """Checker of a KSP or PC type name; its JSON Schema names no list (it is PETSc's)."""
+    check = _string(_petsc_types(kind))
+    check.json = {"type": "string", "description": f"a {kind.upper()} type of this PETSc"
+                  + (", or \"auto\"" if kind == "ksp" else "")}
+    return check
+
+
 def _kernel_names():
     from . import kernels
     return kernels.names()
@@ -179,6 +217,9 @@ def _operator_names():
     return operators.names()
 
 
+@_json(lambda: {"oneOf": [{"type": "string", "enum": _operator_names()},
+                          {"type": "array", "items": {"type": "string", "enum": _operator_names()}, "minItems": 1,
+                           "uniqueItems": True}]})
 def _operator_list(key, v, case):
     known = _operator_names()
     if isinstance(v, str):
@@ -199,6 +240,7 @@ SHAPE_DIMS = {"box": (1, 2, 3), "lshape": (2,), "disk": (2,), "ball": (3,)}
 AXES = ("x", "y", "z")
 
 
+@_json({"type": "string", "enum": sorted(SHAPE_DIMS)})
 def _shape(key, v, case):
     v = _string(set(SHAPE_DIMS))(key, v, case)
     if _dim(case) not in SHAPE_DIMS[v]:
@@ -213,6 +255,7 @@ def boundary_parts(shape, dim):
     return tuple(f"{a}{side}" for a in AXES[:dim] for side in ("min", "max"))
 
 
+@_json({"type": "array", "items": {"type": "string", "enum": list(AXES)}, "uniqueItems": True})
 def _periodic(key, v, case):
     if not isinstance(v, list) or any(not isinstance(a, str) for a in v):
         _fail(key, f"expected an array of axis names such as [\"x\"], got {_describe(v)}")
@@ -227,6 +270,9 @@ def _periodic(key, v, case):
     return sorted(v, key=axes.index)
 
 
+@_json({"type": "object", "additionalProperties": {"type": "object", "additionalProperties": False,
+                                 "properties": {"type": {"type": "string", "enum": ["dirichlet", "neumann"]},
+                                                "value": {"type": "string"}}}})
 def _conditions(key, v, case):
     """``{part: {type, value}}`` for every part; unnamed parts are Dirichlet with problem.exact.
 
@@ -292,8 +338,8 @@ SCHEMA = {
     "solver.rtol": (1e-8, _number(0.0, 1.0, lo_open=True, hi_open=True)),
     "solver.atol": (0.0, _number(0.0)),
     "solver.max_it": (10000, _integer(1, 10**7)),
-    "solver.ksp_type": ("auto", _string(_petsc_types("ksp"))),
-    "solver.pc_type": ("hypre", _string(_petsc_types("pc"))),
+    "solver.ksp_type": ("auto", _petsc_type("ksp")),
+    "solver.pc_type": ("hypre", _petsc_type("pc")),
     "solver.petsc": ({}, _petsc_table),
     "operators.field": (None, _expression),
     "operators.apply": (None, _operator_list),

@@ -55,3 +55,36 @@ def pytest_configure(config):
     # Only rank 0 reports under mpirun; the others stay quiet but still fail the run on error.
     if os.environ.get("OMPI_COMM_WORLD_RANK", "0") != "0":
         sys.stdout = open(os.devnull, "w")
+
+
+def pytest_sessionfinish(session, exitstatus):
+    """Validate every ``summary.json`` the session wrote (under pytest's temporary directories)
+    against the shipped schema; an invalid one fails the run."""
+    import glob
+    import json
+    try:
+        import jsonschema
+        base = session.config._tmp_path_factory.getbasetemp()
+    except (ImportError, AttributeError, OSError):
+        return
+    with open(os.path.join(ROOT, "docs", "schema", "summary.schema.json")) as f:
+        validator = jsonschema.Draft202012Validator(json.load(f))
+    bad, count = [], 0
+    for path in glob.glob(os.path.join(str(base), "**", "summary.json"), recursive=True):
+        try:
+            with open(path) as f:
+                summary = json.load(f)
+        except (OSError, ValueError):
+            continue          # a test that corrupts a summary on purpose
+        count += 1
+        errors = sorted(validator.iter_errors(summary), key=lambda e: list(e.path))
+        if errors:
+            bad.append(f"{path}: {errors[0].message} at {'/'.join(map(str, errors[0].path))}")
+    reporter = session.config.pluginmanager.get_plugin("terminalreporter")
+    if reporter is not None and os.environ.get("OMPI_COMM_WORLD_RANK", "0") == "0":
+        reporter.write_line(f"summary.json files validated against docs/schema/summary.schema.json: {count}, "
+                            f"invalid: {len(bad)}")
+    if bad:
+        for line in bad[:20]:
+            print("invalid summary:", line, file=sys.stderr)
+        session.exitstatus = 1

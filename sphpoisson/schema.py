@@ -1,0 +1,198 @@
+"""The published schemas: JSON Schemas of the case file and of ``summary.json``, and the case-key
+reference, all generated from the code (``scripts/schemas`` writes them to ``docs/``).
+
+The case file's schema comes from :data:`sphpoisson.case.SCHEMA`: each key's checker carries the
+JSON Schema of the values it accepts, its default is the schema's ``default``, and its meaning is
+:data:`KEY_DOCS` below.  The validation that matters stays :func:`sphpoisson.case.resolve` (it
+also checks what a JSON Schema cannot say, such as ``domain.box`` having ``domain.dim`` pairs);
+the schema is for editors, other tools and the reference.  The summary's schema is declared in
+:func:`summary_schema`; every summary the test suite writes is validated against it.
+"""
+
+import json
+import os
+
+DRAFT = "https://json-schema.org/draft/2020-12/schema"
+
+# What each case key means (the case-key reference and the schema's descriptions).
+KEY_DOCS = {
+    "name": "name of the case (default: the case file's stem); names the default output directory",
+    "method": '"sph" solves the SPH system; "fd" the finite-difference reference of the same size on a box',
+    "task": '"solve" the Poisson problem, or "operators": evaluate SPH operators on operators.field',
+    "domain.dim": "space dimension: 1, 2 or 3",
+    "domain.box": "[lo, hi] per axis (default: the unit box)",
+    "domain.shape": '"box", "lshape" (2D), "disk" (2D) or "ball" (3D), inscribed in domain.box',
+    "particles.n": "lattice cells per axis (one integer: the same on every axis; default 64); dx = side / n",
+    "particles.distribution": '"uniform" lattice, "perturbed" (each particle moved by up to eta*dx per axis) '
+                              'or "chaotic" (uniformly random)',
+    "particles.eta": "largest displacement of a perturbed set, as a fraction of dx (0 <= eta < 0.5)",
+    "particles.seed": "random seed; a particle's position depends only on (seed, its id), on any rank count",
+    "sph.kernel": "smoothing kernel (sphpoisson info lists them with their support)",
+    "sph.h_over_dx": "smoothing length h in units of dx",
+    "sph.laplacian": "Laplacian form: mcg (Brookshaw), mea (Morris), second_derivative, or a corrected "
+                     "form (renormalized, fatehi_manzari, fpm, cspm, inverse_kernel)",
+    "sph.regularization": "MEA's regularisation: r^2 + regularization * h^2 in the denominator",
+    "boundary.method": 'boundary particles: "none", "ghost1", "ghost2" (mirror images) or "dummy" (layers of '
+                       "fixed particles outside the walls)",
+    "boundary.layers": "layers of boundary particles (0: as many as the kernel support needs)",
+    "boundary.periodic": 'periodic axes, e.g. ["x"]: no walls there, shifted images cross the faces',
+    "boundary.conditions": 'per boundary part (xmin, xmax, ..., or wall): {type = "dirichlet" | "neumann", '
+                           "value = expression}; a value left out comes from problem.exact",
+    "problem.exact": "exact solution (Dirichlet data and the error norms); required by task = \"solve\"",
+    "problem.source": "right-hand side f of lap(u) = f; required by task = \"solve\"",
+    "solver.rtol": "relative tolerance of the Krylov solve",
+    "solver.atol": "absolute tolerance of the Krylov solve (0: none)",
+    "solver.max_it": "most Krylov iterations",
+    "solver.ksp_type": 'Krylov method; "auto": CG for a symmetric matrix, GMRES otherwise',
+    "solver.pc_type": 'preconditioner; "hypre" is BoomerAMG',
+    "solver.petsc": "any PETSc option without its leading '-', under the prefix sph_ (fd_ for method = \"fd\")",
+    "operators.field": 'the field the operators are applied to (task = "operators")',
+    "operators.apply": "the operators to evaluate (default: all; sphpoisson info lists them)",
+    "diagnostics.consistency": "consistency residuals and disorder measures of the particle set",
+    "output.dir": "output directory (default: out/<name>; --out overrides it)",
+    "output.vtu": "write the particle fields (solution.pvd/.pvtu/pieces); false writes summary.json and run.log only",
+}
+
+
+def _fragment(check):
+    fragment = getattr(check, "json", None)
+    if fragment is None:
+        raise ValueError(f"the checker {check!r} carries no JSON Schema (its 'json' attribute)")
+    return dict(fragment() if callable(fragment) else fragment)
+
+
+def case_key_schemas():
+    """``{dotted key: JSON Schema of its value}`` with description and default.  Not collective."""
+    from .case import SCHEMA
+    out = {}
+    for key, (default, check) in SCHEMA.items():
+        if key not in KEY_DOCS:
+            raise ValueError(f"{key}: no description in sphpoisson.schema.KEY_DOCS")
+        schema = _fragment(check)
+        schema["description"] = KEY_DOCS[key] + (f" ({schema['description']})" if "description" in schema else "")
+        if default is not None:
+            schema["default"] = default
+        out[key] = schema
+    return out
+
+
+def case_schema():
+    """The JSON Schema of a case file (TOML read as JSON-like tables).  Not collective."""
+    from .case import REQUIRED
+    top, tables = {}, {}
+    for key, schema in case_key_schemas().items():
+        table, _, leaf = key.rpartition(".")
+        (tables.setdefault(table, {}) if table else top)[leaf] = schema
+    props = dict(top)
+    for table, leaves in tables.items():
+        props[table] = {"type": "object", "additionalProperties": False, "properties": leaves}
+    conditions = []
+    for task, keys in sorted(REQUIRED.items()):
+        need = {}
+        for key in keys:
+            table, _, leaf = key.rpartition(".")
+            need.setdefault(table, []).append(leaf)
+        condition = {"properties": {"task": {"const": task}}}
+        if task != "solve":          # the default task
+            condition["required"] = ["task"]
+        conditions.append({"if": condition, "then": {
+            "required": sorted(need), "properties": {t: {"required": sorted(v)} for t, v in need.items()}}})
+    return {
+        "$schema": DRAFT, "$id": "https://sphpoisson.invalid/schema/case.schema.json",
+        "title": "sphpoisson case file", "type": "object", "additionalProperties": False,
+        "properties": props,
+        "allOf": conditions,      # the keys each task requires
+    }
+
+
+def _object(required=(), **props):
+    return {"type": "object", "required": list(required), "properties": props}
+
+
+_NUMBER = {"type": "number"}
+_INT = {"type": "integer"}
+_STR = {"type": "string"}
+_NORMS = _object(("l2", "linf", "relative"), l2=_NUMBER, linf=_NUMBER, relative={"type": "boolean"})
+
+
+def summary_schema():
+    """The JSON Schema of ``summary.json``.  Not collective.
+
+    Every run has the keys of the interface contract (``n_particles``, ``ranks``, ``timings``
+    with ``total``, ``memory``, ``versions``, the resolved ``case`` ...); a solve adds ``ksp`` and
+    ``error``, an operator evaluation ``operators``.  Objects may carry more keys than listed.
+    """
+    ksp = _object(("iterations", "reason", "reason_name", "converged", "ksp_type", "pc_type"),
+                  iterations=_INT, reason=_INT, reason_name=_STR, converged={"type": "boolean"},
+                  ksp_type=_STR, pc_type=_STR, true_residual_relative={"type": ["number", "null"]},
+                  rtol=_NUMBER, petsc_reason_name=_STR, failure={"type": ["string", "null"]})
+    versions = _object(("sphpoisson", "python", "numpy", "scipy", "petsc", "petsc4py", "hypre", "mpi4py", "mpi"),
+                       **{k: _STR for k in ("sphpoisson", "python", "numpy", "scipy", "petsc", "petsc4py",
+                                            "mpi4py", "mpi")}, hypre={"type": ["string", "null"]})
+    timings = {"type": "object", "required": ["total"], "additionalProperties": {"type": "number", "minimum": 0}}
+    memory = _object(("peak_rss_bytes_per_rank", "peak_rss_bytes_total", "bytes_per_unknown"),
+                     peak_rss_bytes_per_rank={"type": "array", "items": _INT}, peak_rss_bytes_total=_INT,
+                     bytes_per_unknown=_NUMBER)
+    rms_max = {"type": "object", "additionalProperties": _object(("rms", "max"), rms=_NUMBER, max=_NUMBER)}
+    common = ("name", "method", "task", "ranks", "n_particles", "timings", "memory", "versions", "petsc_options",
+              "command", "host", "files", "log", "output_dir", "case")
+    schema = _object(
+        common,
+        name=_STR, method={"enum": ["sph", "fd"]}, task={"enum": ["solve", "operators"]},
+        ranks={"type": "integer", "minimum": 1}, n_particles={"type": "integer", "minimum": 0},
+        n_boundary_particles={"type": "integer", "minimum": 0}, h=_NUMBER, dx=_NUMBER, nnz=_INT,
+        ksp=ksp, error=_NORMS, operators={"type": "object", "additionalProperties": _NORMS},
+        consistency=rms_max, timings=timings, memory=memory, versions=versions,
+        petsc_options={"type": "object", "additionalProperties": _STR},
+        command={"type": "array", "items": _STR}, host=_STR, files={"type": "array", "items": _STR},
+        log=_STR, output_dir=_STR,
+        case={"type": "object", "required": ["name", "method", "task", "domain", "particles", "output"]})
+    schema.update({
+        "$schema": DRAFT, "$id": "https://sphpoisson.invalid/schema/summary.schema.json",
+        "title": "sphpoisson summary.json",
+        "allOf": [{"if": {"properties": {"task": {"const": "solve"}}}, "then": {"required": ["ksp", "error"]}},
+                  {"if": {"properties": {"task": {"const": "operators"}}}, "then": {"required": ["operators"]}}],
+    })
+    return schema
+
+
+def key_reference():
+    """The case-key reference as Markdown lines.  Not collective."""
+    lines = ["# Case keys", "",
+             "Generated from the code by `bash scripts/schemas` (`sphpoisson/schema.py`); the JSON Schema of",
+             "a case file is [`schema/case.schema.json`](schema/case.schema.json), that of `summary.json`",
+             "[`schema/summary.schema.json`](schema/summary.schema.json).", "",
+             "| key | values | default | meaning |", "|---|---|---|---|"]
+    for key, s in case_key_schemas().items():
+        lines.append(f"| `{key}` | {_values(s)} | {_default(s)} | {s['description'].replace('|', '/')} |")
+    return lines
+
+
+def _values(s):
+    if "enum" in s:
+        return ", ".join(f'"{v}"' for v in s["enum"])
+    if "oneOf" in s:
+        return " or ".join(_values(x) for x in s["oneOf"])
+    kind = s.get("type", "any")
+    if kind == "array" and "items" in s:
+        return f"array of {_values(s['items'])}"
+    bounds = [f"{op} {s[k]}" for k, op in (("minimum", ">="), ("exclusiveMinimum", ">"), ("maximum", "<="),
+                                              ("exclusiveMaximum", "<")) if k in s]
+    return kind + (f" ({', '.join(bounds)})" if bounds else "")
+
+
+def _default(s):
+    return f"`{json.dumps(s['default'])}`" if "default" in s else "(see meaning)"
+
+
+def write(directory):
+    """Write ``schema/case.schema.json``, ``schema/summary.schema.json`` and ``case-keys.md``
+    under ``directory`` (``docs/``); return the paths.  Not collective."""
+    from .output import atomic_write_text
+    os.makedirs(os.path.join(directory, "schema"), exist_ok=True)
+    files = {os.path.join(directory, "schema", "case.schema.json"): json.dumps(case_schema(), indent=2) + "\n",
+             os.path.join(directory, "schema", "summary.schema.json"): json.dumps(summary_schema(), indent=2) + "\n",
+             os.path.join(directory, "case-keys.md"): "\n".join(key_reference()) + "\n"}
+    for path, text in files.items():
+        atomic_write_text(path, text)
+    return list(files)
