@@ -87,6 +87,8 @@ class Rows:
     neighbours: np.ndarray
     symmetric: bool
     search_seconds: float = 0.0   # of which spent in the neighbour search
+    moments: dict = None          # the kernel moments of the rows, when asked (RowMoments.sums)
+    moment_seconds: float = 0.0   # of which spent summing them
 
     @property
     def nnz(self):
@@ -265,6 +267,67 @@ def pair_sides(num, pairs, chunk, kept, later):
         yield start, a, b, r, Sides(lo, n, a_rows, b_near)
 
 
+class RowMoments:
+    """The kernel moments of every row, summed over the assembly's own pairs.
+
+    The sums of :func:`sphpoisson.operators.moments` (``m0 = sum V_j W_ij``, ``m1 = sum V_j W_ij
+    x_ji``, ``g0 = sum V_j grad_i W_ij``, ``M = sum V_j grad_i W_ij x_ji^T``) from which the
+    consistency residuals come, and the distance to the nearest neighbour (``inf`` for a row
+    with none in its support), without a second neighbour search: each pair ``a < b`` adds to
+    row ``a`` with ``V_b`` and to row ``b`` with ``V_a``.  ``M = -sum V_j (W'/r) x_ji x_ji^T`` is
+    symmetric, so only its distinct components are summed, with ``np.add.at`` on row numbers
+    converted to ``intp`` once per pair end (numpy >= 1.25: faster than ``bincount``, which
+    allocates and fills an output array per component).
+    """
+
+    def __init__(self, num, kernel, h):
+        m, d = num.g_hi - num.g_lo, num.x.shape[1]
+        self.num, self.kernel, self.h, self.d = num, kernel, h, d
+        self.pairs = [(k, l) for k in range(d) for l in range(k, d)]
+        # Rows of components: m0, m1 (d), g0 (d), the distinct components of M.
+        self.total = np.zeros((1 + 2 * d + len(self.pairs), m))
+        self.nearest = np.full(m, np.inf)          # distance to the nearest neighbour in the support
+        self.seconds = 0.0
+
+    def add(self, a, b, r):
+        """Add the pairs ``(a, b)`` at distances ``r`` (numbered as in :class:`Numbering`)."""
+        t = time.perf_counter()
+        num, g_lo, g_hi, d, total = self.num, self.num.g_lo, self.num.g_hi, self.d, self.total
+        w = self.kernel.W(r, self.h)
+        q = self.kernel.dW(r, self.h)
+        q /= r                                          # W'/r (r > 0: coincident pairs raised)
+        x = [num.x[b, k] - num.x[a, k] for k in range(d)]            # x_b - x_a
+        for end, other, sign in ((a, b, 1.0), (b, a, -1.0)):         # x_ji = sign (x_b - x_a)
+            sel = np.flatnonzero((end >= g_lo) & (end < g_hi))
+            if len(sel) == 0:
+                continue
+            full = len(sel) == len(end)
+            row = np.subtract(end if full else end[sel], g_lo, dtype=np.intp)
+            np.minimum.at(self.nearest, row, r if full else r[sel])
+            vol = num.vol[0] if num.uniform else num.vol[other if full else other[sel]]
+            vw = vol * (w if full else w[sel])
+            vq = vol * (q if full else q[sel])
+            xs = x if full else [c[sel] for c in x]
+            np.add.at(total[0], row, vw)
+            for k in range(d):
+                np.add.at(total[1 + k], row, sign * vw * xs[k])
+                np.add.at(total[1 + d + k], row, -sign * vq * xs[k])       # grad_i W = -(W'/r) x_ji
+            for c, (k, l) in enumerate(self.pairs):
+                np.add.at(total[1 + 2 * d + c], row, -vq * xs[k] * xs[l])
+        self.seconds += time.perf_counter() - t
+
+    def sums(self):
+        """The sums as :func:`sphpoisson.operators.moments` gives them, the self term included."""
+        num, d, total = self.num, self.d, self.total
+        vol = num.vol[num.g_lo:num.g_hi]
+        M = np.empty((len(vol), d, d))
+        for c, (k, l) in enumerate(self.pairs):
+            M[:, k, l] = M[:, l, k] = total[1 + 2 * d + c]
+        return {"m0": total[0] + vol * float(self.kernel.W(np.zeros(1), self.h)[0]),
+                "m1": total[1:1 + d].T.copy(), "g0": total[1 + d:1 + 2 * d].T.copy(), "M": M,
+                "nearest": self.nearest}
+
+
 class PairForm:
     """The weights of a pair-weight Laplacian (:mod:`sphpoisson.laplacian`) for the assembly.
 
@@ -300,7 +363,7 @@ class PairForm:
 
 
 def assemble_rows(held, unknown, boundary_value, rows, row0, n_global, kernel, h, sph, source,
-                  chunk=None, form=None):
+                  chunk=None, form=None, moments=False):
     """Build the CSR rows of the owned interior particles.  Not collective.
 
     Parameters
@@ -322,6 +385,9 @@ def assemble_rows(held, unknown, boundary_value, rows, row0, n_global, kernel, h
         Particles per chunk of the pair search (bounds the pair arrays in memory).
     form : optional
         The pair weights (default: :class:`PairForm` of ``sph``); see :class:`PairForm`.
+    moments : bool
+        Also sum the kernel moments of the rows over the same pairs (:class:`RowMoments`; the
+        consistency diagnostics), returned in ``Rows.moments``.
     """
     chunk = chunk or DEFAULT_CHUNK
     form = form or PairForm(kernel, h, sph)
@@ -339,9 +405,12 @@ def assemble_rows(held, unknown, boundary_value, rows, row0, n_global, kernel, h
     boundary_diag = np.zeros(m)            # sum of V_i w_ij over the boundary partners j of row i
     neighbours = np.zeros(m, dtype=np.int32)
     out = _Output(m, col_type)
+    sums = RowMoments(num, kernel, h) if moments else None
     pending = []           # lower couplings (row, column index, value) of rows in later chunks
     for start, a, b, r, n_in in chunks:
         block_end = start + chunk
+        if sums is not None:
+            sums.add(a, b, r)
         s, t_ba = form.weights(num, a, b, r)
         del r
         np.negative(s, out=s)                          # the off-diagonal entry -V_a w_ab
@@ -436,4 +505,6 @@ def assemble_rows(held, unknown, boundary_value, rows, row0, n_global, kernel, h
 
     indptr, indices, data = out.finish()
     del out
-    return Rows(indptr, indices, data, rhs, neighbours, symmetric, search[0])
+    if sums is None:
+        return Rows(indptr, indices, data, rhs, neighbours, symmetric, search[0])
+    return Rows(indptr, indices, data, rhs, neighbours, symmetric, search[0], sums.sums(), sums.seconds)

@@ -346,6 +346,7 @@ SCHEMA = {
     "diagnostics.consistency": (True, _boolean),
     "output.dir": (None, _string(nonempty=True)),
     "output.vtu": (True, _boolean),
+    "output.compression": ("none", _string({"none", "zlib", "lzma"})),
 }
 
 REQUIRED = {"solve": ("problem.exact", "problem.source"), "operators": ("operators.field",)}

@@ -147,7 +147,10 @@ def _pvd_xml(file):
         '  </Collection>', '</VTKFile>', ''])
 
 
-def write_pvtu(comm, directory, name, points, point_data):
+COMPRESSION = {"none": None, "zlib": "zlib", "lzma": "lzma"}   # output.compression -> meshio's name
+
+
+def write_pvtu(comm, directory, name, points, point_data, compression="none"):
     """Write this rank's particles as one piece of a parallel VTK unstructured grid.
 
     Collective.  Rank ``r`` writes ``<directory>/<name>/piece_<r:04d>.vtu`` (one vertex cell
@@ -166,6 +169,8 @@ def write_pvtu(comm, directory, name, points, point_data):
     point_data : dict of str -> ndarray
         Arrays of shape ``(n,)`` or ``(n, 3)`` and dtype float64, float32, int8, uint8, int32
         or int64.  Every rank must pass the same names, dtypes and component counts.
+    compression : {"none", "zlib", "lzma"}
+        Compression of the pieces' binary arrays (none, or VTK's zlib or LZMA compressor).
 
     Returns
     -------
@@ -199,7 +204,7 @@ def write_pvtu(comm, directory, name, points, point_data):
             cells = [("vertex", np.arange(len(pts)).reshape(-1, 1))]
             mesh = meshio.Mesh(pts, cells, point_data=arrays)
             atomic_write(piece, lambda tmp: meshio.write(
-                tmp, mesh, file_format="vtu", binary=True, compression="zlib"))
+                tmp, mesh, file_format="vtu", binary=True, compression=COMPRESSION[compression]))
         else:
             atomic_write_text(piece, _empty_vtu(specs))
     except Exception as exc:  # reported collectively so the other ranks do not hang

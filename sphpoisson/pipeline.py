@@ -156,16 +156,20 @@ def discretise_sph(comm, case, timer):
             pair_form = corrected.RenormalizedForm(d["kernel"], d["h"], case["sph"])
         column = np.where(held.kind == INTERIOR, links.own, -1)
         sys_rows = assemble_rows(held, column, links.offset, rows, part.row0, part.n_global, d["kernel"],
-                                 d["h"], case["sph"], f, form=pair_form)
+                                 d["h"], case["sph"], f, form=pair_form,
+                                 moments=case["diagnostics"]["consistency"])
         if pair_form is not None:
             fallback = pair_form.rows.fallback
         sys_rows.indptr, sys_rows.indices, sys_rows.data = boundary_rows.add_couplings(
             sys_rows.indptr, sys_rows.indices, sys_rows.data, part.n_global, held, links, rows, d["kernel"],
             d["h"], case["sph"], weights=couplings)
         d["fallback_rows"] = fallback
-    # Report the neighbour search on its own: the benchmark compares search + assembly with KSP.
-    timer.seconds["assembly"] -= sys_rows.search_seconds
+    # Report the neighbour search on its own: the benchmark compares search + assembly with KSP;
+    # the moment sums of the consistency diagnostics, taken in the same pass, count as theirs.
+    timer.seconds["assembly"] -= sys_rows.search_seconds + sys_rows.moment_seconds
     timer.seconds["neighbours"] = sys_rows.search_seconds
+    if sys_rows.moments is not None:
+        timer.seconds["consistency"] = sys_rows.moment_seconds
     sys_rows.symmetric = sys_rows.symmetric and boundary.is_symmetric(case, d["conditions"], d["domain"])
     d.update({"problem": problem, "rows": rows, "system": sys_rows})
     return d
@@ -182,8 +186,9 @@ def _lattice_displacement(case, lattice, particles, rows):
 def consistency_diagnostics(comm, case, d, timer, sums=None):
     """Consistency residuals per particle and globally, and the disorder of the set.
 
-    Collective.  ``sums`` are the kernel moments if an operator pass already computed them;
-    otherwise one pass over the pairs computes them.  Returns ``(per_particle, summary)``.
+    Collective.  ``sums`` are the kernel moments if a pass over the pairs already computed them
+    (the assembly's, or an operator pass); otherwise one pass computes them.  Returns
+    ``(per_particle, summary)``.
     """
     from . import consistency, operators
     part, held = d["part"], d["held"]
@@ -192,7 +197,9 @@ def consistency_diagnostics(comm, case, d, timer, sums=None):
         if sums is None:
             _, sums, _ = operators.evaluate(held, rows, d["kernel"], d["h"], case["sph"], [], None, None)
         per = consistency.residuals(sums, d["h"])
-        nn = consistency.nearest_distances(held.x, held.x[rows])
+        nn = sums.get("nearest")
+        if nn is None:
+            nn = consistency.nearest_distances(held.x, held.x[rows])
         summary = {"consistency": consistency.summarise(comm, per),
                    "disorder": consistency.disorder(
                        comm, nn, per["c10"], _lattice_displacement(case, d["lattice"], part.particles, rows))}
@@ -221,7 +228,8 @@ def solve_sph(comm, case, timer):
     part, s = d["part"], d["system"]
     diag_fields, diag_summary = {}, {}
     if case["diagnostics"]["consistency"]:
-        diag_fields, diag_summary = consistency_diagnostics(comm, case, d, timer)
+        diag_fields, diag_summary = consistency_diagnostics(comm, case, d, timer, sums=s.moments)
+        s.moments = None
     owned = part.particles
     owned_links = d["links"].take(np.arange(len(owned)))       # copies: the held arrays are freed below
     cond = d["conditions"]
@@ -576,7 +584,8 @@ def _run(comm, case, out_dir, argv, t_start, progress):
         t_out = time.perf_counter()
         progress.stage_started("output")
         if case["output"]["vtu"]:
-            output.write_pvtu(comm, str(stage_dir), "solution", fields["points"], fields["arrays"])
+            output.write_pvtu(comm, str(stage_dir), "solution", fields["points"], fields["arrays"],
+                              compression=case["output"]["compression"])
             files = ["solution.pvtu", "solution.pvd", "solution/"]
         # "output" in the summary: the field files (the summary itself is written after).
         timer.seconds["output"] = time.perf_counter() - t_out

@@ -51,6 +51,9 @@ KEY_DOCS = {
     "diagnostics.consistency": "consistency residuals and disorder measures of the particle set",
     "output.dir": "output directory (default: out/<name>; --out overrides it)",
     "output.vtu": "write the particle fields (solution.pvd/.pvtu/pieces); false writes summary.json and run.log only",
+    "output.compression": "compression of the VTU pieces' binary arrays (ParaView reads all three): none "
+                          "(fastest: 6x faster to write than zlib, 4x the size, docs/output.md), zlib, lzma "
+                          "(smallest, 10x slower than zlib)",
 }
 
 

@@ -76,6 +76,8 @@ def pytest_sessionfinish(session, exitstatus):
                 summary = json.load(f)
         except (OSError, ValueError):
             continue          # a test that corrupts a summary on purpose
+        if not isinstance(summary, dict) or not {"n_particles", "ranks", "timings"} & set(summary):
+            continue          # a stand-in file of a test of the output directory, not a run's
         count += 1
         errors = sorted(validator.iter_errors(summary), key=lambda e: list(e.path))
         if errors:

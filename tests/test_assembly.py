@@ -6,12 +6,15 @@ reference visits every ordered pair (row, neighbour) and lets scipy sum and sort
 give the same rows to round-off on any particle set, any chunk size and any rank count.
 """
 
+import os
+
 import numpy as np
 import pytest
 import scipy.sparse as sp
 from mpi4py import MPI
 
 import sph_helpers  # noqa: F401  (initialises petsc4py)
+from conftest import ROOT
 from sph_helpers import case_with
 from sphpoisson import assembly, corrected, laplacian
 from sphpoisson.neighbours import CoincidentParticles, pair_chunks
@@ -264,3 +267,37 @@ def test_fatehi_manzari_rows_with_uneven_volumes(chunk):
     fast = assembly.assemble_rows(*args, chunk=chunk, form=corrected.FatehiManzariForm(*args[6:9]))
     assert not fast.symmetric
     assert _compare(args, fast)
+
+
+@pytest.mark.mpi
+@pytest.mark.parametrize("path, sets", [
+    ("poisson2d.toml", ["particles.n=[30,30]"]),
+    ("poisson2d.toml", ["particles.n=[30,30]", "particles.distribution=perturbed", "particles.eta=0.4999",
+                        "sph.laplacian=fatehi_manzari"]),
+    ("poisson2d.toml", ["particles.n=[30,30]", "particles.distribution=chaotic", "sph.h_over_dx=2.0",
+                        "sph.laplacian=fpm", "boundary.method=ghost2"]),
+    ("poisson2d.toml", ["particles.n=[30,30]", "boundary.periodic=['x']", "particles.distribution=perturbed",
+                        "particles.eta=0.3", "sph.laplacian=mea"]),
+    ("ball.toml", ["particles.n=[12,12,12]", "particles.distribution=perturbed", "particles.eta=0.4"]),
+], ids=["lattice", "fm-eta0.4999", "fpm-chaotic-ghost2", "periodic-mea", "ball-3d"])
+def test_the_assembly_sums_the_consistency_moments_of_an_operator_pass(comm, path, sets):
+    # The consistency diagnostics take their kernel moments from the assembly's pair-once pass;
+    # they must be those of the separate full-neighbourhood pass of sphpoisson.operators.
+    from sphpoisson import operators, pipeline
+    from sphpoisson.case import load_case
+    from sphpoisson.timing import StageTimer
+    case = load_case(os.path.join(ROOT, "cases", path), sets)
+    d = pipeline.discretise_sph(comm, case, StageTimer())
+    rows = np.flatnonzero(d["part"].unknown >= 0)
+    _, ref, _ = operators.evaluate(d["held"], rows, d["kernel"], d["h"], case["sph"], [], None, None)
+    got = d["system"].moments
+    worst = max(float(np.abs(got[k] - ref[k]).max(initial=0.0)) for k in ref)
+    assert comm.allreduce(worst, op=MPI.MAX) < 1e-12
+    # The nearest neighbour, where one lies in the support, is the k-d tree's.
+    from sphpoisson.consistency import nearest_distances
+    nn = nearest_distances(d["held"].x, d["held"].x[rows])
+    found = np.isfinite(got["nearest"])
+    assert found.mean() > 0.99 and np.all(got["nearest"][~found] == np.inf)
+    np.testing.assert_array_equal(got["nearest"][found], nn[found])
+    case["diagnostics"]["consistency"] = False
+    assert pipeline.discretise_sph(comm, case, StageTimer())["system"].moments is None

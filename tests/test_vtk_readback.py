@@ -116,3 +116,16 @@ def test_fd_run_reads_back_through_vtk(comm, mpi_tmp_path):
         assert np.sqrt(np.sum((u - exact) ** 2) / np.sum(exact ** 2)) == pytest.approx(
             summary["error"]["l2"], rel=1e-10)
     comm.Barrier()
+
+
+@pytest.mark.mpi
+@pytest.mark.parametrize("compression", ["none", "zlib", "lzma"])
+def test_every_compression_reads_back_through_vtk(comm, mpi_tmp_path, compression):
+    out = mpi_tmp_path / compression
+    summary = _run(comm, POISSON, out, "particles.n=[16,16]", f"output.compression={compression!r}")
+    if comm.rank == 0:
+        _check_run(out, summary)
+        header = (out / "solution" / "piece_0000.vtu").read_bytes()[:400]
+        named = {"none": None, "zlib": b"vtkZLibDataCompressor", "lzma": b"vtkLZMADataCompressor"}[compression]
+        assert (b"compressor" not in header) if named is None else (named in header)
+    comm.Barrier()
