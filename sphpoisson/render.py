@@ -47,7 +47,11 @@ def _title(run_dir, field, n_points):
     parts = [f"{field}: {s.get('name', os.path.basename(run_dir))}",
              f"{s.get('n_particles', n_points)} unknowns"]
     if s.get("method", "sph") == "sph" and sph:
-        parts.append(f"{sph.get('kernel')}, h/dx {sph.get('h_over_dx')}, {sph.get('laplacian')}")
+        p = case.get("particles", {})
+        kind = p.get("distribution", "")
+        if kind == "perturbed":
+            kind += f" eta {p.get('eta')}"
+        parts.append(f"{kind}, {sph.get('kernel')}, h/dx {sph.get('h_over_dx')}, {sph.get('laplacian')}")
     l2 = s.get("error", {}).get("l2")
     if l2 is not None:
         parts.append(f"L2 {l2:.3g}")
