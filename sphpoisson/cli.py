@@ -166,7 +166,7 @@ def _info():
     from . import solver
     from petsc4py import PETSc
     from .pipeline import versions
-    lines = ["sphpoisson " + " ".join(f"{k}={v}" for k, v in versions().items())]   # hypre's included
+    lines = ["sphpoisson " + " ".join(f"{k}={v}" for k, v in versions().items())]
     has = getattr(PETSc.Sys, "hasExternalPackage", None)
     pkgs = [p for p in ("hypre", "mumps", "superlu_dist", "ptscotch") if has and has(p)]
     lines.append(f"PETSc: scalar {PETSc.ScalarType.__name__}, PetscInt {PETSc.IntType.__name__}, "
