@@ -199,32 +199,28 @@ def _study(comm, args, argv):
     return 0
 
 
-def _render(comm, args):
-    """``sphpoisson render``: rank 0 draws; an error there is reported once by every rank."""
-    err, path = None, None
-    if comm.Get_rank() == 0:
-        from .render import render
-        try:
-            path = render(args.run_dir, field=args.field, png=args.png)
-        except CaseError as exc:
-            err = exc
-    _agree(comm, err)
-    _say(comm, f"wrote {path}")
-    return 0
-
-
-def _compare(comm, args):
-    """``sphpoisson compare``: rank 0 compares; an error there is reported once by every rank."""
+def _on_rank_0(comm, work):
+    """Run ``work()`` (a serial command returning the lines to print) on rank 0; an error there
+    is reported once by every rank.  Collective."""
     err, lines = None, []
     if comm.Get_rank() == 0:
-        from .compare import compare
         try:
-            lines = compare(args.runs, field=args.field, vtu=args.vtu)
+            lines = work()
         except CaseError as exc:
             err = exc
     _agree(comm, err)
     _say(comm, *lines)
     return 0
+
+
+def _render(args):
+    from .render import render
+    return [f"wrote {render(args.run_dir, field=args.field, png=args.png)}"]
+
+
+def _compare(args):
+    from .compare import compare
+    return compare(args.runs, field=args.field, vtu=args.vtu)
 
 
 def _return_freed_memory_to_os():
@@ -267,10 +263,8 @@ def main(argv=None):
             return 0
         if args.command == "study":
             return _study(comm, args, argv)
-        if args.command == "render":
-            return _render(comm, args)
-        if args.command == "compare":
-            return _compare(comm, args)
+        if args.command in ("render", "compare"):
+            return _on_rank_0(comm, lambda: (_render if args.command == "render" else _compare)(args))
         from .case import load_case
         err, case = None, None
         try:
