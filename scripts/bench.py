@@ -6,6 +6,11 @@ default case end to end under mpirun.  Targets (issue 2): SPH/FD total <= 2.0; s
 <= KSP setup + solve; peak memory <= 1 KB per unknown; 14,400-particle case < 1.5 s wall.
 Issue 5: the Fatehi-Manzari Laplacian at eta = 0.4999, same size: <= 20 iterations, total <= 4x FD.
 Figures are measured here, in this run; nothing is compared with stored numbers.
+
+``--scale`` instead measures growth (1M -> 4M -> 16M unknowns in 2D, 1M -> 4M in 3D by default):
+for each size the SPH solve as a user runs it (defaults: consistency diagnostics and VTU output
+on), the same with both off, and the FD solve of the same size with and without its VTU output,
+printing time per stage, microseconds and peak bytes per unknown, and SPH/FD.
 """
 
 import argparse
@@ -22,10 +27,10 @@ ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 CASE = os.path.join(ROOT, "cases", "poisson2d.toml")
 
 
-def run(ranks, out, *sets, extra=()):
+def run(ranks, out, *sets, extra=(), vtu=False):
     cmd = [shutil.which("mpirun"), "-n", str(ranks), shutil.which("sphpoisson"), "run", CASE,
-           "--out", out, "--quiet", "--set", "output.vtu=false", *[a for s in sets for a in ("--set", s)],
-           *extra]
+           "--out", out, "--quiet", "--set", f"output.vtu={'true' if vtu else 'false'}",
+           *[a for s in sets for a in ("--set", s)], *extra]
     t = time.perf_counter()
     proc = subprocess.run(cmd, capture_output=True, text=True)
     wall = time.perf_counter() - t
@@ -33,6 +38,38 @@ def run(ranks, out, *sets, extra=()):
         sys.exit(f"bench: {' '.join(cmd)} failed ({proc.returncode}):\n{proc.stderr}")
     with open(os.path.join(out, "summary.json")) as fh:
         return json.load(fh), wall
+
+
+SCALE_STAGES = ("particles", "partition", "neighbours", "assembly", "consistency", "ksp_setup", "ksp_solve",
+                "output")
+
+
+def scale(args, tmp):
+    """Time and memory per unknown as the problem grows, SPH and FD side by side."""
+    sizes = [(2, n) for n in args.scale_2d] + [(3, n) for n in args.scale_3d]
+    print(f"# sphpoisson --scale, {args.ranks} ranks, u = sin(pi x) sin(pi y) [sin(pi z)], cubic spline, "
+          "h/dx 1.3, MCG, dummy walls, rtol 1e-8, one run each")
+    print("| case | unknowns | run | total [s] | us/unknown | B/unknown | "
+          + " | ".join(SCALE_STAGES) + " | iterations | SPH/FD |")
+    print("|" + "---|" * (8 + len(SCALE_STAGES)))
+    for dim, n in sizes:
+        shape = [f"domain.dim={dim}", f"particles.n={[n] * dim}"]
+        if dim == 3:
+            shape += ["domain.box=[[0.0,1.0],[0.0,1.0],[0.0,1.0]]", 'problem.exact="sin(pi*x)*sin(pi*y)*sin(pi*z)"',
+                      'problem.source="-3*pi^2*sin(pi*x)*sin(pi*y)*sin(pi*z)"']
+        out = os.path.join(tmp, f"scale{dim}")
+        runs = {"SPH as run": run(args.ranks, out, *shape, vtu=True)[0],
+                "SPH bare": run(args.ranks, out, *shape, "diagnostics.consistency=false")[0],
+                "FD as run": run(args.ranks, out, *shape, 'method="fd"', vtu=True)[0],
+                "FD bare": run(args.ranks, out, *shape, 'method="fd"')[0]}
+        for label, s in runs.items():
+            t, unknowns = s["timings"], s["n_particles"]
+            fd = runs["FD as run" if "as run" in label else "FD bare"]["timings"]["total"]
+            ratio = f"{t['total'] / fd:.2f}" if label.startswith("SPH") else ""
+            print(f"| {dim}D {n}^{dim} | {unknowns} | {label} | {t['total']:.2f} | {1e6 * t['total'] / unknowns:.2f} | "
+                  f"{s['memory']['bytes_per_unknown']:.0f} | "
+                  + " | ".join(f"{t[k]:.2f}" if k in t else "-" for k in SCALE_STAGES)
+                  + f" | {s['ksp']['iterations']} | {ratio} |", flush=True)
 
 
 def main():
@@ -43,8 +80,18 @@ def main():
     ap.add_argument("--small-n", type=int, default=120, help="cells per axis of the end-to-end case")
     ap.add_argument("--corrected", action=argparse.BooleanOptionalAction, default=True,
                     help="also the corrected Laplacian at eta = 0.4999 (issue 5; default on)")
+    ap.add_argument("--scale", action="store_true", help="time and memory per unknown as N grows (see above)")
+    ap.add_argument("--scale-2d", type=int, nargs="*", default=[1024, 2048, 4096], metavar="N",
+                    help="cells per axis of the 2D sizes of --scale")
+    ap.add_argument("--scale-3d", type=int, nargs="*", default=[100, 160], metavar="N",
+                    help="cells per axis of the 3D sizes of --scale")
     args = ap.parse_args()
     tmp = tempfile.mkdtemp(prefix="sphpoisson-bench-")
+    if args.scale:
+        try:
+            return scale(args, tmp)
+        finally:
+            shutil.rmtree(tmp, ignore_errors=True)
     try:
         size = f"particles.n=[{args.n},{args.n}]"
         # The consistency diagnostics are an optional extra pass (not part of the solve): off here.
