@@ -82,6 +82,16 @@ def _string(choices=None, nonempty=False):
     return check
 
 
+def _choice_of_integers(choices):
+    def check(key, v, case):
+        if isinstance(v, bool) or not isinstance(v, int):
+            _fail(key, f"expected an integer, got {_describe(v)}")
+        if v not in choices:
+            _fail(key, f"must be one of {', '.join(map(str, choices))} (got {v})")
+        return v
+    return check
+
+
 def _boolean(key, v, case):
     if not isinstance(v, bool):
         _fail(key, f"expected true or false, got {_describe(v)}")
@@ -283,6 +293,7 @@ SCHEMA = {
     "sph.h_over_dx": (1.3, _number(0.5, 4.0)),
     "sph.laplacian": ("mcg", _string(_laplacian_names)),
     "sph.regularization": (0.01, _number(0.0, 1.0, lo_open=True)),
+    "fd.order": (2, _choice_of_integers((2, 4, 6))),
     "boundary.method": ("dummy", _string(_boundary_names)),
     "boundary.layers": (0, _integer(0, 64)),
     "boundary.periodic": ([], _periodic),
@@ -444,15 +455,33 @@ def _cross_checks(case, flat):
         _fail("task", "task = \"operators\" evaluates SPH operators; it needs method = \"sph\"")
     conds = case["boundary"]["conditions"]
     neumann = [p for p, c in conds.items() if c["type"] == "neumann"]
-    if case["method"] == "fd" and (case["domain"]["shape"] != "box" or neumann or case["boundary"]["periodic"]):
-        _fail("method", "the finite-difference reference solves the Dirichlet problem on a box only")
     if case["method"] == "fd":
-        if p["distribution"] != "uniform":
-            _fail("particles.distribution", "method = \"fd\" solves on a uniform grid; "
-                  "use distribution = \"uniform\"")
+        _fd_checks(case, neumann)
     n_total = math.prod(p["n"])
     if n_total < 2:
         _fail("particles.n", f"needs at least 2 particles in all (got {p['n']})")
+
+
+def _fd_checks(case, neumann):
+    from .fd import min_cells
+    p = case["particles"]
+    if case["domain"]["shape"] != "box" or case["boundary"]["periodic"]:
+        _fail("method", "the finite-difference reference solves on a box without periodic axes only")
+    if neumann and len(neumann) == len(case["boundary"]["conditions"]):
+        _fail("boundary.conditions", "method = \"fd\" needs at least one Dirichlet part "
+              "(every part is Neumann: the solution is not unique)")
+    if p["distribution"] != "uniform":
+        _fail("particles.distribution", "method = \"fd\" solves on a uniform grid; "
+              "use distribution = \"uniform\"")
+    order = case["fd"]["order"]
+    fewest = min_cells(order)
+    if min(p["n"]) < fewest:
+        _fail("particles.n", f"fd.order = {order} needs at least {fewest} cells per axis (got {p['n']})")
+    if order == 6:
+        dx = [(b[1] - b[0]) / m for b, m in zip(case["domain"]["box"], p["n"])]
+        if max(dx) - min(dx) > 1e-12 * max(dx):
+            _fail("fd.order", "6 needs the same spacing on every axis (a compact stencil is sixth "
+                  f"order only then); the box and particles.n give {', '.join(f'{d:g}' for d in dx)}")
 
 
 def load_case(path, overrides=()):

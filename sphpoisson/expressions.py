@@ -67,11 +67,20 @@ class Expression:
         a function is not differentiable (``abs`` at 0, ``floor``, ``sign``, ``min``/``max`` at
         a tie) the one-sided derivative numpy's branch picks is returned.
         """
+        value, grad, second = self._jets(points)
+        return value, grad, second.sum(axis=1)
+
+    def second_derivatives(self, points):
+        """The pure second derivatives ``d^2 f / dx_a^2``, ``(n, d)``, exact like :meth:`derivatives`."""
+        return self._jets(points)[2]
+
+    def _jets(self, points):
+        """Value ``(n,)``, gradient ``(n, d)`` and pure second derivatives ``(n, d)``."""
         points = np.asarray(points, dtype=float)
         n, d = points.shape
         cols = [points[:, a] for a in range(d)] + [np.zeros(n)] * (3 - d)
         grad = np.zeros((n, d))
-        lap = np.zeros(n)
+        second = np.zeros((n, d))
         value = None
         with np.errstate(all="ignore"):
             for a in range(d):
@@ -79,10 +88,10 @@ class Expression:
                 out = _jet(_eval(self._tree, env, jets=True))
                 value = np.broadcast_to(out.v, (n,)).astype(float)
                 grad[:, a] = np.broadcast_to(out.d, (n,))
-                lap += np.broadcast_to(out.dd, (n,))
+                second[:, a] = np.broadcast_to(out.dd, (n,))
         if value is None:
             value = self.at(points)
-        return value, grad, lap
+        return value, grad, second
 
     def uses(self, name):
         """True if the variable ``name`` appears in the expression."""

@@ -1,21 +1,46 @@
-"""Cell-centred finite-difference reference solver for ``lap(u) = f`` with Dirichlet walls.
+"""Cell-centred finite-difference reference solver for ``lap(u) = f`` on a box.
 
 The unknowns sit at the cell centres ``x_i = lo + (i + 1/2) dx`` of ``n`` cells per axis, i.e.
-exactly on the uniform SPH lattice, so both methods report errors on the same point set.  The
-(2d+1)-point Laplacian uses each axis' own spacing; a wall closes the stencil with the
-antisymmetric ghost ``u_ghost = 2 g(x_wall) - u_i`` (second order, and only the diagonal and the
-right-hand side change, so the matrix stays symmetric).  The system is assembled in the SPD form
-``A = -V L_h``, ``b = -V f + boundary terms`` with the cell volume ``V = prod(dx_a)``, so that
-CG + BoomerAMG applies.
+exactly on the uniform SPH lattice, so both methods report errors on the same point set.
+``fd.order`` picks the scheme (``D_a`` is the 3-point second difference along axis ``a``):
 
-A PETSc DMDA distributes the grid (PETSc picks the process grid); the owned rows are built with
-numpy in one pass and handed to :func:`sphpoisson.solver.create_matrix` in the DMDA's global
-ordering.
+* ``2``: the (2d+1)-point Laplacian ``sum_a D_a u = f``.
+* ``4``: the compact Mehrstellen scheme ``(sum_a D_a + sum_{a<b} (h_a^2 + h_b^2)/12 D_a D_b) u
+  = f + sum_a h_a^2/12 f_aa`` (3, 9, 19 points in 1D, 2D, 3D; any spacing per axis).
+* ``6``: the same stencil plus ``h^4/30 D_x D_y D_z`` in 3D (27 points), with the sixth-order
+  right-hand side ``f + h^2/12 lap(f) + h^4/360 (sum_a f_aaaa + 4 sum_{a<b} f_aabb)``.  A
+  nine-point (2D) or 27-point (3D) stencil is sixth order only when every axis has the same
+  spacing (the h^4 term of an anisotropic stencil is not a multiple of the Laplacian), so
+  ``fd.order = 6`` requires it.
+
+Both corrections come from ``L = (1 + P) lap + O(h^{order})``: with ``lap u = f`` the scheme is
+``L_h u = (1 + P) f``.  The second derivatives ``f_aa`` are exact (automatic differentiation of
+``problem.source``); the fourth derivatives of order 6 are 3-point differences of those, so the
+source is evaluated up to one cell (half a cell beyond the wall) outside the box.
+
+Walls close the stencil with one layer of ghost cells.  A ghost on one wall is the value at
+``-dx/2`` of the polynomial through the wall datum (the Dirichlet value, or the normal derivative
+of a Neumann wall) and the first ``q`` cells inward (``q = 1, 5, 6`` for orders 2, 4, 6; ``q = 1``
+is the antisymmetric ghost ``2 g - u_0`` and the Neumann ghost ``u_0 + dx q_n``).  A ghost beyond
+two or three walls (the corners of the 9/19/27-point stencils) is extrapolated along its first
+such axis from ``q + 1`` ghosts beyond the remaining walls, with no wall datum (the datum would
+lie outside the box).  Order 2 changes only the diagonal and the right-hand side, so its matrix
+stays symmetric (CG); orders 4 and 6 are not symmetric (GMRES).  At least one wall must be
+Dirichlet (a pure Neumann problem has no unique solution).
+
+The system is assembled as ``A = -V L_h``, ``b = -V (rhs - wall terms)`` with the cell volume
+``V = prod(dx_a)``.  A PETSc DMDA distributes the grid (PETSc picks the process grid); every
+owned row is built with numpy from its global multi-index (a ghost's interior cells may lie on
+another rank: only their global numbers are needed) and handed to
+:func:`sphpoisson.solver.create_matrix` in the DMDA's global ordering.
 """
 
+import itertools
 import math
+import types
 
 import numpy as np
+import scipy.sparse as sp
 from mpi4py import MPI
 from petsc4py import PETSc
 
@@ -23,6 +48,19 @@ from . import solver
 from .diagnostics import relative_errors
 from .expressions import compile_expression
 from .timing import StageTimer
+
+#: The orders ``fd.order`` accepts.
+ORDERS = (2, 4, 6)
+#: Interior cells in a wall ghost's polynomial, per order.
+GHOST_CELLS = {2: 1, 4: 5, 6: 6}
+
+
+def min_cells(order):
+    """The fewest cells per axis for ``order``: the two walls' ghost polynomials share no cell.
+
+    (Overlapping closures were measured to give a singular matrix, order 6 with 8 cells.)
+    """
+    return 1 if order == 2 else 2 * (GHOST_CELLS[order] + 1)
 
 
 def _grid(case):
@@ -34,6 +72,156 @@ def _grid(case):
     return n, lo, hi, dx, float(np.prod(dx))
 
 
+def _order(case):
+    return int(case.get("fd", {}).get("order", 2))
+
+
+def stencil(order, dx):
+    """Offsets ``(k, d)`` and weights ``(k,)`` of the scheme's Laplacian with spacings ``dx``.
+
+    Built as the products of 3-point second differences ``D_a`` described in the module
+    docstring, so the weights of every order and dimension come from one formula.
+    """
+    dim = len(dx)
+    d1 = np.array([1.0, -2.0, 1.0])                       # D_a, times dx_a^2
+
+    def product(axes):
+        """Offsets and weights of prod_{a in axes} D_a (unscaled)."""
+        offs, wts = [], []
+        for pick in itertools.product((-1, 0, 1), repeat=len(axes)):
+            o = np.zeros(dim, dtype=np.int64)
+            o[list(axes)] = pick
+            offs.append(o)
+            wts.append(np.prod([d1[p + 1] for p in pick]))
+        return offs, wts
+
+    terms = [((a,), 1.0 / dx[a] ** 2) for a in range(dim)]
+    if order >= 4:
+        terms += [((a, b), (dx[a] ** 2 + dx[b] ** 2) / 12.0 / (dx[a] * dx[b]) ** 2)
+                  for a, b in itertools.combinations(range(dim), 2)]
+    if order >= 6 and dim == 3:
+        terms.append(((0, 1, 2), dx[0] ** 4 / 30.0 / np.prod(dx) ** 2))
+    table = {}
+    for axes, scale in terms:
+        for o, w in zip(*product(axes)):
+            table[tuple(o)] = table.get(tuple(o), 0.0) + scale * w
+    offsets = np.array(sorted(table), dtype=np.int64).reshape(-1, dim)
+    return offsets, np.array([table[tuple(o)] for o in offsets])
+
+
+def ghost_weights(q, datum):
+    """Weights of a ghost at ``s = -1/2`` (cell units, wall at ``s = 0``) on its polynomial.
+
+    Parameters
+    ----------
+    q : int
+        Interior cells ``s_m = m + 1/2`` used.
+    datum : {"dirichlet", "neumann", None}
+        The wall datum the polynomial also matches: the value at ``s = 0``, the derivative
+        ``du/ds`` at ``s = 0`` (``s`` in cell units, pointing inward), or none (then ``q``
+        cells fix a polynomial of degree ``q - 1``).
+
+    Returns
+    -------
+    cells : ndarray (q,)
+        Weights of ``u_0 .. u_{q-1}``.
+    wall : float
+        Weight of the datum (0 without one).
+    """
+    s = np.arange(q) + 0.5
+    deg = q if datum else q - 1
+    powers = np.arange(deg + 1)
+    rows = [s[:, None] ** powers]
+    if datum == "dirichlet":
+        rows.append((powers == 0).astype(float)[None, :])
+    elif datum == "neumann":
+        rows.append((powers == 1).astype(float)[None, :])
+    V = np.vstack(rows)                                   # conditions x coefficients
+    target = (-0.5) ** powers
+    w = np.linalg.solve(V.T, target)                      # p(-1/2) = w . data
+    return w[:q], (float(w[q]) if datum else 0.0)
+
+
+def rhs_values(order, source, points, dx):
+    """The scheme's right-hand side ``(1 + P) f`` at ``points`` (see the module docstring)."""
+    f = source.at(points)
+    if order == 2:
+        return f
+    dim = len(dx)
+    faa = source.second_derivatives(points)               # (n, d), exact
+    out = f + faa @ (dx ** 2 / 12.0)
+    if order == 6:
+        h4 = dx[0] ** 4 / 360.0
+        fourth = np.zeros(len(points))
+        for b in range(dim):
+            step = np.zeros(dim)
+            step[b] = dx[b]
+            # 3-point differences of the exact f_aa along b: f_aabb (O(h^2), enough at h^4).
+            dbb = (source.second_derivatives(points + step) - 2.0 * faa
+                   + source.second_derivatives(points - step)) / dx[b] ** 2
+            fourth += dbb[:, b] + 2.0 * (dbb.sum(axis=1) - dbb[:, b])   # f_bbbb + 2 sum_{a!=b} f_aabb
+        out += h4 * fourth
+    return out
+
+
+def _box_conditions(case):
+    from .boundary import Conditions
+    from .case import boundary_parts
+    dim = case["domain"]["dim"]
+    exact = compile_expression(case["problem"]["exact"], "problem.exact")
+    parts = types.SimpleNamespace(parts=boundary_parts("box", dim))
+    return Conditions(case, parts, exact), exact
+
+
+def _close_walls(order, n, lo, hi, dx, rows, idx, w, rhs, cond):
+    """Replace ghost terms (indices -1 or n_a) by interior terms and wall data.
+
+    ``rows``, ``idx`` (terms x d) and ``w`` are the stencil terms; wall data enter ``rhs``.
+    Returns the terms with every index inside the grid.
+    """
+    dim = len(n)
+    q = GHOST_CELLS[order]
+    for a in range(dim):
+        for side in (0, 1):
+            ghost = idx[:, a] == (-1 if side == 0 else n[a])
+            if not ghost.any():
+                continue
+            later = np.zeros(len(idx), dtype=bool)
+            for b in range(a + 1, dim):
+                later |= (idx[:, b] < 0) | (idx[:, b] >= n[b])
+            part = 2 * a + side
+            keep = ~ghost
+            new_rows, new_idx, new_w = [rows[keep]], [idx[keep]], [w[keep]]
+            for pure in (False, True):
+                sel = np.flatnonzero(ghost & (later == pure))
+                if not len(sel):
+                    continue
+                datum = None if pure else ("neumann" if cond.neumann[part] else "dirichlet")
+                cells, wall = ghost_weights(q + 1 if pure else q, datum)
+                for m, c in enumerate(cells):
+                    t = idx[sel].copy()
+                    t[:, a] = m if side == 0 else n[a] - 1 - m
+                    new_rows.append(rows[sel])
+                    new_idx.append(t)
+                    new_w.append(w[sel] * c)
+                if datum is None:
+                    continue
+                foot = lo + (idx[sel] + 0.5) * dx
+                foot[:, a] = lo[a] if side == 0 else hi[a]
+                pid = np.full(len(sel), part)
+                if datum == "dirichlet":
+                    g = cond.dirichlet(pid, foot)
+                else:
+                    normal = np.zeros((len(sel), dim))
+                    normal[:, a] = -1.0 if side == 0 else 1.0
+                    g = -dx[a] * cond.flux(pid, foot, normal)      # du/ds, s inward in cells
+                np.subtract.at(rhs, rows[sel], w[sel] * wall * g)
+            rows = np.concatenate(new_rows)
+            idx = np.concatenate(new_idx)
+            w = np.concatenate(new_w)
+    return rows, idx, w
+
+
 def assemble_fd(comm, case, timer=None):
     """Assemble the FD system of ``case`` on ``comm`` without solving it.
 
@@ -43,25 +231,34 @@ def assemble_fd(comm, case, timer=None):
     ----------
     comm : mpi4py communicator
     case : dict
-        A resolved case (``domain``, ``particles.n``, ``problem.exact``/``source``).
+        A resolved case (``domain``, ``particles.n``, ``problem.exact``/``source``,
+        ``boundary.conditions``, ``fd.order``; ``boundary`` and ``fd`` may be left out: all
+        walls Dirichlet, order 2).
     timer : StageTimer, optional
         Receives the stages ``"grid"`` and ``"assembly"``.
 
     Returns
     -------
     A : PETSc.Mat
-        The SPD matrix ``-V L_h`` (flagged symmetric); the caller destroys it.
+        The matrix ``-V L_h`` (flagged symmetric for order 2); the caller destroys it.
     b : PETSc.Vec
         The right-hand side in the same row layout; the caller destroys it.
     meta : dict
         ``points`` (n_local, dim), ``global_id`` (natural lexicographic index, x fastest, int64),
-        ``volume`` (n_local,), ``u_exact`` (n_local,), ``n_unknowns`` and ``nnz`` (global).
+        ``volume`` (n_local,), ``u_exact`` (n_local,), ``n_unknowns`` and ``nnz`` (global),
+        ``order``, ``symmetric`` and ``preconditioner`` (for orders 4 and 6 the second-order
+        matrix of the same walls, which the preconditioner is built from; the caller hands it
+        to :func:`solver.solve` or destroys it; None for order 2).
     """
     timer = timer or StageTimer()
     dim = case["domain"]["dim"]
+    order = _order(case)
     n, lo, hi, dx, vol = _grid(case)
     n_glob = math.prod(n)
-    exact = compile_expression(case["problem"]["exact"], "problem.exact")
+    case = {**case, "boundary": case.get("boundary", {"conditions": {}, "periodic": []})}
+    cond, exact = _box_conditions(case)
+    if np.all(cond.neumann):
+        raise ValueError("fd: a pure Neumann problem has no unique solution; make one wall Dirichlet")
     source = compile_expression(case["problem"]["source"], "problem.source")
 
     with timer.stage("grid"):
@@ -82,53 +279,39 @@ def assemble_fd(comm, case, timer=None):
         points = lo + (ijk + 0.5) * dx
 
     with timer.stage("assembly"):
-        # Entries per row: the centre, then the -/+ neighbour along each axis.
-        cols = np.empty((n_loc, 2 * dim + 1), dtype=np.int64)
-        vals = np.zeros((n_loc, 2 * dim + 1))
-        valid = np.ones((n_loc, 2 * dim + 1), dtype=bool)
-        cols[:, 0] = global_id
-        rhs = -vol * source.at(points)
-        diag = np.zeros(n_loc)
-        for a in range(dim):                                   # loop over axes, not rows
-            w = vol / dx[a] ** 2
-            for s, side in ((-1, 0), (1, 1)):
-                k = 1 + 2 * a + side
-                inside = (ijk[:, a] + s >= 0) & (ijk[:, a] + s < n[a])
-                cols[:, k] = global_id + s * gstride[a]
-                vals[:, k] = -w
-                valid[:, k] = inside
-                # Wall: the ghost 2g - u_i doubles this side's diagonal share, adds 2 w g to b.
-                wall = ~inside
-                diag += np.where(wall, 2.0 * w, w)
-                if wall.any():
-                    xw = points[wall].copy()
-                    xw[:, a] = lo[a] if s < 0 else hi[a]
-                    rhs[wall] += 2.0 * w * exact.at(xw)
-        vals[:, 0] = diag
-        cols[~valid] = 0                       # off-grid slots: any valid id for the AO
-        # Natural -> PETSc numbering (collective: the AO is built on first use).
-        ao = da.getAO()
-        cols = ao.app2petsc(cols.ravel().astype(PETSc.IntType)).astype(np.int64)
-        cols = cols.reshape(n_loc, 2 * dim + 1)
-        da.destroy()
-        # create_matrix owns rows by rank-ordered blocks; the DMDA numbering must match it.
+        rhs = rhs_values(order, source, points, dx)
+        ao = da.getAO()            # natural -> PETSc numbering (collective: built on first use)
         row0 = comm.exscan(n_loc) or 0
-        if not comm.allreduce(bool(np.array_equal(cols[:, 0], row0 + lin)), op=MPI.LAND):
+        diag_ok = np.array_equal(ao.app2petsc(global_id.astype(PETSc.IntType)), row0 + lin)
+        # create_matrix owns rows by rank-ordered blocks; the DMDA numbering must match it.
+        if not comm.allreduce(bool(diag_ok), op=MPI.LAND):
             raise RuntimeError("fd: DMDA ownership differs from the matrix row block")
-        # Sorted columns per row: push the unused slots past every real column.
-        cols[~valid] = np.iinfo(np.int64).max
-        order = np.argsort(cols, axis=1, kind="stable")
-        cols = np.take_along_axis(cols, order, axis=1)
-        vals = np.take_along_axis(vals, order, axis=1)
-        keep = np.take_along_axis(valid, order, axis=1)
-        indptr = np.concatenate(([0], np.cumsum(keep.sum(axis=1))))
-        A = solver.create_matrix(comm, n_loc, n_glob, indptr, cols[keep], vals[keep],
-                                 symmetric=True)
-        b = solver.vector(comm, rhs, n_glob)
-        nnz = comm.allreduce(int(indptr[-1]))
+
+        def matrix(order, rhs):
+            offsets, weights = stencil(order, dx)
+            rows = np.repeat(lin, len(offsets))
+            idx = (ijk[:, None, :] + offsets[None, :, :]).reshape(-1, dim)
+            w = np.tile(weights, n_loc)
+            rows, idx, w = _close_walls(order, n, lo, hi, dx, rows, idx, w, rhs, cond)
+            cols = ao.app2petsc((idx @ gstride).astype(PETSc.IntType)).astype(np.int64)
+            # Sum the terms per (row, column): sorted CSR without duplicates.
+            csr = sp.csr_matrix((-vol * w, (rows, cols)), shape=(n_loc, n_glob))
+            csr.sort_indices()
+            return csr, solver.create_matrix(comm, n_loc, n_glob, csr.indptr.astype(np.int64),
+                                             csr.indices.astype(np.int64), csr.data,
+                                             symmetric=order == 2)
+
+        csr, A = matrix(order, rhs)
+        # The second-order matrix (SPD, same walls) preconditions the compact schemes: BoomerAMG
+        # on their own matrices, far from M-matrices at the walls, stalls in 3D.
+        P = matrix(2, np.zeros(n_loc))[1] if order > 2 else None
+        da.destroy()
+        b = solver.vector(comm, -vol * rhs, n_glob)
+        nnz = comm.allreduce(int(csr.nnz))
 
     meta = {"points": points, "global_id": global_id, "volume": np.full(n_loc, vol),
-            "u_exact": exact.at(points), "n_unknowns": n_glob, "nnz": nnz}
+            "u_exact": exact.at(points), "n_unknowns": n_glob, "nnz": nnz,
+            "order": order, "symmetric": order == 2, "preconditioner": P}
     return A, b, meta
 
 
@@ -155,8 +338,11 @@ def solve_fd(comm, case, timer=None):
     """
     timer = timer or StageTimer()
     A, b, meta = assemble_fd(comm, case, timer)
+    P = meta.pop("preconditioner")
     try:
-        u, info = solver.solve(comm, A, b, case["solver"], symmetric=True, prefix="fd_")
+        # A preconditioner from the SPD second-order matrix gets the SPD BoomerAMG table.
+        u, info = solver.solve(comm, A, b, case["solver"], symmetric=meta["symmetric"], prefix="fd_",
+                               amg_defaults=solver.BOOMERAMG_DEFAULTS, preconditioner=P)
     finally:
         A.destroy()
         b.destroy()

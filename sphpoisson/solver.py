@@ -211,7 +211,7 @@ def _hypre_operator(A, pc):
 
 
 def solve(comm, A, b, solver_case, symmetric, prefix="sph_", nullspace=None, keep_matrix=False,
-          amg_defaults=None):
+          amg_defaults=None, preconditioner=None):
     """Solve ``A x = b`` with KSP; return ``(x_local, info)``.
 
     Collective.  ``x_local`` is a numpy copy of this rank's entries; ``info`` holds the
@@ -227,6 +227,11 @@ def solve(comm, A, b, solver_case, symmetric, prefix="sph_", nullspace=None, kee
 
     ``amg_defaults`` is the table of BoomerAMG defaults (default: :data:`BOOMERAMG_DEFAULTS` for
     a symmetric matrix, none, i.e. hypre's own, otherwise).
+
+    ``preconditioner``, a matrix of ``A``'s layout, is the one the preconditioner is built from
+    in place of ``A`` (``KSPSetOperators(A, P)``); it is handed to hypre and destroyed after the
+    solve, while ``A`` stays an AIJ matrix that the Krylov method multiplies with (and that the
+    caller destroys).
     """
     import time
     _clear_ours(prefix)
@@ -254,7 +259,13 @@ def solve(comm, A, b, solver_case, symmetric, prefix="sph_", nullspace=None, kee
     x = b.duplicate()
     t0 = time.perf_counter()
     op = A
-    if _hypre_operator(A, pc):
+    if preconditioner is not None:
+        pmat = preconditioner
+        if _hypre_operator(preconditioner, pc):
+            pmat = preconditioner.convert("hypre", PETSc.Mat())
+            preconditioner.destroy()
+        ksp.setOperators(A, pmat)
+    elif _hypre_operator(A, pc):
         op = A.convert("hypre", PETSc.Mat())
         if symmetric:
             op.setOption(PETSc.Mat.Option.SYMMETRIC, True)
@@ -308,6 +319,8 @@ def solve(comm, A, b, solver_case, symmetric, prefix="sph_", nullspace=None, kee
     ksp.destroy()
     if op is not A:
         op.destroy()
+    if preconditioner is not None:
+        pmat.destroy()
     return out, info
 
 

@@ -380,6 +380,15 @@ ERRORS = [
     ("output-vtu-int", {"output": {"vtu": 1}}, "output.vtu", "expected true or false"),
     ("fd-perturbed", {"method": "fd", "particles": {"distribution": "perturbed", "eta": 0.1}},
      "particles.distribution", "uniform"),
+    ("fd-order-string", {"method": "fd", "fd": {"order": "6"}}, "fd.order", "expected an integer"),
+    ("fd-order-8", {"method": "fd", "fd": {"order": 8}}, "fd.order", "must be one of 2, 4, 6"),
+    ("fd-order-6-anisotropic", {"method": "fd", "fd": {"order": 6}, "particles": {"n": [32, 16]}},
+     "fd.order", "the same spacing on every axis"),
+    ("fd-order-6-few-cells", {"method": "fd", "fd": {"order": 6}, "particles": {"n": 12}},
+     "particles.n", "fd.order = 6 needs at least 14 cells per axis"),
+    ("fd-pure-neumann", {"method": "fd", "boundary": {"conditions": {
+        p: {"type": "neumann"} for p in ("xmin", "xmax", "ymin", "ymax")}}},
+     "boundary.conditions", "at least one Dirichlet part"),
 ]
 
 

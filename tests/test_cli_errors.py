@@ -227,7 +227,8 @@ BAD = [
     Spec("shape-wrong-dimension", {"domain.shape": "ball"}, expect=["domain.shape: 'ball' is a 3D shape (domain.dim = 2)"]),
     Spec("shape-unknown", {"domain.shape": "annulus"}, expect=["domain.shape: unknown value 'annulus'"]),
     Spec("fd-on-a-disk", {"method": "fd", "domain.shape": "disk"},
-         expect=["method: the finite-difference reference solves the Dirichlet problem on a box only"]),
+         expect=["method: the finite-difference reference solves on a box without periodic axes only"]),
+    Spec("fd-order-unknown", {"method": "fd", "fd.order": 3}, expect=["fd.order: must be one of 2, 4, 6 (got 3)"]),
     Spec("kernel-unknown-wendland", {"sph.kernel": "wendland_c8"}, expect=["sph.kernel: unknown value 'wendland_c8'"]),
     # `check` is validated the same way
     Spec("check-bad-case", {"sph.h_over_dx": 5.0}, command="check", out=None,

@@ -20,10 +20,12 @@ SIN2 = ("sin(pi*x)*sin(pi*y)", "-2*pi^2*sin(pi*x)*sin(pi*y)")
 SIN3 = ("sin(pi*x)*sin(pi*y)*sin(pi*z)", "-3*pi^2*sin(pi*x)*sin(pi*y)*sin(pi*z)")
 
 
-def make_case(dim, n, exact, source, box=None, rtol=1e-10, **solver):
-    """A resolved-case dict with just the keys the FD solver reads."""
+def make_case(dim, n, exact, source, box=None, rtol=1e-10, order=2, neumann=(), **solver):
+    """A resolved-case dict with just the keys the FD solver reads (``neumann``: part names)."""
     return {
         "method": "fd",
+        "fd": {"order": order},
+        "boundary": {"periodic": [], "conditions": {p: {"type": "neumann", "value": None} for p in neumann}},
         "domain": {"dim": dim, "box": box or [[0.0, 1.0]] * dim},
         "particles": {"n": [n] * dim if isinstance(n, int) else list(n),
                       "distribution": "uniform"},
@@ -33,17 +35,97 @@ def make_case(dim, n, exact, source, box=None, rtol=1e-10, **solver):
     }
 
 
-def l2_errors(comm, dim, ns, exact, source, box=None):
+def l2_errors(comm, dim, ns, exact, source, box=None, **kw):
     out = []
     for n in ns:
-        res = solve_fd(comm, make_case(dim, n, exact, source, box))
+        res = solve_fd(comm, make_case(dim, n, exact, source, box, **kw))
         assert res["ksp"]["converged"]
         out.append(res["errors"]["l2"])
     return np.array(out)
 
 
-def orders(errors):
-    return np.log2(errors[:-1] / errors[1:])
+def orders(errors, ns=None):
+    if ns is None:
+        return np.log2(errors[:-1] / errors[1:])
+    ns = np.asarray(ns, dtype=float)
+    return np.log(errors[:-1] / errors[1:]) / np.log(ns[1:] / ns[:-1])
+
+
+# A manufactured solution that is no polynomial and no eigenfunction of the box, with the
+# Neumann walls of the mixed problem.
+MIXED2 = ("exp(x)*cos(2*y) + x*y", "-3*exp(x)*cos(2*y)")
+MIXED3 = ("sin(pi*x)*sin(pi*y)*cos(z) + x*y*z", "-(2*pi^2 + 1)*sin(pi*x)*sin(pi*y)*cos(z)")
+LEAST_ORDER = {2: 1.9, 4: 3.8, 6: 5.5}
+
+
+@pytest.mark.mpi
+@pytest.mark.parametrize("order", [2, 4, 6])
+@pytest.mark.parametrize("neumann", [(), ("xmin", "ymax")], ids=["dirichlet", "mixed"])
+@pytest.mark.parametrize("exact, source", [SIN2, MIXED2], ids=["sin", "exp"])
+def test_compact_orders_2d(comm, order, neumann, exact, source):
+    e = l2_errors(comm, 2, [16, 32, 64], exact, source, order=order, neumann=neumann, rtol=1e-13)
+    p = orders(e)
+    assert np.all(p >= LEAST_ORDER[order]), (e, p)
+
+
+@pytest.mark.mpi
+@pytest.mark.parametrize("order", [4, 6])
+@pytest.mark.parametrize("neumann", [(), ("xmin", "zmax")], ids=["dirichlet", "mixed"])
+def test_compact_orders_3d(comm, order, neumann):
+    ns = [16, 24]
+    e = l2_errors(comm, 3, ns, *MIXED3, order=order, neumann=neumann, rtol=1e-13)
+    p = orders(e, ns)
+    assert np.all(p >= LEAST_ORDER[order]), (e, p)
+
+
+@pytest.mark.mpi
+@pytest.mark.parametrize("order", [4, 6])
+def test_compact_orders_1d(comm, order):
+    e = l2_errors(comm, 1, [16, 32, 64], "exp(x) + cos(3*x)", "exp(x) - 9*cos(3*x)",
+                  box=[[-1.0, 2.0]], order=order, neumann=("xmin",), rtol=1e-13)
+    p = orders(e)
+    assert np.all(p >= LEAST_ORDER[order]), (e, p)
+
+
+# Polynomials each compact scheme must reproduce to round-off (its truncation error and its
+# ghost polynomials vanish on them), and one degree beyond that it must not.
+POLY5 = ("x^5 - 2*x^3*y^2 + y^4*x + x*y + 3", "16*x^3 - 12*x*y^2 + 12*y^2*x")
+POLY6 = ("x^6 + x^3*y^3 - 3*x^2*y^4 + y^5 + x",
+         "30*x^4 + 6*x*y^3 - 6*y^4 + 6*x^3*y - 36*x^2*y^2 + 20*y^3")
+
+
+@pytest.mark.mpi
+@pytest.mark.parametrize("order, poly", [(4, POLY5), (6, POLY6)])
+@pytest.mark.parametrize("neumann", [(), ("xmin", "ymax")], ids=["dirichlet", "mixed"])
+def test_compact_schemes_exact_on_polynomials(comm, order, poly, neumann):
+    case = make_case(2, 14, *poly, box=[[-0.5, 1.0], [0.0, 1.5]], rtol=1e-14, order=order,
+                     neumann=neumann)
+    res = solve_fd(comm, case)
+    assert res["ksp"]["converged"] and res["errors"]["linf"] < 1e-11, res["errors"]
+    if order == 4:                        # the fourth-order scheme does not reproduce degree 6
+        res = solve_fd(comm, {**case, "problem": dict(zip(("exact", "source"), POLY6))})
+        assert res["errors"]["linf"] > 1e-8, res["errors"]
+
+
+@pytest.mark.mpi
+def test_compact_matrix_structure(comm):
+    # 9 points per row inside (the 2D Mehrstellen stencil); GMRES preconditioned by AMG on the
+    # second-order matrix.
+    case = make_case(2, [20, 14], *MIXED2, order=4, neumann=("ymin",))
+    A, b, meta = assemble_fd(comm, case)
+    try:
+        assert not meta["symmetric"] and meta["preconditioner"] is not None
+        rs, re = A.getOwnershipRange()
+        counts = [len(A.getRow(r)[0]) for r in range(rs, re)]
+        inner = [c for c, g in zip(counts, meta["global_id"])
+                 if 0 < g % 20 < 19 and 0 < g // 20 < 13]
+        assert comm.allreduce(all(c == 9 for c in inner), op=MPI.LAND)
+    finally:
+        A.destroy()
+        b.destroy()
+        meta["preconditioner"].destroy()
+    res = solve_fd(comm, case)
+    assert res["ksp"]["ksp_type"] == "gmres" and res["ksp"]["converged"]
 
 
 @pytest.mark.mpi
@@ -97,10 +179,12 @@ def test_result_layout(comm):
 
 
 @pytest.mark.mpi
-@pytest.mark.parametrize("dim, n", [(1, [40]), (2, [24, 17]), (3, [9, 7, 6])])
-def test_rank_count_independent(comm, dim, n):
+@pytest.mark.parametrize("dim, n, order", [(1, [40], 2), (2, [24, 17], 2), (3, [9, 7, 6], 2),
+                                           (2, [24, 17], 4), (2, [20, 20], 6), (3, [14, 14, 14], 6)])
+def test_rank_count_independent(comm, dim, n, order):
     exact, source = {1: ("exp(x)", "exp(x)"), 2: SIN2, 3: SIN3}[dim]
-    case = make_case(dim, n, exact, source, rtol=1e-12)
+    case = make_case(dim, n, exact, source, rtol=1e-12, order=order,
+                     neumann=("xmin",) if order > 2 else ())
     world = solve_fd(comm, case)
     gathered = comm.gather((world["global_id"], world["u"]), root=0)
     verdict = None
