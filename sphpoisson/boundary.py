@@ -47,6 +47,7 @@ import math
 
 import numpy as np
 
+from .neighbours import concatenated_ranges as _ranges
 from .particles import DUMMY, IMAGE, INTERIOR, PINNED, WALL, Particles
 
 
@@ -104,16 +105,6 @@ class Conditions:
 # --------------------------------------------------------------------------------------------
 # Links
 # --------------------------------------------------------------------------------------------
-
-
-def _ranges(starts, counts):
-    """The concatenated index ranges ``[starts[k], starts[k] + counts[k])``."""
-    counts = np.asarray(counts, dtype=np.int64)
-    total = int(counts.sum())
-    if total == 0:
-        return np.zeros(0, dtype=np.int64)
-    first = np.cumsum(counts) - counts                     # position of each range's start
-    return np.repeat(np.asarray(starts, dtype=np.int64) - first, counts) + np.arange(total, dtype=np.int64)
 
 
 class Links:

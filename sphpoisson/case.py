@@ -184,6 +184,11 @@ def _laplacian_names():
     return laplacian.names()
 
 
+def _search_names():
+    from . import neighbours
+    return neighbours.names()
+
+
 def _operator_names():
     from . import operators
     return operators.names()
@@ -293,6 +298,7 @@ SCHEMA = {
     "sph.h_over_dx": (1.3, _number(0.5, 4.0)),
     "sph.laplacian": ("mcg", _string(_laplacian_names)),
     "sph.regularization": (0.01, _number(0.0, 1.0, lo_open=True)),
+    "sph.neighbour_search": ("kdtree", _string(_search_names)),
     "fd.order": (2, _choice_of_integers((2, 4, 6))),
     "boundary.method": ("dummy", _string(_boundary_names)),
     "boundary.layers": (0, _integer(0, 64)),

@@ -15,7 +15,7 @@ import time
 import numpy as np
 from mpi4py import MPI
 
-from . import __version__, boundary, kernels
+from . import __version__, boundary, kernels, neighbours
 from .diagnostics import relative_errors
 from .expressions import compile_expression
 from .halo import gather_halo
@@ -101,6 +101,15 @@ def build_particles(comm, case, timer, exact=None):
             "n_ghosts": len(ghosts), "n_images": n_images}
 
 
+def _searching(fn):
+    """Run a collective stage of ``(comm, case, ...)`` under the case's neighbour search."""
+    @functools.wraps(fn)
+    def run_with_search(comm, case, *args, **kwargs):
+        with neighbours.searching(case["sph"]["neighbour_search"]):
+            return fn(comm, case, *args, **kwargs)
+    return run_with_search
+
+
 def _guard(comm, fn):
     """Run ``fn``; a ValueError on any rank becomes one CaseError on every rank.  Collective."""
     from .errors import CaseError
@@ -124,6 +133,7 @@ def _near_rows(part, x, radius):
     return np.flatnonzero(np.all((x >= lo) & (x <= hi), axis=1))
 
 
+@_searching
 def discretise_sph(comm, case, timer):
     """Generate, partition and assemble the SPH system of a case.
 
@@ -214,6 +224,7 @@ def _require_finite(comm, key, x, values):
         raise CaseError(f"{key}: not a finite number at {total} particle(s), e.g. at {where}")
 
 
+@_searching
 def solve_sph(comm, case, timer):
     """Discretise and solve an SPH case.  Collective.  Returns (fields, summary-part)."""
     from . import laplacian, solver
@@ -407,6 +418,7 @@ def _on_rows(arrays, rows, n):
     return out
 
 
+@_searching
 def evaluate_operators(comm, case, timer):
     """The ``task = "operators"`` run: apply SPH operators to a field, measure their errors.
 

@@ -4,19 +4,20 @@ import numpy as np
 import pytest
 from scipy.spatial import cKDTree
 
-from sphpoisson.neighbours import (CoincidentParticles, distances, index_type, pair_chunks,
-                                   unique_pair_chunks)
+from sphpoisson.neighbours import (SEARCHES, CoincidentParticles, distances, index_type, pair_chunks,
+                                   searching, unique_pair_chunks)
 from sphpoisson.particles import uniform01
 from sphpoisson.partition import morton_keys
 
 
-def _points(kind, n=1500, dim=2, seed=3):
+def _points(kind, n=1500, dim=2, seed=3, eta=0.4):
     if kind == "chaotic":
         x = uniform01(seed, np.arange(n, dtype=np.int64), dim)
-    else:                       # a lattice with every site moved by up to 0.4 of its spacing
+    else:                       # a lattice with every site moved by up to eta of its spacing
         side = int(round(n ** (1.0 / dim)))
-        g = (np.indices((side,) * dim).reshape(dim, -1).T + 0.5) / side
-        x = g + 0.4 / side * (2.0 * uniform01(seed, np.arange(len(g), dtype=np.int64), dim) - 1.0)
+        x = (np.indices((side,) * dim).reshape(dim, -1).T + 0.5) / side
+        if kind == "perturbed":
+            x = x + eta / side * (2.0 * uniform01(seed, np.arange(len(x), dtype=np.int64), dim) - 1.0)
     # Along the Morton curve, as the assembly orders them (the blocks are then compact).
     return x[np.argsort(morton_keys(x, x.min(axis=0), x.max(axis=0)), kind="stable")]
 
@@ -98,3 +99,79 @@ def test_pair_chunks_keeps_its_contract():
     assert got == want
     with pytest.raises(CoincidentParticles):
         list(pair_chunks(x[:3], np.concatenate([x, x[:1]]), radius))
+
+
+def _reference_pairs(x, radius):
+    """Every pair a < b with float64 distance <= radius, from the full distance table."""
+    d = np.sqrt(((x[:, None, :] - x[None, :, :]) ** 2).sum(axis=2))
+    a, b = np.nonzero(np.triu(d <= radius, k=1))
+    return set(zip(a.tolist(), b.tolist()))
+
+
+# The lattice with radii that land exactly on lattice distances (3 dx, 5 dx = |(3, 4)| dx): the
+# pairs at the radius must be in or out alike for every search.
+SETS = [("uniform", 2, 0.0, 3.0), ("uniform", 2, 0.0, 5.0), ("perturbed", 2, 0.4999, 2.6),
+        ("chaotic", 2, 0.0, 2.6), ("uniform", 3, 0.0, 2.0), ("chaotic", 3, 0.0, 2.6)]
+
+
+@pytest.mark.parametrize("kind, dim, eta, reach", SETS)
+@pytest.mark.parametrize("search", sorted(SEARCHES))
+def test_every_search_finds_the_same_pairs(kind, dim, eta, reach, search):
+    x = _points(kind, n=900 if dim == 2 else 729, dim=dim, eta=eta)
+    radius = reach / round(len(x) ** (1.0 / dim))
+    want = _reference_pairs(x, radius)
+    for chunk in (64, 1 << 14):
+        got = []
+        for start, a, b, r, n_in in unique_pair_chunks(x, radius, chunk, search=search):
+            assert a.dtype == index_type(len(x)) and np.all(a < b)
+            assert np.all((a >= start) & (a < start + chunk))
+            assert np.all(b[:n_in] < start + chunk) and np.all(b[n_in:] >= start + chunk)
+            got.extend(zip(a.tolist(), b.tolist()))
+        assert len(got) == len(set(got)) and set(got) == want, (search, chunk)
+    # Ordered pairs of a subset of rows against all points, self pairs included.
+    rows = np.arange(0, len(x), 5)
+    ordered = set()
+    for start, i, j, r in pair_chunks(x[rows], x, radius, 37, search=search):
+        ordered.update(zip((rows[start + i]).tolist(), j.tolist()))
+    want_rows = {(a, b) for a, b in want if a % 5 == 0} | {(b, a) for a, b in want if b % 5 == 0}
+    assert ordered == want_rows | {(a, a) for a in rows.tolist()}
+
+
+def test_the_run_search_is_scoped():
+    x = _points("chaotic", n=200)
+    with searching("brute"):
+        with searching("cells"):
+            from sphpoisson.neighbours import current_search
+            assert current_search() == "cells"
+        assert current_search() == "brute"
+    assert current_search() == "kdtree"
+    with pytest.raises(ValueError, match="sph.neighbour_search: unknown method 'octree'"):
+        with searching("octree"):
+            pass
+    assert len(list(unique_pair_chunks(x, 0.1))) == 1
+
+
+PIPELINE_SETS = {"uniform": ["particles.n=[16,16]"],
+                 "eta_0.4999": ["particles.n=[16,16]", "particles.distribution=perturbed", "particles.eta=0.4999"],
+                 "chaotic": ["particles.n=[16,16]", "particles.distribution=chaotic", "sph.h_over_dx=2.0"],
+                 "3d": ["domain.dim=3", "particles.n=[7,7,7]", "domain.box=[[0,1],[0,1],[0,1]]",
+                        'problem.exact="sin(pi*x)*sin(pi*y)*sin(pi*z)"',
+                        'problem.source="-3*pi^2*sin(pi*x)*sin(pi*y)*sin(pi*z)"']}
+
+
+@pytest.mark.mpi
+@pytest.mark.parametrize("name", sorted(PIPELINE_SETS))
+def test_searches_give_the_same_system_on_any_ranks(comm, name):
+    """The assembled rows (the pairs decide their pattern) are the same for every search on this
+    communicator, and the cell-list solve agrees with the k-d tree solve on one rank."""
+    from sph_helpers import collective_assert, discretise, same_solution_on_any_ranks
+    systems = {}
+    for search in sorted(SEARCHES):
+        s = discretise(comm, *PIPELINE_SETS[name], f"sph.neighbour_search={search}")["system"]
+        systems[search] = (s.indptr, s.indices, s.data)
+    ref = systems["kdtree"]
+    ok = all(np.array_equal(p, ref[0]) and np.array_equal(c, ref[1])
+             and np.allclose(v, ref[2], rtol=1e-12, atol=1e-12 * np.abs(ref[2]).max())
+             for p, c, v in systems.values())
+    collective_assert(comm, comm.allreduce(ok, op=__import__("mpi4py").MPI.LAND), f"{name}: systems differ")
+    same_solution_on_any_ranks(comm, *PIPELINE_SETS[name], "sph.neighbour_search=cells")
