@@ -78,7 +78,7 @@ def main():
             for op in ops:
                 lines.append(f"| {op} | " + " | ".join(fmt(results[(f, s[2], hx)]["operators"][op])
                                                        for hx in H_OVER_DX) + " |")
-            for c in ("c00", "c10", "c11"):
+            for c in ("C_0^0", "C_0^1", "C_1^1"):
                 lines.append(f"| *{c} rms* | " + " | ".join(f"{results[(f, s[2], hx)]['consistency'][c]['rms']:.2e}"
                                                           for hx in H_OVER_DX) + " |")
             lines.append("")

@@ -92,6 +92,24 @@ def _choice_of_integers(choices):
     return check
 
 
+def _consistency(key, v, case):
+    """true / false, or a non-empty list of the residuals C_i^j to report."""
+    from .consistency import NAMES, RENAMED
+    if isinstance(v, bool):
+        return v
+    if not isinstance(v, list) or not v:
+        _fail(key, f"expected true, false or a non-empty array of {', '.join(NAMES)}, got {_describe(v)}")
+    for name in v:
+        if name in RENAMED:
+            _fail(key, f"{name!r} is the old name of {RENAMED[name]!r} (the reference study's C_i^j: "
+                  f"i the degree of the field, j the derivative; the names are now {', '.join(NAMES)})")
+        if name not in NAMES:
+            _fail(key, f"unknown residual {name!r}; choose from {', '.join(NAMES)}")
+    if len(set(v)) != len(v):
+        _fail(key, "lists a residual twice")
+    return list(v)
+
+
 def _boolean(key, v, case):
     if not isinstance(v, bool):
         _fail(key, f"expected true or false, got {_describe(v)}")
@@ -314,7 +332,7 @@ SCHEMA = {
     "solver.petsc": ({}, _petsc_table),
     "operators.field": (None, _expression),
     "operators.apply": (None, _operator_list),
-    "diagnostics.consistency": (True, _boolean),
+    "diagnostics.consistency": (True, _consistency),
     "output.dir": (None, _string(nonempty=True)),
     "output.vtu": (True, _boolean),
 }

@@ -1,21 +1,28 @@
 """Consistency residuals and disorder of a particle set (shared/research/sph-math.md §0.4, §3).
 
-Per evaluated particle i, from the kernel moments of :func:`sphpoisson.operators.moments`:
+Per evaluated particle i, from the kernel moments of :func:`sphpoisson.operators.moments`, the
+reference study's conditions ``C_i^j`` (``i`` the degree of the field reproduced, ``j`` the
+derivative: ``j = 0`` the interpolant, ``j = 1`` its gradient):
 
-* ``c00 = sum_j V_j W_ij - 1``                          (zeroth moment; signed)
-* ``c01 = |sum_j V_j (x_j - x_i) W_ij| / h``            (first moment)
-* ``c10 = h |sum_j V_j grad_i W_ij|``                   (gradient of a constant)
-* ``c11 = || sum_j V_j (x_j - x_i) grad_i W_ij^T - I ||_F``  (gradient of a linear field)
+* ``C_0^0 = sum_j V_j W_ij - 1``                          (zeroth moment; signed)
+* ``C_1^0 = |sum_j V_j (x_j - x_i) W_ij| / h``            (first moment)
+* ``C_0^1 = h |sum_j V_j grad_i W_ij|``                   (gradient of a constant)
+* ``C_1^1 = || sum_j V_j (x_j - x_i) grad_i W_ij^T - I ||_F``  (gradient of a linear field)
+
+These names are used in the summary, the VTU arrays and ``diagnostics.consistency``; the
+earlier names ``c00 c01 c10 c11`` ran the indices the other way (``c10`` was ``C_0^1``) and are
+refused with the new name (:data:`RENAMED`).
 
 The global figures are the RMS and the maximum of ``|c|`` over the particles of all ranks.
 They vanish in the continuous limit; on a lattice they measure the discretisation error the
-operators inherit, under disorder they grow (``c10``, ``c11`` roughly in proportion to eta).
+operators inherit, under disorder they grow (``C_0^1``, ``C_1^1`` roughly in proportion to eta).
 
 Disorder of the set, two measures that need no lattice and one that does:
 
 * ``nn_cv`` - coefficient of variation (std / mean) of the nearest-neighbour distance: 0 on a
   lattice, about 0.52 for a Poisson (chaotic) set in 2D;
-* ``c10_rms`` - RMS of ``h |C^1_0|``, the kernel-based stand-in of the notes (§3.3 b);
+* ``C_0^1_rms`` - RMS of ``C_0^1 = h |sum_j V_j grad_i W_ij|``, the kernel-based stand-in of
+  the notes (§3.3 b);
 * ``displacement_mean`` - mean ``|x_i - x_i^lattice| / dx`` for lattice-based sets (uniform:
   0, perturbed: ``0.765 eta`` in 2D, the mean length of a vector uniform in the square
   ``[-eta, eta]^2``), ``None``
@@ -27,7 +34,9 @@ import numpy as np
 from mpi4py import MPI
 from scipy.spatial import cKDTree
 
-NAMES = ("c00", "c01", "c10", "c11")
+NAMES = ("C_0^0", "C_1^0", "C_0^1", "C_1^1")
+#: The earlier names and the conditions they stood for.
+RENAMED = {"c00": "C_0^0", "c01": "C_1^0", "c10": "C_0^1", "c11": "C_1^1"}
 
 
 def residuals(sums, h):
@@ -35,8 +44,8 @@ def residuals(sums, h):
     M = sums["M"]
     d = M.shape[1] if M.ndim == 3 else 0
     c11 = np.linalg.norm(np.swapaxes(M, 1, 2) - np.eye(d), axis=(1, 2)) if len(M) else np.zeros(0)
-    return {"c00": sums["m0"] - 1.0, "c01": np.linalg.norm(sums["m1"], axis=1) / h,
-            "c10": h * np.linalg.norm(sums["g0"], axis=1), "c11": c11}
+    return {"C_0^0": sums["m0"] - 1.0, "C_1^0": np.linalg.norm(sums["m1"], axis=1) / h,
+            "C_0^1": h * np.linalg.norm(sums["g0"], axis=1), "C_1^1": c11}
 
 
 def rms_max(comm, values):
@@ -48,8 +57,13 @@ def rms_max(comm, values):
 
 
 def summarise(comm, per_particle):
-    """Global figures of every residual.  Collective."""
-    return {name: rms_max(comm, per_particle[name]) for name in NAMES}
+    """Global figures of every residual in ``per_particle``.  Collective."""
+    return {name: rms_max(comm, values) for name, values in per_particle.items()}
+
+
+def requested(setting):
+    """The residual names ``diagnostics.consistency`` asks for (true: all; a list: those)."""
+    return list(NAMES) if setting is True else [n for n in NAMES if n in (setting or ())]
 
 
 def nearest_distances(held_x, row_x):
@@ -65,7 +79,7 @@ def nearest_distances(held_x, row_x):
     return dist[:, 1]
 
 
-def disorder(comm, nn_distance, c10, displacement=None):
+def disorder(comm, nn_distance, gradient_of_constant, displacement=None):
     """Global disorder measures of the set (see the module docstring).  Collective."""
     nn = np.asarray(nn_distance, dtype=float)
     nn = nn[np.isfinite(nn)]
@@ -74,7 +88,7 @@ def disorder(comm, nn_distance, c10, displacement=None):
     # Two passes (mean, then centred squares): E[d^2] - E[d]^2 cancels badly on a lattice.
     var = comm.allreduce(float(np.sum((nn - mean) ** 2))) / count if count else 0.0
     out = {"nn_cv": float(np.sqrt(var) / mean) if mean > 0 else 0.0,
-           "c10_rms": rms_max(comm, c10)["rms"], "displacement_mean": None}
+           "C_0^1_rms": rms_max(comm, gradient_of_constant)["rms"], "displacement_mean": None}
     if displacement is not None:
         t = comm.allreduce(np.array([np.sum(displacement), len(displacement)]))
         out["displacement_mean"] = float(t[0] / t[1]) if t[1] else 0.0

@@ -203,9 +203,12 @@ def consistency_diagnostics(comm, case, d, timer, sums=None):
             _, sums, _ = operators.evaluate(held, rows, d["kernel"], d["h"], case["sph"], [], None, None)
         per = consistency.residuals(sums, d["h"])
         nn = consistency.nearest_distances(held.x, held.x[rows])
-        summary = {"consistency": consistency.summarise(comm, per),
-                   "disorder": consistency.disorder(
-                       comm, nn, per["c10"], _lattice_displacement(case, d["lattice"], part.particles, rows))}
+        disorder = consistency.disorder(comm, nn, per["C_0^1"],
+                                        _lattice_displacement(case, d["lattice"], part.particles, rows))
+        # The residuals come from one set of sums; only the requested ones are reported.
+        names = consistency.requested(case["diagnostics"]["consistency"] or True)
+        per = {name: per[name] for name in names}
+        summary = {"consistency": consistency.summarise(comm, per), "disorder": disorder}
     return per, summary
 
 

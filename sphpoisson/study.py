@@ -48,7 +48,7 @@ STAGE_COLUMNS = ("grid", "particles", "partition", "halo", "boundary", "neighbou
                  "ksp_solve", "errors", "consistency", "output", "total")
 #: Resolved case keys recorded with every run (the report groups by them even when not varied).
 CASE_COLUMNS = ("method", "domain.dim", "particles.n", "particles.distribution", "particles.eta", "particles.seed",
-                "sph.kernel", "sph.h_over_dx", "sph.laplacian", "boundary.method")
+                "sph.kernel", "sph.h_over_dx", "sph.laplacian", "sph.neighbour_search", "boundary.method", "fd.order")
 
 
 def canonical(obj):

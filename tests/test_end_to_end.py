@@ -123,7 +123,7 @@ def test_operators_task_from_the_command_line_on_one_and_two_ranks(tmp_path):
         assert abs(e["l2"] - s2["operators"][name]["l2"]) <= 1e-12 * max(1.0, e["l2"]), name
         assert {name, f"{name}_error"} <= set(a2)
         np.testing.assert_allclose(a1[name], a2[name], rtol=1e-11, atol=1e-11)
-    for c in ("c00", "c01", "c10", "c11"):
+    for c in ("C_0^0", "C_1^0", "C_0^1", "C_1^1"):
         np.testing.assert_allclose(a1[c], a2[c], rtol=1e-11, atol=1e-13)
         assert abs(s1["consistency"][c]["rms"] - s2["consistency"][c]["rms"]) <= 1e-12
     np.testing.assert_array_equal(p1, p2)

@@ -70,9 +70,9 @@ def test_operator_errors_are_the_consistency_residuals(comm, distribution, eta):
     a = fields["arrays"]
     m = interior(fields)
     h = s["h"]
-    np.testing.assert_allclose(a["interpolation_error"][m], c * a["c00"][m], atol=1e-12)
+    np.testing.assert_allclose(a["interpolation_error"][m], c * a["C_0^0"][m], atol=1e-12)
     g0 = np.linalg.norm(a["g0"][m], axis=1)
-    np.testing.assert_allclose(g0 * h, c * a["c10"][m], rtol=1e-10, atol=1e-12)
+    np.testing.assert_allclose(g0 * h, c * a["C_0^1"][m], rtol=1e-10, atol=1e-12)
     np.testing.assert_allclose(a["gplus"][m], 2.0 * a["g0"][m], rtol=1e-10, atol=1e-9)
 
 
@@ -83,7 +83,7 @@ def test_gminus_error_on_a_linear_field_is_c11_times_the_gradient(comm):
                         "particles.eta=0.4999", "particles.n=[20,20]", "boundary.method=none")
     a, m = fields["arrays"], interior(fields)
     err = np.linalg.norm(a["gminus_error"][m][:, :2], axis=1)
-    bound = a["c11"][m] * np.hypot(3.0, 1.0)
+    bound = a["C_1^1"][m] * np.hypot(3.0, 1.0)
     assert np.all(err <= bound * (1 + 1e-10) + 1e-12)
     collective_assert(comm, True)
 
@@ -153,7 +153,7 @@ def test_divergence_of_a_linear_vector_field_is_exact_on_a_lattice(comm):
     fields, s = run_ops(comm, "quadratic", 'operators.apply=["divergence", "laplacian_mcg"]', "particles.n=[16,16]")
     a, m = fields["arrays"], interior(fields)
     # Uniform lattice: C11 = c I (isotropic), so the divergence error is exactly c * lap f.
-    c11 = a["c11"][m] / np.sqrt(2.0)
+    c11 = a["C_1^1"][m] / np.sqrt(2.0)
     np.testing.assert_allclose(np.abs(a["divergence_error"][m]), c11 * 2.0, rtol=1e-8)
 
 
@@ -170,7 +170,7 @@ def test_disorder_measures(comm):
     # Poisson process in 2D: nearest-neighbour distances are Rayleigh, CV = sqrt(4/pi - 1) = 0.523.
     assert abs(cha["disorder"]["nn_cv"] - 0.5227) < 0.05
     assert cha["disorder"]["displacement_mean"] is None
-    assert uni["disorder"]["c10_rms"] < per["disorder"]["c10_rms"] < cha["disorder"]["c10_rms"]
+    assert uni["disorder"]["C_0^1_rms"] < per["disorder"]["C_0^1_rms"] < cha["disorder"]["C_0^1_rms"]
 
 
 @pytest.mark.mpi
@@ -203,3 +203,18 @@ def test_operators_do_not_depend_on_the_rank_count(comm, distribution, eta):
         for name, e in many[1]["operators"].items():
             assert abs(e["l2"] - one[1]["operators"][name]["l2"]) <= 1e-12 * max(1.0, e["l2"]), name
     collective_assert(comm, True)
+
+
+@pytest.mark.mpi
+def test_consistency_names_are_the_studys_and_a_list_selects(comm):
+    from sph_helpers import solve
+    fields, summary = solve(comm, "particles.n=[12,12]", "particles.distribution=perturbed", "particles.eta=0.3")
+    assert set(summary["consistency"]) == {"C_0^0", "C_1^0", "C_0^1", "C_1^1"}
+    assert {"C_0^0", "C_1^0", "C_0^1", "C_1^1"} <= set(fields["arrays"])
+    some, part = solve(comm, "particles.n=[12,12]", "particles.distribution=perturbed", "particles.eta=0.3",
+                       'diagnostics.consistency=["C_0^1"]')
+    assert set(part["consistency"]) == {"C_0^1"} and "C_1^1" not in some["arrays"]
+    # The gradient of a constant (C_0^1) and the first moment (C_1^0) differ under disorder.
+    np.testing.assert_array_equal(some["arrays"]["C_0^1"], fields["arrays"]["C_0^1"])
+    assert part["consistency"]["C_0^1"] == summary["consistency"]["C_0^1"]
+    assert summary["consistency"]["C_0^1"]["rms"] != summary["consistency"]["C_1^0"]["rms"]
