@@ -26,6 +26,11 @@ Treatments (``boundary.method``, one entry of :data:`REGISTRY` each):
   apply the rules in succession (sph-corrections-bc-poisson.md §4.3).  Curved walls mirror
   along the normal; at the L-shape's re-entrant corner each outside point gets the image from
   its nearest wall only (see :mod:`sphpoisson.domain`).
+* ``ghost12`` - types I and II together, as Liu & Liu's codes use them: the wall layer of
+  ``ghost1`` and the mirror images of ``ghost2`` (images of interior particles only, so no image
+  falls on a wall particle).  Our reading of "combined": both sets enter the sums, each with
+  its own rule; the wall particles then sit where the images' antisymmetric rule has its
+  fixed point, so the two agree there.
 * ``dummy`` - fixed lattice layers outside the walls covering the support (kind ``DUMMY``).
   Dirichlet: the condition's value at the dummy's own position (exact data); Neumann: the value
   at the dummy's mirror point plus ``2 delta q`` (``delta`` its distance beyond the wall), the
@@ -411,7 +416,7 @@ def build_images(case, cond, walls, domain, layer, radius, dx):
     """
     method = case["boundary"]["method"]
     parts, links = [], []
-    if method == "ghost2" and cond.present.any():
+    if mirrors(method) and cond.present.any():
         p, l = mirror_images(cond, walls, layer, radius)
         parts.append(p)
         links.append(l)
@@ -522,6 +527,9 @@ REGISTRY = {
     "ghost2": {"layers": _no_layers, "static": _nothing, "count": lambda *a: 0, "pins": False,
                "doc": "Liu & Liu type II: mirror images across the walls (antisymmetric for Dirichlet, "
                       "symmetric for Neumann, composed at corners)"},
+    "ghost12": {"layers": _no_layers, "static": _wall_particles, "count": _wall_count, "pins": False,
+                "doc": "Liu & Liu types I and II together: the wall layer of ghost1 and the mirror images "
+                       "of ghost2"},
     "dummy": {"layers": dummy_layers, "static": _dummy_particles, "count": _dummy_count, "pins": False,
               "doc": "fixed lattice layers outside the walls: exact Dirichlet data, Neumann extrapolated"},
 }
@@ -530,6 +538,16 @@ REGISTRY = {
 def names():
     """Names of the available boundary treatments."""
     return sorted(REGISTRY)
+
+
+def mirrors(method):
+    """Whether the treatment adds type II mirror images."""
+    return method in ("ghost2", "ghost12")
+
+
+def on_wall(method):
+    """Whether the treatment's static particles are type I particles on the (real) walls."""
+    return REGISTRY[method]["static"] is _wall_particles
 
 
 def layers(case, lattice, support_radius):
@@ -577,6 +595,8 @@ def is_symmetric(case, cond, domain):
         return not has_neumann
     if method == "ghost2":
         return domain.shape == "box"
+    if method == "ghost12":
+        return not has_neumann and domain.shape == "box"
     return True
 
 

@@ -198,6 +198,18 @@ _wc6_1d = _wendland(7, lambda q: 1.0 + q * (3.5 + q * (4.75 + 2.625 * q)), -3.0 
 
 _PI = np.pi
 
+def _modified_dome_shape(dim):
+    """``(a - q^2)(1 - q^2)``, ``a = (d+2)/(d+6)``: the dome times its inverse-filter polynomial."""
+    a = (dim + 2.0) / (dim + 6.0)
+    return _truncate(1.0,
+                     lambda q: (a - q * q) * (1.0 - q * q),
+                     lambda q: q * (4.0 * q * q - 2.0 * (1.0 + a)),
+                     lambda q: 12.0 * q * q - 2.0 * (1.0 + a))
+
+
+_modified_dome = {d: _modified_dome_shape(d) for d in (1, 2, 3)}
+
+
 REGISTRY = {
     "gaussian": KernelSpec(
         *_gauss, support=3.0,
@@ -287,6 +299,17 @@ REGISTRY = {
                 "pair's gradient and Laplacian weights switch on and off as it crosses the "
                 "support edge), and (dW/dr)/r is constant inside, so MCG/MEA weights do not decay "
                 "with distance."),
+    "modified_dome": KernelSpec(
+        *_modified_dome[2], support=1.0,
+        sigma={1: 105.0 / 32.0, 2: 12.0 / _PI, 3: 945.0 / (64.0 * _PI)},
+        shapes_by_dim={d: _modified_dome[d] for d in (1, 3)},
+        doc="Modified dome-shaped kernel of the inverse SPH (our reconstruction): (a_d - q^2)(1 - q^2) "
+            "with a_d = (d+2)/(d+6) (3/7, 1/2, 5/9), the continuum inverse filter of the dome, "
+            "support 1h; unit integral and zero second moment, so its smoothing error is fourth "
+            "order; sigma 105/32, 12/pi, 945/(64 pi).  The published polynomial was not found (only "
+            "the abstract of da Silva & Meneguette is public): see docs/reference_study.md.",
+        defects="negative for q > sqrt(a_d) (by design: a zero second moment needs a negative lobe); "
+                "only C0 at q = 1 like the dome (f'(1-) = 2 - 2 a_d)."),
 }
 
 

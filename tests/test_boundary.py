@@ -101,6 +101,17 @@ def test_mixed_dirichlet_neumann(method, lo, hi):
     assert np.all((p > lo) & (p < hi)), f"{method}: orders {p}, errors {e}"
 
 
+@pytest.mark.parametrize("conditions", [(), MIXED_CONDITIONS], ids=["dirichlet", "mixed"])
+def test_ghost_types_combined_overfill_the_wall_and_converge_at_first_order(conditions):
+    # Wall particles plus images of the interior: the layer on the wall is extra volume that the
+    # mirror images already account for, so the rows next to the wall lose consistency (measured
+    # orders 0.77-0.95 at N = 16, 32, 64), and the combination is worse than the images alone.
+    e = errors([16, 32, 64], "boundary.method=ghost12", *MIXED, *conditions)
+    p = orders(e)
+    assert np.all((p > 0.6) & (p < 1.3)), f"orders {p}, errors {e}"
+    assert e[-1] > 5 * errors([64], "boundary.method=ghost2", *MIXED, *conditions)[0]
+
+
 def test_pure_neumann_with_mirror_ghosts():
     e, reports = [], []
     for n in (16, 32, 64):
@@ -190,7 +201,10 @@ def _matrix(comm, *overrides):
     (("boundary.method=none",), True),
     (("boundary.method=dummy", *MIXED_CONDITIONS), False),
     (("boundary.method=ghost2", "domain.shape=disk"), False),
-], ids=["ghost2-mixed-perturbed", "ghost2-pure-neumann", "periodic", "none", "dummy-neumann", "ghost2-disk"])
+    (("boundary.method=ghost12", "particles.distribution=perturbed", "particles.eta=0.3"), True),
+    (("boundary.method=ghost12", *MIXED_CONDITIONS), False),
+], ids=["ghost2-mixed-perturbed", "ghost2-pure-neumann", "periodic", "none", "dummy-neumann", "ghost2-disk",
+        "ghost12-dirichlet", "ghost12-mixed"])
 def test_symmetry_claim_matches_the_matrix(comm, overrides, symmetric):
     A, s = _matrix(comm, *overrides)
     assert s.symmetric == symmetric

@@ -24,7 +24,7 @@ ERF3 = float(erf(3.0))
 KINKS = {
     "gaussian": (), "cubic_spline": (1.0,), "quartic_spline": (0.5, 1.5),
     "quintic_spline": (1.0, 2.0), "lucy_quartic": (), "new_quartic": (), "double_cosine": (),
-    "wendland_c2": (), "wendland_c4": (), "wendland_c6": (), "dome": (),
+    "wendland_c2": (), "wendland_c4": (), "wendland_c6": (), "dome": (), "modified_dome": (),
 }
 
 # §0.2 transcribed independently of the implementation (Wendland: 1D forms in 1D).
@@ -51,11 +51,12 @@ REFERENCE_F = {
     "wendland_c6": lambda q, d: (_t(q) ** 7 * (1 + 3.5 * q + 4.75 * q**2 + 2.625 * q**3) if d == 1
                                  else _t(q) ** 8 * (1 + 4 * q + 6.25 * q**2 + 4 * q**3)),
     "dome": lambda q, d: 1 - q**2,
+    "modified_dome": lambda q, d: ((d + 2) / (d + 6) - q**2) * (1 - q**2),
 }
 
 SUPPORT = {"gaussian": 3.0, "cubic_spline": 2.0, "quartic_spline": 2.5, "quintic_spline": 3.0,
            "lucy_quartic": 1.0, "new_quartic": 2.0, "double_cosine": 2.0, "wendland_c2": 2.0,
-           "wendland_c4": 2.0, "wendland_c6": 2.0, "dome": 1.0}
+           "wendland_c4": 2.0, "wendland_c6": 2.0, "dome": 1.0, "modified_dome": 1.0}
 
 EXACT_SIGMA = {
     # the Gaussian is renormalised for its truncation at q = 3 (see the kernel's doc)
@@ -71,6 +72,7 @@ EXACT_SIGMA = {
     "wendland_c4": {1: 3 / 4, 2: 9 / (4 * PI), 3: 495 / (256 * PI)},
     "wendland_c6": {1: 55 / 64, 2: 39 / (14 * PI), 3: 1365 / (512 * PI)},
     "dome": {1: 3 / 4, 2: 2 / PI, 3: 15 / (8 * PI)},
+    "modified_dome": {1: 105 / 32, 2: 12 / PI, 3: 945 / (64 * PI)},
 }
 
 # m2 = int |q|^2 sigma f(q) d^d q, exact (computer algebra).
@@ -89,6 +91,7 @@ M2_EXACT = {
     "wendland_c4": {1: 4 / 15, 2: 14 / 33, 3: 8 / 13},
     "wendland_c6": {1: 8 / 39, 2: 12 / 35, 3: 1 / 2},
     "dome": {1: 1 / 5, 2: 1 / 3, 3: 3 / 7},
+    "modified_dome": {1: 0.0, 2: 0.0, 3: 0.0},      # the inverse filter's defining property
 }
 
 # sph-math §1.4 as printed (4 decimals; no 1D Wendland values; the Gaussian row is the
@@ -105,15 +108,16 @@ M2_TABLE = {
     "wendland_c4": {2: 0.4242, 3: 0.6154},
     "wendland_c6": {2: 0.3429, 3: 0.5000},
     "dome": {1: 0.2000, 2: 0.3333, 3: 0.4286},
+    "modified_dome": {},
 }
 
 # How many of (f, f', f'') are continuous at the support edge, i.e. reach 0 there.
-EDGE_CONTINUOUS = {"gaussian": 0, "dome": 1, "new_quartic": 2}
+EDGE_CONTINUOUS = {"gaussian": 0, "dome": 1, "modified_dome": 1, "new_quartic": 2}
 
 # Theory: positive inside the support and non-increasing (the new quartic is the exception).
-NOT_MONOTONE = {"new_quartic"}
+NOT_MONOTONE = {"new_quartic", "modified_dome"}
 
-WITH_DEFECTS = {"gaussian", "new_quartic", "dome"}
+WITH_DEFECTS = {"gaussian", "new_quartic", "dome", "modified_dome"}
 
 CASES = [(n, d) for n in kernels.names() for d in sorted(kernels.REGISTRY[n].sigma)]
 SURFACE = {1: 2.0, 2: 2.0 * PI, 3: 4.0 * PI}
