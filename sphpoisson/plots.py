@@ -4,18 +4,22 @@ Written when the study sweeps the key each needs: ``error_vs_N.png`` (log-log, o
 series, the least-squares order in the legend and the last pairwise slope at the end of each
 line, the FD reference in black), ``error_vs_h.png``, ``error_vs_eta.png``,
 ``stability_map.png`` (error and iterations over (eta, h/dx), when both are swept) and
-``pareto.png`` (error against wall time of every configuration, its Pareto front, the FD runs
-in red on the same axes).
+``pareto.png`` (error against wall time, every series in its own colour and legend entry, the
+SPH Pareto front, the FD reference of each order on the same axes).
 """
 
 import os
 
 import numpy as np
 
-from .report import convergence, fmt_value, label, points, series_of
+from .report import convergence, fd_label, fmt_value, label, points, series_of
 
-SPH_COLOUR = "tab:blue"
-FD_COLOUR = "tab:red"
+#: Colours of the SPH series (tab10 without its red, kept for FD; then tab20's lighter shades).
+SERIES_COLOURS = ("tab:blue", "tab:orange", "tab:green", "tab:purple", "tab:brown", "tab:pink", "tab:gray",
+                  "tab:olive", "tab:cyan", "#aec7e8", "#ffbb78", "#98df8a", "#c5b0d5", "#c49c94", "#f7b6d2",
+                  "#c7c7c7", "#dbdb8d", "#9edae5")
+#: FD reference lines by order: the red family, one marker each.
+FD_STYLE = {2: ("tab:red", "s"), 4: ("#8b0000", "D"), 6: ("#ff7f7f", "^")}
 
 
 def _pyplot():
@@ -66,7 +70,7 @@ def error_vs_n(study, pts, path):
     plt = _pyplot()
     fig, ax = plt.subplots(figsize=(6.4, 4.6))
     for name, c in conv.items():
-        fd = name == "FD reference"
+        fd = name.startswith("FD ")
         line, = ax.loglog(c["N"], c["error"], "s--" if fd else "o-", color="black" if fd else None,
                           label=f"{name}: order {c['order']:.2f}")
         # The slope of the last segment, written at its midpoint.
@@ -120,37 +124,55 @@ def stability_map(study, pts, path):
 
 
 def pareto(study, pts, path):
-    """Error against mean wall time of every configuration; the Pareto front; FD in red."""
+    """Error against mean wall time: every series its own colour and legend entry, FD of each order.
+
+    A series is one configuration of the varied keys other than N (form, kernel, h/dx, set, ...),
+    drawn through its resolutions; the Pareto front (configurations no other SPH run beats in both
+    time and error) is the dashed black line; each FD order is a red-family line with its N marked.
+    """
     ok = [p for p in pts if p["status"] == "ok" and p["error"] > 0]
     if not ok:
         return None
     plt = _pyplot()
-    fig, ax = plt.subplots(figsize=(6.4, 4.6))
+    fig, ax = plt.subplots(figsize=(10.0, 5.2))
     sph = [p for p in ok if p["method"] != "fd"]
-    fd = sorted((p for p in ok if p["method"] == "fd"), key=lambda p: p["time"])
+    fd = [p for p in ok if p["method"] == "fd"]
+    by_series = series_of(sph, study.varied, "particles.n") if "particles.n" in study.varied else \
+        {describe_values(p): [p] for p in sph}
+    for k, (name, ps) in enumerate(by_series.items()):
+        ps = sorted(ps, key=lambda p: p["time"])
+        ax.loglog([p["time"] for p in ps], [p["error"] for p in ps], "o-", color=SERIES_COLOURS[k % len(SERIES_COLOURS)],
+                  ms=4, lw=1, label=name)
     if sph:
-        ax.loglog([p["time"] for p in sph], [p["error"] for p in sph], "o", color=SPH_COLOUR, alpha=0.5,
-                  label="SPH runs")
-        # The front: configurations no other one beats in both time and error.
         front, best = [], np.inf
         for p in sorted(sph, key=lambda p: (p["time"], p["error"])):
             if p["error"] < best:
                 front.append(p)
                 best = p["error"]
-        ax.loglog([p["time"] for p in front], [p["error"] for p in front], "-", color=SPH_COLOUR, lw=2,
+        ax.loglog([p["time"] for p in front], [p["error"] for p in front], "--", color="black", lw=1.5,
                   label="SPH Pareto front")
-    if fd:
-        ax.loglog([p["time"] for p in fd], [p["error"] for p in fd], "s-", color=FD_COLOUR, ms=7,
-                  label="FD reference")
-        for p in fd:
+    for name, ps in series_of(fd, ["particles.n", "method"], "particles.n").items():
+        ps = sorted(ps, key=lambda p: p["time"])
+        order = ps[0]["values"].get("fd.order", 2)
+        colour, marker = FD_STYLE.get(order, FD_STYLE[2])
+        ax.loglog([p["time"] for p in ps], [p["error"] for p in ps], marker + "-", color=colour, ms=7, lw=1.5,
+                  label=name)
+        for p in ps:
             ax.annotate(f"N={fmt_value('particles.n', p['values']['particles.n'])}", (p["time"], p["error"]),
-                        textcoords="offset points", xytext=(4, -10), fontsize=7, color=FD_COLOUR)
+                        textcoords="offset points", xytext=(4, -10), fontsize=6, color=colour)
     ax.set_xlabel("total wall time [s]")
     ax.set_ylabel("relative L2 error")
     ax.grid(True, which="both", alpha=0.3)
-    ax.legend(fontsize=8)
+    ax.legend(fontsize=7, loc="center left", bbox_to_anchor=(1.01, 0.5), borderaxespad=0.0)
     ax.set_title(f"{study.name}: error against time")
     return _save(fig, path)
+
+
+def describe_values(p):
+    """A one-line label of a point's varied values (FD points by order)."""
+    if p["method"] == "fd":
+        return fd_label(p)
+    return ", ".join(f"{label(k)}={fmt_value(k, v)}" for k, v in p["values"].items() if k != "method")
 
 
 def write_plots(study, records):

@@ -14,7 +14,7 @@ import numpy as np
 #: Short names of the keys the reference study tabulated against.
 LABELS = {"particles.n": "N", "sph.h_over_dx": "h/dx", "particles.eta": "eta", "sph.kernel": "kernel",
           "sph.laplacian": "laplacian", "boundary.method": "boundary", "particles.distribution": "distribution",
-          "method": "method"}
+          "method": "method", "fd.order": "FD order", "sph.neighbour_search": "search"}
 TARGETS = (1e-1, 1e-2, 1e-3, 1e-4, 1e-5)
 #: A series whose last observed order is below this has reached its error floor.
 FLOOR_ORDER = 0.3
@@ -88,9 +88,25 @@ def series_of(pts, keys, along):
         name = ", ".join(f"{label(k)}={fmt_value(k, p['values'][k])}" for k in others
                          if k in p["values"] and k != "method")
         if p["method"] == "fd":
-            name = "FD reference"
+            name = fd_label(p)
         groups.setdefault(name or "all", []).append(p)
     return groups
+
+
+def fd_label(p):
+    """The series name of an FD reference point: by order when the study sweeps FD orders."""
+    order = p["values"].get("fd.order")
+    return "FD reference" if order is None else f"FD order {order}"
+
+
+def non_monotone(c):
+    """Whether a series' error rises anywhere as N grows (a pairwise order below zero).
+
+    A falling-then-rising error is not convergence: on the lattice it is typically an error
+    cancellation at one resolution (the plain Laplacians' lattice error changes sign with h/dx),
+    and a target it "reaches" there is not reached by refining.
+    """
+    return any(o < 0.0 for o in c["pairwise"])
 
 
 def observed_orders(dx, err):
@@ -134,18 +150,37 @@ def convergence(study, pts):
     return out
 
 
-def findings(pts):
+def flagged_series(study, pts):
+    """Labels of the series whose error is not monotone in N (see :func:`non_monotone`)."""
+    return sorted(name for name, c in convergence(study, pts).items() if non_monotone(c))
+
+
+def findings(pts, skip=()):
     """For each error target, the cheapest configuration (smallest mean wall time) that reaches it.
 
-    A configuration reaches a target when its worst error over seeds is at or below it.
-    Returns a list of ``(target, point or None)``.
+    A configuration reaches a target when its worst error over seeds is at or below it.  Points
+    in ``skip`` (indices into ``pts``: the members of non-monotone series) are left out.
+    Returns a list of ``(target, point or None, cheapest FD point or None)``; the FD point is the
+    cheapest reference run (any order) that reaches the target.
     """
-    ok = [p for p in pts if p["status"] == "ok"]
+    ok = [p for i, p in enumerate(pts) if p["status"] == "ok" and i not in skip]
     out = []
     for t in TARGETS:
         hits = [p for p in ok if p["worst"] <= t]
-        out.append((t, min(hits, key=lambda p: p["time"]) if hits else None))
+        fd = [p for p in hits if p["method"] == "fd"]
+        out.append((t, min(hits, key=lambda p: p["time"]) if hits else None,
+                    min(fd, key=lambda p: p["time"]) if fd else None))
     return out
+
+
+def skipped_points(study, pts):
+    """Indices of the points in non-monotone series (left out of the findings)."""
+    flagged = set(flagged_series(study, pts))
+    if not flagged:
+        return set()
+    series = series_of(pts, study.varied, "particles.n")
+    members = {id(p) for name in flagged for p in series.get(name, [])}
+    return {i for i, p in enumerate(pts) if id(p) in members}
 
 
 def describe(p):
@@ -252,19 +287,30 @@ def report_text(study, records, command=None):
                   f"below {FLOOR_ORDER}.", ""]
         rows = []
         for name, c in conv.items():
-            rows.append([name, " → ".join(str(n) for n in c["N"]), " → ".join(f"{e:.2e}" for e in c["error"]),
+            rows.append([name + (" (not monotone)" if non_monotone(c) else ""),
+                         " → ".join(str(n) for n in c["N"]), " → ".join(f"{e:.2e}" for e in c["error"]),
                          ", ".join(f"{o:.2f}" for o in c["pairwise"]), f"{c['order']:.2f}",
                          f"{c['order_to_floor']:.2f}", "–" if c["floor"] is None else f"{c['floor']:.2e}"])
         lines += _table(["series", "N", "error", "pairwise orders", "order", "order to floor", "floor"], rows)
     lines += stability_tables(study, pts)
+    flagged = flagged_series(study, pts) if conv else []
+    skip = skipped_points(study, pts) if conv else set()
     lines += ["", "## Findings", "",
               "The cheapest measured configuration (smallest mean total wall time on "
-              f"{_ranks(records)} rank(s)) whose error is at or below each target for every seed:", ""]
+              f"{_ranks(records)} rank(s)) whose error is at or below each target for every seed, and the "
+              "cheapest finite-difference reference run that reaches it:", ""]
     rows = []
-    for t, p in findings(pts):
+    for t, p, fd in findings(pts, skip):
+        ratio = "" if p is None or fd is None or fd["time"] <= 0 else f"{p['time'] / fd['time']:.2f}"
         rows.append([f"{t:.0e}", "not reached" if p is None else describe(p),
-                     "" if p is None else f"{p['worst']:.2e}", "" if p is None else f"{p['time']:.3f}"])
-    lines += _table(["target", "configuration", "error", "time [s]"], rows)
+                     "" if p is None else f"{p['worst']:.2e}", "" if p is None else f"{p['time']:.3f}",
+                     "not reached" if fd is None else f"{fd_label(fd)}, N = {fd['N']} ({fd['time']:.3f} s)",
+                     ratio])
+    lines += _table(["target", "configuration", "error", "time [s]", "cheapest FD", "time / FD time"], rows)
+    if flagged:
+        lines += ["", "Left out of the findings: series whose error is not monotone in N (it rises somewhere "
+                  "as N grows; on the lattice typically an error cancellation at one resolution, not "
+                  "convergence): " + "; ".join(f"**{name}**" for name in flagged) + "."]
     if bad:
         lines += ["", "## Runs that did not succeed", ""]
         lines += _table(["index", "values", "status", "message"],
@@ -290,6 +336,10 @@ def write_report(study, records, argv=None, command=None):
     pts = points(study, records)
     atomic_write_json(os.path.join(study.out_dir, "analysis.json"),
                       {"convergence": convergence(study, pts),
-                       "findings": [{"target": t, "values": None if p is None else p["values"],
-                                     "error": None if p is None else p["worst"],
-                                     "time": None if p is None else p["time"]} for t, p in findings(pts)]})
+                       "non_monotone": flagged_series(study, pts),
+                      "findings": [{"target": t, "values": None if p is None else p["values"],
+                                    "error": None if p is None else p["worst"],
+                                    "time": None if p is None else p["time"],
+                                    "fd": None if fd is None else {"values": fd["values"], "time": fd["time"],
+                                                                   "error": fd["worst"]}}
+                                   for t, p, fd in findings(pts, skipped_points(study, pts))]})

@@ -14,6 +14,7 @@
     values = { "sph.h_over_dx" = [1.2, 1.5, 2.0], "particles.n" = [[16, 16], [32, 32]] }
     seeds = [1, 2, 3]                  # optional: particles.seed, repeated for random sets only
     reference = true                   # optional: one method = "fd" solve per distinct particles.n
+                                       # (true: the base case's fd.order; [2, 4, 6]: one per order)
     [output]
     dir = "out/studies/h_over_dx"      # --out DIR overrides
 
@@ -175,8 +176,15 @@ class Study:
             if "particles.seed" in self.values:
                 raise CaseError("sweep.seeds: particles.seed is also in sweep.values; give one of them")
         self.reference = sweep.get("reference", False)
-        if not isinstance(self.reference, bool):
-            raise CaseError(f"sweep.reference: expected true or false, got {self.reference!r}")
+        if isinstance(self.reference, list):
+            from .fd import ORDERS
+            if not self.reference or any(isinstance(o, bool) or o not in ORDERS for o in self.reference) \
+                    or len(set(self.reference)) != len(self.reference):
+                raise CaseError(f"sweep.reference: expected true, false or a list of distinct FD orders "
+                                f"({', '.join(map(str, ORDERS))}), got {self.reference!r}")
+        elif not isinstance(self.reference, bool):
+            raise CaseError(f"sweep.reference: expected true, false or a list of FD orders such as [2, 4, 6], "
+                            f"got {self.reference!r}")
 
         out = raw.get("output", {})
         _require_table("output", out)
@@ -246,10 +254,14 @@ class Study:
         if self.reference:
             if not ns:
                 raise CaseError("sweep.reference: no valid run to take particles.n from")
+            fd = {"method": "fd", "particles.distribution": "uniform", "particles.eta": 0.0}
             for n in ns:
-                values = {"method": "fd", "particles.n": n}
-                add(values, None, {"method": "fd", "particles.distribution": "uniform", "particles.eta": 0.0,
-                                   "particles.n": n})
+                if self.reference is True:
+                    add({"method": "fd", "particles.n": n}, None, {**fd, "particles.n": n})
+                    continue
+                for order in self.reference:
+                    values = {"method": "fd", "fd.order": order, "particles.n": n}
+                    add(values, None, {**fd, **values})
         return runs
 
     @property

@@ -343,3 +343,54 @@ def test_moment_system_study_shows_consistency_is_not_stability(comm, mpi_tmp_pa
     assert orders["eta=0, laplacian=cspm"][0] < 0.5 and orders["eta=0, laplacian=cspm"][2] is not None
     assert orders["eta=0.4999, laplacian=fatehi_manzari"][0] >= 1.8
     assert orders["eta=0.4999, laplacian=fpm"][2] is not None          # not converging: a floor is reported
+
+
+@pytest.mark.mpi
+def test_fd_orders_as_references_and_the_labelled_pareto_plot(comm, mpi_tmp_path):
+    from sphpoisson.study import Study, run_study
+    text = f"""
+[base]
+case = "{POISSON}"
+set = {{ "diagnostics.consistency" = false }}
+[sweep]
+values = {{ "sph.laplacian" = ["mcg", "mea"], "particles.n" = [14, 28] }}
+reference = [2, 4, 6]
+"""
+    path = comm.bcast(_study(mpi_tmp_path, text) if comm.rank == 0 else None)
+    comm.Barrier()
+    study = Study(path, out_dir=str(mpi_tmp_path / "orders"))
+    assert len(study.runs) == 4 + 2 * 3
+    run_study(comm, study, say=lambda *a: None)
+    if comm.rank != 0:
+        return
+    out = mpi_tmp_path / "orders"
+    report = (out / "report.md").read_text()
+    orders = _orders(report)
+    assert abs(orders["FD order 2"][0] - 2.0) < 0.15
+    assert orders["FD order 4"][0] > 3.8 and orders["FD order 6"][0] > 5.5, orders
+    assert "cheapest FD" in report and "FD order" in report.split("## Findings")[1]
+    ink, img = _ink(out / "pareto.png")
+    assert _has_colour(img, (0.545, 0.0, 0.0), tol=0.06) > 30         # FD order 4, dark red
+    assert _has_colour(img, (1.0, 0.498, 0.498), tol=0.06) > 30        # FD order 6, light red
+    assert _has_colour(img, (1.0, 0.498, 0.055), tol=0.06) > 30        # the second SPH series, tab:orange
+
+
+def test_a_non_monotone_series_is_flagged_and_left_out_of_the_findings():
+    from types import SimpleNamespace
+    from sphpoisson.report import findings, flagged_series, skipped_points
+
+    def point(lap, n, err, t, method="sph"):
+        values = {"sph.laplacian": lap, "particles.n": n, "method": method}
+        return {"values": values, "method": method, "status": "ok", "N": n, "dx": 1.0 / n, "error": err,
+                "worst": err, "time": t, "seeds": [None]}
+    # "dip": a lattice cancellation at N = 32 (error falls, then rises again); "steady" converges.
+    pts = [point("dip", 16, 2e-2, 0.1), point("dip", 32, 5e-4, 0.2), point("dip", 64, 4e-3, 0.8),
+           point("steady", 16, 3e-2, 0.1), point("steady", 32, 8e-3, 0.3), point("steady", 64, 2e-3, 1.0)]
+    study = SimpleNamespace(varied=["sph.laplacian", "particles.n"])
+    assert flagged_series(study, pts) == ["laplacian=dip"]
+    skip = skipped_points(study, pts)
+    assert skip == {0, 1, 2}
+    by_target = {t: p for t, p, _ in findings(pts, skip)}
+    assert by_target[1e-2]["values"]["sph.laplacian"] == "steady"
+    assert by_target[1e-3] is None                       # only the cancellation reached it
+    assert {t: p for t, p, _ in findings(pts)}[1e-3]["values"]["sph.laplacian"] == "dip"
