@@ -270,6 +270,58 @@ def read_pvd(path):
             for d in root.iterfind("Collection/DataSet")]
 
 
+PARAVIEW_STATE = '''"""ParaView view of this run: colour by u and by error, side by side.
+
+Open it with ``paraview --script=view.py``, or render it without a display with
+``pvpython view.py --save`` (writes view_u.png and view_error.png next to this file).
+Written by sphpoisson; the run's directory is found from this file, or from the path it was
+written to.
+"""
+import os
+import sys
+
+from paraview.simple import (AssignViewToLayout, ColorBy, CreateLayout, CreateView, GetColorTransferFunction,
+                             PVDReader, Render, ResetCamera, SaveScreenshot, SetActiveView, Show)
+
+WRITTEN_TO = {directory!r}
+here = os.path.dirname(os.path.abspath(__file__)) if "__file__" in globals() else WRITTEN_TO
+if not os.path.exists(os.path.join(here, "solution.pvd")):
+    here = WRITTEN_TO
+reader = PVDReader(registrationName="solution", FileName=os.path.join(here, "solution.pvd"))
+layout = CreateLayout("sphpoisson")
+views = {{}}
+for array in ("u", "error"):
+    view = CreateView("RenderView")
+    AssignViewToLayout(view=view, layout=layout)
+    SetActiveView(view)
+    shown = Show(reader, view)
+    shown.SetRepresentationType("Points")
+    shown.PointSize = 3.0
+    ColorBy(shown, ("POINTS", array))
+    shown.RescaleTransferFunctionToDataRange(True, False)
+    shown.SetScalarBarVisibility(view, True)
+    GetColorTransferFunction(array).ApplyPreset("Cool to Warm" if array == "error" else "Viridis (matplotlib)", True)
+    view.InteractionMode = "{mode}"
+    ResetCamera(view)
+    Render(view)
+    views[array] = view
+if "--save" in sys.argv:
+    for array, view in views.items():
+        SaveScreenshot(os.path.join(here, f"view_{{array}}.png"), view, ImageResolution=[800, 700])
+'''
+
+
+def write_paraview_state(path, final_dir, dim):
+    """Write ``view.py``, the ParaView Python state of a run (see :data:`PARAVIEW_STATE`).
+
+    Not collective (rank 0 writes it).  ``final_dir`` is where the run's directory ends up (the
+    script looks there when it cannot locate itself); 1D and 2D runs open in the 2D interaction
+    mode.
+    """
+    text = PARAVIEW_STATE.format(directory=os.path.abspath(final_dir), mode="2D" if dim < 3 else "3D")
+    atomic_write_text(path, text)
+
+
 @contextlib.contextmanager
 def staged_output(comm, final_dir):
     """Build an output directory under a temporary name and publish it only on success.

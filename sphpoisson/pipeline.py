@@ -548,6 +548,11 @@ def run(comm, case, out_dir=None, argv=None, t_start=None):
         if case["output"]["vtu"]:
             output.write_pvtu(comm, str(stage_dir), "solution", fields["points"], fields["arrays"])
             files = ["solution.pvtu", "solution.pvd", "solution/"]
+            if {"u", "error"} <= set(fields["arrays"]):
+                if comm.Get_rank() == 0:
+                    output.write_paraview_state(os.path.join(str(stage_dir), "view.py"), final_dir,
+                                                case["domain"]["dim"])
+                files.append("view.py")
         # "output" in the summary: the field files (the summary itself is written after).
         timer.seconds["output"] = time.perf_counter() - t_out
         local = np.array([timer.seconds.get(k, 0.0) for k in stages])

@@ -212,3 +212,26 @@ def test_atomic_write_json_numpy_round_trip(comm, mpi_tmp_path):
     atomic_write_text(path, "replaced")
     assert path.read_text() == "replaced"
     assert not list(mpi_tmp_path.glob(f".summary_{comm.rank}.json.*"))
+
+
+@pytest.mark.mpi
+@pytest.mark.parametrize("method", ["sph", "fd"])
+def test_every_solve_writes_a_paraview_state(comm, mpi_tmp_path, method):
+    import ast
+    import shutil
+    import subprocess
+    from sph_helpers import case_with
+    from sphpoisson.pipeline import run
+    out = mpi_tmp_path / f"view_{method}"
+    summary = run(comm, case_with("particles.n=[12,12]", f"method={method}"), out_dir=str(out))
+    assert "view.py" in summary["files"]
+    text = (out / "view.py").read_text()
+    ast.parse(text)                                        # valid Python
+    assert "solution.pvd" in text and '("u", "error")' in text and repr(str(out.resolve())) in text
+    comm.Barrier()
+    pvpython = shutil.which("pvpython")
+    if pvpython is None or comm.rank != 0:
+        return                                             # rendered only where ParaView is installed
+    subprocess.run([pvpython, str(out / "view.py"), "--save"], check=True, timeout=300)
+    for array in ("u", "error"):
+        assert (out / f"view_{array}.png").stat().st_size > 1000
