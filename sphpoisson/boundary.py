@@ -333,7 +333,50 @@ def boundary_links(case, cond, domain, held, unknown, layer, dx):
         xn = x[neumann]
         ext = _extrapolated(cond, domain, xn, part[neumann], held.kind[n_idx], layer["x"], layer["unknown"], dx)
         links = links.replaced(n_idx, ext)
+        if case["boundary"].get("neumann") == "compact6":
+            found, c6 = compact6_links(cond, domain, xn, part[neumann], layer["x"], layer["unknown"], dx)
+            links = links.replaced(n_idx[found], c6)
     return links
+
+
+#: Lattice sites inward from the wall in the ``compact6`` closure (degree 6 with the flux).
+COMPACT6_SITES = 6
+
+
+def compact6_links(cond, domain, x, part, layer_x, layer_unknown, dx):
+    """Neumann links of boundary particles on a lattice: the sixth-order one-sided closure.
+
+    Along the wall normal through a boundary particle at depth ``delta`` beyond the wall (0 for a
+    particle on it), the polynomial of degree 6 through the interior lattice values at depths
+    ``-(m + 1/2) dx`` (m = 0..5) and the wall's normal derivative ``q`` gives its value (the
+    ghost polynomial of :func:`sphpoisson.fd.ghost_weights`, evaluated at the particle).  Our
+    reading of the study's compact sixth-order Neumann closure: sixth order along each
+    lattice line, with the flux as the closure datum.  Particles whose normal line does not run
+    through interior lattice sites (beyond a corner) keep the MLS links.  Not collective.
+
+    Returns ``(found, links)``: the mask of the particles closed this way and their links.
+    """
+    from scipy.spatial import cKDTree
+    from .fd import ghost_weights
+    foot, normal, _ = domain.closest(x)
+    q = cond.flux(part, foot, normal)
+    inner = layer_unknown >= 0
+    xs, us = layer_x[inner], layer_unknown[inner]
+    depth = np.maximum(domain.sdf(x), 0.0) / dx                       # cells beyond the wall
+    m = np.arange(COMPACT6_SITES) + 0.5
+    sites = foot[:, None, :] - (m[None, :, None] * dx) * normal[:, None, :]        # (n, 6, d)
+    dist, idx = cKDTree(xs).query(sites.reshape(-1, x.shape[1]), distance_upper_bound=1e-6 * dx)
+    idx = idx.reshape(len(x), COMPACT6_SITES)
+    found = np.all(np.isfinite(dist.reshape(len(x), COMPACT6_SITES)), axis=1)
+    scale = np.zeros((len(x), COMPACT6_SITES))
+    offset = np.zeros(len(x))
+    # One polynomial per distinct depth (a lattice has a handful: the dummy layers, the wall).
+    for s in np.unique(np.round(depth[found], 9)):
+        rows = found & (np.abs(depth - s) < 1e-9)
+        cells, wall = ghost_weights(COMPACT6_SITES, "neumann", at=-s)
+        scale[rows] = cells
+        offset[rows] = wall * (-dx * q[rows])                         # du/ds, s inward in cells
+    return found, Links.padded(us[np.where(found[:, None], idx, 0)][found], scale[found], offset[found])
 
 
 # --------------------------------------------------------------------------------------------

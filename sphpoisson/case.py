@@ -322,6 +322,7 @@ SCHEMA = {
     "boundary.layers": (0, _integer(0, 64)),
     "boundary.periodic": ([], _periodic),
     "boundary.conditions": ({}, _conditions),
+    "boundary.neumann": ("mls", _string({"mls", "compact6"})),
     "problem.exact": (None, _expression),
     "problem.source": (None, _expression),
     "solver.rtol": (1e-8, _number(0.0, 1.0, lo_open=True, hi_open=True)),
@@ -481,6 +482,17 @@ def _cross_checks(case, flat):
     neumann = [p for p, c in conds.items() if c["type"] == "neumann"]
     if case["method"] == "fd":
         _fd_checks(case, neumann)
+    if case["boundary"]["neumann"] == "compact6" and case["method"] == "sph":
+        if case["domain"]["shape"] != "box" or p["distribution"] != "uniform":
+            _fail("boundary.neumann", "\"compact6\" closes lattice-aligned walls: it needs domain.shape = "
+                  "\"box\" and particles.distribution = \"uniform\"")
+        n_min = 2 * 7
+        if min(p["n"]) < n_min:
+            _fail("boundary.neumann", f"\"compact6\" uses 6 lattice sites inward from each wall: it needs "
+                  f"particles.n >= {n_min} per axis (got {p['n']})")
+        dx = [(b[1] - b[0]) / m for b, m in zip(case["domain"]["box"], p["n"])]
+        if max(dx) - min(dx) > 1e-12 * max(dx):
+            _fail("boundary.neumann", "\"compact6\" needs the same lattice spacing on every axis")
     n_total = math.prod(p["n"])
     if n_total < 2:
         _fail("particles.n", f"needs at least 2 particles in all (got {p['n']})")

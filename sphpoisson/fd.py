@@ -109,8 +109,8 @@ def stencil(order, dx):
     return offsets, np.array([table[tuple(o)] for o in offsets])
 
 
-def ghost_weights(q, datum):
-    """Weights of a ghost at ``s = -1/2`` (cell units, wall at ``s = 0``) on its polynomial.
+def ghost_weights(q, datum, at=-0.5):
+    """Weights of a ghost at ``s = at`` (cell units, wall at ``s = 0``) on its polynomial.
 
     Parameters
     ----------
@@ -120,6 +120,9 @@ def ghost_weights(q, datum):
         The wall datum the polynomial also matches: the value at ``s = 0``, the derivative
         ``du/ds`` at ``s = 0`` (``s`` in cell units, pointing inward), or none (then ``q``
         cells fix a polynomial of degree ``q - 1``).
+    at : float
+        Where the polynomial is evaluated (default: the ghost cell centre ``-1/2``; the SPH
+        ``compact6`` closure evaluates it at each boundary particle's depth).
 
     Returns
     -------
@@ -137,7 +140,7 @@ def ghost_weights(q, datum):
     elif datum == "neumann":
         rows.append((powers == 1).astype(float)[None, :])
     V = np.vstack(rows)                                   # conditions x coefficients
-    target = (-0.5) ** powers
+    target = float(at) ** powers
     w = np.linalg.solve(V.T, target)                      # p(-1/2) = w . data
     return w[:q], (float(w[q]) if datum else 0.0)
 

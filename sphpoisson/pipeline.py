@@ -83,7 +83,8 @@ def build_particles(comm, case, timer, exact=None):
         n_images = 0
         if need_layer:
             layer = boundary.gather_layer(comm, part, walls, domain, [("x", "y", "z").index(a) for a in periodic],
-                                          2.0 * radius + 2.0 * lattice.spacing)
+                                          max(2.0 * radius + 2.0 * lattice.spacing,
+                                              (boundary.COMPACT6_SITES + 1.0) * lattice.spacing))
         else:
             layer = None
         links = _guard(comm, lambda: boundary.boundary_links(case, cond, walls, held, unknown, layer, lattice.spacing))

@@ -348,3 +348,29 @@ def test_links_take_replace_concat_agree_with_a_dense_reference():
     both = Links.concat([links, other])
     assert np.allclose(dense(both), np.r_[want, dense(other)])
     assert np.array_equal(Links.interior(np.array([4, -1, 2])).own, [4, -1, 2])
+
+
+NEUMANN_EXP = ('problem.exact="exp(x)*cos(2*y) + x*y"', 'problem.source="-3*exp(x)*cos(2*y)"',
+               'boundary.conditions.ymin={type="neumann"}', 'boundary.conditions.xmax={type="neumann"}')
+
+
+@pytest.mark.parametrize("laplacian", ["fatehi_manzari", "mea"])
+def test_compact6_neumann_closure_beats_the_mls_links_on_the_lattice(laplacian):
+    # Dummy walls, two Neumann sides: the sixth-order one-sided closure along the lattice lines
+    # was measured 1.4-1.5x more accurate than the quadratic MLS links at every N (same order:
+    # the interior's second order dominates).
+    ns = [16, 32, 64]
+    mls = errors(ns, "boundary.method=dummy", f"sph.laplacian={laplacian}", *NEUMANN_EXP)
+    c6 = errors(ns, "boundary.method=dummy", f"sph.laplacian={laplacian}", "boundary.neumann=compact6", *NEUMANN_EXP)
+    assert np.all(c6 < 0.85 * mls), (c6, mls)
+    if laplacian == "fatehi_manzari":
+        assert np.all(orders(c6) > 1.9), orders(c6)
+
+
+def test_compact6_needs_a_lattice():
+    from sphpoisson.case import resolve
+    from sphpoisson.errors import CaseError
+    raw = {"problem": {"exact": "x", "source": "0"}, "boundary": {"neumann": "compact6"},
+           "particles": {"distribution": "perturbed", "eta": 0.2, "n": 32}}
+    with pytest.raises(CaseError, match="boundary.neumann: \"compact6\" closes lattice-aligned walls"):
+        resolve(raw)
