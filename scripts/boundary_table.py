@@ -51,6 +51,44 @@ def run(comm, name, method, eta, n, lap):
         return {"refused": str(exc)}
 
 
+#: Written after the generated tables: figures measured once (they need the lattice-only
+#: closure and are asserted by tests/test_boundary.py), not re-measured by this script.
+NEUMANN_CLOSURES = """
+## Neumann walls on the lattice: the compact sixth-order closure against the MLS links
+
+`boundary.neumann = "compact6"` (our reading of the reference study's sixth-order compact
+differences for the Neumann condition): a boundary particle carrying Neumann data takes the value
+of the degree-6 polynomial, along its wall normal, through the six interior lattice sites inward
+and the wall's normal derivative (`sphpoisson.boundary.compact6_links`); the default `"mls"`
+takes a quadratic moving-least-squares value at its mirror point plus 2 delta q.  It applies to
+the particles that carry Neumann links (dummy layers, the ghost1 wall layer); ghost2 images keep
+their mirror rule, and particles beyond a corner, whose normal line runs outside the box, keep
+the MLS links.  It needs the lattice (`particles.distribution = "uniform"`) on a box.
+
+Measured (u = e^x cos 2y + xy on the unit square, Neumann on y = 0 and x = 1, Dirichlet
+elsewhere, cubic spline, h = 1.3 dx, rtol 1e-12; `tests/test_boundary.py` asserts the first two
+rows' ratio):
+
+| Laplacian, treatment | closure | N = 16 | N = 32 | N = 64 | orders |
+|---|---|---|---|---|---|
+| fatehi_manzari, dummy | mls | 4.09e-03 | 1.02e-03 | 2.55e-04 | 2.00, 2.00 |
+| fatehi_manzari, dummy | compact6 | 2.66e-03 | 6.64e-04 | 1.66e-04 | 2.00, 2.00 |
+| mea, dummy | mls | 4.18e-03 | 1.10e-03 | 3.34e-04 | 1.92, 1.72 |
+| mea, dummy | compact6 | 2.74e-03 | 7.45e-04 | 2.46e-04 | 1.88, 1.60 |
+| fatehi_manzari, ghost1 | mls | 2.45e-04 | 1.40e-04 | 4.51e-05 | 0.81, 1.63 |
+| fatehi_manzari, ghost1 | compact6 | 3.12e-04 | 1.17e-04 | 3.70e-05 | 1.41, 1.66 |
+| mea, ghost1 | mls | 1.04e-01 | 1.21e-01 | 1.30e-01 | not convergent |
+| mea, ghost1 | compact6 | 1.96e-01 | 2.16e-01 | 2.26e-01 | not convergent |
+
+What it shows: with dummy walls the sixth-order closure is 1.4-1.5 times more accurate than the
+MLS links at every N, at the same order (the interior Laplacian's second order dominates); with
+the wall layer of ghost1 it helps the corrected Laplacian and not MEA, whose truncated support
+does not converge with either closure.  Types I and II combined (`ghost12`, the wall layer plus
+the mirror images) converge at first order only, worse than the images alone: the wall layer is
+volume the images already account for (`tests/test_boundary.py`).
+"""
+
+
 def main():
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--n", type=int, nargs=2, default=[32, 64], help="two resolutions (particles per side)")
@@ -102,6 +140,7 @@ def main():
               "dummy and ghost2, and the Neumann walls of ghost1 (one-sided rule), ghost2 (mirror) and dummy "
               "(MLS mirror value). `none` imposes no Neumann data at all: with a corrected Laplacian nothing then "
               "ties the rows at a Neumann wall to the flux, and the table shows whether GMRES still converges.", ""]
+    lines += NEUMANN_CLOSURES.splitlines()
     os.makedirs(args.out, exist_ok=True)
     with open(os.path.join(args.out, "boundary.md"), "w") as fh:
         fh.write("\n".join(lines) + "\n")

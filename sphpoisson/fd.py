@@ -25,7 +25,12 @@ is the antisymmetric ghost ``2 g - u_0`` and the Neumann ghost ``u_0 + dx q_n``)
 two or three walls (the corners of the 9/19/27-point stencils) is extrapolated along its first
 such axis from ``q + 1`` ghosts beyond the remaining walls, with no wall datum (the datum would
 lie outside the box).  Order 2 changes only the diagonal and the right-hand side, so its matrix
-stays symmetric (CG); orders 4 and 6 are not symmetric (GMRES).  At least one wall must be
+stays symmetric (CG); orders 4 and 6 are not symmetric: GMRES, right-preconditioned by
+BoomerAMG built on the second-order matrix of the same walls (AMG on the compact matrices
+themselves, whose wall rows are far from an M-matrix, stalls in 3D).  The closure polynomials
+(``q`` = 5, 6) were chosen by measurement: ``q = order`` for order 4 left a pre-asymptotic
+cancellation between wall and interior errors (3.70 then 3.84 on sin(pi x) sin(pi y)); at least
+``2 (q + 1)`` cells per axis keep the two walls' polynomials apart.  At least one wall must be
 Dirichlet (a pure Neumann problem has no unique solution).
 
 The system is assembled as ``A = -V L_h``, ``b = -V (rhs - wall terms)`` with the cell volume

@@ -140,7 +140,7 @@ def pareto(study, pts, path):
     by_series = series_of(sph, study.varied, "particles.n") if "particles.n" in study.varied else \
         {describe_values(p): [p] for p in sph}
     for k, (name, ps) in enumerate(by_series.items()):
-        ps = sorted(ps, key=lambda p: p["time"])
+        ps = sorted(ps, key=lambda p: (p["N"] or 0, p["time"]))        # through the resolutions
         ax.loglog([p["time"] for p in ps], [p["error"] for p in ps], "o-", color=SERIES_COLOURS[k % len(SERIES_COLOURS)],
                   ms=4, lw=1, label=name)
     if sph:
@@ -152,7 +152,7 @@ def pareto(study, pts, path):
         ax.loglog([p["time"] for p in front], [p["error"] for p in front], "--", color="black", lw=1.5,
                   label="SPH Pareto front")
     for name, ps in series_of(fd, ["particles.n", "method"], "particles.n").items():
-        ps = sorted(ps, key=lambda p: p["time"])
+        ps = sorted(ps, key=lambda p: (p["N"] or 0, p["time"]))
         order = ps[0]["values"].get("fd.order", 2)
         colour, marker = FD_STYLE.get(order, FD_STYLE[2])
         ax.loglog([p["time"] for p in ps], [p["error"] for p in ps], marker + "-", color=colour, ms=7, lw=1.5,

@@ -99,14 +99,20 @@ def fd_label(p):
     return "FD reference" if order is None else f"FD order {order}"
 
 
+#: A series whose error climbs above this multiple of the best error it had reached at a
+#: coarser N is not monotone (smaller rises are the noise of a series at its floor).
+RISE_FACTOR = 1.5
+
+
 def non_monotone(c):
-    """Whether a series' error rises anywhere as N grows (a pairwise order below zero).
+    """Whether a series' error rises, as N grows, above :data:`RISE_FACTOR` times its best so far.
 
     A falling-then-rising error is not convergence: on the lattice it is typically an error
     cancellation at one resolution (the plain Laplacians' lattice error changes sign with h/dx),
     and a target it "reaches" there is not reached by refining.
     """
-    return any(o < 0.0 for o in c["pairwise"])
+    err = c["error"]                                   # in the order of increasing N
+    return any(e > RISE_FACTOR * min(err[:k]) for k, e in enumerate(err) if k)
 
 
 def observed_orders(dx, err):
@@ -160,14 +166,17 @@ def findings(pts, skip=()):
 
     A configuration reaches a target when its worst error over seeds is at or below it.  Points
     in ``skip`` (indices into ``pts``: the members of non-monotone series) are left out.
-    Returns a list of ``(target, point or None, cheapest FD point or None)``; the FD point is the
-    cheapest reference run (any order) that reaches the target.
+    Returns a list of ``(target, point or None, cheapest FD point or None)``: the point is the
+    cheapest SPH configuration when the study has SPH runs (the FD reference is what it is
+    compared with, not a candidate), and the FD point the cheapest reference run (any order)
+    that reaches the target.
     """
     ok = [p for i, p in enumerate(pts) if p["status"] == "ok" and i not in skip]
+    candidates = [p for p in ok if p["method"] != "fd"] or ok
     out = []
     for t in TARGETS:
-        hits = [p for p in ok if p["worst"] <= t]
-        fd = [p for p in hits if p["method"] == "fd"]
+        hits = [p for p in candidates if p["worst"] <= t]
+        fd = [p for p in ok if p["method"] == "fd" and p["worst"] <= t]
         out.append((t, min(hits, key=lambda p: p["time"]) if hits else None,
                     min(fd, key=lambda p: p["time"]) if fd else None))
     return out
@@ -298,7 +307,8 @@ def report_text(study, records, command=None):
     lines += ["", "## Findings", "",
               "The cheapest measured configuration (smallest mean total wall time on "
               f"{_ranks(records)} rank(s)) whose error is at or below each target for every seed, and the "
-              "cheapest finite-difference reference run that reaches it:", ""]
+              "cheapest finite-difference reference run (any order) that reaches it on the same ranks; "
+              "the last column is how many times longer the configuration takes than that FD solve:", ""]
     rows = []
     for t, p, fd in findings(pts, skip):
         ratio = "" if p is None or fd is None or fd["time"] <= 0 else f"{p['time'] / fd['time']:.2f}"
@@ -308,9 +318,10 @@ def report_text(study, records, command=None):
                      ratio])
     lines += _table(["target", "configuration", "error", "time [s]", "cheapest FD", "time / FD time"], rows)
     if flagged:
-        lines += ["", "Left out of the findings: series whose error is not monotone in N (it rises somewhere "
-                  "as N grows; on the lattice typically an error cancellation at one resolution, not "
-                  "convergence): " + "; ".join(f"**{name}**" for name in flagged) + "."]
+        lines += ["", "Left out of the findings: series whose error is not monotone in N (it rises above "
+                  f"{RISE_FACTOR:g} times the best error it had reached at a coarser N; on the lattice typically "
+                  "an error cancellation at one resolution, not convergence): "
+                  + "; ".join(f"**{name}**" for name in flagged) + "."]
     if bad:
         lines += ["", "## Runs that did not succeed", ""]
         lines += _table(["index", "values", "status", "message"],

@@ -242,6 +242,10 @@ def solve(comm, A, b, solver_case, symmetric, prefix="sph_", nullspace=None, kee
     ksp.setOperators(A)
     ksp_type = solver_case.get("ksp_type", "auto")
     ksp.setType(("cg" if symmetric else "gmres") if ksp_type == "auto" else ksp_type)
+    if preconditioner is not None and ksp.getType() in ("gmres", "fgmres", "lgmres"):
+        # Preconditioned by another matrix, left preconditioning would stop on |P^-1 r|, which
+        # can be orders of magnitude below |r|: the right-preconditioned residual is the true one.
+        ksp.setPCSide(PETSc.PC.Side.RIGHT)
     pc = ksp.getPC()
     pc.setType(solver_case.get("pc_type", "hypre"))
     if pc.getType() == "hypre":
