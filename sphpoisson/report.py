@@ -296,11 +296,15 @@ def report_text(study, records, command=None):
                   f"below {FLOOR_ORDER}.", ""]
         rows = []
         for name, c in conv.items():
-            rows.append([name + (" (not monotone)" if non_monotone(c) else ""),
-                         " → ".join(str(n) for n in c["N"]), " → ".join(f"{e:.2e}" for e in c["error"]),
+            rows.append([name, " → ".join(str(n) for n in c["N"]), " → ".join(f"{e:.2e}" for e in c["error"]),
                          ", ".join(f"{o:.2f}" for o in c["pairwise"]), f"{c['order']:.2f}",
                          f"{c['order_to_floor']:.2f}", "–" if c["floor"] is None else f"{c['floor']:.2e}"])
         lines += _table(["series", "N", "error", "pairwise orders", "order", "order to floor", "floor"], rows)
+        rising = [name for name, c in conv.items() if non_monotone(c)]
+        if rising:
+            lines += ["", "Not monotone in N (the error climbs above "
+                      f"{RISE_FACTOR:g} times the best it had reached at a coarser N, so its orders are "
+                      "not convergence): " + "; ".join(f"**{name}**" for name in rising) + "."]
     lines += stability_tables(study, pts)
     flagged = flagged_series(study, pts) if conv else []
     skip = skipped_points(study, pts) if conv else set()
