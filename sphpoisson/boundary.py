@@ -26,6 +26,11 @@ Treatments (``boundary.method``, one entry of :data:`REGISTRY` each):
   apply the rules in succession (sph-corrections-bc-poisson.md §4.3).  Curved walls mirror
   along the normal; at the L-shape's re-entrant corner each outside point gets the image from
   its nearest wall only (see :mod:`sphpoisson.domain`).
+* ``ghost12`` - types I and II together, as Liu & Liu's codes use them: the wall layer of
+  ``ghost1`` and the mirror images of ``ghost2`` (images of interior particles only, so no image
+  falls on a wall particle).  Our reading of "combined": both sets enter the sums, each with
+  its own rule; the wall particles then sit where the images' antisymmetric rule has its
+  fixed point, so the two agree there.
 * ``dummy`` - fixed lattice layers outside the walls covering the support (kind ``DUMMY``).
   Dirichlet: the condition's value at the dummy's own position (exact data); Neumann: the value
   at the dummy's mirror point plus ``2 delta q`` (``delta`` its distance beyond the wall), the
@@ -47,6 +52,7 @@ import math
 
 import numpy as np
 
+from .neighbours import concatenated_ranges as _ranges
 from .particles import DUMMY, IMAGE, INTERIOR, PINNED, WALL, Particles
 
 
@@ -104,16 +110,6 @@ class Conditions:
 # --------------------------------------------------------------------------------------------
 # Links
 # --------------------------------------------------------------------------------------------
-
-
-def _ranges(starts, counts):
-    """The concatenated index ranges ``[starts[k], starts[k] + counts[k])``."""
-    counts = np.asarray(counts, dtype=np.int64)
-    total = int(counts.sum())
-    if total == 0:
-        return np.zeros(0, dtype=np.int64)
-    first = np.cumsum(counts) - counts                     # position of each range's start
-    return np.repeat(np.asarray(starts, dtype=np.int64) - first, counts) + np.arange(total, dtype=np.int64)
 
 
 class Links:
@@ -337,7 +333,50 @@ def boundary_links(case, cond, domain, held, unknown, layer, dx):
         xn = x[neumann]
         ext = _extrapolated(cond, domain, xn, part[neumann], held.kind[n_idx], layer["x"], layer["unknown"], dx)
         links = links.replaced(n_idx, ext)
+        if case["boundary"].get("neumann") == "compact6":
+            found, c6 = compact6_links(cond, domain, xn, part[neumann], layer["x"], layer["unknown"], dx)
+            links = links.replaced(n_idx[found], c6)
     return links
+
+
+#: Lattice sites inward from the wall in the ``compact6`` closure (degree 6 with the flux).
+COMPACT6_SITES = 6
+
+
+def compact6_links(cond, domain, x, part, layer_x, layer_unknown, dx):
+    """Neumann links of boundary particles on a lattice: the sixth-order one-sided closure.
+
+    Along the wall normal through a boundary particle at depth ``delta`` beyond the wall (0 for a
+    particle on it), the polynomial of degree 6 through the interior lattice values at depths
+    ``-(m + 1/2) dx`` (m = 0..5) and the wall's normal derivative ``q`` gives its value (the
+    ghost polynomial of :func:`sphpoisson.fd.ghost_weights`, evaluated at the particle).  Our
+    reading of the study's compact sixth-order Neumann closure: sixth order along each
+    lattice line, with the flux as the closure datum.  Particles whose normal line does not run
+    through interior lattice sites (beyond a corner) keep the MLS links.  Not collective.
+
+    Returns ``(found, links)``: the mask of the particles closed this way and their links.
+    """
+    from scipy.spatial import cKDTree
+    from .fd import ghost_weights
+    foot, normal, _ = domain.closest(x)
+    q = cond.flux(part, foot, normal)
+    inner = layer_unknown >= 0
+    xs, us = layer_x[inner], layer_unknown[inner]
+    depth = np.maximum(domain.sdf(x), 0.0) / dx                       # cells beyond the wall
+    m = np.arange(COMPACT6_SITES) + 0.5
+    sites = foot[:, None, :] - (m[None, :, None] * dx) * normal[:, None, :]        # (n, 6, d)
+    dist, idx = cKDTree(xs).query(sites.reshape(-1, x.shape[1]), distance_upper_bound=1e-6 * dx)
+    idx = idx.reshape(len(x), COMPACT6_SITES)
+    found = np.all(np.isfinite(dist.reshape(len(x), COMPACT6_SITES)), axis=1)
+    scale = np.zeros((len(x), COMPACT6_SITES))
+    offset = np.zeros(len(x))
+    # One polynomial per distinct depth (a lattice has a handful: the dummy layers, the wall).
+    for s in np.unique(np.round(depth[found], 9)):
+        rows = found & (np.abs(depth - s) < 1e-9)
+        cells, wall = ghost_weights(COMPACT6_SITES, "neumann", at=-s)
+        scale[rows] = cells
+        offset[rows] = wall * (-dx * q[rows])                         # du/ds, s inward in cells
+    return found, Links.padded(us[np.where(found[:, None], idx, 0)][found], scale[found], offset[found])
 
 
 # --------------------------------------------------------------------------------------------
@@ -420,7 +459,7 @@ def build_images(case, cond, walls, domain, layer, radius, dx):
     """
     method = case["boundary"]["method"]
     parts, links = [], []
-    if method == "ghost2" and cond.present.any():
+    if mirrors(method) and cond.present.any():
         p, l = mirror_images(cond, walls, layer, radius)
         parts.append(p)
         links.append(l)
@@ -531,6 +570,9 @@ REGISTRY = {
     "ghost2": {"layers": _no_layers, "static": _nothing, "count": lambda *a: 0, "pins": False,
                "doc": "Liu & Liu type II: mirror images across the walls (antisymmetric for Dirichlet, "
                       "symmetric for Neumann, composed at corners)"},
+    "ghost12": {"layers": _no_layers, "static": _wall_particles, "count": _wall_count, "pins": False,
+                "doc": "Liu & Liu types I and II together: the wall layer of ghost1 and the mirror images "
+                       "of ghost2"},
     "dummy": {"layers": dummy_layers, "static": _dummy_particles, "count": _dummy_count, "pins": False,
               "doc": "fixed lattice layers outside the walls: exact Dirichlet data, Neumann extrapolated"},
 }
@@ -539,6 +581,16 @@ REGISTRY = {
 def names():
     """Names of the available boundary treatments."""
     return sorted(REGISTRY)
+
+
+def mirrors(method):
+    """Whether the treatment adds type II mirror images."""
+    return method in ("ghost2", "ghost12")
+
+
+def on_wall(method):
+    """Whether the treatment's static particles are type I particles on the (real) walls."""
+    return REGISTRY[method]["static"] is _wall_particles
 
 
 def layers(case, lattice, support_radius):
@@ -586,6 +638,8 @@ def is_symmetric(case, cond, domain):
         return not has_neumann
     if method == "ghost2":
         return domain.shape == "box"
+    if method == "ghost12":
+        return not has_neumann and domain.shape == "box"
     return True
 
 

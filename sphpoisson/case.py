@@ -103,6 +103,42 @@ def _string(choices=None, nonempty=False):
     return check
 
 
+def _choice_of_integers(choices):
+    def check(key, v, case):
+        if isinstance(v, bool) or not isinstance(v, int):
+            _fail(key, f"expected an integer, got {_describe(v)}")
+        if v not in choices:
+            _fail(key, f"must be one of {', '.join(map(str, choices))} (got {v})")
+        return v
+    check.json = {"type": "integer", "enum": list(choices)}
+    return check
+
+
+@_json(lambda: {"oneOf": [{"type": "boolean"}, {"type": "array", "minItems": 1, "uniqueItems": True,
+                                                "items": {"type": "string", "enum": list(_consistency_names())}}]})
+def _consistency(key, v, case):
+    """true / false, or a non-empty list of the residuals C_i^j to report."""
+    from .consistency import NAMES, RENAMED
+    if isinstance(v, bool):
+        return v
+    if not isinstance(v, list) or not v:
+        _fail(key, f"expected true, false or a non-empty array of {', '.join(NAMES)}, got {_describe(v)}")
+    for name in v:
+        if name in RENAMED:
+            _fail(key, f"{name!r} is the old name of {RENAMED[name]!r} (the reference study's C_i^j: "
+                  f"i the degree of the field, j the derivative; the names are now {', '.join(NAMES)})")
+        if name not in NAMES:
+            _fail(key, f"unknown residual {name!r}; choose from {', '.join(NAMES)}")
+    if len(set(v)) != len(v):
+        _fail(key, "lists a residual twice")
+    return list(v)
+
+
+def _consistency_names():
+    from .consistency import NAMES
+    return NAMES
+
+
 @_json({"type": "boolean"})
 def _boolean(key, v, case):
     if not isinstance(v, bool):
@@ -210,6 +246,11 @@ def _kernel_names():
 def _laplacian_names():
     from . import laplacian
     return laplacian.names()
+
+
+def _search_names():
+    from . import neighbours
+    return neighbours.names()
 
 
 def _operator_names():
@@ -329,10 +370,13 @@ SCHEMA = {
     "sph.h_over_dx": (1.3, _number(0.5, 4.0)),
     "sph.laplacian": ("mcg", _string(_laplacian_names)),
     "sph.regularization": (0.01, _number(0.0, 1.0, lo_open=True)),
+    "sph.neighbour_search": ("kdtree", _string(_search_names)),
+    "fd.order": (2, _choice_of_integers((2, 4, 6))),
     "boundary.method": ("dummy", _string(_boundary_names)),
     "boundary.layers": (0, _integer(0, 64)),
     "boundary.periodic": ([], _periodic),
     "boundary.conditions": ({}, _conditions),
+    "boundary.neumann": ("mls", _string({"mls", "compact6"})),
     "problem.exact": (None, _expression),
     "problem.source": (None, _expression),
     "solver.rtol": (1e-8, _number(0.0, 1.0, lo_open=True, hi_open=True)),
@@ -343,7 +387,7 @@ SCHEMA = {
     "solver.petsc": ({}, _petsc_table),
     "operators.field": (None, _expression),
     "operators.apply": (None, _operator_list),
-    "diagnostics.consistency": (True, _boolean),
+    "diagnostics.consistency": (True, _consistency),
     "output.dir": (None, _string(nonempty=True)),
     "output.vtu": (True, _boolean),
     "output.compression": ("none", _string({"none", "zlib", "lzma"})),
@@ -491,15 +535,44 @@ def _cross_checks(case, flat):
         _fail("task", "task = \"operators\" evaluates SPH operators; it needs method = \"sph\"")
     conds = case["boundary"]["conditions"]
     neumann = [p for p, c in conds.items() if c["type"] == "neumann"]
-    if case["method"] == "fd" and (case["domain"]["shape"] != "box" or neumann or case["boundary"]["periodic"]):
-        _fail("method", "the finite-difference reference solves the Dirichlet problem on a box only")
     if case["method"] == "fd":
-        if p["distribution"] != "uniform":
-            _fail("particles.distribution", "method = \"fd\" solves on a uniform grid; "
-                  "use distribution = \"uniform\"")
+        _fd_checks(case, neumann)
+    if case["boundary"]["neumann"] == "compact6" and case["method"] == "sph":
+        if case["domain"]["shape"] != "box" or p["distribution"] != "uniform":
+            _fail("boundary.neumann", "\"compact6\" closes lattice-aligned walls: it needs domain.shape = "
+                  "\"box\" and particles.distribution = \"uniform\"")
+        n_min = 2 * 7
+        if min(p["n"]) < n_min:
+            _fail("boundary.neumann", f"\"compact6\" uses 6 lattice sites inward from each wall: it needs "
+                  f"particles.n >= {n_min} per axis (got {p['n']})")
+        dx = [(b[1] - b[0]) / m for b, m in zip(case["domain"]["box"], p["n"])]
+        if max(dx) - min(dx) > 1e-12 * max(dx):
+            _fail("boundary.neumann", "\"compact6\" needs the same lattice spacing on every axis")
     n_total = math.prod(p["n"])
     if n_total < 2:
         _fail("particles.n", f"needs at least 2 particles in all (got {p['n']})")
+
+
+def _fd_checks(case, neumann):
+    from .fd import min_cells
+    p = case["particles"]
+    if case["domain"]["shape"] != "box" or case["boundary"]["periodic"]:
+        _fail("method", "the finite-difference reference solves on a box without periodic axes only")
+    if neumann and len(neumann) == len(case["boundary"]["conditions"]):
+        _fail("boundary.conditions", "method = \"fd\" needs at least one Dirichlet part "
+              "(every part is Neumann: the solution is not unique)")
+    if p["distribution"] != "uniform":
+        _fail("particles.distribution", "method = \"fd\" solves on a uniform grid; "
+              "use distribution = \"uniform\"")
+    order = case["fd"]["order"]
+    fewest = min_cells(order)
+    if min(p["n"]) < fewest:
+        _fail("particles.n", f"fd.order = {order} needs at least {fewest} cells per axis (got {p['n']})")
+    if order == 6:
+        dx = [(b[1] - b[0]) / m for b, m in zip(case["domain"]["box"], p["n"])]
+        if max(dx) - min(dx) > 1e-12 * max(dx):
+            _fail("fd.order", "6 needs the same spacing on every axis (a compact stencil is sixth "
+                  f"order only then); the box and particles.n give {', '.join(f'{d:g}' for d in dx)}")
 
 
 def load_case(path, overrides=()):

@@ -15,7 +15,7 @@ import time
 import numpy as np
 from mpi4py import MPI
 
-from . import __version__, boundary, kernels
+from . import __version__, boundary, kernels, neighbours
 from .diagnostics import relative_errors
 from .expressions import compile_expression
 from .halo import gather_halo
@@ -66,7 +66,7 @@ def build_particles(comm, case, timer, exact=None):
             interior.volume[:] = domain.measure / max(comm.allreduce(len(interior)), 1)
         interior = boundary.pin(case, cond, walls, lattice, interior)
         n_static = boundary.static_count(case, walls if domain.shape == "box" else domain, lattice, nlayers)
-        static = boundary.static_particles(case, domain if case["boundary"]["method"] == "ghost1" else walls,
+        static = boundary.static_particles(case, domain if boundary.on_wall(case["boundary"]["method"]) else walls,
                                            lattice, nlayers, radius, *id_slice(n_static, rank, size))
         local = Particles.concat([interior, static], dim)
     with timer.stage("partition"):
@@ -78,12 +78,13 @@ def build_particles(comm, case, timer, exact=None):
         held = Particles.concat([part.particles, ghosts], dim)
         unknown = np.concatenate([part.unknown, ghost_unknown])
     with timer.stage("boundary"):
-        need_layer = (case["boundary"]["method"] == "ghost2" or bool(periodic)
+        need_layer = (boundary.mirrors(case["boundary"]["method"]) or bool(periodic)
                       or bool(np.any(cond.neumann & cond.present)))
         n_images = 0
         if need_layer:
             layer = boundary.gather_layer(comm, part, walls, domain, [("x", "y", "z").index(a) for a in periodic],
-                                          2.0 * radius + 2.0 * lattice.spacing)
+                                          max(2.0 * radius + 2.0 * lattice.spacing,
+                                              (boundary.COMPACT6_SITES + 1.0) * lattice.spacing))
         else:
             layer = None
         links = _guard(comm, lambda: boundary.boundary_links(case, cond, walls, held, unknown, layer, lattice.spacing))
@@ -99,6 +100,15 @@ def build_particles(comm, case, timer, exact=None):
     return {"lattice": lattice, "domain": domain, "walls": walls, "conditions": cond, "kernel": kernel, "h": h,
             "layers": nlayers, "part": part, "held": held, "unknown": unknown, "links": links,
             "n_ghosts": len(ghosts), "n_images": n_images}
+
+
+def _searching(fn):
+    """Run a collective stage of ``(comm, case, ...)`` under the case's neighbour search."""
+    @functools.wraps(fn)
+    def run_with_search(comm, case, *args, **kwargs):
+        with neighbours.searching(case["sph"]["neighbour_search"]):
+            return fn(comm, case, *args, **kwargs)
+    return run_with_search
 
 
 def _guard(comm, fn):
@@ -124,6 +134,7 @@ def _near_rows(part, x, radius):
     return np.flatnonzero(np.all((x >= lo) & (x <= hi), axis=1))
 
 
+@_searching
 def discretise_sph(comm, case, timer):
     """Generate, partition and assemble the SPH system of a case.
 
@@ -157,7 +168,7 @@ def discretise_sph(comm, case, timer):
         column = np.where(held.kind == INTERIOR, links.own, -1)
         sys_rows = assemble_rows(held, column, links.offset, rows, part.row0, part.n_global, d["kernel"],
                                  d["h"], case["sph"], f, form=pair_form,
-                                 moments=case["diagnostics"]["consistency"])
+                                 moments=bool(case["diagnostics"]["consistency"]))
         if pair_form is not None:
             fallback = pair_form.rows.fallback
         sys_rows.indptr, sys_rows.indices, sys_rows.data = boundary_rows.add_couplings(
@@ -200,9 +211,12 @@ def consistency_diagnostics(comm, case, d, timer, sums=None):
         nn = sums.get("nearest")
         if nn is None:
             nn = consistency.nearest_distances(held.x, held.x[rows])
-        summary = {"consistency": consistency.summarise(comm, per),
-                   "disorder": consistency.disorder(
-                       comm, nn, per["c10"], _lattice_displacement(case, d["lattice"], part.particles, rows))}
+        disorder = consistency.disorder(comm, nn, per["C_0^1"],
+                                        _lattice_displacement(case, d["lattice"], part.particles, rows))
+        # The residuals come from one set of sums; only the requested ones are reported.
+        names = consistency.requested(case["diagnostics"]["consistency"] or True)
+        per = {name: per[name] for name in names}
+        summary = {"consistency": consistency.summarise(comm, per), "disorder": disorder}
     return per, summary
 
 
@@ -221,6 +235,7 @@ def _require_finite(comm, key, x, values):
         raise CaseError(f"{key}: not a finite number at {total} particle(s), e.g. at {where}")
 
 
+@_searching
 def solve_sph(comm, case, timer):
     """Discretise and solve an SPH case.  Collective.  Returns (fields, summary-part)."""
     from . import laplacian, solver
@@ -415,6 +430,7 @@ def _on_rows(arrays, rows, n):
     return out
 
 
+@_searching
 def evaluate_operators(comm, case, timer):
     """The ``task = "operators"`` run: apply SPH operators to a field, measure their errors.
 
@@ -587,6 +603,11 @@ def _run(comm, case, out_dir, argv, t_start, progress):
             output.write_pvtu(comm, str(stage_dir), "solution", fields["points"], fields["arrays"],
                               compression=case["output"]["compression"])
             files = ["solution.pvtu", "solution.pvd", "solution/"]
+            if {"u", "error"} <= set(fields["arrays"]):
+                if comm.Get_rank() == 0:
+                    output.write_paraview_state(os.path.join(str(stage_dir), "view.py"), final_dir,
+                                                case["domain"]["dim"])
+                files.append("view.py")
         # "output" in the summary: the field files (the summary itself is written after).
         timer.seconds["output"] = time.perf_counter() - t_out
         progress.stage_done("output", timer.seconds["output"])

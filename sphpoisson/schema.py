@@ -32,8 +32,14 @@ KEY_DOCS = {
     "sph.laplacian": "Laplacian form: mcg (Brookshaw), mea (Morris), second_derivative, or a corrected "
                      "form (renormalized, fatehi_manzari, fpm, cspm, inverse_kernel)",
     "sph.regularization": "MEA's regularisation: r^2 + regularization * h^2 in the denominator",
-    "boundary.method": 'boundary particles: "none", "ghost1", "ghost2" (mirror images) or "dummy" (layers of '
-                       "fixed particles outside the walls)",
+    "sph.neighbour_search": 'how neighbour pairs are found: "kdtree" (scipy cKDTree), "cells" (a cell list as '
+                            'SPH codes use) or "brute" (all pairs, small sets); the pairs are identical',
+    "fd.order": 'order of the finite-difference reference (method = "fd"): 2 (5/7-point), 4 (compact '
+                "Mehrstellen), 6 (compact sixth order with its right-hand-side correction)",
+    "boundary.neumann": 'closure of Neumann walls: "mls" (quadratic moving least squares links) or "compact6" '
+                        "(the reference study's sixth-order compact closure, lattice-aligned box walls)",
+    "boundary.method": 'boundary particles: "none", "ghost1" (a wall layer), "ghost2" (mirror images), "ghost12" '
+                       '(both, as the reference study) or "dummy" (layers of fixed particles outside the walls)',
     "boundary.layers": "layers of boundary particles (0: as many as the kernel support needs)",
     "boundary.periodic": 'periodic axes, e.g. ["x"]: no walls there, shifted images cross the faces',
     "boundary.conditions": 'per boundary part (xmin, xmax, ..., or wall): {type = "dirichlet" | "neumann", '
@@ -48,7 +54,8 @@ KEY_DOCS = {
     "solver.petsc": "any PETSc option without its leading '-', under the prefix sph_ (fd_ for method = \"fd\")",
     "operators.field": 'the field the operators are applied to (task = "operators")',
     "operators.apply": "the operators to evaluate (default: all; sphpoisson info lists them)",
-    "diagnostics.consistency": "consistency residuals and disorder measures of the particle set",
+    "diagnostics.consistency": "consistency residuals C_i^j and disorder measures of the particle set: true, "
+                               "false, or a list of the residuals to report",
     "output.dir": "output directory (default: out/<name>; --out overrides it)",
     "output.vtu": "write the particle fields (solution.pvd/.pvtu/pieces); false writes summary.json and run.log only",
     "output.compression": "compression of the VTU pieces' binary arrays (ParaView reads all three): none "

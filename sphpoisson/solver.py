@@ -213,7 +213,7 @@ def _hypre_operator(A, pc):
 
 
 def solve(comm, A, b, solver_case, symmetric, prefix="sph_", nullspace=None, keep_matrix=False,
-          amg_defaults=None):
+          amg_defaults=None, preconditioner=None):
     """Solve ``A x = b`` with KSP; return ``(x_local, info)``.
 
     Collective.  ``x_local`` is a numpy copy of this rank's entries; ``info`` holds the
@@ -229,6 +229,11 @@ def solve(comm, A, b, solver_case, symmetric, prefix="sph_", nullspace=None, kee
 
     ``amg_defaults`` is the table of BoomerAMG defaults (default: :data:`BOOMERAMG_DEFAULTS` for
     a symmetric matrix, none, i.e. hypre's own, otherwise).
+
+    ``preconditioner``, a matrix of ``A``'s layout, is the one the preconditioner is built from
+    in place of ``A`` (``KSPSetOperators(A, P)``); it is handed to hypre and destroyed after the
+    solve, while ``A`` stays an AIJ matrix that the Krylov method multiplies with (and that the
+    caller destroys).
     """
     import time
     _clear_ours(prefix)
@@ -239,6 +244,10 @@ def solve(comm, A, b, solver_case, symmetric, prefix="sph_", nullspace=None, kee
     ksp.setOperators(A)
     ksp_type = solver_case.get("ksp_type", "auto")
     ksp.setType(("cg" if symmetric else "gmres") if ksp_type == "auto" else ksp_type)
+    if preconditioner is not None and ksp.getType() in ("gmres", "fgmres", "lgmres"):
+        # Preconditioned by another matrix, left preconditioning would stop on |P^-1 r|, which
+        # can be orders of magnitude below |r|: the right-preconditioned residual is the true one.
+        ksp.setPCSide(PETSc.PC.Side.RIGHT)
     pc = ksp.getPC()
     pc.setType(solver_case.get("pc_type", "hypre"))
     if pc.getType() == "hypre":
@@ -257,7 +266,13 @@ def solve(comm, A, b, solver_case, symmetric, prefix="sph_", nullspace=None, kee
     t0 = time.perf_counter()
     console.started("ksp_setup")
     op = A
-    if _hypre_operator(A, pc):
+    if preconditioner is not None:
+        pmat = preconditioner
+        if _hypre_operator(preconditioner, pc):
+            pmat = preconditioner.convert("hypre", PETSc.Mat())
+            preconditioner.destroy()
+        ksp.setOperators(A, pmat)
+    elif _hypre_operator(A, pc):
         op = A.convert("hypre", PETSc.Mat())
         if symmetric:
             op.setOption(PETSc.Mat.Option.SYMMETRIC, True)
@@ -317,6 +332,8 @@ def solve(comm, A, b, solver_case, symmetric, prefix="sph_", nullspace=None, kee
     ksp.destroy()
     if op is not A:
         op.destroy()
+    if preconditioner is not None:
+        pmat.destroy()
     return out, info
 
 

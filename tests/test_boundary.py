@@ -101,6 +101,17 @@ def test_mixed_dirichlet_neumann(method, lo, hi):
     assert np.all((p > lo) & (p < hi)), f"{method}: orders {p}, errors {e}"
 
 
+@pytest.mark.parametrize("conditions", [(), MIXED_CONDITIONS], ids=["dirichlet", "mixed"])
+def test_ghost_types_combined_overfill_the_wall_and_converge_at_first_order(conditions):
+    # Wall particles plus images of the interior: the layer on the wall is extra volume that the
+    # mirror images already account for, so the rows next to the wall lose consistency (measured
+    # orders 0.77-0.95 at N = 16, 32, 64), and the combination is worse than the images alone.
+    e = errors([16, 32, 64], "boundary.method=ghost12", *MIXED, *conditions)
+    p = orders(e)
+    assert np.all((p > 0.6) & (p < 1.3)), f"orders {p}, errors {e}"
+    assert e[-1] > 5 * errors([64], "boundary.method=ghost2", *MIXED, *conditions)[0]
+
+
 def test_pure_neumann_with_mirror_ghosts():
     e, reports = [], []
     for n in (16, 32, 64):
@@ -190,7 +201,10 @@ def _matrix(comm, *overrides):
     (("boundary.method=none",), True),
     (("boundary.method=dummy", *MIXED_CONDITIONS), False),
     (("boundary.method=ghost2", "domain.shape=disk"), False),
-], ids=["ghost2-mixed-perturbed", "ghost2-pure-neumann", "periodic", "none", "dummy-neumann", "ghost2-disk"])
+    (("boundary.method=ghost12", "particles.distribution=perturbed", "particles.eta=0.3"), True),
+    (("boundary.method=ghost12", *MIXED_CONDITIONS), False),
+], ids=["ghost2-mixed-perturbed", "ghost2-pure-neumann", "periodic", "none", "dummy-neumann", "ghost2-disk",
+        "ghost12-dirichlet", "ghost12-mixed"])
 def test_symmetry_claim_matches_the_matrix(comm, overrides, symmetric):
     A, s = _matrix(comm, *overrides)
     assert s.symmetric == symmetric
@@ -334,3 +348,29 @@ def test_links_take_replace_concat_agree_with_a_dense_reference():
     both = Links.concat([links, other])
     assert np.allclose(dense(both), np.r_[want, dense(other)])
     assert np.array_equal(Links.interior(np.array([4, -1, 2])).own, [4, -1, 2])
+
+
+NEUMANN_EXP = ('problem.exact="exp(x)*cos(2*y) + x*y"', 'problem.source="-3*exp(x)*cos(2*y)"',
+               'boundary.conditions.ymin={type="neumann"}', 'boundary.conditions.xmax={type="neumann"}')
+
+
+@pytest.mark.parametrize("laplacian", ["fatehi_manzari", "mea"])
+def test_compact6_neumann_closure_beats_the_mls_links_on_the_lattice(laplacian):
+    # Dummy walls, two Neumann sides: the sixth-order one-sided closure along the lattice lines
+    # was measured 1.4-1.5x more accurate than the quadratic MLS links at every N (same order:
+    # the interior's second order dominates).
+    ns = [16, 32, 64]
+    mls = errors(ns, "boundary.method=dummy", f"sph.laplacian={laplacian}", *NEUMANN_EXP)
+    c6 = errors(ns, "boundary.method=dummy", f"sph.laplacian={laplacian}", "boundary.neumann=compact6", *NEUMANN_EXP)
+    assert np.all(c6 < 0.85 * mls), (c6, mls)
+    if laplacian == "fatehi_manzari":
+        assert np.all(orders(c6) > 1.9), orders(c6)
+
+
+def test_compact6_needs_a_lattice():
+    from sphpoisson.case import resolve
+    from sphpoisson.errors import CaseError
+    raw = {"problem": {"exact": "x", "source": "0"}, "boundary": {"neumann": "compact6"},
+           "particles": {"distribution": "perturbed", "eta": 0.2, "n": 32}}
+    with pytest.raises(CaseError, match="boundary.neumann: \"compact6\" closes lattice-aligned walls"):
+        resolve(raw)
