@@ -17,11 +17,14 @@ job, so no rank is left waiting in a collective.
 """
 
 import argparse
+import contextlib
 import os
 import sys
 import time
 
+from . import signals
 from .errors import CaseError, SolverDiverged, SphPoissonError
+from .outdir import OutputLock, check_out_dir
 
 OUR_OPTIONS = {"--out", "--set", "--help", "-h", "--quiet", "--field", "--png"}
 
@@ -125,18 +128,6 @@ def _agree(comm, exc):
             raise cls(m[1])
 
 
-def _check_out_dir(path):
-    """Fail early (exit 2) when the output directory cannot be created or written."""
-    parent = os.path.dirname(os.path.abspath(path)) or "."
-    probe = parent
-    while not os.path.exists(probe):
-        probe = os.path.dirname(probe)
-    if not os.path.isdir(probe) or not os.access(probe, os.W_OK | os.X_OK):
-        raise CaseError(f"--out/output.dir: cannot create {path!r} ({probe!r} is not a writable directory)")
-    if os.path.exists(path) and not os.path.isdir(path):
-        raise CaseError(f"--out/output.dir: {path!r} exists and is not a directory")
-
-
 def _boundary_lines(s):
     c = s.get("boundary", {}).get("compatibility")
     if not c:
@@ -203,12 +194,41 @@ def _study(comm, args, argv):
     err, study = None, None
     try:
         study = Study(args.study, out_dir=args.out)
-        _check_out_dir(study.out_dir)
+        study.out_dir = check_out_dir(study.out_dir, "study", "--out" if args.out else "output.dir")
     except CaseError as exc:
         err = exc
     _agree(comm, err)
-    run_study(comm, study, say=lambda line: _say(comm, line), argv=["sphpoisson"] + argv)
+    with _locked(comm, study.out_dir, "--out" if args.out else "output.dir"):
+        run_study(comm, study, say=lambda line: _say(comm, line), argv=["sphpoisson"] + argv)
     return 0
+
+
+@contextlib.contextmanager
+def _locked(comm, final, key):
+    """Hold the output lock of ``final`` on rank 0 for the ``with`` body.  Collective on entry.
+
+    A directory in use exits 2 on every rank.  The lock is released on every exit path this
+    process survives, an interrupt included (see :func:`main`).
+    """
+    lock, err = None, None
+    if comm.Get_rank() == 0:
+        try:
+            lock = OutputLock(final, key).acquire()
+        except CaseError as exc:
+            err = exc
+        except OSError as exc:
+            err = CaseError(f"{key}: cannot lock {final!r}: {exc.strerror}")
+    _agree(comm, err)
+    _HELD.append(lock)
+    try:
+        yield
+    finally:
+        _HELD.remove(lock)
+        if lock is not None:
+            lock.release()
+
+
+_HELD = []         # output locks held now: released before an interrupt ends the process
 
 
 def _render(comm, args):
@@ -240,8 +260,28 @@ def _return_freed_memory_to_os():
 
 
 def main(argv=None):
-    """Entry point; returns the exit status (also used by ``python -m sphpoisson``)."""
+    """Entry point; returns the exit status (also used by ``python -m sphpoisson``).
+
+    SIGINT and SIGTERM do not return: the process leaves with ``os._exit(128 + signal)`` after
+    the staging directory and the output lock are gone (:mod:`sphpoisson.signals`), without
+    finalising MPI or PETSc, which would wait for ranks that never come.
+    """
     t_start = time.perf_counter()
+    signals.install()
+    try:
+        return _main(argv, t_start)
+    except signals.Interrupted as exc:
+        for lock in _HELD:
+            if lock is not None:
+                lock.release()
+        if _launcher_rank() == 0:
+            print(f"sphpoisson: {exc}", file=sys.stderr)
+        sys.stdout.flush()
+        sys.stderr.flush()
+        os._exit(exc.exit_status)
+
+
+def _main(argv, t_start):
     _return_freed_memory_to_os()
     argv = list(sys.argv[1:] if argv is None else argv)
     ours, petsc_args = split_petsc_args(argv)
@@ -268,11 +308,13 @@ def main(argv=None):
         if args.command == "render":
             return _render(comm, args)
         from .case import load_case
-        err, case = None, None
+        err, case, final = None, None, None
+        key = "--out" if getattr(args, "out", None) else "output.dir"
         try:
             case = load_case(args.case, args.set)
-            if args.command == "run":
-                _check_out_dir(args.out or case["output"]["dir"])
+            final = check_out_dir(getattr(args, "out", None) or case["output"]["dir"], "run", key)
+            from .solver import check_options
+            check_options(case)
         except CaseError as exc:
             err = exc
         _agree(comm, err)
@@ -281,7 +323,8 @@ def main(argv=None):
             _say(comm, json.dumps(case, indent=2))
             return 0
         from .pipeline import run
-        summary = run(comm, case, out_dir=args.out, argv=["sphpoisson"] + argv, t_start=t_start)
+        with _locked(comm, final, key):
+            summary = run(comm, case, out_dir=final, argv=["sphpoisson"] + argv, t_start=t_start)
         if not args.quiet:
             _say(comm, *_format_summary(summary))
         if "ksp" in summary and not summary["ksp"]["converged"]:
@@ -295,8 +338,6 @@ def main(argv=None):
         _say(comm, f"sphpoisson: error: {exc}", stream=sys.stderr)
         _settle(comm)
         return exc.exit_status
-    except KeyboardInterrupt:
-        return 130
     except Exception as exc:  # noqa: BLE001 - last resort: one message, then end every rank
         if os.environ.get("SPHPOISSON_DEBUG"):
             import traceback

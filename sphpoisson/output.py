@@ -7,10 +7,12 @@ whole directory.
 """
 
 import contextlib
+import errno
 import json
 import os
 import secrets
 import shutil
+import signal
 import tempfile
 import xml.etree.ElementTree as ET
 from pathlib import Path
@@ -270,57 +272,100 @@ def read_pvd(path):
             for d in root.iterfind("Collection/DataSet")]
 
 
+def _exchange(a, b):
+    """Swap the directories ``a`` and ``b`` in one step (Linux ``renameat2(RENAME_EXCHANGE)``).
+
+    Returns False where the system or file system cannot (then nothing happened).
+    """
+    import ctypes
+    try:
+        renameat2 = ctypes.CDLL(None, use_errno=True).renameat2
+    except (OSError, AttributeError):
+        return False
+    at_fdcwd, rename_exchange = -100, 2
+    if renameat2(at_fdcwd, os.fsencode(a), at_fdcwd, os.fsencode(b), rename_exchange) == 0:
+        return True
+    err = ctypes.get_errno()
+    if err in (errno.EINVAL, errno.ENOSYS, errno.ENOTSUP):
+        return False
+    raise OSError(err, os.strerror(err), str(a))
+
+
+def _publish(staging, final, old):
+    """Put ``staging`` in place of ``final``; the previous ``final`` (if any) ends up at ``old``.
+
+    Where the exchange is atomic no reader, and no kill at any moment, sees ``final`` missing;
+    elsewhere two renames are made.  SIGINT and SIGTERM wait until the names are consistent.
+    """
+    masked = signal.pthread_sigmask(signal.SIG_BLOCK, {signal.SIGINT, signal.SIGTERM})
+    try:
+        if not final.exists():
+            os.rename(staging, final)
+        elif _exchange(staging, final):
+            os.rename(staging, old)             # staging now holds the previous result
+        else:
+            os.rename(final, old)
+            try:
+                os.rename(staging, final)
+            except OSError:
+                os.rename(old, final)           # put the previous complete result back
+                raise
+    finally:
+        signal.pthread_sigmask(signal.SIG_SETMASK, masked)
+
+
 @contextlib.contextmanager
-def staged_output(comm, final_dir):
+def staged_output(comm, final_dir, kind="run"):
     """Build an output directory under a temporary name and publish it only on success.
 
-    Collective on entry and on normal exit.  Yields (on every rank) a fresh, empty staging
-    directory ``<final_dir>.partial-<token>``.  On normal exit rank 0 moves any existing
-    ``final_dir`` aside to ``<final_dir>.old-<token>``, renames the staging directory to
-    ``final_dir`` and removes the old one, so readers see either the previous complete result
-    or the new one.  On an exception no collective call is made (other ranks may never get
-    here); rank 0 removes the staging directory and the exception propagates.
+    Collective on entry and on normal exit.  Yields (on every rank) a fresh staging directory
+    ``<final_dir>.partial-<token>`` that holds only the ownership marker
+    (:data:`sphpoisson.outdir.MARKER`, of ``kind``).  On normal exit rank 0 puts the staging
+    directory in place of ``final_dir`` (an atomic exchange where the file system allows it) and
+    removes the previous result, so readers see either the previous complete result or the new
+    one.  On an exception, an interrupt included, no collective call is made (other ranks may
+    never get here): every rank removes the staging directory (on a shared file system the
+    first one does) and the exception propagates.
+
+    The caller has checked that ``final_dir`` may be replaced (:func:`sphpoisson.outdir.check_out_dir`)
+    and holds its :class:`sphpoisson.outdir.OutputLock` (or, for the runs of a study, the study's).
 
     Parameters
     ----------
     comm : mpi4py.MPI.Comm
     final_dir : str or path-like
         The same path on every rank; parent directories are created.
+    kind : str
+        The marker's kind (``"run"``).
 
     Yields
     ------
     pathlib.Path
         The staging directory.
     """
-    final = Path(final_dir)
+    from .outdir import write_marker
+    final = Path(os.path.abspath(final_dir))
     token = comm.bcast(secrets.token_hex(6) if comm.rank == 0 else None, root=0)
     staging = final.with_name(f"{final.name}.partial-{token}")
     error = None
     if comm.rank == 0:
         try:
             staging.mkdir(parents=True)
+            write_marker(staging, kind)
         except OSError as exc:
             error = exc
     _check_all(comm, error, f"creating {staging}")
     try:
         yield staging
     except BaseException:
-        if comm.rank == 0:
-            shutil.rmtree(staging, ignore_errors=True)
+        shutil.rmtree(staging, ignore_errors=True)
         raise
     comm.Barrier()  # every rank has finished writing into the staging directory
     error = None
     if comm.rank == 0:
         old = final.with_name(f"{final.name}.old-{token}")
         try:
-            if final.exists():
-                os.rename(final, old)
-            try:
-                os.rename(staging, final)
-            except OSError:
-                if old.exists():
-                    os.rename(old, final)  # put the previous complete result back
-                raise
+            _publish(staging, final, old)
             shutil.rmtree(old, ignore_errors=True)
         except OSError as exc:
             error = exc

@@ -186,8 +186,9 @@ def _push_defaults(prefix, groups):
     command line or the case gave any of its keys.
     """
     opts = PETSc.Options()
+    given = opts.getAll()          # not hasName: that would mark the options used (check_options)
     for group in groups:
-        if any(opts.hasName(prefix + k) for k in group):
+        if any(prefix + k in given for k in group):
             continue                 # the user set this group: their choice stands
         for key, value in group.items():
             if value is not None:
@@ -199,10 +200,100 @@ def _push_case_options(prefix, solver_case):
     """Put the case's ``[solver.petsc]`` keys into the options database unless the command line
     gave them."""
     opts = PETSc.Options()
+    given = opts.getAll()
     for key, value in solver_case.get("petsc", {}).items():
-        if not opts.hasName(prefix + key):
+        if prefix + key not in given:
             opts[prefix + key] = value
             _OURS.add(prefix + key)
+
+
+def true_residual_failure(true_rel, rtol, atol, b_norm, petsc_reason):
+    """Why a solve PETSc calls converged is not, or None if its true residual meets the tolerance.
+
+    The tolerance is the one the case asked for: ``max(rtol, atol / ||b||)`` relative to
+    ``||b||``.  An ``atol`` that accepts the initial guess x = 0 (``atol >= ||b||``) solves
+    nothing, so a true relative residual of 1 or more never counts as converged.
+    """
+    tol = max(rtol, atol / b_norm) if b_norm > 0 else max(rtol, atol)
+    if true_rel <= tol and (true_rel < 1.0 or b_norm == 0):
+        return None
+    asked = f"rtol {rtol:.0e}" + (f", atol {atol:.1e} (= {atol / b_norm:.1e} relative)" if atol > 1e-40 and b_norm > 0 else "")
+    if true_rel <= tol:
+        return (f"true relative residual {true_rel:.2e}: the tolerance ({asked}) accepts x = 0, nothing was "
+                f"solved although PETSc reports {petsc_reason}")
+    return (f"true relative residual {true_rel:.2e} > the tolerance asked for ({asked}) although PETSc "
+            f"reports {petsc_reason}")
+
+
+_NORM_NAMES = {int(v): k for k, v in vars(PETSc.KSP.NormType).items() if k.isupper() and isinstance(v, int)}
+_SIDE_NAMES = {int(v): k for k, v in vars(PETSc.PC.Side).items() if k.isupper() and isinstance(v, int)}
+
+
+def _norm_settings(ksp_type, side):
+    """``(norm type, PC side)`` under which ``ksp_type`` stops on the true residual, or None.
+
+    Found by setting up a 1x1 probe (PETSc refuses an unsupported pair at setup), so that it
+    holds for every Krylov method of this PETSc: CG keeps its side, GMRES goes to right
+    preconditioning, preonly has no residual to test (None).  Not collective.
+    """
+    key = (ksp_type, int(side))
+    if key not in _NORM_CACHE:
+        _NORM_CACHE[key] = None
+        A = PETSc.Mat().createAIJ((1, 1), nnz=1, comm=PETSc.COMM_SELF)
+        A.setValue(0, 0, 1.0)
+        A.assemble()
+        for try_side in dict.fromkeys((int(side), int(PETSc.PC.Side.RIGHT))):
+            probe = PETSc.KSP().create(PETSc.COMM_SELF)
+            try:
+                probe.setType(ksp_type)
+                probe.getPC().setType("none")
+                probe.setOperators(A)
+                probe.setPCSide(try_side)
+                probe.setNormType(PETSc.KSP.NormType.UNPRECONDITIONED)
+                probe.setUp()
+                _NORM_CACHE[key] = (PETSc.KSP.NormType.UNPRECONDITIONED, try_side)
+                break
+            except PETSc.Error:
+                continue
+            finally:
+                probe.destroy()
+        A.destroy()
+    return _NORM_CACHE[key]
+
+
+_NORM_CACHE = {}
+
+
+def _configured_ksp(comm, A, solver_case, symmetric, prefix, amg_defaults=None):
+    """A KSP on ``A`` with the options of :func:`solve` (case, command line, defaults) applied.
+
+    Collective on ``comm``.  Unless the options choose the norm or the PC side themselves, the
+    Krylov method is made to test the true (unpreconditioned) residual where it can, so that
+    ``rtol`` means what the case says: ``||b - A x|| <= rtol ||b||``.
+    """
+    _clear_ours(prefix)
+    _push_case_options(prefix, solver_case)
+    _push_defaults(prefix, (BOOMERAMG_DEFAULTS if symmetric else ()) if amg_defaults is None else amg_defaults)
+    ksp = PETSc.KSP().create(comm)
+    ksp.setOptionsPrefix(prefix)
+    ksp.setOperators(A)
+    ksp_type = solver_case.get("ksp_type", "auto")
+    ksp.setType(("cg" if symmetric else "gmres") if ksp_type == "auto" else ksp_type)
+    pc = ksp.getPC()
+    pc.setType(solver_case.get("pc_type", "hypre"))
+    if pc.getType() == "hypre":
+        pc.setHYPREType("boomeramg")
+    atol = solver_case.get("atol", 0.0) or PETSc.DEFAULT
+    ksp.setTolerances(rtol=solver_case.get("rtol", 1e-8), atol=atol,
+                      max_it=solver_case.get("max_it", 10000))
+    ksp.setFromOptions()
+    given = PETSc.Options().getAll()
+    if prefix + "ksp_norm_type" not in given and prefix + "ksp_pc_side" not in given:
+        setting = _norm_settings(ksp.getType(), ksp.getPCSide())
+        if setting is not None:
+            ksp.setPCSide(setting[1])
+            ksp.setNormType(setting[0])
+    return ksp
 
 
 def _hypre_operator(A, pc):
@@ -229,28 +320,14 @@ def solve(comm, A, b, solver_case, symmetric, prefix="sph_", nullspace=None, kee
     a symmetric matrix, none, i.e. hypre's own, otherwise).
     """
     import time
-    _clear_ours(prefix)
-    _push_case_options(prefix, solver_case)
-    _push_defaults(prefix, (BOOMERAMG_DEFAULTS if symmetric else ()) if amg_defaults is None else amg_defaults)
-    ksp = PETSc.KSP().create(comm)
-    ksp.setOptionsPrefix(prefix)
-    ksp.setOperators(A)
-    ksp_type = solver_case.get("ksp_type", "auto")
-    ksp.setType(("cg" if symmetric else "gmres") if ksp_type == "auto" else ksp_type)
+    ksp = _configured_ksp(comm, A, solver_case, symmetric, prefix, amg_defaults)
     pc = ksp.getPC()
-    pc.setType(solver_case.get("pc_type", "hypre"))
-    if pc.getType() == "hypre":
-        pc.setHYPREType("boomeramg")
-    atol = solver_case.get("atol", 0.0) or PETSc.DEFAULT
-    ksp.setTolerances(rtol=solver_case.get("rtol", 1e-8), atol=atol,
-                      max_it=solver_case.get("max_it", 10000))
     b_norm = b.norm()          # of the data as given (the projection below may remove most of it)
     if nullspace is not None:
         # Singular system: project the right-hand side on the range (the least-squares solution
         # for incompatible data; the caller reports the compatibility it measured).
         A.setNullSpace(nullspace)
         nullspace.remove(b)
-    ksp.setFromOptions()
     x = b.duplicate()
     t0 = time.perf_counter()
     op = A
@@ -268,23 +345,19 @@ def solve(comm, A, b, solver_case, symmetric, prefix="sph_", nullspace=None, kee
     ksp.solve(b, x)
     t2 = time.perf_counter()
     reason = int(ksp.getConvergedReason())
-    # The true residual: left-preconditioned GMRES stops on the preconditioned one, which a broken
-    # preconditioner (BoomerAMG on a matrix far from an M-matrix) can make tiny while the solution
-    # is garbage.  A solve stopped by rtol whose true relative residual exceeds sqrt(rtol), or is
-    # not finite (a singular matrix under LU), is reported as not converged
-    # (DIVERGED_TRUE_RESIDUAL, PETSc's own reason kept alongside).
+    # The true residual, measured whatever the Krylov method tested: a preconditioned residual
+    # (left-preconditioned GMRES with a broken BoomerAMG), no residual at all (preonly, a fixed
+    # number of Richardson steps) or a loose atol can all end "converged" with a wrong solution.
     res = b.duplicate()
     op.mult(x, res)
     res.aypx(-1.0, b)                        # b - A x
     true_rel = res.norm() / b_norm if b_norm > 0 else res.norm()
     res.destroy()
-    rtol_used = float(ksp.getTolerances()[0])
-    converged = reason > 0
-    failure = None
-    if converged and reason == int(PETSc.KSP.ConvergedReason.CONVERGED_RTOL) and not true_rel <= rtol_used ** 0.5:
-        converged = False
-        failure = (f"true relative residual {true_rel:.2e} > sqrt(rtol) = {rtol_used ** 0.5:.0e} although PETSc "
-                   f"reports {reason_name(reason)} on the preconditioned residual")
+    rtol_used, atol_used = (float(t) for t in ksp.getTolerances()[:2])
+    converged, failure = reason > 0, None
+    if converged:
+        failure = true_residual_failure(true_rel, rtol_used, atol_used, b_norm, reason_name(reason))
+        converged = failure is None
     info = {
         "iterations": int(ksp.getIterationNumber()),
         "reason": reason,
@@ -296,6 +369,8 @@ def solve(comm, A, b, solver_case, symmetric, prefix="sph_", nullspace=None, kee
         "ksp_type": ksp.getType(),
         "pc_type": ksp.getPC().getType(),
         "rtol": rtol_used,
+        "norm_type": _NORM_NAMES.get(int(ksp.getNormType()), str(int(ksp.getNormType()))),
+        "pc_side": _SIDE_NAMES.get(int(ksp.getPCSide()), str(int(ksp.getPCSide()))),
         "setup_seconds": t1 - t0,
         "solve_seconds": t2 - t1,
     }
@@ -332,3 +407,137 @@ def versions():
 def constant_nullspace(comm):
     """The null space of the constants (pure Neumann, fully periodic).  Collective."""
     return PETSc.NullSpace().create(constant=True, comm=comm)
+
+
+# --------------------------------------------------------------------------------------------
+# Validation of the PETSc options before any work
+# --------------------------------------------------------------------------------------------
+
+
+def _libpetsc():
+    """The PETSc library this process has loaded (ctypes), or None where it cannot be found."""
+    import ctypes
+    try:
+        with open("/proc/self/maps", encoding="utf-8") as fh:
+            paths = {line.split()[-1] for line in fh if "libpetsc" in line and "/" in line}
+    except OSError:
+        return None
+    for path in sorted(paths):
+        try:
+            lib = ctypes.CDLL(path)
+            lib.PetscOptionsUsed.argtypes = [ctypes.c_void_p, ctypes.c_char_p, ctypes.POINTER(ctypes.c_int)]
+            return lib
+        except (OSError, AttributeError):
+            continue
+    return None
+
+
+def _used(lib, name):
+    """PETSc's own record (``PetscOptionsUsed``) of whether option ``name`` was ever read."""
+    import ctypes
+    flag = ctypes.c_int(0)
+    if lib.PetscOptionsUsed(None, name.encode(), ctypes.byref(flag)) != 0:
+        return True                     # cannot tell: never refuse on a failed query
+    return bool(flag.value)
+
+
+@__import__("contextlib").contextmanager
+def _quiet():
+    """Send what PETSc prints (monitors, viewers of the probe solve) to /dev/null."""
+    import ctypes
+    import os
+    import sys
+    libc = ctypes.CDLL(None)
+    sys.stdout.flush()
+    sys.stderr.flush()
+    saved = [os.dup(1), os.dup(2)]
+    null = os.open(os.devnull, os.O_WRONLY)
+    try:
+        os.dup2(null, 1)
+        os.dup2(null, 2)
+        yield
+    finally:
+        libc.fflush(None)
+        os.dup2(saved[0], 1)
+        os.dup2(saved[1], 2)
+        for fd in saved + [null]:
+            os.close(fd)
+
+
+def _probe(solver_case, symmetric, prefix, names=()):
+    """Configure, set up and run a 1x1 solve with the options of a real one.
+
+    Returns the options among ``names`` (database keys) that PETSc read; raises ``PETSc.Error``
+    if it rejects one.  The case's options leave the database afterwards.
+    """
+    lib = _libpetsc()
+    A = PETSc.Mat().createAIJ((1, 1), nnz=1, comm=PETSc.COMM_SELF)
+    A.setValue(0, 0, 1.0)
+    A.assemble()
+    b = A.createVecLeft()
+    b.set(1.0)
+    x = b.duplicate()
+    ksp = None
+    try:
+        ksp = _configured_ksp(PETSc.COMM_SELF, A, solver_case, symmetric, prefix)
+        ksp.setUp()
+        ksp.solve(b, x)
+        return {n for n in names if lib is None or _used(lib, n)}
+    finally:
+        for obj in (ksp, x, b, A):
+            if obj is not None:
+                obj.destroy()
+        _clear_ours(prefix)
+
+
+def _petsc_message(exc):
+    """The last line of a PETSc error: what is wrong (the others are the call stack)."""
+    lines = [ln.split("] ", 1)[-1].strip() for ln in str(exc).splitlines() if ln.strip()]
+    return lines[-1] if lines else str(exc)
+
+
+def check_options(case):
+    """Refuse (``CaseError``, exit 2) PETSc options that the case's solve would reject or never read.
+
+    Not collective: every rank probes alone (``PETSC_COMM_SELF``) and finds the same.  The probe
+    is a 1x1 solve configured exactly like the real one (:func:`_configured_ksp`), with CG and
+    with GMRES when ``solver.ksp_type = "auto"`` (the matrix decides later), its output sent to
+    /dev/null.  A rejected value is traced to its ``[solver.petsc]`` key by adding the keys one
+    at a time.  An option of the solve's prefix (``sph_``, ``fd_``), in the case or on the
+    command line, that no probe read is unknown: PETSc's own record of used options
+    (``PetscOptionsUsed``) decides.  Options of other prefixes and global ones (``-log_view``)
+    are left to PETSc.
+    """
+    from .errors import CaseError
+    if case["task"] != "solve":
+        return
+    prefix = "fd_" if case["method"] == "fd" else "sph_"
+    solver_case = case["solver"]
+    table = solver_case.get("petsc", {})
+    command_line = [k for k in PETSc.Options().getAll() if k.startswith(prefix)]
+    names = set(command_line) | {prefix + k for k in table}
+    variants = (True, False) if solver_case.get("ksp_type", "auto") == "auto" else (True,)
+    used, failure = set(), None
+    with _quiet():
+        for symmetric in variants:
+            try:
+                used |= _probe(solver_case, symmetric, prefix, names)
+                continue
+            except PETSc.Error as exc:
+                failure = ("-" + " -".join(command_line) if command_line else "solver", exc)
+            for k in range(len(table) + 1):
+                keys = list(table)[:k]
+                try:
+                    _probe({**solver_case, "petsc": {kk: table[kk] for kk in keys}}, symmetric, prefix)
+                except PETSc.Error as exc:
+                    failure = (f"solver.petsc.{keys[-1]}" if keys else failure[0], exc)
+                    break
+            break
+    if failure:
+        raise CaseError(f"{failure[0]}: PETSc rejects the options: {_petsc_message(failure[1])}")
+    for key in table:
+        if prefix + key not in used:
+            raise CaseError(f"solver.petsc.{key}: unknown PETSc option (the solver never reads -{prefix}{key})")
+    for key in command_line:
+        if key not in used:
+            raise CaseError(f"-{key}: unknown PETSc option (the solver never reads it)")

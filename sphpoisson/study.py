@@ -363,7 +363,9 @@ def run_study(comm, study, say=print, argv=None):
     """Run the planned runs not yet in ``results.jsonl``; write the CSV, report and plots.
 
     Collective: every rank takes part in every run; rank 0 alone reads and writes the results
-    and prints (``say`` is called on rank 0 only).
+    and prints (``say`` is called on rank 0 only).  The caller has checked the study directory
+    (:func:`sphpoisson.outdir.check_out_dir`, kind ``"study"``) and holds its lock
+    (:class:`sphpoisson.outdir.OutputLock`); the directory gets the study marker.
 
     Returns
     -------
@@ -372,16 +374,16 @@ def run_study(comm, study, say=print, argv=None):
         ``out_dir``.
     """
     from . import pipeline
+    from .outdir import marker_kind, remove_stale, write_marker
     rank = comm.Get_rank()
     out = study.out_dir
     results_path = os.path.join(out, "results.jsonl")
     if rank == 0:
         os.makedirs(os.path.join(out, "runs"), exist_ok=True)
+        if marker_kind(out) != "study":
+            write_marker(out, "study")
         # Staging directories of a run that was killed mid-way: that run is redone from scratch.
-        import glob
-        import shutil
-        for stale in glob.glob(os.path.join(out, "runs", "*.partial-*")):
-            shutil.rmtree(stale, ignore_errors=True)
+        remove_stale(os.path.join(out, "runs"))
         previous = {r["key"]: r for r in read_results(results_path) if r.get("study") == study.fingerprint}
     else:
         previous = None
