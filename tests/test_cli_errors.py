@@ -129,6 +129,28 @@ def _regular_file(tmp):
     (tmp / "afile").write_text("not a directory\n")
 
 
+def _marked(path, kind):
+    from sphpoisson.outdir import write_marker
+    path.mkdir(parents=True)
+    write_marker(path, kind)
+
+
+STUDY = """base.case = "case.toml"
+[sweep]
+values = { "sph.h_over_dx" = [1.3] }
+"""
+
+
+def _users_directory(name, study=False):
+    """A directory of the user's at ``tmp/name``: a subdirectory and a file that must survive."""
+    def make(tmp):
+        (tmp / name / "keep").mkdir(parents=True)
+        (tmp / name / "keep" / "f").write_text("user data\n")
+        if study:
+            (tmp / "study.toml").write_text(STUDY)
+    return make
+
+
 PWNED = "__import__('os').system('touch PWNED')"
 LONG_SUM = "x" + "+x" * 999            # 1999 characters, under expressions.MAX_LENGTH (2000)
 
@@ -181,9 +203,40 @@ BAD = [
     Spec("unknown-option", args=["--outt", "x"], expect=["--outt"]),
     Spec("missing-case-argument", case=None, expect=["case"]),
     Spec("out-under-regular-file", out="{tmp}/afile/out", setup=_regular_file,
-         expect=["--out/output.dir: cannot create '{tmp}/afile/out'"]),
+         expect=["--out: cannot create '{tmp}/afile/out'"]),
     Spec("out-is-regular-file", out="{tmp}/afile", setup=_regular_file,
-         expect=["--out/output.dir: '{tmp}/afile' exists and is not a directory"]),
+         expect=["--out: '{tmp}/afile' exists and is not a directory"]),
+    # output directories that are not sphpoisson's: refused before any work, left as they were
+    Spec("out-users-directory", setup=_users_directory("out"),
+         expect=["--out: '{tmp}/out' is a directory that sphpoisson did not create"]),
+    Spec("output-dir-users-directory", {"output.dir": "results"}, out=None, setup=_users_directory("results"),
+         expect=["output.dir: 'results' is a directory that sphpoisson did not create"]),
+    Spec("check-output-dir-users-directory", {"output.dir": "results"}, command="check", out=None,
+         setup=_users_directory("results"), expect=["output.dir: 'results' is a directory that sphpoisson"]),
+    Spec("study-out-users-directory", command="study", case="{tmp}/study.toml",
+         setup=_users_directory("out", study=True),
+         expect=["--out: '{tmp}/out' is a directory that sphpoisson did not create"]),
+    Spec("out-current-directory", out=".", expect=["--out: '.' is the current directory"]),
+    Spec("out-parent-directory", out="..", expect=["--out: '..' contains the current directory"]),
+    Spec("out-root", out="/", expect=["--out: '/' is the root directory"]),
+    Spec("out-home", out="{tmp}/home", setup=_users_directory("home"), env={"HOME": "{tmp}/home"},
+         expect=["--out: '{tmp}/home' is the home directory"]),
+    Spec("out-study-directory", setup=lambda tmp: _marked(tmp / "out", "study"),
+         expect=["--out: '{tmp}/out' holds a study output, not a run output"]),
+    # PETSc options: a rejected value or an option the solver never reads, at run and at check
+    Spec("petsc-type-unknown", {"solver.petsc": {"ksp_type": "bogus"}},
+         expect=["solver.petsc.ksp_type: PETSc rejects the options: Unable to find requested KSP type bogus"]),
+    Spec("petsc-value-not-a-number", {"solver.petsc": {"pc_hypre_boomeramg_strong_threshold": "abc"}},
+         expect=["solver.petsc.pc_hypre_boomeramg_strong_threshold: PETSc rejects the options"]),
+    Spec("petsc-option-unknown", {"solver.petsc": {"bogus_xyz": 1}},
+         expect=["solver.petsc.bogus_xyz: unknown PETSc option"]),
+    Spec("petsc-command-line-option-unknown", args=["-sph_ksp_monitr"], expect=["-sph_ksp_monitr: unknown PETSc option"]),
+    Spec("petsc-command-line-type-unknown", args=["-sph_pc_type", "nonsense"],
+         expect=["-sph_pc_type: PETSc rejects the options"]),
+    Spec("check-petsc-option-unknown", {"solver.petsc": {"bogus_xyz": 1}}, command="check", out=None,
+         expect=["solver.petsc.bogus_xyz: unknown PETSc option"]),
+    Spec("check-petsc-type-unknown", {"solver.petsc": {"ksp_type": "bogus"}}, command="check", out=None,
+         expect=["solver.petsc.ksp_type: PETSc rejects the options"]),
     Spec("rtol-zero", {"solver.rtol": 0.0}, expect=["solver.rtol: must be > 0"]),
     Spec("rtol-zero-via-set", args=["--set", "solver.rtol=0"], expect=["solver.rtol: must be > 0"]),
     # the same message on other rank counts
@@ -255,6 +308,8 @@ class Result:
     before: set
     after: set
     timed_out: bool
+    tree_before: dict = None
+    tree_after: dict = None
 
     def sub(self, text):
         return _sub(text, self.tmp)
@@ -263,6 +318,19 @@ class Result:
         return (f"command: {self.cmd}\nexit status: {self.returncode}"
                 f"{' (timed out)' if self.timed_out else ''}\n--- stdout\n{self.stdout[-3000:]}"
                 f"\n--- stderr\n{self.stderr[-3000:]}")
+
+
+def _tree(top):
+    """Every directory and file under ``top``: {relative path: None (directory) or the content}."""
+    tree = {}
+    for root, dirs, files in os.walk(top):
+        for d in dirs:
+            tree[os.path.relpath(os.path.join(root, d), top)] = None
+        for f in files:
+            path = os.path.join(root, f)
+            with open(path, "rb") as fh:
+                tree[os.path.relpath(path, top)] = fh.read()
+    return tree
 
 
 def _sub(text, tmp):
@@ -276,7 +344,7 @@ def _run(spec, tmp):
         spec.setup(tmp)
     if spec.raw is not None:
         (tmp / "case.toml").write_text(spec.raw)
-    elif spec.case == Spec.case:
+    elif spec.case in (Spec.case, "{tmp}/study.toml"):
         (tmp / "case.toml").write_text(make_case(spec.changes))
     cmd = [MPIRUN, "-n", str(spec.ranks)] if spec.mpirun else []
     cmd += _sphpoisson() + [spec.command]
@@ -285,8 +353,9 @@ def _run(spec, tmp):
     cmd += [_sub(a, tmp) for a in spec.args]
     if spec.out is not None:
         cmd += ["--out", _sub(spec.out, tmp)]
-    env = subprocess_env(**spec.env)
+    env = subprocess_env(**{k: _sub(v, tmp) for k, v in spec.env.items()})
     before = set(os.listdir(tmp))
+    tree_before = _tree(tmp)
     t0 = time.perf_counter()
     proc = subprocess.Popen(cmd, cwd=tmp, env=env, stdin=subprocess.DEVNULL, stdout=subprocess.PIPE,
                             stderr=subprocess.PIPE, start_new_session=True)
@@ -302,7 +371,7 @@ def _run(spec, tmp):
         out, err = proc.communicate()
     return Result(spec, tmp, cmd, proc.returncode, out.decode(errors="replace"),
                   err.decode(errors="replace"), time.perf_counter() - t0, before,
-                  set(os.listdir(tmp)), timed_out)
+                  set(os.listdir(tmp)), timed_out, tree_before, _tree(tmp))
 
 
 @pytest.fixture(scope="module")
@@ -332,8 +401,10 @@ def test_bad_input(results, spec):
     for fragment in spec.expect:
         fragment = r.sub(fragment)
         assert r.stderr.count(fragment) == 1, f"expected {fragment!r} exactly once on stderr\n" + info
-    if spec.out is not None:
-        assert not os.path.exists(r.sub(spec.out)) or spec.id == "out-is-regular-file", info
+    if spec.out is not None and spec.setup is None:
+        assert not os.path.exists(r.sub(spec.out)) or spec.out in (".", "..", "/"), info
+    # a directory or file the user had is left exactly as it was
+    assert r.tree_after == r.tree_before, info
     # nothing half-written: no output directory, no staging directory, no PWNED, no other file
     assert r.after == r.before, f"files appeared: {sorted(r.after - r.before)}\n" + info
     assert not (r.tmp / "PWNED").exists()

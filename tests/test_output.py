@@ -10,6 +10,7 @@ import xml.etree.ElementTree as ET
 import numpy as np
 import pytest
 
+from sphpoisson.outdir import MARKER
 from sphpoisson import output
 from sphpoisson.output import (atomic_write_json, atomic_write_text, read_pvd, read_pvtu,
                                staged_output, write_pvtu)
@@ -156,7 +157,7 @@ def test_staged_output_publishes_on_success(comm, mpi_tmp_path):
     final = mpi_tmp_path / "results" / "run1"
     for attempt in range(2):  # the second run replaces a previous complete result
         with staged_output(comm, final) as stage:
-            assert stage.is_dir() and not any(stage.iterdir())
+            assert stage.is_dir() and [p.name for p in stage.iterdir()] == [MARKER]  # only the marker
             assert ".partial-" in stage.name and stage.parent == final.parent
             assert comm.allgather(str(stage)) == [str(stage)] * comm.size
             assert not final.exists() or (final / "summary.json").is_file()
@@ -187,7 +188,7 @@ def test_staged_output_exception_leaves_no_result(comm, mpi_tmp_path, previous):
             raise RuntimeError("solver blew up")
     comm.Barrier()
     if previous:
-        assert sorted(p.name for p in final.iterdir()) == ["marker.txt"]
+        assert sorted(p.name for p in final.iterdir()) == sorted([MARKER, "marker.txt"])
         assert (final / "marker.txt").read_text() == "complete"
     else:
         assert not final.exists()
