@@ -292,7 +292,14 @@ CHECK = Spec("check-default", case=DEFAULT_CASE, command="check", out=None, mpir
 CHECK_MPI = Spec("check-default-2-ranks", case=DEFAULT_CASE, command="check", out=None, status=0)
 DIVERGED = Spec("diverged", args=["--set", "solver.rtol=1e-12", "-sph_ksp_max_it", "1",
                                   "-sph_ksp_type", "cg", "-sph_pc_type", "none"], status=3)
-ALL = BAD + [GOOD, CHECK, CHECK_MPI, DIVERGED]
+# PETSc says converged, the solution is wrong: the true residual decides (exit 3, the summary says why)
+WRONG_SOLVES = [
+    Spec("preonly-amg", args=["--set", 'solver.ksp_type="preonly"'], status=3),
+    Spec("atol-accepts-zero", args=["--set", "solver.atol=1e6"], status=3),
+    Spec("richardson-3-steps", args=["--set", 'solver.ksp_type="richardson"', "--set", 'solver.pc_type="none"',
+                                     "--set", "solver.max_it=3"], status=3),
+]
+ALL = BAD + WRONG_SOLVES + [GOOD, CHECK, CHECK_MPI, DIVERGED]
 assert len({s.id for s in ALL}) == len(ALL)
 
 
@@ -484,3 +491,22 @@ def test_not_converged_exits_3(results):
     assert s["case"]["solver"]["rtol"] == 1e-12
     assert r.after - r.before == {"out"}, sorted(r.after)
 
+
+
+@pytest.mark.parametrize("spec", WRONG_SOLVES, ids=[s.id for s in WRONG_SOLVES])
+def test_wrong_solution_is_not_converged(results, spec):
+    r = results[spec.id]
+    assert not r.timed_out and r.returncode == 3, r.describe()
+    assert (r.stdout + r.stderr).count(ERROR_PREFIX) == 1, r.describe()
+    s = _summary(r)
+    ksp = s["ksp"]
+    assert ksp["converged"] is False
+    assert not ksp["reason_name"].startswith("CONVERGED"), ksp
+    assert ksp["true_residual_relative"] > ksp["rtol"], ksp
+    assert r.stderr.count("DIVERGED_TRUE_RESIDUAL") + r.stderr.count("DIVERGED_MAX_IT") == 1, r.describe()
+    assert s["error"]["l2"] > 1e-2, s["error"]            # the solution is indeed wrong
+
+
+def test_good_run_meets_the_tolerance_on_the_true_residual(results):
+    ksp = _summary(results[GOOD.id])["ksp"]
+    assert ksp["converged"] and ksp["true_residual_relative"] <= ksp["rtol"], ksp
