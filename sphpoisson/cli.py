@@ -219,16 +219,12 @@ def _locked(comm, final, key):
         except OSError as exc:
             err = CaseError(f"{key}: cannot lock {final!r}: {exc.strerror}")
     _agree(comm, err)
-    _HELD.append(lock)
     try:
-        yield
+        with signals.on_interrupt(lock.release if lock is not None else lambda: None):
+            yield
     finally:
-        _HELD.remove(lock)
         if lock is not None:
             lock.release()
-
-
-_HELD = []         # output locks held now: released before an interrupt ends the process
 
 
 def _render(comm, args):
@@ -262,23 +258,13 @@ def _return_freed_memory_to_os():
 def main(argv=None):
     """Entry point; returns the exit status (also used by ``python -m sphpoisson``).
 
-    SIGINT and SIGTERM do not return: the process leaves with ``os._exit(128 + signal)`` after
-    the staging directory and the output lock are gone (:mod:`sphpoisson.signals`), without
-    finalising MPI or PETSc, which would wait for ranks that never come.
+    SIGINT and SIGTERM end the job from a watcher thread (:mod:`sphpoisson.signals`): the
+    staging directory and the output lock go, one line is printed and the process leaves with
+    status 128 + signal, without finalising MPI or PETSc, which would wait for ranks that never
+    come.
     """
-    t_start = time.perf_counter()
     signals.install()
-    try:
-        return _main(argv, t_start)
-    except signals.Interrupted as exc:
-        for lock in _HELD:
-            if lock is not None:
-                lock.release()
-        if _launcher_rank() == 0:
-            print(f"sphpoisson: {exc}", file=sys.stderr)
-        sys.stdout.flush()
-        sys.stderr.flush()
-        os._exit(exc.exit_status)
+    return _main(argv, time.perf_counter())
 
 
 def _main(argv, t_start):
@@ -300,6 +286,7 @@ def _main(argv, t_start):
         petsc4py.init([sys.argv[0]] + petsc_args)
         from mpi4py import MPI
         comm = MPI.COMM_WORLD
+        signals.set_peers(comm)
         if args.command == "info":
             _say(comm, *_info())
             return 0

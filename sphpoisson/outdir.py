@@ -28,6 +28,7 @@ import os
 import re
 import shutil
 import socket
+import threading
 
 from .errors import CaseError
 
@@ -143,6 +144,7 @@ class OutputLock:
         self.path = os.path.join(parent, f".{name}.lock")
         self.key = key
         self._fd = None
+        self._guard = threading.Lock()   # release() may also come from the signal watcher thread
 
     def acquire(self):
         """Take the lock or raise ``CaseError`` naming the holder; then remove stale staging.
@@ -172,13 +174,14 @@ class OutputLock:
         return self
 
     def release(self):
-        """Remove the lock file and release the lock (idempotent)."""
-        if self._fd is None:
-            return
-        with contextlib.suppress(FileNotFoundError):
-            os.unlink(self.path)             # still locked: nobody can have taken it meanwhile
-        os.close(self._fd)
-        self._fd = None
+        """Remove the lock file and release the lock (idempotent, thread-safe)."""
+        with self._guard:
+            if self._fd is None:
+                return
+            with contextlib.suppress(FileNotFoundError):
+                os.unlink(self.path)         # still locked: nobody can have taken it meanwhile
+            os.close(self._fd)
+            self._fd = None
 
     def __enter__(self):
         return self.acquire()

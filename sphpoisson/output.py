@@ -12,7 +12,6 @@ import json
 import os
 import secrets
 import shutil
-import signal
 import tempfile
 import xml.etree.ElementTree as ET
 from pathlib import Path
@@ -20,6 +19,8 @@ from xml.sax.saxutils import quoteattr
 
 import meshio
 import numpy as np
+
+from . import signals
 
 # numpy dtype name -> VTK XML type name, spelled exactly as meshio writes it in the pieces.
 VTK_TYPES = {"float64": "Float64", "float32": "Float32", "int8": "Int8", "uint8": "UInt8",
@@ -295,10 +296,9 @@ def _publish(staging, final, old):
     """Put ``staging`` in place of ``final``; the previous ``final`` (if any) ends up at ``old``.
 
     Where the exchange is atomic no reader, and no kill at any moment, sees ``final`` missing;
-    elsewhere two renames are made.  SIGINT and SIGTERM wait until the names are consistent.
+    elsewhere two renames are made.  An interrupt waits until the names are consistent.
     """
-    masked = signal.pthread_sigmask(signal.SIG_BLOCK, {signal.SIGINT, signal.SIGTERM})
-    try:
+    with signals.critical():
         if not final.exists():
             os.rename(staging, final)
         elif _exchange(staging, final):
@@ -310,8 +310,6 @@ def _publish(staging, final, old):
             except OSError:
                 os.rename(old, final)           # put the previous complete result back
                 raise
-    finally:
-        signal.pthread_sigmask(signal.SIG_SETMASK, masked)
 
 
 @contextlib.contextmanager
@@ -323,9 +321,9 @@ def staged_output(comm, final_dir, kind="run"):
     (:data:`sphpoisson.outdir.MARKER`, of ``kind``).  On normal exit rank 0 puts the staging
     directory in place of ``final_dir`` (an atomic exchange where the file system allows it) and
     removes the previous result, so readers see either the previous complete result or the new
-    one.  On an exception, an interrupt included, no collective call is made (other ranks may
-    never get here): every rank removes the staging directory (on a shared file system the
-    first one does) and the exception propagates.
+    one.  On an exception no collective call is made (other ranks may never get here): rank 0
+    removes the staging directory and the exception propagates; so it does when a signal ends
+    the process (:mod:`sphpoisson.signals`).
 
     The caller has checked that ``final_dir`` may be replaced (:func:`sphpoisson.outdir.check_out_dir`)
     and holds its :class:`sphpoisson.outdir.OutputLock` (or, for the runs of a study, the study's).
@@ -355,18 +353,25 @@ def staged_output(comm, final_dir, kind="run"):
         except OSError as exc:
             error = exc
     _check_all(comm, error, f"creating {staging}")
-    try:
-        yield staging
-    except BaseException:
-        shutil.rmtree(staging, ignore_errors=True)
-        raise
-    comm.Barrier()  # every rank has finished writing into the staging directory
-    error = None
-    if comm.rank == 0:
-        old = final.with_name(f"{final.name}.old-{token}")
-        try:
-            _publish(staging, final, old)
+    old = final.with_name(f"{final.name}.old-{token}")
+
+    def remove():
+        if comm.rank == 0:
+            shutil.rmtree(staging, ignore_errors=True)
             shutil.rmtree(old, ignore_errors=True)
-        except OSError as exc:
-            error = exc
+
+    with signals.on_interrupt(remove):
+        try:
+            yield staging
+        except BaseException:
+            remove()
+            raise
+        comm.Barrier()  # every rank has finished writing into the staging directory
+        error = None
+        if comm.rank == 0:
+            try:
+                _publish(staging, final, old)
+                shutil.rmtree(old, ignore_errors=True)
+            except OSError as exc:
+                error = exc
     _check_all(comm, error, f"publishing {final}")

@@ -1,43 +1,127 @@
-"""SIGINT and SIGTERM: end this rank at once, cleanly, whatever the other ranks are doing.
+"""SIGINT and SIGTERM: end the whole job within seconds, cleanly, whatever the ranks are doing.
 
-An interrupt must never wait for the other ranks: a rank that is signalled while the others sit
-in a collective, or that joins one after the signal (``MPI_Finalize``, ``PETSc`` finalisation),
-would wait for ever.  So :func:`install` makes either signal raise :class:`Interrupted` (a
-``BaseException``, like ``KeyboardInterrupt``, so that no ``except Exception`` on the way turns
-it into an error report, which would be collective); the unwinding removes the staging directory
-(:func:`sphpoisson.output.staged_output`) and the command line releases the output lock, prints
-one line on rank 0 and leaves with ``os._exit(128 + signal)`` without finalising MPI or PETSc.
-The launcher (``mpirun``) then ends the other ranks, which get SIGTERM and do the same.
+An interrupt must never wait for the other ranks: a rank that stops while the others sit in a
+collective, or that joins one on its way out (``MPI_Finalize``, PETSc's finalisation), waits for
+ever.  And a rank inside a long PETSc or hypre call cannot run Python code until the call
+returns, which it does only if every rank keeps taking part.  So:
 
-Signals arrive in Python between bytecodes, so a rank inside a long PETSc or hypre call acts when
-the call returns.  A second signal while the first is handled is ignored.
+* :func:`install` blocks both signals in every thread and takes them in a watcher thread
+  (``sigwaitinfo``), which learns who sent them.
+* Rank 0 acts on a signal: it runs the registered cleanups (:func:`on_interrupt`: the staging
+  directory, the output lock), prints one line and leaves with ``os._exit(128 + signal)``,
+  finalising neither MPI nor PETSc.  The launcher (``mpirun``) then ends the other ranks.
+* Another rank that is signalled directly (``kill -INT <pid>``) passes the signal on to rank 0
+  (when rank 0 runs on the same host) and keeps computing, so that rank 0 gets out of any
+  collective it is in and ends the job as above; if rank 0 has not done so within
+  :data:`GRACE` seconds, or runs on another host, the rank ends itself the same way.
+* A signal from the launcher (``mpirun`` forwards SIGINT/SIGTERM as SIGTERM to every rank, and
+  sends SIGTERM when another rank has exited) is acted on by rank 0 alone; the others wait to be
+  ended, so that the job prints one message.
+* Publication of an output directory (:func:`critical`) and the cleanups exclude each other:
+  either the new result is published in full or nothing is.
+
+Where rank 0 is inside a PETSc call that outlasts the launcher's SIGTERM-to-SIGKILL delay (about
+a second for Open MPI) when ``mpirun`` itself is signalled, it is killed before its cleanups run:
+the next writer of the output removes what was left (:func:`sphpoisson.outdir.remove_stale`).
 """
 
+import contextlib
+import os
 import signal
+import sys
+import threading
 
 HANDLED = (signal.SIGINT, signal.SIGTERM)
+GRACE = 8.0            # seconds a rank waits for rank 0 to end the job after passing a signal on
+
+_cleanups = []
+_critical = threading.RLock()
+_peers = {}            # pid -> rank of the ranks on this host; set by set_peers
+_rank0_pid = [None]
 
 
-class Interrupted(BaseException):
-    """This process received SIGINT or SIGTERM; ``exit_status`` is ``128 + signum``."""
-
-    def __init__(self, signum):
-        super().__init__(signum)
-        self.signum = signum
-        self.name = signal.Signals(signum).name
-        self.exit_status = 128 + signum
-
-    def __str__(self):
-        return f"interrupted by {self.name}"
-
-
-def _raise(signum, frame):
-    for s in HANDLED:
-        signal.signal(s, signal.SIG_IGN)      # the first signal wins; cleanup is not interrupted
-    raise Interrupted(signum)
+def _rank():
+    for var in ("OMPI_COMM_WORLD_RANK", "PMI_RANK", "PMIX_RANK", "MV2_COMM_WORLD_RANK"):
+        if os.environ.get(var, "").isdigit():
+            return int(os.environ[var])
+    return 0
 
 
 def install():
-    """Make SIGINT and SIGTERM raise :class:`Interrupted` in the main thread.  Not collective."""
-    for s in HANDLED:
-        signal.signal(s, _raise)
+    """Take SIGINT and SIGTERM in a watcher thread for the rest of the process.  Not collective.
+
+    Call it before MPI starts threads of its own, so that they block the signals too.
+    """
+    if any(t.name == "sphpoisson-signals" for t in threading.enumerate()):
+        return
+    signal.pthread_sigmask(signal.SIG_BLOCK, HANDLED)
+    threading.Thread(target=_watch, name="sphpoisson-signals", daemon=True).start()
+
+
+def set_peers(comm):
+    """Learn the process ids of the ranks on this host (rank 0's above all).  Collective."""
+    import socket
+    here = socket.gethostname()
+    everyone = comm.allgather((here, os.getpid()))
+    _peers.clear()
+    _peers.update({pid: r for r, (host, pid) in enumerate(everyone) if host == here})
+    _rank0_pid[0] = everyone[0][1] if everyone[0][0] == here else None
+
+
+@contextlib.contextmanager
+def on_interrupt(cleanup):
+    """Run ``cleanup()`` if this process is ended by a signal inside the ``with`` body."""
+    _cleanups.append(cleanup)
+    try:
+        yield
+    finally:
+        _cleanups.remove(cleanup)
+
+
+@contextlib.contextmanager
+def critical():
+    """A section that an interrupt does not cut: the process ends before or after it."""
+    with _critical:
+        yield
+
+
+def _watch():
+    while True:
+        info = signal.sigwaitinfo(set(HANDLED))
+        _on_signal(info.si_signo, info.si_pid)
+
+
+def _on_signal(signum, sender):
+    rank = _rank()
+    if rank != 0:
+        if sender == os.getppid():
+            return                 # the launcher is ending the job: rank 0 got the signal too
+        if _rank0_pid[0] is not None and _rank0_pid[0] != os.getpid():
+            try:
+                os.kill(_rank0_pid[0], signum)
+            except OSError:
+                pass
+            else:
+                threading.Timer(GRACE, _terminate, (signum, f"sent to rank {rank}")).start()
+                return
+    if sender == os.getppid() and _peers:
+        where = "sent by the launcher"
+    else:
+        where = f"sent to rank {_peers.get(sender, rank) if sender != os.getpid() else rank}"
+    _terminate(signum, where)
+
+
+def _terminate(signum, where):
+    with _critical:                # a publication under way finishes first
+        for cleanup in reversed(_cleanups):
+            try:
+                cleanup()
+            except Exception:      # noqa: BLE001 - the others still run; the process ends anyway
+                pass
+        name = signal.Signals(signum).name
+        print(f"sphpoisson: interrupted by {name} ({where}); nothing more was written",
+              file=sys.stderr, flush=True)
+        with contextlib.suppress(Exception):
+            sys.stdout.flush()
+        os._exit(128 + signum)
+
