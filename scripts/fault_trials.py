@@ -18,6 +18,7 @@ trial and a summary; ``--json FILE`` writes every trial.
 """
 
 import argparse
+import contextlib
 import json
 import os
 import random
@@ -135,13 +136,25 @@ def _leftovers(parent, name):
 
 
 def trial(args, parent, sig, target, delay):
-    """One trial; returns its record."""
+    """One trial; returns its record.  Its job is killed if the trials are stopped meanwhile."""
+    running = []
+    try:
+        return _trial(args, parent, sig, target, delay, running)
+    except BaseException:
+        for proc in running:
+            with contextlib.suppress(ProcessLookupError):
+                os.killpg(proc.pid, signal.SIGKILL)
+        raise
+
+
+def _trial(args, parent, sig, target, delay, running):
     out = os.path.join(parent, "out")
     before = _snapshot(out)
     stale_before = _leftovers(parent, "out")
     listing = sorted(os.listdir(parent))
     proc = subprocess.Popen(_command(args, out), cwd=parent, env=_env(), stdin=subprocess.DEVNULL,
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, start_new_session=True)
+    running.append(proc)
     t_start = time.perf_counter()
     deadline_start = t_start + delay
     pid = None
@@ -182,7 +195,7 @@ def trial(args, parent, sig, target, delay):
     messages = [ln for ln in stderr.splitlines() if ln.startswith("sphpoisson:")]
     state = "previous" if after == before else ("new" if _complete(after) else "BROKEN")
     left = sorted(set(_leftovers(parent, "out")) - set(stale_before))     # what this trial left
-    others = sorted(set(os.listdir(parent)) - set(left) - {"out"})
+    others = sorted(set(os.listdir(parent)) - set(_leftovers(parent, "out")) - {"out"})
     expected_others = sorted(set(listing) - set(stale_before) - {"out"})
     rec = {"signal": sig, "target": target, "delay": round(delay, 3), "finished_first": finished_first,
            "armed": armed,
@@ -227,6 +240,7 @@ def main(argv=None):
     p.add_argument("--seed", type=int, default=12)
     p.add_argument("--json", help="write every trial to this file")
     args = p.parse_args(argv)
+    signal.signal(signal.SIGTERM, lambda *_: sys.exit(1))     # stop the current trial's job too
     rng = random.Random(args.seed)
     parent = tempfile.mkdtemp(prefix="sphpoisson-faults-")
     with open(os.path.join(parent, SENTINEL), "w") as fh:

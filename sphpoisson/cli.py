@@ -295,13 +295,17 @@ def _main(argv, t_start):
         if args.command == "render":
             return _render(comm, args)
         from .case import load_case
+        from .resources import check_memory, host_memory
+        from .solver import check_options
         err, case, final = None, None, None
         key = "--out" if getattr(args, "out", None) else "output.dir"
+        memory = host_memory(comm)
         try:
+            # Everything that needs no particles, for `check` and `run` alike.
             case = load_case(args.case, args.set)
             final = check_out_dir(getattr(args, "out", None) or case["output"]["dir"], "run", key)
-            from .solver import check_options
             check_options(case)
+            check_memory(case, memory, comm.Get_size())
         except CaseError as exc:
             err = exc
         _agree(comm, err)
@@ -314,6 +318,8 @@ def _main(argv, t_start):
             summary = run(comm, case, out_dir=final, argv=["sphpoisson"] + argv, t_start=t_start)
         if not args.quiet:
             _say(comm, *_format_summary(summary))
+        for warning in summary.get("warnings", []):
+            _say(comm, f"sphpoisson: warning: {warning}", stream=sys.stderr)
         if "ksp" in summary and not summary["ksp"]["converged"]:
             why = f" ({summary['ksp']['failure']})" if summary["ksp"].get("failure") else ""
             raise SolverDiverged(f"solver did not converge: {summary['ksp']['reason_name']} "

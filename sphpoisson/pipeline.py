@@ -299,7 +299,41 @@ def solve_sph(comm, case, timer):
                      "pure_neumann": bool(singular), **({"compatibility": neumann} if neumann else {})},
         **diag_summary,
     }
+    out["warnings"] = sph_warnings(comm, case, d, s.neighbours, out)
     return fields, out
+
+
+#: Fraction of rows above which the MCG fallback of a corrected Laplacian is reported.
+FALLBACK_WARN = 0.01
+
+
+def sph_warnings(comm, case, d, row_neighbours, result):
+    """Conditions under which a run succeeds but its error may not mean what it seems.  Collective.
+
+    * a corrected Laplacian fell back to MCG on more than 1 % of the rows;
+    * rows whose support holds fewer neighbours than the second-order Taylor monomials
+      (``dim + dim (dim + 1) / 2``: 2 in 1D, 5 in 2D, 9 in 3D), below which no Laplacian can be
+      consistent there;
+    * a lattice too small for any particle's support to lie inside the domain
+      (``n < 2 support h/dx + 1`` on some axis): every row is a boundary row.
+    """
+    dim = d["lattice"].dim
+    warnings = []
+    n_rows = result["n_particles"]
+    fallback = result["laplacian"]["fallback_rows"]
+    if n_rows and fallback > FALLBACK_WARN * n_rows:
+        warnings.append(f"sph.laplacian = {case['sph']['laplacian']!r} fell back to MCG on {fallback} of "
+                        f"{n_rows} rows ({100 * fallback / n_rows:.0f} %): the solve is mostly MCG's")
+    need = dim + dim * (dim + 1) // 2
+    few = comm.allreduce(int(np.sum(np.asarray(row_neighbours) < need)))
+    if few:
+        warnings.append(f"{few} of {n_rows} rows have fewer than {need} neighbours (sph.h_over_dx = "
+                        f"{case['sph']['h_over_dx']:g}): their Laplacian cannot be consistent")
+    reach = d["kernel"].support * case["sph"]["h_over_dx"]
+    if min(case["particles"]["n"]) < 2 * reach + 1:
+        warnings.append(f"particles.n = {case['particles']['n']} is too small for the error to mean much: no "
+                        f"particle's support ({reach:.2g} dx) lies inside the domain")
+    return warnings
 
 
 def _compatibility(comm, d, s):
@@ -512,7 +546,7 @@ def run(comm, case, out_dir=None, argv=None, t_start=None):
     that did not converge still gets its summary and fields written; the caller maps
     ``summary["ksp"]["converged"] == False`` to exit status 3.
     """
-    from . import output, solver
+    from . import output, resources, solver
     timer = StageTimer()
     t_start = time.perf_counter() if t_start is None else t_start
     final_dir = out_dir or case["output"]["dir"]
@@ -542,7 +576,8 @@ def run(comm, case, out_dir=None, argv=None, t_start=None):
         timings["total"] = comm.allreduce(time.perf_counter() - t_start, op=MPI.MAX)
         summary.update({
             "timings": timings,
-            "memory": peak_memory(comm, summary["n_particles"]),
+            "memory": {**peak_memory(comm, summary["n_particles"]),
+                       "estimate_bytes": resources.estimate_bytes(case, comm.Get_size())},
             "versions": versions(), "petsc_options": solver.options_used(),
             "command": argv if argv is not None else sys.argv,
             "host": platform.node(), "files": files + ["summary.json"],

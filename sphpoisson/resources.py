@@ -1,0 +1,73 @@
+"""The memory a case will need, estimated before any particle exists, against what the ranks have.
+
+The peak of a run is set by the pairs of neighbours (search, assembly, the matrix and the AMG
+hierarchy all scale with them), so the estimate is ``N * (BASE + PER_NEIGHBOUR * m)`` with ``m``
+the lattice sites inside one support radius (``2R``, ``pi R^2``, ``4/3 pi R^3`` for
+``R = support * h/dx``) and ``N`` the unknowns.  The constants are a lower bound of what was
+measured (peak resident memory over ranks): 2D, cubic spline, h = 1.3 dx (m = 21) at 1024^2,
+0.96-1.0 KB per unknown for MCG and 1.23 KB for Fatehi-Manzari; 3D, h = 1.3 dx (m = 74) at 40^3,
+3.9 KB per unknown.  The finite-difference reference has a stencil of ``2 dim + 1``.  A case is
+refused only when even this lower bound exceeds the physical memory of the hosts the ranks run
+on: it could never run, and would otherwise die after minutes with a MemoryError naming no key.
+"""
+
+import math
+import socket
+
+from .errors import CaseError
+
+BASE = 150                 # bytes per unknown independent of the neighbours (vectors, ids, output)
+PER_NEIGHBOUR = 40         # bytes per unknown and neighbour (pairs, weights, matrix, hierarchy)
+PER_RANK = 50 << 20        # the interpreter, numpy, PETSc and MPI of one rank
+
+
+def neighbours(dim, radius):
+    """Lattice sites within ``radius`` (in lattice spacings) of a site, as a continuous volume."""
+    return (2.0 * radius, math.pi * radius ** 2, 4.0 / 3.0 * math.pi * radius ** 3)[dim - 1]
+
+
+def estimate_bytes(case, ranks=1):
+    """A lower bound of the peak memory of a run of ``case`` on ``ranks`` ranks (all ranks together)."""
+    n = math.prod(case["particles"]["n"])
+    dim = case["domain"]["dim"]
+    if case["method"] == "fd":
+        m = 2 * dim + 1
+    else:
+        from . import kernels
+        m = neighbours(dim, kernels.get(case["sph"]["kernel"], dim).support * case["sph"]["h_over_dx"])
+    return n * (BASE + PER_NEIGHBOUR * m) + ranks * PER_RANK
+
+
+def host_memory(comm):
+    """Physical memory of the hosts the ranks of ``comm`` run on, each host once.  Collective.
+
+    Returns None where ``/proc/meminfo`` cannot be read on some host.
+    """
+    try:
+        with open("/proc/meminfo", encoding="ascii") as fh:
+            total = next(int(ln.split()[1]) * 1024 for ln in fh if ln.startswith("MemTotal:"))
+    except (OSError, StopIteration, ValueError):
+        total = None
+    hosts = dict(comm.allgather((socket.gethostname(), total)))
+    return None if None in hosts.values() else sum(hosts.values())
+
+
+def check_memory(case, available, ranks):
+    """Refuse (``CaseError`` naming ``particles.n``) a case that cannot fit in ``available`` bytes.
+
+    Not collective.  ``available`` None (unknown) accepts every case.
+    """
+    need = estimate_bytes(case, ranks)
+    if available is not None and need > available:
+        n = case["particles"]["n"]
+        raise CaseError(f"particles.n: {n} gives {math.prod(n):,} unknowns, which need at least "
+                        f"{_size(need)} of memory (estimated from the measured bytes per unknown); the "
+                        f"{ranks} rank(s) have {_size(available)} on their host(s)")
+
+
+def _size(b):
+    for unit in ("B", "KiB", "MiB", "GiB", "TiB", "PiB"):
+        if b < 1024 or unit == "PiB":
+            return f"{b:.1f} {unit}"
+        b /= 1024.0
+
