@@ -311,6 +311,8 @@ def _main(argv, t_start):
         _agree(comm, err)
         if args.command == "check":
             import json
+            from .pipeline import check_data
+            check_data(comm, case)
             _say(comm, json.dumps(case, indent=2))
             return 0
         from .pipeline import run

@@ -25,7 +25,9 @@ FUNCTIONS = {
 CONSTANTS = {"pi": np.pi, "e": np.e}
 VARIABLES = ("x", "y", "z")
 MAX_LENGTH = 2000
-MAX_DEPTH = 100     # nesting of the expression tree (keeps validation and evaluation off the recursion limit)
+MAX_DEPTH = 100     # nesting of the expression tree (keeps validation and evaluation off the recursion limit);
+                    # a chain of binary operators (a + b - c * d ..., left-nested by the parser) is one
+                    # level: it is walked in a loop, so sums of any length within MAX_LENGTH are fine
 
 _BINOPS = {ast.Add: np.add, ast.Sub: np.subtract, ast.Mult: np.multiply,
            ast.Div: np.divide, ast.Pow: np.power, ast.Mod: np.mod}
@@ -137,11 +139,11 @@ def _check(node, key, text, depth=0):
             allowed = ", ".join(VARIABLES + tuple(CONSTANTS))
             bad = f"unknown name {node.id!r} (allowed: {allowed} and functions {', '.join(FUNCTIONS)})"
     elif isinstance(node, ast.BinOp):
-        if type(node.op) not in _BINOPS:
-            bad = f"operator {type(node.op).__name__} is not allowed"
-        else:
-            _check(node.left, key, text, depth + 1)
-            _check(node.right, key, text, depth + 1)
+        first, chain = _chain_of(node)
+        bad = next((f"operator {op.__name__} is not allowed" for op, _ in chain if op not in _BINOPS), None)
+        if bad is None:
+            for operand in [first] + [right for _, right in chain]:
+                _check(operand, key, text, depth + 1)
     elif isinstance(node, ast.UnaryOp):
         if type(node.op) not in _UNARY:
             bad = f"operator {type(node.op).__name__} is not allowed"
@@ -165,6 +167,15 @@ def _check(node, key, text, depth=0):
         raise CaseError(f"{key}: {bad} in {text!r}")
 
 
+def _chain_of(node):
+    """A left-nested chain of binary operators ``((a op1 b) op2 c) ...`` as ``(a, [(op1, b), (op2, c), ...])``."""
+    chain = []
+    while isinstance(node, ast.BinOp):
+        chain.append((type(node.op), node.right))
+        node = node.left
+    return node, chain[::-1]
+
+
 def _eval(node, env, jets=False):
     if isinstance(node, ast.Constant):
         return float(node.value)
@@ -172,7 +183,11 @@ def _eval(node, env, jets=False):
         return env[node.id] if node.id in env else CONSTANTS[node.id]
     if isinstance(node, ast.BinOp):
         ops = _JET_BINOPS if jets else _BINOPS
-        return ops[type(node.op)](_eval(node.left, env, jets), _eval(node.right, env, jets))
+        first, chain = _chain_of(node)
+        value = _eval(first, env, jets)
+        for op, right in chain:
+            value = ops[op](value, _eval(right, env, jets))
+        return value
     if isinstance(node, ast.UnaryOp):
         ops = _JET_UNARY if jets else _UNARY
         return ops[type(node.op)](_eval(node.operand, env, jets))

@@ -137,11 +137,7 @@ def discretise_sph(comm, case, timer):
     part, held, links = d["part"], d["held"], d["links"]
     with timer.stage("assembly"):
         rows = np.flatnonzero(part.unknown >= 0)
-        f = problem["source"].at(part.particles.x[rows])
-        _require_finite(comm, "problem.source", part.particles.x[rows], f)
-        given = any(c["value"] for c in case["boundary"]["conditions"].values())
-        _require_finite(comm, "problem.exact" + (" or boundary.conditions" if given else ""), held.x,
-                        links.offset)
+        f = _finite_problem_data(comm, case, problem, d)
         # The assembly takes every boundary particle as a known value (its offset); the boundary
         # rows stage then adds the couplings of those linked to unknowns (images, extrapolations).
         from . import boundary_rows, corrected, laplacian
@@ -197,6 +193,46 @@ def consistency_diagnostics(comm, case, d, timer, sums=None):
                    "disorder": consistency.disorder(
                        comm, nn, per["c10"], _lattice_displacement(case, d["lattice"], part.particles, rows))}
     return per, summary
+
+
+def _finite_problem_data(comm, case, problem, d):
+    """The source at the rows; stops every rank with one message if it or the boundary data
+    (``problem.exact``, condition values) is not finite at some particle.  Collective."""
+    part, held, links = d["part"], d["held"], d["links"]
+    x_rows = part.particles.x[part.unknown >= 0]
+    f = problem["source"].at(x_rows)
+    _require_finite(comm, "problem.source", x_rows, f)
+    given = any(c["value"] for c in case["boundary"]["conditions"].values())
+    _require_finite(comm, "problem.exact" + (" or boundary.conditions" if given else ""), held.x, links.offset)
+    return f
+
+
+def _finite_field(comm, field, held):
+    """Value, gradient and Laplacian of an operators field at the held particles; stops every
+    rank with one message where one is not finite.  Collective."""
+    value, gradient, lap = field.derivatives(held.x)
+    for what, a in (("value", value), ("gradient", gradient), ("Laplacian", lap)):
+        _require_finite(comm, "operators.field" + ("" if what == "value" else f" ({what})"), held.x,
+                        a if a.ndim == 1 else a.sum(axis=1))
+    return value, gradient, lap
+
+
+def check_data(comm, case):
+    """What ``sphpoisson check`` validates beyond the case file: the data at every particle.
+
+    Collective.  Builds the particle set of an SPH case (no matrix, no solve) and stops every
+    rank with one ``CaseError`` where ``problem.source``, ``problem.exact``, a boundary condition
+    value or ``operators.field`` is not a finite number at some particle, as ``run`` would.
+    """
+    if case["method"] != "sph":
+        return
+    timer = StageTimer()
+    if case["task"] == "operators":
+        field = compile_expression(case["operators"]["field"], "operators.field")
+        _finite_field(comm, field, build_particles(comm, case, timer, exact=field)["held"])
+    else:
+        problem = compile_problem(case)
+        _finite_problem_data(comm, case, problem, build_particles(comm, case, timer, exact=problem["exact"]))
 
 
 def _require_finite(comm, key, x, values):
@@ -459,10 +495,7 @@ def evaluate_operators(comm, case, timer):
     rows = np.flatnonzero(part.unknown >= 0)
     names = case["operators"]["apply"]
     with timer.stage("operators"):
-        value, gradient, lap = field.derivatives(held.x)
-        for what, a in (("value", value), ("gradient", gradient), ("Laplacian", lap)):
-            _require_finite(comm, "operators.field" + ("" if what == "value" else f" ({what})"), held.x,
-                            a if a.ndim == 1 else a.sum(axis=1))
+        value, gradient, lap = _finite_field(comm, field, held)
         results, sums, singular = operators.evaluate(held, rows, d["kernel"], d["h"], case["sph"], names,
                                                      value, gradient)
     with timer.stage("errors"):

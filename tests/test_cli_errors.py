@@ -152,7 +152,6 @@ def _users_directory(name, study=False):
 
 
 PWNED = "__import__('os').system('touch PWNED')"
-LONG_SUM = "x" + "+x" * 999            # 1999 characters, under expressions.MAX_LENGTH (2000)
 
 BAD = [
     Spec("unknown-top-level-key", {"colour": "red"}, expect=["colour: unknown key"]),
@@ -248,7 +247,8 @@ BAD = [
          expect=["--set sph.kernel: expected KEY=VALUE"]),
     Spec("unknown-option-3-ranks", args=["--outt", "x"], ranks=3, expect=["--outt"]),
     # inputs that get past validation today and then fail with exit 1 ("internal error")
-    Spec("expression-long-sum", {"problem.exact": LONG_SUM}, expect=["problem.exact:"]),
+    Spec("expression-nested-calls", {"problem.exact": "sin(" * 150 + "x" + ")" * 150},
+         expect=["problem.exact: expression too deeply nested (more than 100 levels)"]),
     Spec("expression-many-unary-minus", {"problem.exact": "-" * 1500 + "x"}, expect=["problem.exact:"]),
     Spec("expression-huge-integer", {"problem.exact": "1" + "0" * 400}, expect=["problem.exact:"]),
     Spec("expression-nul-byte", {"problem.source": "x\x00"}, expect=["problem.source:"]),
@@ -256,6 +256,16 @@ BAD = [
     Spec("output-dir-empty", {"output.dir": ""}, out=None, expect=["output.dir:"]),
     Spec("ksp-type-unknown", {"solver.ksp_type": "nonsense"}, expect=["solver.ksp_type:"]),
     Spec("pc-type-unknown", {"solver.pc_type": "nonsense"}, expect=["solver.pc_type:"]),
+    # data that are not finite at some particle: found by `check` as by `run`, before any solve
+    Spec("exact-not-finite", {"problem.exact": "log(x)"}, expect=["problem.exact: not a finite number at"]),
+    Spec("check-exact-not-finite", {"problem.exact": "log(x)"}, command="check", out=None,
+         expect=["problem.exact: not a finite number at"]),
+    Spec("check-source-not-finite", {"problem.source": "1/(x - 0.53125)"}, command="check", out=None,
+         expect=["problem.source: not a finite number at"]),
+    # a lattice far beyond the memory of any host: refused before any particle is made
+    Spec("n-beyond-memory", {"particles.n": 2097152}, expect=["particles.n: [2097152, 2097152] gives", "of memory"]),
+    Spec("check-n-beyond-memory", {"particles.n": 2097152}, command="check", out=None,
+         expect=["particles.n: [2097152, 2097152] gives"]),
     # the operator-evaluation task
     Spec("operators-field-missing", {"task": "operators"}, expect=["operators.field: is required (task = 'operators')"]),
     Spec("operators-unknown-name", {"task": "operators", "operators.field": "x", "operators.apply": ["g0", "gradient"]},

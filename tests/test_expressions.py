@@ -449,3 +449,19 @@ def test_derivatives_in_lower_dimensions(dim):
     else:
         np.testing.assert_allclose(g[:, 0], 2 * p[:, 0] * p[:, 1])
         np.testing.assert_allclose(L, 2 * p[:, 1])
+
+
+@pytest.mark.parametrize("terms", [101, 400])
+def test_long_sums_are_one_level_deep(terms):
+    # A sum is a left-nested chain of binary operators: its length is not its depth.
+    x = np.linspace(0.1, 0.9, 5)
+    f = compile_expression("+".join(["x*x"] * (terms // 2) + ["x"] * (terms - terms // 2)), KEY)
+    np.testing.assert_allclose(f(x), (terms // 2) * x * x + (terms - terms // 2) * x, rtol=1e-13)
+    value, grad, lap = f.derivatives(np.column_stack([x, x]))
+    np.testing.assert_allclose(grad[:, 0], 2 * (terms // 2) * x + (terms - terms // 2), rtol=1e-13)
+    np.testing.assert_allclose(lap, 2 * (terms // 2), rtol=1e-13)
+
+
+def test_a_chain_keeps_the_order_of_its_operators():
+    f = compile_expression("x - 1 - 2 * 3 / 4 + 2 ^ 3 ^ 2 - 8 % 3", KEY)
+    np.testing.assert_allclose(f(np.array([10.0])), [10 - 1 - 2 * 3 / 4 + 2 ** 3 ** 2 - 8 % 3])
