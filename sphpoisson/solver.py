@@ -207,17 +207,31 @@ def _push_case_options(prefix, solver_case):
             _OURS.add(prefix + key)
 
 
-def true_residual_failure(true_rel, rtol, atol, b_norm, petsc_reason):
+def _norm_bound(A):
+    """``(sqrt(||A||_1 ||A||_inf), mean entries per row)``: ``|| |A| |x| ||_2`` is at most the first
+    times ``||x||_2``.  ``(0, 0)`` for a matrix type without norms.  Collective."""
+    try:
+        info = A.getInfo(PETSc.Mat.InfoType.GLOBAL_SUM)
+        per_row = info["nz_used"] / max(A.getSize()[0], 1)
+        return float(np.sqrt(A.norm(PETSc.NormType.NORM_1) * A.norm(PETSc.NormType.NORM_INFINITY))), per_row
+    except PETSc.Error:
+        return 0.0, 0.0
+
+
+def true_residual_failure(true_rel, rtol, atol, b_norm, petsc_reason, rounding=0.0):
     """Why a solve PETSc calls converged is not, or None if its true residual meets the tolerance.
 
-    The tolerance is the one the case asked for: ``max(rtol, atol / ||b||)`` relative to
-    ``||b||``.  An ``atol`` that accepts the initial guess x = 0 (``atol >= ||b||``) solves
-    nothing, so a true relative residual of 1 or more never counts as converged.
+    The tolerance is the one the case asked for, ``max(rtol, atol / ||b||)`` relative to
+    ``||b||``, plus ``rounding``: the relative accuracy to which ``b - A x`` itself can be
+    computed (a tolerance near machine precision is met when the residual is zero to rounding).
+    An ``atol`` that accepts the initial guess x = 0 (``atol >= ||b||``) solves nothing, so a true
+    relative residual of 1 or more never counts as converged.
     """
-    tol = max(rtol, atol / b_norm) if b_norm > 0 else max(rtol, atol)
+    tol = (max(rtol, atol / b_norm) if b_norm > 0 else max(rtol, atol)) + rounding
     if true_rel <= tol and (true_rel < 1.0 or b_norm == 0):
         return None
-    asked = f"rtol {rtol:.0e}" + (f", atol {atol:.1e} (= {atol / b_norm:.1e} relative)" if atol > 1e-40 and b_norm > 0 else "")
+    asked = (f"rtol {rtol:.0e}" + (f", atol {atol:.1e} (= {atol / b_norm:.1e} relative)" if atol > 1e-40 and b_norm > 0 else "")
+             + (f", rounding {rounding:.0e}" if rounding > 1e-3 * rtol else ""))
     if true_rel <= tol:
         return (f"true relative residual {true_rel:.2e}: the tolerance ({asked}) accepts x = 0, nothing was "
                 f"solved although PETSc reports {petsc_reason}")
@@ -329,6 +343,7 @@ def solve(comm, A, b, solver_case, symmetric, prefix="sph_", nullspace=None, kee
         A.setNullSpace(nullspace)
         nullspace.remove(b)
     x = b.duplicate()
+    a_norm = _norm_bound(A)
     t0 = time.perf_counter()
     op = A
     if _hypre_operator(A, pc):
@@ -354,9 +369,13 @@ def solve(comm, A, b, solver_case, symmetric, prefix="sph_", nullspace=None, kee
     true_rel = res.norm() / b_norm if b_norm > 0 else res.norm()
     res.destroy()
     rtol_used, atol_used = (float(t) for t in ksp.getTolerances()[:2])
+    # What b - A x can be computed to in floating point (componentwise gamma (|b| + |A||x|)): a
+    # true residual below it cannot be told from zero.
+    rounding = (np.finfo(float).eps * (a_norm[1] + 2) * (b_norm + a_norm[0] * x.norm()) / b_norm
+                if b_norm > 0 else 0.0)
     converged, failure = reason > 0, None
     if converged:
-        failure = true_residual_failure(true_rel, rtol_used, atol_used, b_norm, reason_name(reason))
+        failure = true_residual_failure(true_rel, rtol_used, atol_used, b_norm, reason_name(reason), rounding)
         converged = failure is None
     info = {
         "iterations": int(ksp.getIterationNumber()),
@@ -365,6 +384,7 @@ def solve(comm, A, b, solver_case, symmetric, prefix="sph_", nullspace=None, kee
         "petsc_reason_name": reason_name(reason),
         "converged": converged,
         "true_residual_relative": float(true_rel),
+        "true_residual_rounding": float(rounding),
         "residual_norm": float(ksp.getResidualNorm()),
         "ksp_type": ksp.getType(),
         "pc_type": ksp.getPC().getType(),
