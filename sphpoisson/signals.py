@@ -112,15 +112,15 @@ def _on_signal(signum, sender):
 
 
 def _terminate(signum, where):
+    # The line goes first: a launcher that is itself ending may stop forwarding output soon.
+    name = signal.Signals(signum).name
+    print(f"sphpoisson: interrupted by {name} ({where}); nothing more is written", file=sys.stderr, flush=True)
     with _critical:                # a publication under way finishes first
         for cleanup in reversed(_cleanups):
             try:
                 cleanup()
             except Exception:      # noqa: BLE001 - the others still run; the process ends anyway
                 pass
-        name = signal.Signals(signum).name
-        print(f"sphpoisson: interrupted by {name} ({where}); nothing more was written",
-              file=sys.stderr, flush=True)
         with contextlib.suppress(Exception):
             sys.stdout.flush()
         os._exit(128 + signum)
