@@ -6,7 +6,8 @@ stage is hit), sends SIGINT, SIGTERM or SIGKILL to rank 0, to rank 1 or to mpiru
 
 * the job ends (every process of it) within ``--deadline`` seconds of the signal;
 * the exit status: 128 + signal for SIGINT/SIGTERM to a rank (Open MPI's mpirun answers its own
-  SIGINT/SIGTERM with 1, which is recorded as such); one ``sphpoisson:`` line on stderr;
+  SIGINT/SIGTERM with 1, which is recorded as such); one ``sphpoisson:`` line on stderr (at most
+  one when the run had already published its result and was ending);
 * the output directory is the previous complete result or a new complete one (marker, summary,
   PVTU index and every piece it names), never anything else;
 * no staging or replaced directory and no lock file is left (after SIGKILL they may be: the
@@ -221,8 +222,8 @@ def _verdict(args, rec):
         return False
     if not rec["armed"]:
         return True                   # signalled before sphpoisson started: the default action
-    if len(rec["messages"]) != 1:
-        return False
+    if rec["state"] == "previous" and len(rec["messages"]) != 1:
+        return False                  # (a run that had published may be ending when the signal comes)
     expected = 128 + SIGNALS[rec["signal"]]
     return rec["returncode"] == (1 if rec["target"] == "mpirun" else expected)
 

@@ -10,7 +10,8 @@ token is its value unless it starts with ``-`` or ends in ``.toml``.  Unknown ``
 our own misspelt options and are an error (exit 2).  The SPH solve uses the options prefix
 ``sph_``, the finite-difference reference ``fd_``.
 
-Exit statuses: 0 success, 2 bad case/arguments, 3 solver did not converge, 1 anything else.
+Exit statuses: 0 success, 2 bad case/arguments, 3 solver did not converge, 1 anything else;
+130 and 143 after SIGINT and SIGTERM (:mod:`sphpoisson.signals`).
 Errors that every rank sees (validation, divergence) end every rank with the same message
 printed once by rank 0; an unexpected error on one rank prints its message and aborts the MPI
 job, so no rank is left waiting in a collective.
@@ -77,14 +78,6 @@ def build_parser():
     return p
 
 
-def _launcher_rank():
-    """This process's rank as the MPI launcher tells it, before MPI is initialised."""
-    for var in ("OMPI_COMM_WORLD_RANK", "PMI_RANK", "PMIX_RANK", "MV2_COMM_WORLD_RANK"):
-        if os.environ.get(var, "").isdigit():
-            return int(os.environ[var])
-    return 0
-
-
 def _launcher_size():
     for var in ("OMPI_COMM_WORLD_SIZE", "PMI_SIZE", "MV2_COMM_WORLD_SIZE"):
         if os.environ.get(var, "").isdigit():
@@ -114,7 +107,7 @@ def _settle(comm, seconds=10.0):
 
 
 def _say(comm, *lines, stream=None):
-    rank = comm.Get_rank() if comm is not None else _launcher_rank()
+    rank = comm.Get_rank() if comm is not None else signals.launcher_rank()
     if rank == 0:
         print(*lines, sep="\n", file=stream or sys.stdout, flush=True)
 
@@ -268,6 +261,7 @@ def main(argv=None):
 
 
 def _main(argv, t_start):
+    """The commands, once the signals are taken care of; returns the exit status."""
     _return_freed_memory_to_os()
     argv = list(sys.argv[1:] if argv is None else argv)
     ours, petsc_args = split_petsc_args(argv)

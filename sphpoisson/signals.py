@@ -40,7 +40,8 @@ _peers = {}            # pid -> rank of the ranks on this host; set by set_peers
 _rank0_pid = [None]
 
 
-def _rank():
+def launcher_rank():
+    """This process's rank as the MPI launcher tells it, before MPI is initialised."""
     for var in ("OMPI_COMM_WORLD_RANK", "PMI_RANK", "PMIX_RANK", "MV2_COMM_WORLD_RANK"):
         if os.environ.get(var, "").isdigit():
             return int(os.environ[var])
@@ -92,7 +93,7 @@ def _watch():
 
 
 def _on_signal(signum, sender):
-    rank = _rank()
+    rank = launcher_rank()
     if rank != 0:
         if sender == os.getppid():
             return                 # the launcher is ending the job: rank 0 got the signal too

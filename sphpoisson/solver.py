@@ -7,6 +7,10 @@ the prefix ``sph_`` for the SPH solve and ``fd_`` for the finite-difference refe
 ``-sph_ksp_monitor``.
 """
 
+import contextlib
+import os
+import sys
+
 import numpy as np
 from petsc4py import PETSc
 
@@ -461,12 +465,10 @@ def _used(lib, name):
     return bool(flag.value)
 
 
-@__import__("contextlib").contextmanager
+@contextlib.contextmanager
 def _quiet():
     """Send what PETSc prints (monitors, viewers of the probe solve) to /dev/null."""
     import ctypes
-    import os
-    import sys
     libc = ctypes.CDLL(None)
     sys.stdout.flush()
     sys.stderr.flush()

@@ -375,7 +375,10 @@ def run_study(comm, study, say=print, argv=None):
     """
     from . import pipeline
     from .outdir import marker_kind, remove_stale, write_marker
+    from .resources import check_memory, host_memory
+    from .solver import check_options
     rank = comm.Get_rank()
+    memory = host_memory(comm)
     out = study.out_dir
     results_path = os.path.join(out, "results.jsonl")
     if rank == 0:
@@ -402,6 +405,8 @@ def run_study(comm, study, say=print, argv=None):
             rec = _record(study, run, "invalid", message=message)
         else:
             try:
+                check_options(case)
+                check_memory(case, memory, comm.Get_size())
                 summary = pipeline.run(comm, case, out_dir=os.path.join(out, "runs", str(run["index"])),
                                        argv=argv, t_start=t0)
             except CaseError as exc:          # raised on every rank alike (pipeline._guard)

@@ -309,7 +309,15 @@ WRONG_SOLVES = [
     Spec("richardson-3-steps", args=["--set", 'solver.ksp_type="richardson"', "--set", 'solver.pc_type="none"',
                                      "--set", "solver.max_it=3"], status=3),
 ]
-ALL = BAD + WRONG_SOLVES + [GOOD, CHECK, CHECK_MPI, DIVERGED]
+# runs that succeed but whose error means little: a warning on stderr (once) and in the summary
+WARNED = [
+    Spec("warn-tiny-lattice", args=["--set", "particles.n=[2,2]"], status=0,
+         expect=["particles.n = [2, 2] is too small for the error to mean much"]),
+    Spec("warn-fallback-everywhere", args=["--set", 'sph.kernel="dome"', "--set", 'sph.laplacian="fatehi_manzari"'],
+         status=0, expect=["fell back to MCG on 256 of 256 rows (100 %)",
+                           "256 of 256 rows have fewer than 5 neighbours"]),
+]
+ALL = BAD + WRONG_SOLVES + WARNED + [GOOD, CHECK, CHECK_MPI, DIVERGED]
 assert len({s.id for s in ALL}) == len(ALL)
 
 
@@ -520,3 +528,20 @@ def test_wrong_solution_is_not_converged(results, spec):
 def test_good_run_meets_the_tolerance_on_the_true_residual(results):
     ksp = _summary(results[GOOD.id])["ksp"]
     assert ksp["converged"] and ksp["true_residual_relative"] <= ksp["rtol"], ksp
+
+
+@pytest.mark.parametrize("spec", WARNED, ids=[s.id for s in WARNED])
+def test_meaningless_error_is_warned_about(results, spec):
+    r = results[spec.id]
+    assert not r.timed_out and r.returncode == 0, r.describe()
+    warnings = _summary(r)["warnings"]
+    assert len(warnings) == len(spec.expect), warnings
+    for fragment in spec.expect:
+        assert r.stderr.count(fragment) == 1, r.describe()
+        assert sum(fragment in w for w in warnings) == 1, warnings
+    assert r.stderr.count("sphpoisson: warning:") == len(spec.expect), r.describe()
+
+
+def test_good_run_has_no_warning(results):
+    r = results[GOOD.id]
+    assert _summary(r)["warnings"] == [] and "warning" not in r.stderr, r.describe()
