@@ -222,10 +222,10 @@ def _verdict(args, rec):
         return False
     if not rec["armed"]:
         return True                   # signalled before sphpoisson started: the default action
-    if rec["state"] == "previous" and len(rec["messages"]) != 1:
-        return False                  # (a run that had published may be ending when the signal comes)
-    expected = 128 + SIGNALS[rec["signal"]]
-    return rec["returncode"] == (1 if rec["target"] == "mpirun" else expected)
+    expected = 1 if rec["target"] == "mpirun" else 128 + SIGNALS[rec["signal"]]
+    if rec["state"] == "new":         # it had published: the signal came while it was ending
+        return rec["returncode"] in (0, expected)
+    return len(rec["messages"]) == 1 and rec["returncode"] == expected
 
 
 def main(argv=None):
