@@ -139,3 +139,15 @@ _local_vs_serial = same_solution_on_any_ranks
 def test_same_solution_on_any_number_of_ranks(comm, overrides):
     s = _local_vs_serial(comm, *overrides)
     assert s["ksp"]["converged"]
+
+
+@pytest.mark.mpi
+@pytest.mark.parametrize("form, extra", [("mcg", ()), ("fatehi_manzari", ('particles.distribution="perturbed"',
+                                                                         "particles.eta=0.4999"))])
+def test_rtol_holds_for_the_true_residual(comm, form, extra):
+    # CG and GMRES + BoomerAMG stop on the unpreconditioned residual: rtol is what the case asked
+    # (left-preconditioned GMRES stopped at a true residual near 1e-6 for rtol 1e-8 on this set).
+    _, s = solve(comm, "particles.n=[48,48]", f'sph.laplacian="{form}"', *extra)
+    ksp = s["ksp"]
+    assert ksp["converged"] and ksp["norm_type"] == "UNPRECONDITIONED", ksp
+    assert ksp["true_residual_relative"] <= ksp["rtol"], ksp
