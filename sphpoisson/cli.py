@@ -324,10 +324,12 @@ def _main(argv, t_start):
                                  f"{summary['output_dir']}")
         return 0
     except SphPoissonError as exc:
+        signals.leave_quietly()
         _say(comm, f"sphpoisson: error: {exc}", stream=sys.stderr)
         _settle(comm)
         return exc.exit_status
     except Exception as exc:  # noqa: BLE001 - last resort: one message, then end every rank
+        signals.leave_quietly()
         if os.environ.get("SPHPOISSON_DEBUG"):
             import traceback
             traceback.print_exc()

@@ -38,6 +38,7 @@ _cleanups = []
 _critical = threading.RLock()
 _peers = {}            # pid -> rank of the ranks on this host; set by set_peers
 _rank0_pid = [None]
+_received = []         # the signals this process got
 
 
 def launcher_rank():
@@ -92,7 +93,23 @@ def _watch():
         _on_signal(info.si_signo, info.si_pid)
 
 
+def received():
+    """The first signal this process got (the job is ending), or None."""
+    return _received[0] if _received else None
+
+
+def leave_quietly():
+    """End a rank whose job a signal is ending, without a word, if that is so.  Not collective.
+
+    For the error paths of the command line: once the job is being ended, another rank's exit
+    makes MPI calls fail here, and that failure is not news.
+    """
+    if _received:
+        os._exit(128 + _received[0])
+
+
 def _on_signal(signum, sender):
+    _received.append(signum)
     rank = launcher_rank()
     if rank != 0:
         if sender == os.getppid():
