@@ -298,7 +298,7 @@ def _main(argv, t_start):
             # Everything that needs no particles, for `check` and `run` alike.
             case = load_case(args.case, args.set)
             final = check_out_dir(getattr(args, "out", None) or case["output"]["dir"], "run", key)
-            check_options(case)
+            check_options(case, petsc_args + os.environ.get("PETSC_OPTIONS", "").split())
             check_memory(case, memory, comm.Get_size())
         except CaseError as exc:
             err = exc

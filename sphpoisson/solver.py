@@ -518,15 +518,16 @@ def _petsc_message(exc):
     return lines[-1] if lines else str(exc)
 
 
-def check_options(case):
+def check_options(case, command_line=()):
     """Refuse (``CaseError``, exit 2) PETSc options that the case's solve would reject or never read.
 
     Not collective: every rank probes alone (``PETSC_COMM_SELF``) and finds the same.  The probe
     is a 1x1 solve configured exactly like the real one (:func:`_configured_ksp`), with CG and
     with GMRES when ``solver.ksp_type = "auto"`` (the matrix decides later), its output sent to
     /dev/null.  A rejected value is traced to its ``[solver.petsc]`` key by adding the keys one
-    at a time.  An option of the solve's prefix (``sph_``, ``fd_``), in the case or on the
-    command line, that no probe read is unknown: PETSc's own record of used options
+    at a time.  An option of the solve's prefix (``sph_``, ``fd_``) in the case, or among
+    ``command_line`` (the options given on the command line or in ``PETSC_OPTIONS``, written
+    ``-name``), that no probe read is unknown: PETSc's own record of used options
     (``PetscOptionsUsed``) decides.  Options of other prefixes and global ones (``-log_view``)
     are left to PETSc.
     """
@@ -536,7 +537,7 @@ def check_options(case):
     prefix = "fd_" if case["method"] == "fd" else "sph_"
     solver_case = case["solver"]
     table = solver_case.get("petsc", {})
-    command_line = [k for k in PETSc.Options().getAll() if k.startswith(prefix)]
+    command_line = [k[1:] for k in command_line if k.startswith("-" + prefix)]
     names = set(command_line) | {prefix + k for k in table}
     variants = (True, False) if solver_case.get("ksp_type", "auto") == "auto" else (True,)
     used, failure = set(), None
