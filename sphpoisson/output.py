@@ -298,9 +298,13 @@ def _publish(staging, final, old):
     Where the exchange is atomic no reader, and no kill at any moment, sees ``final`` missing;
     elsewhere two renames are made.  An interrupt waits until the names are consistent.
     """
+    from .outdir import marker_kind
     with signals.critical():
         if not final.exists():
             os.rename(staging, final)
+        elif marker_kind(final) is None and any(True for _ in os.scandir(final)):
+            # Made by someone else since the run was checked: never replace it.
+            raise OSError(errno.EEXIST, "a directory sphpoisson did not create is in the way", str(final))
         elif _exchange(staging, final):
             os.rename(staging, old)             # staging now holds the previous result
         else:
@@ -374,4 +378,5 @@ def staged_output(comm, final_dir, kind="run"):
                 shutil.rmtree(old, ignore_errors=True)
             except OSError as exc:
                 error = exc
+                remove()
     _check_all(comm, error, f"publishing {final}")

@@ -213,3 +213,18 @@ def test_atomic_write_json_numpy_round_trip(comm, mpi_tmp_path):
     atomic_write_text(path, "replaced")
     assert path.read_text() == "replaced"
     assert not list(mpi_tmp_path.glob(f".summary_{comm.rank}.json.*"))
+
+
+def test_staged_output_never_replaces_a_directory_that_appeared_meanwhile(comm, mpi_tmp_path):
+    final = mpi_tmp_path / "run"
+    with pytest.raises(RuntimeError, match="did not create"):
+        with staged_output(comm, final) as stage:
+            if comm.rank == 0:
+                atomic_write_text(stage / "summary.json", "{}")
+                final.mkdir()                                   # the user's, made during the run
+                atomic_write_text(final / "thesis.tex", "years of work")
+            comm.Barrier()
+    comm.Barrier()
+    assert (final / "thesis.tex").read_text() == "years of work"
+    assert sorted(p.name for p in final.iterdir()) == ["thesis.tex"]
+    assert _leftovers(mpi_tmp_path) == []
