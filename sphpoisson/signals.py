@@ -52,7 +52,8 @@ def launcher_rank():
 def install():
     """Take SIGINT and SIGTERM in a watcher thread for the rest of the process.  Not collective.
 
-    Call it before MPI starts threads of its own, so that they block the signals too.
+    Call it before MPI starts threads of its own, so that they block the signals too.  Child
+    processes would inherit the blocked signals; sphpoisson starts none.
     """
     if any(t.name == "sphpoisson-signals" for t in threading.enumerate()):
         return
