@@ -81,31 +81,32 @@ def check_out_dir(path, kind="run", key="--out/output.dir"):
     Returns
     -------
     str
-        The absolute, normalised path (use it from here on: ``..`` and trailing separators gone).
+        The real path (use it from here on: ``..``, trailing separators and symbolic links
+        resolved, so that a link to an output directory has its target replaced, not the link).
     """
     if not isinstance(path, str) or not path.strip():
         raise CaseError(f"{key}: empty directory name")
-    absolute = os.path.abspath(path)
-    why = _protected(os.path.realpath(absolute))
+    real = os.path.realpath(path)
+    why = _protected(real)
     if why:
         raise CaseError(f"{key}: {path!r} {why}; sphpoisson replaces its output directory as a whole, "
                         "give a directory of its own")
-    if os.path.lexists(absolute) and not os.path.isdir(absolute):
+    if os.path.lexists(real) and not os.path.isdir(real):
         raise CaseError(f"{key}: {path!r} exists and is not a directory")
-    probe = os.path.dirname(absolute)
+    probe = os.path.dirname(real)
     while not os.path.lexists(probe):
         probe = os.path.dirname(probe)
     if not os.path.isdir(probe) or not os.access(probe, os.W_OK | os.X_OK):
         raise CaseError(f"{key}: cannot create {path!r} ({probe!r} is not a writable directory)")
-    if os.path.isdir(absolute):
-        found = marker_kind(absolute)
-        if found is None and any(True for _ in os.scandir(absolute)):
+    if os.path.isdir(real):
+        found = marker_kind(real)
+        if found is None and any(True for _ in os.scandir(real)):
             raise CaseError(f"{key}: {path!r} is a directory that sphpoisson did not create (it is not empty "
                             f"and has no {MARKER} marker); choose a new or empty directory")
         if found is not None and found != kind:
             raise CaseError(f"{key}: {path!r} holds a {found} output, not a {kind} output; "
                             "choose another directory")
-    return absolute
+    return real
 
 
 def remove_stale(directory, name=None):
@@ -133,7 +134,7 @@ class OutputLock:
     Parameters
     ----------
     final : str
-        The output directory (absolute, as :func:`check_out_dir` returns it).
+        The output directory, as :func:`check_out_dir` returns it.
     key : str
         The option or case key named in the message.
     """

@@ -172,3 +172,10 @@ def test_a_second_writer_exits_2_and_changes_nothing(tmp_path, command):
         assert r.stderr.count("sphpoisson: error:") == 1, r.stderr
         assert f"--out: {str(out)!r} is in use by PID {os.getpid()}" in r.stderr, r.stderr
         assert _tree(tmp_path) == before
+
+
+def test_a_link_to_an_own_output_has_its_target_replaced(tmp_path):
+    (tmp_path / "scratch").mkdir()
+    write_marker(tmp_path / "scratch", "run")
+    os.symlink(tmp_path / "scratch", tmp_path / "link")
+    assert check_out_dir(str(tmp_path / "link")) == str(tmp_path / "scratch")
