@@ -307,7 +307,7 @@ WRONG_SOLVES = [
     Spec("preonly-amg", args=["--set", 'solver.ksp_type="preonly"'], status=3),
     Spec("atol-accepts-zero", args=["--set", "solver.atol=1e6"], status=3),
     Spec("richardson-3-steps", args=["--set", 'solver.ksp_type="richardson"', "--set", 'solver.pc_type="none"',
-                                     "--set", "solver.max_it=3"], status=3),
+                                     "--set", "solver.max_it=3", "-sph_ksp_norm_type", "none"], status=3),
 ]
 # runs that succeed but whose error means little: a warning on stderr (once) and in the summary
 WARNED = [
@@ -521,7 +521,7 @@ def test_wrong_solution_is_not_converged(results, spec):
     assert ksp["converged"] is False
     assert not ksp["reason_name"].startswith("CONVERGED"), ksp
     assert ksp["true_residual_relative"] > ksp["rtol"], ksp
-    assert r.stderr.count("DIVERGED_TRUE_RESIDUAL") + r.stderr.count("DIVERGED_MAX_IT") == 1, r.describe()
+    assert r.stderr.count("DIVERGED_TRUE_RESIDUAL") == 1, r.describe()
     assert s["error"]["l2"] > 1e-2, s["error"]            # the solution is indeed wrong
 
 
