@@ -11,18 +11,22 @@ token is its value unless it starts with ``-`` or ends in ``.toml``.  Unknown ``
 our own misspelt options and are an error (exit 2).  The SPH solve uses the options prefix
 ``sph_``, the finite-difference reference ``fd_``.
 
-Exit statuses: 0 success, 2 bad case/arguments, 3 solver did not converge, 1 anything else.
+Exit statuses: 0 success, 2 bad case/arguments, 3 solver did not converge, 1 anything else;
+130 and 143 after SIGINT and SIGTERM (:mod:`sphpoisson.signals`).
 Errors that every rank sees (validation, divergence) end every rank with the same message
 printed once by rank 0; an unexpected error on one rank prints its message and aborts the MPI
 job, so no rank is left waiting in a collective.
 """
 
 import argparse
+import contextlib
 import os
 import sys
 import time
 
+from . import signals
 from .errors import CaseError, SolverDiverged, SphPoissonError
+from .outdir import OutputLock, check_out_dir
 
 OUR_OPTIONS = {"--out", "--set", "--help", "-h", "--quiet", "--field", "--png", "--version", "--progress",
                "--no-progress", "--vtu"}
@@ -59,7 +63,7 @@ class _Version(argparse.Action):
 
     def __call__(self, parser, namespace, values, option_string=None):
         from . import __version__
-        if _launcher_rank() == 0:
+        if signals.launcher_rank() == 0:
             print(f"sphpoisson {__version__}", flush=True)
         parser.exit(0)
 
@@ -98,14 +102,6 @@ def build_parser():
     return p
 
 
-def _launcher_rank():
-    """This process's rank as the MPI launcher tells it, before MPI is initialised."""
-    for var in ("OMPI_COMM_WORLD_RANK", "PMI_RANK", "PMIX_RANK", "MV2_COMM_WORLD_RANK"):
-        if os.environ.get(var, "").isdigit():
-            return int(os.environ[var])
-    return 0
-
-
 def _launcher_size():
     for var in ("OMPI_COMM_WORLD_SIZE", "PMI_SIZE", "MV2_COMM_WORLD_SIZE"):
         if os.environ.get(var, "").isdigit():
@@ -135,7 +131,7 @@ def _settle(comm, seconds=10.0):
 
 
 def _say(comm, *lines, stream=None):
-    rank = comm.Get_rank() if comm is not None else _launcher_rank()
+    rank = comm.Get_rank() if comm is not None else signals.launcher_rank()
     if rank == 0:
         print(*lines, sep="\n", file=stream or sys.stdout, flush=True)
 
@@ -147,18 +143,6 @@ def _agree(comm, exc):
         if m is not None:
             cls = CaseError if m[0] == "CaseError" else SphPoissonError
             raise cls(m[1])
-
-
-def _check_out_dir(path):
-    """Fail early (exit 2) when the output directory cannot be created or written."""
-    parent = os.path.dirname(os.path.abspath(path)) or "."
-    probe = parent
-    while not os.path.exists(probe):
-        probe = os.path.dirname(probe)
-    if not os.path.isdir(probe) or not os.access(probe, os.W_OK | os.X_OK):
-        raise CaseError(f"--out/output.dir: cannot create {path!r} ({probe!r} is not a writable directory)")
-    if os.path.exists(path) and not os.path.isdir(path):
-        raise CaseError(f"--out/output.dir: {path!r} exists and is not a directory")
 
 
 def _info():
@@ -191,12 +175,37 @@ def _study(comm, args, argv):
     err, study = None, None
     try:
         study = Study(args.study, out_dir=args.out)
-        _check_out_dir(study.out_dir)
+        study.out_dir = check_out_dir(study.out_dir, "study", "--out" if args.out else "output.dir")
     except CaseError as exc:
         err = exc
     _agree(comm, err)
-    run_study(comm, study, say=lambda line: _say(comm, line), argv=["sphpoisson"] + argv)
+    with _locked(comm, study.out_dir, "--out" if args.out else "output.dir"):
+        run_study(comm, study, say=lambda line: _say(comm, line), argv=["sphpoisson"] + argv)
     return 0
+
+
+@contextlib.contextmanager
+def _locked(comm, final, key):
+    """Hold the output lock of ``final`` on rank 0 for the ``with`` body.  Collective on entry.
+
+    A directory in use exits 2 on every rank.  The lock is released on every exit path this
+    process survives, an interrupt included (see :func:`main`).
+    """
+    lock, err = None, None
+    if comm.Get_rank() == 0:
+        try:
+            lock = OutputLock(final, key).acquire()
+        except CaseError as exc:
+            err = exc
+        except OSError as exc:
+            err = CaseError(f"{key}: cannot lock {final!r}: {exc.strerror}")
+    _agree(comm, err)
+    try:
+        with signals.on_interrupt(lock.release if lock is not None else lambda: None):
+            yield
+    finally:
+        if lock is not None:
+            lock.release()
 
 
 def _on_rank_0(comm, work):
@@ -238,8 +247,19 @@ def _return_freed_memory_to_os():
 
 
 def main(argv=None):
-    """Entry point; returns the exit status (also used by ``python -m sphpoisson``)."""
-    t_start = time.perf_counter()
+    """Entry point; returns the exit status (also used by ``python -m sphpoisson``).
+
+    SIGINT and SIGTERM end the job from a watcher thread (:mod:`sphpoisson.signals`): the
+    staging directory and the output lock go, one line is printed and the process leaves with
+    status 128 + signal, without finalising MPI or PETSc, which would wait for ranks that never
+    come.
+    """
+    signals.install()
+    return _main(argv, time.perf_counter())
+
+
+def _main(argv, t_start):
+    """The commands, once the signals are taken care of; returns the exit status."""
     _return_freed_memory_to_os()
     argv = list(sys.argv[1:] if argv is None else argv)
     ours, petsc_args = split_petsc_args(argv)
@@ -258,6 +278,7 @@ def main(argv=None):
         petsc4py.init([sys.argv[0]] + petsc_args)
         from mpi4py import MPI
         comm = MPI.COMM_WORLD
+        signals.set_peers(comm)
         if args.command == "info":
             _say(comm, *_info())
             return 0
@@ -266,25 +287,36 @@ def main(argv=None):
         if args.command in ("render", "compare"):
             return _on_rank_0(comm, lambda: (_render if args.command == "render" else _compare)(args))
         from .case import load_case
-        err, case = None, None
+        from .resources import check_memory, host_memory
+        from .solver import check_options
+        err, case, final = None, None, None
+        key = "--out" if getattr(args, "out", None) else "output.dir"
+        memory = host_memory(comm)
         try:
+            # Everything that needs no particles, for `check` and `run` alike.
             case = load_case(args.case, args.set)
-            if args.command == "run":
-                _check_out_dir(args.out or case["output"]["dir"])
+            final = check_out_dir(getattr(args, "out", None) or case["output"]["dir"], "run", key)
+            check_options(case, petsc_args + os.environ.get("PETSC_OPTIONS", "").split())
+            check_memory(case, memory, comm.Get_size())
         except CaseError as exc:
             err = exc
         _agree(comm, err)
         if args.command == "check":
             import json
+            from .pipeline import check_data
+            check_data(comm, case)
             _say(comm, json.dumps(case, indent=2))
             return 0
         from .console import Progress, console_is_terminal, format_summary
         from .pipeline import run
         show = not args.quiet and (console_is_terminal() if args.progress is None else args.progress)
-        summary = run(comm, case, out_dir=args.out, argv=["sphpoisson"] + argv, t_start=t_start,
-                      progress=Progress(comm, show=show, t0=t_start))
+        with _locked(comm, final, key):
+            summary = run(comm, case, out_dir=final, argv=["sphpoisson"] + argv, t_start=t_start,
+                          progress=Progress(comm, show=show, t0=t_start))
         if not args.quiet:
             _say(comm, *format_summary(summary))
+        for warning in summary.get("warnings", []):
+            _say(comm, f"sphpoisson: warning: {warning}", stream=sys.stderr)
         if "ksp" in summary and not summary["ksp"]["converged"]:
             why = f" ({summary['ksp']['failure']})" if summary["ksp"].get("failure") else ""
             raise SolverDiverged(f"solver did not converge: {summary['ksp']['reason_name']} "
@@ -293,12 +325,12 @@ def main(argv=None):
                                  f"{summary['output_dir']}")
         return 0
     except SphPoissonError as exc:
+        signals.leave_quietly()
         _say(comm, f"sphpoisson: error: {exc}", stream=sys.stderr)
         _settle(comm)
         return exc.exit_status
-    except KeyboardInterrupt:
-        return 130
     except Exception as exc:  # noqa: BLE001 - last resort: one message, then end every rank
+        signals.leave_quietly()
         if os.environ.get("SPHPOISSON_DEBUG"):
             import traceback
             traceback.print_exc()

@@ -148,11 +148,7 @@ def discretise_sph(comm, case, timer):
     part, held, links = d["part"], d["held"], d["links"]
     with timer.stage("assembly"):
         rows = np.flatnonzero(part.unknown >= 0)
-        f = problem["source"].at(part.particles.x[rows])
-        _require_finite(comm, "problem.source", part.particles.x[rows], f)
-        given = any(c["value"] for c in case["boundary"]["conditions"].values())
-        _require_finite(comm, "problem.exact" + (" or boundary.conditions" if given else ""), held.x,
-                        links.offset)
+        f = _finite_problem_data(comm, case, problem, d)
         # The assembly takes every boundary particle as a known value (its offset); the boundary
         # rows stage then adds the couplings of those linked to unknowns (images, extrapolations).
         from . import boundary_rows, corrected, laplacian
@@ -218,6 +214,46 @@ def consistency_diagnostics(comm, case, d, timer, sums=None):
         per = {name: per[name] for name in names}
         summary = {"consistency": consistency.summarise(comm, per), "disorder": disorder}
     return per, summary
+
+
+def _finite_problem_data(comm, case, problem, d):
+    """The source at the rows; stops every rank with one message if it or the boundary data
+    (``problem.exact``, condition values) is not finite at some particle.  Collective."""
+    part, held, links = d["part"], d["held"], d["links"]
+    x_rows = part.particles.x[part.unknown >= 0]
+    f = problem["source"].at(x_rows)
+    _require_finite(comm, "problem.source", x_rows, f)
+    given = any(c["value"] for c in case["boundary"]["conditions"].values())
+    _require_finite(comm, "problem.exact" + (" or boundary.conditions" if given else ""), held.x, links.offset)
+    return f
+
+
+def _finite_field(comm, field, held):
+    """Value, gradient and Laplacian of an operators field at the held particles; stops every
+    rank with one message where one is not finite.  Collective."""
+    value, gradient, lap = field.derivatives(held.x)
+    for what, a in (("value", value), ("gradient", gradient), ("Laplacian", lap)):
+        _require_finite(comm, "operators.field" + ("" if what == "value" else f" ({what})"), held.x,
+                        a if a.ndim == 1 else a.sum(axis=1))
+    return value, gradient, lap
+
+
+def check_data(comm, case):
+    """What ``sphpoisson check`` validates beyond the case file: the data at every particle.
+
+    Collective.  Builds the particle set of an SPH case (no matrix, no solve) and stops every
+    rank with one ``CaseError`` where ``problem.source``, ``problem.exact``, a boundary condition
+    value or ``operators.field`` is not a finite number at some particle, as ``run`` would.
+    """
+    if case["method"] != "sph":
+        return
+    timer = StageTimer()
+    if case["task"] == "operators":
+        field = compile_expression(case["operators"]["field"], "operators.field")
+        _finite_field(comm, field, build_particles(comm, case, timer, exact=field)["held"])
+    else:
+        problem = compile_problem(case)
+        _finite_problem_data(comm, case, problem, build_particles(comm, case, timer, exact=problem["exact"]))
 
 
 def _require_finite(comm, key, x, values):
@@ -322,7 +358,41 @@ def solve_sph(comm, case, timer):
                      "pure_neumann": bool(singular), **({"compatibility": neumann} if neumann else {})},
         **diag_summary,
     }
+    out["warnings"] = sph_warnings(comm, case, d, s.neighbours, out)
     return fields, out
+
+
+#: Fraction of rows above which the MCG fallback of a corrected Laplacian is reported.
+FALLBACK_WARN = 0.01
+
+
+def sph_warnings(comm, case, d, row_neighbours, result):
+    """Conditions under which a run succeeds but its error may not mean what it seems.  Collective.
+
+    * a corrected Laplacian fell back to MCG on more than 1 % of the rows;
+    * rows whose support holds fewer neighbours than the second-order Taylor monomials
+      (``dim + dim (dim + 1) / 2``: 2 in 1D, 5 in 2D, 9 in 3D), below which no Laplacian can be
+      consistent there;
+    * a lattice too small for any particle's support to lie inside the domain
+      (``n < 2 support h/dx + 1`` on some axis): every row is a boundary row.
+    """
+    dim = d["lattice"].dim
+    warnings = []
+    n_rows = result["n_particles"]
+    fallback = result["laplacian"]["fallback_rows"]
+    if n_rows and fallback > FALLBACK_WARN * n_rows:
+        warnings.append(f"sph.laplacian = {case['sph']['laplacian']!r} fell back to MCG on {fallback} of "
+                        f"{n_rows} rows ({100 * fallback / n_rows:.0f} %): the solve is mostly MCG's")
+    need = dim + dim * (dim + 1) // 2
+    few = comm.allreduce(int(np.sum(np.asarray(row_neighbours) < need)))
+    if few:
+        warnings.append(f"{few} of {n_rows} rows have fewer than {need} neighbours (sph.h_over_dx = "
+                        f"{case['sph']['h_over_dx']:g}): their Laplacian cannot be consistent")
+    reach = d["kernel"].support * case["sph"]["h_over_dx"]
+    if min(case["particles"]["n"]) < 2 * reach + 1:
+        warnings.append(f"particles.n = {case['particles']['n']} is too small for the error to mean much: no "
+                        f"particle's support ({reach:.2g} dx) lies inside the domain")
+    return warnings
 
 
 def _compatibility(comm, d, s):
@@ -449,10 +519,7 @@ def evaluate_operators(comm, case, timer):
     rows = np.flatnonzero(part.unknown >= 0)
     names = case["operators"]["apply"]
     with timer.stage("operators"):
-        value, gradient, lap = field.derivatives(held.x)
-        for what, a in (("value", value), ("gradient", gradient), ("Laplacian", lap)):
-            _require_finite(comm, "operators.field" + ("" if what == "value" else f" ({what})"), held.x,
-                            a if a.ndim == 1 else a.sum(axis=1))
+        value, gradient, lap = _finite_field(comm, field, held)
         results, sums, singular = operators.evaluate(held, rows, d["kernel"], d["h"], case["sph"], names,
                                                      value, gradient)
     with timer.stage("errors"):
@@ -578,7 +645,7 @@ def run(comm, case, out_dir=None, argv=None, t_start=None, progress=None):
 
 
 def _run(comm, case, out_dir, argv, t_start, progress):
-    from . import output, solver
+    from . import output, resources, solver
     from .console import format_summary
     timer = StageTimer()
     t_start = time.perf_counter() if t_start is None else t_start
@@ -618,7 +685,8 @@ def _run(comm, case, out_dir, argv, t_start, progress):
         timings["total"] = comm.allreduce(time.perf_counter() - t_start, op=MPI.MAX)
         summary.update({
             "timings": timings,
-            "memory": peak_memory(comm, summary["n_particles"]),
+            "memory": {**peak_memory(comm, summary["n_particles"]),
+                       "estimate_bytes": resources.estimate_bytes(case, comm.Get_size())},
             "versions": versions(), "petsc_options": solver.options_used(),
             "command": argv if argv is not None else sys.argv,
             "host": platform.node(), "files": files + ["run.log", "summary.json"], "log": "run.log",

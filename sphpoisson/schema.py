@@ -155,7 +155,7 @@ def summary_schema():
         consistency=rms_max, timings=timings, memory=memory, versions=versions,
         petsc_options={"type": "object", "additionalProperties": _STR},
         command={"type": "array", "items": _STR}, host=_STR, files={"type": "array", "items": _STR},
-        log=_STR, output_dir=_STR,
+        log=_STR, output_dir=_STR, warnings={"type": "array", "items": _STR},
         case={"type": "object", "required": ["name", "method", "task", "domain", "particles", "output"]})
     schema.update({
         "$schema": DRAFT, "$id": "https://sphpoisson.invalid/schema/summary.schema.json",

@@ -129,8 +129,29 @@ def _regular_file(tmp):
     (tmp / "afile").write_text("not a directory\n")
 
 
+def _marked(path, kind):
+    from sphpoisson.outdir import write_marker
+    path.mkdir(parents=True)
+    write_marker(path, kind)
+
+
+STUDY = """base.case = "case.toml"
+[sweep]
+values = { "sph.h_over_dx" = [1.3] }
+"""
+
+
+def _users_directory(name, study=False):
+    """A directory of the user's at ``tmp/name``: a subdirectory and a file that must survive."""
+    def make(tmp):
+        (tmp / name / "keep").mkdir(parents=True)
+        (tmp / name / "keep" / "f").write_text("user data\n")
+        if study:
+            (tmp / "study.toml").write_text(STUDY)
+    return make
+
+
 PWNED = "__import__('os').system('touch PWNED')"
-LONG_SUM = "x" + "+x" * 999            # 1999 characters, under expressions.MAX_LENGTH (2000)
 
 BAD = [
     Spec("unknown-top-level-key", {"colour": "red"}, expect=["colour: unknown key"]),
@@ -181,9 +202,40 @@ BAD = [
     Spec("unknown-option", args=["--outt", "x"], expect=["--outt"]),
     Spec("missing-case-argument", case=None, expect=["case"]),
     Spec("out-under-regular-file", out="{tmp}/afile/out", setup=_regular_file,
-         expect=["--out/output.dir: cannot create '{tmp}/afile/out'"]),
+         expect=["--out: cannot create '{tmp}/afile/out'"]),
     Spec("out-is-regular-file", out="{tmp}/afile", setup=_regular_file,
-         expect=["--out/output.dir: '{tmp}/afile' exists and is not a directory"]),
+         expect=["--out: '{tmp}/afile' exists and is not a directory"]),
+    # output directories that are not sphpoisson's: refused before any work, left as they were
+    Spec("out-users-directory", setup=_users_directory("out"),
+         expect=["--out: '{tmp}/out' is a directory that sphpoisson did not create"]),
+    Spec("output-dir-users-directory", {"output.dir": "results"}, out=None, setup=_users_directory("results"),
+         expect=["output.dir: 'results' is a directory that sphpoisson did not create"]),
+    Spec("check-output-dir-users-directory", {"output.dir": "results"}, command="check", out=None,
+         setup=_users_directory("results"), expect=["output.dir: 'results' is a directory that sphpoisson"]),
+    Spec("study-out-users-directory", command="study", case="{tmp}/study.toml",
+         setup=_users_directory("out", study=True),
+         expect=["--out: '{tmp}/out' is a directory that sphpoisson did not create"]),
+    Spec("out-current-directory", out=".", expect=["--out: '.' is the current directory"]),
+    Spec("out-parent-directory", out="..", expect=["--out: '..' contains the current directory"]),
+    Spec("out-root", out="/", expect=["--out: '/' is the root directory"]),
+    Spec("out-home", out="{tmp}/home", setup=_users_directory("home"), env={"HOME": "{tmp}/home"},
+         expect=["--out: '{tmp}/home' is the home directory"]),
+    Spec("out-study-directory", setup=lambda tmp: _marked(tmp / "out", "study"),
+         expect=["--out: '{tmp}/out' holds a study output, not a run output"]),
+    # PETSc options: a rejected value or an option the solver never reads, at run and at check
+    Spec("petsc-type-unknown", {"solver.petsc": {"ksp_type": "bogus"}},
+         expect=["solver.petsc.ksp_type: PETSc rejects the options: Unable to find requested KSP type bogus"]),
+    Spec("petsc-value-not-a-number", {"solver.petsc": {"pc_hypre_boomeramg_strong_threshold": "abc"}},
+         expect=["solver.petsc.pc_hypre_boomeramg_strong_threshold: PETSc rejects the options"]),
+    Spec("petsc-option-unknown", {"solver.petsc": {"bogus_xyz": 1}},
+         expect=["solver.petsc.bogus_xyz: unknown PETSc option"]),
+    Spec("petsc-command-line-option-unknown", args=["-sph_ksp_monitr"], expect=["-sph_ksp_monitr: unknown PETSc option"]),
+    Spec("petsc-command-line-type-unknown", args=["-sph_pc_type", "nonsense"],
+         expect=["-sph_pc_type: PETSc rejects the options"]),
+    Spec("check-petsc-option-unknown", {"solver.petsc": {"bogus_xyz": 1}}, command="check", out=None,
+         expect=["solver.petsc.bogus_xyz: unknown PETSc option"]),
+    Spec("check-petsc-type-unknown", {"solver.petsc": {"ksp_type": "bogus"}}, command="check", out=None,
+         expect=["solver.petsc.ksp_type: PETSc rejects the options"]),
     Spec("rtol-zero", {"solver.rtol": 0.0}, expect=["solver.rtol: must be > 0"]),
     Spec("rtol-zero-via-set", args=["--set", "solver.rtol=0"], expect=["solver.rtol: must be > 0"]),
     # the same message on other rank counts
@@ -195,7 +247,8 @@ BAD = [
          expect=["--set sph.kernel: expected KEY=VALUE"]),
     Spec("unknown-option-3-ranks", args=["--outt", "x"], ranks=3, expect=["--outt"]),
     # inputs that get past validation today and then fail with exit 1 ("internal error")
-    Spec("expression-long-sum", {"problem.exact": LONG_SUM}, expect=["problem.exact:"]),
+    Spec("expression-nested-calls", {"problem.exact": "sin(" * 150 + "x" + ")" * 150},
+         expect=["problem.exact: expression too deeply nested (more than 100 levels)"]),
     Spec("expression-many-unary-minus", {"problem.exact": "-" * 1500 + "x"}, expect=["problem.exact:"]),
     Spec("expression-huge-integer", {"problem.exact": "1" + "0" * 400}, expect=["problem.exact:"]),
     Spec("expression-nul-byte", {"problem.source": "x\x00"}, expect=["problem.source:"]),
@@ -203,6 +256,16 @@ BAD = [
     Spec("output-dir-empty", {"output.dir": ""}, out=None, expect=["output.dir:"]),
     Spec("ksp-type-unknown", {"solver.ksp_type": "nonsense"}, expect=["solver.ksp_type:"]),
     Spec("pc-type-unknown", {"solver.pc_type": "nonsense"}, expect=["solver.pc_type:"]),
+    # data that are not finite at some particle: found by `check` as by `run`, before any solve
+    Spec("exact-not-finite", {"problem.exact": "log(x)"}, expect=["problem.exact: not a finite number at"]),
+    Spec("check-exact-not-finite", {"problem.exact": "log(x)"}, command="check", out=None,
+         expect=["problem.exact: not a finite number at"]),
+    Spec("check-source-not-finite", {"problem.source": "1/(x - 0.53125)"}, command="check", out=None,
+         expect=["problem.source: not a finite number at"]),
+    # a lattice far beyond the memory of any host: refused before any particle is made
+    Spec("n-beyond-memory", {"particles.n": 2097152}, expect=["particles.n: [2097152, 2097152] gives", "of memory"]),
+    Spec("check-n-beyond-memory", {"particles.n": 2097152}, command="check", out=None,
+         expect=["particles.n: [2097152, 2097152] gives"]),
     # the operator-evaluation task
     Spec("operators-field-missing", {"task": "operators"}, expect=["operators.field: is required (task = 'operators')"]),
     Spec("operators-unknown-name", {"task": "operators", "operators.field": "x", "operators.apply": ["g0", "gradient"]},
@@ -240,7 +303,22 @@ CHECK = Spec("check-default", case=DEFAULT_CASE, command="check", out=None, mpir
 CHECK_MPI = Spec("check-default-2-ranks", case=DEFAULT_CASE, command="check", out=None, status=0)
 DIVERGED = Spec("diverged", args=["--set", "solver.rtol=1e-12", "-sph_ksp_max_it", "1",
                                   "-sph_ksp_type", "cg", "-sph_pc_type", "none"], status=3)
-ALL = BAD + [GOOD, CHECK, CHECK_MPI, DIVERGED]
+# PETSc says converged, the solution is wrong: the true residual decides (exit 3, the summary says why)
+WRONG_SOLVES = [
+    Spec("preonly-amg", args=["--set", 'solver.ksp_type="preonly"'], status=3),
+    Spec("atol-accepts-zero", args=["--set", "solver.atol=1e6"], status=3),
+    Spec("richardson-3-steps", args=["--set", 'solver.ksp_type="richardson"', "--set", 'solver.pc_type="none"',
+                                     "--set", "solver.max_it=3", "-sph_ksp_norm_type", "none"], status=3),
+]
+# runs that succeed but whose error means little: a warning on stderr (once) and in the summary
+WARNED = [
+    Spec("warn-tiny-lattice", args=["--set", "particles.n=[2,2]"], status=0,
+         expect=["particles.n = [2, 2] is too small for the error to mean much"]),
+    Spec("warn-fallback-everywhere", args=["--set", 'sph.kernel="dome"', "--set", 'sph.laplacian="fatehi_manzari"'],
+         status=0, expect=["fell back to MCG on 256 of 256 rows (100 %)",
+                           "256 of 256 rows have fewer than 5 neighbours"]),
+]
+ALL = BAD + WRONG_SOLVES + WARNED + [GOOD, CHECK, CHECK_MPI, DIVERGED]
 assert len({s.id for s in ALL}) == len(ALL)
 
 
@@ -256,6 +334,8 @@ class Result:
     before: set
     after: set
     timed_out: bool
+    tree_before: dict = None
+    tree_after: dict = None
 
     def sub(self, text):
         return _sub(text, self.tmp)
@@ -264,6 +344,19 @@ class Result:
         return (f"command: {self.cmd}\nexit status: {self.returncode}"
                 f"{' (timed out)' if self.timed_out else ''}\n--- stdout\n{self.stdout[-3000:]}"
                 f"\n--- stderr\n{self.stderr[-3000:]}")
+
+
+def _tree(top):
+    """Every directory and file under ``top``: {relative path: None (directory) or the content}."""
+    tree = {}
+    for root, dirs, files in os.walk(top):
+        for d in dirs:
+            tree[os.path.relpath(os.path.join(root, d), top)] = None
+        for f in files:
+            path = os.path.join(root, f)
+            with open(path, "rb") as fh:
+                tree[os.path.relpath(path, top)] = fh.read()
+    return tree
 
 
 def _sub(text, tmp):
@@ -277,7 +370,7 @@ def _run(spec, tmp):
         spec.setup(tmp)
     if spec.raw is not None:
         (tmp / "case.toml").write_text(spec.raw)
-    elif spec.case == Spec.case:
+    elif spec.case in (Spec.case, "{tmp}/study.toml"):
         (tmp / "case.toml").write_text(make_case(spec.changes))
     cmd = [MPIRUN, "-n", str(spec.ranks)] if spec.mpirun else []
     cmd += _sphpoisson() + [spec.command]
@@ -286,8 +379,9 @@ def _run(spec, tmp):
     cmd += [_sub(a, tmp) for a in spec.args]
     if spec.out is not None:
         cmd += ["--out", _sub(spec.out, tmp)]
-    env = subprocess_env(**spec.env)
+    env = subprocess_env(**{k: _sub(v, tmp) for k, v in spec.env.items()})
     before = set(os.listdir(tmp))
+    tree_before = _tree(tmp)
     t0 = time.perf_counter()
     proc = subprocess.Popen(cmd, cwd=tmp, env=env, stdin=subprocess.DEVNULL, stdout=subprocess.PIPE,
                             stderr=subprocess.PIPE, start_new_session=True)
@@ -303,7 +397,7 @@ def _run(spec, tmp):
         out, err = proc.communicate()
     return Result(spec, tmp, cmd, proc.returncode, out.decode(errors="replace"),
                   err.decode(errors="replace"), time.perf_counter() - t0, before,
-                  set(os.listdir(tmp)), timed_out)
+                  set(os.listdir(tmp)), timed_out, tree_before, _tree(tmp))
 
 
 @pytest.fixture(scope="module")
@@ -333,8 +427,10 @@ def test_bad_input(results, spec):
     for fragment in spec.expect:
         fragment = r.sub(fragment)
         assert r.stderr.count(fragment) == 1, f"expected {fragment!r} exactly once on stderr\n" + info
-    if spec.out is not None:
-        assert not os.path.exists(r.sub(spec.out)) or spec.id == "out-is-regular-file", info
+    if spec.out is not None and spec.setup is None:
+        assert not os.path.exists(r.sub(spec.out)) or spec.out in (".", "..", "/"), info
+    # a directory or file the user had is left exactly as it was
+    assert r.tree_after == r.tree_before, info
     # nothing half-written: no output directory, no staging directory, no PWNED, no other file
     assert r.after == r.before, f"files appeared: {sorted(r.after - r.before)}\n" + info
     assert not (r.tmp / "PWNED").exists()
@@ -414,3 +510,39 @@ def test_not_converged_exits_3(results):
     assert s["case"]["solver"]["rtol"] == 1e-12
     assert r.after - r.before == {"out"}, sorted(r.after)
 
+
+
+@pytest.mark.parametrize("spec", WRONG_SOLVES, ids=[s.id for s in WRONG_SOLVES])
+def test_wrong_solution_is_not_converged(results, spec):
+    r = results[spec.id]
+    assert not r.timed_out and r.returncode == 3, r.describe()
+    assert (r.stdout + r.stderr).count(ERROR_PREFIX) == 1, r.describe()
+    s = _summary(r)
+    ksp = s["ksp"]
+    assert ksp["converged"] is False
+    assert not ksp["reason_name"].startswith("CONVERGED"), ksp
+    assert ksp["true_residual_relative"] > ksp["rtol"], ksp
+    assert r.stderr.count("DIVERGED_TRUE_RESIDUAL") == 1, r.describe()
+    assert s["error"]["l2"] > 1e-2, s["error"]            # the solution is indeed wrong
+
+
+def test_good_run_meets_the_tolerance_on_the_true_residual(results):
+    ksp = _summary(results[GOOD.id])["ksp"]
+    assert ksp["converged"] and ksp["true_residual_relative"] <= ksp["rtol"], ksp
+
+
+@pytest.mark.parametrize("spec", WARNED, ids=[s.id for s in WARNED])
+def test_meaningless_error_is_warned_about(results, spec):
+    r = results[spec.id]
+    assert not r.timed_out and r.returncode == 0, r.describe()
+    warnings = _summary(r)["warnings"]
+    assert len(warnings) == len(spec.expect), warnings
+    for fragment in spec.expect:
+        assert r.stderr.count(fragment) == 1, r.describe()
+        assert sum(fragment in w for w in warnings) == 1, warnings
+    assert r.stderr.count("sphpoisson: warning:") == len(spec.expect), r.describe()
+
+
+def test_good_run_has_no_warning(results):
+    r = results[GOOD.id]
+    assert _summary(r)["warnings"] == [] and "warning" not in r.stderr, r.describe()
