@@ -307,7 +307,7 @@ def _main(argv, t_start):
             check_data(comm, case)
             _say(comm, json.dumps(case, indent=2))
             return 0
-        from .console import Progress, console_is_terminal, format_summary
+        from .console import Progress, console_is_terminal, format_summary, warning_lines
         from .pipeline import run
         show = not args.quiet and (console_is_terminal() if args.progress is None else args.progress)
         with _locked(comm, final, key):
@@ -315,8 +315,8 @@ def _main(argv, t_start):
                           progress=Progress(comm, show=show, t0=t_start))
         if not args.quiet:
             _say(comm, *format_summary(summary))
-        for warning in summary.get("warnings", []):
-            _say(comm, f"sphpoisson: warning: {warning}", stream=sys.stderr)
+        if summary.get("warnings"):
+            _say(comm, *warning_lines(summary), stream=sys.stderr)
         if "ksp" in summary and not summary["ksp"]["converged"]:
             why = f" ({summary['ksp']['failure']})" if summary["ksp"].get("failure") else ""
             raise SolverDiverged(f"solver did not converge: {summary['ksp']['reason_name']} "

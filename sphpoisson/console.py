@@ -182,6 +182,11 @@ def _boundary_lines(s):
             f"mismatch {c['mismatch_relative']:.2e} of int|f| + int|q| ({verdict})"]
 
 
+def warning_lines(s):
+    """The warnings of a run's summary, as the console shows them (on stderr)."""
+    return [f"sphpoisson: warning: {w}" for w in s.get("warnings", [])]
+
+
 def format_summary(s):
     """The lines a run prints when it ends, from its summary."""
     t = s["timings"]

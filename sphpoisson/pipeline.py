@@ -646,7 +646,7 @@ def run(comm, case, out_dir=None, argv=None, t_start=None, progress=None):
 
 def _run(comm, case, out_dir, argv, t_start, progress):
     from . import output, resources, solver
-    from .console import format_summary
+    from .console import format_summary, warning_lines
     timer = StageTimer()
     t_start = time.perf_counter() if t_start is None else t_start
     final_dir = out_dir or case["output"]["dir"]
@@ -694,7 +694,7 @@ def _run(comm, case, out_dir, argv, t_start, progress):
         })
         log_view = _petsc_log_view(comm, stage_dir)
         if comm.Get_rank() == 0:
-            log = progress.lines + format_summary(summary)
+            log = progress.lines + format_summary(summary) + warning_lines(summary)
             if log_view:
                 log += ["", "PETSc -log_view:", log_view.rstrip("\n")]
             output.atomic_write_text(os.path.join(str(stage_dir), "run.log"), "\n".join(log) + "\n")

@@ -79,6 +79,14 @@ def test_quiet_prints_nothing_and_run_log_keeps_what_the_console_would_show(tmp_
     assert first and all(line in log.splitlines() for line in first)
 
 
+def test_run_log_holds_the_warnings_the_console_shows(tmp_path):
+    proc = _sph("run", POISSON, "--out", str(tmp_path / "w"), "--set", "particles.n=[2,2]", ranks=2)
+    assert proc.returncode == 0, proc.stderr
+    shown = [line for line in proc.stderr.splitlines() if line.startswith("sphpoisson: warning:")]
+    assert len(shown) == 1 and "too small" in shown[0]
+    assert shown[0] in (tmp_path / "w" / "run.log").read_text().splitlines()
+
+
 def test_run_log_holds_petscs_log_view_when_asked(tmp_path):
     proc = _sph("run", POISSON, "--out", str(tmp_path / "v"), "--quiet", "-log_view", *SMALL)
     assert proc.returncode == 0, proc.stderr
