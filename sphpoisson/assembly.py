@@ -287,6 +287,8 @@ class RowMoments:
         # Rows of components: m0, m1 (d), g0 (d), the distinct components of M.
         self.total = np.zeros((1 + 2 * d + len(self.pairs), m))
         self.nearest = np.full(m, np.inf)          # distance to the nearest neighbour in the support
+        # Equal volumes: one number (Numbering.uniform scans every held volume: once, not per chunk).
+        self.v0 = float(num.vol[0]) if num.uniform else None
         self.seconds = 0.0
 
     def add(self, a, b, r):
@@ -304,7 +306,7 @@ class RowMoments:
             full = len(sel) == len(end)
             row = np.subtract(end if full else end[sel], g_lo, dtype=np.intp)
             np.minimum.at(self.nearest, row, r if full else r[sel])
-            vol = num.vol[0] if num.uniform else num.vol[other if full else other[sel]]
+            vol = self.v0 if self.v0 is not None else num.vol[other if full else other[sel]]
             vw = vol * (w if full else w[sel])
             vq = vol * (q if full else q[sel])
             xs = x if full else [c[sel] for c in x]
