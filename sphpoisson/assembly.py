@@ -286,18 +286,28 @@ class RowMoments:
         self.pairs = [(k, l) for k in range(d) for l in range(k, d)]
         # Rows of components: m0, m1 (d), g0 (d), the distinct components of M.
         self.total = np.zeros((1 + 2 * d + len(self.pairs), m))
+        self.by_row = None        # the same sums row by row, (m, components), for the compiled loop
         self.nearest = np.full(m, np.inf)          # distance to the nearest neighbour in the support
         # Equal volumes: one number (Numbering.uniform scans every held volume: once, not per chunk).
         self.v0 = float(num.vol[0]) if num.uniform else None
         self.seconds = 0.0
 
-    def add(self, a, b, r):
-        """Add the pairs ``(a, b)`` at distances ``r`` (numbered as in :class:`Numbering`)."""
+    def add(self, a, b, r, engine="numpy"):
+        """Add the pairs ``(a, b)`` at distances ``r`` (numbered as in :class:`Numbering`);
+        ``engine = "compiled"`` sums them in :func:`sphpoisson.compiled.add_moments`."""
         t = time.perf_counter()
         num, g_lo, g_hi, d, total = self.num, self.num.g_lo, self.num.g_hi, self.d, self.total
         w = self.kernel.W(r, self.h)
         q = self.kernel.dW(r, self.h)
         q /= r                                          # W'/r (r > 0: coincident pairs raised)
+        if engine == "compiled":
+            from .compiled import add_moments
+            if self.by_row is None:
+                self.by_row = np.zeros(total.shape[::-1])
+            add_moments(a, b, r, w, q, num.x, num.vol, self.v0 if self.v0 is not None else 0.0,
+                        g_lo, g_hi, self.by_row, self.nearest)
+            self.seconds += time.perf_counter() - t
+            return
         x = [num.x[b, k] - num.x[a, k] for k in range(d)]            # x_b - x_a
         for end, other, sign in ((a, b, 1.0), (b, a, -1.0)):         # x_ji = sign (x_b - x_a)
             sel = np.flatnonzero((end >= g_lo) & (end < g_hi))
@@ -321,6 +331,8 @@ class RowMoments:
     def sums(self):
         """The sums as :func:`sphpoisson.operators.moments` gives them, the self term included."""
         num, d, total = self.num, self.d, self.total
+        if self.by_row is not None:
+            total = total + self.by_row.T
         vol = num.vol[num.g_lo:num.g_hi]
         M = np.empty((len(vol), d, d))
         for c, (k, l) in enumerate(self.pairs):
@@ -364,8 +376,11 @@ class PairForm:
         return s, t
 
 
+ENGINES = ("compiled", "numpy")
+
+
 def assemble_rows(held, unknown, boundary_value, rows, row0, n_global, kernel, h, sph, source,
-                  chunk=None, form=None, moments=False):
+                  chunk=None, form=None, moments=False, engine="compiled"):
     """Build the CSR rows of the owned interior particles.  Not collective.
 
     Parameters
@@ -390,12 +405,20 @@ def assemble_rows(held, unknown, boundary_value, rows, row0, n_global, kernel, h
     moments : bool
         Also sum the kernel moments of the rows over the same pairs (:class:`RowMoments`; the
         consistency diagnostics), returned in ``Rows.moments``.
+    engine : {"compiled", "numpy"}
+        Who runs the pair search and the scatters: the C loops of :mod:`sphpoisson.compiled`, or
+        numpy (the reference; its search is the run's ``sph.neighbour_search``).  The kernel and
+        the form's weights are the same numpy functions in both.
     """
     chunk = chunk or DEFAULT_CHUNK
     form = form or PairForm(kernel, h, sph)
     symmetric = form.symmetric
     m = len(rows)
     num = number_held(held, unknown, boundary_value, rows, row0, n_global)
+    if engine == "compiled":
+        return _assemble_compiled(num, held, rows, kernel, h, source, chunk, form, moments)
+    if engine != "numpy":
+        raise ValueError(f"assemble_rows: unknown engine {engine!r}; choose one of {', '.join(ENGINES)}")
     n_int, g_lo, g_hi, column, bvalue = num.n_int, num.g_lo, num.g_hi, num.column, num.bvalue
     col_type = column.dtype
     n_held = len(num.x)
@@ -510,3 +533,81 @@ def assemble_rows(held, unknown, boundary_value, rows, row0, n_global, kernel, h
     if sums is None:
         return Rows(indptr, indices, data, rhs, neighbours, symmetric, search[0])
     return Rows(indptr, indices, data, rhs, neighbours, symmetric, search[0], sums.sums(), sums.seconds)
+
+
+def _assemble_compiled(num, held, rows, kernel, h, source, chunk, form, moments):
+    """:func:`assemble_rows` with the loops of :mod:`sphpoisson.compiled`.
+
+    The partners of every row are counted first (a pass of the search that stores no pair), so
+    each row gets its exact slots in the final arrays; the chunks of pairs are then scattered
+    straight into them, and each row is sorted once at the end.
+    """
+    from . import compiled
+    if num.column.dtype != np.int32:
+        raise ValueError("sph.engine = \"compiled\" numbers columns in int32: at most 2**31 - 2 unknowns "
+                         "(use sph.engine = \"numpy\")")
+    clock = time.perf_counter
+    g_lo, g_hi, n_int = num.g_lo, num.g_hi, num.n_int
+    m = g_hi - g_lo
+    t = clock()
+    cells = compiled.CellPairs(num, kernel.support * h)
+    n_int_partners, n_partners = cells.count()
+    search = clock() - t
+    indptr = np.zeros(m + 1, dtype=np.int64)
+    np.cumsum(n_int_partners, out=indptr[1:])
+    indptr[1:] += np.arange(1, m + 1)                   # and the diagonal
+    indices = _touched(int(indptr[-1]), num.column.dtype)
+    data = _touched(int(indptr[-1]), np.float64)
+    fill = indptr[:-1] + 1                    # slot 0 of every row is its diagonal
+    diag = np.zeros(m)
+    sums = RowMoments(num, kernel, h) if moments else None
+    search_seconds = [0.0]
+    chunks = form.prepare(num, _timed(cells.chunks(chunk), num, search_seconds), chunk)
+    # After prepare: a form may divide the source by what it summed there.
+    divisor = getattr(form, "source_divisor", None)     # (s_i L u)_i = f_i assembled as (L u)_i = f_i / s_i
+    rhs = -held.volume[rows] * (source if divisor is None else source / divisor)
+    for start, a, b, r, n_in in chunks:
+        if sums is not None:
+            sums.add(a, b, r, engine="compiled")
+        s, t_ba = form.weights(num, a, b, r)
+        del r
+        compiled.scatter_pairs(a, b, s, t_ba, g_lo, g_hi, n_int, num.column, num.bvalue, fill, indices, data,
+                               diag, rhs)
+        del a, b, s, t_ba
+    if not np.array_equal(fill, indptr[1:]):     # pragma: no cover - internal invariant
+        raise RuntimeError("assemble_rows: the pairs scattered differ from the pairs counted")
+    compiled.finish_rows(indptr, indices, data, diag, num.column[g_lo:g_hi])
+    indptr = indptr.astype(index_type(int(indptr[-1]) + 1))
+    neighbours = n_partners.astype(np.int32)
+    search += search_seconds[0]
+    if sums is None:
+        return Rows(indptr, indices, data, rhs, neighbours, form.symmetric, search)
+    return Rows(indptr, indices, data, rhs, neighbours, form.symmetric, search, sums.sums(), sums.seconds)
+
+
+def _touched(n, dtype):
+    """An array of ``n`` zeros whose pages are already mapped.  The scatter writes each row's
+    slots as its pairs come, all over the arrays: taking the page faults in that order was
+    measured to cost 4-5x a sequential fill first (0.37 s against 0.07 s at 11M entries)."""
+    out = np.empty(n, dtype=dtype)
+    out.fill(0)
+    return out
+
+
+def _timed(chunks, num, seconds):
+    """The chunks of a pair search, the time spent producing them added to ``seconds[0]``,
+    with the progress of the rows reported.  Coincident particles raise
+    :class:`CoincidentParticles`, as in :func:`row_pairs`."""
+    clock = time.perf_counter
+    g_hi = num.g_hi
+    while True:
+        t = clock()
+        item = next(chunks, None)
+        seconds[0] += clock() - t
+        if item is None:
+            return
+        console.advance(item[0] / max(g_hi, 1), "of the pairs")
+        r = item[3]
+        if len(r) and not r.all():
+            raise CoincidentParticles(f"{len(r) - int(np.count_nonzero(r))} pairs of coincident particles")
+        yield item

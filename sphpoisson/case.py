@@ -371,6 +371,7 @@ SCHEMA = {
     "sph.laplacian": ("mcg", _string(_laplacian_names)),
     "sph.regularization": (0.01, _number(0.0, 1.0, lo_open=True)),
     "sph.neighbour_search": ("kdtree", _string(_search_names)),
+    "sph.engine": ("compiled", _string({"compiled", "numpy"})),
     "fd.order": (2, _choice_of_integers((2, 4, 6))),
     "boundary.method": ("dummy", _string(_boundary_names)),
     "boundary.layers": (0, _integer(0, 64)),

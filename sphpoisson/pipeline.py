@@ -164,7 +164,7 @@ def discretise_sph(comm, case, timer):
         column = np.where(held.kind == INTERIOR, links.own, -1)
         sys_rows = assemble_rows(held, column, links.offset, rows, part.row0, part.n_global, d["kernel"],
                                  d["h"], case["sph"], f, form=pair_form,
-                                 moments=bool(case["diagnostics"]["consistency"]))
+                                 moments=bool(case["diagnostics"]["consistency"]), engine=case["sph"]["engine"])
         if pair_form is not None:
             fallback = pair_form.rows.fallback
         sys_rows.indptr, sys_rows.indices, sys_rows.data = boundary_rows.add_couplings(

@@ -34,6 +34,9 @@ KEY_DOCS = {
     "sph.regularization": "MEA's regularisation: r^2 + regularization * h^2 in the denominator",
     "sph.neighbour_search": 'how neighbour pairs are found: "kdtree" (scipy cKDTree), "cells" (a cell list as '
                             'SPH codes use) or "brute" (all pairs, small sets); the pairs are identical',
+    "sph.engine": 'who runs the assembly\'s pair loops: "compiled" (C: its own cell-list search, the '
+                  'scatter into the rows and the consistency moments) or "numpy" (the reference, searching with '
+                  'sph.neighbour_search); kernels and forms are the same numpy functions in both',
     "fd.order": 'order of the finite-difference reference (method = "fd"): 2 (5/7-point), 4 (compact '
                 "Mehrstellen), 6 (compact sixth order with its right-hand-side correction)",
     "boundary.neumann": 'closure of Neumann walls: "mls" (quadratic moving least squares links) or "compact6" '

@@ -70,8 +70,9 @@ def reference_rows(held, unknown, boundary_value, rows, row0, n_global, kernel, 
     return A, rhs, neighbours
 
 
-def _assembled(comm, *overrides, chunks=(None,)):
-    """Run the SPH discretisation, keeping the arguments the pipeline gives assemble_rows."""
+def _assembled(comm, *overrides, chunks=(None,), engine="numpy"):
+    """Run the SPH discretisation, keeping the arguments the pipeline gives assemble_rows; then
+    assemble again from them with ``engine`` at each chunk size."""
     seen = {}
     original = assembly.assemble_rows
 
@@ -87,7 +88,7 @@ def _assembled(comm, *overrides, chunks=(None,)):
     args, form = seen["args"], seen["form"]
     # A row-dependent form keeps state from its first pass: a fresh one per assembly.
     fresh = (lambda: None) if form is None else (lambda: type(form)(*args[6:9]))
-    return args, [original(*args, chunk=c, form=fresh()) for c in chunks]
+    return args, [original(*args, chunk=c, form=fresh(), engine=engine) for c in chunks]
 
 
 def _is_canonical(rows, n_global):
@@ -158,11 +159,12 @@ CASES = {
 
 
 @pytest.mark.mpi
+@pytest.mark.parametrize("engine", assembly.ENGINES)
 @pytest.mark.parametrize("name", list(CASES))
-def test_fast_assembly_matches_the_pairwise_reference(comm, name):
+def test_fast_assembly_matches_the_pairwise_reference(comm, name, engine):
     # Small chunks exercise the couplings carried between chunks and blocks that straddle the
     # halo copies and boundary particles.
-    args, results = _assembled(comm, *CASES[name], chunks=(None, 37, 200))
+    args, results = _assembled(comm, *CASES[name], chunks=(None, 37, 200), engine=engine)
     ok = all(_compare(args, r) for r in results)
     assert comm.allreduce(ok, op=MPI.LAND), f"{name}: fast assembly differs from the reference"
 
@@ -181,13 +183,14 @@ def _tiny(x):
     return p, np.arange(n, dtype=np.int64)
 
 
-def test_coincident_particles_raise():
+@pytest.mark.parametrize("engine", assembly.ENGINES)
+def test_coincident_particles_raise(engine):
     from sphpoisson import kernels
     held, unknown = _tiny([[0.0, 0.0], [0.05, 0.0], [0.05, 0.0], [0.1, 0.1]])
     k = kernels.get("cubic_spline", 2)
     with pytest.raises(CoincidentParticles):
         assembly.assemble_rows(held, unknown, np.zeros(4), np.arange(4), 0, 4, k, 0.1,
-                               {"laplacian": "mcg", "regularization": 0.01}, np.zeros(4))
+                               {"laplacian": "mcg", "regularization": 0.01}, np.zeros(4), engine=engine)
 
 
 def test_rows_must_be_the_owned_unknowns_in_order():
@@ -199,12 +202,13 @@ def test_rows_must_be_the_owned_unknowns_in_order():
         assembly.assemble_rows(held, unknown, np.zeros(3), np.array([1, 0, 2]), 0, 3, k, 0.1, sph, np.zeros(3))
 
 
-def test_no_rows_gives_an_empty_matrix():
+@pytest.mark.parametrize("engine", assembly.ENGINES)
+def test_no_rows_gives_an_empty_matrix(engine):
     from sphpoisson import kernels
     held, _ = _tiny([[0.0, 0.0], [0.05, 0.0]])
     k = kernels.get("cubic_spline", 2)
     r = assembly.assemble_rows(held, np.array([-1, -1]), np.ones(2), np.empty(0, np.int64), 0, 0, k, 0.1,
-                               {"laplacian": "mcg", "regularization": 0.01}, np.zeros(0))
+                               {"laplacian": "mcg", "regularization": 0.01}, np.zeros(0), engine=engine)
     assert r.nnz == 0 and len(r.indptr) == 1 and len(r.rhs) == 0
 
 
@@ -217,6 +221,14 @@ def test_sorted_csr_is_the_canonical_csr():
     ptr, idx, val = assembly.sorted_csr(m, rows[order], cols[order], dense[rows, cols][order], n)
     ref = sp.csr_matrix(dense)
     assert np.array_equal(ptr, ref.indptr) and np.array_equal(idx, ref.indices) and np.array_equal(val, ref.data)
+
+
+def test_an_unknown_engine_is_named():
+    from sphpoisson import kernels
+    held, unknown = _tiny([[0.0, 0.0], [0.05, 0.0]])
+    with pytest.raises(ValueError, match="unknown engine 'fortran'; choose one of compiled, numpy"):
+        assembly.assemble_rows(held, unknown, np.zeros(2), np.arange(2), 0, 2, kernels.get("cubic_spline", 2), 0.1,
+                               {"laplacian": "mcg", "regularization": 0.01}, np.zeros(2), engine="fortran")
 
 
 def _uneven_set(sph):
@@ -241,9 +253,10 @@ def _uneven_set(sph):
     return (held, unknown, bvalue, inner, 0, n, k, h, sph, f)
 
 
+@pytest.mark.parametrize("engine", assembly.ENGINES)
 @pytest.mark.parametrize("symmetric", [True, False])
 @pytest.mark.parametrize("chunk", [None, 16, 90])
-def test_uneven_volumes_and_a_form_that_is_not_pair_symmetric(monkeypatch, symmetric, chunk):
+def test_uneven_volumes_and_a_form_that_is_not_pair_symmetric(monkeypatch, symmetric, chunk, engine):
     """Rows get ``V_i w(r, V_j)``: with uneven volumes and ``w`` not linear in ``V_j`` the two
     rows of a pair differ, so a non-symmetric form must evaluate both (a symmetric one shares)."""
 
@@ -253,18 +266,19 @@ def test_uneven_volumes_and_a_form_that_is_not_pair_symmetric(monkeypatch, symme
     monkeypatch.setitem(laplacian.REGISTRY, "test_form", {"weights": weird, "symmetric": symmetric})
     args = _uneven_set({"laplacian": "test_form", "regularization": 0.01})
     n = args[5]
-    fast = assembly.assemble_rows(*args, chunk=chunk)
+    fast = assembly.assemble_rows(*args, chunk=chunk, engine=engine)
     assert fast.symmetric == symmetric
     assert _compare(args, fast)
     A = sp.csr_matrix((fast.data, fast.indices, fast.indptr), shape=(n, n))
     assert (abs(A - A.T).max() <= 1e-12 * abs(A).max()) == symmetric
 
 
+@pytest.mark.parametrize("engine", assembly.ENGINES)
 @pytest.mark.parametrize("chunk", [None, 16, 90])
-def test_fatehi_manzari_rows_with_uneven_volumes(chunk):
+def test_fatehi_manzari_rows_with_uneven_volumes(chunk, engine):
     """The moments of both rows of a pair take the other particle's volume (no shared products)."""
     args = _uneven_set({"laplacian": "fatehi_manzari", "regularization": 0.01})
-    fast = assembly.assemble_rows(*args, chunk=chunk, form=corrected.FatehiManzariForm(*args[6:9]))
+    fast = assembly.assemble_rows(*args, chunk=chunk, form=corrected.FatehiManzariForm(*args[6:9]), engine=engine)
     assert not fast.symmetric
     assert _compare(args, fast)
 
@@ -280,13 +294,14 @@ def test_fatehi_manzari_rows_with_uneven_volumes(chunk):
                         "particles.eta=0.3", "sph.laplacian=mea"]),
     ("ball.toml", ["particles.n=[12,12,12]", "particles.distribution=perturbed", "particles.eta=0.4"]),
 ], ids=["lattice", "fm-eta0.4999", "fpm-chaotic-ghost2", "periodic-mea", "ball-3d"])
-def test_the_assembly_sums_the_consistency_moments_of_an_operator_pass(comm, path, sets):
+@pytest.mark.parametrize("engine", assembly.ENGINES)
+def test_the_assembly_sums_the_consistency_moments_of_an_operator_pass(comm, path, sets, engine):
     # The consistency diagnostics take their kernel moments from the assembly's pair-once pass;
     # they must be those of the separate full-neighbourhood pass of sphpoisson.operators.
     from sphpoisson import operators, pipeline
     from sphpoisson.case import load_case
     from sphpoisson.timing import StageTimer
-    case = load_case(os.path.join(ROOT, "cases", path), sets)
+    case = load_case(os.path.join(ROOT, "cases", path), sets + [f"sph.engine={engine}"])
     d = pipeline.discretise_sph(comm, case, StageTimer())
     rows = np.flatnonzero(d["part"].unknown >= 0)
     _, ref, _ = operators.evaluate(d["held"], rows, d["kernel"], d["h"], case["sph"], [], None, None)

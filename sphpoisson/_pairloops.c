@@ -1,0 +1,416 @@
+/* The assembly's pair loops in C: the cell-list search, the scatter into the CSR rows and the
+ * kernel moments.  Wrapped (argument checks, array types) by sphpoisson/compiled.py, which
+ * documents what each loop computes; arrays arrive through the buffer protocol, so this needs
+ * Python.h only (no numpy headers).  Indices of particles are int32, offsets int64.
+ */
+#define PY_SSIZE_T_CLEAN
+#include <Python.h>
+#include <math.h>
+#include <stdint.h>
+#include <stdlib.h>
+#include <string.h>
+
+typedef struct {
+    Py_buffer view;
+    int held;
+} Buf;
+
+/* A C-contiguous buffer of at least `count` items of `itemsize` bytes (count < 0: any). */
+static int get_buffer(PyObject *obj, Buf *b, Py_ssize_t itemsize, Py_ssize_t count, int writable,
+                      const char *name)
+{
+    int flags = PyBUF_C_CONTIGUOUS | PyBUF_FORMAT | (writable ? PyBUF_WRITABLE : 0);
+    b->held = 0;
+    if (PyObject_GetBuffer(obj, &b->view, flags) < 0)
+        return -1;
+    b->held = 1;
+    if (b->view.itemsize != itemsize) {
+        PyErr_Format(PyExc_TypeError, "%s: items of %zd bytes expected, got %zd", name, itemsize,
+                     b->view.itemsize);
+        return -1;
+    }
+    if (count >= 0 && b->view.len / itemsize < count) {
+        PyErr_Format(PyExc_ValueError, "%s: at least %zd items expected, got %zd", name, count,
+                     b->view.len / itemsize);
+        return -1;
+    }
+    return 0;
+}
+
+static void release(Buf *bufs, int n)
+{
+    for (int k = 0; k < n; k++)
+        if (bufs[k].held)
+            PyBuffer_Release(&bufs[k].view);
+}
+
+#define DATA(b, type) ((type *)(b).view.buf)
+#define COUNT(b) ((b).view.len / (b).view.itemsize)
+
+/* visit(x3, order, xs, cell_start, lo3, inv, dims3, radius, a0, a1, block_end, g_lo, g_hi, n_int,
+ *       emit, a_out, b_out, r_out, n_int_partners, n_partners) -> (n_front, n_back) */
+static PyObject *visit(PyObject *self, PyObject *args)
+{
+    PyObject *o[11];
+    double inv, radius;
+    Py_ssize_t a0, a1, block_end, g_lo, g_hi, n_int;
+    int emit;
+    if (!PyArg_ParseTuple(args, "OOOOOdOdnnnnnnpOOOOO", &o[0], &o[1], &o[2], &o[3], &o[4], &inv, &o[5],
+                          &radius, &a0, &a1, &block_end, &g_lo, &g_hi, &n_int, &emit, &o[6], &o[7],
+                          &o[8], &o[9], &o[10]))
+        return NULL;
+    Buf b[11];
+    memset(b, 0, sizeof b);
+    const char *names[11] = {"x3", "order", "xs", "cell_start", "lo3", "dims3", "a_out", "b_out",
+                             "r_out", "n_int_partners", "n_partners"};
+    const Py_ssize_t sizes[11] = {8, 4, 8, 8, 8, 8, 4, 4, 8, 4, 4};
+    for (int k = 0; k < 11; k++)
+        if (get_buffer(o[k], &b[k], sizes[k], -1, k >= 6, names[k]) < 0) {
+            release(b, 11);
+            return NULL;
+        }
+    const double *x = DATA(b[0], double), *xs = DATA(b[2], double), *lo = DATA(b[4], double);
+    const int32_t *order = DATA(b[1], int32_t);
+    const int64_t *cell_start = DATA(b[3], int64_t), *dims = DATA(b[5], int64_t);
+    int32_t *a_out = DATA(b[6], int32_t), *b_out = DATA(b[7], int32_t);
+    double *r_out = DATA(b[8], double);
+    int32_t *n_intp = DATA(b[9], int32_t), *n_p = DATA(b[10], int32_t);
+    const Py_ssize_t cap = COUNT(b[8]);
+    if (COUNT(b[0]) < 3 * a1 || COUNT(b[5]) < 3 || COUNT(b[4]) < 3 ||
+        (emit && (COUNT(b[6]) < cap || COUNT(b[7]) < cap)) ||
+        (!emit && (COUNT(b[9]) < g_hi - g_lo || COUNT(b[10]) < g_hi - g_lo))) {
+        release(b, 11);
+        PyErr_SetString(PyExc_ValueError, "visit: arrays too short");
+        return NULL;
+    }
+    const int64_t nx = dims[0], ny = dims[1], nz = dims[2];
+    Py_ssize_t front = 0, back = cap;
+    int overflow = 0;
+    Py_BEGIN_ALLOW_THREADS
+    for (Py_ssize_t a = a0; a < a1 && !overflow; a++) {
+        const int a_is_row = a >= g_lo;
+        const double xa = x[3 * a], ya = x[3 * a + 1], za = x[3 * a + 2];
+        int64_t cx = (int64_t)((xa - lo[0]) * inv), cy = (int64_t)((ya - lo[1]) * inv),
+                cz = (int64_t)((za - lo[2]) * inv);
+        cx = cx < 0 ? 0 : (cx >= nx ? nx - 1 : cx);
+        cy = cy < 0 ? 0 : (cy >= ny ? ny - 1 : cy);
+        cz = cz < 0 ? 0 : (cz >= nz ? nz - 1 : cz);
+        for (int64_t ix = cx > 0 ? cx - 1 : 0; ix <= (cx + 1 < nx ? cx + 1 : nx - 1) && !overflow; ix++)
+        for (int64_t iy = cy > 0 ? cy - 1 : 0; iy <= (cy + 1 < ny ? cy + 1 : ny - 1) && !overflow; iy++)
+        for (int64_t iz = cz > 0 ? cz - 1 : 0; iz <= (cz + 1 < nz ? cz + 1 : nz - 1); iz++) {
+            const int64_t c = (ix * ny + iy) * nz + iz;
+            const int64_t first = cell_start[c], end = cell_start[c + 1];
+            int64_t s = end;
+            while (s > first && order[s - 1] > a)       /* indices increase within a cell */
+                s--;
+            for (int64_t q = s; q < end; q++) {
+                const int64_t bb = order[q];
+                if (!a_is_row) {
+                    if (bb >= g_hi)
+                        break;
+                    if (bb < g_lo)
+                        continue;
+                }
+                /* The sum of numpy's distances() (0 + dx^2 + dy^2 [+ dz^2]; + 0.0 is exact). */
+                const double dx = xa - xs[3 * q], dy = ya - xs[3 * q + 1], dz = za - xs[3 * q + 2];
+                const double r = sqrt(dx * dx + dy * dy + dz * dz);
+                if (r > radius)
+                    continue;
+                if (emit) {
+                    if (front >= back) {
+                        overflow = 1;
+                        break;
+                    }
+                    if (bb < block_end) {
+                        a_out[front] = (int32_t)a;
+                        b_out[front] = (int32_t)bb;
+                        r_out[front++] = r;
+                    } else {
+                        --back;
+                        a_out[back] = (int32_t)a;
+                        b_out[back] = (int32_t)bb;
+                        r_out[back] = r;
+                    }
+                } else {
+                    if (a_is_row) {
+                        n_p[a - g_lo]++;
+                        if (bb < n_int)
+                            n_intp[a - g_lo]++;
+                    }
+                    if (bb >= g_lo && bb < g_hi) {
+                        n_p[bb - g_lo]++;
+                        n_intp[bb - g_lo]++;
+                    }
+                }
+            }
+            if (overflow)
+                break;
+        }
+    }
+    if (emit && !overflow && back > front) {     /* the pairs leaving the block follow the others */
+        memmove(a_out + front, a_out + back, (size_t)(cap - back) * sizeof *a_out);
+        memmove(b_out + front, b_out + back, (size_t)(cap - back) * sizeof *b_out);
+        memmove(r_out + front, r_out + back, (size_t)(cap - back) * sizeof *r_out);
+    }
+    Py_END_ALLOW_THREADS
+    release(b, 11);
+    if (overflow)
+        return Py_BuildValue("nn", (Py_ssize_t)-1, (Py_ssize_t)-1);
+    return Py_BuildValue("nn", front, cap - back);
+}
+
+/* cells(x3, lo3, inv, dims3, order, cell_start, xs): the points by cell (a counting sort, so by
+ * increasing index within a cell), the start of every cell in that list, and the coordinates
+ * in that order. */
+static PyObject *cells(PyObject *self, PyObject *args)
+{
+    PyObject *o[6];
+    double inv;
+    if (!PyArg_ParseTuple(args, "OOdOOOO", &o[0], &o[1], &inv, &o[2], &o[3], &o[4], &o[5]))
+        return NULL;
+    Buf b[6];
+    memset(b, 0, sizeof b);
+    const char *names[6] = {"x3", "lo3", "dims3", "order", "cell_start", "xs"};
+    const Py_ssize_t sizes[6] = {8, 8, 8, 4, 8, 8};
+    for (int k = 0; k < 6; k++)
+        if (get_buffer(o[k], &b[k], sizes[k], -1, k >= 3, names[k]) < 0) {
+            release(b, 6);
+            return NULL;
+        }
+    const Py_ssize_t n = COUNT(b[0]) / 3;
+    const double *x = DATA(b[0], double), *lo = DATA(b[1], double);
+    const int64_t *dims = DATA(b[2], int64_t);
+    int32_t *order = DATA(b[3], int32_t);
+    int64_t *start = DATA(b[4], int64_t);
+    double *xs = DATA(b[5], double);
+    const int64_t ncells = COUNT(b[2]) >= 3 ? dims[0] * dims[1] * dims[2] : -1;
+    if (ncells < 1 || COUNT(b[3]) < n || COUNT(b[4]) < ncells + 1 || COUNT(b[5]) < 3 * n) {
+        release(b, 6);
+        PyErr_SetString(PyExc_ValueError, "cells: array lengths disagree");
+        return NULL;
+    }
+    int64_t *cid = malloc((size_t)(n > 0 ? n : 1) * sizeof *cid);
+    if (!cid) {
+        release(b, 6);
+        return PyErr_NoMemory();
+    }
+    Py_BEGIN_ALLOW_THREADS
+    memset(start, 0, (size_t)(ncells + 1) * sizeof *start);
+    for (Py_ssize_t p = 0; p < n; p++) {
+        int64_t c = 0;
+        for (int k = 0; k < 3; k++) {
+            int64_t ck = (int64_t)((x[3 * p + k] - lo[k]) * inv);
+            ck = ck < 0 ? 0 : (ck >= dims[k] ? dims[k] - 1 : ck);
+            c = c * dims[k] + ck;
+        }
+        cid[p] = c;
+        start[c + 1]++;
+    }
+    for (int64_t c = 0; c < ncells; c++)
+        start[c + 1] += start[c];
+    for (Py_ssize_t p = 0; p < n; p++) {         /* start[c] runs ahead while cell c fills */
+        const int64_t s = start[cid[p]]++;
+        order[s] = (int32_t)p;
+        xs[3 * s] = x[3 * p];
+        xs[3 * s + 1] = x[3 * p + 1];
+        xs[3 * s + 2] = x[3 * p + 2];
+    }
+    for (int64_t c = ncells; c > 0; c--)         /* back to the starts */
+        start[c] = start[c - 1];
+    start[0] = 0;
+    Py_END_ALLOW_THREADS
+    free(cid);
+    release(b, 6);
+    Py_RETURN_NONE;
+}
+
+/* scatter(a, b, s, t, g_lo, g_hi, n_int, column, bvalue, fill, indices, data, diag, rhs) */
+static PyObject *scatter(PyObject *self, PyObject *args)
+{
+    PyObject *o[11];
+    Py_ssize_t g_lo, g_hi, n_int;
+    if (!PyArg_ParseTuple(args, "OOOOnnnOOOOOOO", &o[0], &o[1], &o[2], &o[3], &g_lo, &g_hi, &n_int, &o[4],
+                          &o[5], &o[6], &o[7], &o[8], &o[9], &o[10]))
+        return NULL;
+    Buf b[11];
+    memset(b, 0, sizeof b);
+    const char *names[11] = {"a", "b", "s", "t", "column", "bvalue", "fill", "indices", "data", "diag", "rhs"};
+    const Py_ssize_t sizes[11] = {4, 4, 8, 8, 4, 8, 8, 4, 8, 8, 8};
+    for (int k = 0; k < 11; k++)
+        if (get_buffer(o[k], &b[k], sizes[k], -1, k >= 6, names[k]) < 0) {
+            release(b, 11);
+            return NULL;
+        }
+    const Py_ssize_t n = COUNT(b[0]), m = g_hi - g_lo;
+    if (COUNT(b[1]) != n || COUNT(b[2]) != n || COUNT(b[3]) != n || COUNT(b[6]) < m || COUNT(b[9]) < m ||
+        COUNT(b[10]) < m || COUNT(b[4]) < n_int) {
+        release(b, 11);
+        PyErr_SetString(PyExc_ValueError, "scatter: array lengths disagree");
+        return NULL;
+    }
+    const int32_t *pa = DATA(b[0], int32_t), *pb = DATA(b[1], int32_t), *column = DATA(b[4], int32_t);
+    const double *s = DATA(b[2], double), *t = DATA(b[3], double), *bvalue = DATA(b[5], double);
+    int64_t *fill = DATA(b[6], int64_t);
+    int32_t *indices = DATA(b[7], int32_t);
+    double *data = DATA(b[8], double), *diag = DATA(b[9], double), *rhs = DATA(b[10], double);
+    const Py_ssize_t nnz = COUNT(b[7]);
+    int bad = 0;
+    Py_BEGIN_ALLOW_THREADS
+    for (Py_ssize_t p = 0; p < n; p++) {
+        const int64_t i = pa[p], j = pb[p];
+        if (i >= g_lo) {                        /* row i (a < g_hi always) */
+            const int64_t ri = i - g_lo;
+            const double w = s[p];
+            diag[ri] += w;
+            if (j >= n_int)
+                rhs[ri] += w * bvalue[j - n_int];
+            else {
+                const int64_t k = fill[ri]++;
+                if (k >= nnz) { bad = 1; break; }
+                indices[k] = column[j];
+                data[k] = -w;
+            }
+        }
+        if (j >= g_lo && j < g_hi) {            /* row j */
+            const int64_t rj = j - g_lo;
+            const double w = t[p];
+            diag[rj] += w;
+            const int64_t k = fill[rj]++;
+            if (k >= nnz) { bad = 1; break; }
+            indices[k] = column[i];
+            data[k] = -w;
+        }
+    }
+    Py_END_ALLOW_THREADS
+    release(b, 11);
+    if (bad) {
+        PyErr_SetString(PyExc_RuntimeError, "scatter: more pairs than counted");
+        return NULL;
+    }
+    Py_RETURN_NONE;
+}
+
+/* finish(indptr, indices, data, diag, own_column): diagonal into slot 0, rows sorted by column. */
+static PyObject *finish(PyObject *self, PyObject *args)
+{
+    PyObject *o[5];
+    if (!PyArg_ParseTuple(args, "OOOOO", &o[0], &o[1], &o[2], &o[3], &o[4]))
+        return NULL;
+    Buf b[5];
+    memset(b, 0, sizeof b);
+    const char *names[5] = {"indptr", "indices", "data", "diag", "own_column"};
+    const Py_ssize_t sizes[5] = {8, 4, 8, 8, 4};
+    for (int k = 0; k < 5; k++)
+        if (get_buffer(o[k], &b[k], sizes[k], -1, k == 1 || k == 2, names[k]) < 0) {
+            release(b, 5);
+            return NULL;
+        }
+    const Py_ssize_t m = COUNT(b[0]) - 1;
+    const int64_t *indptr = DATA(b[0], int64_t);
+    if (m < 0 || COUNT(b[3]) < m || COUNT(b[4]) < m || COUNT(b[1]) < indptr[m] || COUNT(b[2]) < indptr[m]) {
+        release(b, 5);
+        PyErr_SetString(PyExc_ValueError, "finish: array lengths disagree");
+        return NULL;
+    }
+    int32_t *indices = DATA(b[1], int32_t);
+    double *data = DATA(b[2], double);
+    const double *diag = DATA(b[3], double);
+    const int32_t *own = DATA(b[4], int32_t);
+    Py_BEGIN_ALLOW_THREADS
+    for (Py_ssize_t i = 0; i < m; i++) {
+        const int64_t lo = indptr[i], hi = indptr[i + 1];
+        indices[lo] = own[i];
+        data[lo] = diag[i];
+        for (int64_t k = lo + 1; k < hi; k++) {     /* insertion sort: rows hold tens of entries */
+            const int32_t c = indices[k];
+            const double v = data[k];
+            int64_t q = k - 1;
+            while (q >= lo && indices[q] > c) {
+                indices[q + 1] = indices[q];
+                data[q + 1] = data[q];
+                q--;
+            }
+            indices[q + 1] = c;
+            data[q + 1] = v;
+        }
+    }
+    Py_END_ALLOW_THREADS
+    release(b, 5);
+    Py_RETURN_NONE;
+}
+
+/* moments(a, b, r, w, q, x, d, vol, v0, g_lo, g_hi, total, nearest) */
+static PyObject *moments(PyObject *self, PyObject *args)
+{
+    PyObject *o[9];
+    Py_ssize_t d, g_lo, g_hi;
+    double v0;
+    if (!PyArg_ParseTuple(args, "OOOOOOnOdnnOO", &o[0], &o[1], &o[2], &o[3], &o[4], &o[5], &d, &o[6], &v0,
+                          &g_lo, &g_hi, &o[7], &o[8]))
+        return NULL;
+    Buf b[9];
+    memset(b, 0, sizeof b);
+    const char *names[9] = {"a", "b", "r", "w", "q", "x", "vol", "total", "nearest"};
+    const Py_ssize_t sizes[9] = {4, 4, 8, 8, 8, 8, 8, 8, 8};
+    for (int k = 0; k < 9; k++)
+        if (get_buffer(o[k], &b[k], sizes[k], -1, k >= 7, names[k]) < 0) {
+            release(b, 9);
+            return NULL;
+        }
+    const Py_ssize_t n = COUNT(b[0]), m = g_hi - g_lo, ncomp = 1 + 2 * d + d * (d + 1) / 2;
+    if (d < 1 || d > 3 || COUNT(b[1]) != n || COUNT(b[2]) != n || COUNT(b[3]) != n || COUNT(b[4]) != n ||
+        COUNT(b[7]) < m * ncomp || COUNT(b[8]) < m) {
+        release(b, 9);
+        PyErr_SetString(PyExc_ValueError, "moments: array lengths disagree");
+        return NULL;
+    }
+    const int32_t *pa = DATA(b[0], int32_t), *pb = DATA(b[1], int32_t);
+    const double *r = DATA(b[2], double), *w = DATA(b[3], double), *qq = DATA(b[4], double);
+    const double *x = DATA(b[5], double), *vol = DATA(b[6], double);
+    double *total = DATA(b[7], double), *nearest = DATA(b[8], double);
+    Py_BEGIN_ALLOW_THREADS
+    for (Py_ssize_t p = 0; p < n; p++) {
+        const int64_t i = pa[p], j = pb[p];
+        double xd[3];
+        for (int k = 0; k < d; k++)
+            xd[k] = x[j * d + k] - x[i * d + k];     /* x_b - x_a */
+        for (int end = 0; end < 2; end++) {
+            const int64_t row = end == 0 ? i : j, other = end == 0 ? j : i;
+            if (row < g_lo || row >= g_hi)
+                continue;
+            const double sign = end == 0 ? 1.0 : -1.0;   /* x_ji = sign (x_b - x_a) */
+            double *t = total + (row - g_lo) * ncomp;
+            const double v = v0 > 0.0 ? v0 : vol[other];
+            const double vw = v * w[p], vq = v * qq[p];
+            if (r[p] < nearest[row - g_lo])
+                nearest[row - g_lo] = r[p];
+            t[0] += vw;
+            for (int k = 0; k < d; k++) {
+                t[1 + k] += sign * vw * xd[k];
+                t[1 + d + k] -= sign * vq * xd[k];       /* grad_i W = -(W'/r) x_ji */
+            }
+            int c = 1 + 2 * (int)d;
+            for (int k = 0; k < d; k++)
+                for (int l = k; l < d; l++)
+                    t[c++] -= vq * xd[k] * xd[l];
+        }
+    }
+    Py_END_ALLOW_THREADS
+    release(b, 9);
+    Py_RETURN_NONE;
+}
+
+static PyMethodDef methods[] = {
+    {"cells", cells, METH_VARARGS, "The points sorted by cell, the cell starts, the sorted coordinates."},
+    {"visit", visit, METH_VARARGS, "Pairs a < b of a range of a that touch a row (cell list)."},
+    {"scatter", scatter, METH_VARARGS, "Pair entries of one chunk into the CSR rows."},
+    {"finish", finish, METH_VARARGS, "Diagonals into the rows; rows sorted by column."},
+    {"moments", moments, METH_VARARGS, "Kernel moments of the rows over one chunk of pairs."},
+    {NULL, NULL, 0, NULL},
+};
+
+static struct PyModuleDef module = {PyModuleDef_HEAD_INIT, "_pairloops",
+                                    "The assembly's pair loops in C (see sphpoisson.compiled).", -1, methods,
+                                    NULL, NULL, NULL, NULL};
+
+PyMODINIT_FUNC PyInit__pairloops(void) { return PyModule_Create(&module); }

@@ -1,0 +1,150 @@
+"""The assembly's pair loops, compiled: its neighbour search and its scatters.
+
+The numpy assembly (:func:`sphpoisson.assembly.assemble_rows` with ``engine="numpy"``) spends
+most of its time on bookkeeping, not arithmetic: candidate pairs from k-d trees, index lists,
+counting sorts, ``np.add.at``.  This module replaces exactly that bookkeeping with loops in C
+(``sphpoisson/_pairloops.c``, built by pip with the package), and nothing else: the kernels
+(:mod:`sphpoisson.kernels`) and the Laplacian forms (:mod:`sphpoisson.laplacian`,
+:mod:`sphpoisson.corrected`) stay numpy functions evaluated on the pair arrays of each chunk,
+so a new kernel or form is still one registry entry and both engines use it.
+
+* :class:`CellPairs` - a cell list over the held particles (cells at least one support radius
+  wide, points listed cell by cell by increasing index).  :meth:`CellPairs.count` counts every
+  row's partners without storing a pair; :meth:`CellPairs.chunks` yields the pairs ``a < b``
+  that touch a row in the chunk format of :func:`sphpoisson.neighbours.unique_pair_chunks`
+  (partners inside the chunk first).  The predicate is the numpy one: the float64 distance
+  summed as :func:`sphpoisson.neighbours.distances` sums it, ``r <= radius``, so both engines
+  find the same pairs.
+* :func:`scatter_pairs` - the entries of one chunk of pairs into preallocated CSR rows (the
+  counts give each row its exact length, so nothing waits in a pending list and nothing is
+  concatenated at the end); :func:`finish_rows` puts the diagonals in and sorts each row.
+* :func:`add_moments` - the kernel moments of the consistency diagnostics, both ends of a pair.
+
+The C loops take particle indices as int32 (offsets as int64): a rank holds fewer than 2**31
+particles.  Why not numba: it was tried first and measured on the 2-core machine; importing
+it and loading its cached loops cost each MPI rank 0.3 s and about 100 MB (LLVM), which is
+0.2 KB per unknown at 1M unknowns on 2 ranks and more than the loops it would compile save on
+the small default case.
+"""
+
+import numpy as np
+
+from . import _pairloops
+
+# Cells per held particle at most: a sparse or elongated set gets wider cells (any width above
+# the radius finds the same pairs), so the cell arrays stay O(n).
+_MAX_CELLS_PER_POINT = 4
+_INDEX = np.int32
+
+
+def _check_size(n):
+    if n >= np.iinfo(_INDEX).max:
+        raise ValueError(f"sph.engine = \"compiled\" numbers at most 2**31 - 2 particles per rank (got {n}); "
+                         "use more ranks or sph.engine = \"numpy\"")
+
+
+class CellPairs:
+    """A cell list over the assembly's numbering, for its pairs ``a < b`` that touch a row.
+
+    Parameters
+    ----------
+    num : :class:`sphpoisson.assembly.Numbering`
+        Rows ``[g_lo, g_hi)``, interior particles below ``n_int``.
+    radius : float
+        The support radius; pairs ``r <= radius``.
+    """
+
+    def __init__(self, num, radius):
+        x = np.asarray(num.x, dtype=np.float64)
+        n, d = x.shape
+        _check_size(n)
+        self.radius = float(radius)
+        self.n, self.g_lo, self.g_hi, self.n_int = n, int(num.g_lo), int(num.g_hi), int(num.n_int)
+        lo = x.min(axis=0) if n else np.zeros(d)
+        extent = (x.max(axis=0) - lo) if n else np.zeros(d)
+        # Cells one radius wide (with a relative margin, so that a point exactly one radius away
+        # is never two cells off), widened until the grid has at most a few cells per point.
+        width = self.radius * (1.0 + 1e-9) + 1e-300
+        while np.prod(np.floor(extent / width) + 1.0) > _MAX_CELLS_PER_POINT * max(n, 1):
+            width *= 1.5
+        self.inv = 1.0 / width
+        dims = np.floor(extent / width).astype(np.int64) + 1 if n else np.ones(d, dtype=np.int64)
+        # Three axes for the one loop nest of the C search: zero coordinates, one cell.
+        pad = 3 - d
+        self.x3 = np.zeros((n, 3))
+        self.x3[:, :d] = x
+        self.lo3 = np.pad(lo, (0, pad))
+        self.dims3 = np.pad(dims, (0, pad), constant_values=1).astype(np.int64)
+        self.order = np.empty(n, dtype=_INDEX)
+        self.cell_start = np.empty(int(np.prod(dims)) + 1, dtype=np.int64)
+        self.xs = np.empty((n, 3))                     # coordinates in cell order: read in sequence
+        _pairloops.cells(self.x3, self.lo3, self.inv, self.dims3, self.order, self.cell_start, self.xs)
+        self._capacity = 0
+
+    def _visit(self, a0, a1, block_end, emit, a_out, b_out, r_out, n_int_partners, n_partners):
+        return _pairloops.visit(self.x3, self.order, self.xs, self.cell_start, self.lo3, self.inv, self.dims3,
+                                self.radius, a0, a1, block_end, self.g_lo, self.g_hi, self.n_int, emit,
+                                a_out, b_out, r_out, n_int_partners, n_partners)
+
+    def count(self):
+        """``(interior, all)`` partners of every row (``g_hi - g_lo`` each, int32)."""
+        m = self.g_hi - self.g_lo
+        n_int_partners = np.zeros(m, dtype=np.int32)
+        n_partners = np.zeros(m, dtype=np.int32)
+        none_i, none_r = np.zeros(0, dtype=_INDEX), np.zeros(0)
+        self._visit(0, self.g_hi, self.g_hi, False, none_i, none_i, none_r, n_int_partners, n_partners)
+        return n_int_partners, n_partners
+
+    def chunks(self, chunk):
+        """Yield ``(start, a, b, r, n_inside)`` for the chunks ``[start, start + chunk)`` below
+        ``g_hi``, as :func:`sphpoisson.neighbours.unique_pair_chunks` does, keeping only the pairs
+        that touch a row (those :func:`sphpoisson.assembly.row_pairs` keeps)."""
+        none = np.zeros(0, dtype=np.int32)
+        for start in range(0, self.g_hi, chunk):
+            end = min(start + chunk, self.g_hi)
+            while True:
+                cap = max(self._capacity, 1024)
+                a = np.empty(cap, dtype=_INDEX)
+                b = np.empty(cap, dtype=_INDEX)
+                r = np.empty(cap)
+                n_in, n_out = self._visit(start, end, start + chunk, True, a, b, r, none, none)
+                if n_in >= 0:
+                    break
+                self._capacity = 2 * cap           # too small: again, with twice the room
+            k = n_in + n_out                       # packed at the front by the C loop
+            a, b, r = a[:k], b[:k], r[:k]
+            # The next chunk is alike: reserve this one's size with a margin.
+            self._capacity = max(self._capacity, int(1.25 * (n_in + n_out)) + 1024)
+            yield start, a, b, r, n_in
+
+
+def scatter_pairs(a, b, s, t, g_lo, g_hi, n_int, column, bvalue, fill, indices, data, diag, rhs):
+    """Add the pairs ``a < b`` of one chunk to the rows ``[g_lo, g_hi)``.
+
+    ``s = V_a w_ab`` (row ``a``), ``t = V_b w_ba`` (row ``b``; ``s`` itself for a symmetric
+    form).  A row's interior partner ``j`` (``j < n_int``) becomes the entry
+    ``(column[j], -V_i w_ij)`` at the row's next free slot ``fill``; every partner adds
+    ``V_i w_ij`` to the row's ``diag``, and a boundary partner (value ``bvalue[j - n_int]``)
+    adds ``V_i w_ij u_j`` to its ``rhs``.
+    """
+    _pairloops.scatter(a, b, np.ascontiguousarray(s, dtype=np.float64), np.ascontiguousarray(t, dtype=np.float64),
+                       g_lo, g_hi, n_int, column, np.ascontiguousarray(bvalue, dtype=np.float64), fill, indices,
+                       data, diag, rhs)
+
+
+def finish_rows(indptr, indices, data, diag, own_column):
+    """Put each row's diagonal in its first slot and sort every row by column."""
+    _pairloops.finish(indptr, indices, data, diag, own_column)
+
+
+def add_moments(a, b, r, w, q, x, vol, v0, g_lo, g_hi, total, nearest):
+    """Kernel moments of the rows ``[g_lo, g_hi)`` over the pairs ``(a, b)``.
+
+    ``total[row]`` holds the components of :class:`sphpoisson.assembly.RowMoments` (row by
+    row: one cache line per pair end); ``w = W(r)``, ``q = W'(r)/r``; the volume of the other
+    end is ``vol[...]``, or ``v0`` for every particle where ``v0 > 0``; ``nearest`` keeps the
+    smallest ``r`` of each row.
+    """
+    x = np.ascontiguousarray(x, dtype=np.float64)
+    _pairloops.moments(a, b, r, w, q, x, x.shape[1], np.ascontiguousarray(vol, dtype=np.float64), v0, g_lo,
+                       g_hi, total, nearest)
