@@ -1,16 +1,22 @@
-"""Benchmark: SPH Poisson solve against the finite-difference solve of the same size, same run.
+"""Benchmark: SPH Poisson solves against the finite-difference solve of the same size, same run.
 
-Prints the time per stage of both, the ratio of totals, whether neighbour search + assembly take
-no longer than KSP setup + solve, peak memory per unknown, and the wall time of the 14,400-particle
-default case end to end under mpirun.  Targets (issue 2): SPH/FD total <= 2.0; search + assembly
-<= KSP setup + solve; peak memory <= 1 KB per unknown; 14,400-particle case < 1.5 s wall.
-Issue 5: the Fatehi-Manzari Laplacian at eta = 0.4999, same size: <= 20 iterations, total <= 4x FD.
-Figures are measured here, in this run; nothing is compared with stored numbers.
+The default mode solves 1024^2 (``--n``) on 2 ranks as a user runs it (the defaults: consistency
+diagnostics and VTU output on) and bare (both off), SPH and FD alike, and prints the time per
+stage, the SPH/FD ratios, the share of the diagnostics, the output time, the cost per pair of the
+search and the assembly, peak memory per unknown, the wall time of the 14,400-particle default
+case, the Fatehi-Manzari Laplacian at eta = 0.4999 (``--corrected``) and a 3D cube (``--three-d``)
+as run beside FD.  Each figure is printed with its target and whether it is met: SPH/FD <= 2.0 as
+run and <= 1.6 bare, diagnostics <= 10 % of the SPH total, VTU output of 1M particles <= 0.5 s,
+bare peak memory <= 1 KB per unknown, default case < 1.5 s, Fatehi-Manzari <= 2.5x FD, 3D 100^3
+SPH/FD <= 2.5 and <= 1.5 KB per unknown.
 
 ``--scale`` instead measures growth (1M -> 4M -> 16M unknowns in 2D, 1M -> 4M in 3D by default):
-for each size the SPH solve as a user runs it (defaults: consistency diagnostics and VTU output
-on), the same with both off, and the FD solve of the same size with and without its VTU output,
-printing time per stage, microseconds and peak bytes per unknown, and SPH/FD.
+for each size the SPH solve as run, the same bare, and the FD solve of the same size with and
+without its VTU output, printing time per stage, microseconds and peak bytes per unknown, and
+SPH/FD; then the time per unknown of the largest 2D size against the smallest (target <= 1.3x)
+and its memory per unknown (target <= 1 KB).
+
+Figures are measured here, in this run; nothing is compared with stored numbers.
 """
 
 import argparse
@@ -52,6 +58,7 @@ def scale(args, tmp):
     print("| case | unknowns | run | total [s] | us/unknown | B/unknown | "
           + " | ".join(SCALE_STAGES) + " | iterations | SPH/FD |")
     print("|" + "---|" * (8 + len(SCALE_STAGES)))
+    per_unknown = {}
     for dim, n in sizes:
         shape = [f"domain.dim={dim}", f"particles.n={[n] * dim}"]
         if dim == 3:
@@ -70,6 +77,20 @@ def scale(args, tmp):
                   f"{s['memory']['bytes_per_unknown']:.0f} | "
                   + " | ".join(f"{t[k]:.2f}" if k in t else "-" for k in SCALE_STAGES)
                   + f" | {s['ksp']['iterations']} | {ratio} |", flush=True)
+            per_unknown[(dim, n, label)] = (t["total"] / unknowns, s["memory"]["bytes_per_unknown"])
+    sizes_2d = sorted(args.scale_2d)
+    if len(sizes_2d) > 1:
+        small, large = sizes_2d[0], sizes_2d[-1]
+        for label in ("SPH as run", "SPH bare"):
+            growth = per_unknown[(2, large, label)][0] / per_unknown[(2, small, label)][0]
+            _check(f"{label}: time per unknown at {large}^2 / at {small}^2", growth, 1.3)
+            _check(f"{label}: peak memory per unknown at {large}^2 [B]", per_unknown[(2, large, label)][1], 1024)
+
+
+def _check(what, value, limit, extra=""):
+    """One line: a measured figure, its target and whether it is met."""
+    print(f"{what}: {value:.3g} (target <= {limit:g}: {'yes' if value <= limit else 'no'})"
+          + (f"; {extra}" if extra else ""))
 
 
 def main():
@@ -80,6 +101,8 @@ def main():
     ap.add_argument("--small-n", type=int, default=120, help="cells per axis of the end-to-end case")
     ap.add_argument("--corrected", action=argparse.BooleanOptionalAction, default=True,
                     help="also the corrected Laplacian at eta = 0.4999 (issue 5; default on)")
+    ap.add_argument("--three-d", type=int, default=100, metavar="N",
+                    help="cells per axis of the 3D cube solved as run beside FD (0: skip; default 100)")
     ap.add_argument("--scale", action="store_true", help="time and memory per unknown as N grows (see above)")
     ap.add_argument("--scale-2d", type=int, nargs="*", default=[1024, 2048, 4096], metavar="N",
                     help="cells per axis of the 2D sizes of --scale")
@@ -94,59 +117,85 @@ def main():
             shutil.rmtree(tmp, ignore_errors=True)
     try:
         size = f"particles.n=[{args.n},{args.n}]"
-        # The consistency diagnostics are an optional extra pass (not part of the solve): off here.
         common = (size, "solver.rtol=1e-8", 'sph.kernel="cubic_spline"', "sph.h_over_dx=1.3",
-                  'sph.laplacian="mcg"', 'boundary.method="dummy"', "diagnostics.consistency=false")
-        sph = min((run(args.ranks, os.path.join(tmp, "sph"), *common)[0] for _ in range(args.repeat)),
-                  key=lambda s: s["timings"]["total"])
-        fd = min((run(args.ranks, os.path.join(tmp, "fd"), *common, 'method="fd"')[0]
-                  for _ in range(args.repeat)), key=lambda s: s["timings"]["total"])
+                  'sph.laplacian="mcg"', 'boundary.method="dummy"')
+        bare = ("diagnostics.consistency=false",)      # "bare": diagnostics and VTU off
+
+        def best(label, *sets, vtu=False):
+            return min((run(args.ranks, os.path.join(tmp, label), *common, *sets, vtu=vtu)[0]
+                        for _ in range(args.repeat)), key=lambda s: s["timings"]["total"])
+
+        # As a user runs it (the defaults: consistency diagnostics and VTU output on), then bare.
+        sph_run, fd_run = best("sph_run", vtu=True), best("fd_run", 'method="fd"', vtu=True)
+        sph, fd = best("sph", *bare), best("fd", *bare, 'method="fd"')
         print(f"# sphpoisson benchmark, {args.ranks} ranks, {args.n}x{args.n} = {sph['n_particles']} unknowns, "
               f"cubic spline h/dx=1.3, MCG, dummy boundaries, rtol 1e-8 (best of {args.repeat})")
-        for label, s in (("SPH", sph), ("FD", fd)):
+        for label, s in (("SPH as run", sph_run), ("FD as run", fd_run), ("SPH bare", sph), ("FD bare", fd)):
             t = s["timings"]
-            print(f"{label:4s} " + "  ".join(f"{k} {v:.3f}" for k, v in t.items()) +
-                  f"   | iterations {s['ksp']['iterations']}, nnz {s['nnz']}, L2 error {s['error']['l2']:.3e}")
+            print(f"{label:10s} " + "  ".join(f"{k} {v:.3f}" for k, v in t.items()) +
+                  f"   | iterations {s['ksp']['iterations']}, nnz {s['nnz']}, L2 error {s['error']['l2']:.3e}, "
+                  f"{s['memory']['bytes_per_unknown']:.0f} B/unknown")
         # The solver options each run used (defaults included): both get the same BoomerAMG setup.
         for label, s, prefix in (("SPH", sph, "sph_"), ("FD", fd, "fd_")):
             used = {k[len(prefix):]: v for k, v in sorted(s.get("petsc_options", {}).items())
                     if k.startswith(prefix)}
             print(f"{label:4s} {s['ksp']['ksp_type']} + {s['ksp']['pc_type']}: " +
                   (" ".join(f"-{k} {v}" for k, v in used.items()) or "(PETSc/hypre defaults)"))
-        ratio = sph["timings"]["total"] / fd["timings"]["total"]
+        _check("SPH / FD total as run", sph_run["timings"]["total"] / fd_run["timings"]["total"], 2.0)
+        _check("SPH / FD total bare", sph["timings"]["total"] / fd["timings"]["total"], 1.6)
+        t = sph_run["timings"]
+        _check("consistency diagnostics / SPH total as run", t["consistency"] / t["total"], 0.10)
+        _check(f"VTU output of {sph_run['n_particles'] + sph_run['n_boundary_particles']} particles [s]",
+               t["output"], 0.5)
+        # A pair costs: stage seconds times ranks (each rank works on its share) per pair a < b.
+        pairs = sph["n_particles"] * sph["neighbours"]["mean"] / 2
+        for stage in ("neighbours", "assembly"):
+            print(f"{stage}: {1e9 * sph['timings'][stage] * args.ranks / pairs:.0f} ns per pair and core "
+                  f"({pairs:.3g} pairs)")
         build = sph["timings"]["neighbours"] + sph["timings"]["assembly"]
         solve = sph["timings"]["ksp_setup"] + sph["timings"]["ksp_solve"]
-        mem = sph["memory"]["bytes_per_unknown"]
-        print(f"ratio SPH total / FD total: {ratio:.2f} (target <= 2.0: {'yes' if ratio <= 2.0 else 'no'})")
         print(f"neighbour search + assembly {build:.3f} s vs KSP setup + solve {solve:.3f} s "
               f"(target: no longer: {'yes' if build <= solve else 'no'})")
-        print(f"peak memory per unknown: {mem:.0f} B (sum of peak RSS over ranks / unknowns; "
-              f"target <= 1024: {'yes' if mem <= 1024 else 'no'}); FD: {fd['memory']['bytes_per_unknown']:.0f} B")
+        _check("peak memory per unknown, bare [B] (sum of peak RSS over ranks / unknowns)",
+               sph["memory"]["bytes_per_unknown"], 1024, f"FD {fd['memory']['bytes_per_unknown']:.0f} B")
         walls = [run(args.ranks, os.path.join(tmp, "small"), f"particles.n=[{args.small_n},{args.small_n}]")[1]
                  for _ in range(max(args.repeat, 3))]
         print(f"end to end, {args.small_n}x{args.small_n} = {args.small_n**2} particles, mpirun -n {args.ranks}: "
               f"best {min(walls):.3f} s, median {statistics.median(walls):.3f} s wall "
               f"(target < 1.5 s: {'yes' if min(walls) < 1.5 else 'no'})")
+        if args.three_d:
+            n3 = args.three_d
+            cube = (f"domain.dim=3", f"particles.n={[n3] * 3}", "domain.box=[[0.0,1.0],[0.0,1.0],[0.0,1.0]]",
+                    'problem.exact="sin(pi*x)*sin(pi*y)*sin(pi*z)"',
+                    'problem.source="-3*pi^2*sin(pi*x)*sin(pi*y)*sin(pi*z)"')
+            s3 = run(args.ranks, os.path.join(tmp, "sph3"), *cube, vtu=True)[0]
+            f3 = run(args.ranks, os.path.join(tmp, "fd3"), *cube, 'method="fd"', vtu=True)[0]
+            for label, s in ((f"SPH 3D", s3), ("FD 3D", f3)):
+                print(f"{label:10s} " + "  ".join(f"{k} {v:.3f}" for k, v in s["timings"].items()) +
+                      f"   | iterations {s['ksp']['iterations']}, {s['memory']['bytes_per_unknown']:.0f} B/unknown")
+            _check(f"3D {n3}^3 SPH / FD total as run", s3["timings"]["total"] / f3["timings"]["total"], 2.5)
+            _check(f"3D {n3}^3 SPH peak memory per unknown as run [B]", s3["memory"]["bytes_per_unknown"], 1536)
         if args.corrected:
             # Issue 5: the Fatehi-Manzari Laplacian on the most disordered perturbed set, same size,
             # and every other solvable form on the same set for comparison (one run each).
             disorder = ('particles.distribution="perturbed"', "particles.eta=0.4999")
-            fm = min((run(args.ranks, os.path.join(tmp, "fm"), *common, 'sph.laplacian="fatehi_manzari"', *disorder)[0]
+            fm = min((run(args.ranks, os.path.join(tmp, "fm"), *common, *bare, 'sph.laplacian="fatehi_manzari"',
+                          *disorder)[0]
                       for _ in range(max(1, min(args.repeat, 2)))), key=lambda s: s["timings"]["total"])
             t = fm["timings"]
             its = fm["ksp"]["iterations"]
             r = t["total"] / fd["timings"]["total"]
             print("FM   " + "  ".join(f"{k} {v:.3f}" for k, v in t.items()) +
                   f"   | {fm['ksp']['ksp_type']} iterations {its}, nnz {fm['nnz']}, L2 error {fm['error']['l2']:.3e}")
-            print(f"corrected Laplacian (fatehi_manzari, eta = 0.4999): {its} iterations "
-                  f"(target <= 20: {'yes' if its <= 20 else 'no'}), total / FD total {r:.2f} "
-                  f"(target <= 4: {'yes' if r <= 4 else 'no'}), {fm['memory']['bytes_per_unknown']:.0f} B/unknown")
+            print(f"corrected Laplacian (fatehi_manzari, eta = 0.4999, bare): {its} iterations, "
+                  f"{fm['memory']['bytes_per_unknown']:.0f} B/unknown")
+            _check("fatehi_manzari eta = 0.4999 total / FD total, bare", r, 2.5)
             print("every form at eta = 0.4999, same size (one run each; the indefinite second_derivative form "
                   "is left out: thousands of iterations):")
             print("  form             ksp    iterations  KSP setup+solve [s]  total [s]  total/FD  L2 error")
             for form in ("mcg", "mea", "renormalized", "fatehi_manzari"):
                 s = fm if form == "fatehi_manzari" else \
-                    run(args.ranks, os.path.join(tmp, form), *common, f'sph.laplacian="{form}"', *disorder)[0]
+                    run(args.ranks, os.path.join(tmp, form), *common, *bare, f'sph.laplacian="{form}"', *disorder)[0]
                 t = s["timings"]
                 print(f"  {form:16s} {s['ksp']['ksp_type']:6s} {s['ksp']['iterations']:10d}  "
                       f"{t['ksp_setup'] + t['ksp_solve']:19.3f}  {t['total']:9.3f}  "

@@ -246,6 +246,23 @@ def _return_freed_memory_to_os():
         pass
 
 
+def _no_huge_page_advice():
+    """Stop numpy from asking the kernel for transparent huge pages (``madvise``).
+
+    With Debian's default ``defrag = madvise`` a fault in such an array may wait for the kernel
+    to compact memory into a 2 MB page.  On the project's 2-core machine, 1024^2 MCG on 2 ranks
+    (diagnostics and VTU off) took 4.8-8.8 s with the advice and 3.15-3.3 s without, the
+    assembly's first fill of its CSR arrays alone 0.07-1.26 s against 0.05-0.07 s; the finite
+    differences, whose arrays PETSc allocates, barely moved.  Private numpy API: skipped where
+    absent.
+    """
+    try:
+        import numpy as np
+        np.core.multiarray._set_madvise_hugepage(False)
+    except (AttributeError, ImportError):
+        pass
+
+
 def main(argv=None):
     """Entry point; returns the exit status (also used by ``python -m sphpoisson``).
 
@@ -261,6 +278,7 @@ def main(argv=None):
 def _main(argv, t_start):
     """The commands, once the signals are taken care of; returns the exit status."""
     _return_freed_memory_to_os()
+    _no_huge_page_advice()
     argv = list(sys.argv[1:] if argv is None else argv)
     ours, petsc_args = split_petsc_args(argv)
     comm = None
