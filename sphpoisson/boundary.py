@@ -575,6 +575,10 @@ REGISTRY = {
                        "of ghost2"},
     "dummy": {"layers": dummy_layers, "static": _dummy_particles, "count": _dummy_count, "pins": False,
               "doc": "fixed lattice layers outside the walls: exact Dirichlet data, Neumann extrapolated"},
+    # The boundary particles of a scene file: built by sphpoisson.scene, never by the lattice path.
+    "given": {"layers": _no_layers, "static": _nothing, "count": lambda *a: 0, "pins": False,
+              "doc": "the boundary particles of the scene file (particles.file): kind 1 carry a Dirichlet "
+                     "value, kind 2 a Neumann flux and normal"},
 }
 
 
@@ -634,7 +638,7 @@ def is_symmetric(case, cond, domain):
     """Whether the treatment keeps ``-V L`` symmetric (given a symmetric Laplacian form)."""
     method = case["boundary"]["method"]
     has_neumann = bool(np.any(cond.neumann & cond.present))
-    if method in ("dummy", "ghost1"):
+    if method in ("dummy", "ghost1", "given"):
         return not has_neumann
     if method == "ghost2":
         return domain.shape == "box"

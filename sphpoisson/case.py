@@ -197,6 +197,21 @@ def _expression(key, v, case):
     return v
 
 
+@_json({"oneOf": [{"type": "string", "description": "a math expression in x, y, z"},
+                  {"type": "object", "required": ["field"], "additionalProperties": False,
+                   "properties": {"field": {"type": "string", "minLength": 1}},
+                   "description": "a point array of particles.file"}]})
+def _expression_or_field(key, v, case):
+    """A math expression, or ``{field = "name"}``: a point array of the scene file (particles.file)."""
+    if not isinstance(v, dict):
+        return _expression(key, v, case)
+    if set(v) != {"field"} or not isinstance(v["field"], str) or not v["field"].strip():
+        _fail(key, f"expected an expression or a table {{field = \"<array name>\"}}, got {_describe(v)}")
+    if not case["particles"]["file"]:
+        _fail(key, f"{{field = {v['field']!r}}} names an array of a scene file: it needs particles.file")
+    return {"field": v["field"]}
+
+
 _PETSC_KEY = re.compile(r"^[A-Za-z][A-Za-z0-9_]*$")
 
 
@@ -366,8 +381,15 @@ SCHEMA = {
     "particles.distribution": ("uniform", _string({"uniform", "perturbed", "chaotic"})),
     "particles.eta": (0.0, _number(0.0, 0.5, hi_open=True)),
     "particles.seed": (0, _integer(0, 2**63 - 1)),
+    "particles.file": (None, _string(nonempty=True)),
+    "particles.volume": ("volume", _string(nonempty=True)),
+    "particles.kind": ("kind", _string(nonempty=True)),
+    "particles.value": ("value", _string(nonempty=True)),
+    "particles.flux": ("flux", _string(nonempty=True)),
+    "particles.normal": ("normal", _string(nonempty=True)),
     "sph.kernel": ("cubic_spline", _string(_kernel_names)),
     "sph.h_over_dx": (1.3, _number(0.5, 4.0)),
+    "sph.h": (None, _number(0.0, lo_open=True)),
     "sph.laplacian": ("mcg", _string(_laplacian_names)),
     "sph.regularization": (0.01, _number(0.0, 1.0, lo_open=True)),
     "sph.neighbour_search": ("kdtree", _string(_search_names)),
@@ -377,8 +399,8 @@ SCHEMA = {
     "boundary.periodic": ([], _periodic),
     "boundary.conditions": ({}, _conditions),
     "boundary.neumann": ("mls", _string({"mls", "compact6"})),
-    "problem.exact": (None, _expression),
-    "problem.source": (None, _expression),
+    "problem.exact": (None, _expression_or_field),
+    "problem.source": (None, _expression_or_field),
     "solver.rtol": (1e-8, _number(0.0, 1.0, lo_open=True, hi_open=True)),
     "solver.atol": (0.0, _number(0.0)),
     "solver.max_it": (10000, _integer(1, 10**7)),
@@ -393,7 +415,7 @@ SCHEMA = {
     "output.compression": ("none", _string({"none", "zlib", "lzma"})),
 }
 
-REQUIRED = {"solve": ("problem.exact", "problem.source"), "operators": ("operators.field",)}
+REQUIRED = {"solve": ("problem.source",), "operators": ("operators.field",)}
 TABLES = sorted({k.rsplit(".", 1)[0] for k in SCHEMA if "." in k})
 
 
@@ -481,10 +503,12 @@ def _unknown(key):
     raise CaseError(f"{key}: unknown key{extra}")
 
 
-def resolve(raw, name="case"):
+def resolve(raw, name="case", base=None):
     """Validate a raw case table and return the resolved case with every key present.
 
-    Not collective.  Raises :class:`CaseError` naming the first offending key.
+    Not collective.  Raises :class:`CaseError` naming the first offending key.  A relative
+    ``particles.file`` is taken relative to ``base`` (the case file's directory; default the
+    working directory) and stored absolute, so the resolved case names the same file anywhere.
     """
     flat = _flatten(raw)
     for key in flat:
@@ -506,6 +530,8 @@ def resolve(raw, name="case"):
             value = check(key, value, case)
         (case[table] if table else case)[leaf] = value
     _cross_checks(case, flat)
+    if case["particles"]["file"]:
+        case["particles"]["file"] = os.path.abspath(os.path.join(base or os.getcwd(), case["particles"]["file"]))
     return case
 
 
@@ -521,13 +547,49 @@ def _derived_default(key, case):
         return os.path.join("out", case["name"])
     if key == "operators.apply":
         return _operator_names()
-    if key in ("problem.exact", "problem.source", "operators.field"):
+    if key in ("problem.exact", "problem.source", "operators.field", "particles.file", "sph.h"):
         return None          # required by the other task only (checked in resolve)
     raise AssertionError(key)
 
 
+#: Keys that describe a built-in particle set or its walls: a scene file (particles.file) brings
+#: its own particles and boundary particles, so setting one of them beside it is an error.
+BUILT_IN_ONLY = ("domain.box", "domain.shape", "particles.n", "particles.distribution", "particles.eta",
+                 "particles.seed", "boundary.layers", "boundary.periodic", "boundary.conditions",
+                 "boundary.neumann")
+
+
+def _scene_checks(case, flat):
+    """A scene file and ``boundary.method = "given"`` go together; built-in keys stay out."""
+    given = case["boundary"]["method"] == "given"
+    if not case["particles"]["file"]:
+        if given:
+            _fail("boundary.method", "\"given\" takes the boundary particles from a scene file: it needs "
+                  "particles.file")
+        if "sph.h" in flat:
+            _fail("sph.h", "an absolute smoothing length is for scene files (particles.file); built-in sets "
+                  "use sph.h_over_dx")
+        return
+    if not given:
+        _fail("boundary.method", f"particles.file brings its own boundary particles (kind 1 and 2): use "
+              f"boundary.method = \"given\" (got {case['boundary']['method']!r})")
+    for key in BUILT_IN_ONLY:
+        if key in flat:
+            _fail(key, "describes a built-in particle set; the particles come from particles.file")
+    if "sph.h" in flat and "sph.h_over_dx" in flat:
+        _fail("sph.h", "give sph.h (absolute) or sph.h_over_dx, not both")
+    if case["method"] != "sph" or case["task"] != "solve":
+        _fail("particles.file", "scene files are solved by method = \"sph\", task = \"solve\"")
+
+
 def _cross_checks(case, flat):
     p = case["particles"]
+    _scene_checks(case, flat)
+    if (case["task"] == "solve" and case["method"] == "sph" and not p["file"] and not case["problem"]["exact"]
+            and any(c["value"] is None for c in case["boundary"]["conditions"].values())):
+        missing = next(part for part, c in case["boundary"]["conditions"].items() if c["value"] is None)
+        _fail("problem.exact", f"is required: boundary part {missing!r} takes its data from it (or give "
+              f"boundary.conditions.{missing}.value)")
     if p["distribution"] != "perturbed" and p["eta"] != 0.0:
         _fail("particles.eta", f"is only used with particles.distribution = \"perturbed\" "
               f"(distribution is {p['distribution']!r})")
@@ -584,4 +646,4 @@ def load_case(path, overrides=()):
     raw = apply_overrides(raw, [parse_override(o) if isinstance(o, str) else o for o in overrides])
     stem = os.path.splitext(os.path.basename(path))[0]
     name = raw.get("name", stem) if isinstance(raw.get("name", stem), str) else stem
-    return resolve(raw, name=name)
+    return resolve(raw, name=name, base=os.path.dirname(os.path.abspath(path)))

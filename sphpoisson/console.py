@@ -206,8 +206,9 @@ def format_summary(s):
              f"  ksp {s['ksp']['ksp_type']}+{s['ksp']['pc_type']}: {s['ksp']['iterations']} iterations, "
              f"{s['ksp']['reason_name']} ({s['ksp']['reason']}), true relative residual "
              f"{s['ksp'].get('true_residual_relative', float('nan')):.1e}",
-             f"  error: L2 {s['error']['l2']:.3e}  Linf {s['error']['linf']:.3e}"
-             + ("" if s["error"]["relative"] else " (absolute: exact solution is zero)"),
+             (f"  error: L2 {s['error']['l2']:.3e}  Linf {s['error']['linf']:.3e}"
+              + ("" if s["error"]["relative"] else " (absolute: exact solution is zero)")) if s["error"] else
+             "  error: none measured (no problem.exact: the residual above is the measure of the solve)",
              times,
              *_boundary_lines(s),
              f"  memory: {s['memory']['bytes_per_unknown']:.0f} B/unknown (peak RSS over ranks)",

@@ -22,3 +22,20 @@ class SolverDiverged(SphPoissonError):
     """The Krylov solver stopped with a negative converged reason."""
 
     exit_status = 3
+
+
+def guarded(comm, fn):
+    """Run ``fn()``; a ValueError or CaseError on any rank becomes one CaseError on every rank.
+
+    Collective.  The message is that of the lowest rank that failed; ``fn``'s result is returned
+    where no rank failed.
+    """
+    err, out = None, None
+    try:
+        out = fn()
+    except (ValueError, CaseError) as exc:
+        err = str(exc)
+    errors = [e for e in comm.allgather(err) if e]
+    if errors:
+        raise CaseError(errors[0])
+    return out

@@ -15,8 +15,9 @@ import time
 import numpy as np
 from mpi4py import MPI
 
-from . import __version__, boundary, kernels, neighbours
+from . import __version__, boundary, kernels, neighbours, scene
 from .diagnostics import relative_errors
+from .errors import guarded
 from .expressions import compile_expression
 from .halo import gather_halo
 from .partition import partition
@@ -30,24 +31,29 @@ FD_STAGES = ("grid", "assembly", "ksp_setup", "ksp_solve", "errors", "output")
 
 
 def compile_problem(case):
-    """The case's expressions, compiled once (None for those the task does not use)."""
-    return {k: compile_expression(case["problem"][k], f"problem.{k}") if case["problem"][k] else None
-            for k in ("exact", "source")}
+    """The case's expressions, compiled once (None for those the task does not use, and for
+    fields of a scene file, which :mod:`sphpoisson.scene` provides with the particles)."""
+    return {k: compile_expression(case["problem"][k], f"problem.{k}") if isinstance(case["problem"][k], str)
+            else None for k in ("exact", "source")}
 
 
 def smoothing_length(case, lattice):
     return case["sph"]["h_over_dx"] * lattice.spacing
 
 
-def build_particles(comm, case, timer, exact=None):
+def build_particles(comm, case, timer, exact=None, rows=None):
     """Generate and partition the particles of an SPH case, gather the halo, build the images.
 
     Collective.  Returns a dict: ``lattice``, ``domain``, ``walls`` (the domain without its
     periodic faces), ``conditions``, ``kernel``, ``h``, ``layers``, ``part`` (the
     :class:`~sphpoisson.partition.Partition`), ``held`` (owned particles, halo copies, then image
-    particles), ``links`` (:class:`~sphpoisson.boundary.Links` of every held particle),
-    ``n_ghosts``, ``n_images``.
+    particles), ``unknown`` (the unknown number of every held particle, -1 if none), ``links``
+    (:class:`~sphpoisson.boundary.Links` of every held particle), ``n_ghosts``, ``n_images``.
+    A scene (``particles.file``, or ``rows`` given by the Python API) is built by
+    :func:`sphpoisson.scene.build_particles`.
     """
+    if case["particles"]["file"]:
+        return scene.build_particles(comm, case, timer, exact=exact, rows=rows)
     from .domain import make_domain
     rank, size = comm.Get_rank(), comm.Get_size()
     lattice = Lattice.from_case(case)
@@ -113,16 +119,7 @@ def _searching(fn):
 
 def _guard(comm, fn):
     """Run ``fn``; a ValueError on any rank becomes one CaseError on every rank.  Collective."""
-    from .errors import CaseError
-    err, out = None, None
-    try:
-        out = fn()
-    except ValueError as exc:
-        err = str(exc)
-    errors = [e for e in comm.allgather(err) if e]
-    if errors:
-        raise CaseError(errors[0])
-    return out
+    return guarded(comm, fn)
 
 
 def _near_rows(part, x, radius):
@@ -135,16 +132,17 @@ def _near_rows(part, x, radius):
 
 
 @_searching
-def discretise_sph(comm, case, timer):
+def discretise_sph(comm, case, timer, rows=None):
     """Generate, partition and assemble the SPH system of a case.
 
     Collective.  Returns the dict of :func:`build_particles` plus the problem, the rows (CSR,
     rhs) and metadata; the matrix itself is created by the caller (:func:`solve_sph`), so
-    tests can inspect the rows.
+    tests can inspect the rows.  ``rows``: a scene's arrays (:func:`build_particles`).
     """
     from .assembly import assemble_rows
     problem = compile_problem(case)
-    d = build_particles(comm, case, timer, exact=problem["exact"])
+    d = build_particles(comm, case, timer, exact=problem["exact"], rows=rows)
+    problem.update(d.get("fields", {}))
     part, held, links = d["part"], d["held"], d["links"]
     with timer.stage("assembly"):
         rows = np.flatnonzero(part.unknown >= 0)
@@ -184,7 +182,7 @@ def discretise_sph(comm, case, timer):
 
 def _lattice_displacement(case, lattice, particles, rows):
     """``|x - x_lattice| / dx`` of interior rows, or None for a chaotic set."""
-    if case["particles"]["distribution"] == "chaotic":
+    if case["particles"]["distribution"] == "chaotic" or case["particles"]["file"]:
         return None
     site = lattice_sites(lattice, particles.gid[rows])
     return np.linalg.norm(particles.x[rows] - site, axis=1) / lattice.spacing
@@ -253,7 +251,9 @@ def check_data(comm, case):
         _finite_field(comm, field, build_particles(comm, case, timer, exact=field)["held"])
     else:
         problem = compile_problem(case)
-        _finite_problem_data(comm, case, problem, build_particles(comm, case, timer, exact=problem["exact"]))
+        d = build_particles(comm, case, timer, exact=problem["exact"])
+        problem.update(d.get("fields", {}))
+        _finite_problem_data(comm, case, problem, d)
 
 
 def _require_finite(comm, key, x, values):
@@ -272,10 +272,14 @@ def _require_finite(comm, key, x, values):
 
 
 @_searching
-def solve_sph(comm, case, timer):
-    """Discretise and solve an SPH case.  Collective.  Returns (fields, summary-part)."""
+def solve_sph(comm, case, timer, rows=None):
+    """Discretise and solve an SPH case.  Collective.  Returns (fields, summary-part).
+
+    Without an exact solution (``problem.exact``) there are no error norms (``error`` is None,
+    no ``u_exact``/``error`` arrays); the residual and the diagnostics stay.
+    """
     from . import laplacian, solver
-    d = discretise_sph(comm, case, timer)
+    d = discretise_sph(comm, case, timer, rows=rows)
     part, s = d["part"], d["system"]
     diag_fields, diag_summary = {}, {}
     if case["diagnostics"]["consistency"]:
@@ -305,7 +309,8 @@ def solve_sph(comm, case, timer):
     # BoomerAMG defaults (solver.py): the PMIS table for the corrected forms and for CG on a
     # disordered set, the lattice table for CG on a lattice, hypre's own for the other GMRES solves.
     p = case["particles"]
-    disordered = p["distribution"] == "chaotic" or (p["distribution"] == "perturbed" and p["eta"] > 0)
+    disordered = (bool(p["file"]) or p["distribution"] == "chaotic"
+                  or (p["distribution"] == "perturbed" and p["eta"] > 0))
     pmis = laplacian.kind(case["sph"]["laplacian"]) == "corrected" or (s.symmetric and disordered)
     u, info = solver.solve(comm, A, b, case["solver"], symmetric=s.symmetric, prefix="sph_", nullspace=nullspace,
                            amg_defaults=solver.BOOMERAMG_PMIS_DEFAULTS if pmis else None)
@@ -317,7 +322,8 @@ def solve_sph(comm, case, timer):
         nullspace.destroy()
     with timer.stage("errors"):
         rows = d["rows"]
-        u_exact_all = d["problem"]["exact"].at(owned.x)
+        exact = d["problem"]["exact"]
+        u_exact_all = exact.at(owned.x) if exact is not None else None
         vol = owned.volume[rows]
         if dropped is not None:
             neumann["dropped_equation_residual_relative"] = _dropped_residual(comm, part, u, dropped, neumann)
@@ -326,13 +332,16 @@ def solve_sph(comm, case, timer):
             sums = comm.allreduce(np.array([np.sum(vol * u), np.sum(vol * u_exact_all[rows]), np.sum(vol)]))
             u = u + (sums[1] - sums[0]) / sums[2]
             neumann["mean_shift"] = float((sums[1] - sums[0]) / sums[2])
-        errors = relative_errors(comm, u, u_exact_all[rows], vol)
+        errors = relative_errors(comm, u, u_exact_all[rows], vol) if exact is not None else None
         u_all = _owned_values(comm, part, u, owned_links)
     neigh = np.zeros(len(owned), dtype=np.int32)
     neigh[rows] = s.neighbours
     fields = {
         "points": owned.x,
-        "arrays": {"u": u_all, "u_exact": u_exact_all, "error": u_all - u_exact_all,
+        "arrays": {"u": u_all,
+                   **({"u_exact": u_exact_all, "error": u_all - u_exact_all} if exact is not None else {}),
+                   **({"source": _on_rows({"f": d["problem"]["source"].at(owned.x[rows])}, rows, len(owned))["f"]}
+                      if case["particles"]["file"] else {}),
                    "rank": np.full(len(owned), comm.Get_rank(), dtype=np.int32),
                    "kind": owned.kind.astype(np.int32), "global_id": owned.gid,
                    "volume": owned.volume, "neighbours": neigh,
@@ -347,13 +356,15 @@ def solve_sph(comm, case, timer):
         "n_particles": part.n_global, "n_boundary_particles": n_boundary,
         "h": d["h"], "dx": d["lattice"].spacing, "boundary_layers": list(d["layers"]),
         "kernel": {"name": d["kernel"].name, "support": d["kernel"].support},
-        "nnz": nnz, "neighbours": nb, "ksp": info, "error": _error_keys(errors),
+        "nnz": nnz, "neighbours": nb, "ksp": info, "error": _error_keys(errors) if errors else None,
+        "exact_solution": exact is not None,
         "laplacian": {"form": case["sph"]["laplacian"],
                       "fallback_rows": comm.allreduce(int(d["fallback_rows"].sum()))},
         "partition": {"unknowns_per_rank": loads,
                       "imbalance": max(loads) / (sum(loads) / len(loads)) if sum(loads) else 1.0,
                       "halo_copies": comm.allreduce(d["n_ghosts"])},
-        "boundary": {"method": case["boundary"]["method"], "shape": case["domain"]["shape"],
+        "boundary": {"method": case["boundary"]["method"],
+                     "shape": "file" if case["particles"]["file"] else case["domain"]["shape"],
                      "images": comm.allreduce(d["n_images"]), "symmetric": s.symmetric,
                      "pure_neumann": bool(singular), **({"compatibility": neumann} if neumann else {})},
         **diag_summary,
@@ -386,10 +397,11 @@ def sph_warnings(comm, case, d, row_neighbours, result):
     need = dim + dim * (dim + 1) // 2
     few = comm.allreduce(int(np.sum(np.asarray(row_neighbours) < need)))
     if few:
-        warnings.append(f"{few} of {n_rows} rows have fewer than {need} neighbours (sph.h_over_dx = "
-                        f"{case['sph']['h_over_dx']:g}): their Laplacian cannot be consistent")
+        setting = f"sph.h = {case['sph']['h']:g}" if case["sph"]["h"] else f"sph.h_over_dx = {case['sph']['h_over_dx']:g}"
+        warnings.append(f"{few} of {n_rows} rows have fewer than {need} neighbours ({setting}): their "
+                        f"Laplacian cannot be consistent")
     reach = d["kernel"].support * case["sph"]["h_over_dx"]
-    if min(case["particles"]["n"]) < 2 * reach + 1:
+    if not case["particles"]["file"] and min(case["particles"]["n"]) < 2 * reach + 1:
         warnings.append(f"particles.n = {case['particles']['n']} is too small for the error to mean much: no "
                         f"particle's support ({reach:.2g} dx) lies inside the domain")
     return warnings
@@ -600,13 +612,37 @@ def _header(comm, case):
     """The line a run starts with: what is solved, how, on how many ranks."""
     n = case["particles"]["n"]
     what = f"{case['domain']['dim']}D {case['domain']['shape']}, lattice {' x '.join(map(str, n))}"
-    if case["method"] == "fd":
+    if case["particles"]["file"]:
+        sph = case["sph"]
+        what = f"{case['domain']['dim']}D particles of {case['particles']['file']}"
+        how = (f"{sph['kernel']} " + (f"h {sph['h']:g}" if sph["h"] else f"h/dx {sph['h_over_dx']:g}")
+               + f", {sph['laplacian']}, given boundary particles")
+    elif case["method"] == "fd":
         how = "finite differences"
     else:
         sph, p = case["sph"], case["particles"]
         how = (f"{p['distribution']}{' eta ' + format(p['eta'], 'g') if p['distribution'] == 'perturbed' else ''}, "
                f"{sph['kernel']} h/dx {sph['h_over_dx']:g}, {sph['laplacian']}, {case['boundary']['method']} boundary")
     return f"sphpoisson {__version__} {case['task']} '{case['name']}' on {comm.Get_size()} rank(s): {what}; {how}"
+
+
+def _finish_summary(comm, case, summary, timer, stages, t_start, argv, files, output_dir):
+    """Add the timings (worst over ranks), memory, versions and the case to ``summary``.  Collective."""
+    from . import resources, solver
+    local = np.array([timer.seconds.get(k, 0.0) for k in stages])
+    worst = np.empty_like(local)
+    comm.Allreduce(local, worst, op=MPI.MAX)
+    timings = dict(zip(stages, worst.tolist()))
+    timings["total"] = comm.allreduce(time.perf_counter() - t_start, op=MPI.MAX)
+    memory = peak_memory(comm, summary["n_particles"])
+    if not case["particles"]["file"]:        # the estimate counts a lattice; a scene's size is its file's
+        memory["estimate_bytes"] = resources.estimate_bytes(case, comm.Get_size())
+    summary.update({
+        "timings": timings, "memory": memory, "versions": versions(), "petsc_options": solver.options_used(),
+        "command": argv if argv is not None else sys.argv,
+        "host": platform.node(), "files": files, "log": "run.log" if files else None,
+        "output_dir": output_dir, "case": case,
+    })
 
 
 def _petsc_log_view(comm, directory):
@@ -638,14 +674,24 @@ def run(comm, case, out_dir=None, argv=None, t_start=None, progress=None):
     only kept for the run's log, ``run.log``: those lines, the summary lines and, when the PETSc
     option ``-log_view`` is given, PETSc's performance report.
     """
+    return run_case(comm, case, out_dir, argv, t_start, progress)[0]
+
+
+def run_case(comm, case, out_dir=None, argv=None, t_start=None, progress=None, write=True, rows=None):
+    """:func:`run`, returning ``(summary, fields)``: the owned particles' points and arrays.
+
+    Collective.  ``write=False`` writes no file (the summary's ``files`` is empty and its
+    ``output_dir`` None); ``rows`` are a scene's arrays given by the Python API
+    (:mod:`sphpoisson.api`) instead of ``particles.file``.
+    """
     from .console import Progress
     progress = Progress(comm, show=False) if progress is None else progress
     with progress:
-        return _run(comm, case, out_dir, argv, t_start, progress)
+        return _run(comm, case, out_dir, argv, t_start, progress, write, rows)
 
 
-def _run(comm, case, out_dir, argv, t_start, progress):
-    from . import output, resources, solver
+def _run(comm, case, out_dir, argv, t_start, progress, write=True, rows=None):
+    from . import output
     from .console import format_summary, warning_lines
     timer = StageTimer()
     t_start = time.perf_counter() if t_start is None else t_start
@@ -658,10 +704,13 @@ def _run(comm, case, out_dir, argv, t_start, progress):
         fields, result = evaluate_operators(comm, case, timer)
         stages = OPERATOR_STAGES
     else:
-        fields, result = solve_sph(comm, case, timer)
+        fields, result = solve_sph(comm, case, timer, rows=rows)
         stages = SPH_STAGES
     summary = {"name": case["name"], "method": case["method"], "task": case["task"],
                "ranks": comm.Get_size(), **result}
+    if not write:
+        _finish_summary(comm, case, summary, timer, stages, t_start, argv, [], None)
+        return summary, fields
     with output.staged_output(comm, final_dir) as stage_dir:
         files = []
         t_out = time.perf_counter()
@@ -678,20 +727,8 @@ def _run(comm, case, out_dir, argv, t_start, progress):
         # "output" in the summary: the field files (the summary itself is written after).
         timer.seconds["output"] = time.perf_counter() - t_out
         progress.stage_done("output", timer.seconds["output"])
-        local = np.array([timer.seconds.get(k, 0.0) for k in stages])
-        worst = np.empty_like(local)
-        comm.Allreduce(local, worst, op=MPI.MAX)
-        timings = dict(zip(stages, worst.tolist()))
-        timings["total"] = comm.allreduce(time.perf_counter() - t_start, op=MPI.MAX)
-        summary.update({
-            "timings": timings,
-            "memory": {**peak_memory(comm, summary["n_particles"]),
-                       "estimate_bytes": resources.estimate_bytes(case, comm.Get_size())},
-            "versions": versions(), "petsc_options": solver.options_used(),
-            "command": argv if argv is not None else sys.argv,
-            "host": platform.node(), "files": files + ["run.log", "summary.json"], "log": "run.log",
-            "output_dir": os.path.abspath(final_dir), "case": case,
-        })
+        _finish_summary(comm, case, summary, timer, stages, t_start, argv, files + ["run.log", "summary.json"],
+                        os.path.abspath(final_dir))
         log_view = _petsc_log_view(comm, stage_dir)
         if comm.Get_rank() == 0:
             log = progress.lines + format_summary(summary) + warning_lines(summary)
@@ -699,4 +736,4 @@ def _run(comm, case, out_dir, argv, t_start, progress):
                 log += ["", "PETSc -log_view:", log_view.rstrip("\n")]
             output.atomic_write_text(os.path.join(str(stage_dir), "run.log"), "\n".join(log) + "\n")
             output.atomic_write_json(os.path.join(str(stage_dir), "summary.json"), summary)
-    return summary
+    return summary, fields

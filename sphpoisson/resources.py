@@ -57,6 +57,8 @@ def check_memory(case, available, ranks):
 
     Not collective.  ``available`` None (unknown) accepts every case.
     """
+    if case["particles"]["file"]:
+        return              # the estimate counts a lattice (particles.n); a scene's size is its file's
     need = estimate_bytes(case, ranks)
     if available is not None and need > available:
         n = case["particles"]["n"]

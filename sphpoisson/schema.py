@@ -27,8 +27,19 @@ KEY_DOCS = {
                               'or "chaotic" (uniformly random)',
     "particles.eta": "largest displacement of a perturbed set, as a fraction of dx (0 <= eta < 0.5)",
     "particles.seed": "random seed; a particle's position depends only on (seed, its id), on any rank count",
+    "particles.file": "a scene file of particles (relative to the case file): .vtu, .vtk, .xdmf and every point "
+                      "set meshio reads, .pvtu (a run's output), .csv (header row), .npz; needs boundary.method "
+                      '= "given" (docs/scenes.md)',
+    "particles.volume": "name of the scene file's array of particle volumes (missing: the Shepard estimate 1/sum W)",
+    "particles.kind": "name of the scene file's array of kinds: 0 unknown, 1 Dirichlet, 2 Neumann (missing: all 0)",
+    "particles.value": "name of the scene file's array of Dirichlet values of kind 1 particles (missing: "
+                       "problem.exact)",
+    "particles.flux": "name of the scene file's array of outward normal derivatives at kind 2 particles (missing: "
+                      "from problem.exact)",
+    "particles.normal": "name of the scene file's array of outward normals at kind 2 particles",
     "sph.kernel": "smoothing kernel (sphpoisson info lists them with their support)",
-    "sph.h_over_dx": "smoothing length h in units of dx",
+    "sph.h_over_dx": "smoothing length h in units of dx (a scene file: dx = mean of volume^(1/dim))",
+    "sph.h": "absolute smoothing length, instead of sph.h_over_dx (scene files only)",
     "sph.laplacian": "Laplacian form: mcg (Brookshaw), mea (Morris), second_derivative, or a corrected "
                      "form (renormalized, fatehi_manzari, fpm, cspm, inverse_kernel)",
     "sph.regularization": "MEA's regularisation: r^2 + regularization * h^2 in the denominator",
@@ -39,13 +50,16 @@ KEY_DOCS = {
     "boundary.neumann": 'closure of Neumann walls: "mls" (quadratic moving least squares links) or "compact6" '
                         "(the reference study's sixth-order compact closure, lattice-aligned box walls)",
     "boundary.method": 'boundary particles: "none", "ghost1" (a wall layer), "ghost2" (mirror images), "ghost12" '
-                       '(both, as the reference study) or "dummy" (layers of fixed particles outside the walls)',
+                       '(both, as the reference study), "dummy" (layers of fixed particles outside the walls) '
+                       'or "given" (those of the scene file, particles.file)',
     "boundary.layers": "layers of boundary particles (0: as many as the kernel support needs)",
     "boundary.periodic": 'periodic axes, e.g. ["x"]: no walls there, shifted images cross the faces',
     "boundary.conditions": 'per boundary part (xmin, xmax, ..., or wall): {type = "dirichlet" | "neumann", '
                            "value = expression}; a value left out comes from problem.exact",
-    "problem.exact": "exact solution (Dirichlet data and the error norms); required by task = \"solve\"",
-    "problem.source": "right-hand side f of lap(u) = f; required by task = \"solve\"",
+    "problem.exact": "exact solution (Dirichlet data and the error norms; without it no error norms, and every "
+                     "boundary part needs a value); an expression, or {field = \"name\"} of a scene file",
+    "problem.source": "right-hand side f of lap(u) = f; required by task = \"solve\"; an expression, or "
+                      "{field = \"name\"}: a point array of the scene file",
     "solver.rtol": "relative tolerance of the Krylov solve",
     "solver.atol": "absolute tolerance of the Krylov solve (0: none)",
     "solver.max_it": "most Krylov iterations",
@@ -151,7 +165,10 @@ def summary_schema():
         name=_STR, method={"enum": ["sph", "fd"]}, task={"enum": ["solve", "operators"]},
         ranks={"type": "integer", "minimum": 1}, n_particles={"type": "integer", "minimum": 0},
         n_boundary_particles={"type": "integer", "minimum": 0}, h=_NUMBER, dx=_NUMBER, nnz=_INT,
-        ksp=ksp, error=_NORMS, operators={"type": "object", "additionalProperties": _NORMS},
+        ksp=ksp, error={"oneOf": [_NORMS, {"type": "null"}],
+                        "description": "null when the case has no problem.exact (exact_solution false)"},
+        exact_solution={"type": "boolean", "description": "whether problem.exact was given (error norms)"},
+        operators={"type": "object", "additionalProperties": _NORMS},
         consistency=rms_max, timings=timings, memory=memory, versions=versions,
         petsc_options={"type": "object", "additionalProperties": _STR},
         command={"type": "array", "items": _STR}, host=_STR, files={"type": "array", "items": _STR},

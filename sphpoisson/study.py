@@ -209,6 +209,8 @@ class Study:
             raise CaseError("metric: a study of task = \"operators\" cases needs metric = \"operators.<name>\", "
                             "and metric = \"operators.<name>\" needs them (base case task is "
                             f"{base_case['task']!r}, metric {self.metric!r})")
+        if base_case["task"] == "solve" and not base_case["problem"]["exact"]:
+            raise CaseError("base: a study measures errors: the base case needs problem.exact")
         base_case.pop("output")
         base_case.pop("name")
         # Results are reused only for the same base case (a changed study file never mixes them).

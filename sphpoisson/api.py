@@ -1,0 +1,165 @@
+"""The Python API: solve a case, or a particle set held in arrays, inside the calling process.
+
+::
+
+    import sphpoisson
+    result = sphpoisson.run("cases/scene_disk.toml")          # a case file, or a case dict
+    result.summary["error"]["l2"], result["u"], result["global_id"]
+
+    result = sphpoisson.solve(points, volume, source, kind=kind, value=value,
+                              options={"sph.laplacian": "fatehi_manzari"})
+
+Both are collective over ``comm`` (default ``MPI.COMM_WORLD``) and run the same pipeline as
+``sphpoisson run``: the same case gives the same summary and solution.  Decisions:
+
+* Nothing is written unless ``out_dir`` is given (then exactly what the command line writes);
+  the summary of a run that wrote nothing has ``files == []`` and ``output_dir is None``.
+* A solver that did not converge does not raise: ``result.summary["ksp"]["converged"]`` says so
+  (the command line turns it into exit status 3).  A bad case or scene raises
+  :class:`~sphpoisson.errors.CaseError` on every rank.
+* The result holds the particles this rank owns after the partition, not those it passed in:
+  ``result["global_id"]`` is the row of each in the file, or, for :func:`solve`, its position in
+  the concatenation of every rank's input arrays in rank order.
+"""
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from . import pipeline
+from .case import apply_overrides, load_case, parse_override, resolve
+from .errors import CaseError, guarded
+
+__all__ = ["Result", "run", "solve"]
+
+
+@dataclass
+class Result:
+    """What a solve returns on each rank.
+
+    Attributes
+    ----------
+    summary : dict
+        The run's summary, as ``summary.json`` holds it (the same on every rank).
+    points : ndarray (n, dim)
+        Positions of the particles this rank owns (unknowns and boundary particles).
+    arrays : dict of str -> ndarray
+        Their point arrays, as the output files hold them: ``u``, ``kind``, ``global_id``,
+        ``volume``, ``u_exact`` and ``error`` (with an exact solution), diagnostics...
+    """
+
+    summary: dict
+    points: np.ndarray
+    arrays: dict
+
+    def __getitem__(self, name):
+        return self.arrays[name]
+
+
+def _comm(comm):
+    if comm is not None:
+        return comm
+    from mpi4py import MPI
+    return MPI.COMM_WORLD
+
+
+def _execute(comm, case, out_dir, rows=None):
+    if out_dir is not None:
+        from .outdir import check_out_dir
+        out_dir = guarded(comm, lambda: check_out_dir(out_dir, "run", "out_dir"))
+    summary, fields = pipeline.run_case(comm, case, out_dir=out_dir, argv=["sphpoisson.run"],
+                                        write=out_dir is not None, rows=rows)
+    dim = case["domain"]["dim"]
+    return Result(summary, np.asarray(fields["points"])[:, :dim], fields["arrays"])
+
+
+def run(case, comm=None, out_dir=None, overrides=()):
+    """Solve a case, as ``sphpoisson run`` does.  Collective.
+
+    Parameters
+    ----------
+    case : str, path-like or dict
+        A case file (TOML), or a case table as a dict (what the TOML file would hold; a relative
+        ``particles.file`` is then relative to the working directory).
+    comm : mpi4py.MPI.Comm, optional
+        Default ``MPI.COMM_WORLD``.
+    out_dir : str, optional
+        Write the run's output directory there; by default nothing is written.
+    overrides : sequence of str or (key, value)
+        ``--set`` overrides, e.g. ``["particles.n=[32,32]"]``.
+
+    Returns
+    -------
+    Result
+    """
+    comm = _comm(comm)
+    if isinstance(case, dict):
+        raw = apply_overrides(case, [parse_override(o) if isinstance(o, str) else o for o in overrides])
+        resolved = guarded(comm, lambda: resolve(raw, name=str(raw.get("name", "case"))))
+    else:
+        resolved = guarded(comm, lambda: load_case(str(case), overrides))
+    return _execute(comm, resolved, out_dir)
+
+
+def solve(points, volume, source, *, kind=None, value=None, flux=None, normal=None, exact=None,
+          options=None, comm=None, out_dir=None):
+    """Solve ``lap(u) = source`` on particles held in arrays (each rank passes its own).  Collective.
+
+    The arrays follow the scene conventions of :mod:`sphpoisson.scene` (docs/scenes.md): every
+    rank passes any number of particles (its slice of the set), all arrays one entry per particle.
+
+    Parameters
+    ----------
+    points : array_like (n, dim)
+        Positions; ``dim`` (1, 2 or 3) is the problem's dimension.
+    volume : array_like (n,) or None
+        Particle volumes; None: the Shepard estimate ``1 / sum_j W``.
+    source : array_like (n,) or str
+        The right-hand side at every particle (read at the unknowns), or an expression in x, y, z.
+    kind : array_like (n,), optional
+        0 unknown (default), 1 Dirichlet, 2 Neumann.
+    value : array_like (n,), optional
+        Dirichlet values of kind 1 particles (default: ``exact`` there).
+    flux, normal : array_like (n,) and (n, dim), optional
+        Outward normal derivative and outward normal at kind 2 particles.
+    exact : array_like (n,) or str, optional
+        The exact solution, for error norms (and the default boundary data).
+    options : dict, optional
+        More case keys as dotted keys, e.g. ``{"sph.laplacian": "fatehi_manzari", "sph.h": 0.03,
+        "solver.rtol": 1e-10}`` (default kernel, ``h_over_dx`` and Laplacian as in a case file).
+    comm : mpi4py.MPI.Comm, optional
+        Default ``MPI.COMM_WORLD``.
+    out_dir : str, optional
+        Write an output directory as ``sphpoisson run`` would; by default nothing is written.
+
+    Returns
+    -------
+    Result
+    """
+    from .scene import Rows
+    comm = _comm(comm)
+    x = np.asarray(points, dtype=np.float64)
+    if x.ndim != 2 or not 1 <= x.shape[1] <= 3:
+        raise CaseError(f"points: expected an array of shape (n, dim) with dim 1, 2 or 3, got shape {x.shape}")
+    arrays = {}
+    for name, a in (("volume", volume), ("kind", kind), ("value", value), ("flux", flux), ("normal", normal)):
+        if a is not None:
+            arrays[name] = np.asarray(a)
+    problem = {}
+    for role, a in (("source", source), ("exact", exact)):
+        if isinstance(a, str):
+            problem[role] = a
+        elif a is not None:
+            arrays[role] = np.asarray(a, dtype=np.float64)
+            problem[role] = {"field": role}
+    for name, a in arrays.items():
+        if len(a) != len(x):
+            raise CaseError(f"{name}: {len(a)} entries for {len(x)} points")
+    raw = {"name": "arrays", "domain": {"dim": x.shape[1]}, "particles": {"file": "(arrays)"},
+           "boundary": {"method": "given"}, "problem": problem}
+    raw = apply_overrides(raw, list((options or {}).items()))
+    case = guarded(comm, lambda: resolve(raw, name="arrays"))
+    case["particles"]["file"] = "(arrays passed to sphpoisson.solve)"
+    start = comm.exscan(len(x)) or 0
+    rows = Rows(case["particles"]["file"], int(start), int(comm.allreduce(len(x))), x, arrays)
+    return _execute(comm, case, out_dir, rows=rows)
