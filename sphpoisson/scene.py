@@ -28,7 +28,8 @@ consistent too when ``q`` is given there.  A scene needs at least one unknown an
 particle (pure Neumann scenes, defined up to a constant, are not built yet).
 
 The smoothing length is ``sph.h`` or ``sph.h_over_dx * dx`` with ``dx`` the mean of
-``volume**(1/dim)`` over every particle of the file.
+``volume**(1/dim)`` over the unknowns (boundary particles may stand for other volumes: a wall
+layer's particles for half cells); ``dx`` is also the probe distance of the Neumann rule.
 
 Formats (by the file's suffix), and how a file is shared among the ranks:
 
@@ -616,7 +617,7 @@ def build_particles(comm, case, timer, exact=None, rows=None):
             n_total = comm.allreduce(len(part.particles))
             dx0 = (float(np.prod(np.maximum(hi - lo, 1e-300))) / max(n_total, 1)) ** (1.0 / dim)
             part.particles.volume[:] = _shepard_volumes(comm, part, kernel, sph["h"] or sph["h_over_dx"] * dx0)
-        dx = _mean_spacing(comm, part.particles.volume, dim)
+        dx = _mean_spacing(comm, part.particles.volume[part.particles.kind == UNKNOWN], dim)
         h = sph["h"] or sph["h_over_dx"] * dx
     radius = kernel.support * h
     with timer.stage("halo"):
