@@ -128,7 +128,7 @@ def _read_meshio(comm, path, wanted):
     def read():
         try:
             mesh = meshio.read(path)
-        except Exception as exc:      # meshio raises many types for a bad file
+        except (Exception, SystemExit) as exc:      # meshio raises many types, even SystemExit
             raise _file_error(path, exc) from None
         return np.asarray(mesh.points, dtype=np.float64), {k: np.asarray(v) for k, v in mesh.point_data.items()
                                                            if k in wanted}
@@ -236,7 +236,7 @@ def _read_pvtu(comm, path, wanted):
                     arrays[k].append(mesh.point_data[k])
         except CaseError:
             raise
-        except Exception as exc:        # XML, meshio and file errors alike
+        except (Exception, SystemExit) as exc:      # XML, meshio (even SystemExit) and file errors
             raise _file_error(path, exc) from None
         out = {}
         for k, parts in arrays.items():
@@ -497,12 +497,10 @@ def _bounds(comm, x, dim):
 def _coincident(comm, scene, owned):
     """Stop every rank if two particles share a position.  Collective."""
     from scipy.spatial import cKDTree
-    bad, idx = np.zeros(len(owned), dtype=bool), None
-    if len(owned) > 1:
-        dist, idx = cKDTree(owned.x).query(owned.x, k=2)
-        bad = dist[:, 1] == 0.0
-    k = int(np.argmax(bad)) if bad.any() else -1
-    mine = (int(bad.sum()), (int(owned.gid[k]), int(owned.gid[idx[k, 1]])) if k >= 0 else None)
+    pairs = cKDTree(owned.x).query_pairs(0.0, output_type="ndarray") if len(owned) > 1 else np.zeros((0, 2), int)
+    ids = owned.gid[pairs]
+    first = tuple(int(v) for v in ids[np.argmin(ids.min(axis=1))]) if len(ids) else None
+    mine = (len(np.unique(ids)), first)
     found = [m for m in comm.allgather(mine) if m[0]]
     if found:
         a, b = sorted(found[0][1])
