@@ -559,14 +559,24 @@ BUILT_IN_ONLY = ("domain.box", "domain.shape", "particles.n", "particles.distrib
                  "boundary.neumann")
 
 
+def _default_value(key, case):
+    """What ``key`` resolves to when the case file leaves it out."""
+    default, check = SCHEMA[key]
+    return _derived_default(key, case) if default is None else check(key, default, case)
+
+
 def _scene_checks(case, flat):
-    """A scene file and ``boundary.method = "given"`` go together; built-in keys stay out."""
+    """A scene file and ``boundary.method = "given"`` go together; built-in keys stay out.
+
+    A built-in key is refused beside a scene file only where it differs from its default, so
+    that a resolved case (summary.json's, which holds every key) resolves again.
+    """
     given = case["boundary"]["method"] == "given"
     if not case["particles"]["file"]:
         if given:
             _fail("boundary.method", "\"given\" takes the boundary particles from a scene file: it needs "
                   "particles.file")
-        if "sph.h" in flat:
+        if flat.get("sph.h") is not None:
             _fail("sph.h", "an absolute smoothing length is for scene files (particles.file); built-in sets "
                   "use sph.h_over_dx")
         return
@@ -574,9 +584,10 @@ def _scene_checks(case, flat):
         _fail("boundary.method", f"particles.file brings its own boundary particles (kind 1 and 2): use "
               f"boundary.method = \"given\" (got {case['boundary']['method']!r})")
     for key in BUILT_IN_ONLY:
-        if key in flat:
+        table, _, leaf = key.rpartition(".")
+        if key in flat and case[table][leaf] != _default_value(key, case):
             _fail(key, "describes a built-in particle set; the particles come from particles.file")
-    if "sph.h" in flat and "sph.h_over_dx" in flat:
+    if flat.get("sph.h") is not None and case["sph"]["h_over_dx"] != SCHEMA["sph.h_over_dx"][0]:
         _fail("sph.h", "give sph.h (absolute) or sph.h_over_dx, not both")
     if case["method"] != "sph" or case["task"] != "solve":
         _fail("particles.file", "scene files are solved by method = \"sph\", task = \"solve\"")

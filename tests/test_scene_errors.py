@@ -153,6 +153,11 @@ def test_scene_keys_are_checked_with_the_case():
         resolve({"problem": {"source": {"field": "f"}, "exact": "0"}})
     with pytest.raises(CaseError, match="^problem.exact: is required: boundary part 'xmin'"):
         resolve({"problem": {"source": "0"}})
+    # a resolved scene case (as summary.json holds it, every key present) resolves again
+    from sphpoisson.case import load_case
+    case = load_case(os.path.join(ROOT, "cases", "scene_disk.toml"))
+    assert case["particles"]["file"] == os.path.join(ROOT, "cases", "scene_disk.vtu")
+    assert resolve(dict(case), name=case["name"]) == case
 
 
 MPIRUN = shutil.which("mpirun")
