@@ -230,3 +230,50 @@ def test_shepard_volumes_of_a_scene_without_volumes(comm, mpi_tmp_path):
     assert np.allclose(r["volume"][deep], cell, rtol=1e-12, atol=0)
     assert abs(cell * n * n - 1.0) < 1e-2          # the Shepard cell volume is the lattice's to 1 %
     assert r.summary["ksp"]["converged"]
+
+
+@pytest.mark.parametrize("fmt", ["npz", "npz-compressed", "csv", "vtu", "pvtu"])
+def test_every_format_gives_each_rank_its_rows_in_file_order(comm, mpi_tmp_path, fmt):
+    """Each rank reads a slice (npz: memory-mapped or decompressed; pvtu: whole pieces; csv and
+    meshio formats: scattered by rank 0); together the slices are the file, in order."""
+    from sphpoisson.output import write_pvtu
+    from sphpoisson.scene import read_rows
+    rng = np.random.default_rng(3)
+    points = rng.random((101, 2))
+    arrays = {"volume": rng.random(101), "normal": rng.random((101, 2)), "kind": rng.integers(0, 3, 101)}
+    path = str(mpi_tmp_path / f"scene.{fmt.split('-')[0]}")
+    if fmt == "pvtu":
+        # three pieces of unequal size, whatever the rank count of this run
+        path = str(mpi_tmp_path / "three")
+        if comm.rank == 0:
+            from mpi4py import MPI
+            cuts = [0, 10, 60, 101]
+            for k in range(3):
+                sub = slice(cuts[k], cuts[k + 1])
+                write_pvtu(MPI.COMM_SELF, f"{path}{k}", "solution", points[sub],
+                           {"volume": arrays["volume"][sub], "kind": arrays["kind"][sub].astype(np.int32),
+                            "normal": np.pad(arrays["normal"][sub], ((0, 0), (0, 1)))})
+            # one index over the three pieces
+            with open(f"{path}0/solution.pvtu") as f:
+                text = f.read()
+            pieces = "".join(f'    <Piece Source="{path}{k}/solution/piece_0000.vtu"/>\n' for k in range(3))
+            text = text.replace('    <Piece Source="solution/piece_0000.vtu"/>\n', pieces)
+            with open(f"{path}.pvtu", "w") as f:
+                f.write(text)
+        path += ".pvtu"
+    elif comm.rank == 0:
+        if fmt == "npz-compressed":
+            np.savez_compressed(path, points=points, **arrays)
+        else:
+            sd.write(path, points, arrays)
+    comm.Barrier()
+    rows = read_rows(comm, path, {"volume", "normal", "kind", "absent"})
+    got = comm.allgather((rows.start, rows.x, rows.arrays))
+    assert all(r[0] == sum(len(g[1]) for g in got[:k]) for k, r in enumerate(got))
+    assert rows.n_total == 101 and "absent" not in rows.arrays
+    x = np.concatenate([g[1] for g in got])
+    assert np.array_equal(x[:, :2], points) and np.all(x[:, 2:] == 0)
+    for name in ("volume", "kind"):
+        assert np.array_equal(np.concatenate([g[2][name] for g in got]), arrays[name]), name
+    normal = np.concatenate([g[2]["normal"] for g in got])
+    assert np.array_equal(normal[:, :2], arrays["normal"])
