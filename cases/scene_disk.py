@@ -63,7 +63,8 @@ def write(path, points, arrays):
         cols = {a: points[:, k] for k, a in enumerate("xyz"[:points.shape[1]])}
         for name, a in arrays.items():
             a = np.asarray(a)
-            cols.update({name: a} if a.ndim == 1 else {f"{name}_{c}": a[:, k] for k, c in enumerate("xyz"[:a.shape[1]])})
+            cols.update({name: a} if a.ndim == 1 else
+                        {f"{name}_{c}": a[:, k] for k, c in enumerate("xyz"[:a.shape[1]])})
         np.savetxt(path, np.stack(list(cols.values()), axis=1), delimiter=",", header=",".join(cols), comments="",
                    fmt="%.17g")
     else:

@@ -68,7 +68,7 @@ def _execute(comm, case, out_dir, rows=None):
         from .outdir import check_out_dir
         out_dir = guarded(comm, lambda: check_out_dir(out_dir, "run", "out_dir"))
     summary, fields = pipeline.run_case(comm, case, out_dir=out_dir, argv=["sphpoisson.run"],
-                                        write=out_dir is not None, rows=rows)
+                                        write=out_dir is not None, scene_rows=rows)
     dim = case["domain"]["dim"]
     return Result(summary, np.asarray(fields["points"])[:, :dim], fields["arrays"])
 

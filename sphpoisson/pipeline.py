@@ -41,7 +41,7 @@ def smoothing_length(case, lattice):
     return case["sph"]["h_over_dx"] * lattice.spacing
 
 
-def build_particles(comm, case, timer, exact=None, rows=None):
+def build_particles(comm, case, timer, exact=None, scene_rows=None):
     """Generate and partition the particles of an SPH case, gather the halo, build the images.
 
     Collective.  Returns a dict: ``lattice``, ``domain``, ``walls`` (the domain without its
@@ -49,11 +49,11 @@ def build_particles(comm, case, timer, exact=None, rows=None):
     :class:`~sphpoisson.partition.Partition`), ``held`` (owned particles, halo copies, then image
     particles), ``unknown`` (the unknown number of every held particle, -1 if none), ``links``
     (:class:`~sphpoisson.boundary.Links` of every held particle), ``n_ghosts``, ``n_images``.
-    A scene (``particles.file``, or ``rows`` given by the Python API) is built by
+    A scene (``particles.file``, or ``scene_rows`` given by the Python API) is built by
     :func:`sphpoisson.scene.build_particles`.
     """
     if case["particles"]["file"]:
-        return scene.build_particles(comm, case, timer, exact=exact, rows=rows)
+        return scene.build_particles(comm, case, timer, exact=exact, rows=scene_rows)
     from .domain import make_domain
     rank, size = comm.Get_rank(), comm.Get_size()
     lattice = Lattice.from_case(case)
@@ -132,16 +132,16 @@ def _near_rows(part, x, radius):
 
 
 @_searching
-def discretise_sph(comm, case, timer, rows=None):
+def discretise_sph(comm, case, timer, scene_rows=None):
     """Generate, partition and assemble the SPH system of a case.
 
     Collective.  Returns the dict of :func:`build_particles` plus the problem, the rows (CSR,
     rhs) and metadata; the matrix itself is created by the caller (:func:`solve_sph`), so
-    tests can inspect the rows.  ``rows``: a scene's arrays (:func:`build_particles`).
+    tests can inspect the rows.  ``scene_rows``: a scene's arrays (:func:`build_particles`).
     """
     from .assembly import assemble_rows
     problem = compile_problem(case)
-    d = build_particles(comm, case, timer, exact=problem["exact"], rows=rows)
+    d = build_particles(comm, case, timer, exact=problem["exact"], scene_rows=scene_rows)
     problem.update(d.get("fields", {}))
     part, held, links = d["part"], d["held"], d["links"]
     with timer.stage("assembly"):
@@ -272,14 +272,14 @@ def _require_finite(comm, key, x, values):
 
 
 @_searching
-def solve_sph(comm, case, timer, rows=None):
+def solve_sph(comm, case, timer, scene_rows=None):
     """Discretise and solve an SPH case.  Collective.  Returns (fields, summary-part).
 
     Without an exact solution (``problem.exact``) there are no error norms (``error`` is None,
     no ``u_exact``/``error`` arrays); the residual and the diagnostics stay.
     """
     from . import laplacian, solver
-    d = discretise_sph(comm, case, timer, rows=rows)
+    d = discretise_sph(comm, case, timer, scene_rows=scene_rows)
     part, s = d["part"], d["system"]
     diag_fields, diag_summary = {}, {}
     if case["diagnostics"]["consistency"]:
@@ -328,8 +328,10 @@ def solve_sph(comm, case, timer, rows=None):
         if dropped is not None:
             neumann["dropped_equation_residual_relative"] = _dropped_residual(comm, part, u, dropped, neumann)
         if singular:
-            # Defined up to a constant: compare zero-mean (volume-weighted) solutions.
-            sums = comm.allreduce(np.array([np.sum(vol * u), np.sum(vol * u_exact_all[rows]), np.sum(vol)]))
+            # Defined up to a constant: compare zero-mean (volume-weighted) solutions (zero mean
+            # itself without an exact solution).
+            ref = np.sum(vol * u_exact_all[rows]) if exact is not None else 0.0
+            sums = comm.allreduce(np.array([np.sum(vol * u), ref, np.sum(vol)]))
             u = u + (sums[1] - sums[0]) / sums[2]
             neumann["mean_shift"] = float((sums[1] - sums[0]) / sums[2])
         errors = relative_errors(comm, u, u_exact_all[rows], vol) if exact is not None else None
@@ -397,7 +399,8 @@ def sph_warnings(comm, case, d, row_neighbours, result):
     need = dim + dim * (dim + 1) // 2
     few = comm.allreduce(int(np.sum(np.asarray(row_neighbours) < need)))
     if few:
-        setting = f"sph.h = {case['sph']['h']:g}" if case["sph"]["h"] else f"sph.h_over_dx = {case['sph']['h_over_dx']:g}"
+        sph = case["sph"]
+        setting = f"sph.h = {sph['h']:g}" if sph["h"] else f"sph.h_over_dx = {sph['h_over_dx']:g}"
         warnings.append(f"{few} of {n_rows} rows have fewer than {need} neighbours ({setting}): their "
                         f"Laplacian cannot be consistent")
     reach = d["kernel"].support * case["sph"]["h_over_dx"]
@@ -677,20 +680,20 @@ def run(comm, case, out_dir=None, argv=None, t_start=None, progress=None):
     return run_case(comm, case, out_dir, argv, t_start, progress)[0]
 
 
-def run_case(comm, case, out_dir=None, argv=None, t_start=None, progress=None, write=True, rows=None):
+def run_case(comm, case, out_dir=None, argv=None, t_start=None, progress=None, write=True, scene_rows=None):
     """:func:`run`, returning ``(summary, fields)``: the owned particles' points and arrays.
 
     Collective.  ``write=False`` writes no file (the summary's ``files`` is empty and its
-    ``output_dir`` None); ``rows`` are a scene's arrays given by the Python API
+    ``output_dir`` None); ``scene_rows`` are a scene's arrays given by the Python API
     (:mod:`sphpoisson.api`) instead of ``particles.file``.
     """
     from .console import Progress
     progress = Progress(comm, show=False) if progress is None else progress
     with progress:
-        return _run(comm, case, out_dir, argv, t_start, progress, write, rows)
+        return _run(comm, case, out_dir, argv, t_start, progress, write, scene_rows)
 
 
-def _run(comm, case, out_dir, argv, t_start, progress, write=True, rows=None):
+def _run(comm, case, out_dir, argv, t_start, progress, write=True, scene_rows=None):
     from . import output
     from .console import format_summary, warning_lines
     timer = StageTimer()
@@ -704,7 +707,7 @@ def _run(comm, case, out_dir, argv, t_start, progress, write=True, rows=None):
         fields, result = evaluate_operators(comm, case, timer)
         stages = OPERATOR_STAGES
     else:
-        fields, result = solve_sph(comm, case, timer, rows=rows)
+        fields, result = solve_sph(comm, case, timer, scene_rows=scene_rows)
         stages = SPH_STAGES
     summary = {"name": case["name"], "method": case["method"], "task": case["task"],
                "ranks": comm.Get_size(), **result}

@@ -421,7 +421,8 @@ def load(comm, case, rows=None):
             data[role] = np.where((kind == k)[:, None], a / np.where(length > 0, length, 1.0)[:, None], 0.0)
         else:
             a = guarded(comm, lambda: _scalar(rows, name))
-            _require(comm, rows, f"array {name!r} (particles.{role}): not a finite number", (kind == k) & ~np.isfinite(a))
+            _require(comm, rows, f"array {name!r} (particles.{role}): not a finite number",
+                     (kind == k) & ~np.isfinite(a))
             data[role] = a
     for role, name in fields.items():
         if not _present(comm, rows, name):

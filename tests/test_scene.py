@@ -277,3 +277,17 @@ def test_every_format_gives_each_rank_its_rows_in_file_order(comm, mpi_tmp_path,
         assert np.array_equal(np.concatenate([g[2][name] for g in got]), arrays[name]), name
     normal = np.concatenate([g[2]["normal"] for g in got])
     assert np.array_equal(normal[:, :2], arrays["normal"])
+
+
+def test_a_builtin_case_without_exact_solution(comm):
+    """problem.exact is optional for built-in cases too where nothing needs it: a periodic box
+    (pure Neumann-like: defined up to a constant, fixed at zero mean) gives the solution of the
+    same case with its (zero-mean) exact solution, without error norms."""
+    import sphpoisson
+    case = {"particles": {"n": [24, 24]}, "boundary": {"periodic": ["x", "y"]}, "solver": TIGHT,
+            "problem": {"source": "sin(2*pi*x)*sin(2*pi*y)"}}
+    a = sphpoisson.run(case, comm=comm)
+    b = sphpoisson.run({**case, "problem": {**case["problem"], "exact": "-sin(2*pi*x)*sin(2*pi*y)/(8*pi^2)"}},
+                       comm=comm)
+    assert a.summary["error"] is None and b.summary["error"]["l2"] < 1e-2
+    assert _same_solution(comm, a, b) < 1e-12
