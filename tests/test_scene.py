@@ -291,3 +291,18 @@ def test_a_builtin_case_without_exact_solution(comm):
                        comm=comm)
     assert a.summary["error"] is None and b.summary["error"]["l2"] < 1e-2
     assert _same_solution(comm, a, b) < 1e-12
+
+
+def test_fatehi_manzari_converges_at_second_order_with_neumann_particles(comm, mpi_tmp_path):
+    """The box scene with a Neumann wall layer (kind 2, flux and normal as arrays) on xmax."""
+    import sphpoisson
+    ns, dx, err = (16, 32, 64), [], []
+    for n in ns:
+        points, arrays = _box_wall_scene(n, sd.EXACT)
+        path = _write_on_rank0(comm, mpi_tmp_path / f"box{n}.npz", points, arrays)
+        s = sphpoisson.run(_scene_case(path, "fatehi_manzari", h_over_dx=1.3), comm=comm).summary
+        dx.append(s["dx"])
+        err.append(s["error"]["l2"])
+    orders = observed_orders(dx, err)
+    print(f"fatehi_manzari on box scenes with a Neumann wall, n = {ns}: L2 {err}, observed orders {orders}")
+    assert np.all(orders >= 1.8), (err, orders)
