@@ -232,7 +232,7 @@ def test_shepard_volumes_of_a_scene_without_volumes(comm, mpi_tmp_path):
     assert r.summary["ksp"]["converged"]
 
 
-@pytest.mark.parametrize("fmt", ["npz", "npz-compressed", "csv", "vtu", "pvtu"])
+@pytest.mark.parametrize("fmt", ["npz", "npz-compressed", "csv", "vtu", "vtk", "pvtu"])
 def test_every_format_gives_each_rank_its_rows_in_file_order(comm, mpi_tmp_path, fmt):
     """Each rank reads a slice (npz: memory-mapped or decompressed; pvtu: whole pieces; csv and
     meshio formats: scattered by rank 0); together the slices are the file, in order."""
