@@ -70,7 +70,9 @@ def write(path, points, arrays):
     else:
         import meshio
         pts = np.pad(points, ((0, 0), (0, 3 - points.shape[1])))
-        meshio.write(path, meshio.Mesh(pts, [("vertex", np.arange(len(pts)).reshape(-1, 1))], point_data=arrays))
+        # a copy: meshio's VTK writer pads 2-component vectors in the dict it is given
+        meshio.write(path, meshio.Mesh(pts, [("vertex", np.arange(len(pts)).reshape(-1, 1))],
+                                       point_data=dict(arrays)))
 
 
 def main():
