@@ -312,12 +312,21 @@ def _positions(comm, rows, dim):
         guarded(comm, lambda: _fail(rows, f"points: {got} coordinate(s) per particle, domain.dim = {dim} needs "
                                           f"{dim}"))
     _require(comm, rows, "points: not a finite position", ~np.all(np.isfinite(x), axis=1))
-    extra = x[:, dim:]
-    if _count(comm, np.any(extra != 0.0, axis=1)):
-        axis = AXES[dim] if dim < 3 else "?"
-        _require(comm, rows, f"points: wrong dimension: domain.dim = {dim} but coordinate {axis} is not 0",
-                 np.any(extra != 0.0, axis=1))
+    if x.shape[1] > dim:
+        _require(comm, rows, f"points: wrong dimension: domain.dim = {dim} but coordinate {AXES[dim]} is not 0",
+                 np.any(x[:, dim:] != 0.0, axis=1))
     return np.ascontiguousarray(x[:, :dim])
+
+
+def _lengths(comm, rows):
+    """Stop every rank if an array has not one entry per point.  Collective."""
+    names = sorted(set().union(*comm.allgather(set(rows.arrays))))
+    for name in names:
+        a = rows.arrays.get(name)
+        short = a is not None and len(a) != len(rows)
+        if comm.allreduce(short, op=MPI.LOR):
+            total = comm.allreduce(len(a) if a is not None else 0)
+            guarded(comm, lambda: _fail(rows, f"array {name!r}: {total} entries for {rows.n_total} points"))
 
 
 def _kinds(comm, rows, name):
@@ -379,6 +388,7 @@ def load(comm, case, rows=None):
     fields = _fields(case)
     if rows is None:
         rows = read_rows(comm, p["file"], set(names.values()) | set(fields.values()))
+    _lengths(comm, rows)
     x = _positions(comm, rows, dim)
     kind = _kinds(comm, rows, names["kind"])
     n_kind = [_count(comm, kind == k) for k in (UNKNOWN, DIRICHLET, NEUMANN)]

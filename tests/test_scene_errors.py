@@ -51,6 +51,10 @@ def _nan_source(p, a):
     a["f"][4] = np.nan
 
 
+def _short_volume(p, a):
+    a["volume"] = a["volume"][:-5]
+
+
 def _no_value(p, a):
     del a["value"]
 
@@ -73,6 +77,8 @@ DEFECTS = {
                             "Neumann) at 1 particle(s), e.g. row 3 (kind 3)"),
     "negative-volume": (_negative_volume, {}, "array 'volume' (particles.volume): not a positive finite volume at 1 "
                                               "particle(s), e.g. row 2"),
+    "short-array": (_short_volume, {}, f"array 'volume': {len(sd.disk_scene(8)[0]) - 5} entries for "
+                                       f"{len(sd.disk_scene(8)[0])} points"),
     "nan-source": (_nan_source, {}, "array 'f' (problem.source): not a finite number at 1 particle(s), e.g. row 4"),
     "missing-value": (_no_value, {"problem": {"exact": None}}, "no array 'value' (particles.value: the Dirichlet "
                                                                "value of kind 1 particles) and no problem.exact to "
