@@ -13,6 +13,12 @@ Decisions written down here (nobody answers questions mid-issue):
 * ``--set`` values are TOML values; a bare word such as ``mea`` is accepted as the string
   ``"mea"`` for convenience, anything else that is not valid TOML is an error.
 * ``output.dir`` defaults to ``out/<name>`` where ``name`` defaults to the case file's stem.
+* ``problem.exact`` is optional: without it there are no error norms, and every boundary part
+  of a built-in set needs its own value.  ``problem.source`` and ``problem.exact`` may name a
+  point array of a scene file (``{field = "f"}``), and only then.
+* ``particles.file`` is relative to the case file (to the working directory for a case given
+  as a dict) and stored absolute; it goes with ``boundary.method = "given"``, and the keys of
+  built-in sets (:data:`BUILT_IN_ONLY`) are refused beside it unless left at their defaults.
 """
 
 import difflib
