@@ -13,6 +13,12 @@ Decisions written down here (nobody answers questions mid-issue):
 * ``--set`` values are TOML values; a bare word such as ``mea`` is accepted as the string
   ``"mea"`` for convenience, anything else that is not valid TOML is an error.
 * ``output.dir`` defaults to ``out/<name>`` where ``name`` defaults to the case file's stem.
+* ``problem.exact`` is optional: without it there are no error norms, and every boundary part
+  of a built-in set needs its own value.  ``problem.source`` and ``problem.exact`` may name a
+  point array of a scene file (``{field = "f"}``), and only then.
+* ``particles.file`` is relative to the case file (to the working directory for a case given
+  as a dict) and stored absolute; it goes with ``boundary.method = "given"``, and the keys of
+  built-in sets (:data:`BUILT_IN_ONLY`) are refused beside it unless left at their defaults.
 """
 
 import difflib
@@ -197,6 +203,21 @@ def _expression(key, v, case):
     return v
 
 
+@_json({"oneOf": [{"type": "string", "description": "a math expression in x, y, z"},
+                  {"type": "object", "required": ["field"], "additionalProperties": False,
+                   "properties": {"field": {"type": "string", "minLength": 1}},
+                   "description": "a point array of particles.file"}]})
+def _expression_or_field(key, v, case):
+    """A math expression, or ``{field = "name"}``: a point array of the scene file (particles.file)."""
+    if not isinstance(v, dict):
+        return _expression(key, v, case)
+    if set(v) != {"field"} or not isinstance(v["field"], str) or not v["field"].strip():
+        _fail(key, f"expected an expression or a table {{field = \"<array name>\"}}, got {_describe(v)}")
+    if not case["particles"]["file"]:
+        _fail(key, f"{{field = {v['field']!r}}} names an array of a scene file: it needs particles.file")
+    return {"field": v["field"]}
+
+
 _PETSC_KEY = re.compile(r"^[A-Za-z][A-Za-z0-9_]*$")
 
 
@@ -366,8 +387,15 @@ SCHEMA = {
     "particles.distribution": ("uniform", _string({"uniform", "perturbed", "chaotic"})),
     "particles.eta": (0.0, _number(0.0, 0.5, hi_open=True)),
     "particles.seed": (0, _integer(0, 2**63 - 1)),
+    "particles.file": (None, _string(nonempty=True)),
+    "particles.volume": ("volume", _string(nonempty=True)),
+    "particles.kind": ("kind", _string(nonempty=True)),
+    "particles.value": ("value", _string(nonempty=True)),
+    "particles.flux": ("flux", _string(nonempty=True)),
+    "particles.normal": ("normal", _string(nonempty=True)),
     "sph.kernel": ("cubic_spline", _string(_kernel_names)),
     "sph.h_over_dx": (1.3, _number(0.5, 4.0)),
+    "sph.h": (None, _number(0.0, lo_open=True)),
     "sph.laplacian": ("mcg", _string(_laplacian_names)),
     "sph.regularization": (0.01, _number(0.0, 1.0, lo_open=True)),
     "sph.neighbour_search": ("kdtree", _string(_search_names)),
@@ -378,8 +406,8 @@ SCHEMA = {
     "boundary.periodic": ([], _periodic),
     "boundary.conditions": ({}, _conditions),
     "boundary.neumann": ("mls", _string({"mls", "compact6"})),
-    "problem.exact": (None, _expression),
-    "problem.source": (None, _expression),
+    "problem.exact": (None, _expression_or_field),
+    "problem.source": (None, _expression_or_field),
     "solver.rtol": (1e-8, _number(0.0, 1.0, lo_open=True, hi_open=True)),
     "solver.atol": (0.0, _number(0.0)),
     "solver.max_it": (10000, _integer(1, 10**7)),
@@ -394,7 +422,7 @@ SCHEMA = {
     "output.compression": ("none", _string({"none", "zlib", "lzma"})),
 }
 
-REQUIRED = {"solve": ("problem.exact", "problem.source"), "operators": ("operators.field",)}
+REQUIRED = {"solve": ("problem.source",), "operators": ("operators.field",)}
 TABLES = sorted({k.rsplit(".", 1)[0] for k in SCHEMA if "." in k})
 
 
@@ -482,10 +510,12 @@ def _unknown(key):
     raise CaseError(f"{key}: unknown key{extra}")
 
 
-def resolve(raw, name="case"):
+def resolve(raw, name="case", base=None):
     """Validate a raw case table and return the resolved case with every key present.
 
-    Not collective.  Raises :class:`CaseError` naming the first offending key.
+    Not collective.  Raises :class:`CaseError` naming the first offending key.  A relative
+    ``particles.file`` is taken relative to ``base`` (the case file's directory; default the
+    working directory) and stored absolute, so the resolved case names the same file anywhere.
     """
     flat = _flatten(raw)
     for key in flat:
@@ -507,6 +537,8 @@ def resolve(raw, name="case"):
             value = check(key, value, case)
         (case[table] if table else case)[leaf] = value
     _cross_checks(case, flat)
+    if case["particles"]["file"]:
+        case["particles"]["file"] = os.path.abspath(os.path.join(base or os.getcwd(), case["particles"]["file"]))
     return case
 
 
@@ -522,13 +554,60 @@ def _derived_default(key, case):
         return os.path.join("out", case["name"])
     if key == "operators.apply":
         return _operator_names()
-    if key in ("problem.exact", "problem.source", "operators.field"):
+    if key in ("problem.exact", "problem.source", "operators.field", "particles.file", "sph.h"):
         return None          # required by the other task only (checked in resolve)
     raise AssertionError(key)
 
 
+#: Keys that describe a built-in particle set or its walls: a scene file (particles.file) brings
+#: its own particles and boundary particles, so setting one of them beside it is an error.
+BUILT_IN_ONLY = ("domain.box", "domain.shape", "particles.n", "particles.distribution", "particles.eta",
+                 "particles.seed", "boundary.layers", "boundary.periodic", "boundary.conditions",
+                 "boundary.neumann")
+
+
+def _default_value(key, case):
+    """What ``key`` resolves to when the case file leaves it out."""
+    default, check = SCHEMA[key]
+    return _derived_default(key, case) if default is None else check(key, default, case)
+
+
+def _scene_checks(case, flat):
+    """A scene file and ``boundary.method = "given"`` go together; built-in keys stay out.
+
+    A built-in key is refused beside a scene file only where it differs from its default, so
+    that a resolved case (summary.json's, which holds every key) resolves again.
+    """
+    given = case["boundary"]["method"] == "given"
+    if not case["particles"]["file"]:
+        if given:
+            _fail("boundary.method", "\"given\" takes the boundary particles from a scene file: it needs "
+                  "particles.file")
+        if flat.get("sph.h") is not None:
+            _fail("sph.h", "an absolute smoothing length is for scene files (particles.file); built-in sets "
+                  "use sph.h_over_dx")
+        return
+    if not given:
+        _fail("boundary.method", f"particles.file brings its own boundary particles (kind 1 and 2): use "
+              f"boundary.method = \"given\" (got {case['boundary']['method']!r})")
+    for key in BUILT_IN_ONLY:
+        table, _, leaf = key.rpartition(".")
+        if key in flat and case[table][leaf] != _default_value(key, case):
+            _fail(key, "describes a built-in particle set; the particles come from particles.file")
+    if flat.get("sph.h") is not None and case["sph"]["h_over_dx"] != SCHEMA["sph.h_over_dx"][0]:
+        _fail("sph.h", "give sph.h (absolute) or sph.h_over_dx, not both")
+    if case["method"] != "sph" or case["task"] != "solve":
+        _fail("particles.file", "scene files are solved by method = \"sph\", task = \"solve\"")
+
+
 def _cross_checks(case, flat):
     p = case["particles"]
+    _scene_checks(case, flat)
+    if (case["task"] == "solve" and case["method"] == "sph" and not p["file"] and not case["problem"]["exact"]
+            and any(c["value"] is None for c in case["boundary"]["conditions"].values())):
+        missing = next(part for part, c in case["boundary"]["conditions"].items() if c["value"] is None)
+        _fail("problem.exact", f"is required: boundary part {missing!r} takes its data from it (or give "
+              f"boundary.conditions.{missing}.value)")
     if p["distribution"] != "perturbed" and p["eta"] != 0.0:
         _fail("particles.eta", f"is only used with particles.distribution = \"perturbed\" "
               f"(distribution is {p['distribution']!r})")
@@ -585,4 +664,4 @@ def load_case(path, overrides=()):
     raw = apply_overrides(raw, [parse_override(o) if isinstance(o, str) else o for o in overrides])
     stem = os.path.splitext(os.path.basename(path))[0]
     name = raw.get("name", stem) if isinstance(raw.get("name", stem), str) else stem
-    return resolve(raw, name=name)
+    return resolve(raw, name=name, base=os.path.dirname(os.path.abspath(path)))
