@@ -294,12 +294,12 @@ class RowMoments:
 
     def add(self, a, b, r, engine="numpy"):
         """Add the pairs ``(a, b)`` at distances ``r`` (numbered as in :class:`Numbering`);
-        ``engine = "compiled"`` sums them in :func:`sphpoisson.compiled.add_moments`."""
+        ``engine = "compiled"`` sums them in :func:`sphpoisson.compiled.add_moments` and returns
+        ``dW/dr`` of the pairs (for the form's weights: :class:`_SharedDerivative`)."""
         t = time.perf_counter()
         num, g_lo, g_hi, d, total = self.num, self.num.g_lo, self.num.g_hi, self.d, self.total
-        w = self.kernel.W(r, self.h)
-        q = self.kernel.dW(r, self.h)
-        q /= r                                          # W'/r (r > 0: coincident pairs raised)
+        w, dw = self.kernel.W_dW(r, self.h)
+        q = dw / r                                      # W'/r (r > 0: coincident pairs raised)
         if engine == "compiled":
             from .compiled import add_moments
             if self.by_row is None:
@@ -307,7 +307,7 @@ class RowMoments:
             add_moments(a, b, r, w, q, num.x, num.vol, self.v0 if self.v0 is not None else 0.0,
                         g_lo, g_hi, self.by_row, self.nearest)
             self.seconds += time.perf_counter() - t
-            return
+            return dw
         x = [num.x[b, k] - num.x[a, k] for k in range(d)]            # x_b - x_a
         for end, other, sign in ((a, b, 1.0), (b, a, -1.0)):         # x_ji = sign (x_b - x_a)
             sel = np.flatnonzero((end >= g_lo) & (end < g_hi))
@@ -566,14 +566,19 @@ def _assemble_compiled(num, held, rows, kernel, h, source, chunk, form, moments)
     # After prepare: a form may divide the source by what it summed there.
     divisor = getattr(form, "source_divisor", None)     # (s_i L u)_i = f_i assembled as (L u)_i = f_i / s_i
     rhs = -held.volume[rows] * (source if divisor is None else source / divisor)
-    for start, a, b, r, n_in in chunks:
-        if sums is not None:
-            sums.add(a, b, r, engine="compiled")
-        s, t_ba = form.weights(num, a, b, r)
-        del r
-        compiled.scatter_pairs(a, b, s, t_ba, g_lo, g_hi, n_int, num.column, num.bvalue, fill, indices, data,
-                               diag, rhs)
-        del a, b, s, t_ba
+    shared = _SharedDerivative(form) if sums is not None else None
+    try:
+        for start, a, b, r, n_in in chunks:
+            if sums is not None:
+                shared.offer(r, h, sums.add(a, b, r, engine="compiled"))
+            s, t_ba = form.weights(num, a, b, r)
+            del r
+            compiled.scatter_pairs(a, b, s, t_ba, g_lo, g_hi, n_int, num.column, num.bvalue, fill, indices, data,
+                                   diag, rhs)
+            del a, b, s, t_ba
+    finally:
+        if shared is not None:
+            shared.close()
     if not np.array_equal(fill, indptr[1:]):     # pragma: no cover - internal invariant
         raise RuntimeError("assemble_rows: the pairs scattered differ from the pairs counted")
     compiled.finish_rows(indptr, indices, data, diag, num.column[g_lo:g_hi])
@@ -583,6 +588,39 @@ def _assemble_compiled(num, held, rows, kernel, h, source, chunk, form, moments)
     if sums is None:
         return Rows(indptr, indices, data, rhs, neighbours, form.symmetric, search)
     return Rows(indptr, indices, data, rhs, neighbours, form.symmetric, search, sums.sums(), sums.seconds)
+
+
+class _SharedDerivative:
+    """The form's kernel for the pass of the assembly, its ``dW/dr`` of a chunk known already.
+
+    The moment sums of a chunk evaluate ``W`` and ``dW/dr``; the form's weights (MCG, MEA, the
+    corrected forms) need ``dW/dr`` of the same distances.  While the pass runs, the form's
+    ``kernel`` is this proxy: its first ``dW`` call for the offered distance array (the same
+    object, the same ``h``) returns the offered values themselves, which the moment sums are done
+    with; any other call is the kernel's.  :meth:`close` gives the form its kernel back.
+    """
+
+    def __init__(self, form):
+        self._form, self._kernel = form, getattr(form, "kernel", None)
+        self._r = self._h = self._dw = None
+        if self._kernel is not None:
+            form.kernel = self
+
+    def __getattr__(self, name):
+        return getattr(self._kernel, name)
+
+    def offer(self, r, h, dw):
+        self._r, self._h, self._dw = r, h, dw
+
+    def dW(self, r, h):
+        if r is self._r and h == self._h:
+            out, self._r, self._dw = self._dw, None, None     # handed over once: the caller may scale it
+            return out
+        return self._kernel.dW(r, h)
+
+    def close(self):
+        if self._kernel is not None:
+            self._form.kernel = self._kernel
 
 
 def _touched(n, dtype):

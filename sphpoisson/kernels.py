@@ -46,6 +46,9 @@ class KernelSpec:
         Known defects of the kernel as published, or ``""``.
     shapes_by_dim : dict of int to (f, df, d2f)
         Shape functions replacing ``(f, df, d2f)`` in the given dimensions.
+    fdf : callable, optional
+        ``(f(q), f'(q))`` in one pass sharing their intermediate arrays, the same numbers as
+        ``f`` and ``df`` (for :meth:`Kernel.W_dW`; not used where ``shapes_by_dim`` applies).
     """
 
     f: Callable
@@ -56,6 +59,7 @@ class KernelSpec:
     doc: str = ""
     defects: str = ""
     shapes_by_dim: Mapping[int, ShapeFns] = field(default_factory=dict)
+    fdf: Callable = None
 
     def __post_init__(self):
         # Folded into doc so that every consumer printing doc (``sphpoisson info``) shows the
@@ -83,6 +87,7 @@ class Kernel:
         self.defects = spec.defects
         self._spec = spec
         self._f, self._df, self._d2f = spec.shape(dim)
+        self._fdf = spec.fdf if dim not in spec.shapes_by_dim else None
 
     # The shape functions vanish for q >= support by construction (truncated powers or
     # _truncate), so no masking pass is needed: these are on the hot path of assembly (one call
@@ -94,6 +99,16 @@ class Kernel:
     def dW(self, r, h):
         """Radial derivative dW/dr (<= 0 for a monotone kernel)."""
         return (self.sigma * h ** (-self.dim - 1)) * self._df(np.asarray(r, dtype=float) / h)
+
+    def W_dW(self, r, h):
+        """``(W, dW/dr)`` together: the same values as :meth:`W` and :meth:`dW`, in fewer passes
+        where the kernel has a joint shape function (the assembly's moment sums need both)."""
+        if self._fdf is None:
+            return self.W(r, h), self.dW(r, h)
+        f, df = self._fdf(np.asarray(r, dtype=float) / h)
+        f *= self.sigma * h**-self.dim
+        df *= self.sigma * h ** (-self.dim - 1)
+        return f, df
 
     def d2W(self, r, h):
         """Second radial derivative d²W/dr²."""
@@ -130,6 +145,15 @@ def _cubic_f(q):
 def _cubic_df(q):
     t = np.clip(2.0 - q, 0.0, None)
     return np.where(q < 1.0, q * (1.5 * q - 2.0), -0.5 * t * t)
+
+
+def _cubic_fdf(q):
+    """``_cubic_f`` and ``_cubic_df`` sharing the branch mask and ``2 - q``."""
+    inner = q < 1.0
+    t = np.clip(2.0 - q, 0.0, None)
+    f = np.where(inner, 2.0 / 3.0 - q * q * (1.0 - 0.5 * q), t * t * t * (1.0 / 6.0))
+    df = np.where(inner, q * (1.5 * q - 2.0), -0.5 * t * t)
+    return f, df
 
 
 def _cubic_d2f(q):
@@ -223,7 +247,7 @@ REGISTRY = {
                 "dW from -6 e^-9 sigma_d h^(-d-1) to 0, which puts a floor (about 1e-4 to 1e-3) "
                 "under the lattice consistency errors."),
     "cubic_spline": KernelSpec(
-        *_cubic, support=2.0, sigma={1: 1.0, 2: 15.0 / (7.0 * _PI), 3: 3.0 / (2.0 * _PI)},
+        *_cubic, support=2.0, sigma={1: 1.0, 2: 15.0 / (7.0 * _PI), 3: 3.0 / (2.0 * _PI)}, fdf=_cubic_fdf,
         doc="Cubic B-spline M4 (Monaghan & Lattanzio 1985), 2/3 - q^2 + q^3/2 (q < 1), "
             "(2-q)^3/6 (1 <= q < 2), C2, support 2h; sigma 1, 15/(7 pi), 3/(2 pi)."),
     "quartic_spline": KernelSpec(

@@ -154,6 +154,17 @@ def test_shape_matches_reference_formula(name, dim):
 
 
 @pytest.mark.parametrize("name,dim", CASES)
+def test_value_and_derivative_together_are_the_same_numbers(name, dim):
+    # W_dW (one pass where the kernel has a joint shape function) serves the assembly's moment
+    # sums in place of W and dW: bit for bit the same values, across the branches and past the support.
+    k = kernels.get(name, dim)
+    r = np.linspace(0.0, 1.2 * k.support * 0.3, 2003)
+    w, dw = k.W_dW(r, 0.3)
+    np.testing.assert_array_equal(w, k.W(r, 0.3))
+    np.testing.assert_array_equal(dw, k.dW(r, 0.3))
+
+
+@pytest.mark.parametrize("name,dim", CASES)
 def test_normalised(name, dim):
     assert abs(radial_integral(kernels.get(name, dim), 0.37, 0) - 1.0) < 1e-10
 
