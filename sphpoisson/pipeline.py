@@ -306,14 +306,22 @@ def solve_sph(comm, case, timer, scene_rows=None):
         local_nnz = s.nnz
         s.indptr = s.indices = s.data = None
     nullspace = solver.constant_nullspace(comm) if singular and dropped is None else None
-    # BoomerAMG defaults (solver.py): the PMIS table for the corrected forms and for CG on a
-    # disordered set, the lattice table for CG on a lattice, hypre's own for the other GMRES solves.
+    # BoomerAMG defaults (solver.py): the PMIS table for the corrected forms and for CG on a 2D
+    # disordered set, the 3D table for CG in 3D, the lattice table for CG on a 2D lattice, hypre's
+    # own for the other GMRES solves.
     p = case["particles"]
     disordered = (bool(p["file"]) or p["distribution"] == "chaotic"
                   or (p["distribution"] == "perturbed" and p["eta"] > 0))
-    pmis = laplacian.kind(case["sph"]["laplacian"]) == "corrected" or (s.symmetric and disordered)
+    if laplacian.kind(case["sph"]["laplacian"]) == "corrected":
+        amg = solver.BOOMERAMG_PMIS_DEFAULTS
+    elif s.symmetric and owned.x.shape[1] == 3:
+        amg = solver.BOOMERAMG_3D_DEFAULTS
+    elif s.symmetric and disordered:
+        amg = solver.BOOMERAMG_PMIS_DEFAULTS
+    else:
+        amg = None
     u, info = solver.solve(comm, A, b, case["solver"], symmetric=s.symmetric, prefix="sph_", nullspace=nullspace,
-                           amg_defaults=solver.BOOMERAMG_PMIS_DEFAULTS if pmis else None)
+                           amg_defaults=amg)
     timer.seconds["ksp_setup"] = info.pop("setup_seconds")
     timer.seconds["ksp_solve"] = info.pop("solve_seconds")
     A.destroy()

@@ -174,6 +174,23 @@ BOOMERAMG_PMIS_DEFAULTS = (
     {"pc_hypre_boomeramg_interp_type": "ext+i", "pc_hypre_boomeramg_P_max": "4"},
     {"pc_hypre_boomeramg_agg_nl": "1", "pc_hypre_boomeramg_agg_num_paths": "2"},
 )
+# For the CG solves of 3D SPH sets (70-odd neighbours per row at h = 1.3 dx): classical coarsening
+# of such rows is slow and its coarse grids dense (operator complexity 1.55 at 48^3 with
+# BOOMERAMG_DEFAULTS), so the setup dominated the solve (100^3, 2 ranks: setup 7.5 s, solve 3.0 s).
+# Measured at 80^3 on 2 ranks, three rounds interleaved (KSP setup + solve, best; CG iterations):
+# BOOMERAMG_DEFAULTS 6.75 s (5), the PMIS table 5.92 s (17), HMIS + ext+i (P_max 4) + one level of
+# aggressive coarsening 4.63 s (14); then with two paths 3.80 s (12) against 4.63 s in the same
+# rounds, a strong threshold of 0.5 5.2 s (12), P_max 3 4.9 s (15).  Operator complexity 1.02.
+#  * HMIS coarsening (PMIS seeded by a first independent set: fewer iterations than PMIS here);
+#  * extended+i interpolation truncated to 4 entries per row;
+#  * aggressive coarsening on the finest level, two paths.
+BOOMERAMG_3D_DEFAULTS = (
+    BOOMERAMG_DEFAULTS[0],
+    BOOMERAMG_DEFAULTS[1],
+    {"pc_hypre_boomeramg_coarsen_type": "HMIS"},
+    {"pc_hypre_boomeramg_interp_type": "ext+i", "pc_hypre_boomeramg_P_max": "4"},
+    {"pc_hypre_boomeramg_agg_nl": "1", "pc_hypre_boomeramg_agg_num_paths": "2"},
+)
 _OURS = set()      # options database keys set by a case or by our defaults (not the command line)
 
 

@@ -202,7 +202,9 @@ def test_boomeramg_defaults_switch_with_the_solve_and_never_override_the_user():
     (("particles.distribution=chaotic", "sph.h_over_dx=2.0"), "PMIS"),
     (("sph.laplacian=fatehi_manzari",), "PMIS"),                               # GMRES, corrected form
     (("boundary.conditions.ymin={type=\"neumann\"}",), None),                  # GMRES, MCG: hypre's own
-], ids=["lattice", "perturbed", "chaotic", "corrected", "gmres-mcg"])
+    (("domain.dim=3", "domain.box=[[0,1],[0,1],[0,1]]", "particles.n=[8,8,8]",       # CG in 3D
+      'problem.exact="x*y*z"', 'problem.source="0"'), "HMIS"),
+], ids=["lattice", "perturbed", "chaotic", "corrected", "gmres-mcg", "3d"])
 def test_the_boomeramg_defaults_each_solve_gets(overrides, coarsening):
     from sph_helpers import solve
     _, s = solve(MPI.COMM_SELF, "particles.n=[16,16]", *overrides)
