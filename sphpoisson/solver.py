@@ -236,7 +236,11 @@ def _norm_bound(A):
     try:
         info = A.getInfo(PETSc.Mat.InfoType.GLOBAL_SUM)
         per_row = info["nz_used"] / max(A.getSize()[0], 1)
-        return float(np.sqrt(A.norm(PETSc.NormType.NORM_1) * A.norm(PETSc.NormType.NORM_INFINITY))), per_row
+        inf = A.norm(PETSc.NormType.NORM_INFINITY)
+        known, symmetric = A.isSymmetricKnown()
+        # A symmetric matrix has ||A||_1 = ||A||_inf: one pass, and no column sums across ranks.
+        one = inf if known and symmetric else A.norm(PETSc.NormType.NORM_1)
+        return float(np.sqrt(one * inf)), per_row
     except PETSc.Error:
         return 0.0, 0.0
 
