@@ -13,6 +13,11 @@ Decisions written down here (nobody answers questions mid-issue):
 * ``--set`` values are TOML values; a bare word such as ``mea`` is accepted as the string
   ``"mea"`` for convenience, anything else that is not valid TOML is an error.
 * ``output.dir`` defaults to ``out/<name>`` where ``name`` defaults to the case file's stem.
+* ``domain.file`` (and any file a case names) is relative to the case file's directory, also when
+  given by ``--set``; a case given as a table without a file (:func:`resolve`) takes it relative
+  to the working directory.  The resolved case holds the absolute path.
+* With ``domain.shape = "mesh"``, ``domain.box`` defaults to the mesh's bounding box (see
+  :mod:`sphpoisson.mesh_shape`); a box given must contain the mesh.
 """
 
 import difflib
@@ -277,7 +282,7 @@ def _operator_list(key, v, case):
     return list(v)
 
 
-SHAPE_DIMS = {"box": (1, 2, 3), "lshape": (2,), "disk": (2,), "ball": (3,)}
+SHAPE_DIMS = {"box": (1, 2, 3), "lshape": (2,), "disk": (2,), "ball": (3,), "mesh": (2, 3)}
 AXES = ("x", "y", "z")
 
 
@@ -289,11 +294,46 @@ def _shape(key, v, case):
     return v
 
 
-def boundary_parts(shape, dim):
-    """Names of the boundary parts a condition can be given for."""
+def boundary_parts(shape, dim, file=None):
+    """Names of the boundary parts a condition can be given for (a mesh's: its tags, ``file``)."""
+    if shape == "mesh":
+        return _surface("domain.file", file, dim).parts
     if shape != "box":
         return ("wall",)
     return tuple(f"{a}{side}" for a in AXES[:dim] for side in ("min", "max"))
+
+
+def _surface(key, path, dim):
+    """The checked surface mesh of ``domain.file`` (read once per file and modification)."""
+    from .mesh_shape import read_surface
+    try:
+        return read_surface(path, dim)
+    except ValueError as exc:
+        _fail(key, str(exc))
+
+
+@_json({"type": "string", "minLength": 1, "description": "a path, relative to the case file"})
+def _mesh_file(key, v, case):
+    """A closed surface (3D) or polyline (2D) that meshio reads; checked here, so that ``check``
+    and every rank see a bad file before any particle is made."""
+    if not isinstance(v, str) or not v.strip():
+        _fail(key, f"expected the path of a mesh file, got {_describe(v)}")
+    if case["domain"]["shape"] != "mesh":
+        _fail(key, f"is read only with domain.shape = \"mesh\" (shape is {case['domain']['shape']!r})")
+    path = os.path.abspath(v)
+    _surface(key, path, _dim(case))
+    return path
+
+
+def anchor_paths(raw, directory):
+    """A copy of the raw case table with its relative file paths made relative to ``directory``
+    (the case file's).  Not collective."""
+    import copy
+    raw = copy.deepcopy(raw)
+    domain = raw.get("domain")
+    if isinstance(domain, dict) and isinstance(domain.get("file"), str) and domain["file"].strip():
+        domain["file"] = os.path.join(directory, os.path.expanduser(domain["file"]))
+    return raw
 
 
 @_json({"type": "array", "items": {"type": "string", "enum": list(AXES)}, "uniqueItems": True})
@@ -323,7 +363,7 @@ def _conditions(key, v, case):
     from .expressions import compile_expression
     if not isinstance(v, dict):
         _fail(key, f"expected a table of boundary parts, got {_describe(v)}")
-    parts = boundary_parts(case["domain"]["shape"], _dim(case))
+    parts = boundary_parts(case["domain"]["shape"], _dim(case), case["domain"]["file"])
     periodic = case["boundary"]["periodic"]
     out = {p: {"type": "dirichlet", "value": None} for p in parts if p[0] not in periodic}
     for part, cond in v.items():
@@ -360,8 +400,9 @@ SCHEMA = {
     "method": ("sph", _string({"sph", "fd"})),
     "task": ("solve", _string({"solve", "operators"})),
     "domain.dim": (2, _integer(1, 3)),
-    "domain.box": (None, _box),
     "domain.shape": ("box", _shape),
+    "domain.file": (None, _mesh_file),
+    "domain.box": (None, _box),
     "particles.n": (None, _counts),
     "particles.distribution": ("uniform", _string({"uniform", "perturbed", "chaotic"})),
     "particles.eta": (0.0, _number(0.0, 0.5, hi_open=True)),
@@ -513,7 +554,13 @@ def _derived_default(key, case):
     if key == "name":
         return case["name"]
     dim = case["domain"]["dim"]
+    if key == "domain.file":
+        if case["domain"]["shape"] == "mesh":
+            _fail(key, "is required with domain.shape = \"mesh\" (the surface mesh to solve in)")
+        return None
     if key == "domain.box":
+        if case["domain"]["shape"] == "mesh":
+            return _surface("domain.file", case["domain"]["file"], dim).bounds.tolist()
         return [[0.0, 1.0] for _ in range(dim)]
     if key == "particles.n":
         return [64] * dim
@@ -528,6 +575,13 @@ def _derived_default(key, case):
 
 def _cross_checks(case, flat):
     p = case["particles"]
+    if case["domain"]["shape"] == "mesh" and "domain.box" in flat:
+        bounds = _surface("domain.file", case["domain"]["file"], _dim(case)).bounds
+        box = case["domain"]["box"]
+        slack = 1e-12 * max(abs(v) for pair in box for v in pair)
+        if any(lo < b[0] - slack or hi > b[1] + slack for (lo, hi), b in zip(bounds.tolist(), box)):
+            _fail("domain.box", f"must contain the mesh {case['domain']['file']} (its bounds are "
+                  f"{[[round(v, 12) for v in pair] for pair in bounds.tolist()]}); leave it out to use them")
     if p["distribution"] != "perturbed" and p["eta"] != 0.0:
         _fail("particles.eta", f"is only used with particles.distribution = \"perturbed\" "
               f"(distribution is {p['distribution']!r})")
@@ -582,6 +636,7 @@ def load_case(path, overrides=()):
     """
     raw = read_toml(path)
     raw = apply_overrides(raw, [parse_override(o) if isinstance(o, str) else o for o in overrides])
+    raw = anchor_paths(raw, os.path.dirname(os.path.abspath(path)))
     stem = os.path.splitext(os.path.basename(path))[0]
     name = raw.get("name", stem) if isinstance(raw.get("name", stem), str) else stem
     return resolve(raw, name=name)

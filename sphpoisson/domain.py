@@ -9,6 +9,8 @@
   (``xm``, ``ym`` the box midpoints): a re-entrant corner at ``(xm, ym)``.  One part, ``wall``.
 * ``disk``   - 2D, ``ball`` - 3D: the largest disk/ball inside the box (centre the box centre,
   radius half the smallest side).  One part, ``wall``.
+* ``mesh``   - 2D, 3D: the region a closed polyline / surface mesh (``domain.file``) encloses,
+  see :mod:`sphpoisson.mesh_shape`.  Parts from the mesh's tags, else ``wall``.
 
 Everything here is pure geometry for the boundary treatments: numpy arrays in, numpy arrays
 out, no per-particle Python loops and no MPI.  Every result is an elementwise function of its
@@ -116,6 +118,8 @@ class Domain:
     shape = None
     dims = (1, 2, 3)
     doc = ""
+    #: Whether the shape is read from ``domain.file`` (its constructor then takes the path).
+    reads_file = False
 
     def __init__(self, lo, hi):
         self.lo = np.array(lo, dtype=float)
@@ -213,7 +217,7 @@ class Domain:
           if within ``radius``; one image per non-empty subset of those axes, reflected across
           their walls in axis order (a 2D corner source gets 3 images, a 3D one up to 7;
           subsets whose image is farther than ``radius`` from the box are dropped).
-        * disk/ball: one image, ``x + 2 |sdf| n`` across the closest wall point.
+        * disk/ball/mesh: one image, ``x + 2 |sdf| n`` across the closest wall point.
         * lshape: see :class:`LShape` (box rule per axis among the walls the axis line meets,
           and a consistency check that gives single coverage at the re-entrant corner).
 
@@ -238,7 +242,25 @@ class Domain:
         return images
 
     def _images(self, x, radius):
-        raise NotImplementedError
+        # Default (curved walls): one image across the closest wall point, along its normal.
+        d = self.dim
+        s = self.sdf(x)
+        sel = np.flatnonzero(-s <= radius * (1 + REL_TOL))
+        foot, normal, part = self.closest(x[sel])
+        dist = -s[sel]
+        pos = x[sel] + 2.0 * dist[:, None] * normal
+        m = len(sel)
+        sp = np.full((m, d), -1, np.int64)
+        sp[:, 0] = part
+        sf = np.repeat(pos[:, None, :], d, axis=1)
+        sf[:, 0] = foot
+        sn = np.zeros((m, d, d))
+        sn[:, 0] = normal
+        sd = np.zeros((m, d))
+        sd[:, 0] = dist
+        im = {"src": sel, "pos": pos, "steps_part": sp, "steps_foot": sf, "steps_normal": sn,
+              "steps_dist": sd, "mask": np.zeros(m, np.int64)}
+        return self._finish_images(im, radius)
 
     def _empty_images(self):
         d = self.dim
@@ -688,26 +710,6 @@ class _Round(Domain):
         normal[pos] = v[pos] / r[pos, None]
         return self.centre + self.radius * normal, normal, np.zeros(len(x), np.int64)
 
-    def _images(self, x, radius):
-        d = self.dim
-        s = self.sdf(x)
-        sel = np.flatnonzero(-s <= radius * (1 + REL_TOL))
-        foot, normal, part = self.closest(x[sel])
-        dist = -s[sel]
-        pos = x[sel] + 2.0 * dist[:, None] * normal
-        m = len(sel)
-        sp = np.full((m, d), -1, np.int64)
-        sp[:, 0] = part
-        sf = np.repeat(pos[:, None, :], d, axis=1)
-        sf[:, 0] = foot
-        sn = np.zeros((m, d, d))
-        sn[:, 0] = normal
-        sd = np.zeros((m, d))
-        sd[:, 0] = dist
-        im = {"src": sel, "pos": pos, "steps_part": sp, "steps_foot": sf, "steps_normal": sn,
-              "steps_dist": sd, "mask": np.zeros(m, np.int64)}
-        return self._finish_images(im, radius)
-
 
 class Disk(_Round):
     """2D disk of radius ``R`` = half the box's smaller side, centred in the box."""
@@ -759,8 +761,10 @@ class Ball(_Round):
         return x, normal, np.zeros(N, np.int64), np.full(N, self.boundary_measure / N)
 
 
-#: ``domain.shape`` name -> class taking ``(lo, hi)``.  Adding a shape is one entry.
-SHAPES = {"box": Box, "lshape": LShape, "disk": Disk, "ball": Ball}
+#: ``domain.shape`` name -> class taking ``(lo, hi)`` (``(lo, hi, file)`` where ``reads_file``).
+#: Adding a shape is one entry; a ``"module:Class"`` string is imported on first use (a shape
+#: in its own module subclasses :class:`Domain`, so this module cannot import it up front).
+SHAPES = {"box": Box, "lshape": LShape, "disk": Disk, "ball": Ball, "mesh": "mesh_shape:MeshShape"}
 
 
 def names():
@@ -768,7 +772,17 @@ def names():
     return sorted(SHAPES)
 
 
-def make_domain(shape, box):
+def shape_class(shape):
+    """The class of ``domain.shape = shape`` (importing it if it is registered by name)."""
+    cls = SHAPES[shape]
+    if isinstance(cls, str):
+        import importlib
+        module, _, name = cls.partition(":")
+        cls = getattr(importlib.import_module(f".{module}", __package__), name)
+    return cls
+
+
+def make_domain(shape, box, file=None):
     """The :class:`Domain` of ``domain.shape = shape`` made from ``domain.box``.
 
     Parameters
@@ -777,11 +791,14 @@ def make_domain(shape, box):
         A key of :data:`SHAPES`.
     box : array_like (dim, 2)
         ``[[lo, hi], ...]`` with ``lo < hi`` per axis, 1 <= dim <= 3.
+    file : str, optional
+        ``domain.file``: the geometry of a shape that reads one (``mesh``), else not allowed.
 
     Raises
     ------
     ValueError
-        Unknown shape, malformed box, or a dimension the shape does not exist in.
+        Unknown shape, malformed box, a dimension the shape does not exist in, a missing or
+        unexpected file, or a file the shape cannot use.
     """
     if shape not in SHAPES:
         raise ValueError(f"unknown domain.shape {shape!r}; choose one of {', '.join(names())}")
@@ -790,4 +807,8 @@ def make_domain(shape, box):
         raise ValueError(f"domain.box must be [[lo, hi], ...] for 1 to 3 axes, got {box!r}")
     if not np.all(np.isfinite(b)) or np.any(b[:, 0] >= b[:, 1]):
         raise ValueError(f"domain.box needs finite lo < hi on every axis, got {box!r}")
-    return SHAPES[shape](b[:, 0], b[:, 1])
+    cls = shape_class(shape)
+    if cls.reads_file != (file is not None):
+        raise ValueError(f"domain.shape = {shape!r} " + ("needs domain.file" if cls.reads_file
+                                                         else "reads no domain.file"))
+    return cls(b[:, 0], b[:, 1], file) if cls.reads_file else cls(b[:, 0], b[:, 1])

@@ -56,7 +56,7 @@ def build_particles(comm, case, timer, exact=None):
     h = smoothing_length(case, lattice)
     radius = kernel.support * h
     periodic = case["boundary"]["periodic"]
-    domain = make_domain(case["domain"]["shape"], case["domain"]["box"])
+    domain = make_domain(case["domain"]["shape"], case["domain"]["box"], case["domain"]["file"])
     walls = boundary.wall_geometry(domain, periodic)
     cond = boundary.Conditions(case, walls, exact)
     with timer.stage("particles"):

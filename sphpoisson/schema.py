@@ -20,8 +20,13 @@ KEY_DOCS = {
     "method": '"sph" solves the SPH system; "fd" the finite-difference reference of the same size on a box',
     "task": '"solve" the Poisson problem, or "operators": evaluate SPH operators on operators.field',
     "domain.dim": "space dimension: 1, 2 or 3",
-    "domain.box": "[lo, hi] per axis (default: the unit box)",
-    "domain.shape": '"box", "lshape" (2D), "disk" (2D) or "ball" (3D), inscribed in domain.box',
+    "domain.box": "[lo, hi] per axis (default: the unit box; for a mesh, its bounding box)",
+    "domain.shape": '"box", "lshape" (2D), "disk" (2D) or "ball" (3D), inscribed in domain.box; or "mesh" (2D, 3D): '
+                    "the region the closed surface or polyline of domain.file encloses",
+    "domain.file": 'the surface mesh of domain.shape = "mesh": a closed triangle/quad surface (3D) or closed line '
+                   "polyline in z = 0 (2D) in any format meshio reads (STL, OBJ, PLY, VTK, Gmsh, ...), relative to the "
+                   "case file; boundary parts from its cell array gmsh:physical or part, else one part wall "
+                   "(docs/mesh-geometry.md)",
     "particles.n": "lattice cells per axis (one integer: the same on every axis; default 64); dx = side / n",
     "particles.distribution": '"uniform" lattice, "perturbed" (each particle moved by up to eta*dx per axis) '
                               'or "chaotic" (uniformly random)',

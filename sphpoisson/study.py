@@ -105,7 +105,7 @@ class Study:
     """
 
     def __init__(self, path, out_dir=None):
-        from .case import SCHEMA, apply_overrides, read_toml, resolve
+        from .case import SCHEMA, anchor_paths, apply_overrides, read_toml, resolve
         raw = read_toml(path)
         self.path = path
         _unknown_keys("", raw, TOP_KEYS)
@@ -199,8 +199,9 @@ class Study:
                 raise CaseError(f"output.{k}: expected true or false")
 
         # The base case must be valid by itself: otherwise every run would fail the same way.
-        self.base_raw = apply_overrides(read_toml(self.case_path), [("output.vtu", False)]
-                                        + list(self.base_set.items()))
+        self.base_raw = anchor_paths(apply_overrides(read_toml(self.case_path), [("output.vtu", False)]
+                                                     + list(self.base_set.items())),
+                                     os.path.dirname(os.path.abspath(self.case_path)))
         try:
             base_case = resolve(self.base_raw, name=self.name)
         except CaseError as exc:

@@ -98,7 +98,7 @@ def test_resolve_does_not_modify_input():
 def test_default_case_file():
     case = load_case(DEFAULT_CASE)
     assert case["name"] == "poisson2d"
-    assert case["domain"] == {"dim": 2, "box": [[0.0, 1.0], [0.0, 1.0]], "shape": "box"}
+    assert case["domain"] == {"dim": 2, "box": [[0.0, 1.0], [0.0, 1.0]], "shape": "box", "file": None}
     assert case["particles"]["n"] == [120, 120]
     assert case["sph"]["kernel"] == "cubic_spline"
     assert case["sph"]["laplacian"] == "mcg"

@@ -171,7 +171,7 @@ def test_make_domain_rejects_bad_input():
         make_domain("box", [[1, 0], [0, 1]])
     with pytest.raises(ValueError):
         make_domain("box", [[0, 1, 2]])
-    assert set(SHAPES) == {"box", "lshape", "disk", "ball"}
+    assert set(SHAPES) == {"box", "lshape", "disk", "ball", "mesh"}
     assert make_domain("box", [[0, 1], [0, 2]]).parts == ("xmin", "xmax", "ymin", "ymax")
     assert make_domain("lshape", [[0, 1], [0, 2]]).parts == ("wall",)
 

@@ -1,0 +1,612 @@
+"""Geometry from a surface mesh: ``domain.shape = "mesh"``, ``domain.file = "part.stl"``.
+
+The domain is the region a closed surface encloses: in 3D a closed triangle (or quad) surface,
+in 2D closed polylines (line cells) in the plane z = 0.  Any file meshio reads will do (STL, OBJ,
+PLY, VTK, VTU, Gmsh ``.msh``, ...).  :func:`read_surface` reads and checks it,
+:class:`MeshShape` is the :class:`~sphpoisson.domain.Domain` built on it.
+
+Decisions written down here (nobody answers questions mid-issue):
+
+* **Parts.**  A mesh's boundary parts come from an integer cell array, the first of
+  :data:`TAG_ARRAYS` the file has (``gmsh:physical``, as Gmsh writes physical groups, or
+  ``part``).  Each distinct tag is a part, ordered by tag value, named by the file's field data
+  when it names that tag (Gmsh physical names: ``$PhysicalNames``) and ``part<tag>`` otherwise.
+  Without a tag array the whole surface is one part, ``wall``, like the other curved shapes.
+* **The lattice box.**  ``domain.box`` defaults to the mesh's bounding box, exactly (the shape
+  touches its box, as the disk and the ball do): ``particles.n`` cells per axis over it, so a
+  part whose sides differ needs ``n`` in proportion for square cells (sides 2 x 1: ``n = [64,
+  32]``).  A ``domain.box`` given in the case is used as the lattice box and must contain the
+  mesh.
+* **Orientation.**  The inside is what the surface encloses, whatever the file's orientation: in
+  2D each loop is oriented from its nesting depth (even: counter-clockwise, odd - a hole - :
+  clockwise); in 3D a consistently oriented surface is kept (flipped as a whole if it encloses a
+  negative volume) and an inconsistent one is reoriented by VTK (``vtkPolyDataNormals``, each
+  connected piece outward: cavities then need a consistently oriented file).
+* **Distances.**  ``sdf`` is the exact Euclidean distance to the faceted surface (the mesh is the
+  geometry; it is not smoothed), signed by the angle-weighted pseudonormal of the closest
+  feature (face, edge or vertex; Baerentzen & Aanaes 2005), which is exact for any closed,
+  consistently oriented surface.  The closest facet is found with a k-d tree over the facet
+  centres (scipy) and exact point-facet distances, vectorised over points; see
+  ``docs/mesh-geometry.md`` for why this and not VTK's locators (measured there: VTK's
+  vectorised ``vtkImplicitPolyDataDistance`` is about 17 us per point and returns no closest
+  point; its closest points come per point or in single precision).
+* **Normals.**  ``closest`` returns the direction from the foot to the point (outward), which
+  is the facet normal when the foot is inside a facet and a direction in the normal cone at an
+  edge or vertex: mirroring along it reflects a point through its foot.  On the surface itself
+  (distance below the tolerance) it is the feature's pseudonormal.
+* **Mirror images** (``ghost2``): one image per source across its closest point, as for the disk
+  and the ball; sharp convex edges of a mesh are then covered only as well as that rule allows.
+"""
+
+import functools
+import os
+from dataclasses import dataclass
+
+import numpy as np
+
+from .domain import _CHUNK, REL_TOL, Domain, _norm, _per_axis
+
+#: Integer cell arrays read as part tags, in this order of preference.
+TAG_ARRAYS = ("gmsh:physical", "part")
+# Cell types meshio names that make up a surface (3D) or a polyline (2D).
+_SURFACE_TYPES = ("triangle", "quad")
+_LINE_TYPES = ("line",)
+# Candidate facets per point in the first round of the closest-facet search (doubled until the
+# bound proves the closest one is among them), and the most point-facet pairs held at once.
+_FIRST_CANDIDATES = 8
+_PAIRS = 1 << 21
+
+
+@dataclass(frozen=True)
+class Surface:
+    """A closed, outward-oriented surface: what :func:`read_surface` returns.
+
+    Attributes
+    ----------
+    path : str
+    points : ndarray (m, dim)
+    cells : ndarray (k, dim) int64
+        Triangles (3D) or segments (2D), oriented so that the pseudonormals point outward.
+    part : ndarray (k,) int64
+        Index into ``parts`` of each cell.
+    parts : tuple of str
+    loops : tuple of ndarray
+        2D: each closed loop as the indices of its cells in order along it; 3D: empty.
+    """
+
+    path: str
+    points: np.ndarray
+    cells: np.ndarray
+    part: np.ndarray
+    parts: tuple
+    loops: tuple
+
+    @property
+    def dim(self):
+        return self.points.shape[1]
+
+    @property
+    def bounds(self):
+        """``[[lo, hi], ...]`` per axis, the bounding box of the vertices."""
+        return np.stack([self.points.min(axis=0), self.points.max(axis=0)], axis=1)
+
+
+def read_surface(path, dim):
+    """Read and check the closed surface in ``path`` for a ``dim``-dimensional domain.
+
+    Not collective (every rank may read; results are cached per file and modification time).
+
+    Raises
+    ------
+    ValueError
+        The file is missing or unreadable, has the wrong dimension, holds no surface cells, is
+        not closed, not manifold, or encloses nothing; the message names the file.
+    """
+    path = os.path.abspath(path)
+    try:
+        st = os.stat(path)
+    except FileNotFoundError:
+        raise ValueError(f"{path}: no such mesh file") from None
+    except OSError as exc:
+        raise ValueError(f"{path}: cannot read it ({exc.strerror})") from None
+    if not os.path.isfile(path):
+        raise ValueError(f"{path}: not a mesh file (a directory?)")
+    return _read_cached(path, int(dim), st.st_mtime_ns, st.st_size)
+
+
+@functools.lru_cache(maxsize=8)
+def _read_cached(path, dim, mtime_ns, size):
+    import meshio
+    try:
+        mesh = meshio.read(path)
+    except Exception as exc:  # noqa: BLE001 - meshio raises anything from a bad file
+        raise ValueError(f"{path}: cannot read it as a mesh ({type(exc).__name__}: {exc})") from None
+    return _check(path, mesh, dim)
+
+
+def _fail(path, msg):
+    raise ValueError(f"{path}: {msg}")
+
+
+def _check(path, mesh, dim):
+    pts = np.asarray(mesh.points, dtype=float)
+    if pts.ndim != 2 or len(pts) == 0:
+        _fail(path, "holds no points")
+    if not np.all(np.isfinite(pts)):
+        _fail(path, "has points that are not finite numbers")
+    if dim == 3 and pts.shape[1] != 3:
+        _fail(path, f"has {pts.shape[1]}D points; domain.dim = 3 needs a 3D surface")
+    if dim == 2:
+        if pts.shape[1] == 3:
+            scale = max(float(np.max(np.abs(pts[:, :2]))), 1e-300)
+            if np.max(np.abs(pts[:, 2])) > 1e-12 * scale:
+                _fail(path, "has points off the plane z = 0; domain.dim = 2 needs a polyline in that plane")
+            pts = pts[:, :2]
+        elif pts.shape[1] != 2:
+            _fail(path, f"has {pts.shape[1]}D points; domain.dim = 2 needs a polyline in the plane")
+    wanted = _LINE_TYPES if dim == 2 else _SURFACE_TYPES
+    blocks = [(k, b) for k, b in enumerate(mesh.cells) if b.type in wanted]
+    if not blocks:
+        found = ", ".join(sorted({b.type for b in mesh.cells})) or "none"
+        what = "line cells (a closed polyline)" if dim == 2 else "triangles or quads (a closed surface)"
+        _fail(path, f"has no {what} for domain.dim = {dim}; cell types found: {found}")
+    tag_name = next((n for n in TAG_ARRAYS if n in mesh.cell_data), None)
+    cells, tags = [], []
+    for k, b in blocks:
+        c = np.asarray(b.data, dtype=np.int64)
+        t = (np.asarray(mesh.cell_data[tag_name][k]).reshape(-1) if tag_name else np.zeros(len(c), np.int64))
+        if b.type == "quad":             # two triangles each (0 1 2, 0 2 3)
+            c = np.concatenate([c[:, [0, 1, 2]], c[:, [0, 2, 3]]])
+            t = np.concatenate([t, t])
+        cells.append(c)
+        tags.append(t)
+    cells, tags = np.concatenate(cells), np.concatenate(tags)
+    if tag_name and (not np.all(np.isfinite(tags)) or np.any(tags != np.round(tags))):
+        _fail(path, f"cell array {tag_name!r} (the part tags) must hold integers")
+    tags = tags.astype(np.int64)
+    # STL files store each facet's own vertices: merge equal points so that facets share edges.
+    pts, inverse = np.unique(pts, axis=0, return_inverse=True)
+    cells = inverse.reshape(-1)[cells]
+    repeated = np.zeros(len(cells), dtype=bool)
+    for a in range(cells.shape[1]):
+        for b in range(a + 1, cells.shape[1]):
+            repeated |= cells[:, a] == cells[:, b]
+    cells, tags = cells[~repeated], tags[~repeated]
+    if not len(cells):
+        _fail(path, "has only degenerate cells")
+    parts, part = _parts(mesh, tag_name, tags, dim)
+    if dim == 2:
+        cells, loops = _closed_loops(path, pts, cells)
+        return Surface(path, pts, cells, part, parts, loops)
+    cells, part = _closed_surface(path, pts, cells, part)
+    return Surface(path, pts, cells, part, parts, ())
+
+
+def _parts(mesh, tag_name, tags, dim):
+    if tag_name is None:
+        return ("wall",), np.zeros(len(tags), np.int64)
+    values, part = np.unique(tags, return_inverse=True)
+    names = {}
+    for name, data in (mesh.field_data or {}).items():
+        data = np.asarray(data).reshape(-1)
+        if len(data) >= 1 and (len(data) < 2 or int(data[1]) == dim - 1):
+            names.setdefault(int(data[0]), str(name))
+    return tuple(names.get(int(v), f"part{int(v)}") for v in values), part.astype(np.int64)
+
+
+def _closed_loops(path, pts, seg):
+    """Check that the segments form closed loops; orient every loop by its nesting depth."""
+    degree = np.bincount(seg.ravel(), minlength=len(pts))
+    used = degree > 0
+    if np.any(degree[used] == 1):
+        ends = np.flatnonzero(degree == 1)
+        _fail(path, f"is not closed: {len(ends)} open end(s) of the polyline, e.g. at "
+              f"{tuple(np.round(pts[ends[0]], 6).tolist())}")
+    if np.any(degree > 2):
+        v = np.flatnonzero(degree > 2)
+        _fail(path, f"is not a simple closed polyline: {len(v)} point(s) where more than two segments "
+              f"meet, e.g. at {tuple(np.round(pts[v[0]], 6).tolist())}")
+    # Walk the loops (a loop over the mesh's segments, not over particles): at each vertex, the
+    # two segments through it.
+    inc = np.argsort(seg.ravel(), kind="stable") // 2           # segments by vertex, two each
+    first = np.searchsorted(np.sort(seg.ravel()), np.arange(len(pts)))
+    seen = np.zeros(len(seg), dtype=bool)
+    loops, out = [], seg.copy()
+    for s0 in range(len(seg)):
+        if seen[s0]:
+            continue
+        order, s, v = [], s0, seg[s0, 1]
+        out[s0] = seg[s0]
+        while not seen[s]:
+            seen[s] = True
+            order.append(s)
+            a, b = inc[first[v]], inc[first[v] + 1]
+            nxt = b if a == s else a
+            if seen[nxt]:
+                break
+            w = seg[nxt, 1] if seg[nxt, 0] == v else seg[nxt, 0]
+            out[nxt] = (v, w)
+            s, v = nxt, w
+        loops.append(np.array(order, dtype=np.int64))
+    seg = out
+    # Even nesting depth: counter-clockwise (inside on the left); odd (a hole): clockwise.
+    flip = []
+    for k, loop in enumerate(loops):
+        p = pts[seg[loop, 0]]
+        area = 0.5 * np.sum(p[:, 0] * np.roll(p[:, 1], -1) - np.roll(p[:, 0], -1) * p[:, 1])
+        if abs(area) <= 1e-14 * float(np.max(np.ptp(pts, axis=0))) ** 2:
+            _fail(path, "has a loop that encloses no area")
+        depth = sum(_in_polygon(pts[seg[other, 0]], p[:1])[0] for j, other in enumerate(loops) if j != k)
+        flip.append((area > 0) == bool(depth % 2))
+    for loop, f in zip(loops, flip):
+        if f:
+            seg[loop] = seg[loop][:, ::-1]
+            loop[:] = loop[::-1]
+    return seg, tuple(loops)
+
+
+def _in_polygon(poly, x):
+    """Even-odd test of the points ``x`` against the closed polygon ``poly`` (vertices in order)."""
+    a, b = poly, np.roll(poly, -1, axis=0)
+    yx, yy = x[:, None, 0], x[:, None, 1]
+    crosses = (a[None, :, 1] > yy) != (b[None, :, 1] > yy)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        xc = a[None, :, 0] + (yy - a[None, :, 1]) * (b[None, :, 0] - a[None, :, 0]) / (b[None, :, 1] - a[None, :, 1])
+    return np.sum(crosses & (yx < xc), axis=1) % 2 == 1
+
+
+def _edges(tri):
+    """Undirected edges of the triangles: (unique pairs, edge of each (triangle, local edge), counts)."""
+    directed = np.stack([tri, np.roll(tri, -1, axis=1)], axis=2).reshape(-1, 2)   # a->b, b->c, c->a
+    key = np.sort(directed, axis=1)
+    pairs, inverse, counts = np.unique(key, axis=0, return_inverse=True, return_counts=True)
+    return directed, pairs, inverse.reshape(len(tri), 3), counts
+
+
+def _closed_surface(path, pts, tri, part):
+    directed, pairs, _, counts = _edges(tri)
+    if np.any(counts == 1):
+        e = pairs[counts == 1]
+        _fail(path, f"is not closed: {len(e)} edge(s) belong to one facet only (a hole), e.g. at "
+              f"{tuple(np.round(pts[e[0, 0]], 6).tolist())}")
+    if np.any(counts > 2):
+        e = pairs[counts > 2]
+        _fail(path, f"is not manifold: {len(e)} edge(s) shared by more than two facets, e.g. at "
+              f"{tuple(np.round(pts[e[0, 0]], 6).tolist())}")
+    if len(np.unique(directed, axis=0)) != len(directed):
+        tri, part = _reoriented(path, pts, tri, part)
+    a, b, c = pts[tri[:, 0]], pts[tri[:, 1]], pts[tri[:, 2]]
+    volume = float(np.sum(np.einsum("na,na->n", a, np.cross(b, c)))) / 6.0
+    if abs(volume) <= 1e-14 * float(np.max(np.ptp(pts, axis=0))) ** 3:
+        _fail(path, "encloses no volume")
+    if volume < 0:
+        tri = tri[:, ::-1].copy()
+    area = _norm(np.cross(b - a, c - a))
+    if np.any(area <= 1e-14 * float(np.max(area))):
+        _fail(path, f"has {int(np.sum(area <= 1e-14 * float(np.max(area))))} facet(s) of zero area")
+    return tri, part
+
+
+def _reoriented(path, pts, tri, part):
+    """Consistent, outward facet orientation by VTK (vtkPolyDataNormals), cell order kept."""
+    import pyvista as pv
+    faces = np.hstack([np.full((len(tri), 1), 3), tri]).ravel()
+    poly = pv.PolyData(pts, faces)
+    poly.cell_data["_id"] = np.arange(len(tri))
+    fixed = poly.compute_normals(cell_normals=False, point_normals=False, consistent_normals=True,
+                                 auto_orient_normals=True, split_vertices=False, non_manifold_traversal=False)
+    ids = np.asarray(fixed.cell_data["_id"])
+    new = np.asarray(fixed.faces).reshape(-1, 4)[:, 1:].astype(np.int64)
+    if len(ids) != len(tri) or not np.array_equal(np.sort(ids), np.arange(len(tri))):
+        _fail(path, "could not be oriented consistently")
+    out = np.empty_like(tri)
+    out[ids] = new
+    directed, _, _, _ = _edges(out)
+    if len(np.unique(directed, axis=0)) != len(directed):
+        _fail(path, "is not orientable (its facets cannot be oriented consistently)")
+    return out, part
+
+
+# --------------------------------------------------------------------------------------------
+# Exact closest points on facets, vectorised over (point, facet) pairs
+# --------------------------------------------------------------------------------------------
+
+
+def _dot(u, v):
+    s = u[..., 0] * v[..., 0]
+    for a in range(1, u.shape[-1]):
+        s = s + u[..., a] * v[..., a]
+    return s
+
+
+def _closest_on_segments(p, a, b):
+    """Feet on segments ab and the feature: 0 the segment, 1 vertex a, 2 vertex b."""
+    ab = b - a
+    t = _dot(p - a, ab) / _dot(ab, ab)
+    feature = np.where(t <= 0, 1, np.where(t >= 1, 2, 0))
+    t = np.clip(t, 0.0, 1.0)
+    return a + t[:, None] * ab, feature
+
+
+def _closest_on_triangles(p, a, b, c):
+    """Feet on triangles abc (Ericson, Real-Time Collision Detection 5.1.5) and the feature:
+    0 the face, 1/2/3 vertex a/b/c, 4/5/6 edge ab/bc/ca."""
+    ab, ac, ap = b - a, c - a, p - a
+    d1, d2 = _dot(ab, ap), _dot(ac, ap)
+    bp = p - b
+    d3, d4 = _dot(ab, bp), _dot(ac, bp)
+    cp = p - c
+    d5, d6 = _dot(ab, cp), _dot(ac, cp)
+    vc = d1 * d4 - d3 * d2
+    vb = d5 * d2 - d1 * d6
+    va = d3 * d6 - d5 * d4
+    with np.errstate(divide="ignore", invalid="ignore"):
+        v_ab = d1 / (d1 - d3)
+        w_ac = d2 / (d2 - d6)
+        w_bc = (d4 - d3) / ((d4 - d3) + (d5 - d6))
+        denom = 1.0 / (va + vb + vc)
+    conds = [(d1 <= 0) & (d2 <= 0), (d3 >= 0) & (d4 <= d3), (vc <= 0) & (d1 >= 0) & (d3 <= 0),
+             (d6 >= 0) & (d5 <= d6), (vb <= 0) & (d2 >= 0) & (d6 <= 0),
+             (va <= 0) & ((d4 - d3) >= 0) & ((d5 - d6) >= 0)]
+    feature = np.select(conds, [1, 2, 4, 3, 6, 5], default=0)
+    # Barycentric weights (of b and c) of the foot, per feature.
+    v = np.select(conds, [0.0, 1.0, v_ab, 0.0, 0.0, 1.0 - w_bc], default=vb * denom)
+    w = np.select(conds, [0.0, 0.0, 0.0, 1.0, w_ac, w_bc], default=vc * denom)
+    return a + v[:, None] * ab + w[:, None] * ac, feature
+
+
+class _Facets:
+    """The facets of a surface with their pseudonormals and a k-d tree over their centres."""
+
+    def __init__(self, surface):
+        from scipy.spatial import cKDTree
+        P, C = surface.points, surface.cells
+        self.dim = surface.dim
+        self.corners = [P[C[:, k]] for k in range(C.shape[1])]
+        self.centre = sum(self.corners) / len(self.corners)
+        self.reach = float(max(_norm(c - self.centre).max() for c in self.corners))
+        self.tree = cKDTree(self.centre)
+        self.part = surface.part
+        if self.dim == 2:
+            a, b = self.corners
+            t = b - a
+            n = np.stack([t[:, 1], -t[:, 0]], axis=1)            # outward for counter-clockwise loops
+            self.face_normal = n / _norm(n)[:, None]
+            self.lengths = _norm(t)
+            vn = np.zeros_like(P)
+            np.add.at(vn, C[:, 0], self.face_normal)
+            np.add.at(vn, C[:, 1], self.face_normal)
+            # feature 1/2 -> vertex a/b of the segment
+            self.feature_normal = [self.face_normal, _unit(vn)[C[:, 0]], _unit(vn)[C[:, 1]]]
+        else:
+            a, b, c = self.corners
+            n = np.cross(b - a, c - a)
+            self.areas = 0.5 * _norm(n)
+            self.face_normal = n / _norm(n)[:, None]
+            # Angle-weighted vertex pseudonormals, and edge pseudonormals (the two faces' sum).
+            vn = np.zeros_like(P)
+            for k in range(3):
+                u = self.corners[(k + 1) % 3] - self.corners[k]
+                w = self.corners[(k + 2) % 3] - self.corners[k]
+                angle = np.arctan2(_norm(np.cross(u, w)), _dot(u, w))
+                np.add.at(vn, C[:, k], angle[:, None] * self.face_normal)
+            _, pairs, edge_of, _ = _edges(C)
+            en = np.zeros((len(pairs), 3))
+            for k in range(3):
+                np.add.at(en, edge_of[:, k], self.face_normal)
+            vn, en = _unit(vn), _unit(en)
+            self.feature_normal = [self.face_normal, vn[C[:, 0]], vn[C[:, 1]], vn[C[:, 2]],
+                                   en[edge_of[:, 0]], en[edge_of[:, 1]], en[edge_of[:, 2]]]
+        self.count = len(C)
+
+    def nearest(self, x):
+        """Closest facet, foot, distance and pseudonormal of every point (exact).
+
+        The facet with the nearest centre (k-d tree) gives an upper bound ``u`` of the
+        distance; a facet closer than ``u`` has its centre within ``u + reach`` (``reach``: the
+        largest centre-to-corner distance of a facet), so a ball query of that radius holds the
+        closest facet, and the exact point-facet distances pick it.  Ties: the lowest facet
+        index.
+        """
+        n = len(x)
+        _, first = self.tree.query(x, k=1)
+        _, upper, _ = self._pairs(x, first)
+        facet = np.empty(n, np.int64)
+        foot = np.empty((n, self.dim))
+        dist = np.empty(n)
+        feature = np.empty(n, np.int64)
+        block = max(1, _PAIRS // 128)
+        for s in range(0, n, block):
+            idx = np.arange(s, min(s + block, n))
+            lists = self.tree.query_ball_point(x[idx], upper[idx] + self.reach * (1 + 1e-12))
+            counts = np.fromiter((len(c) for c in lists), np.int64, len(idx))
+            cand = np.concatenate(lists).astype(np.int64)
+            owner = np.repeat(np.arange(len(idx)), counts)
+            f, ft, d, fe = self._best(x[idx], owner, cand, counts)
+            facet[idx], foot[idx], dist[idx], feature[idx] = f, ft, d, fe
+        pn = np.empty((n, self.dim))
+        for code, normals in enumerate(self.feature_normal):
+            m = feature == code
+            pn[m] = normals[facet[m]]
+        return facet, foot, dist, pn
+
+    def _best(self, x, owner, cand, counts):
+        """Per point, the closest of its candidate facets (``owner``-sorted pairs, ``counts``
+        per point, every point at least one): lowest distance, then lowest facet index."""
+        ft, d, fe = self._pairs(x[owner], cand)
+        start = np.r_[0, np.cumsum(counts)[:-1]]
+        dmin = np.minimum.reduceat(d, start)
+        tied = d == dmin[owner]
+        fmin = np.minimum.reduceat(np.where(tied, cand, np.iinfo(np.int64).max), start)
+        pick = np.flatnonzero(tied & (cand == fmin[owner]))       # one pair per point
+        return cand[pick], ft[pick], d[pick], fe[pick]
+
+    def _pairs(self, p, f):
+        """Feet, distances and features of points ``p`` on facets ``f`` (one pair each)."""
+        corners = [c[f] for c in self.corners]
+        if self.dim == 2:
+            foot, feature = _closest_on_segments(p, *corners)
+        else:
+            foot, feature = _closest_on_triangles(p, *corners)
+        return foot, _norm(p - foot), feature
+
+
+def _unit(v):
+    return v / np.maximum(_norm(v), 1e-300)[:, None]
+
+
+# --------------------------------------------------------------------------------------------
+# The shape
+# --------------------------------------------------------------------------------------------
+
+
+class MeshShape(Domain):
+    """The region enclosed by the closed surface (3D) or polylines (2D) of ``domain.file``.
+
+    Parts: the mesh's tags (see the module notes), else one part ``wall``.  ``measure`` and
+    ``boundary_measure`` are those of the faceted surface, exactly (enclosed volume by the
+    divergence theorem, sum of facet areas or lengths).
+    """
+
+    shape = "mesh"
+    dims = (2, 3)
+    reads_file = True
+    doc = "the region enclosed by the closed surface (3D) or polyline (2D) in domain.file; parts from its tags, else wall"
+
+    def __init__(self, lo, hi, file):
+        super().__init__(lo, hi)
+        self.surface = read_surface(file, self.dim)
+        b = self.surface.bounds
+        slack = REL_TOL * self._scale
+        if np.any(b[:, 0] < self.lo - slack) or np.any(b[:, 1] > self.hi + slack):
+            raise ValueError(f"domain.box {self.box.tolist()} does not contain the mesh {file} "
+                             f"(its bounds are {np.round(b, 12).tolist()})")
+        self.parts = self.surface.parts
+        self._facets = _Facets(self.surface)
+        self._implicit = None          # VTK's distance function, built on the first 3D query
+        # Closest-point decisions on the surface itself: a few ulps of the coordinates.
+        self._on_surface = 64 * np.finfo(float).eps * self._scale
+        P, C = self.surface.points, self.surface.cells
+        if self.dim == 2:
+            a, b = P[C[:, 0]], P[C[:, 1]]
+            self.measure = 0.5 * float(np.sum(a[:, 0] * b[:, 1] - b[:, 0] * a[:, 1]))
+            self.boundary_measure = float(np.sum(self._facets.lengths))
+        else:
+            a, b, c = P[C[:, 0]], P[C[:, 1]], P[C[:, 2]]
+            self.measure = float(np.sum(_dot(a, np.cross(b, c)))) / 6.0
+            self.boundary_measure = float(np.sum(self._facets.areas))
+
+    def __repr__(self):
+        return f"<Domain mesh {self.surface.path} {self.box.tolist()}>"
+
+    def _query(self, x):
+        """Facet, foot, signed distance and outward normal, in chunks."""
+        x = self._points(x)
+        n = len(x)
+        facet, foot, sd, normal = np.empty(n, np.int64), np.empty_like(x), np.empty(n), np.empty_like(x)
+        for c in range(0, n, _CHUNK):
+            xc = x[c:c + _CHUNK]
+            f, ft, d, pn = self._facets.nearest(xc)
+            v = xc - ft
+            outside = _dot(v, pn) > 0
+            on = d <= self._on_surface
+            sd[c:c + _CHUNK] = np.where(on, 0.0, np.where(outside, d, -d))
+            # Outward: from the foot to an outside point, from an inside point to its foot.
+            direction = np.where(outside[:, None], v, -v) / np.where(on, 1.0, d)[:, None]
+            normal[c:c + _CHUNK] = np.where(on[:, None], pn, direction)
+            facet[c:c + _CHUNK], foot[c:c + _CHUNK] = f, ft
+        return facet, foot, sd, normal
+
+    def sdf(self, x):
+        """Exact signed distance: VTK's ``vtkImplicitPolyDataDistance`` in 3D (C++, vectorised,
+        pseudonormal sign), the facet search of :meth:`closest` in 2D."""
+        if self.dim == 2:
+            return self._query(x)[2]
+        x = self._points(x)
+        out = np.empty(len(x))
+        for c in range(0, len(x), _CHUNK):
+            out[c:c + _CHUNK] = self._vtk_distance(x[c:c + _CHUNK])
+        return np.where(np.abs(out) <= self._on_surface, 0.0, out)
+
+    def _vtk_distance(self, x):
+        from vtkmodules.util.numpy_support import numpy_to_vtk, vtk_to_numpy
+        from vtkmodules.vtkCommonCore import vtkDoubleArray
+        if self._implicit is None:
+            import pyvista as pv
+            from vtkmodules.vtkFiltersCore import vtkImplicitPolyDataDistance
+            C = self.surface.cells
+            self._poly = pv.PolyData(self.surface.points, np.hstack([np.full((len(C), 1), 3), C]).ravel())
+            self._implicit = vtkImplicitPolyDataDistance()
+            self._implicit.SetInput(self._poly)
+        out = vtkDoubleArray()
+        self._implicit.FunctionValue(numpy_to_vtk(np.ascontiguousarray(x), deep=True), out)
+        return vtk_to_numpy(out).astype(float, copy=True)
+
+    def closest(self, x):
+        facet, foot, _, normal = self._query(x)
+        return foot, normal, self.surface.part[facet]
+
+    def wall_points(self, dx):
+        """Points on the surface at spacing about ``h = prod(dx) ** (1/dim)``.
+
+        2D: along each loop, ``N = max(3, round(length / h))`` points at equal arc-length
+        steps, at the middle of each step, weight ``length / N``.  3D: the facets are sampled
+        at sub-triangle centroids finer than ``h / 2``, the samples are grouped by the cells of
+        a grid of side ``h`` (anchored at ``domain.box``'s ``lo``), each group becomes one point
+        (its area-weighted centroid moved onto the surface by :meth:`closest`) whose weight is
+        the group's area.  Order: loops in file order (2D), grid cells lexicographically, first
+        axis fastest (3D).  Normals and parts: those of :meth:`closest` at the points.
+        """
+        h = float(np.prod(_per_axis(dx, self.dim, "dx")) ** (1.0 / self.dim))
+        if self.dim == 2:
+            x, w = self._loop_points(h)
+        else:
+            x, w = self._grouped_samples(h)
+        _, normal, part = self.closest(x)
+        return x, normal, part, w
+
+    def _loop_points(self, h):
+        P, C = self.surface.points, self.surface.cells
+        xs, ws = [], []
+        for loop in self.surface.loops:
+            length = self._facets.lengths[loop]
+            total = float(np.sum(length))
+            N = max(3, int(round(total / h)))
+            s = (np.arange(N) + 0.5) * (total / N)
+            ends = np.cumsum(length)
+            k = np.minimum(np.searchsorted(ends, s, side="right"), len(loop) - 1)
+            t = (s - (ends[k] - length[k])) / length[k]
+            a, b = P[C[loop[k], 0]], P[C[loop[k], 1]]
+            xs.append(a + t[:, None] * (b - a))
+            ws.append(np.full(N, total / N))
+        return np.concatenate(xs), np.concatenate(ws)
+
+    def _grouped_samples(self, h):
+        F = self._facets
+        a, b, c = F.corners
+        longest = np.maximum(np.maximum(_norm(b - a), _norm(c - b)), _norm(a - c))
+        m = np.maximum(1, np.ceil(2.0 * longest / h)).astype(np.int64)
+        pts, area = [], []
+        for mm in np.unique(m):
+            sel = np.flatnonzero(m == mm)
+            i, j = np.meshgrid(np.arange(mm), np.arange(mm), indexing="ij")
+            up = (i + j <= mm - 1)
+            down = (i + j <= mm - 2)
+            bary = np.concatenate([np.stack([i[up] + 1 / 3, j[up] + 1 / 3], 1),
+                                   np.stack([i[down] + 2 / 3, j[down] + 2 / 3], 1)]) / mm     # (s, 2)
+            ab, ac = (b - a)[sel], (c - a)[sel]
+            p = a[sel, None, :] + bary[None, :, 0, None] * ab[:, None, :] + bary[None, :, 1, None] * ac[:, None, :]
+            pts.append(p.reshape(-1, 3))
+            area.append(np.repeat(F.areas[sel] / mm ** 2, len(bary)))
+        pts, area = np.concatenate(pts), np.concatenate(area)
+        cell = np.floor((pts - self.lo) / h).astype(np.int64)
+        cell -= cell.min(axis=0)
+        ext = cell.max(axis=0) + 1
+        key = cell[:, 0] + ext[0] * (cell[:, 1] + ext[1] * cell[:, 2])
+        groups, inverse = np.unique(key, return_inverse=True)
+        weight = np.bincount(inverse, weights=area, minlength=len(groups))
+        centroid = np.stack([np.bincount(inverse, weights=area * pts[:, k], minlength=len(groups))
+                             for k in range(3)], axis=1) / weight[:, None]
+        foot, _, _ = self.closest(centroid)
+        return foot, weight
+
