@@ -116,12 +116,39 @@ def read_surface(path, dim):
 
 @functools.lru_cache(maxsize=8)
 def _read_cached(path, dim, mtime_ns, size):
+    mesh, why = _read_meshio(path)
+    if mesh is None:
+        mesh = _read_vtk(path)
+    if mesh is None:
+        raise ValueError(f"{path}: cannot read it as a mesh ({why})")
+    return _check(path, mesh, dim)
+
+
+def _read_meshio(path):
+    """``(meshio.Mesh, None)`` or ``(None, why)``; meshio's own printing is kept off the console
+    (it prints and exits on an unknown format, on every rank)."""
+    import contextlib
+    import io
     import meshio
     try:
-        mesh = meshio.read(path)
-    except Exception as exc:  # noqa: BLE001 - meshio raises anything from a bad file
-        raise ValueError(f"{path}: cannot read it as a mesh ({type(exc).__name__}: {exc})") from None
-    return _check(path, mesh, dim)
+        with contextlib.redirect_stdout(io.StringIO()), contextlib.redirect_stderr(io.StringIO()):
+            return meshio.read(path), None
+    except (Exception, SystemExit) as exc:  # noqa: BLE001 - meshio raises anything from a bad file
+        return None, f"{type(exc).__name__}: {exc}" if not isinstance(exc, SystemExit) else "unknown format"
+
+
+def _read_vtk(path):
+    """VTK's readers through pyvista, for what meshio does not read (VTK legacy POLYDATA, .vtp):
+    polygons and polylines split into triangles and segments (``vtkTriangleFilter``), as a
+    ``meshio.Mesh`` with the cell arrays; None if VTK cannot read it either."""
+    try:
+        import pyvista as pv
+        data = pv.read(path)
+        if not isinstance(data, pv.PolyData):
+            data = data.extract_surface()
+        return pv.to_meshio(data.triangulate().cast_to_unstructured_grid())
+    except Exception:  # noqa: BLE001 - not a file VTK reads either
+        return None
 
 
 def _fail(path, msg):

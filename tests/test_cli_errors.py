@@ -151,6 +151,34 @@ def _users_directory(name, study=False):
     return make
 
 
+def _mesh(name):
+    """Setup: write a mesh file ``name`` into the run's directory (scripts/make_mesh.py makes it):
+    ``circle.vtk`` a closed 64-segment polyline, ``open.vtk`` the same without one segment,
+    ``sphere.stl`` a closed sphere, ``open.stl`` without one facet, ``garbage.stl`` not a mesh."""
+    def make(tmp):
+        import meshio
+        sys.path.insert(0, os.path.join(ROOT, "scripts"))
+        import make_mesh
+        path = str(tmp / name)
+        if name == "garbage.stl":
+            (tmp / name).write_text("solid this is not\n  facet normal nonsense\n")
+        elif name.endswith(".vtk"):
+            make_mesh.circle_polyline(path, segments=64)
+            if name.startswith("open"):
+                m = meshio.read(path)
+                meshio.write(path, meshio.Mesh(m.points, [("line", m.cells[0].data[1:])]))
+        else:
+            make_mesh.sphere_surface(path, resolution=12)
+            if name.startswith("open"):
+                m = meshio.read(path)
+                meshio.write(path, meshio.Mesh(m.points, [("triangle", m.cells[0].data[1:])]))
+    return make
+
+
+MESH2 = {"domain.shape": "mesh", "domain.file": "open.vtk"}
+MESH3 = {"domain.dim": 3, "domain.shape": "mesh", "domain.box": DELETE, "particles.n": [8, 8, 8]}
+
+
 PWNED = "__import__('os').system('touch PWNED')"
 
 BAD = [
@@ -296,6 +324,34 @@ BAD = [
     # `check` is validated the same way
     Spec("check-bad-case", {"sph.h_over_dx": 5.0}, command="check", out=None,
          expect=["sph.h_over_dx: must be <= 4"]),
+    # surface meshes (domain.shape = "mesh"): the file and the problem named, before any particle
+    Spec("mesh-polyline-not-closed", MESH2, setup=_mesh("open.vtk"),
+         expect=["domain.file: {tmp}/open.vtk: is not closed: 2 open end(s) of the polyline"]),
+    Spec("mesh-polyline-not-closed-1-rank", MESH2, setup=_mesh("open.vtk"), ranks=1,
+         expect=["domain.file: {tmp}/open.vtk: is not closed"]),
+    Spec("mesh-polyline-not-closed-3-ranks", MESH2, setup=_mesh("open.vtk"), ranks=3,
+         expect=["domain.file: {tmp}/open.vtk: is not closed"]),
+    Spec("check-mesh-not-closed", MESH2, setup=_mesh("open.vtk"), command="check", out=None,
+         expect=["domain.file: {tmp}/open.vtk: is not closed"]),
+    Spec("mesh-surface-not-closed", {**MESH3, "domain.file": "open.stl"}, setup=_mesh("open.stl"),
+         expect=["domain.file: {tmp}/open.stl: is not closed: 3 edge(s) belong to one facet only (a hole)"]),
+    Spec("mesh-file-missing", {**MESH2, "domain.file": "nowhere.stl"},
+         expect=["domain.file: {tmp}/nowhere.stl: no such mesh file"]),
+    Spec("mesh-file-unreadable", {**MESH2, "domain.file": "garbage.stl"}, setup=_mesh("garbage.stl"),
+         expect=["domain.file: {tmp}/garbage.stl: cannot read it as a mesh"]),
+    Spec("mesh-wrong-dimension", {**MESH2, "domain.file": "sphere.stl"}, setup=_mesh("sphere.stl"),
+         expect=["domain.file: {tmp}/sphere.stl: has points off the plane z = 0"]),
+    Spec("mesh-polyline-in-3d", {**MESH3, "domain.file": "circle.vtk"}, setup=_mesh("circle.vtk"),
+         expect=["domain.file: {tmp}/circle.vtk: has no triangles or quads (a closed surface) for domain.dim = 3"]),
+    Spec("mesh-without-file", {"domain.shape": "mesh"}, expect=['domain.file: is required with domain.shape = "mesh"']),
+    Spec("mesh-file-without-mesh-shape", {"domain.file": "circle.vtk"}, setup=_mesh("circle.vtk"),
+         expect=['domain.file: is read only with domain.shape = "mesh"']),
+    Spec("mesh-outside-box", {**MESH2, "domain.file": "circle.vtk", "domain.box": [[0.0, 0.5], [0.0, 1.0]]},
+         setup=_mesh("circle.vtk"), expect=["domain.box: must contain the mesh {tmp}/circle.vtk"]),
+    Spec("mesh-condition-unknown-part", {**MESH2, "domain.file": "circle.vtk",
+                                         "boundary.conditions": {"wal": {"type": "neumann"}}},
+         setup=_mesh("circle.vtk"),
+         expect=["boundary.conditions.wal: unknown boundary part (did you mean 'wall'?); the parts of a mesh in 2D are: wall"]),
 ]
 
 GOOD = Spec("good-run", status=0)
