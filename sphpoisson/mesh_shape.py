@@ -44,7 +44,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .domain import _CHUNK, REL_TOL, Domain, _norm, _per_axis
+from .domain import _CHUNK, DUMMY_TOL, REL_TOL, Domain, _norm, _per_axis
 
 #: Integer cell arrays read as part tags, in this order of preference.
 TAG_ARRAYS = ("gmsh:physical", "part")
@@ -55,6 +55,10 @@ _LINE_TYPES = ("line",)
 # bound proves the closest one is among them), and the most point-facet pairs held at once.
 _FIRST_CANDIDATES = 8
 _PAIRS = 1 << 21
+# The coarse grid of exact signed distances that decides the inside of points far from the
+# surface (cells on the longest side), and the number of points an inside test needs to build it.
+_SIGN_GRID = 32
+_SIGN_GRID_MIN_POINTS = 1 << 15
 
 
 @dataclass(frozen=True)
@@ -355,15 +359,18 @@ def _closest_on_segments(p, a, b):
     return a + t[:, None] * ab, feature
 
 
-def _closest_on_triangles(p, a, b, c):
-    """Feet on triangles abc (Ericson, Real-Time Collision Detection 5.1.5) and the feature:
-    0 the face, 1/2/3 vertex a/b/c, 4/5/6 edge ab/bc/ca."""
-    ab, ac, ap = b - a, c - a, p - a
+def _closest_on_triangles(p, a, ab, ac, aa, ad, dd):
+    """Feet on triangles (Ericson, Real-Time Collision Detection 5.1.5) and the feature: 0 the
+    face, 1/2/3 vertex a/b/c, 4/5/6 edge ab/bc/ca.
+
+    A triangle is its corner ``a``, edges ``ab = b - a``, ``ac = c - a`` and their products
+    ``aa = ab.ab``, ``ad = ab.ac``, ``dd = ac.ac`` (per facet, computed once): Ericson's six
+    dot products are then ``d1 = ab.ap``, ``d2 = ac.ap`` and differences of these.
+    """
+    ap = p - a
     d1, d2 = _dot(ab, ap), _dot(ac, ap)
-    bp = p - b
-    d3, d4 = _dot(ab, bp), _dot(ac, bp)
-    cp = p - c
-    d5, d6 = _dot(ab, cp), _dot(ac, cp)
+    d3, d4 = d1 - aa, d2 - ad            # ab.(p - b), ac.(p - b)
+    d5, d6 = d1 - ad, d2 - dd            # ab.(p - c), ac.(p - c)
     vc = d1 * d4 - d3 * d2
     vb = d5 * d2 - d1 * d6
     va = d3 * d6 - d5 * d4
@@ -407,7 +414,9 @@ class _Facets:
             self.feature_normal = [self.face_normal, _unit(vn)[C[:, 0]], _unit(vn)[C[:, 1]]]
         else:
             a, b, c = self.corners
-            n = np.cross(b - a, c - a)
+            ab, ac = b - a, c - a
+            self._edge_data = (ab, ac, _dot(ab, ab), _dot(ab, ac), _dot(ac, ac))
+            n = np.cross(ab, ac)
             self.areas = 0.5 * _norm(n)
             self.face_normal = n / _norm(n)[:, None]
             # Angle-weighted vertex pseudonormals, and edge pseudonormals (the two faces' sum).
@@ -446,7 +455,7 @@ class _Facets:
         for s in range(0, n, block):
             idx = np.arange(s, min(s + block, n))
             lists = self.tree.query_ball_point(x[idx], upper[idx] + self.reach * (1 + 1e-12))
-            counts = np.fromiter((len(c) for c in lists), np.int64, len(idx))
+            counts = np.fromiter(map(len, lists), np.int64, len(idx))
             cand = np.concatenate(lists).astype(np.int64)
             owner = np.repeat(np.arange(len(idx)), counts)
             f, ft, d, fe = self._best(x[idx], owner, cand, counts)
@@ -470,11 +479,10 @@ class _Facets:
 
     def _pairs(self, p, f):
         """Feet, distances and features of points ``p`` on facets ``f`` (one pair each)."""
-        corners = [c[f] for c in self.corners]
         if self.dim == 2:
-            foot, feature = _closest_on_segments(p, *corners)
+            foot, feature = _closest_on_segments(p, self.corners[0][f], self.corners[1][f])
         else:
-            foot, feature = _closest_on_triangles(p, *corners)
+            foot, feature = _closest_on_triangles(p, self.corners[0][f], *(q[f] for q in self._edge_data))
         return foot, _norm(p - foot), feature
 
 
@@ -511,6 +519,7 @@ class MeshShape(Domain):
         self.parts = self.surface.parts
         self._facets = _Facets(self.surface)
         self._implicit = None          # VTK's distance function, built on the first 3D query
+        self._sign_grid = None         # exact distances on a coarse grid, built for large inside tests
         # Closest-point decisions on the surface itself: a few ulps of the coordinates.
         self._on_surface = 64 * np.finfo(float).eps * self._scale
         P, C = self.surface.points, self.surface.cells
@@ -568,6 +577,45 @@ class MeshShape(Domain):
         out = vtkDoubleArray()
         self._implicit.FunctionValue(numpy_to_vtk(np.ascontiguousarray(x), deep=True), out)
         return vtk_to_numpy(out).astype(float, copy=True)
+
+    def inside(self, x):
+        """``sdf(x) < 0``, exactly; far from the surface decided without a distance query.
+
+        For many points (at least ``_SIGN_GRID_MIN_POINTS``) a grid of exact signed distances
+        (``_SIGN_GRID`` cells on the box's longest side, built once) decides them first: a point
+        closer to its nearest node ``q`` than ``|sdf(q)|`` lies in a ball free of the surface
+        around ``q``, so it has ``q``'s sign.  The others get the exact ``sdf``.
+        """
+        x = self._points(x)
+        if self.dim == 2 or len(x) < _SIGN_GRID_MIN_POINTS:
+            return self.sdf(x) < 0
+        if self._sign_grid is None:
+            g = float(np.max(self.hi - self.lo)) / _SIGN_GRID
+            lo = self.lo - g
+            shape = np.ceil((self.hi + g - lo) / g).astype(np.int64) + 1
+            axes = [lo[a] + g * np.arange(shape[a]) for a in range(3)]
+            nodes = np.stack(np.meshgrid(*axes, indexing="ij"), axis=-1).reshape(-1, 3)
+            self._sign_grid = (lo, g, shape, self.sdf(nodes).reshape(tuple(shape)))
+        lo, g, shape, node_sdf = self._sign_grid
+        k = np.clip(np.rint((x - lo) / g).astype(np.int64), 0, shape - 1)
+        q = node_sdf[k[:, 0], k[:, 1], k[:, 2]]
+        decided = _norm(x - (lo + g * k)) < np.abs(q)
+        out = q < 0
+        rest = np.flatnonzero(~decided)
+        out[rest] = self.sdf(x[rest]) < 0
+        return out
+
+    def _dummy_keep(self, x, radius):
+        # The base rule on exact distances, computed only where they can pass the radius cut: a
+        # site whose nearest facet centre is farther than radius + reach is farther than radius
+        # from every facet (most of the extended lattice: the deep inside and the far corners).
+        cut = radius * (1 + DUMMY_TOL)
+        r, _ = self._facets.tree.query(x, k=1, distance_upper_bound=cut + self._facets.reach * (1 + 1e-12))
+        near = np.flatnonzero(np.isfinite(r))
+        keep = np.zeros(len(x), dtype=bool)
+        s = self.sdf(x[near])
+        keep[near] = (s > 0) & (s <= cut)
+        return keep
 
     def closest(self, x):
         facet, foot, _, normal = self._query(x)

@@ -98,6 +98,20 @@ def test_closest_points_match_vtk_cell_locator():
     assert np.all(part == 0) and D.parts == ("wall",)
 
 
+def test_shortcuts_give_the_exact_answers():
+    """The coarse sign grid of ``inside`` (used for large sets) and the facet-centre cut of the
+    dummy sites change nothing: the same answers as ``sdf`` itself gives."""
+    from sphpoisson.domain import Domain
+    from sphpoisson.mesh_shape import _SIGN_GRID_MIN_POINTS
+    D = mesh_domain(SPHERE_MESH, 3)
+    x = np.random.default_rng(5).uniform(-0.05, 1.05, (_SIGN_GRID_MIN_POINTS + 1000, 3))
+    sd = D.sdf(x)
+    assert np.array_equal(D.inside(x), sd < 0)
+    assert D._sign_grid is not None
+    for radius in (0.02, 0.1):
+        assert np.array_equal(D._dummy_keep(x, radius), Domain._dummy_keep(D, x, radius))
+
+
 def test_polyline_closest_points_and_parts_against_brute_force():
     D = mesh_domain(DISK_MESH, 2)
     P, C = D.surface.points, D.surface.cells
