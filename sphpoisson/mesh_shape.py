@@ -2,7 +2,8 @@
 
 The domain is the region a closed surface encloses: in 3D a closed triangle (or quad) surface,
 in 2D closed polylines (line cells) in the plane z = 0.  Any file meshio reads will do (STL, OBJ,
-PLY, VTK, VTU, Gmsh ``.msh``, ...).  :func:`read_surface` reads and checks it,
+PLY, VTU, Gmsh ``.msh``, ...), and what VTK's readers read where meshio does not (legacy ``.vtk``
+POLYDATA, ``.vtp``).  :func:`read_surface` reads and checks it,
 :class:`MeshShape` is the :class:`~sphpoisson.domain.Domain` built on it.
 
 Decisions written down here (nobody answers questions mid-issue):
@@ -22,14 +23,14 @@ Decisions written down here (nobody answers questions mid-issue):
   clockwise); in 3D a consistently oriented surface is kept (flipped as a whole if it encloses a
   negative volume) and an inconsistent one is reoriented by VTK (``vtkPolyDataNormals``, each
   connected piece outward: cavities then need a consistently oriented file).
-* **Distances.**  ``sdf`` is the exact Euclidean distance to the faceted surface (the mesh is the
-  geometry; it is not smoothed), signed by the angle-weighted pseudonormal of the closest
-  feature (face, edge or vertex; Baerentzen & Aanaes 2005), which is exact for any closed,
-  consistently oriented surface.  The closest facet is found with a k-d tree over the facet
-  centres (scipy) and exact point-facet distances, vectorised over points; see
-  ``docs/mesh-geometry.md`` for why this and not VTK's locators (measured there: VTK's
-  vectorised ``vtkImplicitPolyDataDistance`` is about 17 us per point and returns no closest
-  point; its closest points come per point or in single precision).
+* **Distances.**  The mesh is the geometry (it is not smoothed): distances are exact distances
+  to the faceted surface, signed by the angle-weighted pseudonormal of the closest feature (face,
+  edge or vertex; Baerentzen & Aanaes 2005), exact for any closed, consistently oriented
+  surface.  ``sdf`` in 3D is VTK's ``vtkImplicitPolyDataDistance`` (C++, over the whole array);
+  ``closest`` (and ``sdf`` in 2D) is an exact facet search in numpy: a k-d tree over the facet
+  centres (scipy) bounds the candidates, exact point-facet distances pick the closest.  VTK
+  gives closest points only one point per call or in single precision; the measured speeds are
+  in ``docs/mesh-geometry.md``.
 * **Normals.**  ``closest`` returns the direction from the foot to the point (outward), which
   is the facet normal when the foot is inside a facet and a direction in the normal cone at an
   edge or vertex: mirroring along it reflects a point through its foot.  On the surface itself
@@ -51,9 +52,7 @@ TAG_ARRAYS = ("gmsh:physical", "part")
 # Cell types meshio names that make up a surface (3D) or a polyline (2D).
 _SURFACE_TYPES = ("triangle", "quad")
 _LINE_TYPES = ("line",)
-# Candidate facets per point in the first round of the closest-facet search (doubled until the
-# bound proves the closest one is among them), and the most point-facet pairs held at once.
-_FIRST_CANDIDATES = 8
+# The most point-facet pairs held at once by the closest-facet search (bounds its temporaries).
 _PAIRS = 1 << 21
 # The coarse grid of exact signed distances that decides the inside of points far from the
 # surface (cells on the longest side), and the number of points an inside test needs to build it.
