@@ -144,14 +144,26 @@ def _read_vtk(path):
     """VTK's readers through pyvista, for what meshio does not read (VTK legacy POLYDATA, .vtp):
     polygons and polylines split into triangles and segments (``vtkTriangleFilter``), as a
     ``meshio.Mesh`` with the cell arrays; None if VTK cannot read it either."""
+    import warnings
+    from vtkmodules.vtkCommonCore import vtkObject
+    shown = vtkObject.GetGlobalWarningDisplay()
+    # A file VTK cannot read either is reported once, by us: not by VTK's error output (on
+    # every rank) nor by pyvista's warning.
+    vtkObject.GlobalWarningDisplayOff()
     try:
-        import pyvista as pv
-        data = pv.read(path)
-        if not isinstance(data, pv.PolyData):
-            data = data.extract_surface()
-        return pv.to_meshio(data.triangulate().cast_to_unstructured_grid())
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            import pyvista as pv
+            data = pv.read(path)
+            if data.n_points == 0:          # VTK's readers fail soft: an empty data set
+                return None
+            if not isinstance(data, pv.PolyData):
+                data = data.extract_surface()
+            return pv.to_meshio(data.triangulate().cast_to_unstructured_grid())
     except Exception:  # noqa: BLE001 - not a file VTK reads either
         return None
+    finally:
+        vtkObject.SetGlobalWarningDisplay(shown)
 
 
 def _fail(path, msg):

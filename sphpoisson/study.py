@@ -225,9 +225,12 @@ class Study:
 
     def _resolved(self, overrides):
         """The resolved case of a run, or ``(None, message)`` when it is invalid."""
-        from .case import apply_overrides, resolve
+        from .case import anchor_paths, apply_overrides, resolve
         try:
-            return resolve(apply_overrides(self.base_raw, list(overrides.items())), name=self.name), None
+            # A swept domain.file is relative to the base case file, as one in the base case is.
+            raw = anchor_paths(apply_overrides(self.base_raw, list(overrides.items())),
+                               os.path.dirname(os.path.abspath(self.case_path)))
+            return resolve(raw, name=self.name), None
         except CaseError as exc:
             return None, str(exc)
 

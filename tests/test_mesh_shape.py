@@ -293,3 +293,23 @@ def test_chaotic_particles_fill_the_mesh():
 def test_mesh_cases_give_the_same_solution_on_any_number_of_ranks(comm, overrides):
     s = same_solution_on_any_ranks(comm, "particles.n=[24,24]", *overrides)
     assert s["ksp"]["converged"]
+
+
+def test_mesh_files_are_relative_to_the_case_file(tmp_path, monkeypatch):
+    """``domain.file`` names a file next to the case file, from any working directory, in a
+    study's base case and in its sweep too; the resolved case holds the absolute path."""
+    from sphpoisson.study import Study
+    sub = tmp_path / "sub"
+    sub.mkdir()
+    make_mesh.circle_polyline(str(sub / "a.vtk"), segments=32)
+    make_mesh.circle_polyline(str(sub / "b.vtk"), segments=64)
+    (sub / "case.toml").write_text('[domain]\nshape = "mesh"\nfile = "a.vtk"\n'
+                                   '[problem]\nexact = "x"\nsource = "0"\n')
+    (tmp_path / "study.toml").write_text('base.case = "sub/case.toml"\n'
+                                         '[sweep]\nvalues = { "domain.file" = ["a.vtk", "b.vtk"] }\n')
+    monkeypatch.chdir(tmp_path)
+    assert load_case(str(sub / "case.toml"))["domain"]["file"] == str(sub / "a.vtk")
+    assert load_case("sub/case.toml", ['domain.file="b.vtk"'])["domain"]["file"] == str(sub / "b.vtk")
+    study = Study(str(tmp_path / "study.toml"))
+    files = [study._resolved(r["overrides"])[0]["domain"]["file"] for r in study.runs]
+    assert files == [str(sub / "a.vtk"), str(sub / "b.vtk")]
