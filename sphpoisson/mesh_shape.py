@@ -317,7 +317,8 @@ def _closed_surface(path, pts, tri, part):
               f"{tuple(np.round(pts[e[0, 0]], 6).tolist())}")
     if len(np.unique(directed, axis=0)) != len(directed):
         tri, part = _reoriented(path, pts, tri, part)
-    a, b, c = pts[tri[:, 0]], pts[tri[:, 1]], pts[tri[:, 2]]
+    # Corners relative to the first point: the volume's sum does not cancel far from the origin.
+    a, b, c = (pts[tri[:, k]] - pts[0] for k in range(3))
     volume = float(np.sum(np.einsum("na,na->n", a, np.cross(b, c)))) / 6.0
     if abs(volume) <= 1e-14 * float(np.max(np.ptp(pts, axis=0))) ** 3:
         _fail(path, "encloses no volume")
@@ -335,8 +336,11 @@ def _reoriented(path, pts, tri, part):
     faces = np.hstack([np.full((len(tri), 1), 3), tri]).ravel()
     poly = pv.PolyData(pts, faces)
     poly.cell_data["_id"] = np.arange(len(tri))
-    fixed = poly.compute_normals(cell_normals=False, point_normals=False, consistent_normals=True,
-                                 auto_orient_normals=True, split_vertices=False, non_manifold_traversal=False)
+    try:
+        fixed = poly.compute_normals(cell_normals=True, point_normals=False, consistent_normals=True,
+                                     auto_orient_normals=True, split_vertices=False, non_manifold_traversal=False)
+    except Exception as exc:  # noqa: BLE001 - VTK's filter failing is the file's problem here
+        _fail(path, f"has inconsistently oriented facets that VTK could not orient ({exc})")
     ids = np.asarray(fixed.cell_data["_id"])
     new = np.asarray(fixed.faces).reshape(-1, 4)[:, 1:].astype(np.int64)
     if len(ids) != len(tri) or not np.array_equal(np.sort(ids), np.arange(len(tri))):
@@ -534,12 +538,13 @@ class MeshShape(Domain):
         # Closest-point decisions on the surface itself: a few ulps of the coordinates.
         self._on_surface = 64 * np.finfo(float).eps * self._scale
         P, C = self.surface.points, self.surface.cells
+        # Corners relative to the first point, as in the checks (no cancellation far from 0).
         if self.dim == 2:
-            a, b = P[C[:, 0]], P[C[:, 1]]
+            a, b = P[C[:, 0]] - P[0], P[C[:, 1]] - P[0]
             self.measure = 0.5 * float(np.sum(a[:, 0] * b[:, 1] - b[:, 0] * a[:, 1]))
             self.boundary_measure = float(np.sum(self._facets.lengths))
         else:
-            a, b, c = P[C[:, 0]], P[C[:, 1]], P[C[:, 2]]
+            a, b, c = P[C[:, 0]] - P[0], P[C[:, 1]] - P[0], P[C[:, 2]] - P[0]
             self.measure = float(np.sum(_dot(a, np.cross(b, c)))) / 6.0
             self.boundary_measure = float(np.sum(self._facets.areas))
 

@@ -170,6 +170,37 @@ def test_part_array_without_names_and_quads(tmp_path):
     assert abs(D.measure - 1.0) < 1e-14 and abs(D.boundary_measure - 6.0) < 1e-14
 
 
+def test_inconsistently_oriented_facets_are_reoriented(tmp_path):
+    """Half the facets of a sphere written the other way round: VTK orients them again and the
+    inside is the sphere's (the facets' order in the file is kept, so are their tags)."""
+    import meshio
+    s = meshio.read(make_mesh.sphere_surface(str(tmp_path / "s.stl"), resolution=16))
+    tri = s.cells[0].data.copy()
+    tri[::2] = tri[::2, ::-1]
+    meshio.write(str(tmp_path / "mixed.vtu"), meshio.Mesh(s.points, [("triangle", tri)],
+                                                          cell_data={"part": [np.arange(len(tri)) % 3]}))
+    D = mesh_domain(str(tmp_path / "mixed.vtu"), 3)
+    y = np.random.default_rng(6).uniform(0, 1, (3000, 3))
+    assert np.array_equal(D.sdf(y), mesh_domain(str(tmp_path / "s.stl"), 3).sdf(y))
+    assert D.parts == ("part0", "part1", "part2") and np.array_equal(D.surface.part, np.arange(len(tri)) % 3)
+
+
+def test_tagged_surface_through_vtk_readers(tmp_path):
+    """A legacy VTK POLYDATA file (meshio does not read it; VTK's reader does) with one tag per
+    cube face: each face is its own part, and the closest part is the face's."""
+    import pyvista as pv
+    cube = pv.Cube(center=(0.5, 0.5, 0.5)).clean()
+    cube.cell_data["part"] = np.arange(cube.n_cells) + 10
+    cube.save(str(tmp_path / "cube.vtk"))
+    D = mesh_domain(str(tmp_path / "cube.vtk"), 3)
+    assert D.parts == tuple(f"part{k}" for k in range(10, 16))
+    centres = np.asarray(cube.cell_centers().points)
+    x = centres + 0.2 * (centres - 0.5)                   # off each face centre, outside
+    _, normal, part = D.closest(x)
+    assert np.array_equal(part, np.arange(6))
+    assert np.allclose(normal, 2 * (centres - 0.5))
+
+
 @pytest.mark.parametrize("dim", [2, 3])
 def test_wall_points_lie_on_the_surface_and_weigh_its_measure(dim):
     D = mesh_domain(DISK_MESH if dim == 2 else SPHERE_MESH, dim)
@@ -288,8 +319,11 @@ def test_chaotic_particles_fill_the_mesh():
      "particles.distribution=perturbed", "particles.eta=0.3", 'boundary.conditions.lower={type="neumann"}'),
     ("domain.shape=mesh", f'domain.file="{DISK_MESH}"', "boundary.method=ghost2"),
     ("domain.dim=3", "domain.shape=mesh", f'domain.file="{SPHERE_MESH}"', "domain.box=[[0,1],[0,1],[0,1]]",
-     "particles.n=[10,10,10]", "boundary.method=dummy", "sph.laplacian=fatehi_manzari"),
-], ids=["disk-dummy-mixed-perturbed", "disk-ghost2", "sphere-dummy"])
+     "particles.n=[10,10,10]", "boundary.method=dummy", "sph.laplacian=fatehi_manzari",
+     "particles.distribution=perturbed", "particles.eta=0.3"),
+    ("domain.dim=3", "domain.shape=mesh", f'domain.file="{SPHERE_MESH}"', "domain.box=[[0,1],[0,1],[0,1]]",
+     "particles.n=[10,10,10]", "boundary.method=ghost1", "particles.distribution=chaotic", "sph.h_over_dx=2.0"),
+], ids=["disk-dummy-mixed-perturbed", "disk-ghost2", "sphere-dummy-perturbed", "sphere-ghost1-chaotic"])
 def test_mesh_cases_give_the_same_solution_on_any_number_of_ranks(comm, overrides):
     s = same_solution_on_any_ranks(comm, "particles.n=[24,24]", *overrides)
     assert s["ksp"]["converged"]
