@@ -347,3 +347,12 @@ def test_mesh_files_are_relative_to_the_case_file(tmp_path, monkeypatch):
     study = Study(str(tmp_path / "study.toml"))
     files = [study._resolved(r["overrides"])[0]["domain"]["file"] for r in study.runs]
     assert files == [str(sub / "a.vtk"), str(sub / "b.vtk")]
+
+
+def test_shipped_meshes_are_what_the_script_makes(tmp_path):
+    """cases/meshes/ is scripts/make_mesh's output: the same surfaces (points, cells, parts)."""
+    make_mesh.main(["--out", str(tmp_path)])
+    for name, dim in (("disk.msh", 2), ("sphere.stl", 3)):
+        a, b = read_surface(str(tmp_path / name), dim), read_surface(os.path.join(ROOT, "cases", "meshes", name), dim)
+        assert np.array_equal(a.points, b.points) and np.array_equal(a.cells, b.cells)
+        assert a.parts == b.parts and np.array_equal(a.part, b.part)
