@@ -351,9 +351,10 @@ def anchor_paths(raw, directory):
     (the case file's).  Not collective."""
     import copy
     raw = copy.deepcopy(raw)
-    domain = raw.get("domain")
-    if isinstance(domain, dict) and isinstance(domain.get("file"), str) and domain["file"].strip():
-        domain["file"] = os.path.join(directory, os.path.expanduser(domain["file"]))
+    for table in ("domain", "particles"):          # domain.file (a mesh), particles.file (a scene)
+        t = raw.get(table)
+        if isinstance(t, dict) and isinstance(t.get("file"), str) and t["file"].strip():
+            t["file"] = os.path.join(directory, os.path.expanduser(t["file"]))
     return raw
 
 
