@@ -377,6 +377,22 @@ def _publish(staging, final, old):
                 raise
 
 
+def _remove_tree(path, attempts=50, pause=0.01):
+    """Remove ``path`` even while other ranks still write into it.
+
+    A signal ends the job from rank 0 while the other ranks go on until the launcher stops them:
+    a piece they create after ``rmtree`` listed the directory makes its final ``rmdir`` fail,
+    and the staging directory would stay.  Once the directory is gone nothing recreates it (its
+    writers only open files inside it), so a few tries suffice.
+    """
+    import time
+    for _ in range(attempts):
+        shutil.rmtree(path, ignore_errors=True)
+        if not os.path.lexists(path):
+            return
+        time.sleep(pause)
+
+
 @contextlib.contextmanager
 def staged_output(comm, final_dir, kind="run"):
     """Build an output directory under a temporary name and publish it only on success.
@@ -422,8 +438,8 @@ def staged_output(comm, final_dir, kind="run"):
 
     def remove():
         if comm.rank == 0:
-            shutil.rmtree(staging, ignore_errors=True)
-            shutil.rmtree(old, ignore_errors=True)
+            _remove_tree(staging)
+            _remove_tree(old)
 
     with signals.on_interrupt(remove):
         try:

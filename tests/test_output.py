@@ -251,3 +251,34 @@ def test_staged_output_never_replaces_a_directory_that_appeared_meanwhile(comm, 
     assert (final / "thesis.tex").read_text() == "years of work"
     assert sorted(p.name for p in final.iterdir()) == ["thesis.tex"]
     assert _leftovers(mpi_tmp_path) == []
+
+
+def test_the_staging_directory_goes_while_another_writer_still_adds_pieces(tmp_path):
+    # A signal ends the job from rank 0 while the other ranks still write their pieces: the
+    # removal must not stop at the first rmdir that finds a new file.
+    import threading
+    from sphpoisson.output import _remove_tree
+    staging = tmp_path / "out.partial-0123456789ab"
+    staging.mkdir()
+    stop = threading.Event()
+
+    def writer():
+        k = 0
+        while not stop.is_set():
+            try:
+                (staging / f"piece_{k}.vtu").write_bytes(b"x" * 4096)
+            except OSError:               # the directory is gone: nothing recreates it
+                pass
+            k += 1
+
+    for k in range(2000):
+        (staging / f"old_{k}.vtu").write_bytes(b"y")
+    t = threading.Thread(target=writer)
+    t.start()
+    try:
+        _remove_tree(staging)
+        gone = not staging.exists()
+    finally:
+        stop.set()
+        t.join()
+    assert gone
