@@ -85,6 +85,22 @@ def exchange(comm, buf, dest):
     return recv
 
 
+def _curve_order(key, gid):
+    """The order by ``(key, gid)``: one sort by key, and ``gid`` only inside the runs of equal keys
+    (coincident positions; none on a lattice), instead of a two-key lexsort of everything."""
+    order = np.argsort(key, kind="stable")
+    sorted_key = key[order]
+    tie = np.flatnonzero(sorted_key[1:] == sorted_key[:-1])
+    if len(tie):
+        # Every position in a run of equal keys, each run reordered by gid.
+        in_run = np.zeros(len(key), dtype=bool)
+        in_run[tie] = in_run[tie + 1] = True
+        pos = np.flatnonzero(in_run)
+        sub = np.lexsort((gid[order[pos]], sorted_key[pos]))
+        order[pos] = order[pos][sub]
+    return order
+
+
 class Partition:
     """The particles a rank owns, in curve order, with the global numbering of the unknowns.
 
@@ -116,10 +132,12 @@ def partition(comm, particles, lo, hi):
     # index, so every rank gets a contiguous range of the curve.
     mid = np.cumsum(hist) - 0.5 * hist
     owner_of_bin = np.minimum((mid * size / max(total, 1)).astype(np.int64), size - 1)
-    recv = exchange(comm, _pack(particles), owner_of_bin[bins])
-    mine, _ = _unpack(recv, dim)
-    order = np.lexsort((mine.gid, morton_keys(mine.x, lo, hi)))
-    mine = mine.take(order)
+    # The keys travel with the particles (bit for bit, as an int64 view) instead of being recomputed.
+    recv = exchange(comm, _pack(particles, extra=(key.view(np.int64),)), owner_of_bin[bins])
+    del key, bins
+    mine, (mine_key,) = _unpack(recv, dim, n_extra=1)
+    del recv
+    mine = mine.take(_curve_order(mine_key.view(np.uint64), mine.gid))
     interior = mine.kind == INTERIOR
     n_local = int(interior.sum())
     row0 = int(comm.scan(n_local)) - n_local

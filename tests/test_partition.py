@@ -60,3 +60,16 @@ def test_random_numbers_depend_only_on_seed_and_id():
     assert not np.array_equal(a, uniform01(8, ids, 2))
     assert 0.0 <= a.min() and a.max() < 1.0
     assert abs(a.mean() - 0.5) < 0.02
+
+
+def test_curve_order_is_the_lexsort_by_key_then_id():
+    # One sort by key and the ids only inside runs of equal keys (coincident particles) must
+    # give exactly the two-key order.
+    from sphpoisson.partition import _curve_order
+    rng = np.random.default_rng(3)
+    for ties in (0, 5, 300):
+        key = rng.integers(0, 2**62, 1000, dtype=np.int64).astype(np.uint64)
+        if ties:
+            key[rng.integers(0, 1000, ties)] = key[rng.integers(0, 1000, ties)]
+        gid = rng.permutation(1000).astype(np.int64)
+        np.testing.assert_array_equal(_curve_order(key, gid), np.lexsort((gid, key)))
