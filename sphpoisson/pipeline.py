@@ -278,7 +278,7 @@ def solve_sph(comm, case, timer, scene_rows=None):
     Without an exact solution (``problem.exact``) there are no error norms (``error`` is None,
     no ``u_exact``/``error`` arrays); the residual and the diagnostics stay.
     """
-    from . import laplacian, solver
+    from . import laplacian, resources, solver
     d = discretise_sph(comm, case, timer, scene_rows=scene_rows)
     part, s = d["part"], d["system"]
     diag_fields, diag_summary = {}, {}
@@ -298,12 +298,16 @@ def solve_sph(comm, case, timer, scene_rows=None):
     # The held particles and their halo are not needed past this point: free them before the
     # matrix and the AMG hierarchy are built (the memory peak).
     del d["held"], d["unknown"], d["links"]
+    resources.release_freed_memory()      # their pages, inside the heap, would stay resident
     with timer.stage("assembly"):
-        A = solver.create_matrix(comm, part.n_local, part.n_global, s.indptr, s.indices, s.data,
-                                 symmetric=s.symmetric)
-        b = solver.vector(comm, s.rhs, part.n_global)
-        # PETSc holds its own copy: free ours before hypre builds its hierarchy (the memory peak).
         local_nnz = s.nnz
+        # With hypre on several ranks our rows stream into hypre's matrix, ours shrinking as
+        # they go: one copy of the matrix at a time, where an AIJ matrix converted for hypre
+        # makes two (the memory peak of a 3D run).  The AIJ matrix serves the other cases.
+        make = solver.create_hypre_matrix if solver.hypre_matrix_wanted(comm, case["solver"]) else solver.create_matrix
+        A = make(comm, part.n_local, part.n_global, s.indptr, s.indices, s.data, symmetric=s.symmetric)
+        b = solver.vector(comm, s.rhs, part.n_global)
+        # PETSc holds its own copy: free ours before hypre builds its hierarchy.
         s.indptr = s.indices = s.data = None
     nullspace = solver.constant_nullspace(comm) if singular and dropped is None else None
     # BoomerAMG defaults (solver.py): the PMIS table for the corrected forms and for CG on a

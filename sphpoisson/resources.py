@@ -21,6 +21,29 @@ PER_NEIGHBOUR = 40         # bytes per unknown and neighbour (pairs, weights, ma
 PER_RANK = 50 << 20        # the interpreter, numpy, PETSc and MPI of one rank
 
 
+def release_freed_memory():
+    """Hand the pages of freed heap blocks back to the OS (glibc's ``malloc_trim``; elsewhere a no-op).
+
+    Not collective.  A large array is served from the heap, not by mmap, whenever the heap has
+    a free block big enough (the particles, halo and search of a run leave a heap of hundreds
+    of MB), and pages freed inside the heap stay resident: the peak memory would count them
+    again under the matrix.  ``malloc_trim`` returns every free page, not only the top's.
+    """
+    global _TRIM
+    if _TRIM is None:
+        try:
+            import ctypes
+            _TRIM = ctypes.CDLL("libc.so.6").malloc_trim
+            _TRIM.argtypes, _TRIM.restype = [ctypes.c_size_t], ctypes.c_int
+        except (OSError, AttributeError):
+            _TRIM = False
+    if _TRIM:
+        _TRIM(0)
+
+
+_TRIM = None
+
+
 def neighbours(dim, radius):
     """Lattice sites within ``radius`` (in lattice spacings) of a site, as a continuous volume."""
     return (2.0 * radius, math.pi * radius ** 2, 4.0 / 3.0 * math.pi * radius ** 3)[dim - 1]

@@ -12,9 +12,11 @@ import os
 import sys
 
 import numpy as np
+from mpi4py import MPI
 from petsc4py import PETSc
 
 from . import console
+from .resources import release_freed_memory
 
 
 
@@ -135,6 +137,142 @@ def create_matrix(comm, n_local, n_global, indptr, indices, data, symmetric=Fals
     return A
 
 
+def hypre_matrix_wanted(comm, solver_case, prefix="sph_"):
+    """Whether :func:`create_hypre_matrix` should build the matrix of a solve.
+
+    Collective.  True on more than one rank when the solve's preconditioner is hypre (the
+    command line, then ``[solver.petsc]``, then ``solver.pc_type``, as :func:`solve` resolves
+    it) and this PETSc offers ``MatHYPRESetPreallocation``.  On one rank PETSc 3.18 gives hypre
+    only row sizes (``HYPRE_IJMatrixSetRowSizes``), so hypre fills an auxiliary copy first and
+    streaming would save nothing: the AIJ matrix of :func:`create_matrix`, which shares our
+    arrays there, is as small.  Every rank decides alike (same options, same size).
+    """
+    given = PETSc.Options().getAll()        # not getString: that would mark the option used
+    pc_type = given.get(prefix + "pc_type", solver_case.get("petsc", {}).get("pc_type",
+                                                                         solver_case.get("pc_type", "hypre")))
+    return comm.Get_size() > 1 and str(pc_type) == "hypre" and _hypre_preallocation() is not None
+
+
+def _hypre_preallocation():
+    """PETSc's ``MatHYPRESetPreallocation`` through ctypes (petsc4py 3.18's ``setPreallocationNNZ``
+    leaves a MATHYPRE matrix unallocated), or None where this PETSc has none."""
+    import ctypes
+    lib = _libpetsc()
+    fn = getattr(lib, "MatHYPRESetPreallocation", None) if lib is not None else None
+    if fn is None:
+        return None
+    pint = ctypes.c_int64 if np.dtype(PETSc.IntType).itemsize == 8 else ctypes.c_int32
+    fn.argtypes = [ctypes.c_void_p, pint, ctypes.c_void_p, pint, ctypes.c_void_p]
+    fn.restype = ctypes.c_int
+    return fn
+
+
+def _diagonal_counts(row0, n_local, indptr, indices, block):
+    """Entries per row inside the diagonal block ``[row0, row0 + n_local)``, in blocks of rows."""
+    it = PETSc.IntType
+    dnnz = np.empty(n_local, dtype=it)
+    for lo in range(0, n_local, block):
+        hi = min(lo + block, n_local)
+        p0, p1 = int(indptr[lo]), int(indptr[hi])
+        cols = indices[p0:p1]
+        inside = np.zeros(p1 - p0 + 1, dtype=np.int64)
+        np.cumsum((cols >= row0) & (cols < row0 + n_local), out=inside[1:])
+        ends = np.asarray(indptr[lo:hi + 1], dtype=np.int64) - p0
+        dnnz[lo:hi] = np.diff(inside[ends])
+    return dnnz
+
+
+def create_hypre_matrix(comm, n_local, n_global, indptr, indices, data, symmetric=False, blocks=16):
+    """Return an assembled MATHYPRE matrix from this rank's owned rows, consuming ``indices`` and ``data``.
+
+    Collective.  The arguments are those of :func:`create_matrix` (global columns, no
+    duplicates), but the rows go to hypre without an AIJ matrix in between: hypre's arrays are
+    preallocated with the exact diagonal/off-diagonal counts of every row (with
+    ``MAT_SORTED_FULL``, so hypre writes the rows straight into its CSR, no auxiliary copy),
+    then filled with ``blocks`` blocks of rows from the last to the first, and after each block
+    ``indices`` and ``data`` are shrunk in place (``ndarray.resize``, a ``realloc`` that returns
+    the tail's pages) to the rows still to go.  At any moment the rank holds one copy of the
+    matrix and one block, where :func:`create_matrix` followed by :func:`solve`'s conversion
+    holds two.  ``indices``/``data`` must be arrays that own their memory and have no other
+    views (what :mod:`sphpoisson.assembly` returns); otherwise they are left whole, and freed
+    with the caller's last reference.  After each block the freed pages go back to the OS
+    (:func:`sphpoisson.resources.release_freed_memory`): arrays served from inside the heap would
+    keep them resident.  :func:`solve` hands the result to hypre as it is.
+    """
+    it = PETSc.IntType
+    if not _rows_sorted(indptr, indices):
+        indptr, indices, data = _sorted_rows(indptr, indices, data)
+    indptr = np.asarray(indptr)
+    row0 = comm.exscan(n_local) or 0
+    block = max(-(-n_local // max(blocks, 1)), 1)
+    dnnz = _diagonal_counts(row0, n_local, indptr, indices, block)
+    onnz = (np.diff(indptr) - dnnz).astype(it)
+    A = PETSc.Mat().create(comm=comm)
+    A.setSizes(((n_local, n_global), (n_local, n_global)))
+    A.setType("hypre")
+    # Set before the preallocation: it decides whether hypre keeps an auxiliary copy.
+    A.setOption(PETSc.Mat.Option.SORTED_FULL, True)
+    A.setOption(PETSc.Mat.Option.NO_OFF_PROC_ENTRIES, True)
+    if _hypre_preallocation()(A.handle, 0, dnnz.ctypes.data, 0, onnz.ctypes.data) != 0:
+        A.destroy()
+        raise RuntimeError("MatHYPRESetPreallocation failed")
+    del dnnz, onnz
+    shrink = all(isinstance(a, np.ndarray) and a.flags.owndata and a.flags.c_contiguous for a in (indices, data))
+    # ||A||_1 and ||A||_inf for the rounding bound of solve (MATHYPRE has no MatNorm), summed
+    # as the blocks go: |a| by row, and by column (those of other ranks through a vector).
+    col_abs = PETSc.Vec().createMPI((n_local, n_global), comm=comm)
+    col_abs.set(0.0)
+    own_cols = np.zeros(n_local)
+    row_max = 0.0
+    for hi in range(n_local, 0, -block):
+        lo = max(hi - block, 0)
+        p0, p1 = int(indptr[lo]), int(indptr[hi])
+        ptr = (indptr[lo:hi + 1] - p0).astype(it)
+        cols = np.asarray(indices[p0:p1], dtype=it)
+        vals = np.asarray(data[p0:p1], dtype=PETSc.ScalarType)
+        A.setValuesIJV(ptr, cols, vals, rowmap=np.arange(row0 + lo, row0 + hi, dtype=it))
+        mag = np.abs(vals)
+        run = np.zeros(len(mag) + 1)
+        np.cumsum(mag, out=run[1:])
+        row_max = max(row_max, float(np.max(np.diff(run[ptr]), initial=0.0)))
+        mine = (cols >= row0) & (cols < row0 + n_local)
+        _add_bins(own_cols, cols[mine] - row0, mag[mine])
+        if not mine.all():
+            away = ~mine
+            col_abs.setValues(cols[away], mag[away], addv=PETSc.InsertMode.ADD_VALUES)
+        del cols, vals, mag, run, mine
+        if shrink:
+            try:
+                indices.resize(p0, refcheck=False)
+                data.resize(p0, refcheck=False)
+            except ValueError:        # pragma: no cover - a view of the arrays exists
+                shrink = False
+            release_freed_memory()    # arrays inside the heap: their tail is freed, not unmapped
+    A.assemble()
+    col_abs.assemblyBegin()
+    col_abs.assemblyEnd()
+    with col_abs as values:
+        values += own_cols
+    norm_1 = col_abs.max()[1] if n_global else 0.0
+    col_abs.destroy()
+    norm_inf = comm.allreduce(row_max, op=MPI.MAX)
+    nnz = comm.allreduce(int(indptr[-1]))
+    A.setAttr(_NORM_BOUND, (float(np.sqrt(norm_1 * norm_inf)), nnz / max(n_global, 1)))
+    if symmetric:
+        A.setOption(PETSc.Mat.Option.SYMMETRIC, True)
+    return A
+
+
+_NORM_BOUND = "sph_norm_bound"     # the attribute that carries _norm_bound's figures
+
+
+def _add_bins(target, index, weights):
+    """``target[index] += weights`` (repeated indices summed)."""
+    if len(index):
+        add = np.bincount(index, weights=weights)
+        target[:len(add)] += add
+
+
 # BoomerAMG settings that differ from hypre's defaults, for every symmetric positive definite
 # solve, SPH and FD alike (each group is left out as a whole when any of its options is given).
 # Measured on the benchmark
@@ -215,7 +353,11 @@ def _push_case_options(prefix, solver_case):
 
 def _norm_bound(A):
     """``(sqrt(||A||_1 ||A||_inf), mean entries per row)``: ``|| |A| |x| ||_2`` is at most the first
-    times ``||x||_2``.  ``(0, 0)`` for a matrix type without norms.  Collective."""
+    times ``||x||_2``.  ``(0, 0)`` for a matrix type without norms, unless
+    :func:`create_hypre_matrix` summed them.  Collective."""
+    given = A.getAttr(_NORM_BOUND)
+    if given is not None:
+        return given
     try:
         info = A.getInfo(PETSc.Mat.InfoType.GLOBAL_SUM)
         per_row = info["nz_used"] / max(A.getSize()[0], 1)

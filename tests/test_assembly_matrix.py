@@ -108,6 +108,68 @@ def test_hypre_solve_works_on_one_hypre_copy_and_consumes_the_matrix(comm):
         o.destroy()
 
 
+@pytest.mark.mpi
+@pytest.mark.parametrize("blocks", [1, 5, 1000])
+def test_streamed_hypre_matrix_equals_the_aij_one_and_consumes_the_rows(comm, blocks):
+    n = 97
+    B = _global_matrix(n)
+    lo, hi, mine = _my_rows(comm, B)
+    A = solver.create_matrix(comm, hi - lo, n, mine.indptr.copy(), mine.indices.copy(), mine.data.copy(),
+                             symmetric=True)
+    indices, data = mine.indices.copy(), mine.data.copy()
+    H = solver.create_hypre_matrix(comm, hi - lo, n, mine.indptr.copy(), indices, data, symmetric=True,
+                                   blocks=blocks)
+    assert H.getType() == "hypre" and H.getOwnershipRange() == (lo, hi)
+    assert len(indices) == 0 and len(data) == 0          # shrunk as their rows went in
+    C = H.convert("aij", PETSc.Mat())
+    for r in range(lo, hi):                               # entry by entry, bit for bit
+        cols, vals = A.getRow(r)
+        got_cols, got_vals = C.getRow(r)
+        assert np.array_equal(cols, got_cols) and np.array_equal(vals, got_vals)
+    # The norms of the rounding bound of solve, which MATHYPRE itself cannot give.
+    ref, got = solver._norm_bound(A), solver._norm_bound(H)
+    assert got[0] == pytest.approx(ref[0], rel=1e-12) and got[1] == pytest.approx(ref[1], rel=1e-12)
+    for o in (A, H, C):
+        o.destroy()
+
+
+@pytest.mark.mpi
+def test_streamed_hypre_matrix_solves_as_the_converted_aij_one(comm):
+    case = {"rtol": 1e-10, "atol": 0.0, "max_it": 500, "ksp_type": "auto", "pc_type": "hypre", "petsc": {}}
+    A, b, s, part = _system(comm, "particles.distribution=perturbed", "particles.eta=0.3")
+    u_ref, info_ref = solver.solve(comm, A, b, case, symmetric=True)
+    A.destroy()
+    d = discretise(comm, "particles.n=[24,24]", "particles.distribution=perturbed", "particles.eta=0.3")
+    s = d["system"]
+    H = solver.create_hypre_matrix(comm, part.n_local, part.n_global, s.indptr, s.indices, s.data, symmetric=True)
+    u, info = solver.solve(comm, H, b, case, symmetric=True)
+    assert info["iterations"] == info_ref["iterations"] and info["converged"]
+    assert info["true_residual_rounding"] == pytest.approx(info_ref["true_residual_rounding"], rel=1e-9)
+    assert np.allclose(u, u_ref, rtol=0, atol=1e-12 * np.abs(u_ref).max(initial=1.0))
+    for o in (H, b):
+        o.destroy()
+
+
+@pytest.mark.mpi
+def test_the_streamed_hypre_matrix_is_the_default_on_several_ranks(comm, monkeypatch):
+    """The memory path is taken by default (several ranks, hypre), the AIJ matrix otherwise."""
+    from sph_helpers import solve
+    several = comm.Get_size() > 1
+    assert solver.hypre_matrix_wanted(comm, {"pc_type": "hypre"}) == several
+    assert not solver.hypre_matrix_wanted(comm, {"pc_type": "jacobi"})
+    assert not solver.hypre_matrix_wanted(comm, {"pc_type": "hypre", "petsc": {"pc_type": "gamg"}})
+    made = []
+    for name in ("create_matrix", "create_hypre_matrix"):
+        real = getattr(solver, name)
+        monkeypatch.setattr(solver, name, lambda *a, _real=real, _name=name, **k: made.append(_name) or _real(*a, **k))
+    _, out = solve(comm, "particles.n=[24,24]")
+    assert out["ksp"]["converged"]
+    assert made == ["create_hypre_matrix" if several else "create_matrix"]
+    made.clear()
+    _, out = solve(comm, "particles.n=[24,24]", 'solver.pc_type="jacobi"')
+    assert out["ksp"]["converged"] and made == ["create_matrix"]
+
+
 def test_split_rows_blocks():
     indptr = np.array([0, 3, 5, 6])
     indices = np.array([0, 4, 9, 5, 6, 2])
