@@ -330,9 +330,10 @@ class RowMoments:
 
     def sums(self):
         """The sums as :func:`sphpoisson.operators.moments` gives them, the self term included."""
-        num, d, total = self.num, self.d, self.total
-        if self.by_row is not None:
-            total = total + self.by_row.T
+        num, d = self.num, self.d
+        # The compiled loop sums into by_row alone (total stays zero, its pages never touched):
+        # read it through a transposed view rather than adding a copy of it (3D memory).
+        total = self.by_row.T if self.by_row is not None else self.total
         vol = num.vol[num.g_lo:num.g_hi]
         M = np.empty((len(vol), d, d))
         for c, (k, l) in enumerate(self.pairs):

@@ -71,8 +71,11 @@ class CellPairs:
         dims = np.floor(extent / width).astype(np.int64) + 1 if n else np.ones(d, dtype=np.int64)
         # Three axes for the one loop nest of the C search: zero coordinates, one cell.
         pad = 3 - d
-        self.x3 = np.zeros((n, 3))
-        self.x3[:, :d] = x
+        if d == 3 and x.flags.c_contiguous:
+            self.x3 = x                                # already the layout: no copy (3D memory)
+        else:
+            self.x3 = np.zeros((n, 3))
+            self.x3[:, :d] = x
         self.lo3 = np.pad(lo, (0, pad))
         self.dims3 = np.pad(dims, (0, pad), constant_values=1).astype(np.int64)
         self.order = np.empty(n, dtype=_INDEX)

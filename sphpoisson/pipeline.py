@@ -196,7 +196,7 @@ def consistency_diagnostics(comm, case, d, timer, sums=None):
     ``(per_particle, summary)``.
     """
     from . import consistency, operators
-    part, held = d["part"], d["held"]
+    part, held = d["part"], d.get("held")          # held: only where ``sums`` lack something
     rows = np.flatnonzero(part.unknown >= 0)
     with timer.stage("consistency"):
         if sums is None:
@@ -282,7 +282,11 @@ def solve_sph(comm, case, timer, scene_rows=None):
     d = discretise_sph(comm, case, timer, scene_rows=scene_rows)
     part, s = d["part"], d["system"]
     diag_fields, diag_summary = {}, {}
-    if case["diagnostics"]["consistency"]:
+    # Moments that carry everything (the nearest neighbour too) are turned into residuals once
+    # the matrix is in PETSc and the held particles are gone: their temporaries then never
+    # stand on top of our rows (the memory peak of a 3D run).
+    late = bool(case["diagnostics"]["consistency"]) and s.moments is not None and "nearest" in s.moments
+    if case["diagnostics"]["consistency"] and not late:
         diag_fields, diag_summary = consistency_diagnostics(comm, case, d, timer, sums=s.moments)
         s.moments = None
     owned = part.particles
@@ -309,6 +313,10 @@ def solve_sph(comm, case, timer, scene_rows=None):
         b = solver.vector(comm, s.rhs, part.n_global)
         # PETSc holds its own copy: free ours before hypre builds its hierarchy.
         s.indptr = s.indices = s.data = None
+    if late:
+        diag_fields, diag_summary = consistency_diagnostics(comm, case, d, timer, sums=s.moments)
+        s.moments = None
+    resources.release_freed_memory()      # what the stages before freed, before hypre's hierarchy
     nullspace = solver.constant_nullspace(comm) if singular and dropped is None else None
     # BoomerAMG defaults (solver.py): the PMIS table for the corrected forms and for CG on a
     # disordered set, the lattice table for CG on a lattice, hypre's own for the other GMRES solves.
@@ -324,6 +332,7 @@ def solve_sph(comm, case, timer, scene_rows=None):
     b.destroy()
     if nullspace is not None:
         nullspace.destroy()
+    resources.release_freed_memory()      # hypre's matrix and hierarchy, before the output's arrays
     with timer.stage("errors"):
         rows = d["rows"]
         exact = d["problem"]["exact"]

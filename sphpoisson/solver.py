@@ -571,7 +571,23 @@ def solve(comm, A, b, solver_case, symmetric, prefix="sph_", nullspace=None, kee
         op.destroy()
     if preconditioner is not None:
         pmat.destroy()
+    del pc
+    _collect_garbage(comm)
     return out, info
+
+
+def _collect_garbage(comm):
+    """Destroy the parallel PETSc objects whose Python wrappers were dropped.  Collective.
+
+    petsc4py (3.18 on) defers the destruction of a parallel object until a collective cleanup:
+    the PC wrapper of :func:`solve` outlives ``ksp.destroy()``, so without this the PC, and
+    with it the operator and the whole AMG hierarchy, stayed alive until the process ended
+    (measured: the memory of the solve never came back for the output stage, nor between the
+    solves of a study).  Older petsc4py destroys at once and has no cleanup to call.
+    """
+    cleanup = getattr(PETSc, "garbage_cleanup", None)
+    if cleanup is not None:
+        cleanup(comm)
 
 
 def vector(comm, values, n_global):
