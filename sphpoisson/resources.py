@@ -4,9 +4,12 @@ The peak of a run is set by the pairs of neighbours (search, assembly, the matri
 hierarchy all scale with them), so the estimate is ``N * (BASE + PER_NEIGHBOUR * m)`` with ``m``
 the lattice sites inside one support radius (``2R``, ``pi R^2``, ``4/3 pi R^3`` for
 ``R = support * h/dx``) and ``N`` the unknowns.  The constants are a lower bound of what was
-measured (peak resident memory over ranks): 2D, cubic spline, h = 1.3 dx (m = 21) at 1024^2,
-0.96-1.0 KB per unknown for MCG and 1.23 KB for Fatehi-Manzari; 3D, h = 1.3 dx (m = 74) at 40^3,
-3.9 KB per unknown.  The finite-difference reference has a stencil of ``2 dim + 1``.  A case is
+measured (peak resident memory summed over 2 ranks, since the rows stream into hypre's matrix
+on several ranks: one copy of the matrix at a time): 2D, cubic spline, h = 1.3 dx (m = 21) at
+1024^2, 0.87 KB per unknown for MCG bare (0.92 KB with the consistency diagnostics and VTU
+output) and 1.54 KB for Fatehi-Manzari at eta = 0.4999; 3D, h = 1.3 dx (m = 74) at 100^3,
+2.18 KB per unknown with the lattice BoomerAMG defaults and 1.85 KB with PMIS, ext+i (P_max 4)
+and one level of aggressive coarsening.  The finite-difference reference has a stencil of ``2 dim + 1``.  A case is
 refused only when even this lower bound exceeds the physical memory of the hosts the ranks run
 on: it could never run, and would otherwise die after minutes with a MemoryError naming no key.
 """
@@ -16,8 +19,8 @@ import socket
 
 from .errors import CaseError
 
-BASE = 150                 # bytes per unknown independent of the neighbours (vectors, ids, output)
-PER_NEIGHBOUR = 40         # bytes per unknown and neighbour (pairs, weights, matrix, hierarchy)
+BASE = 200                 # bytes per unknown independent of the neighbours (vectors, ids, output)
+PER_NEIGHBOUR = 20         # bytes per unknown and neighbour (pairs, weights, matrix, hierarchy)
 PER_RANK = 50 << 20        # the interpreter, numpy, PETSc and MPI of one rank
 
 

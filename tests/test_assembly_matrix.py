@@ -170,6 +170,20 @@ def test_the_streamed_hypre_matrix_is_the_default_on_several_ranks(comm, monkeyp
     assert out["ksp"]["converged"] and made == ["create_matrix"]
 
 
+@pytest.mark.mpi
+@pytest.mark.parametrize("pc_type", ["hypre", "jacobi"])
+def test_a_solve_lets_go_of_the_matrix_and_its_preconditioner(comm, pc_type):
+    """After solve only the caller holds the matrix: petsc4py's deferred destruction of the PC
+    (which holds the operator and the AMG hierarchy) is collected, not left until exit."""
+    case = {"rtol": 1e-8, "atol": 0.0, "max_it": 500, "ksp_type": "auto", "pc_type": pc_type, "petsc": {}}
+    A, b, _, _ = _system(comm)
+    _, info = solver.solve(comm, A, b, case, symmetric=True, prefix="gc_", keep_matrix=True)
+    assert info["converged"]
+    collective_assert(comm, A.refcount == 1, f"the matrix is still referenced {A.refcount - 1} more time(s)")
+    for o in (A, b):
+        o.destroy()
+
+
 def test_split_rows_blocks():
     indptr = np.array([0, 3, 5, 6])
     indices = np.array([0, 4, 9, 5, 6, 2])
