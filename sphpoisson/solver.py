@@ -219,10 +219,12 @@ def create_hypre_matrix(comm, n_local, n_global, indptr, indices, data, symmetri
     del dnnz, onnz
     shrink = all(isinstance(a, np.ndarray) and a.flags.owndata and a.flags.c_contiguous for a in (indices, data))
     # ||A||_1 and ||A||_inf for the rounding bound of solve (MATHYPRE has no MatNorm), summed
-    # as the blocks go: |a| by row, and by column (those of other ranks through a vector).
-    col_abs = PETSc.Vec().createMPI((n_local, n_global), comm=comm)
-    col_abs.set(0.0)
-    own_cols = np.zeros(n_local)
+    # as the blocks go: |a| by row, and by column unless the matrix is symmetric (then the two
+    # norms agree); the columns of other ranks through a vector.
+    col_abs = None if symmetric else PETSc.Vec().createMPI((n_local, n_global), comm=comm)
+    if col_abs is not None:
+        col_abs.set(0.0)
+        own_cols = np.zeros(n_local)
     row_max = 0.0
     for hi in range(n_local, 0, -block):
         lo = max(hi - block, 0)
@@ -232,15 +234,19 @@ def create_hypre_matrix(comm, n_local, n_global, indptr, indices, data, symmetri
         vals = np.asarray(data[p0:p1], dtype=PETSc.ScalarType)
         A.setValuesIJV(ptr, cols, vals, rowmap=np.arange(row0 + lo, row0 + hi, dtype=it))
         mag = np.abs(vals)
-        run = np.zeros(len(mag) + 1)
+        run = np.empty(len(mag) + 1)
+        run[0] = 0.0
         np.cumsum(mag, out=run[1:])
         row_max = max(row_max, float(np.max(np.diff(run[ptr]), initial=0.0)))
-        mine = (cols >= row0) & (cols < row0 + n_local)
-        _add_bins(own_cols, cols[mine] - row0, mag[mine])
-        if not mine.all():
-            away = ~mine
-            col_abs.setValues(cols[away], mag[away], addv=PETSc.InsertMode.ADD_VALUES)
-        del cols, vals, mag, run, mine
+        del run
+        if col_abs is not None:
+            mine = (cols >= row0) & (cols < row0 + n_local)
+            _add_bins(own_cols, cols[mine] - row0, mag[mine])
+            if not mine.all():
+                away = ~mine
+                col_abs.setValues(cols[away], mag[away], addv=PETSc.InsertMode.ADD_VALUES)
+            del mine
+        del cols, vals, mag
         if shrink:
             try:
                 indices.resize(p0, refcheck=False)
@@ -249,13 +255,15 @@ def create_hypre_matrix(comm, n_local, n_global, indptr, indices, data, symmetri
                 shrink = False
             release_freed_memory()    # arrays inside the heap: their tail is freed, not unmapped
     A.assemble()
-    col_abs.assemblyBegin()
-    col_abs.assemblyEnd()
-    with col_abs as values:
-        values += own_cols
-    norm_1 = col_abs.max()[1] if n_global else 0.0
-    col_abs.destroy()
     norm_inf = comm.allreduce(row_max, op=MPI.MAX)
+    norm_1 = norm_inf
+    if col_abs is not None:
+        col_abs.assemblyBegin()
+        col_abs.assemblyEnd()
+        with col_abs as values:
+            values += own_cols
+        norm_1 = col_abs.max()[1] if n_global else 0.0
+        col_abs.destroy()
     nnz = comm.allreduce(int(indptr[-1]))
     A.setAttr(_NORM_BOUND, (float(np.sqrt(norm_1 * norm_inf)), nnz / max(n_global, 1)))
     if symmetric:

@@ -109,15 +109,18 @@ def test_hypre_solve_works_on_one_hypre_copy_and_consumes_the_matrix(comm):
 
 
 @pytest.mark.mpi
-@pytest.mark.parametrize("blocks", [1, 5, 1000])
-def test_streamed_hypre_matrix_equals_the_aij_one_and_consumes_the_rows(comm, blocks):
+@pytest.mark.parametrize("blocks, symmetric", [(1, True), (5, True), (1000, True), (5, False)])
+def test_streamed_hypre_matrix_equals_the_aij_one_and_consumes_the_rows(comm, blocks, symmetric):
     n = 97
     B = _global_matrix(n)
+    if not symmetric:                 # the norm bound then sums the columns too
+        B = (B + 3.0 * sp.triu(B, 1)).tocsr()
+        B.sort_indices()
     lo, hi, mine = _my_rows(comm, B)
     A = solver.create_matrix(comm, hi - lo, n, mine.indptr.copy(), mine.indices.copy(), mine.data.copy(),
-                             symmetric=True)
+                             symmetric=symmetric)
     indices, data = mine.indices.copy(), mine.data.copy()
-    H = solver.create_hypre_matrix(comm, hi - lo, n, mine.indptr.copy(), indices, data, symmetric=True,
+    H = solver.create_hypre_matrix(comm, hi - lo, n, mine.indptr.copy(), indices, data, symmetric=symmetric,
                                    blocks=blocks)
     assert H.getType() == "hypre" and H.getOwnershipRange() == (lo, hi)
     assert len(indices) == 0 and len(data) == 0          # shrunk as their rows went in
