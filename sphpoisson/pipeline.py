@@ -196,7 +196,7 @@ def consistency_diagnostics(comm, case, d, timer, sums=None):
     ``(per_particle, summary)``.
     """
     from . import consistency, operators
-    part, held = d["part"], d["held"]
+    part, held = d["part"], d.get("held")          # held: only where ``sums`` lack something
     rows = np.flatnonzero(part.unknown >= 0)
     with timer.stage("consistency"):
         if sums is None:
@@ -278,11 +278,15 @@ def solve_sph(comm, case, timer, scene_rows=None):
     Without an exact solution (``problem.exact``) there are no error norms (``error`` is None,
     no ``u_exact``/``error`` arrays); the residual and the diagnostics stay.
     """
-    from . import laplacian, solver
+    from . import laplacian, resources, solver
     d = discretise_sph(comm, case, timer, scene_rows=scene_rows)
     part, s = d["part"], d["system"]
     diag_fields, diag_summary = {}, {}
-    if case["diagnostics"]["consistency"]:
+    # Moments that carry everything (the nearest neighbour too) are turned into residuals once
+    # the matrix is in PETSc and the held particles are gone: their temporaries then never
+    # stand on top of our rows (the memory peak of a 3D run).
+    late = bool(case["diagnostics"]["consistency"]) and s.moments is not None and "nearest" in s.moments
+    if case["diagnostics"]["consistency"] and not late:
         diag_fields, diag_summary = consistency_diagnostics(comm, case, d, timer, sums=s.moments)
         s.moments = None
     owned = part.particles
@@ -298,13 +302,21 @@ def solve_sph(comm, case, timer, scene_rows=None):
     # The held particles and their halo are not needed past this point: free them before the
     # matrix and the AMG hierarchy are built (the memory peak).
     del d["held"], d["unknown"], d["links"]
+    resources.release_freed_memory()      # their pages, inside the heap, would stay resident
     with timer.stage("assembly"):
-        A = solver.create_matrix(comm, part.n_local, part.n_global, s.indptr, s.indices, s.data,
-                                 symmetric=s.symmetric)
-        b = solver.vector(comm, s.rhs, part.n_global)
-        # PETSc holds its own copy: free ours before hypre builds its hierarchy (the memory peak).
         local_nnz = s.nnz
+        # With hypre on several ranks our rows stream into hypre's matrix, ours shrinking as
+        # they go: one copy of the matrix at a time, where an AIJ matrix converted for hypre
+        # makes two (the memory peak of a 3D run).  The AIJ matrix serves the other cases.
+        make = solver.create_hypre_matrix if solver.hypre_matrix_wanted(comm, case["solver"]) else solver.create_matrix
+        A = make(comm, part.n_local, part.n_global, s.indptr, s.indices, s.data, symmetric=s.symmetric)
+        b = solver.vector(comm, s.rhs, part.n_global)
+        # PETSc holds its own copy: free ours before hypre builds its hierarchy.
         s.indptr = s.indices = s.data = None
+    if late:
+        diag_fields, diag_summary = consistency_diagnostics(comm, case, d, timer, sums=s.moments)
+        s.moments = None
+    resources.release_freed_memory()      # what the stages before freed, before hypre's hierarchy
     nullspace = solver.constant_nullspace(comm) if singular and dropped is None else None
     # BoomerAMG defaults (solver.py): the PMIS table for the corrected forms and for CG on a 2D
     # disordered set, the 3D table for CG in 3D, the lattice table for CG on a 2D lattice, hypre's
@@ -328,6 +340,7 @@ def solve_sph(comm, case, timer, scene_rows=None):
     b.destroy()
     if nullspace is not None:
         nullspace.destroy()
+    resources.release_freed_memory()      # hypre's matrix and hierarchy, before the output's arrays
     with timer.stage("errors"):
         rows = d["rows"]
         exact = d["problem"]["exact"]
