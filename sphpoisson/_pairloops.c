@@ -400,7 +400,53 @@ static PyObject *moments(PyObject *self, PyObject *args)
     Py_RETURN_NONE;
 }
 
+/* row_stats(indptr int64, indices, data, row0, n_local, dnnz) -> max_i sum_j |a_ij|: the entries
+ * of every row inside the diagonal block [row0, row0 + n_local) into dnnz (int32), in one pass. */
+static PyObject *row_stats(PyObject *self, PyObject *args)
+{
+    PyObject *o[4];
+    Py_ssize_t row0, n_local;
+    if (!PyArg_ParseTuple(args, "OOOnnO", &o[0], &o[1], &o[2], &row0, &n_local, &o[3]))
+        return NULL;
+    Buf b[4];
+    memset(b, 0, sizeof b);
+    const char *names[4] = {"indptr", "indices", "data", "dnnz"};
+    const Py_ssize_t sizes[4] = {8, 4, 8, 4};
+    for (int k = 0; k < 4; k++)
+        if (get_buffer(o[k], &b[k], sizes[k], -1, k == 3, names[k]) < 0) {
+            release(b, 4);
+            return NULL;
+        }
+    const Py_ssize_t m = COUNT(b[0]) - 1;
+    const int64_t *indptr = DATA(b[0], int64_t);
+    if (m < 0 || COUNT(b[3]) < m || COUNT(b[1]) < indptr[m] || COUNT(b[2]) < indptr[m]) {
+        release(b, 4);
+        PyErr_SetString(PyExc_ValueError, "row_stats: array lengths disagree");
+        return NULL;
+    }
+    const int32_t *indices = DATA(b[1], int32_t);
+    const double *data = DATA(b[2], double);
+    int32_t *dnnz = DATA(b[3], int32_t);
+    double worst = 0.0;
+    Py_BEGIN_ALLOW_THREADS
+    for (Py_ssize_t i = 0; i < m; i++) {
+        double sum = 0.0;
+        int32_t inside = 0;
+        for (int64_t k = indptr[i]; k < indptr[i + 1]; k++) {
+            sum += fabs(data[k]);
+            inside += indices[k] >= row0 && indices[k] < row0 + n_local;
+        }
+        dnnz[i] = inside;
+        if (sum > worst)
+            worst = sum;
+    }
+    Py_END_ALLOW_THREADS
+    release(b, 4);
+    return PyFloat_FromDouble(worst);
+}
+
 static PyMethodDef methods[] = {
+    {"row_stats", row_stats, METH_VARARGS, "Diagonal-block entries per row and the largest absolute row sum."},
     {"cells", cells, METH_VARARGS, "The points sorted by cell, the cell starts, the sorted coordinates."},
     {"visit", visit, METH_VARARGS, "Pairs a < b of a range of a that touch a row (cell list)."},
     {"scatter", scatter, METH_VARARGS, "Pair entries of one chunk into the CSR rows."},

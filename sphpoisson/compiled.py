@@ -151,3 +151,13 @@ def add_moments(a, b, r, w, q, x, vol, v0, g_lo, g_hi, total, nearest):
     x = np.ascontiguousarray(x, dtype=np.float64)
     _pairloops.moments(a, b, r, w, q, x, x.shape[1], np.ascontiguousarray(vol, dtype=np.float64), v0, g_lo,
                        g_hi, total, nearest)
+
+
+def row_stats(indptr, indices, data, row0, n_local):
+    """``(dnnz, norm_inf)`` of CSR rows with global int32 columns: the entries of each row inside
+    the diagonal block ``[row0, row0 + n_local)`` (int32) and ``max_i sum_j |a_ij|``, one pass."""
+    indptr = np.ascontiguousarray(indptr, dtype=np.int64)
+    dnnz = np.empty(len(indptr) - 1, dtype=np.int32)
+    worst = _pairloops.row_stats(indptr, np.ascontiguousarray(indices, dtype=_INDEX),
+                                 np.ascontiguousarray(data, dtype=np.float64), row0, n_local, dnnz)
+    return dnnz, worst

@@ -205,7 +205,14 @@ def create_hypre_matrix(comm, n_local, n_global, indptr, indices, data, symmetri
     indptr = np.asarray(indptr)
     row0 = comm.exscan(n_local) or 0
     block = max(-(-n_local // max(blocks, 1)), 1)
-    dnnz = _diagonal_counts(row0, n_local, indptr, indices, block)
+    # One C pass where the columns are int32 (the assembly's rows): diagonal-block counts and the
+    # largest absolute row sum; numpy by blocks otherwise.
+    row_max = None
+    if np.dtype(it) == np.int32 and np.asarray(indices).dtype == np.int32:
+        from .compiled import row_stats
+        dnnz, row_max = row_stats(indptr, indices, data, row0, n_local)
+    else:
+        dnnz = _diagonal_counts(row0, n_local, indptr, indices, block)
     onnz = (np.diff(indptr) - dnnz).astype(it)
     A = PETSc.Mat().create(comm=comm)
     A.setSizes(((n_local, n_global), (n_local, n_global)))
@@ -225,7 +232,8 @@ def create_hypre_matrix(comm, n_local, n_global, indptr, indices, data, symmetri
     if col_abs is not None:
         col_abs.set(0.0)
         own_cols = np.zeros(n_local)
-    row_max = 0.0
+    sum_rows = row_max is None
+    row_max = row_max or 0.0
     for hi in range(n_local, 0, -block):
         lo = max(hi - block, 0)
         p0, p1 = int(indptr[lo]), int(indptr[hi])
@@ -233,12 +241,14 @@ def create_hypre_matrix(comm, n_local, n_global, indptr, indices, data, symmetri
         cols = np.asarray(indices[p0:p1], dtype=it)
         vals = np.asarray(data[p0:p1], dtype=PETSc.ScalarType)
         A.setValuesIJV(ptr, cols, vals, rowmap=np.arange(row0 + lo, row0 + hi, dtype=it))
-        mag = np.abs(vals)
-        run = np.empty(len(mag) + 1)
-        run[0] = 0.0
-        np.cumsum(mag, out=run[1:])
-        row_max = max(row_max, float(np.max(np.diff(run[ptr]), initial=0.0)))
-        del run
+        if sum_rows or col_abs is not None:
+            mag = np.abs(vals)
+        if sum_rows:
+            run = np.empty(len(mag) + 1)
+            run[0] = 0.0
+            np.cumsum(mag, out=run[1:])
+            row_max = max(row_max, float(np.max(np.diff(run[ptr]), initial=0.0)))
+            del run
         if col_abs is not None:
             mine = (cols >= row0) & (cols < row0 + n_local)
             _add_bins(own_cols, cols[mine] - row0, mag[mine])
@@ -246,7 +256,7 @@ def create_hypre_matrix(comm, n_local, n_global, indptr, indices, data, symmetri
                 away = ~mine
                 col_abs.setValues(cols[away], mag[away], addv=PETSc.InsertMode.ADD_VALUES)
             del mine
-        del cols, vals, mag
+        del cols, vals
         if shrink:
             try:
                 indices.resize(p0, refcheck=False)
