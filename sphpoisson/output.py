@@ -377,18 +377,20 @@ def _publish(staging, final, old):
                 raise
 
 
-def _remove_tree(path, attempts=50, pause=0.01):
+def _remove_tree(path, seconds=2.0, pause=0.005):
     """Remove ``path`` even while other ranks still write into it.
 
     A signal ends the job from rank 0 while the other ranks go on until the launcher stops them:
     a piece they create after ``rmtree`` listed the directory makes its final ``rmdir`` fail,
     and the staging directory would stay.  Once the directory is gone nothing recreates it (its
-    writers only open files inside it), so a few tries suffice.
+    writers only open files inside it, a few each), so it is tried again until it is gone, for
+    at most ``seconds``.
     """
     import time
-    for _ in range(attempts):
+    deadline = time.monotonic() + seconds
+    while True:
         shutil.rmtree(path, ignore_errors=True)
-        if not os.path.lexists(path):
+        if not os.path.lexists(path) or time.monotonic() > deadline:
             return
         time.sleep(pause)
 

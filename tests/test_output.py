@@ -262,14 +262,14 @@ def test_the_staging_directory_goes_while_another_writer_still_adds_pieces(tmp_p
     staging.mkdir()
     stop = threading.Event()
 
-    def writer():
-        k = 0
-        while not stop.is_set():
+    def writer():                         # the pieces of the ranks still at work: a bounded number
+        for k in range(300):
+            if stop.is_set():
+                return
             try:
                 (staging / f"piece_{k}.vtu").write_bytes(b"x" * 4096)
             except OSError:               # the directory is gone: nothing recreates it
-                pass
-            k += 1
+                return
 
     for k in range(2000):
         (staging / f"old_{k}.vtu").write_bytes(b"y")
