@@ -198,16 +198,18 @@ def number_held(held, unknown, boundary_value, rows, row0, n_global):
                      np.asarray(boundary_value)[order[n_int:]], order, n_int, g_lo, g_hi)
 
 
-def row_pairs(num, radius, chunk, seconds=None):
+def row_pairs(num, radius, chunk, seconds=None, source=None):
     """The pairs ``a < b`` that touch a row, in the chunks of :func:`unique_pair_chunks`.
 
     Yields ``(start, a, b, r, n_inside)`` (``n_inside``: the leading pairs whose ``b`` lies in the
     chunk).  Coincident particles raise :class:`CoincidentParticles`.  The time spent searching
-    is added to ``seconds[0]`` if given.  Not collective.
+    is added to ``seconds[0]`` if given.  ``source``, chunks in the same format that hold only
+    pairs touching a row (:meth:`sphpoisson.compiled.CellPairs.chunks`), replaces the search.
+    Not collective.
     """
     clock = time.perf_counter
     g_lo, g_hi = num.g_lo, num.g_hi
-    chunks = unique_pair_chunks(num.x, radius, chunk, stop=g_hi)
+    chunks = unique_pair_chunks(num.x, radius, chunk, stop=g_hi) if source is None else source
     while True:
         t = clock()
         item = next(chunks, None)
@@ -217,7 +219,7 @@ def row_pairs(num, radius, chunk, seconds=None):
             return
         start, a, b, r, n_in = item
         console.advance(start / max(g_hi, 1), "of the pairs")
-        if start < g_lo or start + chunk > g_hi:
+        if source is None and (start < g_lo or start + chunk > g_hi):
             # The block reaches beyond the rows: keep the pairs that touch a row (a < b, so
             # a may not lie above the rows nor b below them, and a lower halo copy a needs a
             # row b).  The common block (rows only) skips these passes.
@@ -553,7 +555,7 @@ def _assemble_compiled(num, held, rows, kernel, h, source, chunk, form, moments)
     t = clock()
     cells = compiled.CellPairs(num, kernel.support * h)
     n_int_partners, n_partners = cells.count()
-    search = clock() - t
+    search = [clock() - t]                    # the seconds of the search: this pass, then the chunks
     indptr = np.zeros(m + 1, dtype=np.int64)
     np.cumsum(n_int_partners, out=indptr[1:])
     indptr[1:] += np.arange(1, m + 1)                   # and the diagonal
@@ -562,8 +564,8 @@ def _assemble_compiled(num, held, rows, kernel, h, source, chunk, form, moments)
     fill = indptr[:-1] + 1                    # slot 0 of every row is its diagonal
     diag = np.zeros(m)
     sums = RowMoments(num, kernel, h) if moments else None
-    search_seconds = [0.0]
-    chunks = form.prepare(num, _timed(cells.chunks(chunk), num, search_seconds), chunk)
+    pairs = row_pairs(num, cells.radius, chunk, search, source=cells.chunks(chunk))
+    chunks = form.prepare(num, pairs, chunk)
     # After prepare: a form may divide the source by what it summed there.
     divisor = getattr(form, "source_divisor", None)     # (s_i L u)_i = f_i assembled as (L u)_i = f_i / s_i
     rhs = -held.volume[rows] * (source if divisor is None else source / divisor)
@@ -584,11 +586,9 @@ def _assemble_compiled(num, held, rows, kernel, h, source, chunk, form, moments)
         raise RuntimeError("assemble_rows: the pairs scattered differ from the pairs counted")
     compiled.finish_rows(indptr, indices, data, diag, num.column[g_lo:g_hi])
     indptr = indptr.astype(index_type(int(indptr[-1]) + 1))
-    neighbours = n_partners.astype(np.int32)
-    search += search_seconds[0]
     if sums is None:
-        return Rows(indptr, indices, data, rhs, neighbours, form.symmetric, search)
-    return Rows(indptr, indices, data, rhs, neighbours, form.symmetric, search, sums.sums(), sums.seconds)
+        return Rows(indptr, indices, data, rhs, n_partners, form.symmetric, search[0])
+    return Rows(indptr, indices, data, rhs, n_partners, form.symmetric, search[0], sums.sums(), sums.seconds)
 
 
 class _SharedDerivative:
@@ -631,22 +631,3 @@ def _touched(n, dtype):
     out = np.empty(n, dtype=dtype)
     out.fill(0)
     return out
-
-
-def _timed(chunks, num, seconds):
-    """The chunks of a pair search, the time spent producing them added to ``seconds[0]``,
-    with the progress of the rows reported.  Coincident particles raise
-    :class:`CoincidentParticles`, as in :func:`row_pairs`."""
-    clock = time.perf_counter
-    g_hi = num.g_hi
-    while True:
-        t = clock()
-        item = next(chunks, None)
-        seconds[0] += clock() - t
-        if item is None:
-            return
-        console.advance(item[0] / max(g_hi, 1), "of the pairs")
-        r = item[3]
-        if len(r) and not r.all():
-            raise CoincidentParticles(f"{len(r) - int(np.count_nonzero(r))} pairs of coincident particles")
-        yield item

@@ -59,7 +59,7 @@ class CellPairs:
         n, d = x.shape
         _check_size(n)
         self.radius = float(radius)
-        self.n, self.g_lo, self.g_hi, self.n_int = n, int(num.g_lo), int(num.g_hi), int(num.n_int)
+        self.g_lo, self.g_hi, self.n_int = int(num.g_lo), int(num.g_hi), int(num.n_int)
         lo = x.min(axis=0) if n else np.zeros(d)
         extent = (x.max(axis=0) - lo) if n else np.zeros(d)
         # Cells one radius wide (with a relative margin, so that a point exactly one radius away
