@@ -4,6 +4,21 @@ The command line is ``sphpoisson run CASE.toml``; the same solves are a Python A
 (:mod:`sphpoisson.api`, docs/scenes.md): :func:`run` (a case file or dict) and :func:`solve`
 (particles held in arrays), both returning a :class:`Result`.  The kernels are
 :mod:`sphpoisson.kernels`.
+
+Layers, lowest first: a module imports only from its own layer or a lower one, and no import
+cycle (``tests/test_layers.py`` checks both; the plan is docs/layout-plan.md):
+
+1. base: errors console signals timing kernels particles consistency diagnostics expressions
+      batched resources compiled
+2. geometry: domain mesh_shape
+3. parallel: partition halo neighbours
+4. engine: assembly solver
+5. forms: laplacian corrected row_systems operators corrections
+6. boundary: boundary boundary_rows fd
+7. case: case schema output outdir render compare scene
+8. pipeline: pipeline
+9. drivers: api study report plots
+10. cli: cli __main__
 """
 
 __version__ = "0.1.0"
