@@ -17,7 +17,7 @@ cycle (``tests/test_layers.py`` checks both; the plan is docs/layout-plan.md):
 6. boundary: boundary boundary_rows fd
 7. case: case schema output outdir render compare scene
 8. pipeline: pipeline
-9. drivers: api study report plots
+9. drivers: api studies
 10. cli: cli __main__
 """
 

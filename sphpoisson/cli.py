@@ -1,7 +1,7 @@
 """Command line: ``sphpoisson run | check | info | study | render | compare``.
 
 ``mpirun -n N sphpoisson run CASE.toml [--out DIR] [--set KEY=VALUE ...] [PETSc options]``
-``mpirun -n N sphpoisson study STUDY.toml [--out DIR]`` (a sweep: :mod:`sphpoisson.study`)
+``mpirun -n N sphpoisson study STUDY.toml [--out DIR]`` (a sweep: :mod:`sphpoisson.studies.study`)
 ``sphpoisson render OUTDIR [--field error] [--png PATH]`` (a PNG of a field: :mod:`sphpoisson.render`)
 ``sphpoisson compare RUN_A RUN_B [...] [--field u] [--vtu PATH]`` (runs side by side: :mod:`sphpoisson.compare`)
 
@@ -171,7 +171,7 @@ def _info():
 
 def _study(comm, args, argv):
     """``sphpoisson study``: validate on every rank (one message on failure), then sweep."""
-    from .study import Study, run_study
+    from .studies.study import Study, run_study
     err, study = None, None
     try:
         study = Study(args.study, out_dir=args.out)

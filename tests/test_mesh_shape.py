@@ -332,7 +332,7 @@ def test_mesh_cases_give_the_same_solution_on_any_number_of_ranks(comm, override
 def test_mesh_files_are_relative_to_the_case_file(tmp_path, monkeypatch):
     """``domain.file`` names a file next to the case file, from any working directory, in a
     study's base case and in its sweep too; the resolved case holds the absolute path."""
-    from sphpoisson.study import Study
+    from sphpoisson.studies.study import Study
     sub = tmp_path / "sub"
     sub.mkdir()
     make_mesh.circle_polyline(str(sub / "a.vtk"), segments=32)

@@ -118,7 +118,7 @@ def test_fifty_run_study_completes_and_resumes_after_a_kill(tmp_path):
 
 @pytest.mark.mpi
 def test_invalid_and_diverged_runs_are_recorded_and_the_study_goes_on(comm, mpi_tmp_path):
-    from sphpoisson.study import Study, run_study
+    from sphpoisson.studies.study import Study, run_study
     text = f"""
 [base]
 case = "{POISSON}"
@@ -181,7 +181,7 @@ def test_bad_study_files_exit_2_with_one_message_naming_the_key(tmp_path, key):
 
 def _run_shipped(comm, tmp, name):
     """Run the shipped study ``name`` on ``comm`` into ``tmp/name``; return that directory."""
-    from sphpoisson.study import Study, run_study
+    from sphpoisson.studies.study import Study, run_study
     out = tmp / name
     run_study(comm, Study(os.path.join(STUDIES, f"{name}.toml"), out_dir=str(out)), say=lambda *a: None)
     return out
@@ -241,7 +241,7 @@ def test_report_orders_agree_with_the_solver_tests_and_plots_are_drawn(comm, mpi
 
 @pytest.mark.mpi
 def test_stability_map_and_error_against_eta_and_h(comm, mpi_tmp_path):
-    from sphpoisson.study import Study, run_study
+    from sphpoisson.studies.study import Study, run_study
     text = f"""
 [base]
 case = "{POISSON}"
@@ -272,7 +272,7 @@ seeds = [1, 2]
 
 @pytest.mark.parametrize("path", sorted(glob.glob(os.path.join(STUDIES, "*.toml"))))
 def test_shipped_studies_are_valid(path):
-    from sphpoisson.study import Study
+    from sphpoisson.studies.study import Study
     study = Study(path)
     assert 10 <= len(study.runs) <= 120
     assert study.out_dir.startswith("out/studies/")
@@ -313,7 +313,7 @@ def test_moment_system_study_shows_consistency_is_not_stability(comm, mpi_tmp_pa
 
 @pytest.mark.mpi
 def test_fd_orders_as_references_and_the_labelled_pareto_plot(comm, mpi_tmp_path):
-    from sphpoisson.study import Study, run_study
+    from sphpoisson.studies.study import Study, run_study
     text = f"""
 [base]
 case = "{POISSON}"
@@ -343,7 +343,7 @@ reference = [2, 4, 6]
 
 def test_a_non_monotone_series_is_flagged_and_left_out_of_the_findings():
     from types import SimpleNamespace
-    from sphpoisson.report import findings, flagged_series, skipped_points
+    from sphpoisson.studies.report import findings, flagged_series, skipped_points
 
     def point(lap, n, err, t, method="sph"):
         values = {"sph.laplacian": lap, "particles.n": n, "method": method}

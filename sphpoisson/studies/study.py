@@ -25,8 +25,8 @@ the run's varied values and seed plus a fingerprint of the base case: a study th
 resumes and runs only what is missing, and a changed base case never reuses stale results.  A run
 whose case is invalid or whose solver did not converge is recorded (status ``invalid`` /
 ``diverged``) and the study goes on.  At the end ``DIR/results.csv`` lists every run in the order
-of the sweep (not of completion), and the report and plots are written (:mod:`sphpoisson.report`,
-:mod:`sphpoisson.plots`).
+of the sweep (not of completion), and the report and plots are written (:mod:`sphpoisson.studies.report`,
+:mod:`sphpoisson.studies.plots`).
 """
 
 import copy
@@ -38,7 +38,7 @@ import math
 import os
 import time
 
-from .errors import CaseError, SphPoissonError
+from ..errors import CaseError, SphPoissonError
 
 TOP_KEYS = {"name", "description", "metric", "base", "sweep", "output", "report"}
 BASE_KEYS = {"case", "set"}
@@ -105,7 +105,7 @@ class Study:
     """
 
     def __init__(self, path, out_dir=None):
-        from .case import SCHEMA, anchor_paths, apply_overrides, read_toml, resolve
+        from ..case import SCHEMA, anchor_paths, apply_overrides, read_toml, resolve
         raw = read_toml(path)
         self.path = path
         _unknown_keys("", raw, TOP_KEYS)
@@ -117,7 +117,7 @@ class Study:
         if not isinstance(self.description, str):
             raise CaseError("description: expected a string")
         self.metric = raw.get("metric", "error")
-        from . import operators as _operators
+        from .. import operators as _operators
         allowed = ["error"] + [f"operators.{n}" for n in _operators.names()]
         if self.metric not in allowed:
             import difflib
@@ -177,7 +177,7 @@ class Study:
                 raise CaseError("sweep.seeds: particles.seed is also in sweep.values; give one of them")
         self.reference = sweep.get("reference", False)
         if isinstance(self.reference, list):
-            from .fd import ORDERS
+            from ..fd import ORDERS
             if not self.reference or any(isinstance(o, bool) or o not in ORDERS for o in self.reference) \
                     or len(set(self.reference)) != len(self.reference):
                 raise CaseError(f"sweep.reference: expected true, false or a list of distinct FD orders "
@@ -227,7 +227,7 @@ class Study:
 
     def _resolved(self, overrides):
         """The resolved case of a run, or ``(None, message)`` when it is invalid."""
-        from .case import anchor_paths, apply_overrides, resolve
+        from ..case import anchor_paths, apply_overrides, resolve
         try:
             # A swept domain.file is relative to the base case file, as one in the base case is.
             raw = anchor_paths(apply_overrides(self.base_raw, list(overrides.items())),
@@ -391,10 +391,10 @@ def run_study(comm, study, say=print, argv=None):
         ``total``, ``done`` (run now), ``skipped`` (found finished), ``records`` (sweep order),
         ``out_dir``.
     """
-    from . import pipeline
-    from .outdir import marker_kind, remove_stale, write_marker
-    from .resources import check_memory, host_memory
-    from .solver import check_options
+    from .. import pipeline
+    from ..outdir import marker_kind, remove_stale, write_marker
+    from ..resources import check_memory, host_memory
+    from ..solver import check_options
     rank = comm.Get_rank()
     memory = host_memory(comm)
     out = study.out_dir
@@ -506,7 +506,7 @@ def row_of(study, rec):
 
 def write_csv(path, study, records):
     """Write ``results.csv`` in sweep order (rank 0)."""
-    from .output import atomic_write_text
+    from ..output import atomic_write_text
     import io
     buf = io.StringIO()
     w = csv.DictWriter(buf, fieldnames=csv_columns(study), lineterminator="\n")

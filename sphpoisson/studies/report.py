@@ -1,7 +1,7 @@
 """The Markdown report of a study: error tables, convergence orders, error floors, findings.
 
 The analysis functions (:func:`points`, :func:`convergence`, :func:`findings`) are shared with
-:mod:`sphpoisson.plots`.  Errors are the relative L2 norms of the runs; runs that differ only in
+:mod:`sphpoisson.studies.plots`.  Errors are the relative L2 norms of the runs; runs that differ only in
 their seed are one *configuration*: its error is the mean over seeds (the worst for the findings)
 and its time the mean total wall time.
 """
@@ -344,7 +344,7 @@ def _ranks(records):
 
 def write_report(study, records, argv=None, command=None):
     """Write ``report.md`` and ``analysis.json`` (the orders and findings) in the study directory."""
-    from .output import atomic_write_json, atomic_write_text
+    from ..output import atomic_write_json, atomic_write_text
     if command is None and argv:
         command = " ".join(argv)
     atomic_write_text(os.path.join(study.out_dir, "report.md"), report_text(study, records, command))
