@@ -33,7 +33,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from . import console, laplacian
+from . import console
 from .neighbours import CoincidentParticles, index_type, unique_pair_chunks
 
 DEFAULT_CHUNK = 1 << 14   # particles per chunk of the pair search: its entries stay in cache
@@ -343,40 +343,6 @@ class RowMoments:
                 "nearest": self.nearest}
 
 
-class PairForm:
-    """The weights of a pair-weight Laplacian (:mod:`sphpoisson.laplacian`) for the assembly.
-
-    A form whose weights depend on per-row tensors (:mod:`sphpoisson.corrected`) has the same
-    two methods: :meth:`prepare` may consume the pair stream (and hand back a replay of it)
-    once the numbering is known, :meth:`weights` gives both entries of a pair.
-    """
-
-    def __init__(self, kernel, h, sph):
-        self.kernel, self.h, self.sph = kernel, h, sph
-        self.form = sph["laplacian"]
-        self.symmetric = laplacian.is_symmetric(self.form)
-
-    def prepare(self, num, pairs, chunk):
-        """Return the pair chunks to assemble from (here: ``pairs`` itself); ``chunk`` is the
-        number of particles per chunk of :func:`row_pairs`."""
-        self.v0 = float(num.vol[0]) if num.uniform else None
-        return pairs
-
-    def weights(self, num, a, b, r):
-        """``(V_a w_ab, V_b w_ba)`` of the pairs (one array twice where the form is symmetric)."""
-        if self.v0 is not None:                        # read-only views, no copies
-            vol_a = vol_b = np.broadcast_to(np.float64(self.v0), r.shape)
-        else:
-            vol_a, vol_b = num.vol[a], num.vol[b]
-        s = laplacian.weights(self.form, self.kernel, r, self.h, vol_b, self.sph)
-        s *= self.v0 if self.v0 is not None else vol_a
-        if self.symmetric:
-            return s, s
-        t = laplacian.weights(self.form, self.kernel, r, self.h, vol_a, self.sph)
-        t *= self.v0 if self.v0 is not None else vol_b
-        return s, t
-
-
 ENGINES = ("compiled", "numpy")
 
 
@@ -402,7 +368,9 @@ def assemble_rows(held, unknown, boundary_value, rows, row0, n_global, kernel, h
     chunk : int, optional
         Particles per chunk of the pair search (bounds the pair arrays in memory).
     form : optional
-        The pair weights (default: :class:`PairForm` of ``sph``); see :class:`PairForm`.
+        The pair weights, an object with ``symmetric``, ``prepare(num, pairs, chunk)`` and
+        ``weights(num, a, b, r)``: a form of :mod:`sphpoisson.laplacians` (e.g.
+        ``laplacians.PairForm(kernel, h, sph)``).  The engine knows no form: it must be given.
     moments : bool
         Also sum the kernel moments of the rows over the same pairs (:class:`RowMoments`; the
         consistency diagnostics), returned in ``Rows.moments``.
@@ -412,7 +380,9 @@ def assemble_rows(held, unknown, boundary_value, rows, row0, n_global, kernel, h
         the form's weights are the same numpy functions in both.
     """
     chunk = chunk or DEFAULT_CHUNK
-    form = form or PairForm(kernel, h, sph)
+    if form is None:
+        raise TypeError("assemble_rows needs a form (sphpoisson.laplacians.PairForm for a pair-weight "
+                        "Laplacian)")
     symmetric = form.symmetric
     m = len(rows)
     num = number_held(held, unknown, boundary_value, rows, row0, n_global)

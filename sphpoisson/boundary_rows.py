@@ -18,7 +18,7 @@ import numpy as np
 import scipy.sparse as sp
 from scipy.spatial import cKDTree
 
-from . import laplacian
+from . import laplacians
 from .particles import INTERIOR
 
 
@@ -44,7 +44,7 @@ def add_couplings(indptr, indices, data, n_global, held, links, rows, kernel, h,
     r = pairs["v"]
     keep = r > 0          # an image exactly at its own source is a wall particle: no direction
     jb, i, r = b[pairs["i"][keep]], pairs["j"][keep], r[keep]
-    w = weights(i, jb, r) if weights is not None else laplacian.weights(sph["laplacian"], kernel, r, h,
+    w = weights(i, jb, r) if weights is not None else laplacians.weights(sph["laplacian"], kernel, r, h,
                                                                       held.volume[jb], sph)
     a = -held.volume[rows][i] * w
     pair, term = links.terms(jb)                    # every term of every pair's particle

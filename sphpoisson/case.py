@@ -270,8 +270,8 @@ def _kernel_names():
 
 
 def _laplacian_names():
-    from . import laplacian
-    return laplacian.names()
+    from . import laplacians
+    return laplacians.names()
 
 
 def _search_names():

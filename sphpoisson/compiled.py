@@ -4,8 +4,8 @@ The numpy assembly (:func:`sphpoisson.assembly.assemble_rows` with ``engine="num
 most of its time on bookkeeping, not arithmetic: candidate pairs from k-d trees, index lists,
 counting sorts, ``np.add.at``.  This module replaces exactly that bookkeeping with loops in C
 (``sphpoisson/_pairloops.c``, built by pip with the package), and nothing else: the kernels
-(:mod:`sphpoisson.kernels`) and the Laplacian forms (:mod:`sphpoisson.laplacian`,
-:mod:`sphpoisson.corrected`) stay numpy functions evaluated on the pair arrays of each chunk,
+(:mod:`sphpoisson.kernels`) and the Laplacian forms (:mod:`sphpoisson.laplacians`) stay numpy
+functions evaluated on the pair arrays of each chunk,
 so a new kernel or form is still one registry entry and both engines use it.
 
 * :class:`CellPairs` - a cell list over the held particles (cells at least one support radius

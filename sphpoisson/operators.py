@@ -32,7 +32,7 @@ from typing import Callable
 
 import numpy as np
 
-from . import console, laplacian
+from . import console, laplacians
 from .batched import SINGULAR_CONDITION, singular_rows  # noqa: F401 (re-exported)
 from .neighbours import DEFAULT_CHUNK, pair_chunks
 
@@ -83,7 +83,7 @@ def _scaled(weights, vectors):
 
 def _laplacian(form):
     def pair(p):
-        w = laplacian.weights(form, p.kernel, p.r, p.h, p.vol_j, p.params)
+        w = laplacians.weights(form, p.kernel, p.r, p.h, p.vol_j, p.params)
         return w * (p.f_j - p.f_i)
     return pair
 
@@ -104,11 +104,11 @@ REGISTRY = {
                            "laplacian", "sum_j V_j (v_j - v_i) . grad_i W_ij with v = grad f"),
 }
 def _renormalized(held, rows, kernel, h, params, field):
-    from .corrected import renormalisation
+    from .laplacians.renormalized import renormalisation
     s, bad = renormalisation(held, rows, kernel, h, params)
     out = np.zeros(len(rows))
     for start, p in pair_stream(held, rows, kernel, h, params, field):
-        w = laplacian.weights("mcg", p.kernel, p.r, p.h, p.vol_j, p.params)
+        w = laplacians.weights("mcg", p.kernel, p.r, p.h, p.vol_j, p.params)
         out[start:start + p.m] += _row_sum(p.i, w * (p.f_j - p.f_i), p.m)
     return s * out, bad
 
@@ -116,15 +116,15 @@ def _renormalized(held, rows, kernel, h, params, field):
 def _corrected(form):
     def whole(held, rows, kernel, h, params, field):
         if form == "fatehi_manzari":
-            from .corrected import fm_apply
+            from .laplacians.fatehi_manzari import fm_apply
             return fm_apply(held, rows, kernel, h, params, field)
-        return laplacian.row_form(form)(kernel, h, params).apply(held, rows, field)
+        return laplacians.row_form(form)(kernel, h, params).apply(held, rows, field)
     return whole
 
 
 def _whole(form):
     """The whole-set evaluation of a Laplacian whose weights need per-row tensors, or None."""
-    k = laplacian.kind(form)
+    k = laplacians.kind(form)
     return _renormalized if k == "renormalized" else _corrected(form) if k == "corrected" else None
 
 
@@ -146,9 +146,9 @@ _CORRECTION_DOCS = {
     "inverse_kernel_gradient": "inverse-kernel gradient (our reconstruction)",
     "inverse_kernel_laplacian": "inverse-kernel Laplacian (our reconstruction)",
 }
-REGISTRY.update({f"laplacian_{form}": Operator(_laplacian(form), "laplacian", laplacian.REGISTRY[form]["doc"],
+REGISTRY.update({f"laplacian_{form}": Operator(_laplacian(form), "laplacian", laplacians.REGISTRY[form]["doc"],
                                                _whole(form))
-                 for form in laplacian.names()})
+                 for form in laplacians.names()})
 
 
 def _register_corrections():

@@ -149,21 +149,21 @@ def discretise_sph(comm, case, timer, scene_rows=None):
         f = _finite_problem_data(comm, case, problem, d)
         # The assembly takes every boundary particle as a known value (its offset); the boundary
         # rows stage then adds the couplings of those linked to unknowns (images, extrapolations).
-        from . import boundary_rows, corrected, laplacian
-        form = laplacian.kind(case["sph"]["laplacian"])
+        from . import boundary_rows, laplacians
+        form = laplacians.kind(case["sph"]["laplacian"])
         fallback = np.zeros(len(rows), dtype=bool)
-        pair_form, couplings = None, None
+        pair_form, couplings = laplacians.PairForm(d["kernel"], d["h"], case["sph"]), None
         if form == "corrected":
-            pair_form = laplacian.row_form(case["sph"]["laplacian"])(d["kernel"], d["h"], case["sph"])
+            pair_form = laplacians.row_form(case["sph"]["laplacian"])(d["kernel"], d["h"], case["sph"])
             couplings = functools.partial(pair_form.coupling_weights, held, rows)
         elif form == "renormalized":
             # (s_i L u)_i = f_i is assembled as (L u)_i = f_i / s_i: the matrix stays MCG's.
-            pair_form = corrected.RenormalizedForm(d["kernel"], d["h"], case["sph"])
+            pair_form = laplacians.renormalized.RenormalizedForm(d["kernel"], d["h"], case["sph"])
         column = np.where(held.kind == INTERIOR, links.own, -1)
         sys_rows = assemble_rows(held, column, links.offset, rows, part.row0, part.n_global, d["kernel"],
                                  d["h"], case["sph"], f, form=pair_form,
                                  moments=bool(case["diagnostics"]["consistency"]), engine=case["sph"]["engine"])
-        if pair_form is not None:
+        if form != "pair":
             fallback = pair_form.rows.fallback
         sys_rows.indptr, sys_rows.indices, sys_rows.data = boundary_rows.add_couplings(
             sys_rows.indptr, sys_rows.indices, sys_rows.data, part.n_global, held, links, rows, d["kernel"],
@@ -278,7 +278,7 @@ def solve_sph(comm, case, timer, scene_rows=None):
     Without an exact solution (``problem.exact``) there are no error norms (``error`` is None,
     no ``u_exact``/``error`` arrays); the residual and the diagnostics stay.
     """
-    from . import laplacian, resources, solver
+    from . import laplacians, resources, solver
     d = discretise_sph(comm, case, timer, scene_rows=scene_rows)
     part, s = d["part"], d["system"]
     diag_fields, diag_summary = {}, {}
@@ -324,7 +324,7 @@ def solve_sph(comm, case, timer, scene_rows=None):
     p = case["particles"]
     disordered = (bool(p["file"]) or p["distribution"] == "chaotic"
                   or (p["distribution"] == "perturbed" and p["eta"] > 0))
-    if laplacian.kind(case["sph"]["laplacian"]) == "corrected":
+    if laplacians.kind(case["sph"]["laplacian"]) == "corrected":
         amg = solver.BOOMERAMG_PMIS_DEFAULTS
     elif s.symmetric and owned.x.shape[1] == 3:
         amg = solver.BOOMERAMG_3D_DEFAULTS

@@ -16,7 +16,8 @@ from mpi4py import MPI
 import sph_helpers  # noqa: F401  (initialises petsc4py)
 from conftest import ROOT
 from sph_helpers import case_with
-from sphpoisson import assembly, corrected, laplacian
+from sphpoisson import assembly, laplacians
+from sphpoisson.laplacians import fatehi_manzari, renormalized
 from sphpoisson.neighbours import CoincidentParticles, pair_chunks
 from sphpoisson.particles import INTERIOR, Particles
 from sphpoisson.pipeline import discretise_sph
@@ -28,22 +29,22 @@ def reference_rows(held, unknown, boundary_value, rows, row0, n_global, kernel, 
     form = sph["laplacian"]
     m = len(rows)
     vol_i = held.volume[rows]
-    if laplacian.kind(form) == "renormalized":      # the source divided by s_i (row by row here)
-        source = source / corrected.renormalisation(held, rows, kernel, h, sph)[0]
+    if laplacians.kind(form) == "renormalized":      # the source divided by s_i (row by row here)
+        source = source / renormalized.renormalisation(held, rows, kernel, h, sph)[0]
     rhs = -vol_i * source
     neighbours = np.zeros(m, dtype=np.int64)
     ri, cj, vals = [], [], []
     # Row-dependent forms: tensors from every row's full neighbourhood (the operators path).
     tensors = moment = None
     if form == "fatehi_manzari":
-        tensors = corrected.fm_tensors(held, rows, kernel, h)
-    elif laplacian.kind(form) == "corrected":
-        moment = laplacian.row_form(form)(kernel, h, sph)
+        tensors = fatehi_manzari.fm_tensors(held, rows, kernel, h)
+    elif laplacians.kind(form) == "corrected":
+        moment = laplacians.row_form(form)(kernel, h, sph)
         g, bad = moment.row_coefficients(held, rows)
     for start, i, j, r in pair_chunks(held.x[rows], held.x, kernel.support * h, 64):
         other = j != rows[start + i]
         i, j, r = i[other], j[other], r[other]
-        w = laplacian.weights(form, kernel, r, h, held.volume[j], sph)    # fallback of corrected forms
+        w = laplacians.weights(form, kernel, r, h, held.volume[j], sph)    # fallback of corrected forms
         if tensors is not None:
             e = [(held.x[rows[start + i], k] - held.x[j, k]) / r for k in range(held.x.shape[1])]
             fm = tensors.weights(start + i, r, e, kernel.dW(r, h), held.volume[j])
@@ -109,7 +110,7 @@ def _compare(args, fast):
     # Corrected forms solve a small system per row, summed in another order here: round-off
     # amplified by its conditioning (up to batched.SINGULAR_CONDITION; 2e-12 measured on the
     # chaotic h = 0.8 dx set).
-    rtol = 1e-10 if laplacian.kind(args[8]["laplacian"]) == "corrected" else 1e-12
+    rtol = 1e-10 if laplacians.kind(args[8]["laplacian"]) == "corrected" else 1e-12
     return (_is_canonical(fast, n_global)
             and np.array_equal(A.indptr, B.indptr) and np.array_equal(A.indices, B.indices)
             and np.max(np.abs(A.data - B.data), initial=0.0) <= rtol * scale
@@ -144,7 +145,7 @@ CASES = {
                           'problem.source="0"', "sph.laplacian=fatehi_manzari"),
     "perturbed-renormalized": ("particles.n=[23,19]", "particles.distribution=perturbed", "particles.eta=0.4999",
                                "sph.laplacian=renormalized"),
-    # The moment-system forms (sphpoisson/row_systems.py), 2D and 3D.
+    # The moment-system forms (sphpoisson/laplacians/moment_systems.py), 2D and 3D.
     "perturbed-fpm": ("particles.n=[17,15]", "particles.distribution=perturbed", "particles.eta=0.4999",
                       "sph.laplacian=fpm"),
     "chaotic-cspm": ("particles.n=[17,15]", "particles.distribution=chaotic", "sph.h_over_dx=2.0", "sph.laplacian=cspm"),
@@ -190,7 +191,8 @@ def test_coincident_particles_raise(engine):
     k = kernels.get("cubic_spline", 2)
     with pytest.raises(CoincidentParticles):
         assembly.assemble_rows(held, unknown, np.zeros(4), np.arange(4), 0, 4, k, 0.1,
-                               {"laplacian": "mcg", "regularization": 0.01}, np.zeros(4), engine=engine)
+                               {"laplacian": "mcg", "regularization": 0.01}, np.zeros(4), engine=engine,
+                               form=laplacians.PairForm(k, 0.1, {"laplacian": "mcg", "regularization": 0.01}))
 
 
 def test_rows_must_be_the_owned_unknowns_in_order():
@@ -199,7 +201,8 @@ def test_rows_must_be_the_owned_unknowns_in_order():
     k = kernels.get("cubic_spline", 2)
     sph = {"laplacian": "mcg", "regularization": 0.01}
     with pytest.raises(ValueError):
-        assembly.assemble_rows(held, unknown, np.zeros(3), np.array([1, 0, 2]), 0, 3, k, 0.1, sph, np.zeros(3))
+        assembly.assemble_rows(held, unknown, np.zeros(3), np.array([1, 0, 2]), 0, 3, k, 0.1, sph, np.zeros(3),
+                               form=laplacians.PairForm(k, 0.1, sph))
 
 
 @pytest.mark.parametrize("engine", assembly.ENGINES)
@@ -208,7 +211,8 @@ def test_no_rows_gives_an_empty_matrix(engine):
     held, _ = _tiny([[0.0, 0.0], [0.05, 0.0]])
     k = kernels.get("cubic_spline", 2)
     r = assembly.assemble_rows(held, np.array([-1, -1]), np.ones(2), np.empty(0, np.int64), 0, 0, k, 0.1,
-                               {"laplacian": "mcg", "regularization": 0.01}, np.zeros(0), engine=engine)
+                               {"laplacian": "mcg", "regularization": 0.01}, np.zeros(0), engine=engine,
+                               form=laplacians.PairForm(k, 0.1, {"laplacian": "mcg", "regularization": 0.01}))
     assert r.nnz == 0 and len(r.indptr) == 1 and len(r.rhs) == 0
 
 
@@ -228,7 +232,9 @@ def test_an_unknown_engine_is_named():
     held, unknown = _tiny([[0.0, 0.0], [0.05, 0.0]])
     with pytest.raises(ValueError, match="unknown engine 'fortran'; choose one of compiled, numpy"):
         assembly.assemble_rows(held, unknown, np.zeros(2), np.arange(2), 0, 2, kernels.get("cubic_spline", 2), 0.1,
-                               {"laplacian": "mcg", "regularization": 0.01}, np.zeros(2), engine="fortran")
+                               {"laplacian": "mcg", "regularization": 0.01}, np.zeros(2), engine="fortran",
+                               form=laplacians.PairForm(kernels.get("cubic_spline", 2), 0.1,
+                                                        {"laplacian": "mcg", "regularization": 0.01}))
 
 
 def _uneven_set(sph):
@@ -263,10 +269,10 @@ def test_uneven_volumes_and_a_form_that_is_not_pair_symmetric(monkeypatch, symme
     def weird(kernel, r, h, vol_j, params):
         return -vol_j ** (1.0 if symmetric else 2.0) * kernel.dW(r, h) / r
 
-    monkeypatch.setitem(laplacian.REGISTRY, "test_form", {"weights": weird, "symmetric": symmetric})
+    monkeypatch.setitem(laplacians.REGISTRY, "test_form", {"weights": weird, "symmetric": symmetric})
     args = _uneven_set({"laplacian": "test_form", "regularization": 0.01})
     n = args[5]
-    fast = assembly.assemble_rows(*args, chunk=chunk, engine=engine)
+    fast = assembly.assemble_rows(*args, chunk=chunk, form=laplacians.PairForm(*args[6:9]), engine=engine)
     assert fast.symmetric == symmetric
     assert _compare(args, fast)
     A = sp.csr_matrix((fast.data, fast.indices, fast.indptr), shape=(n, n))
@@ -278,7 +284,7 @@ def test_uneven_volumes_and_a_form_that_is_not_pair_symmetric(monkeypatch, symme
 def test_fatehi_manzari_rows_with_uneven_volumes(chunk, engine):
     """The moments of both rows of a pair take the other particle's volume (no shared products)."""
     args = _uneven_set({"laplacian": "fatehi_manzari", "regularization": 0.01})
-    fast = assembly.assemble_rows(*args, chunk=chunk, form=corrected.FatehiManzariForm(*args[6:9]), engine=engine)
+    fast = assembly.assemble_rows(*args, chunk=chunk, form=fatehi_manzari.FatehiManzariForm(*args[6:9]), engine=engine)
     assert not fast.symmetric
     assert _compare(args, fast)
 

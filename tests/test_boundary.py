@@ -12,7 +12,7 @@ import pytest
 from mpi4py import MPI
 
 from sph_helpers import same_solution_on_any_ranks, solve
-from sphpoisson import kernels, laplacian
+from sphpoisson import kernels, laplacians
 
 SIN = ('problem.exact="sin(pi*x)*sin(pi*y)"', 'problem.source="-2*pi^2*sin(pi*x)*sin(pi*y)"')
 MIXED = ('problem.exact="sin(pi*x)*cos(pi*y)"', 'problem.source="-2*pi^2*sin(pi*x)*cos(pi*y)"')
@@ -29,7 +29,7 @@ def mea_floor(dim=2):
     off = np.stack([g.ravel() for g in grids], axis=1).astype(float)
     off = off[np.any(off != 0, axis=1)]
     r = np.linalg.norm(off, axis=1)
-    w = laplacian.weights("mea", k, r, 1.3, 1.0, {"regularization": 0.01})
+    w = laplacians.weights("mea", k, r, 1.3, 1.0, {"regularization": 0.01})
     return abs(1.0 / (np.sum(w * r**2) / (2 * dim)) - 1.0)
 
 

@@ -153,11 +153,12 @@ def test_a_particle_with_two_neighbours_falls_back():
     """In 2D the quadratic-exactness system of a particle with two neighbours is singular, and
     its entries cancel to round-off (~1e-16): a scale-free condition test passes it, so the
     cancellation test must catch it (its tensors would otherwise be ~1e16)."""
-    from sphpoisson import corrected, kernels
+    from sphpoisson.laplacians import fatehi_manzari
+    from sphpoisson import kernels
     from sphpoisson.particles import INTERIOR, Particles
     h = 0.1
     x = np.array([[0.0, 0.0], [0.7 * h, 0.1 * h], [-0.2 * h, 0.9 * h]])
     held = Particles(x, np.full(3, 0.01), np.full(3, INTERIOR, np.int8), np.arange(3, dtype=np.int64))
-    t = corrected.fm_tensors(held, np.arange(3), kernels.get("cubic_spline", 2), h)
+    t = fatehi_manzari.fm_tensors(held, np.arange(3), kernels.get("cubic_spline", 2), h)
     assert t.fallback.all()
     assert all(np.all(q == 0.0) for q in t.q + t.c)

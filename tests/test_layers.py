@@ -21,11 +21,6 @@ PACKAGE = "sphpoisson"
 # (so the lists shrink as the steps land).  Edges are (importer, imported), names without the
 # "sphpoisson." prefix.
 ALLOWED_CYCLE_EDGES = {
-    # Cycle 1, removed by the laplacians step: the engine's PairForm calls laplacian.weights, the
-    # registry imports the corrected forms, and they import the engine back.
-    ("assembly", "laplacian"), ("laplacian", "corrected"), ("laplacian", "row_systems"),
-    ("corrected", "assembly"), ("corrected", "laplacian"),
-    ("row_systems", "assembly"), ("row_systems", "corrected"),
     # Cycle 2, removed by the boundary step: boundary uses fd.ghost_weights, fd builds
     # boundary.Conditions from case.boundary_parts, case validates with boundary and fd.
     ("boundary", "fd"), ("fd", "boundary"), ("fd", "case"), ("case", "boundary"), ("case", "fd"),
@@ -33,7 +28,6 @@ ALLOWED_CYCLE_EDGES = {
     ("output", "outdir"), ("outdir", "output"),
 }
 ALLOWED_VIOLATIONS = {
-    ("assembly", "laplacian"),   # the engine knows a form (laplacians step)
     ("fd", "case"),              # fd reads case.boundary_parts (boundary step)
 }
 
@@ -73,7 +67,9 @@ def _targets(node, here, is_package, known):
     for name in candidates:
         while name and name not in known:
             name = name.rpartition(".")[0]
-        if name and name != here:
+        # A module's own enclosing packages are not dependencies of it (Python initialises them
+        # first whatever it imports).
+        if name and name != here and not here.startswith(name + "."):
             out.add(name)
     return out
 
@@ -191,6 +187,7 @@ def test_no_lower_layer_imports_a_higher_one():
     ("x", "import sphpoisson.a", {"a"}), ("x", "from sphpoisson.p.c import g", {"p.c"}),
     ("x", "from . import __version__", set()), ("x", "import numpy", set()),
     ("p.x", "from .. import b", {"b"}), ("p.x", "from .c import g", {"p.c"}),
+    ("p.x", "from . import c", {"p.c"}), ("p.x", "from . import f", set()),
 ])
 def test_import_resolution(here, source, expected):
     known = {"a": None, "b": None, "p": None, "p.c": None, "p.x": None, "x": None}

@@ -15,7 +15,7 @@ from mpi4py import MPI
 
 import sph_helpers  # noqa: F401  (initialises petsc4py)
 from sph_helpers import collective_assert, gather_by_id
-from sphpoisson import kernels, laplacian
+from sphpoisson import kernels, laplacians
 from sphpoisson.case import load_case
 from sphpoisson.pipeline import evaluate_operators
 from sphpoisson.timing import StageTimer
@@ -125,7 +125,7 @@ def lattice_kappa(form, h_over_dx=1.3):
     a = np.arange(-4, 5)
     off = np.array([(p, q) for p in a for q in a if (p, q) != (0, 0)], dtype=float)
     r = np.hypot(off[:, 0], off[:, 1])
-    w = laplacian.weights(form, k, r, h_over_dx, 1.0, {"regularization": 0.01})
+    w = laplacians.weights(form, k, r, h_over_dx, 1.0, {"regularization": 0.01})
     return float(np.sum(w * r**2) / 4.0)
 
 

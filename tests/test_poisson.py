@@ -14,7 +14,7 @@ import pytest
 from mpi4py import MPI
 
 from sph_helpers import discretise, same_solution_on_any_ranks, solve
-from sphpoisson import kernels, laplacian
+from sphpoisson import kernels, laplacians
 
 
 def lattice_kappa(form, h_over_dx=1.3, kernel="cubic_spline"):
@@ -23,7 +23,7 @@ def lattice_kappa(form, h_over_dx=1.3, kernel="cubic_spline"):
     a = np.arange(-6, 7)
     off = np.array([(p, q) for p in a for q in a if (p, q) != (0, 0)], dtype=float)
     r = np.hypot(off[:, 0], off[:, 1])
-    w = laplacian.weights(form, k, r, h_over_dx, 1.0, {"regularization": 0.01})
+    w = laplacians.weights(form, k, r, h_over_dx, 1.0, {"regularization": 0.01})
     return float(np.sum(w * r**2) / 4.0)
 
 

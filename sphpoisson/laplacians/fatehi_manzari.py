@@ -1,17 +1,11 @@
-"""Corrected Laplacians, whose weights depend on per-particle moment tensors.
+"""The Fatehi-Manzari Laplacian, whose weights depend on per-particle moment tensors.
 
-Both are written, like the pair forms of :mod:`sphpoisson.laplacian`, as
+It is written, like the pair forms of :mod:`sphpoisson.laplacians.pairwise`, as
 ``L u_i = sum_k w_ik (u_k - u_i)``, but ``w_ik`` needs tensors of row ``i`` first: one pass over
 the pairs accumulates the moments, batched small solves give the tensors, a second pass gives
 the weights.  Notation of sph-math.md §0.1: ``x_ij = x_i - x_j``, ``e = x_ij / r``,
 ``g_ij = grad_i W_ij = (dW/dr) e``.
 
-* ``renormalized`` (moment-renormalised MCG): ``L' u_i = s_i L_MCG u_i`` with
-  ``s_i = 2d / sum_j w_ij r_ij^2``, so that the operator is exact for ``|x - x_i|^2`` at every
-  particle.  The equation ``s_i (L u)_i = f_i`` is assembled as ``(L u)_i = f_i / s_i``: the
-  matrix stays MCG's (symmetric positive definite), only the right-hand side is rescaled.
-  On a lattice ``s_i = 1/kappa``, which removes the lattice floor; under disorder it does not
-  restore consistency (the notes measured floors of a few %).
 * ``fatehi_manzari`` (Fatehi & Manzari 2011; sph-math.md §2.6, sph-corrections-bc-poisson.md
   §3.6): ``lap_i = B_i : sum_j 2 V_j (e ⊗ g_ij) [(f_i - f_j)/r - e . G_i]`` with ``G_i`` the
   renormalised gradient ``L_i sum_k V_k (f_k - f_i) g_ik`` and ``B_i`` the symmetric tensor that
@@ -39,23 +33,12 @@ from itertools import combinations_with_replacement
 
 import numpy as np
 
-from . import laplacian
-from .assembly import PairForm, pair_sides
-from .neighbours import DEFAULT_CHUNK, pair_chunks
-from .batched import SINGULAR_CONDITION, singular  # noqa: F401
-
-
-def _pairs(held, rows, kernel, h, chunk):
-    """Chunks of pairs without the self pair: ``(start, m, i, j, r, x_ij, e, g)``."""
-    row_x = held.x[rows]
-    for start, i, j, r in pair_chunks(row_x, held.x, kernel.support * h, chunk):
-        m = min(chunk, len(rows) - start)
-        keep = r > 0
-        i, j, r = i[keep], j[keep], r[keep]
-        x_ij = row_x[start + i] - held.x[j]
-        e = x_ij / r[:, None]
-        g = kernel.dW(r, h)[:, None] * e
-        yield start, m, i, j, r, x_ij, e, g
+from ..assembly import pair_sides
+from ..batched import SINGULAR_CONDITION, singular  # noqa: F401
+from ..neighbours import DEFAULT_CHUNK
+from .pairwise import mcg
+from .registry import register
+from .rows import PAIR_BLOCK, FallbackRows, mcg_fallback, mcg_where, pairs_of_rows
 
 
 # --- moments -----------------------------------------------------------------------------------
@@ -73,7 +56,6 @@ def _monomials(d, k):
 
 
 CANCELLED = 1e-8   # ||C|| below this fraction of its R part: cancelled to round-off (singular)
-PAIR_BLOCK = 1 << 16   # pairs per block of the moment sums
 
 
 def _add_bins(target, lo, n, idx, w, sign):
@@ -255,7 +237,7 @@ def fm_tensors(held, rows, kernel, h, chunk=DEFAULT_CHUNK):
     of a row seen from the row: the operators task's pair stream).  Not collective."""
     d = held.x.shape[1]
     moments = Moments(len(rows), d)
-    for start, m, i, j, r, x_ij, e, g in _pairs(held, rows, kernel, h, chunk):
+    for start, m, i, j, r, x_ij, e, g in pairs_of_rows(held, rows, kernel, h, chunk):
         moments.add(start, m, i, held.volume[j] * kernel.dW(r, h), r, [e[:, k] for k in range(d)])
     return row_tensors(moments)
 
@@ -266,37 +248,13 @@ def fm_apply(held, rows, kernel, h, sph, field, chunk=DEFAULT_CHUNK):
     d = held.x.shape[1]
     out = np.zeros(len(rows))
     f_rows = field[rows]
-    for start, m, i, j, r, x_ij, e, g in _pairs(held, rows, kernel, h, chunk):
+    for start, m, i, j, r, x_ij, e, g in pairs_of_rows(held, rows, kernel, h, chunk):
         rr = start + i
         vol_j = held.volume[j]
         w = mcg_where(t.fallback[rr], t.weights(rr, r, [e[:, k] for k in range(d)], kernel.dW(r, h), vol_j),
                       kernel, h, sph, r, vol_j)
         out[start:start + m] += np.bincount(i, weights=w * (field[j] - f_rows[rr]), minlength=m)
     return out, t.fallback
-
-
-def mcg_where(fallback, w, kernel, h, sph, r, vol_j, vol_i=None):
-    """``w`` with MCG's weights (times ``vol_i`` if given) at the pairs where ``fallback``: the
-    substitution every row-dependent form makes for its singular rows."""
-    fb = np.flatnonzero(fallback)
-    if len(fb):
-        mcg = laplacian.weights("mcg", kernel, r[fb], h, vol_j[fb], sph)
-        w[fb] = mcg if vol_i is None else vol_i[fb] * mcg
-    return w
-
-
-def mcg_fallback(form, num, fallback, a, b, r, s, t):
-    """Put MCG's ``V_a w_ab`` / ``V_b w_ba`` into ``s`` / ``t`` where row ``a`` / ``b`` falls back
-    (``fallback`` by numbered index).  For the row-dependent assembly forms."""
-    for side, row, nbr in ((s, a, b), (t, b, a)):
-        mcg_where(fallback[row], side, form.kernel, form.h, form.sph, r, num.vol[nbr], num.vol[row])
-
-
-class FallbackRows:
-    """The per-row outcome the pipeline reads from an assembly form: which rows fell back to MCG."""
-
-    def __init__(self, fallback):
-        self.fallback = fallback
 
 
 class FatehiManzariForm:
@@ -393,48 +351,6 @@ class FatehiManzariForm:
         return mcg_where(self.rows.fallback[i], w, self.kernel, self.h, self.sph, r, held.volume[j])
 
 
-class RenormalizedForm(PairForm):
-    """``renormalized`` in the assembly: MCG's weights, the source divided by ``s_i``.
-
-    :meth:`prepare` sums ``sum_j w_ij r_ij^2`` over the unordered pairs (both rows of each) and
-    keeps them for the assembly, so the pairs are searched once.
-    """
-
-    def prepare(self, num, pairs, chunk):
-        super().prepare(num, pairs, chunk)
-        d = num.x.shape[1]
-        g_lo, g_hi = num.g_lo, num.g_hi
-        acc = np.zeros(g_hi - g_lo)
-        kept, later = [], []
-        for start, a, b, r, sides in pair_sides(num, pairs, chunk, kept, later):
-            # w_ij r^2 = -2 V_j (dW/dr) r: symmetric in the pair but for the volume.
-            t = -2.0 * self.kernel.dW(r, self.h) * r
-            lo, n = sides.lo, sides.n
-            for rows, other, sel in ((a, b, sides.a_rows), (b, a, sides.b_near)):
-                idx = rows[sel] - (g_lo + lo)
-                if len(idx):
-                    acc[lo:lo + n] += np.bincount(idx, weights=t[sel] * num.vol[other[sel]], minlength=n)
-        if later:
-            ib, a, r = (np.concatenate(x) for x in zip(*later))
-            acc += np.bincount(ib, weights=-2.0 * self.kernel.dW(r, self.h) * r * num.vol[a], minlength=len(acc))
-        with np.errstate(divide="ignore"):
-            s = 2.0 * d / acc
-        bad = ~np.isfinite(s) | (acc <= 0)
-        s[bad] = 1.0
-        self.source_divisor = s
-        self.rows = FallbackRows(bad)
-        return kept
-
-
-def renormalisation(held, rows, kernel, h, sph, chunk=DEFAULT_CHUNK):
-    """``s_i = 2d / sum_j w_ij r_ij^2`` of the MCG weights.  Not collective."""
-    d = held.x.shape[1]
-    acc = np.zeros(len(rows))
-    for start, m, i, j, r, x_ij, e, g in _pairs(held, rows, kernel, h, chunk):
-        w = laplacian.weights("mcg", kernel, r, h, held.volume[j], sph)
-        acc[start:start + m] += np.bincount(i, weights=w * r * r, minlength=m)
-    with np.errstate(divide="ignore"):
-        s = 2.0 * d / acc
-    bad = ~np.isfinite(s) | (acc <= 0)
-    s[bad] = 1.0
-    return s, bad
+register("fatehi_manzari", mcg, False,
+         "Fatehi & Manzari 2011, exact for every quadratic on any particle set (non-symmetric: GMRES)",
+         kind="corrected", form=FatehiManzariForm)

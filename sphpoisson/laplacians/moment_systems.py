@@ -37,10 +37,12 @@ sign), and both rows' weights come from one evaluation.
 
 import numpy as np
 
-from .batched import SINGULAR_CONDITION
-from .assembly import pair_sides
-from .corrected import PAIR_BLOCK, FallbackRows, mcg_fallback, mcg_where
-from .neighbours import DEFAULT_CHUNK, pair_chunks
+from ..assembly import pair_sides
+from ..batched import SINGULAR_CONDITION
+from ..neighbours import DEFAULT_CHUNK, pair_chunks
+from .pairwise import mcg
+from .registry import register
+from .rows import PAIR_BLOCK, FallbackRows, mcg_fallback, mcg_where
 
 
 def _sym(d):
@@ -312,3 +314,10 @@ class InverseKernelForm(MomentForm):
 
 
 FORMS = {cls.name: cls for cls in (FPMForm, CSPMForm, InverseKernelForm)}
+
+register("fpm", mcg, False, "second-order FPM (MSPH): derivative test functions, exact for every quadratic "
+         "on any set (GMRES)", kind="corrected", form=FPMForm)
+register("cspm", mcg, False, "CSPM second derivatives (Chen & Beraun 2000), per-direction normalisation: "
+         "exact on lattice interiors only (GMRES)", kind="corrected", form=CSPMForm)
+register("inverse_kernel", mcg, False, "Laplacian of the inverse-kernel fit (1, x, |x|^2; our reconstruction): "
+         "exact for span{1, x, |x|^2} (GMRES)", kind="corrected", form=InverseKernelForm)

@@ -1,0 +1,22 @@
+"""The SPH Laplacians: ``L u_i = sum_j w_ij (u_j - u_i)``, one form per ``sph.laplacian`` name.
+
+* :mod:`~sphpoisson.laplacians.registry`: the names and their entries (weights, symmetry, kind,
+  assembly form); every form module registers its forms there when imported;
+* :mod:`~sphpoisson.laplacians.pairwise`: the weights from pair data alone (``mcg``, ``mea``,
+  ``second_derivative``) and :class:`PairForm`, their assembly form;
+* :mod:`~sphpoisson.laplacians.renormalized`: ``renormalized`` (MCG rescaled per row);
+* :mod:`~sphpoisson.laplacians.fatehi_manzari`: ``fatehi_manzari`` (exact for quadratics);
+* :mod:`~sphpoisson.laplacians.moment_systems`: ``fpm``, ``cspm``, ``inverse_kernel`` (a small
+  moment system per row);
+* :mod:`~sphpoisson.laplacians.rows`: what the row-dependent forms share (their MCG fallback).
+
+The forms stand on the assembly engine (:mod:`sphpoisson.assembly`: pairs, rows, chunks), which
+knows none of them.  A new form is one module here that ends in :func:`register` calls, and one
+name in the import line below.
+"""
+
+from . import pairwise, renormalized, fatehi_manzari, moment_systems  # noqa: F401 (they register)
+from .pairwise import PairForm
+from .registry import REGISTRY, is_symmetric, kind, names, register, row_form, weights
+
+__all__ = ["REGISTRY", "PairForm", "is_symmetric", "kind", "names", "register", "row_form", "weights"]
