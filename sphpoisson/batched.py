@@ -1,7 +1,7 @@
 """Batched small linear systems, one per particle: the singularity test every correction uses.
 
 The renormalised gradient (:mod:`sphpoisson.operators`), the corrected Laplacians
-(:mod:`sphpoisson.laplacians`) and CSPM/FPM/inverse kernels (:mod:`sphpoisson.corrections`)
+(:mod:`sphpoisson.laplacians`) and CSPM/FPM/inverse kernels (:mod:`sphpoisson.operators.corrections`)
 each solve a small system per particle; a particle with too few or badly placed neighbours
 makes it singular.  They share one test so that "singular" means the same everywhere.
 """

@@ -1,4 +1,4 @@
-"""Consistency-restoring approximations (sphpoisson/corrections.py) against theory.
+"""Consistency-restoring approximations (sphpoisson/operators/corrections.py) against theory.
 
 Particle sets are built here with numpy: a uniform lattice of cell centres, the perturbed
 lattice ``x + eta dx U(-1, 1)`` per axis (eta = 0.4999) and i.i.d. chaotic points, in 1D, 2D and
@@ -14,7 +14,8 @@ h/dx are asserted as measured (ranges around the values printed in the test docs
 import numpy as np
 import pytest
 
-from sphpoisson import corrections, kernels
+from sphpoisson import kernels
+from sphpoisson.operators import corrections
 from sphpoisson.neighbours import pair_chunks
 
 SETS = [("uniform", 0.0, 1.3), ("perturbed", 0.4999, 1.3), ("chaotic", 0.0, 2.0)]

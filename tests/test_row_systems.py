@@ -36,7 +36,7 @@ def test_fpm_laplacian_is_exact_for_quadratics_in_3d():
 
 @pytest.mark.parametrize("particle_set", [ETA, CHAOTIC], ids=["eta0.4999", "chaotic"])
 def test_inverse_kernel_laplacian_agrees_with_the_correction_operator(particle_set):
-    """Two implementations of the same reconstruction (row_systems and corrections.py), and its
+    """Two implementations of the same reconstruction (laplacians/moment_systems.py and operators/corrections.py), and its
     exactness: radial quadratics exactly, anisotropic ones not under disorder."""
     radial = ops("particles.n=[20,20]", *particle_set, 'operators.field="x*x + y*y - x"',
                  'operators.apply=["laplacian_inverse_kernel", "inverse_kernel_laplacian"]')

@@ -23,7 +23,7 @@ have O(1) entries at any ``h``.  The forms (``sph.laplacian``; sph-corrections-b
   ``f_b = sum V (f_j - f_i) d_b W / D_b``, ``D_b = M[d_b W, xi_b]``, ``C_ab = M[d_aa W, xi_b]``,
   ``E_a = M[d_aa W, xi_a^2] / 2``: the off-diagonal moments are neglected, so it is exact on
   lattice interiors only (zeroth-order consistent; the notes cite Korzilius et al. 2017).
-* ``inverse_kernel`` - the Laplacian of the inverse-kernel fit of :mod:`sphpoisson.corrections`
+* ``inverse_kernel`` - the Laplacian of the inverse-kernel fit of :mod:`sphpoisson.operators.corrections`
   (our reconstruction): test functions ``W p`` and monomials ``p = (1, xi, |xi|^2)``, ``M_i`` the
   symmetric moment matrix (self pair included), ``lap f_i = 2d c_2 / rho^2`` with
   ``c = M_i^-1 sum_j V_j W p f_j``; exact for ``span{1, x, |x|^2}`` on any set.

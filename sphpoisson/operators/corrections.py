@@ -124,9 +124,9 @@ import math
 
 import numpy as np
 
-from .batched import SINGULAR_CONDITION, singular_rows
+from ..batched import SINGULAR_CONDITION, singular_rows
 
-from .neighbours import pair_chunks
+from ..neighbours import pair_chunks
 
 
 NAMES = ("cspm", "cspm_gradient", "fpm", "fpm_gradient", "inverse_kernel",

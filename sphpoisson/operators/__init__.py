@@ -32,9 +32,9 @@ from typing import Callable
 
 import numpy as np
 
-from . import console, laplacians
-from .batched import SINGULAR_CONDITION, singular_rows  # noqa: F401 (re-exported)
-from .neighbours import DEFAULT_CHUNK, pair_chunks
+from .. import console, laplacians
+from ..batched import SINGULAR_CONDITION, singular_rows  # noqa: F401 (re-exported)
+from ..neighbours import DEFAULT_CHUNK, pair_chunks
 
 
 
@@ -104,7 +104,7 @@ REGISTRY = {
                            "laplacian", "sum_j V_j (v_j - v_i) . grad_i W_ij with v = grad f"),
 }
 def _renormalized(held, rows, kernel, h, params, field):
-    from .laplacians.renormalized import renormalisation
+    from ..laplacians.renormalized import renormalisation
     s, bad = renormalisation(held, rows, kernel, h, params)
     out = np.zeros(len(rows))
     for start, p in pair_stream(held, rows, kernel, h, params, field):
@@ -116,7 +116,7 @@ def _renormalized(held, rows, kernel, h, params, field):
 def _corrected(form):
     def whole(held, rows, kernel, h, params, field):
         if form == "fatehi_manzari":
-            from .laplacians.fatehi_manzari import fm_apply
+            from ..laplacians.fatehi_manzari import fm_apply
             return fm_apply(held, rows, kernel, h, params, field)
         return laplacians.row_form(form)(kernel, h, params).apply(held, rows, field)
     return whole
