@@ -38,7 +38,7 @@ _TOKEN = re.compile(r"\.(partial|old)-[0-9a-f]{12}$")
 
 def write_marker(directory, kind):
     """Mark ``directory`` as written by sphpoisson (``kind``: ``"run"`` or ``"study"``).  Not collective."""
-    from .output import atomic_write_text
+    from .atomic import atomic_write_text
     atomic_write_text(os.path.join(directory, MARKER), json.dumps({"kind": kind}) + "\n")
 
 

@@ -8,11 +8,9 @@ whole directory.
 
 import contextlib
 import errno
-import json
 import os
 import secrets
 import shutil
-import tempfile
 import xml.etree.ElementTree as ET
 from pathlib import Path
 from xml.sax.saxutils import quoteattr
@@ -21,62 +19,12 @@ import meshio
 import numpy as np
 
 from . import signals
+from .atomic import atomic_write, atomic_write_json, atomic_write_text  # noqa: F401 (re-exported)
 
 # numpy dtype name -> VTK XML type name, spelled exactly as meshio writes it in the pieces.
 VTK_TYPES = {"float64": "Float64", "float32": "Float32", "int8": "Int8", "uint8": "UInt8",
              "int32": "Int32", "int64": "Int64"}
 _NUMPY_TYPES = {v: k for k, v in VTK_TYPES.items()}
-
-
-def atomic_write(path, write):
-    """Run ``write(tmp)`` on a temp file beside ``path``, fsync it and rename it over ``path``.
-
-    Not collective.  ``write`` must write the file named ``tmp`` (its name ends in ``.tmp``: pass
-    the format explicitly); on any exception the temp file is removed and ``path`` is unchanged.
-    """
-    path = Path(path)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    os.close(fd)
-    try:
-        write(tmp)
-        fd = os.open(tmp, os.O_RDONLY)
-        try:
-            os.fsync(fd)  # the data must be on disk before the rename makes it visible
-        finally:
-            os.close(fd)
-        os.chmod(tmp, 0o644)  # mkstemp creates 0600; outputs are meant to be shared
-        os.replace(tmp, path)
-    except BaseException:
-        with contextlib.suppress(FileNotFoundError):
-            os.unlink(tmp)
-        raise
-
-
-def atomic_write_text(path, text):
-    """Write ``text`` (UTF-8) to ``path`` atomically: temp file, fsync, ``os.replace``.
-
-    Not collective.
-    """
-    atomic_write(path, lambda tmp: Path(tmp).write_text(text, encoding="utf-8"))
-
-
-def _json_default(obj):
-    if isinstance(obj, np.ndarray):
-        return obj.tolist()
-    if isinstance(obj, np.generic):
-        return obj.item()
-    if isinstance(obj, os.PathLike):
-        return os.fspath(obj)
-    raise TypeError(f"{type(obj).__name__} is not JSON serialisable")
-
-
-def atomic_write_json(path, obj):
-    """Write ``obj`` as indented JSON to ``path`` atomically; numpy scalars and arrays are allowed.
-
-    Not collective.  ``obj`` is serialised before any file is touched, so a ``TypeError``
-    leaves an existing ``path`` unchanged.
-    """
-    atomic_write_text(path, json.dumps(obj, indent=2, default=_json_default) + "\n")
 
 
 def _check_all(comm, error, what, exc_type=RuntimeError):

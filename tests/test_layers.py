@@ -24,8 +24,6 @@ ALLOWED_CYCLE_EDGES = {
     # Cycle 2, removed by the boundary step: boundary uses fd.ghost_weights, fd builds
     # boundary.Conditions from case.boundary_parts, case validates with boundary and fd.
     ("boundary", "fd"), ("fd", "boundary"), ("fd", "case"), ("case", "boundary"), ("case", "fd"),
-    # Cycle 3, removed by the output step: output <-> outdir (marker file, atomic writes).
-    ("output", "outdir"), ("outdir", "output"),
 }
 ALLOWED_VIOLATIONS = {
     ("fd", "case"),              # fd reads case.boundary_parts (boundary step)
