@@ -349,7 +349,7 @@ def compact6_links(cond, domain, x, part, layer_x, layer_unknown, dx):
     Along the wall normal through a boundary particle at depth ``delta`` beyond the wall (0 for a
     particle on it), the polynomial of degree 6 through the interior lattice values at depths
     ``-(m + 1/2) dx`` (m = 0..5) and the wall's normal derivative ``q`` gives its value (the
-    ghost polynomial of :func:`sphpoisson.fd.ghost_weights`, evaluated at the particle).  Our
+    ghost polynomial of :func:`sphpoisson.ghost.ghost_weights`, evaluated at the particle).  Our
     reading of the study's compact sixth-order Neumann closure: sixth order along each
     lattice line, with the flux as the closure datum.  Particles whose normal line does not run
     through interior lattice sites (beyond a corner) keep the MLS links.  Not collective.
@@ -357,7 +357,7 @@ def compact6_links(cond, domain, x, part, layer_x, layer_unknown, dx):
     Returns ``(found, links)``: the mask of the particles closed this way and their links.
     """
     from scipy.spatial import cKDTree
-    from .fd import ghost_weights
+    from .ghost import ghost_weights
     foot, normal, _ = domain.closest(x)
     q = cond.flux(part, foot, normal)
     inner = layer_unknown >= 0

@@ -321,7 +321,8 @@ def boundary_parts(shape, dim, file=None):
         return _surface("domain.file", file, dim).parts
     if shape != "box":
         return ("wall",)
-    return tuple(f"{a}{side}" for a in AXES[:dim] for side in ("min", "max"))
+    from .domain import box_parts
+    return box_parts(dim)
 
 
 def _surface(key, path, dim):

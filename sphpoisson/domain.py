@@ -459,6 +459,11 @@ class _Facets(Domain):
         return {k: np.concatenate([c[k] for c in chunks]) for k in chunks[0]}
 
 
+def box_parts(dim):
+    """Names of a box's boundary parts, its faces: ``xmin, xmax, ymin, ...`` up to ``dim``."""
+    return tuple(f"{_AXES[a]}{s}" for a in range(dim) for s in ("min", "max"))
+
+
 class Box(_Facets):
     """The box ``domain.box`` (1D, 2D, 3D); its parts are its faces.
 
@@ -473,7 +478,7 @@ class Box(_Facets):
     def __init__(self, lo, hi):
         super().__init__(lo, hi)
         d = self.dim
-        self.parts = tuple(f"{_AXES[a]}{s}" for a in range(d) for s in ("min", "max"))
+        self.parts = box_parts(d)
         side = self.hi - self.lo
         self.measure = float(np.prod(side))
         self.boundary_measure = float(sum(2 * np.prod(np.delete(side, a)) for a in range(d)))

@@ -51,7 +51,9 @@ from petsc4py import PETSc
 
 from . import solver
 from .diagnostics import relative_errors
+from .domain import box_parts
 from .expressions import compile_expression
+from .ghost import ghost_weights
 from .timing import StageTimer
 
 #: The orders ``fd.order`` accepts.
@@ -114,42 +116,6 @@ def stencil(order, dx):
     return offsets, np.array([table[tuple(o)] for o in offsets])
 
 
-def ghost_weights(q, datum, at=-0.5):
-    """Weights of a ghost at ``s = at`` (cell units, wall at ``s = 0``) on its polynomial.
-
-    Parameters
-    ----------
-    q : int
-        Interior cells ``s_m = m + 1/2`` used.
-    datum : {"dirichlet", "neumann", None}
-        The wall datum the polynomial also matches: the value at ``s = 0``, the derivative
-        ``du/ds`` at ``s = 0`` (``s`` in cell units, pointing inward), or none (then ``q``
-        cells fix a polynomial of degree ``q - 1``).
-    at : float
-        Where the polynomial is evaluated (default: the ghost cell centre ``-1/2``; the SPH
-        ``compact6`` closure evaluates it at each boundary particle's depth).
-
-    Returns
-    -------
-    cells : ndarray (q,)
-        Weights of ``u_0 .. u_{q-1}``.
-    wall : float
-        Weight of the datum (0 without one).
-    """
-    s = np.arange(q) + 0.5
-    deg = q if datum else q - 1
-    powers = np.arange(deg + 1)
-    rows = [s[:, None] ** powers]
-    if datum == "dirichlet":
-        rows.append((powers == 0).astype(float)[None, :])
-    elif datum == "neumann":
-        rows.append((powers == 1).astype(float)[None, :])
-    V = np.vstack(rows)                                   # conditions x coefficients
-    target = float(at) ** powers
-    w = np.linalg.solve(V.T, target)                      # p(-1/2) = w . data
-    return w[:q], (float(w[q]) if datum else 0.0)
-
-
 def rhs_values(order, source, points, dx):
     """The scheme's right-hand side ``(1 + P) f`` at ``points`` (see the module docstring)."""
     f = source.at(points)
@@ -174,10 +140,9 @@ def rhs_values(order, source, points, dx):
 
 def _box_conditions(case):
     from .boundary import Conditions
-    from .case import boundary_parts
     dim = case["domain"]["dim"]
     exact = compile_expression(case["problem"]["exact"], "problem.exact")
-    parts = types.SimpleNamespace(parts=boundary_parts("box", dim))
+    parts = types.SimpleNamespace(parts=box_parts(dim))
     return Conditions(case, parts, exact), exact
 
 

@@ -236,7 +236,7 @@ def test_cg_boomeramg_iterations(comm, record_property):
 @pytest.mark.parametrize("datum, q, degree", [("dirichlet", 5, 5), ("neumann", 6, 6), (None, 6, 5)])
 @pytest.mark.parametrize("at", [-0.5, -1.5, 0.0, -2.25])
 def test_ghost_polynomial_reproduces_its_degree(datum, q, degree, at):
-    from sphpoisson.fd import ghost_weights
+    from sphpoisson.ghost import ghost_weights
     rng = np.random.default_rng(7)
     c = rng.normal(size=degree + 1)
     p = np.polynomial.Polynomial(c)

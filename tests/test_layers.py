@@ -16,18 +16,12 @@ import pytest
 ROOT = pathlib.Path(__file__).resolve().parent.parent / "sphpoisson"
 PACKAGE = "sphpoisson"
 
-# Known cycles and violations, each to be removed by a named later step of docs/layout-plan.md.
-# The tests fail on any cycle or violation not listed here, and on an entry that no longer occurs
-# (so the lists shrink as the steps land).  Edges are (importer, imported), names without the
-# "sphpoisson." prefix.
-ALLOWED_CYCLE_EDGES = {
-    # Cycle 2, removed by the boundary step: boundary uses fd.ghost_weights, fd builds
-    # boundary.Conditions from case.boundary_parts, case validates with boundary and fd.
-    ("boundary", "fd"), ("fd", "boundary"), ("fd", "case"), ("case", "boundary"), ("case", "fd"),
-}
-ALLOWED_VIOLATIONS = {
-    ("fd", "case"),              # fd reads case.boundary_parts (boundary step)
-}
+# Known cycles and violations that a named step of docs/layout-plan.md removes, as
+# (importer, imported) edges without the "sphpoisson." prefix.  The tests fail on any cycle or
+# violation not listed here, and on an entry that no longer occurs.  Both are empty now: the three
+# cycles measured before the moves are gone.
+ALLOWED_CYCLE_EDGES = set()
+ALLOWED_VIOLATIONS = set()
 
 
 def modules():
