@@ -35,7 +35,7 @@ def disk_scene(n, eta=0.3, seed=1, h_over_dx=1.5, kernel="cubic_spline"):
     """Points and arrays of the scene: ``(points (N, 2), {"volume", "kind", "value", "f"})``."""
     from sphpoisson import kernels
     from sphpoisson.case import resolve
-    from sphpoisson.domain import make_domain
+    from sphpoisson.geometry import make_domain
     from sphpoisson.expressions import compile_expression
     from sphpoisson.particles import Lattice, generate_interior
 

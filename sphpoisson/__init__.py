@@ -10,7 +10,7 @@ cycle (``tests/test_layers.py`` checks both; the plan is docs/layout-plan.md):
 
 1. base: errors console signals timing kernels particles consistency diagnostics expressions
       batched resources compiled atomic ghost
-2. geometry: domain mesh_shape
+2. geometry: geometry
 3. parallel: partition halo neighbours
 4. engine: assembly solver
 5. forms: laplacians operators

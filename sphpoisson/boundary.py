@@ -25,7 +25,7 @@ Treatments (``boundary.method``, one entry of :data:`REGISTRY` each):
   mirror) ``u_g = 2 g(x_w) - u_i``, Neumann (symmetric) ``u_g = u_i + 2 d q(x_w)``; corner images
   apply the rules in succession (sph-corrections-bc-poisson.md §4.3).  Curved walls mirror
   along the normal; at the L-shape's re-entrant corner each outside point gets the image from
-  its nearest wall only (see :mod:`sphpoisson.domain`).
+  its nearest wall only (see :mod:`sphpoisson.geometry.domain`).
 * ``ghost12`` - types I and II together, as Liu & Liu's codes use them: the wall layer of
   ``ghost1`` and the mirror images of ``ghost2`` (images of interior particles only, so no image
   falls on a wall particle).  Our reading of "combined": both sets enter the sums, each with
@@ -656,7 +656,7 @@ def wall_geometry(domain, periodic):
     axes = [("x", "y", "z").index(a) for a in periodic]
     if not axes:
         return domain
-    from .domain import make_domain
+    from .geometry.domain import make_domain
     box = np.array(domain.box, dtype=float)
     for a in axes:
         side = box[a, 1] - box[a, 0]

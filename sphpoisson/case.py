@@ -23,7 +23,7 @@ Decisions written down here (nobody answers questions mid-issue):
   given by ``--set``; a case given as a table without a file (:func:`resolve`) takes it relative
   to the working directory.  The resolved case holds the absolute path.
 * With ``domain.shape = "mesh"``, ``domain.box`` defaults to the mesh's bounding box (see
-  :mod:`sphpoisson.mesh_shape`); a box given must contain the mesh.
+  :mod:`sphpoisson.geometry.mesh_shape`); a box given must contain the mesh.
 """
 
 import difflib
@@ -321,13 +321,13 @@ def boundary_parts(shape, dim, file=None):
         return _surface("domain.file", file, dim).parts
     if shape != "box":
         return ("wall",)
-    from .domain import box_parts
+    from .geometry.domain import box_parts
     return box_parts(dim)
 
 
 def _surface(key, path, dim):
     """The checked surface mesh of ``domain.file`` (read once per file and modification)."""
-    from .mesh_shape import read_surface
+    from .geometry.mesh_shape import read_surface
     try:
         return read_surface(path, dim)
     except ValueError as exc:

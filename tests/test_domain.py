@@ -1,4 +1,4 @@
-"""Domain geometry (sphpoisson.domain): exact distances, closest points, mirror images, dummy
+"""Domain geometry (sphpoisson.geometry.domain): exact distances, closest points, mirror images, dummy
 sites and wall points for every shape, checked against brute force and exact results."""
 
 import itertools
@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 from scipy.spatial import cKDTree
 
-from sphpoisson.domain import SHAPES, extended_count, layers, make_domain
+from sphpoisson.geometry.domain import SHAPES, extended_count, layers, make_domain
 from sphpoisson.particles import unravel
 
 BOXES = {

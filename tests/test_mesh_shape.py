@@ -1,4 +1,4 @@
-"""Geometry from a surface mesh (sphpoisson.mesh_shape): distances against VTK and brute force,
+"""Geometry from a surface mesh (sphpoisson.geometry.mesh_shape): distances against VTK and brute force,
 against the analytic disk and ball within the facets' tolerance, tags, orientation, wall points;
 and the Poisson solve on mesh domains: observed order with fatehi_manzari in 2D and 3D, every
 boundary treatment, rank independence.  The meshes are made by scripts/make_mesh.py."""
@@ -12,8 +12,8 @@ from mpi4py import MPI
 
 from sph_helpers import same_solution_on_any_ranks
 from sphpoisson.case import load_case
-from sphpoisson.domain import make_domain
-from sphpoisson.mesh_shape import read_surface
+from sphpoisson.geometry.domain import make_domain
+from sphpoisson.geometry.mesh_shape import read_surface
 from sphpoisson.pipeline import solve_sph
 from sphpoisson.timing import StageTimer
 
@@ -101,8 +101,8 @@ def test_closest_points_match_vtk_cell_locator():
 def test_shortcuts_give_the_exact_answers():
     """The coarse sign grid of ``inside`` (used for large sets) and the facet-centre cut of the
     dummy sites change nothing: the same answers as ``sdf`` itself gives."""
-    from sphpoisson.domain import Domain
-    from sphpoisson.mesh_shape import _SIGN_GRID_MIN_POINTS
+    from sphpoisson.geometry.domain import Domain
+    from sphpoisson.geometry.mesh_shape import _SIGN_GRID_MIN_POINTS
     D = mesh_domain(SPHERE_MESH, 3)
     x = np.random.default_rng(5).uniform(-0.05, 1.05, (_SIGN_GRID_MIN_POINTS + 1000, 3))
     sd = D.sdf(x)

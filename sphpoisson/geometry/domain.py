@@ -10,7 +10,7 @@
 * ``disk``   - 2D, ``ball`` - 3D: the largest disk/ball inside the box (centre the box centre,
   radius half the smallest side).  One part, ``wall``.
 * ``mesh``   - 2D, 3D: the region a closed polyline / surface mesh (``domain.file``) encloses,
-  see :mod:`sphpoisson.mesh_shape`.  Parts from the mesh's tags, else ``wall``.
+  see :mod:`sphpoisson.geometry.mesh_shape`.  Parts from the mesh's tags, else ``wall``.
 
 Everything here is pure geometry for the boundary treatments: numpy arrays in, numpy arrays
 out, no per-particle Python loops and no MPI.  Every result is an elementwise function of its
@@ -43,7 +43,7 @@ import math
 
 import numpy as np
 
-from .particles import unravel
+from ..particles import unravel
 
 #: Relative tolerance (times the domain's length scale) of the geometric decisions: a wall
 #: within the mirror radius, an image within it, an image's foot being its closest point.
