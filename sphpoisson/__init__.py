@@ -14,7 +14,7 @@ cycle (``tests/test_layers.py`` checks both; the plan is docs/layout-plan.md):
 3. parallel: partition halo neighbours
 4. engine: assembly solver
 5. forms: laplacians operators
-6. boundary: boundary boundary_rows fd
+6. boundary: boundary fd
 7. case: case schema output outdir render compare scene
 8. pipeline: pipeline
 9. drivers: api studies

@@ -149,7 +149,8 @@ def discretise_sph(comm, case, timer, scene_rows=None):
         f = _finite_problem_data(comm, case, problem, d)
         # The assembly takes every boundary particle as a known value (its offset); the boundary
         # rows stage then adds the couplings of those linked to unknowns (images, extrapolations).
-        from . import boundary_rows, laplacians
+        from . import laplacians
+        from .boundary import rows as boundary_rows
         form = laplacians.kind(case["sph"]["laplacian"])
         fallback = np.zeros(len(rows), dtype=bool)
         pair_form, couplings = laplacians.PairForm(d["kernel"], d["h"], case["sph"]), None

@@ -265,7 +265,7 @@ class FatehiManzariForm:
     are searched once; :meth:`weights` gives ``V_a w_ab`` and ``V_b w_ba`` from the tensors of
     rows ``a`` and ``b``.  Rows whose systems are singular take the MCG weights.
     :meth:`coupling_weights` gives the weights of linked boundary particles
-    (:func:`sphpoisson.boundary_rows.add_couplings`).
+    (:func:`sphpoisson.boundary.rows.add_couplings`).
     """
 
     symmetric = False

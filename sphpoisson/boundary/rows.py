@@ -18,8 +18,8 @@ import numpy as np
 import scipy.sparse as sp
 from scipy.spatial import cKDTree
 
-from . import laplacians
-from .particles import INTERIOR
+from .. import laplacians
+from ..particles import INTERIOR
 
 
 def linked(held, links):

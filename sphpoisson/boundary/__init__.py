@@ -52,8 +52,8 @@ import math
 
 import numpy as np
 
-from .neighbours import concatenated_ranges as _ranges
-from .particles import DUMMY, IMAGE, INTERIOR, PINNED, WALL, Particles
+from ..neighbours import concatenated_ranges as _ranges
+from ..particles import DUMMY, IMAGE, INTERIOR, PINNED, WALL, Particles
 
 
 # --------------------------------------------------------------------------------------------
@@ -65,7 +65,7 @@ class Conditions:
     """The boundary condition of every part, compiled.  Evaluation is vectorised per part."""
 
     def __init__(self, case, domain, exact):
-        from .expressions import compile_expression
+        from ..expressions import compile_expression
         table = case["boundary"]["conditions"]
         self.parts = domain.parts
         self.periodic = tuple(case["boundary"]["periodic"])
@@ -245,7 +245,7 @@ def mls_coefficients(xs, targets, dx):
 
 
 def _mls_block(tree, xs, targets, dx, k):
-    from .batched import SINGULAR_CONDITION
+    from ..batched import SINGULAR_CONDITION
     d = xs.shape[1]
     R = MLS_RADIUS * dx
     dist, idx = tree.query(targets, k=k, distance_upper_bound=R)
@@ -357,7 +357,7 @@ def compact6_links(cond, domain, x, part, layer_x, layer_unknown, dx):
     Returns ``(found, links)``: the mask of the particles closed this way and their links.
     """
     from scipy.spatial import cKDTree
-    from .ghost import ghost_weights
+    from ..ghost import ghost_weights
     foot, normal, _ = domain.closest(x)
     q = cond.flux(part, foot, normal)
     inner = layer_unknown >= 0
@@ -526,7 +526,7 @@ def _box_dummies(lattice, nlayers, start, stop):
     Dummy particles stay on the lattice for every distribution (walls do not move); their ids
     are ``N + e``, independent of the rank count.
     """
-    from .particles import unravel
+    from ..particles import unravel
     ext = tuple(n + 2 * L for n, L in zip(lattice.n, nlayers))
     e = np.arange(start, stop, dtype=np.int64)
     idx = unravel(e, ext) - np.asarray(nlayers)
@@ -619,7 +619,7 @@ def pin(case, cond, domain, lattice, particles):
         return particles        # (operators are evaluated at every interior particle)
     x = particles.x
     if case["particles"]["distribution"] != "chaotic":
-        from .particles import lattice_sites
+        from ..particles import lattice_sites
         x = lattice_sites(lattice, particles.gid)
     sd = domain.sdf(x)
     _, _, part = domain.closest(x)
@@ -656,7 +656,7 @@ def wall_geometry(domain, periodic):
     axes = [("x", "y", "z").index(a) for a in periodic]
     if not axes:
         return domain
-    from .geometry.domain import make_domain
+    from ..geometry.domain import make_domain
     box = np.array(domain.box, dtype=float)
     for a in axes:
         side = box[a, 1] - box[a, 0]
