@@ -23,7 +23,7 @@ Decisions written down here (nobody answers questions mid-issue):
   given by ``--set``; a case given as a table without a file (:func:`resolve`) takes it relative
   to the working directory.  The resolved case holds the absolute path.
 * With ``domain.shape = "mesh"``, ``domain.box`` defaults to the mesh's bounding box (see
-  :mod:`sphpoisson.mesh_shape`); a box given must contain the mesh.
+  :mod:`sphpoisson.geometry.mesh_shape`); a box given must contain the mesh.
 """
 
 import difflib
@@ -270,8 +270,8 @@ def _kernel_names():
 
 
 def _laplacian_names():
-    from . import laplacian
-    return laplacian.names()
+    from . import laplacians
+    return laplacians.names()
 
 
 def _search_names():
@@ -321,12 +321,13 @@ def boundary_parts(shape, dim, file=None):
         return _surface("domain.file", file, dim).parts
     if shape != "box":
         return ("wall",)
-    return tuple(f"{a}{side}" for a in AXES[:dim] for side in ("min", "max"))
+    from .geometry.domain import box_parts
+    return box_parts(dim)
 
 
 def _surface(key, path, dim):
     """The checked surface mesh of ``domain.file`` (read once per file and modification)."""
-    from .mesh_shape import read_surface
+    from .geometry.mesh_shape import read_surface
     try:
         return read_surface(path, dim)
     except ValueError as exc:

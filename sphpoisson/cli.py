@@ -1,7 +1,7 @@
 """Command line: ``sphpoisson run | check | info | study | render | compare``.
 
 ``mpirun -n N sphpoisson run CASE.toml [--out DIR] [--set KEY=VALUE ...] [PETSc options]``
-``mpirun -n N sphpoisson study STUDY.toml [--out DIR]`` (a sweep: :mod:`sphpoisson.study`)
+``mpirun -n N sphpoisson study STUDY.toml [--out DIR]`` (a sweep: :mod:`sphpoisson.studies.study`)
 ``sphpoisson render OUTDIR [--field error] [--png PATH]`` (a PNG of a field: :mod:`sphpoisson.render`)
 ``sphpoisson compare RUN_A RUN_B [...] [--field u] [--vtu PATH]`` (runs side by side: :mod:`sphpoisson.compare`)
 
@@ -146,7 +146,7 @@ def _agree(comm, exc):
 
 
 def _info():
-    from . import boundary, kernels, laplacian, operators
+    from . import boundary, kernels, laplacians, operators
     from . import solver
     from petsc4py import PETSc
     from .pipeline import versions
@@ -162,7 +162,7 @@ def _info():
         lines.append(f"  {n:15s} {spec.support:g}h  {sorted(spec.sigma)}: {spec.doc}")
     lines.append("operators (task = \"operators\", operators.apply):")
     lines.extend(f"  {n:28s} -> {op.exact}: {op.doc}" for n, op in operators.REGISTRY.items())
-    lines.append("laplacians: " + "; ".join(f"{n}: {laplacian.REGISTRY[n]['doc']}" for n in laplacian.names()))
+    lines.append("laplacians: " + "; ".join(f"{n}: {laplacians.REGISTRY[n]['doc']}" for n in laplacians.names()))
     lines.append("boundary methods: " + "; ".join(f"{n}: {boundary.REGISTRY[n]['doc']}" for n in boundary.names()))
     lines.append("methods: sph (default), fd (finite-difference reference on a PETSc DMDA)")
     del solver
@@ -171,7 +171,7 @@ def _info():
 
 def _study(comm, args, argv):
     """``sphpoisson study``: validate on every rank (one message on failure), then sweep."""
-    from .study import Study, run_study
+    from .studies.study import Study, run_study
     err, study = None, None
     try:
         study = Study(args.study, out_dir=args.out)
