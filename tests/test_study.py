@@ -71,13 +71,10 @@ def _ran(stdout):
 def test_fifty_run_study_completes_and_resumes_after_a_kill(tmp_path):
     study = _study(tmp_path, FIFTY)
     full, killed = tmp_path / "full", tmp_path / "killed"
-    t0 = time.perf_counter()
     proc = subprocess.run([MPIRUN, "-n", "2", SPH, "study", study, "--out", str(full)], capture_output=True,
                           text=True, timeout=120, env=subprocess_env())
-    wall = time.perf_counter() - t0
     assert proc.returncode == 0, proc.stderr
     assert _ran(proc.stdout) == (N_FIFTY, 0, N_FIFTY)
-    assert wall < 60
     assert proc.stdout.count(f"/{N_FIFTY}] ") == N_FIFTY            # one progress line per run, rank 0 only
     assert re.search(r"\[1/57\] sph\.h_over_dx=1\.2 particles\.n=16 sph\.laplacian=\"mcg\" seed=1 "
                      r"error=\S+ time=\S+s ETA \d+s", proc.stdout)

@@ -129,7 +129,7 @@ def _whole(form):
 
 
 def _correction(name):
-    """A consistency-restoring approximation of :mod:`sphpoisson.corrections` as an operator."""
+    """A consistency-restoring approximation of :mod:`sphpoisson.operators.corrections` as an operator."""
     def whole(held, rows, kernel, h, params, field):
         from . import corrections
         results, flagged = corrections.evaluate_detailed(held.x, held.volume, rows, kernel, h, field, [name])
