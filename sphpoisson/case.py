@@ -321,7 +321,7 @@ def boundary_parts(shape, dim, file=None):
         return _surface("domain.file", file, dim).parts
     if shape != "box":
         return ("wall",)
-    from .geometry.domain import box_parts
+    from .geometry.shapes import box_parts
     return box_parts(dim)
 
 

@@ -51,7 +51,7 @@ from petsc4py import PETSc
 
 from . import solver
 from .diagnostics import relative_errors
-from .geometry.domain import box_parts
+from .geometry.shapes import box_parts
 from .expressions import compile_expression
 from .ghost import ghost_weights
 from .timing import StageTimer

@@ -54,7 +54,7 @@ def build_particles(comm, case, timer, exact=None, scene_rows=None):
     """
     if case["particles"]["file"]:
         return scene.build_particles(comm, case, timer, exact=exact, rows=scene_rows)
-    from .geometry.domain import make_domain
+    from .geometry.shapes import make_domain
     rank, size = comm.Get_rank(), comm.Get_size()
     lattice = Lattice.from_case(case)
     dim = lattice.dim

@@ -79,7 +79,7 @@ def _box_wall_scene(n, exact, neumann_part=1):
     """The particles of the built-in box case with ``ghost1`` wall particles: the lattice cell
     centres (unknowns) and the wall points (corners excluded, as ghost1 does), Dirichlet on every
     wall but xmax, which carries Neumann particles (flux and outward normal)."""
-    from sphpoisson.geometry.domain import make_domain
+    from sphpoisson.geometry.shapes import make_domain
     from sphpoisson.expressions import compile_expression
     box = make_domain("box", [[0.0, 1.0], [0.0, 1.0]])
     dx = 1.0 / n

@@ -656,7 +656,7 @@ def wall_geometry(domain, periodic):
     axes = [("x", "y", "z").index(a) for a in periodic]
     if not axes:
         return domain
-    from ..geometry.domain import make_domain
+    from ..geometry.shapes import make_domain
     box = np.array(domain.box, dtype=float)
     for a in axes:
         side = box[a, 1] - box[a, 0]
