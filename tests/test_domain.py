@@ -8,7 +8,8 @@ import numpy as np
 import pytest
 from scipy.spatial import cKDTree
 
-from sphpoisson.geometry.shapes import SHAPES, extended_count, layers, make_domain
+from sphpoisson.geometry.domain import extended_count, layers
+from sphpoisson.geometry.shapes import SHAPES, make_domain
 from sphpoisson.particles import unravel
 
 BOXES = {

@@ -101,7 +101,7 @@ def test_closest_points_match_vtk_cell_locator():
 def test_shortcuts_give_the_exact_answers():
     """The coarse sign grid of ``inside`` (used for large sets) and the facet-centre cut of the
     dummy sites change nothing: the same answers as ``sdf`` itself gives."""
-    from sphpoisson.geometry.shapes import Domain
+    from sphpoisson.geometry.domain import Domain
     from sphpoisson.geometry.mesh_shape import _SIGN_GRID_MIN_POINTS
     D = mesh_domain(SPHERE_MESH, 3)
     x = np.random.default_rng(5).uniform(-0.05, 1.05, (_SIGN_GRID_MIN_POINTS + 1000, 3))

@@ -1,7 +1,13 @@
 """Geometry: the shapes of ``domain.shape``, their walls and the mirror images across them.
 
-* :mod:`~sphpoisson.geometry.shapes`: the shapes (box, L-shape, disk, ball; registry ``SHAPES``),
-  exact signed distances, closest wall points, mirror images, dummy sites, :func:`make_domain`;
+* :mod:`~sphpoisson.geometry.shapes`: the shapes (box, L-shape, disk, ball), their registry
+  ``SHAPES`` (where a shape is added) and :func:`make_domain`;
+* :mod:`~sphpoisson.geometry.domain`: :class:`~sphpoisson.geometry.domain.Domain`, the base of
+  every shape: the queries a shape answers (exact signed distance, closest wall point) and what
+  is built from them for every shape alike (mirror images, dummy sites; the wall points'
+  contract);
+* :mod:`~sphpoisson.geometry.axis_facets`: the base of the shapes bounded by axis-aligned facets
+  (the box, the L-shape);
 * :mod:`~sphpoisson.geometry.mesh_shape`: the shape of a closed surface mesh or polyline
   (``domain.shape = "mesh"``).
 """

@@ -45,7 +45,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .shapes import _CHUNK, DUMMY_TOL, REL_TOL, Domain, _norm, _per_axis
+from .domain import _CHUNK, DUMMY_TOL, REL_TOL, Domain, _norm, _per_axis
 
 #: Integer cell arrays read as part tags, in this order of preference.
 TAG_ARRAYS = ("gmsh:physical", "part")
