@@ -303,15 +303,21 @@ def _operator_list(key, v, case):
     return list(v)
 
 
-SHAPE_DIMS = {"box": (1, 2, 3), "lshape": (2,), "disk": (2,), "ball": (3,), "mesh": (2, 3)}
 AXES = ("x", "y", "z")
 
 
-@_json({"type": "string", "enum": sorted(SHAPE_DIMS)})
+def _shape_dims():
+    """``domain.shape`` name -> the dimensions it exists in, as the shapes declare them."""
+    from .geometry import shapes
+    return {name: shapes.dims(name) for name in shapes.names()}
+
+
+@_json(lambda: {"type": "string", "enum": sorted(_shape_dims())})
 def _shape(key, v, case):
-    v = _string(set(SHAPE_DIMS))(key, v, case)
-    if _dim(case) not in SHAPE_DIMS[v]:
-        _fail(key, f"{v!r} is a {' or '.join(f'{d}D' for d in SHAPE_DIMS[v])} shape (domain.dim = {_dim(case)})")
+    shape_dims = _shape_dims()
+    v = _string(set(shape_dims))(key, v, case)
+    if _dim(case) not in shape_dims[v]:
+        _fail(key, f"{v!r} is a {' or '.join(f'{d}D' for d in shape_dims[v])} shape (domain.dim = {_dim(case)})")
     return v
 
 
