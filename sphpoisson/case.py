@@ -333,7 +333,7 @@ def boundary_parts(shape, dim, file=None):
 
 def _surface(key, path, dim):
     """The checked surface mesh of ``domain.file`` (read once per file and modification)."""
-    from .geometry.mesh_shape import read_surface
+    from .geometry.mesh_file import read_surface
     try:
         return read_surface(path, dim)
     except ValueError as exc:

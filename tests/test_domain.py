@@ -1,5 +1,6 @@
-"""Domain geometry (sphpoisson.geometry.domain): exact distances, closest points, mirror images, dummy
-sites and wall points for every shape, checked against brute force and exact results."""
+"""Domain geometry (sphpoisson.geometry.domain, shapes): exact distances, closest points, mirror
+images, dummy sites and wall points for every shape, checked against brute force and exact
+results."""
 
 import itertools
 import math

@@ -1,7 +1,8 @@
-"""Geometry from a surface mesh (sphpoisson.geometry.mesh_shape): distances against VTK and brute force,
-against the analytic disk and ball within the facets' tolerance, tags, orientation, wall points;
-and the Poisson solve on mesh domains: observed order with fatehi_manzari in 2D and 3D, every
-boundary treatment, rank independence.  The meshes are made by scripts/make_mesh.py."""
+"""Geometry from a surface mesh (sphpoisson.geometry.mesh_file, mesh_shape): distances against
+VTK and brute force, against the analytic disk and ball within the facets' tolerance, tags,
+orientation, wall points; and the Poisson solve on mesh domains: observed order with
+fatehi_manzari in 2D and 3D, every boundary treatment, rank independence.  The meshes are made
+by scripts/make_mesh.py."""
 
 import os
 import sys
@@ -12,8 +13,8 @@ from mpi4py import MPI
 
 from sph_helpers import same_solution_on_any_ranks
 from sphpoisson.case import load_case
+from sphpoisson.geometry.mesh_file import read_surface
 from sphpoisson.geometry.shapes import make_domain
-from sphpoisson.geometry.mesh_shape import read_surface
 from sphpoisson.pipeline import solve_sph
 from sphpoisson.timing import StageTimer
 

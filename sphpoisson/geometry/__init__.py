@@ -8,8 +8,10 @@
   contract);
 * :mod:`~sphpoisson.geometry.axis_facets`: the base of the shapes bounded by axis-aligned facets
   (the box, the L-shape);
-* :mod:`~sphpoisson.geometry.mesh_shape`: the shape of a closed surface mesh or polyline
-  (``domain.shape = "mesh"``).
+* :mod:`~sphpoisson.geometry.mesh_file`: reading and checking the closed surface mesh or
+  polyline of ``domain.file``;
+* :mod:`~sphpoisson.geometry.mesh_shape`: the shape built on it (``domain.shape = "mesh"``):
+  exact distances and closest points on its facets.
 """
 
 from .shapes import SHAPES, make_domain
