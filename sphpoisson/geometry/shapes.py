@@ -16,9 +16,12 @@ Adding a shape
 --------------
 A class here, subclassing :class:`~sphpoisson.geometry.domain.Domain` (or
 :class:`~sphpoisson.geometry.axis_facets.AxisFacets` if its boundary is made of axis-aligned
-facets), declaring ``shape``, ``dims`` and ``doc`` and implementing ``sdf``, ``closest`` and
-``wall_points``, and its entry in :data:`SHAPES`.  That is the one place: ``domain.shape``
-validates against the names and dimensions read from :data:`SHAPES` (:func:`dims`).
+facets): it declares ``shape``, ``dims`` (the dimensions it exists in) and ``doc``, sets
+``parts``, ``measure`` and ``boundary_measure`` in its constructor and implements ``sdf``,
+``closest`` and ``wall_points``; and its entry in :data:`SHAPES`.  That is the one place:
+``domain.shape`` is validated against the names and dimensions read from :data:`SHAPES`
+(:func:`names`, :func:`dims`).  A shape in a module of its own that is imported only when a
+case uses it (the mesh) has a :class:`LazyShape` entry, which declares its dimensions too.
 
 Facets and corners of the box and the L-shape
 ---------------------------------------------
