@@ -1,5 +1,6 @@
-"""Domain geometry (sphpoisson.geometry.domain): exact distances, closest points, mirror images, dummy
-sites and wall points for every shape, checked against brute force and exact results."""
+"""Domain geometry (sphpoisson.geometry.domain, shapes): exact distances, closest points, mirror
+images, dummy sites and wall points for every shape, checked against brute force and exact
+results."""
 
 import itertools
 import math
@@ -8,7 +9,8 @@ import numpy as np
 import pytest
 from scipy.spatial import cKDTree
 
-from sphpoisson.geometry.domain import SHAPES, extended_count, layers, make_domain
+from sphpoisson.geometry.domain import extended_count, layers
+from sphpoisson.geometry.shapes import SHAPES, make_domain
 from sphpoisson.particles import unravel
 
 BOXES = {

@@ -40,11 +40,11 @@ The names other modules use are importable from ``sphpoisson.case`` itself.
 """
 
 from ..errors import CaseError
-from .domain_keys import AXES, MAX_CELLS_PER_AXIS, SHAPE_DIMS, boundary_parts
+from .domain_keys import AXES, MAX_CELLS_PER_AXIS, boundary_parts
 from .keys import REQUIRED, SCHEMA, TABLES
 from .reading import anchor_paths, apply_overrides, parse_override, read_toml
 from .resolve import BUILT_IN_ONLY, load_case, resolve
 
-__all__ = ["AXES", "BUILT_IN_ONLY", "CaseError", "MAX_CELLS_PER_AXIS", "REQUIRED", "SCHEMA", "SHAPE_DIMS", "TABLES",
+__all__ = ["AXES", "BUILT_IN_ONLY", "CaseError", "MAX_CELLS_PER_AXIS", "REQUIRED", "SCHEMA", "TABLES",
            "anchor_paths", "apply_overrides", "boundary_parts", "load_case", "parse_override", "read_toml",
            "resolve"]

@@ -51,15 +51,21 @@ def _counts(key, v, case):
     return list(v)
 
 
-SHAPE_DIMS = {"box": (1, 2, 3), "lshape": (2,), "disk": (2,), "ball": (3,), "mesh": (2, 3)}
 AXES = ("x", "y", "z")
 
 
-@_json({"type": "string", "enum": sorted(SHAPE_DIMS)})
+def _shape_dims():
+    """``domain.shape`` name -> the dimensions it exists in, as the shapes declare them."""
+    from ..geometry import shapes
+    return {name: shapes.dims(name) for name in shapes.names()}
+
+
+@_json(lambda: {"type": "string", "enum": sorted(_shape_dims())})
 def _shape(key, v, case):
-    v = _string(set(SHAPE_DIMS))(key, v, case)
-    if _dim(case) not in SHAPE_DIMS[v]:
-        _fail(key, f"{v!r} is a {' or '.join(f'{d}D' for d in SHAPE_DIMS[v])} shape (domain.dim = {_dim(case)})")
+    shape_dims = _shape_dims()
+    v = _string(set(shape_dims))(key, v, case)
+    if _dim(case) not in shape_dims[v]:
+        _fail(key, f"{v!r} is a {' or '.join(f'{d}D' for d in shape_dims[v])} shape (domain.dim = {_dim(case)})")
     return v
 
 
@@ -69,13 +75,13 @@ def boundary_parts(shape, dim, file=None):
         return _surface("domain.file", file, dim).parts
     if shape != "box":
         return ("wall",)
-    from ..geometry.domain import box_parts
+    from ..geometry.shapes import box_parts
     return box_parts(dim)
 
 
 def _surface(key, path, dim):
     """The checked surface mesh of ``domain.file`` (read once per file and modification)."""
-    from ..geometry.mesh_shape import read_surface
+    from ..geometry.mesh_file import read_surface
     try:
         return read_surface(path, dim)
     except ValueError as exc:
