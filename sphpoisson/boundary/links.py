@@ -1,0 +1,664 @@
+"""Boundary treatments and conditions: which boundary particles a case builds and what they carry.
+
+Every particle ``j`` a rank holds carries an affine *link* to the unknowns,
+
+    u_j = sum_k scale_jk * u[link_jk] + offset_j     (no link: u_j = offset_j, a known value),
+
+interior particles being ``link = own unknown, scale = 1, offset = 0``.  A treatment only decides
+which boundary particles exist and what their links are; the assembly substitutes the links
+into the Laplacian rows (:mod:`sphpoisson.assembly`), so every treatment works with every
+Laplacian form.
+
+Treatments (``boundary.method``, one entry of :data:`REGISTRY` each):
+
+* ``none`` - no particles outside the domain: the kernel support is truncated at the walls.
+  Dirichlet data are imposed on the interior particles of the outermost lattice layer (those
+  whose cell touches a Dirichlet wall; chaotic sets: within dx/2 of it), which become known
+  values (kind ``PINNED``); Neumann data are not imposed at all (the truncated operator's own
+  zero-flux behaviour).  This is "no treatment", to be compared with the others.
+* ``ghost1`` - Liu & Liu's type I particles: one layer ON the wall at spacing dx (kind
+  ``WALL``), support truncated beyond them.  Dirichlet: the wall value; Neumann: the
+  second-order one-sided rule from MLS values one and two spacings inside (:func:`_extrapolated`).  Our reading: the
+  type I repulsive force of the book has no role in a scalar solve; the particles carry data.
+* ``ghost2`` - Liu & Liu's type II particles: mirror images of the interior particles across the
+  walls (kind ``IMAGE``), generated on the fly and never partitioned.  Dirichlet (antisymmetric
+  mirror) ``u_g = 2 g(x_w) - u_i``, Neumann (symmetric) ``u_g = u_i + 2 d q(x_w)``; corner images
+  apply the rules in succession (sph-corrections-bc-poisson.md §4.3).  Curved walls mirror
+  along the normal; at the L-shape's re-entrant corner each outside point gets the image from
+  its nearest wall only (see :mod:`sphpoisson.geometry.domain`).
+* ``ghost12`` - types I and II together, as Liu & Liu's codes use them: the wall layer of
+  ``ghost1`` and the mirror images of ``ghost2`` (images of interior particles only, so no image
+  falls on a wall particle).  Our reading of "combined": both sets enter the sums, each with
+  its own rule; the wall particles then sit where the images' antisymmetric rule has its
+  fixed point, so the two agree there.
+* ``dummy`` - fixed lattice layers outside the walls covering the support (kind ``DUMMY``).
+  Dirichlet: the condition's value at the dummy's own position (exact data); Neumann: the value
+  at the dummy's mirror point plus ``2 delta q`` (``delta`` its distance beyond the wall), the
+  mirror value a quadratic moving-least-squares interpolant of the interior particles nearby,
+  so a link to several unknowns (:func:`_extrapolated`).
+
+Conditions (``boundary.conditions.<part>``): Dirichlet value ``g`` (default ``problem.exact``) or
+Neumann value ``q`` = outward normal derivative (default: that of ``problem.exact``, by automatic
+differentiation).  A particle outside a box corner takes the condition of the wall it is farthest
+beyond.  Periodic axes (``boundary.periodic``) have no walls: their faces are crossed by shifted
+images of the particles near the opposite face (kind ``IMAGE``, ``scale = 1``).
+
+The matrix stays symmetric (CG) with ``none``, with Dirichlet-only ``dummy``/``ghost1``, with
+``ghost2`` on planar walls (reflection is an isometry) and across periodic faces; Neumann
+extrapolation, curved mirrors and the re-entrant-corner filter make it non-symmetric (GMRES).
+"""
+
+import math
+
+import numpy as np
+
+from ..neighbours import concatenated_ranges as _ranges
+from ..particles import DUMMY, IMAGE, INTERIOR, PINNED, WALL, Particles
+
+
+# --------------------------------------------------------------------------------------------
+# Conditions
+# --------------------------------------------------------------------------------------------
+
+
+class Conditions:
+    """The boundary condition of every part, compiled.  Evaluation is vectorised per part."""
+
+    def __init__(self, case, domain, exact):
+        from ..expressions import compile_expression
+        table = case["boundary"]["conditions"]
+        self.parts = domain.parts
+        self.periodic = tuple(case["boundary"]["periodic"])
+        self.neumann = np.array([table.get(p, {"type": "dirichlet"})["type"] == "neumann" for p in self.parts])
+        self.present = np.array([p in table for p in self.parts])
+        self.values = [compile_expression(table[p]["value"], f"boundary.conditions.{p}.value")
+                       if p in table and table[p]["value"] else None for p in self.parts]
+        self.exact = exact
+
+    @property
+    def pure_neumann(self):
+        """No Dirichlet part anywhere: the solution is defined up to a constant."""
+        return not np.any(self.present & ~self.neumann)
+
+    def _expr(self, p):
+        e = self.values[p] or self.exact
+        if e is None:
+            raise ValueError(f"boundary.conditions.{self.parts[p]}: needs a value (no problem.exact)")
+        return e
+
+    def dirichlet(self, part, x):
+        """``g`` at points ``x`` on (or extended beyond) the walls ``part``."""
+        out = np.zeros(len(x))
+        for p in np.unique(part):
+            m = part == p
+            out[m] = self._expr(p).at(x[m])
+        return out
+
+    def flux(self, part, foot, normal):
+        """``q = du/dn`` at wall points ``foot`` with outward ``normal``."""
+        out = np.zeros(len(foot))
+        for p in np.unique(part):
+            m = part == p
+            if self.values[p] is not None:
+                out[m] = self.values[p].at(foot[m])
+            else:
+                _, grad, _ = self._expr(p).derivatives(foot[m])
+                out[m] = np.einsum("na,na->n", grad, normal[m])
+        return out
+
+
+# --------------------------------------------------------------------------------------------
+# Links
+# --------------------------------------------------------------------------------------------
+
+
+class Links:
+    """``u_j = sum_e scale[e] * u[link[e]] + offset_j`` over the terms ``e`` of particle ``j``.
+
+    The terms are stored like CSR rows: those of particle ``j`` are ``ptr[j]:ptr[j + 1]``.
+    ``Links(link, scale, offset)`` with 1D arrays builds one term per particle (none where
+    ``link < 0``); :meth:`padded` builds them from (n, K) arrays.  Interior particles have one
+    term, their own unknown with scale 1.
+    """
+
+    def __init__(self, link, scale, offset, ptr=None):
+        self.offset = np.asarray(offset, dtype=np.float64)
+        link = np.asarray(link, dtype=np.int64)
+        scale = np.broadcast_to(np.asarray(scale, dtype=np.float64), link.shape)
+        if ptr is None:
+            has = link >= 0
+            ptr = np.zeros(len(link) + 1, dtype=np.int64)
+            np.cumsum(has, out=ptr[1:])
+            link, scale = link[has], scale[has]
+        self.ptr = np.asarray(ptr, dtype=np.int64)
+        self.link = np.ascontiguousarray(link)
+        self.scale = np.ascontiguousarray(scale)
+
+    @staticmethod
+    def padded(link, scale, offset):
+        """Links from (n, K) arrays; slots with ``link < 0`` or ``scale == 0`` are dropped."""
+        keep = (link >= 0) & (scale != 0.0)
+        ptr = np.zeros(len(link) + 1, dtype=np.int64)
+        np.cumsum(keep.sum(axis=1), out=ptr[1:])
+        return Links(link[keep], scale[keep], offset, ptr)
+
+    def __len__(self):
+        return len(self.offset)
+
+    @property
+    def counts(self):
+        return np.diff(self.ptr)
+
+    @property
+    def own(self):
+        """The first term's unknown (an interior particle's own), -1 for a particle without one."""
+        first = np.minimum(self.ptr[:-1], max(len(self.link) - 1, 0))
+        return np.where(self.counts > 0, self.link[first] if len(self.link) else -1, -1)
+
+    def linked(self):
+        """Whether each particle's value depends on some unknown."""
+        return self.counts > 0
+
+    def term_particle(self):
+        """The particle of every term."""
+        return np.repeat(np.arange(len(self), dtype=np.int64), self.counts)
+
+    def terms(self, idx):
+        """``(k, e)``: for particles ``idx``, the position ``k`` in ``idx`` and the term ``e`` of
+        each of their terms."""
+        idx = np.asarray(idx, dtype=np.int64)
+        c = self.counts[idx]
+        return np.repeat(np.arange(len(idx), dtype=np.int64), c), _ranges(self.ptr[idx], c)
+
+    def take(self, idx):
+        idx = np.arange(len(self), dtype=np.int64)[idx]
+        k, e = self.terms(idx)
+        ptr = np.zeros(len(idx) + 1, dtype=np.int64)
+        np.cumsum(self.counts[idx], out=ptr[1:])
+        return Links(self.link[e], self.scale[e], self.offset[idx], ptr)
+
+    def replaced(self, rows, other):
+        """These links with those of particles ``rows`` replaced by ``other`` (``len(rows)``)."""
+        rows = np.asarray(rows, dtype=np.int64)
+        keep = np.ones(len(self), dtype=bool)
+        keep[rows] = False
+        mine = np.flatnonzero(keep)
+        k_old, e_old = self.terms(mine)
+        k_new, e_new = other.terms(np.arange(len(other)))
+        particle = np.concatenate([mine[k_old], rows[k_new]])
+        order = np.argsort(particle, kind="stable")
+        counts = np.bincount(particle, minlength=len(self))
+        ptr = np.zeros(len(self) + 1, dtype=np.int64)
+        np.cumsum(counts, out=ptr[1:])
+        offset = self.offset.copy()
+        offset[rows] = other.offset
+        return Links(np.concatenate([self.link[e_old], other.link[e_new]])[order],
+                     np.concatenate([self.scale[e_old], other.scale[e_new]])[order], offset, ptr)
+
+    @staticmethod
+    def interior(unknown):
+        unknown = np.asarray(unknown, dtype=np.int64)
+        return Links(unknown.copy(), np.ones(len(unknown)), np.zeros(len(unknown)))
+
+    @staticmethod
+    def empty():
+        return Links(np.empty(0, np.int64), np.empty(0), np.empty(0))
+
+    @staticmethod
+    def concat(parts):
+        parts = list(parts) or [Links.empty()]
+        ptr = [np.zeros(1, dtype=np.int64)]
+        base = 0
+        for p in parts:
+            ptr.append(p.ptr[1:] + base)
+            base += len(p.link)
+        return Links(np.concatenate([p.link for p in parts]), np.concatenate([p.scale for p in parts]),
+                     np.concatenate([p.offset for p in parts]), np.concatenate(ptr))
+
+
+# Quadratic moving least squares for the Neumann links: the interior layer particles within
+# MLS_RADIUS spacings of the target, so that even a target next to the wall sees three distinct
+# offsets along every axis (0, 1 and 2 spacings) and the quadratic fit is determined.
+MLS_RADIUS = 2.6
+
+
+def mls_coefficients(xs, targets, dx):
+    """``u(target) ~ sum_k c_k u(xs[idx_k])``, exact for quadratics.  Not collective.
+
+    Weighted least squares over the points within ``R = MLS_RADIUS * dx``, weight
+    ``(1 - (r / R)^2)^3``, monomials in ``(x - target) / dx``.  A target whose quadratic system
+    is singular (too few or badly placed points) falls back to the linear fit, then to the
+    nearest point.  Returns ``(idx, c)``, (n_targets, K) arrays (unused slots: ``c = 0``).
+    """
+    from scipy.spatial import cKDTree
+    d = xs.shape[1]
+    # Enough slots for the points of a ball of radius R at the mean density, with room to spare.
+    ball = math.pi ** (d / 2) / math.gamma(d / 2 + 1) * MLS_RADIUS ** d
+    k = int(min(len(xs), math.ceil(2.0 * ball) + 8))
+    tree = cKDTree(xs)
+    # Blocks of targets bound the (targets, k, monomials) arrays (3D: ~12 KB per target).
+    block = 4096
+    parts = [_mls_block(tree, xs, targets[s:s + block], dx, k) for s in range(0, len(targets), block)]
+    if not parts:
+        return np.zeros((0, k), dtype=np.int64), np.zeros((0, k))
+    return np.concatenate([p[0] for p in parts]), np.concatenate([p[1] for p in parts])
+
+
+def _mls_block(tree, xs, targets, dx, k):
+    from ..batched import SINGULAR_CONDITION
+    d = xs.shape[1]
+    R = MLS_RADIUS * dx
+    dist, idx = tree.query(targets, k=k, distance_upper_bound=R)
+    dist, idx = dist.reshape(len(targets), k), idx.reshape(len(targets), k)
+    inside = idx < len(xs)
+    idx = np.where(inside, idx, 0)
+    w = np.where(inside, (1.0 - (np.minimum(dist, R) / R) ** 2) ** 3, 0.0)
+    y = (xs[idx] - targets[:, None, :]) / dx                          # (n, k, d)
+    quadratic = [np.ones_like(w)] + [y[:, :, a] for a in range(d)] + \
+        [y[:, :, a] * y[:, :, b] for a in range(d) for b in range(a, d)]
+    coef = np.zeros_like(w)
+    nearest = tree.query(targets)[1]
+    todo = np.ones(len(targets), dtype=bool)
+    for basis in (quadratic, quadratic[:1 + d]):
+        P = np.stack(basis, axis=2)                                  # (n, k, p)
+        G = np.einsum("nk,nkp,nkq->npq", w, P, P)
+        # G is symmetric positive semi-definite: its eigenvalues give the condition number
+        # (the determinant proxy of batched.singular_rows is far too pessimistic at 10 x 10).
+        lam = np.linalg.eigvalsh(G)
+        with np.errstate(all="ignore"):
+            ok = todo & (lam[:, 0] > lam[:, -1] / SINGULAR_CONDITION)
+        if ok.any():
+            # c_k = w_k P_k . G^-1 e_0: the fit's value at the target (its constant term).
+            e0 = np.zeros((int(ok.sum()), P.shape[2], 1))
+            e0[:, 0] = 1.0
+            g = np.linalg.solve(G[ok], e0)[:, :, 0]
+            coef[ok] = w[ok] * np.einsum("nkp,np->nk", P[ok], g)
+            todo &= ~ok
+    if todo.any():                                                    # the nearest point
+        idx[todo] = 0
+        idx[todo, 0] = nearest[todo]
+        coef[todo, 0] = 1.0
+    return idx, coef
+
+
+def _extrapolated(cond, domain, x, part, kind, layer_x, layer_unknown, dx):
+    """Neumann links of boundary particles at ``x``, from quadratic MLS of the interior layer.
+
+    A particle outside the wall at depth ``delta`` (foot ``w``, normal ``n``) takes the value at
+    its mirror point ``m = x - 2 delta n`` plus ``2 delta q(w)``: ``u(w + delta n) - u(w - delta n)
+    = 2 delta u_n(w) + O(delta^3)`` along the normal, curved walls included.  A particle on the
+    wall takes the second-order one-sided rule ``u(w) = (4 u(w - s n) - u(w - 2 s n) + 2 s q) / 3``
+    with ``s = dx``.  The values at ``m``, ``w - s n``, ``w - 2 s n`` are MLS interpolants,
+    exact for quadratics on any particle set.
+    """
+    foot, normal, _ = domain.closest(x)
+    q = cond.flux(part, foot, normal)
+    inner = layer_unknown >= 0
+    if not inner.any():
+        raise ValueError("no interior particle near a Neumann wall")
+    xs, us = layer_x[inner], layer_unknown[inner]
+    n = len(x)
+    on_wall = kind == WALL
+    delta = np.where(on_wall, 0.0, np.maximum(domain.sdf(x), 0.0))
+    mirror_idx, mirror_c = mls_coefficients(xs, x - 2.0 * delta[:, None] * normal, dx)
+    link, scale = us[mirror_idx], mirror_c
+    offset = 2.0 * delta * q
+    if on_wall.any():
+        w = np.flatnonzero(on_wall)
+        i1, c1 = mls_coefficients(xs, foot[w] - dx * normal[w], dx)
+        i2, c2 = mls_coefficients(xs, foot[w] - 2.0 * dx * normal[w], dx)
+        link = np.hstack([link, np.full((n, i1.shape[1] + i2.shape[1]), -1, np.int64)])
+        scale = np.hstack([scale, np.zeros((n, c1.shape[1] + c2.shape[1]))])
+        link[w] = np.hstack([us[i1], us[i2], np.full((len(w), mirror_idx.shape[1]), -1, np.int64)])
+        scale[w] = np.hstack([4.0 / 3.0 * c1, -1.0 / 3.0 * c2, np.zeros((len(w), mirror_c.shape[1]))])
+        offset[w] = 2.0 * dx * q[w] / 3.0
+    return Links.padded(link, scale, offset)
+
+
+def boundary_links(case, cond, domain, held, unknown, layer, dx):
+    """Links of every held particle.  Not collective (deterministic from the gathered layer)."""
+    links = Links.interior(unknown)
+    b = np.flatnonzero(held.kind != INTERIOR)
+    if not len(b):
+        return links
+    x = held.x[b]
+    foot, normal, part = domain.closest(x)
+    neumann = cond.neumann[part]
+    # Dirichlet: the condition's value at the particle's own position (exact data).
+    d = ~neumann
+    nd = int(np.count_nonzero(d))
+    links = links.replaced(b[d], Links(np.full(nd, -1), np.zeros(nd), cond.dirichlet(part[d], x[d])))
+    if neumann.any():
+        n_idx = b[neumann]
+        xn = x[neumann]
+        ext = _extrapolated(cond, domain, xn, part[neumann], held.kind[n_idx], layer["x"], layer["unknown"], dx)
+        links = links.replaced(n_idx, ext)
+        if case["boundary"].get("neumann") == "compact6":
+            found, c6 = compact6_links(cond, domain, xn, part[neumann], layer["x"], layer["unknown"], dx)
+            links = links.replaced(n_idx[found], c6)
+    return links
+
+
+#: Lattice sites inward from the wall in the ``compact6`` closure (degree 6 with the flux).
+COMPACT6_SITES = 6
+
+
+def compact6_links(cond, domain, x, part, layer_x, layer_unknown, dx):
+    """Neumann links of boundary particles on a lattice: the sixth-order one-sided closure.
+
+    Along the wall normal through a boundary particle at depth ``delta`` beyond the wall (0 for a
+    particle on it), the polynomial of degree 6 through the interior lattice values at depths
+    ``-(m + 1/2) dx`` (m = 0..5) and the wall's normal derivative ``q`` gives its value (the
+    ghost polynomial of :func:`sphpoisson.ghost.ghost_weights`, evaluated at the particle).  Our
+    reading of the study's compact sixth-order Neumann closure: sixth order along each
+    lattice line, with the flux as the closure datum.  Particles whose normal line does not run
+    through interior lattice sites (beyond a corner) keep the MLS links.  Not collective.
+
+    Returns ``(found, links)``: the mask of the particles closed this way and their links.
+    """
+    from scipy.spatial import cKDTree
+    from ..ghost import ghost_weights
+    foot, normal, _ = domain.closest(x)
+    q = cond.flux(part, foot, normal)
+    inner = layer_unknown >= 0
+    xs, us = layer_x[inner], layer_unknown[inner]
+    depth = np.maximum(domain.sdf(x), 0.0) / dx                       # cells beyond the wall
+    m = np.arange(COMPACT6_SITES) + 0.5
+    sites = foot[:, None, :] - (m[None, :, None] * dx) * normal[:, None, :]        # (n, 6, d)
+    dist, idx = cKDTree(xs).query(sites.reshape(-1, x.shape[1]), distance_upper_bound=1e-6 * dx)
+    idx = idx.reshape(len(x), COMPACT6_SITES)
+    found = np.all(np.isfinite(dist.reshape(len(x), COMPACT6_SITES)), axis=1)
+    scale = np.zeros((len(x), COMPACT6_SITES))
+    offset = np.zeros(len(x))
+    # One polynomial per distinct depth (a lattice has a handful: the dummy layers, the wall).
+    for s in np.unique(np.round(depth[found], 9)):
+        rows = found & (np.abs(depth - s) < 1e-9)
+        cells, wall = ghost_weights(COMPACT6_SITES, "neumann", at=-s)
+        scale[rows] = cells
+        offset[rows] = wall * (-dx * q[rows])                         # du/ds, s inward in cells
+    return found, Links.padded(us[np.where(found[:, None], idx, 0)][found], scale[found], offset[found])
+
+
+# --------------------------------------------------------------------------------------------
+# The layer near the walls, gathered on every rank, and the images built from it
+# --------------------------------------------------------------------------------------------
+
+
+def gather_layer(comm, part, walls, domain, periodic_axes, width):
+    """Owned particles within ``width`` of a wall or a periodic face, from every rank.
+
+    Collective.  Returns a dict of arrays (``x``, ``volume``, ``kind``, ``gid``, ``unknown``) in
+    global-id order, identical on every rank: the images and Neumann links built from it are
+    therefore the same whatever the number of ranks.
+    """
+    p = part.particles
+    near = walls.sdf(p.x) > -width
+    for a in periodic_axes:
+        near |= (p.x[:, a] - domain.lo[a] < width) | (domain.hi[a] - p.x[:, a] < width)
+    near &= p.kind != IMAGE
+    mine = np.flatnonzero(near)
+    chunks = comm.allgather((p.x[mine], p.volume[mine], p.kind[mine], p.gid[mine], part.unknown[mine]))
+    out = {k: np.concatenate([c[i] for c in chunks]) for i, k in enumerate(("x", "volume", "kind", "gid", "unknown"))}
+    order = np.argsort(out["gid"], kind="stable")
+    return {k: v[order] for k, v in out.items()}
+
+
+def mirror_images(cond, domain, layer, radius):
+    """Type II images of the interior layer particles with their composed links.  Not collective."""
+    inner = np.flatnonzero(layer["kind"] == INTERIOR)
+    im = domain.mirror_images(layer["x"][inner], radius)
+    src = inner[im["src"]]
+    m = len(src)
+    scale, offset = np.ones(m), np.zeros(m)
+    for t in range(im["steps_part"].shape[1]):
+        p = im["steps_part"][:, t]
+        active = p >= 0
+        if not active.any():
+            continue
+        foot, normal, dist = im["steps_foot"][:, t], im["steps_normal"][:, t], im["steps_dist"][:, t]
+        neu = np.zeros(m, dtype=bool)
+        neu[active] = cond.neumann[p[active]]
+        dir_ = active & ~neu
+        if dir_.any():       # u' = 2 g - u
+            g = cond.dirichlet(p[dir_], foot[dir_])
+            scale[dir_] = -scale[dir_]
+            offset[dir_] = 2.0 * g - offset[dir_]
+        if neu.any():        # u' = u + 2 d q
+            offset[neu] += 2.0 * dist[neu] * cond.flux(p[neu], foot[neu], normal[neu])
+    particles = Particles(im["pos"], layer["volume"][src], np.full(m, IMAGE, np.int8), np.full(m, -1, np.int64))
+    return particles, Links(layer["unknown"][src].copy(), scale, offset)
+
+
+def periodic_images(domain, axes, particles, links, radius):
+    """Shifted copies across the periodic faces (corners: every combination of axes)."""
+    if not axes:
+        return Particles.concat([], domain.dim), Links.empty()
+    length = domain.hi - domain.lo
+    out_p, out_l = [], []
+    x = particles.x
+    for mask in range(1, 1 << len(axes)):
+        chosen = [a for k, a in enumerate(axes) if mask >> k & 1]
+        shift = np.zeros_like(x)
+        keep = np.ones(len(x), dtype=bool)
+        for a in chosen:
+            lo_side = x[:, a] - domain.lo[a] < radius
+            hi_side = domain.hi[a] - x[:, a] < radius
+            keep &= lo_side | hi_side
+            shift[:, a] = np.where(lo_side, length[a], -length[a])
+        idx = np.flatnonzero(keep)
+        out_p.append(Particles(x[idx] + shift[idx], particles.volume[idx], np.full(len(idx), IMAGE, np.int8),
+                               np.full(len(idx), -1, np.int64)))
+        out_l.append(links.take(idx))
+    return Particles.concat(out_p, domain.dim), Links.concat(out_l)
+
+
+def build_images(case, cond, walls, domain, layer, radius, dx):
+    """Every image particle of the case (mirror and periodic), with links.  Not collective.
+
+    ``walls`` is the geometry without periodic faces, ``domain`` the real box (periodic shifts).
+    """
+    method = case["boundary"]["method"]
+    parts, links = [], []
+    if mirrors(method) and cond.present.any():
+        p, l = mirror_images(cond, walls, layer, radius)
+        parts.append(p)
+        links.append(l)
+    if cond.periodic:
+        axes = [("x", "y", "z").index(a) for a in cond.periodic]
+        lp = Particles(layer["x"], layer["volume"], layer["kind"], layer["gid"])
+        ll = _layer_links(case, cond, walls, layer, dx)
+        base_p = Particles.concat([lp] + parts, domain.dim)
+        base_l = Links.concat([ll] + links)
+        p, l = periodic_images(domain, axes, base_p, base_l, radius)
+        parts.append(p)
+        links.append(l)
+    if not parts:
+        return Particles.concat([], domain.dim), Links.empty()
+    return Particles.concat(parts, domain.dim), Links.concat(links)
+
+
+def _layer_links(case, cond, domain, layer, dx):
+    held = Particles(layer["x"], layer["volume"], layer["kind"], layer["gid"])
+    return boundary_links(case, cond, domain, held, layer["unknown"], layer, dx)
+
+
+# --------------------------------------------------------------------------------------------
+# Static boundary particles (generated with the interior, partitioned with it)
+# --------------------------------------------------------------------------------------------
+
+
+def dummy_layers(case, lattice, support_radius):
+    """Dummy layers per axis: ``ceil(kappa h / dx_a)`` or ``boundary.layers``; 0 on periodic axes."""
+    fixed = case["boundary"]["layers"]
+    periodic = case["boundary"]["periodic"]
+    out = []
+    for a, dxa in enumerate(lattice.dx):
+        if ("x", "y", "z")[a] in periodic:
+            out.append(0)
+        else:
+            # A small tolerance: kappa*h/dx is often an integer in exact arithmetic (e.g. 2 * 1.5).
+            out.append(fixed or int(math.ceil(support_radius / dxa - 1e-9)))
+    return tuple(out)
+
+
+def _no_layers(case, lattice, support_radius):
+    return (0,) * lattice.dim
+
+
+def _dummy_particles(case, domain, lattice, layers, support_radius, start, stop):
+    if not any(layers):
+        return Particles.concat([], lattice.dim)
+    if domain.shape == "box":
+        return _box_dummies(lattice, layers, start, stop)
+    idx, x = domain.dummy_sites(lattice.lo, lattice.dx, lattice.n, support_radius, start, stop, nlayers=layers)
+    n = len(idx)
+    return Particles(x, np.full(n, lattice.volume), np.full(n, DUMMY, np.int8), lattice.count + idx)
+
+
+def extended_count(lattice, nlayers):
+    """Number of cells of the lattice extended by ``nlayers`` on both sides of each axis."""
+    return int(np.prod([n + 2 * L for n, L in zip(lattice.n, nlayers)], dtype=np.int64))
+
+
+def _box_dummies(lattice, nlayers, start, stop):
+    """Every extended-lattice cell ``start <= e < stop`` outside the box (corners included).
+
+    Dummy particles stay on the lattice for every distribution (walls do not move); their ids
+    are ``N + e``, independent of the rank count.
+    """
+    from ..particles import unravel
+    ext = tuple(n + 2 * L for n, L in zip(lattice.n, nlayers))
+    e = np.arange(start, stop, dtype=np.int64)
+    idx = unravel(e, ext) - np.asarray(nlayers)
+    outside = np.any((idx < 0) | (idx >= np.asarray(lattice.n)), axis=1)
+    e, idx = e[outside], idx[outside]
+    x = lattice.lo + (idx + 0.5) * lattice.dx
+    n = len(e)
+    return Particles(x, np.full(n, lattice.volume), np.full(n, DUMMY, np.int8), lattice.count + e)
+
+
+def _wall_particles(case, domain, lattice, layers, support_radius, start, stop):
+    x, normal, part, weight = domain.wall_points(lattice.dx)
+    # Zero-weight points (box corners and edges, already covered by the faces) carry no volume.
+    keep = ~np.isin(part, [k for k, p in enumerate(domain.parts) if p[0] in case["boundary"]["periodic"]])
+    keep &= weight > 0
+    ids = np.flatnonzero(keep)
+    ids = ids[(ids >= start) & (ids < stop)]
+    # Half of a wall particle's cell lies outside: volume = (boundary measure) * dx / 2.
+    return Particles(x[ids], weight[ids] * 0.5 * lattice.spacing, np.full(len(ids), WALL, np.int8),
+                     2 * lattice.count + ids)
+
+
+def _nothing(case, domain, lattice, layers, support_radius, start, stop):
+    return Particles.concat([], lattice.dim)
+
+
+def _wall_count(case, domain, lattice, layers):
+    return len(domain.wall_points(lattice.dx)[0])
+
+
+def _dummy_count(case, domain, lattice, layers):
+    return extended_count(lattice, layers)
+
+
+REGISTRY = {
+    "none": {"layers": _no_layers, "static": _nothing, "count": lambda *a: 0, "pins": True,
+             "doc": "no boundary particles: support truncated at the walls, Dirichlet values on the "
+                    "outermost interior layer, Neumann not imposed"},
+    "ghost1": {"layers": _no_layers, "static": _wall_particles, "count": _wall_count, "pins": False,
+               "doc": "Liu & Liu type I: one layer of particles on the wall carrying the condition"},
+    "ghost2": {"layers": _no_layers, "static": _nothing, "count": lambda *a: 0, "pins": False,
+               "doc": "Liu & Liu type II: mirror images across the walls (antisymmetric for Dirichlet, "
+                      "symmetric for Neumann, composed at corners)"},
+    "ghost12": {"layers": _no_layers, "static": _wall_particles, "count": _wall_count, "pins": False,
+                "doc": "Liu & Liu types I and II together: the wall layer of ghost1 and the mirror images "
+                       "of ghost2"},
+    "dummy": {"layers": dummy_layers, "static": _dummy_particles, "count": _dummy_count, "pins": False,
+              "doc": "fixed lattice layers outside the walls: exact Dirichlet data, Neumann extrapolated"},
+    # The boundary particles of a scene file: built by sphpoisson.scene, never by the lattice path.
+    "given": {"layers": _no_layers, "static": _nothing, "count": lambda *a: 0, "pins": False,
+              "doc": "the boundary particles of the scene file (particles.file): kind 1 carry a Dirichlet "
+                     "value, kind 2 a Neumann flux and normal"},
+}
+
+
+def names():
+    """Names of the available boundary treatments."""
+    return sorted(REGISTRY)
+
+
+def mirrors(method):
+    """Whether the treatment adds type II mirror images."""
+    return method in ("ghost2", "ghost12")
+
+
+def on_wall(method):
+    """Whether the treatment's static particles are type I particles on the (real) walls."""
+    return REGISTRY[method]["static"] is _wall_particles
+
+
+def layers(case, lattice, support_radius):
+    """Boundary layers per axis for this case (the padding of the partition box)."""
+    return REGISTRY[case["boundary"]["method"]]["layers"](case, lattice, support_radius)
+
+
+def static_count(case, domain, lattice, layers_):
+    """Size of the id range the static boundary particles are generated from."""
+    return REGISTRY[case["boundary"]["method"]]["count"](case, domain, lattice, layers_)
+
+
+def static_particles(case, domain, lattice, layers_, support_radius, start, stop):
+    """This rank's slice ``[start, stop)`` of the static boundary particles.  Not collective."""
+    return REGISTRY[case["boundary"]["method"]]["static"](case, domain, lattice, layers_, support_radius,
+                                                          start, stop)
+
+
+def pin(case, cond, domain, lattice, particles):
+    """``none``: interior particles next to a Dirichlet wall become known values (kind PINNED)."""
+    if not REGISTRY[case["boundary"]["method"]]["pins"] or not len(domain.parts) or case["task"] != "solve":
+        return particles        # (operators are evaluated at every interior particle)
+    x = particles.x
+    if case["particles"]["distribution"] != "chaotic":
+        from ..particles import lattice_sites
+        x = lattice_sites(lattice, particles.gid)
+    sd = domain.sdf(x)
+    _, _, part = domain.closest(x)
+    # The links take a boundary particle's condition from the wall closest to its actual position
+    # (boundary_links): near a corner between a Dirichlet and a Neumann wall that may differ from
+    # its lattice site's, so only particles that are Dirichlet by both are pinned.
+    _, _, part_here = domain.closest(particles.x)
+    pinned = (sd > -0.5 * lattice.spacing * (1 + 1e-9)) & ~cond.neumann[part] & ~cond.neumann[part_here] & \
+        (particles.kind == INTERIOR)
+    kind = particles.kind.copy()
+    kind[pinned] = PINNED
+    return Particles(particles.x, particles.volume, kind, particles.gid)
+
+
+def is_symmetric(case, cond, domain):
+    """Whether the treatment keeps ``-V L`` symmetric (given a symmetric Laplacian form)."""
+    method = case["boundary"]["method"]
+    has_neumann = bool(np.any(cond.neumann & cond.present))
+    if method in ("dummy", "ghost1", "given"):
+        return not has_neumann
+    if method == "ghost2":
+        return domain.shape == "box"
+    if method == "ghost12":
+        return not has_neumann and domain.shape == "box"
+    return True
+
+
+def wall_geometry(domain, periodic):
+    """The domain whose walls are the non-periodic ones: a box widened along periodic axes.
+
+    Distances, closest points, mirrors and dummy sites then never see a periodic face; the real
+    box still defines the periodic shifts.
+    """
+    axes = [("x", "y", "z").index(a) for a in periodic]
+    if not axes:
+        return domain
+    from ..geometry.domain import make_domain
+    box = np.array(domain.box, dtype=float)
+    for a in axes:
+        side = box[a, 1] - box[a, 0]
+        box[a] = [box[a, 0] - 1e3 * side, box[a, 1] + 1e3 * side]
+    return make_domain("box", box.tolist())
