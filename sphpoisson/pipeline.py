@@ -72,7 +72,7 @@ def build_particles(comm, case, timer, exact=None, scene_rows=None):
             interior.volume[:] = domain.measure / max(comm.allreduce(len(interior)), 1)
         interior = boundary.pin(case, cond, walls, lattice, interior)
         n_static = boundary.static_count(case, walls if domain.shape == "box" else domain, lattice, nlayers)
-        static = boundary.static_particles(case, domain if boundary.on_wall(case["boundary"]["method"]) else walls,
+        static = boundary.static_particles(case, domain if boundary.treatment(case).on_wall else walls,
                                            lattice, nlayers, radius, *id_slice(n_static, rank, size))
         local = Particles.concat([interior, static], dim)
     with timer.stage("partition"):
@@ -84,8 +84,7 @@ def build_particles(comm, case, timer, exact=None, scene_rows=None):
         held = Particles.concat([part.particles, ghosts], dim)
         unknown = np.concatenate([part.unknown, ghost_unknown])
     with timer.stage("boundary"):
-        need_layer = (boundary.mirrors(case["boundary"]["method"]) or bool(periodic)
-                      or bool(np.any(cond.neumann & cond.present)))
+        need_layer = boundary.treatment(case).needs_layer(cond)
         n_images = 0
         if need_layer:
             layer = boundary.gather_layer(comm, part, walls, domain, [("x", "y", "z").index(a) for a in periodic],

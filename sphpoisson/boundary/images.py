@@ -9,7 +9,8 @@ number of ranks.
 import numpy as np
 
 from ..particles import IMAGE, INTERIOR, Particles
-from .links import Links, boundary_links, mirrors
+from .links import Links, boundary_links
+from .registry import treatment
 
 
 def gather_layer(comm, part, walls, domain, periodic_axes, width):
@@ -85,9 +86,8 @@ def build_images(case, cond, walls, domain, layer, radius, dx):
 
     ``walls`` is the geometry without periodic faces, ``domain`` the real box (periodic shifts).
     """
-    method = case["boundary"]["method"]
     parts, links = [], []
-    if mirrors(method) and cond.present.any():
+    if treatment(case).mirrors and cond.present.any():
         p, l = mirror_images(cond, walls, layer, radius)
         parts.append(p)
         links.append(l)

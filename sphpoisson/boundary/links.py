@@ -1,51 +1,19 @@
-"""Boundary treatments and conditions: which boundary particles a case builds and what they carry.
+"""The links of the boundary particles: how the value of every held particle follows from the unknowns.
 
 Every particle ``j`` a rank holds carries an affine *link* to the unknowns,
 
     u_j = sum_k scale_jk * u[link_jk] + offset_j     (no link: u_j = offset_j, a known value),
 
-interior particles being ``link = own unknown, scale = 1, offset = 0``.  A treatment only decides
-which boundary particles exist and what their links are; the assembly substitutes the links
-into the Laplacian rows (:mod:`sphpoisson.assembly`), so every treatment works with every
-Laplacian form.
+interior particles being ``link = own unknown, scale = 1, offset = 0``.  A treatment
+(:mod:`sphpoisson.boundary.treatments`) only decides which boundary particles exist; their links
+come from the conditions here, and the assembly substitutes them into the Laplacian rows
+(:mod:`sphpoisson.boundary.rows`), so every treatment works with every Laplacian form.
 
-Treatments (``boundary.method``, one entry of :data:`REGISTRY` each):
-
-* ``none`` - no particles outside the domain: the kernel support is truncated at the walls.
-  Dirichlet data are imposed on the interior particles of the outermost lattice layer (those
-  whose cell touches a Dirichlet wall; chaotic sets: within dx/2 of it), which become known
-  values (kind ``PINNED``); Neumann data are not imposed at all (the truncated operator's own
-  zero-flux behaviour).  This is "no treatment", to be compared with the others.
-* ``ghost1`` - Liu & Liu's type I particles: one layer ON the wall at spacing dx (kind
-  ``WALL``), support truncated beyond them.  Dirichlet: the wall value; Neumann: the
-  second-order one-sided rule from MLS values one and two spacings inside (:func:`_extrapolated`).  Our reading: the
-  type I repulsive force of the book has no role in a scalar solve; the particles carry data.
-* ``ghost2`` - Liu & Liu's type II particles: mirror images of the interior particles across the
-  walls (kind ``IMAGE``), generated on the fly and never partitioned.  Dirichlet (antisymmetric
-  mirror) ``u_g = 2 g(x_w) - u_i``, Neumann (symmetric) ``u_g = u_i + 2 d q(x_w)``; corner images
-  apply the rules in succession (sph-corrections-bc-poisson.md §4.3).  Curved walls mirror
-  along the normal; at the L-shape's re-entrant corner each outside point gets the image from
-  its nearest wall only (see :mod:`sphpoisson.geometry.domain`).
-* ``ghost12`` - types I and II together, as Liu & Liu's codes use them: the wall layer of
-  ``ghost1`` and the mirror images of ``ghost2`` (images of interior particles only, so no image
-  falls on a wall particle).  Our reading of "combined": both sets enter the sums, each with
-  its own rule; the wall particles then sit where the images' antisymmetric rule has its
-  fixed point, so the two agree there.
-* ``dummy`` - fixed lattice layers outside the walls covering the support (kind ``DUMMY``).
-  Dirichlet: the condition's value at the dummy's own position (exact data); Neumann: the value
-  at the dummy's mirror point plus ``2 delta q`` (``delta`` its distance beyond the wall), the
-  mirror value a quadratic moving-least-squares interpolant of the interior particles nearby,
-  so a link to several unknowns (:func:`_extrapolated`).
-
-Conditions (``boundary.conditions.<part>``): Dirichlet value ``g`` (default ``problem.exact``) or
-Neumann value ``q`` = outward normal derivative (default: that of ``problem.exact``, by automatic
-differentiation).  A particle outside a box corner takes the condition of the wall it is farthest
-beyond.  Periodic axes (``boundary.periodic``) have no walls: their faces are crossed by shifted
-images of the particles near the opposite face (kind ``IMAGE``, ``scale = 1``).
-
-The matrix stays symmetric (CG) with ``none``, with Dirichlet-only ``dummy``/``ghost1``, with
-``ghost2`` on planar walls (reflection is an isometry) and across periodic faces; Neumann
-extrapolation, curved mirrors and the re-entrant-corner filter make it non-symmetric (GMRES).
+A boundary particle takes the condition of the wall closest to it.  Dirichlet: the value at its
+own position (exact data).  Neumann: a quadratic moving-least-squares value at its mirror point
+plus ``2 delta q`` beyond the wall, the second-order one-sided rule on it (:func:`_extrapolated`),
+or on a lattice the sixth-order closure along the normal (``boundary.neumann = "compact6"``,
+:func:`compact6_links`).
 """
 
 import math
@@ -53,12 +21,7 @@ import math
 import numpy as np
 
 from ..neighbours import concatenated_ranges as _ranges
-from ..particles import DUMMY, INTERIOR, PINNED, WALL, Particles
-
-
-# --------------------------------------------------------------------------------------------
-# Links
-# --------------------------------------------------------------------------------------------
+from ..particles import INTERIOR, WALL
 
 
 class Links:
@@ -326,170 +289,3 @@ def compact6_links(cond, domain, x, part, layer_x, layer_unknown, dx):
         scale[rows] = cells
         offset[rows] = wall * (-dx * q[rows])                         # du/ds, s inward in cells
     return found, Links.padded(us[np.where(found[:, None], idx, 0)][found], scale[found], offset[found])
-
-
-# --------------------------------------------------------------------------------------------
-# The layer near the walls, gathered on every rank, and the images built from it
-# --------------------------------------------------------------------------------------------
-# Static boundary particles (generated with the interior, partitioned with it)
-# --------------------------------------------------------------------------------------------
-
-
-def dummy_layers(case, lattice, support_radius):
-    """Dummy layers per axis: ``ceil(kappa h / dx_a)`` or ``boundary.layers``; 0 on periodic axes."""
-    fixed = case["boundary"]["layers"]
-    periodic = case["boundary"]["periodic"]
-    out = []
-    for a, dxa in enumerate(lattice.dx):
-        if ("x", "y", "z")[a] in periodic:
-            out.append(0)
-        else:
-            # A small tolerance: kappa*h/dx is often an integer in exact arithmetic (e.g. 2 * 1.5).
-            out.append(fixed or int(math.ceil(support_radius / dxa - 1e-9)))
-    return tuple(out)
-
-
-def _no_layers(case, lattice, support_radius):
-    return (0,) * lattice.dim
-
-
-def _dummy_particles(case, domain, lattice, layers, support_radius, start, stop):
-    if not any(layers):
-        return Particles.concat([], lattice.dim)
-    if domain.shape == "box":
-        return _box_dummies(lattice, layers, start, stop)
-    idx, x = domain.dummy_sites(lattice.lo, lattice.dx, lattice.n, support_radius, start, stop, nlayers=layers)
-    n = len(idx)
-    return Particles(x, np.full(n, lattice.volume), np.full(n, DUMMY, np.int8), lattice.count + idx)
-
-
-def extended_count(lattice, nlayers):
-    """Number of cells of the lattice extended by ``nlayers`` on both sides of each axis."""
-    return int(np.prod([n + 2 * L for n, L in zip(lattice.n, nlayers)], dtype=np.int64))
-
-
-def _box_dummies(lattice, nlayers, start, stop):
-    """Every extended-lattice cell ``start <= e < stop`` outside the box (corners included).
-
-    Dummy particles stay on the lattice for every distribution (walls do not move); their ids
-    are ``N + e``, independent of the rank count.
-    """
-    from ..particles import unravel
-    ext = tuple(n + 2 * L for n, L in zip(lattice.n, nlayers))
-    e = np.arange(start, stop, dtype=np.int64)
-    idx = unravel(e, ext) - np.asarray(nlayers)
-    outside = np.any((idx < 0) | (idx >= np.asarray(lattice.n)), axis=1)
-    e, idx = e[outside], idx[outside]
-    x = lattice.lo + (idx + 0.5) * lattice.dx
-    n = len(e)
-    return Particles(x, np.full(n, lattice.volume), np.full(n, DUMMY, np.int8), lattice.count + e)
-
-
-def _wall_particles(case, domain, lattice, layers, support_radius, start, stop):
-    x, normal, part, weight = domain.wall_points(lattice.dx)
-    # Zero-weight points (box corners and edges, already covered by the faces) carry no volume.
-    keep = ~np.isin(part, [k for k, p in enumerate(domain.parts) if p[0] in case["boundary"]["periodic"]])
-    keep &= weight > 0
-    ids = np.flatnonzero(keep)
-    ids = ids[(ids >= start) & (ids < stop)]
-    # Half of a wall particle's cell lies outside: volume = (boundary measure) * dx / 2.
-    return Particles(x[ids], weight[ids] * 0.5 * lattice.spacing, np.full(len(ids), WALL, np.int8),
-                     2 * lattice.count + ids)
-
-
-def _nothing(case, domain, lattice, layers, support_radius, start, stop):
-    return Particles.concat([], lattice.dim)
-
-
-def _wall_count(case, domain, lattice, layers):
-    return len(domain.wall_points(lattice.dx)[0])
-
-
-def _dummy_count(case, domain, lattice, layers):
-    return extended_count(lattice, layers)
-
-
-REGISTRY = {
-    "none": {"layers": _no_layers, "static": _nothing, "count": lambda *a: 0, "pins": True,
-             "doc": "no boundary particles: support truncated at the walls, Dirichlet values on the "
-                    "outermost interior layer, Neumann not imposed"},
-    "ghost1": {"layers": _no_layers, "static": _wall_particles, "count": _wall_count, "pins": False,
-               "doc": "Liu & Liu type I: one layer of particles on the wall carrying the condition"},
-    "ghost2": {"layers": _no_layers, "static": _nothing, "count": lambda *a: 0, "pins": False,
-               "doc": "Liu & Liu type II: mirror images across the walls (antisymmetric for Dirichlet, "
-                      "symmetric for Neumann, composed at corners)"},
-    "ghost12": {"layers": _no_layers, "static": _wall_particles, "count": _wall_count, "pins": False,
-                "doc": "Liu & Liu types I and II together: the wall layer of ghost1 and the mirror images "
-                       "of ghost2"},
-    "dummy": {"layers": dummy_layers, "static": _dummy_particles, "count": _dummy_count, "pins": False,
-              "doc": "fixed lattice layers outside the walls: exact Dirichlet data, Neumann extrapolated"},
-    # The boundary particles of a scene file: built by sphpoisson.scene, never by the lattice path.
-    "given": {"layers": _no_layers, "static": _nothing, "count": lambda *a: 0, "pins": False,
-              "doc": "the boundary particles of the scene file (particles.file): kind 1 carry a Dirichlet "
-                     "value, kind 2 a Neumann flux and normal"},
-}
-
-
-def names():
-    """Names of the available boundary treatments."""
-    return sorted(REGISTRY)
-
-
-def mirrors(method):
-    """Whether the treatment adds type II mirror images."""
-    return method in ("ghost2", "ghost12")
-
-
-def on_wall(method):
-    """Whether the treatment's static particles are type I particles on the (real) walls."""
-    return REGISTRY[method]["static"] is _wall_particles
-
-
-def layers(case, lattice, support_radius):
-    """Boundary layers per axis for this case (the padding of the partition box)."""
-    return REGISTRY[case["boundary"]["method"]]["layers"](case, lattice, support_radius)
-
-
-def static_count(case, domain, lattice, layers_):
-    """Size of the id range the static boundary particles are generated from."""
-    return REGISTRY[case["boundary"]["method"]]["count"](case, domain, lattice, layers_)
-
-
-def static_particles(case, domain, lattice, layers_, support_radius, start, stop):
-    """This rank's slice ``[start, stop)`` of the static boundary particles.  Not collective."""
-    return REGISTRY[case["boundary"]["method"]]["static"](case, domain, lattice, layers_, support_radius,
-                                                          start, stop)
-
-
-def pin(case, cond, domain, lattice, particles):
-    """``none``: interior particles next to a Dirichlet wall become known values (kind PINNED)."""
-    if not REGISTRY[case["boundary"]["method"]]["pins"] or not len(domain.parts) or case["task"] != "solve":
-        return particles        # (operators are evaluated at every interior particle)
-    x = particles.x
-    if case["particles"]["distribution"] != "chaotic":
-        from ..particles import lattice_sites
-        x = lattice_sites(lattice, particles.gid)
-    sd = domain.sdf(x)
-    _, _, part = domain.closest(x)
-    # The links take a boundary particle's condition from the wall closest to its actual position
-    # (boundary_links): near a corner between a Dirichlet and a Neumann wall that may differ from
-    # its lattice site's, so only particles that are Dirichlet by both are pinned.
-    _, _, part_here = domain.closest(particles.x)
-    pinned = (sd > -0.5 * lattice.spacing * (1 + 1e-9)) & ~cond.neumann[part] & ~cond.neumann[part_here] & \
-        (particles.kind == INTERIOR)
-    kind = particles.kind.copy()
-    kind[pinned] = PINNED
-    return Particles(particles.x, particles.volume, kind, particles.gid)
-
-
-def is_symmetric(case, cond, domain):
-    """Whether the treatment keeps ``-V L`` symmetric (given a symmetric Laplacian form)."""
-    method = case["boundary"]["method"]
-    has_neumann = bool(np.any(cond.neumann & cond.present))
-    if method in ("dummy", "ghost1", "given"):
-        return not has_neumann
-    if method == "ghost2":
-        return domain.shape == "box"
-    if method == "ghost12":
-        return not has_neumann and domain.shape == "box"
-    return True

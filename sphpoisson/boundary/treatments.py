@@ -1,0 +1,227 @@
+"""The boundary treatments (``boundary.method``), each a :class:`~.registry.Treatment` and its registration.
+
+A treatment only decides which boundary particles exist; what they carry (their links to the
+unknowns) follows from the conditions (:mod:`sphpoisson.boundary.links`), so every treatment
+works with every Laplacian form.  The matrix stays symmetric (CG) with ``none``, with
+Dirichlet-only ``dummy``/``ghost1``, with ``ghost2`` on planar walls (reflection is an isometry)
+and across periodic faces; Neumann extrapolation, curved mirrors and the re-entrant-corner filter
+make it non-symmetric (GMRES).
+
+A new treatment is a class here, ending with its ``register(...)`` line (docs/boundary.md).
+"""
+
+import math
+
+import numpy as np
+
+from ..particles import DUMMY, INTERIOR, PINNED, WALL, Particles
+from .registry import Treatment, has_neumann, register
+
+
+class NoTreatment(Treatment):
+    """``none``: no particles outside the domain; the kernel support is truncated at the walls.
+
+    Dirichlet data are imposed on the interior particles of the outermost lattice layer (those
+    whose cell touches a Dirichlet wall; chaotic sets: within dx/2 of it), which become known
+    values (kind ``PINNED``); Neumann data are not imposed at all (the truncated operator's own
+    zero-flux behaviour).  This is "no treatment", to be compared with the others.
+    """
+
+    name = "none"
+    doc = ("no boundary particles: support truncated at the walls, Dirichlet values on the outermost interior "
+           "layer, Neumann not imposed")
+
+    def pin(self, case, cond, domain, lattice, particles):
+        """Interior particles next to a Dirichlet wall become known values (kind PINNED)."""
+        if not len(domain.parts) or case["task"] != "solve":
+            return particles        # (operators are evaluated at every interior particle)
+        x = particles.x
+        if case["particles"]["distribution"] != "chaotic":
+            from ..particles import lattice_sites
+            x = lattice_sites(lattice, particles.gid)
+        sd = domain.sdf(x)
+        _, _, part = domain.closest(x)
+        # The links take a boundary particle's condition from the wall closest to its actual
+        # position (boundary_links): near a corner between a Dirichlet and a Neumann wall that may
+        # differ from its lattice site's, so only particles that are Dirichlet by both are pinned.
+        _, _, part_here = domain.closest(particles.x)
+        pinned = (sd > -0.5 * lattice.spacing * (1 + 1e-9)) & ~cond.neumann[part] & ~cond.neumann[part_here] & \
+            (particles.kind == INTERIOR)
+        kind = particles.kind.copy()
+        kind[pinned] = PINNED
+        return Particles(particles.x, particles.volume, kind, particles.gid)
+
+    def is_symmetric(self, cond, domain):
+        return True
+
+
+register(NoTreatment())
+
+
+def _wall_particles(case, domain, lattice, start, stop):
+    x, normal, part, weight = domain.wall_points(lattice.dx)
+    # Zero-weight points (box corners and edges, already covered by the faces) carry no volume.
+    keep = ~np.isin(part, [k for k, p in enumerate(domain.parts) if p[0] in case["boundary"]["periodic"]])
+    keep &= weight > 0
+    ids = np.flatnonzero(keep)
+    ids = ids[(ids >= start) & (ids < stop)]
+    # Half of a wall particle's cell lies outside: volume = (boundary measure) * dx / 2.
+    return Particles(x[ids], weight[ids] * 0.5 * lattice.spacing, np.full(len(ids), WALL, np.int8),
+                     2 * lattice.count + ids)
+
+
+class Ghost1(Treatment):
+    """``ghost1``: Liu & Liu's type I particles, one layer ON the wall at spacing dx (kind ``WALL``).
+
+    The support is truncated beyond them.  Dirichlet: the wall value; Neumann: the second-order
+    one-sided rule from MLS values one and two spacings inside
+    (``_extrapolated`` in :mod:`sphpoisson.boundary.links`).  Our reading: the type I repulsive force of
+    the book has no role in a scalar solve; the particles carry data.
+    """
+
+    name = "ghost1"
+    doc = "Liu & Liu type I: one layer of particles on the wall carrying the condition"
+    on_wall = True
+
+    def count(self, case, domain, lattice, layers):
+        return len(domain.wall_points(lattice.dx)[0])
+
+    def static_particles(self, case, domain, lattice, layers, support_radius, start, stop):
+        return _wall_particles(case, domain, lattice, start, stop)
+
+    def is_symmetric(self, cond, domain):
+        return not has_neumann(cond)
+
+
+register(Ghost1())
+
+
+class Ghost2(Treatment):
+    """``ghost2``: Liu & Liu's type II particles, mirror images of the interior across the walls.
+
+    The images (kind ``IMAGE``) are generated on the fly and never partitioned
+    (:func:`sphpoisson.boundary.images.mirror_images`).  Dirichlet (antisymmetric mirror)
+    ``u_g = 2 g(x_w) - u_i``, Neumann (symmetric) ``u_g = u_i + 2 d q(x_w)``; corner images apply
+    the rules in succession (sph-corrections-bc-poisson.md §4.3).  Curved walls mirror along the
+    normal; at the L-shape's re-entrant corner each outside point gets the image from its nearest
+    wall only (see :mod:`sphpoisson.geometry.domain`).
+    """
+
+    name = "ghost2"
+    doc = ("Liu & Liu type II: mirror images across the walls (antisymmetric for Dirichlet, symmetric for "
+           "Neumann, composed at corners)")
+    mirrors = True
+
+    def is_symmetric(self, cond, domain):
+        return domain.shape == "box"
+
+
+register(Ghost2())
+
+
+class Ghost12(Ghost1):
+    """``ghost12``: types I and II together, as Liu & Liu's codes use them.
+
+    The wall layer of ``ghost1`` and the mirror images of ``ghost2`` (images of interior particles
+    only, so no image falls on a wall particle).  Our reading of "combined": both sets enter the
+    sums, each with its own rule; the wall particles then sit where the images' antisymmetric
+    rule has its fixed point, so the two agree there.
+    """
+
+    name = "ghost12"
+    doc = "Liu & Liu types I and II together: the wall layer of ghost1 and the mirror images of ghost2"
+    mirrors = True
+
+    def is_symmetric(self, cond, domain):
+        return not has_neumann(cond) and domain.shape == "box"
+
+
+register(Ghost12())
+
+
+def dummy_layers(case, lattice, support_radius):
+    """Dummy layers per axis: ``ceil(kappa h / dx_a)`` or ``boundary.layers``; 0 on periodic axes."""
+    fixed = case["boundary"]["layers"]
+    periodic = case["boundary"]["periodic"]
+    out = []
+    for a, dxa in enumerate(lattice.dx):
+        if ("x", "y", "z")[a] in periodic:
+            out.append(0)
+        else:
+            # A small tolerance: kappa*h/dx is often an integer in exact arithmetic (e.g. 2 * 1.5).
+            out.append(fixed or int(math.ceil(support_radius / dxa - 1e-9)))
+    return tuple(out)
+
+
+def extended_count(lattice, nlayers):
+    """Number of cells of the lattice extended by ``nlayers`` on both sides of each axis."""
+    return int(np.prod([n + 2 * L for n, L in zip(lattice.n, nlayers)], dtype=np.int64))
+
+
+def _box_dummies(lattice, nlayers, start, stop):
+    """Every extended-lattice cell ``start <= e < stop`` outside the box (corners included).
+
+    Dummy particles stay on the lattice for every distribution (walls do not move); their ids
+    are ``N + e``, independent of the rank count.
+    """
+    from ..particles import unravel
+    ext = tuple(n + 2 * L for n, L in zip(lattice.n, nlayers))
+    e = np.arange(start, stop, dtype=np.int64)
+    idx = unravel(e, ext) - np.asarray(nlayers)
+    outside = np.any((idx < 0) | (idx >= np.asarray(lattice.n)), axis=1)
+    e, idx = e[outside], idx[outside]
+    x = lattice.lo + (idx + 0.5) * lattice.dx
+    n = len(e)
+    return Particles(x, np.full(n, lattice.volume), np.full(n, DUMMY, np.int8), lattice.count + e)
+
+
+class Dummy(Treatment):
+    """``dummy``: fixed lattice layers outside the walls covering the support (kind ``DUMMY``).
+
+    Dirichlet: the condition's value at the dummy's own position (exact data); Neumann: the value
+    at the dummy's mirror point plus ``2 delta q`` (``delta`` its distance beyond the wall), the
+    mirror value a quadratic moving-least-squares interpolant of the interior particles nearby,
+    so a link to several unknowns (``_extrapolated`` in :mod:`sphpoisson.boundary.links`).
+    """
+
+    name = "dummy"
+    doc = "fixed lattice layers outside the walls: exact Dirichlet data, Neumann extrapolated"
+
+    def layers(self, case, lattice, support_radius):
+        return dummy_layers(case, lattice, support_radius)
+
+    def count(self, case, domain, lattice, layers):
+        return extended_count(lattice, layers)
+
+    def static_particles(self, case, domain, lattice, layers, support_radius, start, stop):
+        if not any(layers):
+            return Particles.concat([], lattice.dim)
+        if domain.shape == "box":
+            return _box_dummies(lattice, layers, start, stop)
+        idx, x = domain.dummy_sites(lattice.lo, lattice.dx, lattice.n, support_radius, start, stop, nlayers=layers)
+        n = len(idx)
+        return Particles(x, np.full(n, lattice.volume), np.full(n, DUMMY, np.int8), lattice.count + idx)
+
+    def is_symmetric(self, cond, domain):
+        return not has_neumann(cond)
+
+
+register(Dummy())
+
+
+class Given(Treatment):
+    """``given``: the boundary particles of a scene file, built by :mod:`sphpoisson.scene`.
+
+    The lattice path never builds particles for it: a scene brings kind 1 (Dirichlet value) and
+    kind 2 (Neumann flux and normal) particles with its interior.
+    """
+
+    name = "given"
+    doc = ("the boundary particles of the scene file (particles.file): kind 1 carry a Dirichlet value, kind 2 a "
+           "Neumann flux and normal")
+
+    def is_symmetric(self, cond, domain):
+        return not has_neumann(cond)
+
+
+register(Given())
