@@ -59,7 +59,7 @@ NEUMANN_CLOSURES = """
 `boundary.neumann = "compact6"` (our reading of the reference study's sixth-order compact
 differences for the Neumann condition): a boundary particle carrying Neumann data takes the value
 of the degree-6 polynomial, along its wall normal, through the six interior lattice sites inward
-and the wall's normal derivative (`sphpoisson.boundary.compact6_links`); the default `"mls"`
+and the wall's normal derivative (`sphpoisson.boundary.links.compact6_links`); the default `"mls"`
 takes a quadratic moving-least-squares value at its mirror point plus 2 delta q.  It applies to
 the particles that carry Neumann links (dummy layers, the ghost1 wall layer); ghost2 images keep
 their mirror rule, and particles beyond a corner, whose normal line runs outside the box, keep
@@ -87,6 +87,56 @@ does not converge with either closure.  Types I and II combined (`ghost12`, the 
 the mirror images) converge at first order only, worse than the images alone: the wall layer is
 volume the images already account for (`tests/test_boundary.py`).
 """
+
+#: Written last: how a treatment is added (the example is run by tests/test_boundary.py).
+ADDING_A_TREATMENT = '''
+## Adding a boundary treatment
+
+A treatment is one class in `sphpoisson/boundary/treatments.py`, a subclass of `Treatment`
+(`sphpoisson/boundary/registry.py`), followed by one `register(...)` line: that is the only
+place.  It declares what the pipeline asks of it; whatever it leaves out takes the default:
+
+| declared | default | what it decides |
+|---|---|---|
+| `name`, `doc` | (required) | the value of `boundary.method` (`case.py` validates against `boundary.names()`) and its line in `sphpoisson info` |
+| `layers(case, lattice, support_radius)` | no layers | lattice cells per axis padding the partition box |
+| `count(case, domain, lattice, layers)` | 0 | the size of the id range the static particles are drawn from, split between the ranks |
+| `static_particles(case, domain, lattice, layers, support_radius, start, stop)` | none | the boundary particles with ids in `[start, stop)`, generated with the interior and partitioned with it |
+| `on_wall` | `False` | the static particles lie on the real walls: generated from the domain with its periodic faces |
+| `mirrors` | `False` | type II mirror images of the interior are added (`boundary/images.py`) |
+| `pin(case, cond, domain, lattice, particles)` | nothing pinned | interior particles that become known values (kind `PINNED`, as `none` does) |
+| `is_symmetric(cond, domain)` | `False` | whether `-V L` stays symmetric: CG; otherwise GMRES, which solves either |
+| `needs_layer(cond)` | mirrors, periodic axes or Neumann data | whether the particles near the walls are gathered on every rank |
+
+What the particles carry is not the treatment's to decide: every boundary particle gets its link
+from the condition of its nearest wall (`sphpoisson.boundary.links.boundary_links`: the value at
+its own position for Dirichlet, the MLS mirror value plus 2 delta q, or `compact6`, for
+Neumann), and the links enter the rows of every Laplacian form (`boundary/rows.py`).
+
+Example: one dummy layer, whatever the kernel support (the support is truncated beyond it):
+
+```python
+class OneDummyLayer(Dummy):
+    """``dummy1``: one layer of fixed lattice particles outside the walls."""
+
+    name = "dummy1"
+    doc = "one fixed lattice layer outside the walls: the support is truncated beyond it"
+
+    def layers(self, case, lattice, support_radius):
+        return tuple(min(n, 1) for n in dummy_layers(case, lattice, support_radius))
+
+
+register(OneDummyLayer())
+```
+
+It inherits the dummy particles, their id range and the symmetry rule from `Dummy`.  Then
+`boundary.method = "dummy1"` validates and solves (`cases/poisson2d.toml` at 16 and 32
+particles per side: relative L2 error 3.54e-02 → 1.16e-02 with CG, where `none` gives 3.35e-02 →
+1.17e-02: one layer does not cover the support; `tests/test_boundary.py` runs this example).
+`bash scripts/schemas` then lists the name among the allowed values in `docs/case-keys.md`
+(`tests/test_schema.py` checks that file is current); the key's one-line meaning in
+`sphpoisson/schema.py` names the treatments in words.
+'''
 
 
 def main():
@@ -141,6 +191,7 @@ def main():
               "(MLS mirror value). `none` imposes no Neumann data at all: with a corrected Laplacian nothing then "
               "ties the rows at a Neumann wall to the flux, and the table shows whether GMRES still converges.", ""]
     lines += NEUMANN_CLOSURES.splitlines()
+    lines += ADDING_A_TREATMENT.splitlines()
     os.makedirs(args.out, exist_ok=True)
     with open(os.path.join(args.out, "boundary.md"), "w") as fh:
         fh.write("\n".join(lines) + "\n")

@@ -374,3 +374,32 @@ def test_compact6_needs_a_lattice():
            "particles": {"distribution": "perturbed", "eta": 0.2, "n": 32}}
     with pytest.raises(CaseError, match="boundary.neumann: \"compact6\" closes lattice-aligned walls"):
         resolve(raw)
+
+
+def test_a_treatment_added_by_one_class_and_its_register_line():
+    """docs/boundary.md's worked example: the class and its register() line are all a new
+    boundary.method needs; the case validates, the pipeline asks the object, info lists it."""
+    from sphpoisson import boundary
+    from sphpoisson.boundary.treatments import Dummy, dummy_layers
+
+    class OneDummyLayer(Dummy):
+        name = "dummy1"
+        doc = "one fixed lattice layer outside the walls: the support is truncated beyond it"
+
+        def layers(self, case, lattice, support_radius):
+            return tuple(min(n, 1) for n in dummy_layers(case, lattice, support_radius))
+
+    boundary.register(OneDummyLayer())
+    try:
+        assert "dummy1" in boundary.names()
+        with pytest.raises(ValueError, match="registered twice"):
+            boundary.register(OneDummyLayer())
+        e = []
+        for n in (16, 32):
+            _, s = solve(MPI.COMM_SELF, f"particles.n=[{n},{n}]", "boundary.method=dummy1")
+            assert s["boundary_layers"] == [1, 1] and s["n_boundary_particles"] == 4 * n + 4
+            assert s["ksp"]["converged"] and s["ksp"]["ksp_type"] == "cg"
+            e.append(s["error"]["l2"])
+        assert np.allclose(e, [3.54e-02, 1.16e-02], rtol=0.01), e
+    finally:
+        del boundary.REGISTRY["dummy1"]

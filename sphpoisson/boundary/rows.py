@@ -1,7 +1,7 @@
 """Boundary rows: substitute the links of boundary particles into the assembled Poisson rows.
 
 A boundary particle ``j`` linked to an unknown, ``u_j = s_j u[l_j] + b_j`` (mirror images,
-periodic images, Neumann extrapolations; :mod:`sphpoisson.boundary`), enters row ``i`` of
+periodic images, Neumann extrapolations; :mod:`sphpoisson.boundary.links`), enters row ``i`` of
 ``-V_i L u = -V_i f`` as
 
     A_ii += V_i w_ij,    A_{i, l_j} -= V_i w_ij s_j,    rhs_i += V_i w_ij b_j.
