@@ -1,9 +1,9 @@
 """The layer near the walls, gathered on every rank, and the image particles built from it.
 
-Type II mirror images (``ghost2``, ``ghost12``) of the interior particles across the walls, and
-shifted images across periodic faces (kind ``IMAGE``, ``scale = 1``), are generated on the fly
-on every rank from the same gathered layer, never partitioned: the same set whatever the
-number of ranks.
+Type II mirror images of the interior particles across the walls (for a treatment that declares
+``mirrors``: ``ghost2``, ``ghost12``) and shifted images across periodic faces (kind ``IMAGE``,
+``scale = 1``) are generated on the fly on every rank from the same gathered layer, never
+partitioned: the same set whatever the number of ranks.
 """
 
 import numpy as np
