@@ -295,9 +295,10 @@ class RowMoments:
         self.seconds = 0.0
 
     def add(self, a, b, r, engine="numpy"):
-        """Add the pairs ``(a, b)`` at distances ``r`` (numbered as in :class:`Numbering`);
-        ``engine = "compiled"`` sums them in :func:`sphpoisson.compiled.add_moments` and returns
-        ``dW/dr`` of the pairs (for the form's weights: :class:`_SharedDerivative`)."""
+        """Add the pairs ``(a, b)`` at distances ``r`` (numbered as in :class:`Numbering`) and
+        return ``dW/dr`` of the pairs, which the form's weights of the same pairs take rather than
+        evaluate the kernel again; ``engine = "compiled"`` sums them in
+        :func:`sphpoisson.compiled.add_moments`."""
         t = time.perf_counter()
         num, g_lo, g_hi, d, total = self.num, self.num.g_lo, self.num.g_hi, self.d, self.total
         w, dw = self.kernel.W_dW(r, self.h)
@@ -329,6 +330,7 @@ class RowMoments:
             for c, (k, l) in enumerate(self.pairs):
                 np.add.at(total[1 + 2 * d + c], row, -vq * xs[k] * xs[l])
         self.seconds += time.perf_counter() - t
+        return dw
 
     def sums(self):
         """The sums as :func:`sphpoisson.operators.moments` gives them, the self term included."""
@@ -371,8 +373,10 @@ def assemble_rows(held, unknown, boundary_value, rows, row0, n_global, kernel, h
         Particles per chunk of the pair search (bounds the pair arrays in memory).
     form : optional
         The pair weights, an object with ``symmetric``, ``prepare(num, pairs, chunk)`` and
-        ``weights(num, a, b, r)``: a form of :mod:`sphpoisson.laplacians` (e.g.
-        ``laplacians.PairForm(kernel, h, sph)``).  The engine knows no form: it must be given.
+        ``weights(num, a, b, r, dW=None)`` (``dW``: the kernel's ``dW/dr`` at ``r`` where the
+        moment sums evaluated it): a form of :mod:`sphpoisson.laplacians`
+        (``laplacians.assembly_form(name, kernel, h, sph)``).  The engine knows no form: it must
+        be given.
     moments : bool
         Also sum the kernel moments of the rows over the same pairs (:class:`RowMoments`; the
         consistency diagnostics), returned in ``Rows.moments``.
@@ -407,9 +411,9 @@ def assemble_rows(held, unknown, boundary_value, rows, row0, n_global, kernel, h
     pending = []           # lower couplings (row, column index, value) of rows in later chunks
     for start, a, b, r, n_in in chunks:
         block_end = start + chunk
-        if sums is not None:
-            sums.add(a, b, r)
-        s, t_ba = form.weights(num, a, b, r)
+        dw = sums.add(a, b, r) if sums is not None else None
+        s, t_ba = form.weights(num, a, b, r, dW=dw)
+        del dw
         del r
         np.negative(s, out=s)                          # the off-diagonal entry -V_a w_ab
         if t_ba is not s:
@@ -539,19 +543,13 @@ def _assemble_compiled(num, held, rows, kernel, h, source, chunk, form, moments)
     # After prepare: a form may divide the source by what it summed there.
     divisor = getattr(form, "source_divisor", None)     # (s_i L u)_i = f_i assembled as (L u)_i = f_i / s_i
     rhs = -held.volume[rows] * (source if divisor is None else source / divisor)
-    shared = _SharedDerivative(form) if sums is not None else None
-    try:
-        for start, a, b, r, n_in in chunks:
-            if sums is not None:
-                shared.offer(r, h, sums.add(a, b, r, engine="compiled"))
-            s, t_ba = form.weights(num, a, b, r)
-            del r
-            compiled.scatter_pairs(a, b, s, t_ba, g_lo, g_hi, n_int, num.column, num.bvalue, fill, indices, data,
-                                   diag, rhs)
-            del a, b, s, t_ba
-    finally:
-        if shared is not None:
-            shared.close()
+    for start, a, b, r, n_in in chunks:
+        dw = sums.add(a, b, r, engine="compiled") if sums is not None else None
+        s, t_ba = form.weights(num, a, b, r, dW=dw)
+        del r, dw
+        compiled.scatter_pairs(a, b, s, t_ba, g_lo, g_hi, n_int, num.column, num.bvalue, fill, indices, data,
+                               diag, rhs)
+        del a, b, s, t_ba
     if not np.array_equal(fill, indptr[1:]):     # pragma: no cover - internal invariant
         raise RuntimeError("assemble_rows: the pairs scattered differ from the pairs counted")
     compiled.finish_rows(indptr, indices, data, diag, num.column[g_lo:g_hi])
@@ -559,39 +557,6 @@ def _assemble_compiled(num, held, rows, kernel, h, source, chunk, form, moments)
     if sums is None:
         return Rows(indptr, indices, data, rhs, n_partners, form.symmetric, search[0])
     return Rows(indptr, indices, data, rhs, n_partners, form.symmetric, search[0], sums.sums(), sums.seconds)
-
-
-class _SharedDerivative:
-    """The form's kernel for the pass of the assembly, its ``dW/dr`` of a chunk known already.
-
-    The moment sums of a chunk evaluate ``W`` and ``dW/dr``; the form's weights (MCG, MEA, the
-    corrected forms) need ``dW/dr`` of the same distances.  While the pass runs, the form's
-    ``kernel`` is this proxy: its first ``dW`` call for the offered distance array (the same
-    object, the same ``h``) returns the offered values themselves, which the moment sums are done
-    with; any other call is the kernel's.  :meth:`close` gives the form its kernel back.
-    """
-
-    def __init__(self, form):
-        self._form, self._kernel = form, getattr(form, "kernel", None)
-        self._r = self._h = self._dw = None
-        if self._kernel is not None:
-            form.kernel = self
-
-    def __getattr__(self, name):
-        return getattr(self._kernel, name)
-
-    def offer(self, r, h, dw):
-        self._r, self._h, self._dw = r, h, dw
-
-    def dW(self, r, h):
-        if r is self._r and h == self._h:
-            out, self._r, self._dw = self._dw, None, None     # handed over once: the caller may scale it
-            return out
-        return self._kernel.dW(r, h)
-
-    def close(self):
-        if self._kernel is not None:
-            self._form.kernel = self._kernel
 
 
 def _touched(n, dtype):

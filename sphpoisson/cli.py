@@ -162,7 +162,7 @@ def _info():
         lines.append(f"  {n:15s} {spec.support:g}h  {sorted(spec.sigma)}: {spec.doc}")
     lines.append("operators (task = \"operators\", operators.apply):")
     lines.extend(f"  {n:28s} -> {op.exact}: {op.doc}" for n, op in operators.REGISTRY.items())
-    lines.append("laplacians: " + "; ".join(f"{n}: {laplacians.REGISTRY[n]['doc']}" for n in laplacians.names()))
+    lines.append("laplacians: " + "; ".join(f"{n}: {laplacians.get(n).doc}" for n in laplacians.names()))
     lines.append("boundary methods: " + "; ".join(f"{n}: {boundary.REGISTRY[n]['doc']}" for n in boundary.names()))
     lines.append("methods: sph (default), fd (finite-difference reference on a PETSc DMDA)")
     del solver

@@ -151,25 +151,17 @@ def discretise_sph(comm, case, timer, scene_rows=None):
         # rows stage then adds the couplings of those linked to unknowns (images, extrapolations).
         from . import laplacians
         from .boundary import rows as boundary_rows
-        form = laplacians.kind(case["sph"]["laplacian"])
-        fallback = np.zeros(len(rows), dtype=bool)
-        pair_form, couplings = laplacians.PairForm(d["kernel"], d["h"], case["sph"]), None
-        if form == "corrected":
-            pair_form = laplacians.row_form(case["sph"]["laplacian"])(d["kernel"], d["h"], case["sph"])
-            couplings = functools.partial(pair_form.coupling_weights, held, rows)
-        elif form == "renormalized":
-            # (s_i L u)_i = f_i is assembled as (L u)_i = f_i / s_i: the matrix stays MCG's.
-            pair_form = laplacians.renormalized.RenormalizedForm(d["kernel"], d["h"], case["sph"])
+        pair_form = laplacians.assembly_form(case["sph"]["laplacian"], d["kernel"], d["h"], case["sph"])
+        couplings = (None if pair_form.coupling_weights is None
+                     else functools.partial(pair_form.coupling_weights, held, rows))
         column = np.where(held.kind == INTERIOR, links.own, -1)
         sys_rows = assemble_rows(held, column, links.offset, rows, part.row0, part.n_global, d["kernel"],
                                  d["h"], case["sph"], f, form=pair_form,
                                  moments=bool(case["diagnostics"]["consistency"]), engine=case["sph"]["engine"])
-        if form != "pair":
-            fallback = pair_form.rows.fallback
         sys_rows.indptr, sys_rows.indices, sys_rows.data = boundary_rows.add_couplings(
             sys_rows.indptr, sys_rows.indices, sys_rows.data, part.n_global, held, links, rows, d["kernel"],
             d["h"], case["sph"], weights=couplings)
-        d["fallback_rows"] = fallback
+        d["fallback_rows"] = pair_form.fallback_rows
     # Report the neighbour search on its own: the benchmark compares search + assembly with KSP;
     # the moment sums of the consistency diagnostics, taken in the same pass, count as theirs.
     timer.seconds["assembly"] -= sys_rows.search_seconds + sys_rows.moment_seconds

@@ -269,7 +269,7 @@ def test_uneven_volumes_and_a_form_that_is_not_pair_symmetric(monkeypatch, symme
     def weird(kernel, r, h, vol_j, params):
         return -vol_j ** (1.0 if symmetric else 2.0) * kernel.dW(r, h) / r
 
-    monkeypatch.setitem(laplacians.REGISTRY, "test_form", {"weights": weird, "symmetric": symmetric})
+    monkeypatch.setitem(laplacians.REGISTRY, "test_form", laplacians.LaplacianSpec("test_form", weird, symmetric, ""))
     args = _uneven_set({"laplacian": "test_form", "regularization": 0.01})
     n = args[5]
     fast = assembly.assemble_rows(*args, chunk=chunk, form=laplacians.PairForm(*args[6:9]), engine=engine)

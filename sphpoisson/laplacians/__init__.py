@@ -1,7 +1,7 @@
 """The SPH Laplacians: ``L u_i = sum_j w_ij (u_j - u_i)``, one form per ``sph.laplacian`` name.
 
-* :mod:`~sphpoisson.laplacians.registry`: the names and their entries (weights, symmetry, kind,
-  assembly form); every form module registers its forms there when imported;
+* :mod:`~sphpoisson.laplacians.registry`: the names and their :class:`LaplacianSpec` (weights,
+  symmetry, kind, assembler); every form module registers its forms there when imported;
 * :mod:`~sphpoisson.laplacians.pairwise`: the weights from pair data alone (``mcg``, ``mea``,
   ``second_derivative``) and :class:`PairForm`, their assembly form;
 * :mod:`~sphpoisson.laplacians.renormalized`: ``renormalized`` (MCG rescaled per row);
@@ -17,6 +17,13 @@ name in the import line below.
 
 from . import pairwise, renormalized, fatehi_manzari, moment_systems  # noqa: F401 (they register)
 from .pairwise import PairForm
-from .registry import REGISTRY, is_symmetric, kind, names, register, row_form, weights
+from .registry import REGISTRY, LaplacianSpec, get, is_symmetric, kind, names, register, row_form, weights
 
-__all__ = ["REGISTRY", "PairForm", "is_symmetric", "kind", "names", "register", "row_form", "weights"]
+__all__ = ["REGISTRY", "LaplacianSpec", "PairForm", "assembly_form", "get", "is_symmetric", "kind", "names",
+           "register", "row_form", "weights"]
+
+
+def assembly_form(name, kernel, h, sph):
+    """The form :func:`sphpoisson.assembly.assemble_rows` assembles ``name`` with: the spec's
+    assembler, or :class:`PairForm` for a pair form (see :class:`PairForm` for the protocol)."""
+    return (get(name).assembler or PairForm)(kernel, h, sph)

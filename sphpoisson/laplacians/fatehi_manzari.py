@@ -38,7 +38,7 @@ from ..batched import SINGULAR_CONDITION, singular  # noqa: F401
 from ..neighbours import DEFAULT_CHUNK
 from .pairwise import mcg
 from .registry import register
-from .rows import PAIR_BLOCK, FallbackRows, mcg_fallback, mcg_where, pairs_of_rows
+from .rows import PAIR_BLOCK, mcg_fallback, mcg_where, pairs_of_rows
 
 
 # --- moments -----------------------------------------------------------------------------------
@@ -301,7 +301,7 @@ class FatehiManzariForm:
             moments.add(0, g_hi - g_lo, ib, num.vol[a] * self.kernel.dW(r, self.h), r,
                         [(col[ib + g_lo] - col[a]) / r for col in self.cols])
         t = row_tensors(moments)
-        self.rows = FallbackRows(t.fallback)
+        self.fallback_rows = t.fallback
         # The coefficients by numbered index (zero off the rows), so pairs index them directly.
         n_held = len(num.x)
 
@@ -316,9 +316,10 @@ class FatehiManzariForm:
         self.v0 = float(num.vol[0]) if uniform else None
         return kept
 
-    def weights(self, num, a, b, r):
+    def weights(self, num, a, b, r, dW=None):
         d = len(self.cols)
-        dW = self.kernel.dW(r, self.h)
+        if dW is None:
+            dW = self.kernel.dW(r, self.h)
         e = self._directions(num, a, b, r)
         qa, qb = np.zeros(len(r)), np.zeros(len(r))
         for col, (o, p) in enumerate(_monomials(d, 2)):
@@ -343,14 +344,19 @@ class FatehiManzariForm:
             mcg_fallback(self, num, self.fallback, a, b, r, qa, qb)
         return qa, qb
 
+    def apply(self, held, rows, field, chunk=DEFAULT_CHUNK):
+        """The Laplacian of ``field`` at ``rows`` from their full neighbourhoods, and the rows
+        that fell back to MCG (:func:`fm_apply`).  Not collective."""
+        return fm_apply(held, rows, self.kernel, self.h, self.sph, field, chunk)
+
     def coupling_weights(self, held, rows, i, j, r):
         """``w_ij`` of row ``rows[i]`` and held particle ``j`` (not scaled by ``V_i``)."""
         e = [(held.x[rows[i], k] - held.x[j, k]) / r for k in range(held.x.shape[1])]
         t = RowTensors(self.q, self.c, None)                 # by numbered index: row i is g_lo + i
         w = t.weights(self.g_lo + i, r, e, self.kernel.dW(r, self.h), held.volume[j])
-        return mcg_where(self.rows.fallback[i], w, self.kernel, self.h, self.sph, r, held.volume[j])
+        return mcg_where(self.fallback_rows[i], w, self.kernel, self.h, self.sph, r, held.volume[j])
 
 
 register("fatehi_manzari", mcg, False,
          "Fatehi & Manzari 2011, exact for every quadratic on any particle set (non-symmetric: GMRES)",
-         kind="corrected", form=FatehiManzariForm)
+         kind="corrected", assembler=FatehiManzariForm)

@@ -42,7 +42,7 @@ from ..batched import SINGULAR_CONDITION
 from ..neighbours import DEFAULT_CHUNK, pair_chunks
 from .pairwise import mcg
 from .registry import register
-from .rows import PAIR_BLOCK, FallbackRows, mcg_fallback, mcg_where
+from .rows import PAIR_BLOCK, mcg_fallback, mcg_where
 
 
 def _sym(d):
@@ -52,12 +52,13 @@ def _sym(d):
 class _Pairs:
     """Pair quantities from the row's side: ``xi`` (d columns, in units of ``rho``), ``r``."""
 
-    def __init__(self, kernel, h, r, xi):
+    def __init__(self, kernel, h, r, xi, dW=None):
         self.kernel, self.h, self.r, self.xi = kernel, h, r, xi
         self.rho = kernel.support * h
+        self._dW = dW                    # dW/dr at r where the caller has it already
 
     def dW(self):            # dW/dr times rho (units: W / rho^0 per unit xi)
-        return self.kernel.dW(self.r, self.h) * self.rho
+        return (self.kernel.dW(self.r, self.h) if self._dW is None else self._dW) * self.rho
 
     def d2W(self):
         return self.kernel.d2W(self.r, self.h) * self.rho * self.rho
@@ -93,8 +94,8 @@ class MomentForm:
         raise NotImplementedError
 
     # --- shared machinery -----------------------------------------------------------------
-    def _pairs(self, r, xi):
-        return _Pairs(self.kernel, self.h, r, [x / self.rho for x in xi])
+    def _pairs(self, r, xi, dW=None):
+        return _Pairs(self.kernel, self.h, r, [x / self.rho for x in xi], dW)
 
     def _accumulate(self, M, lo, n, i, vol_j, r, xi, sign):
         """``M[lo + i] += V_j psi_c m_k`` for pairs seen from rows ``lo + i`` (``xi`` their
@@ -121,10 +122,10 @@ class MomentForm:
         g[bad] = 0.0
         return g, bad
 
-    def _weights(self, g_rows, r, xi, vol_j, sign=1.0):
+    def _weights(self, g_rows, r, xi, vol_j, sign=1.0, dW=None):
         """``w_ij = V_j sum_c g_c psi_c`` of pairs seen from their rows (``xi`` negated by ``sign``)."""
         out = np.zeros(len(r))
-        p = self._pairs(r, xi)
+        p = self._pairs(r, xi, dW)
         for c, (psi, par) in enumerate(self.tests(p)):
             if sign < 0 and par % 2:
                 out -= g_rows[c] * psi
@@ -160,17 +161,19 @@ class MomentForm:
             col = np.zeros(n_held)
             col[g_lo:g_hi] = g[:, c]
             self.g.append(col)
-        self.rows = FallbackRows(bad)
+        self.fallback_rows = bad
         self._fallback = np.zeros(n_held, dtype=bool)
         self._fallback[g_lo:g_hi] = bad
         self.g_lo = g_lo
         return kept
 
-    def weights(self, num, a, b, r):
+    def weights(self, num, a, b, r, dW=None):
         xi = [col[b] - col[a] for col in self.cols]
         vol_a, vol_b = num.vol[a], num.vol[b]
-        s = self._weights([g[a] for g in self.g], r, xi, vol_b) * vol_a
-        t = self._weights([g[b] for g in self.g], r, xi, vol_a, -1.0) * vol_b
+        if dW is None:
+            dW = self.kernel.dW(r, self.h)                # one evaluation for both rows
+        s = self._weights([g[a] for g in self.g], r, xi, vol_b, dW=dW) * vol_a
+        t = self._weights([g[b] for g in self.g], r, xi, vol_a, -1.0, dW=dW) * vol_b
         mcg_fallback(self, num, self._fallback, a, b, r, s, t)
         return s, t
 
@@ -178,7 +181,7 @@ class MomentForm:
         """``w_ij`` of row ``rows[i]`` and held particle ``j`` (not scaled by ``V_i``)."""
         xi = [held.x[j, k] - held.x[rows[i], k] for k in range(held.x.shape[1])]
         w = self._weights([g[self.g_lo + i] for g in self.g], r, xi, held.volume[j])
-        return mcg_where(self.rows.fallback[i], w, self.kernel, self.h, self.sph, r, held.volume[j])
+        return mcg_where(self.fallback_rows[i], w, self.kernel, self.h, self.sph, r, held.volume[j])
 
     # --- operator evaluation (every neighbour of a row seen from the row) ---------------------
     def row_coefficients(self, held, rows, chunk=DEFAULT_CHUNK):
@@ -313,11 +316,9 @@ class InverseKernelForm(MomentForm):
         return _solve_transposed(M, t)           # M is symmetric
 
 
-FORMS = {cls.name: cls for cls in (FPMForm, CSPMForm, InverseKernelForm)}
-
 register("fpm", mcg, False, "second-order FPM (MSPH): derivative test functions, exact for every quadratic "
-         "on any set (GMRES)", kind="corrected", form=FPMForm)
+         "on any set (GMRES)", kind="corrected", assembler=FPMForm)
 register("cspm", mcg, False, "CSPM second derivatives (Chen & Beraun 2000), per-direction normalisation: "
-         "exact on lattice interiors only (GMRES)", kind="corrected", form=CSPMForm)
+         "exact on lattice interiors only (GMRES)", kind="corrected", assembler=CSPMForm)
 register("inverse_kernel", mcg, False, "Laplacian of the inverse-kernel fit (1, x, |x|^2; our reconstruction): "
-         "exact for span{1, x, |x|^2} (GMRES)", kind="corrected", form=InverseKernelForm)
+         "exact for span{1, x, |x|^2} (GMRES)", kind="corrected", assembler=InverseKernelForm)

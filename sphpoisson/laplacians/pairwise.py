@@ -64,10 +64,15 @@ mcg = _mcg
 class PairForm:
     """The weights of a pair-weight Laplacian (this module) for the assembly.
 
-    A form whose weights depend on per-row tensors (:mod:`sphpoisson.laplacians`) has the same
-    two methods: :meth:`prepare` may consume the pair stream (and hand back a replay of it)
-    once the numbering is known, :meth:`weights` gives both entries of a pair.
+    The protocol of every assembly form (the row-dependent ones of :mod:`sphpoisson.laplacians`
+    too): ``symmetric``; :meth:`prepare` may consume the pair stream (and hand back a replay of
+    it) once the numbering is known; :meth:`weights` gives both entries of a pair; after
+    ``prepare``, ``fallback_rows`` marks the rows that took MCG's weights (none here);
+    ``coupling_weights`` gives the weights of linked boundary particles, None where the pair
+    weights serve.
     """
+
+    coupling_weights = None
 
     def __init__(self, kernel, h, sph):
         self.kernel, self.h, self.sph = kernel, h, sph
@@ -78,18 +83,42 @@ class PairForm:
         """Return the pair chunks to assemble from (here: ``pairs`` itself); ``chunk`` is the
         number of particles per chunk of :func:`row_pairs`."""
         self.v0 = float(num.vol[0]) if num.uniform else None
+        self.fallback_rows = np.zeros(num.g_hi - num.g_lo, dtype=bool)
         return pairs
 
-    def weights(self, num, a, b, r):
-        """``(V_a w_ab, V_b w_ba)`` of the pairs (one array twice where the form is symmetric)."""
+    def weights(self, num, a, b, r, dW=None):
+        """``(V_a w_ab, V_b w_ba)`` of the pairs (one array twice where the form is symmetric).
+
+        ``dW``: the kernel's ``dW/dr`` at ``r`` where the engine has it already (the moment sums
+        of the same pairs evaluated it); the weights may overwrite it.
+        """
         if self.v0 is not None:                        # read-only views, no copies
             vol_a = vol_b = np.broadcast_to(np.float64(self.v0), r.shape)
         else:
             vol_a, vol_b = num.vol[a], num.vol[b]
-        s = weights(self.form, self.kernel, r, self.h, vol_b, self.sph)
+        kernel = self.kernel if dW is None else _KnownDerivative(self.kernel, r, self.h, dW)
+        s = weights(self.form, kernel, r, self.h, vol_b, self.sph)
         s *= self.v0 if self.v0 is not None else vol_a
         if self.symmetric:
             return s, s
         t = weights(self.form, self.kernel, r, self.h, vol_a, self.sph)
         t *= self.v0 if self.v0 is not None else vol_b
         return s, t
+
+
+class _KnownDerivative:
+    """A kernel whose ``dW/dr`` at one distance array is known: a pair-weight function's first
+    ``dW(r, h)`` call for that array returns the known values (which it may scale in place);
+    every other call, and every other attribute, is the kernel's."""
+
+    def __init__(self, kernel, r, h, dW):
+        self._kernel, self._r, self._h, self._dW = kernel, r, h, dW
+
+    def __getattr__(self, name):
+        return getattr(self._kernel, name)
+
+    def dW(self, r, h):
+        if r is self._r and h == self._h and self._dW is not None:
+            out, self._dW = self._dW, None
+            return out
+        return self._kernel.dW(r, h)

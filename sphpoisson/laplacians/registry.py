@@ -1,40 +1,82 @@
-"""The registry of Laplacian forms: ``sph.laplacian`` names to their entries.
+"""The registry of Laplacian forms: ``sph.laplacian`` names to their :class:`LaplacianSpec`.
 
 Each form module of :mod:`sphpoisson.laplacians` registers its forms here with :func:`register`
-when it is imported; nothing here knows a form.  An entry is a dict:
-
-* ``weights(kernel, r, h, vol_j, params)``: the pair weights ``w_ij`` (vectorised over pairs); for
-  a row-dependent form, the MCG fallback of its singular rows;
-* ``symmetric``: True if ``-V_i L`` is symmetric positive definite (CG applies);
-* ``kind``: ``"pair"`` (weights from pair data alone), ``"renormalized"`` or ``"corrected"``;
-* ``form``: for a corrected form, its assembly class (``prepare``/``weights``/``coupling_weights``);
-* ``doc``: one line for ``sphpoisson list`` and the docs.
+when it is imported; nothing here knows a form.  The pipeline, the operators and the boundary
+rows ask the spec (its assembly form, its symmetry, its family), never a form's name.
 """
+
+from dataclasses import dataclass
+from typing import Callable, Optional
+
+#: The families of forms: weights from pair data alone, MCG rescaled per row, per-row tensors.
+KINDS = ("pair", "renormalized", "corrected")
+
+
+@dataclass(frozen=True)
+class LaplacianSpec:
+    """One Laplacian form.
+
+    Attributes
+    ----------
+    name : str
+        Its ``sph.laplacian`` name.
+    weights : callable
+        ``weights(kernel, r, h, vol_j, params)``: the pair weights ``w_ij`` (vectorised over
+        pairs).  For a row-dependent form (``kind != "pair"``), the MCG weights its singular rows
+        fall back to, and those the operators' pair stream uses for it.
+    symmetric : bool
+        True if ``-V_i L`` is symmetric positive definite (CG applies).
+    doc : str
+        One line for ``sphpoisson info`` and the docs.
+    kind : {"pair", "renormalized", "corrected"}
+        ``"corrected"`` forms have per-row tensors: their assembly form has ``coupling_weights``
+        (the weights of linked boundary particles) and ``apply`` (the whole-set operator).
+    assembler : type, optional
+        The assembly form's class, ``assembler(kernel, h, sph)``, with ``symmetric``,
+        ``prepare(num, pairs, chunk)`` and ``weights(num, a, b, r, dW=None)``
+        (:func:`sphpoisson.assembly.assemble_rows`); None for a pair form, which
+        :class:`~sphpoisson.laplacians.pairwise.PairForm` assembles from ``weights``.
+    """
+
+    name: str
+    weights: Callable
+    symmetric: bool
+    doc: str
+    kind: str = "pair"
+    assembler: Optional[type] = None
+
+    def __post_init__(self):
+        if self.kind not in KINDS:
+            raise ValueError(f"Laplacian form {self.name!r}: kind must be one of {', '.join(KINDS)}")
+        if self.kind != "pair" and self.assembler is None:
+            raise ValueError(f"Laplacian form {self.name!r}: a {self.kind} form needs its assembler")
+
 
 REGISTRY = {}
 
 
-def register(name, weights, symmetric, doc, kind="pair", form=None):
-    """Add the form ``name`` (see the module docstring for the fields)."""
+def register(name, weights, symmetric, doc, kind="pair", assembler=None):
+    """Add the form ``name`` and return its :class:`LaplacianSpec` (see there for the fields)."""
     if name in REGISTRY:
         raise ValueError(f"Laplacian form {name!r} is registered twice")
-    entry = {"weights": weights, "symmetric": symmetric, "doc": doc}
-    if kind != "pair":
-        entry["kind"] = kind
-    if form is not None:
-        entry["form"] = form
-    REGISTRY[name] = entry
+    spec = REGISTRY[name] = LaplacianSpec(name, weights, symmetric, doc, kind, assembler)
+    return spec
+
+
+def get(name):
+    """The :class:`LaplacianSpec` of ``name``."""
+    return REGISTRY[name]
 
 
 def row_form(name):
-    """The assembly form (``prepare``/``weights``, :mod:`sphpoisson.assembly`) of a corrected
-    Laplacian ``name``."""
-    return REGISTRY[name]["form"]
+    """The assembly form class (``prepare``/``weights``, :mod:`sphpoisson.assembly`) of a
+    row-dependent Laplacian ``name``."""
+    return REGISTRY[name].assembler
 
 
 def kind(name):
     """``"pair"`` (weights from pair data alone), ``"renormalized"`` or ``"corrected"``."""
-    return REGISTRY[name].get("kind", "pair")
+    return REGISTRY[name].kind
 
 
 def names():
@@ -44,9 +86,9 @@ def names():
 
 def weights(name, kernel, r, h, vol_j, params):
     """Pair weights ``w_ij`` of the Laplacian ``name`` (vectorised over pairs)."""
-    return REGISTRY[name]["weights"](kernel, r, h, vol_j, params)
+    return REGISTRY[name].weights(kernel, r, h, vol_j, params)
 
 
 def is_symmetric(name):
     """True if ``-V_i L`` is symmetric positive definite for this form (CG applies)."""
-    return REGISTRY[name]["symmetric"]
+    return REGISTRY[name].symmetric

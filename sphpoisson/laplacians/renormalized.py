@@ -14,7 +14,7 @@ from ..assembly import pair_sides
 from ..neighbours import DEFAULT_CHUNK
 from .pairwise import PairForm, mcg
 from .registry import register
-from .rows import FallbackRows, pairs_of_rows
+from .rows import pairs_of_rows
 
 
 class RenormalizedForm(PairForm):
@@ -46,7 +46,7 @@ class RenormalizedForm(PairForm):
         bad = ~np.isfinite(s) | (acc <= 0)
         s[bad] = 1.0
         self.source_divisor = s
-        self.rows = FallbackRows(bad)
+        self.fallback_rows = bad
         return kept
 
 
@@ -66,4 +66,5 @@ def renormalisation(held, rows, kernel, h, sph, chunk=DEFAULT_CHUNK):
 
 register("renormalized", mcg, True,
          "MCG scaled per row by 2d / sum_j w_ij r_ij^2 (exact for |x - x_i|^2); the matrix stays MCG's, "
-         "the source is rescaled", kind="renormalized")
+         "the source is rescaled", kind="renormalized",
+         assembler=RenormalizedForm)

@@ -38,9 +38,3 @@ def mcg_fallback(form, num, fallback, a, b, r, s, t):
     for side, row, nbr in ((s, a, b), (t, b, a)):
         mcg_where(fallback[row], side, form.kernel, form.h, form.sph, r, num.vol[nbr], num.vol[row])
 
-
-class FallbackRows:
-    """The per-row outcome the pipeline reads from an assembly form: which rows fell back to MCG."""
-
-    def __init__(self, fallback):
-        self.fallback = fallback

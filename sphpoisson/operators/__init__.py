@@ -115,9 +115,6 @@ def _renormalized(held, rows, kernel, h, params, field):
 
 def _corrected(form):
     def whole(held, rows, kernel, h, params, field):
-        if form == "fatehi_manzari":
-            from ..laplacians.fatehi_manzari import fm_apply
-            return fm_apply(held, rows, kernel, h, params, field)
         return laplacians.row_form(form)(kernel, h, params).apply(held, rows, field)
     return whole
 
@@ -146,7 +143,7 @@ _CORRECTION_DOCS = {
     "inverse_kernel_gradient": "inverse-kernel gradient (our reconstruction)",
     "inverse_kernel_laplacian": "inverse-kernel Laplacian (our reconstruction)",
 }
-REGISTRY.update({f"laplacian_{form}": Operator(_laplacian(form), "laplacian", laplacians.REGISTRY[form]["doc"],
+REGISTRY.update({f"laplacian_{form}": Operator(_laplacian(form), "laplacian", laplacians.get(form).doc,
                                                _whole(form))
                  for form in laplacians.names()})
 
