@@ -148,14 +148,9 @@ def _agree(comm, exc):
 def _info():
     from . import boundary, kernels, laplacians, operators
     from . import solver
-    from petsc4py import PETSc
     from .pipeline import versions
     lines = ["sphpoisson " + " ".join(f"{k}={v}" for k, v in versions().items())]
-    has = getattr(PETSc.Sys, "hasExternalPackage", None)
-    pkgs = [p for p in ("hypre", "mumps", "superlu_dist", "ptscotch") if has and has(p)]
-    lines.append(f"PETSc: scalar {PETSc.ScalarType.__name__}, PetscInt {PETSc.IntType.__name__}, "
-                 f"external packages: {', '.join(pkgs) or 'unknown'}, "
-                 f"COO assembly: {'yes' if hasattr(PETSc.Mat, 'setPreallocationCOO') else 'no (CSR path)'}")
+    lines.append(solver.petsc_configuration())
     lines.append("kernels (name, support radius, dimensions: description; \"Known defects\" says what is wrong with a kernel as published):")
     for n in kernels.names():
         spec = kernels.REGISTRY[n]

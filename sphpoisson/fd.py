@@ -34,10 +34,10 @@ cancellation between wall and interior errors (3.70 then 3.84 on sin(pi x) sin(p
 Dirichlet (a pure Neumann problem has no unique solution).
 
 The system is assembled as ``A = -V L_h``, ``b = -V (rhs - wall terms)`` with the cell volume
-``V = prod(dx_a)``.  A PETSc DMDA distributes the grid (PETSc picks the process grid); every
-owned row is built with numpy from its global multi-index (a ghost's interior cells may lie on
-another rank: only their global numbers are needed) and handed to
-:func:`sphpoisson.solver.create_matrix` in the DMDA's global ordering.
+``V = prod(dx_a)``.  A PETSc DMDA distributes the grid (:class:`sphpoisson.solver.BoxGrid`;
+PETSc picks the process grid); every owned row is built with numpy from its global multi-index
+(a ghost's interior cells may lie on another rank: only their global numbers are needed) and
+handed to :func:`sphpoisson.solver.create_matrix` in the DMDA's global ordering.
 """
 
 import itertools
@@ -47,7 +47,6 @@ import types
 import numpy as np
 import scipy.sparse as sp
 from mpi4py import MPI
-from petsc4py import PETSc
 
 from . import solver
 from .diagnostics import relative_errors
@@ -235,10 +234,8 @@ def assemble_fd(comm, case, timer=None):
     source = compile_expression(case["problem"]["source"], "problem.source")
 
     with timer.stage("grid"):
-        da = PETSc.DMDA().create(dim=dim, sizes=tuple(n), dof=1, stencil_width=1,
-                                 stencil_type=PETSc.DMDA.StencilType.STAR,
-                                 comm=comm)
-        ranges = da.getRanges()
+        grid = solver.BoxGrid(comm, n)
+        ranges = grid.ranges
         start = np.array([r[0] for r in ranges], dtype=np.int64)
         m = np.array([r[1] - r[0] for r in ranges], dtype=np.int64)
         n_loc = int(np.prod(m))
@@ -253,9 +250,11 @@ def assemble_fd(comm, case, timer=None):
 
     with timer.stage("assembly"):
         rhs = rhs_values(order, source, points, dx)
-        ao = da.getAO()            # natural -> PETSc numbering (collective: built on first use)
+        # Natural -> PETSc numbering (collective: the ordering is built on first use).
+        petsc_id = grid.to_petsc(global_id)
         row0 = comm.exscan(n_loc) or 0
-        diag_ok = np.array_equal(ao.app2petsc(global_id.astype(PETSc.IntType)), row0 + lin)
+        diag_ok = np.array_equal(petsc_id, row0 + lin)
+        del petsc_id
         # create_matrix owns rows by rank-ordered blocks; the DMDA numbering must match it.
         if not comm.allreduce(bool(diag_ok), op=MPI.LAND):
             raise RuntimeError("fd: DMDA ownership differs from the matrix row block")
@@ -266,7 +265,7 @@ def assemble_fd(comm, case, timer=None):
             idx = (ijk[:, None, :] + offsets[None, :, :]).reshape(-1, dim)
             w = np.tile(weights, n_loc)
             rows, idx, w = _close_walls(order, n, lo, hi, dx, rows, idx, w, rhs, cond)
-            cols = ao.app2petsc((idx @ gstride).astype(PETSc.IntType)).astype(np.int64)
+            cols = grid.to_petsc(idx @ gstride).astype(np.int64)
             # Sum the terms per (row, column): sorted CSR without duplicates.
             csr = sp.csr_matrix((-vol * w, (rows, cols)), shape=(n_loc, n_glob))
             csr.sort_indices()
@@ -278,7 +277,7 @@ def assemble_fd(comm, case, timer=None):
         # The second-order matrix (SPD, same walls) preconditions the compact schemes: BoomerAMG
         # on their own matrices, far from M-matrices at the walls, stalls in 3D.
         P = matrix(2, np.zeros(n_loc))[1] if order > 2 else None
-        da.destroy()
+        grid.destroy()
         b = solver.vector(comm, -vol * rhs, n_glob)
         nnz = comm.allreduce(int(csr.nnz))
 
@@ -311,14 +310,12 @@ def solve_fd(comm, case, timer=None):
     """
     timer = timer or StageTimer()
     A, b, meta = assemble_fd(comm, case, timer)
-    P = meta.pop("preconditioner")
+    problem = solver.LinearProblem(comm, A, b, meta["symmetric"], preconditioner=meta.pop("preconditioner"))
     try:
         # A preconditioner from the SPD second-order matrix gets the SPD BoomerAMG table.
-        u, info = solver.solve(comm, A, b, case["solver"], symmetric=meta["symmetric"], prefix="fd_",
-                               amg_defaults=solver.BOOMERAMG_DEFAULTS, preconditioner=P)
+        u, info = problem.solve(case["solver"], prefix="fd_", amg_defaults=solver.BOOMERAMG_DEFAULTS)
     finally:
-        A.destroy()
-        b.destroy()
+        problem.destroy()
     # solve() times its own setup and solve; book them as stages.
     for stage, key in (("ksp_setup", "setup_seconds"), ("ksp_solve", "solve_seconds")):
         timer.seconds[stage] = timer.seconds.get(stage, 0.0) + info[key]

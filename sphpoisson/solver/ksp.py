@@ -1,0 +1,244 @@
+"""The KSP solve: a Krylov method with BoomerAMG, configured from the case and the command line.
+
+:func:`solve` sets up and runs one solve and reports what it did (iterations, the true residual
+against the tolerance asked for, the KSP and PC types used); it destroys its KSP, its solution
+vector and any hypre copy of the operator before returning, and collects what petsc4py deferred.
+"""
+
+import numpy as np
+from petsc4py import PETSc
+
+from .. import console
+from .matrix import _norm_bound
+from .options import BOOMERAMG_DEFAULTS, _clear_ours, _push_case_options, _push_defaults
+
+
+def reason_name(reason):
+    """Name of a KSP converged reason (built at run time: the names changed after 3.18)."""
+    names = {v: k for k, v in vars(PETSc.KSP.ConvergedReason).items()
+             if isinstance(v, int) and not k.startswith("_")}
+    return names.get(int(reason), str(int(reason)))
+
+
+def true_residual_failure(true_rel, rtol, atol, b_norm, petsc_reason, rounding=0.0):
+    """Why a solve PETSc calls converged is not, or None if its true residual meets the tolerance.
+
+    The tolerance is the one the case asked for, ``max(rtol, atol / ||b||)`` relative to
+    ``||b||``, plus ``rounding``: the relative accuracy to which ``b - A x`` itself can be
+    computed (a tolerance near machine precision is met when the residual is zero to rounding).
+    An ``atol`` that accepts the initial guess x = 0 (``atol >= ||b||``) solves nothing, so a true
+    relative residual of 1 or more never counts as converged.
+    """
+    tol = (max(rtol, atol / b_norm) if b_norm > 0 else max(rtol, atol)) + rounding
+    if true_rel <= tol and (true_rel < 1.0 or b_norm == 0):
+        return None
+    asked = (f"rtol {rtol:.0e}" + (f", atol {atol:.1e} (= {atol / b_norm:.1e} relative)" if atol > 1e-40 and b_norm > 0 else "")
+             + (f", rounding {rounding:.0e}" if rounding > 1e-3 * rtol else ""))
+    if true_rel <= tol:
+        return (f"true relative residual {true_rel:.2e}: the tolerance ({asked}) accepts x = 0, nothing was "
+                f"solved although PETSc reports {petsc_reason}")
+    return (f"true relative residual {true_rel:.2e} > the tolerance asked for ({asked}) although PETSc "
+            f"reports {petsc_reason}")
+
+
+_NORM_NAMES = {int(v): k for k, v in vars(PETSc.KSP.NormType).items() if k.isupper() and isinstance(v, int)}
+_SIDE_NAMES = {int(v): k for k, v in vars(PETSc.PC.Side).items() if k.isupper() and isinstance(v, int)}
+
+
+def _norm_settings(ksp_type, side):
+    """``(norm type, PC side)`` under which ``ksp_type`` stops on the true residual, or None.
+
+    Found by setting up a 1x1 probe (PETSc refuses an unsupported pair at setup), so that it
+    holds for every Krylov method of this PETSc: CG keeps its side, GMRES goes to right
+    preconditioning, preonly has no residual to test (None).  Not collective.
+    """
+    key = (ksp_type, int(side))
+    if key not in _NORM_CACHE:
+        _NORM_CACHE[key] = None
+        A = PETSc.Mat().createAIJ((1, 1), nnz=1, comm=PETSc.COMM_SELF)
+        A.setValue(0, 0, 1.0)
+        A.assemble()
+        for try_side in dict.fromkeys((int(side), int(PETSc.PC.Side.RIGHT))):
+            probe = PETSc.KSP().create(PETSc.COMM_SELF)
+            try:
+                probe.setType(ksp_type)
+                probe.getPC().setType("none")
+                probe.setOperators(A)
+                probe.setPCSide(try_side)
+                probe.setNormType(PETSc.KSP.NormType.UNPRECONDITIONED)
+                probe.setUp()
+                _NORM_CACHE[key] = (PETSc.KSP.NormType.UNPRECONDITIONED, try_side)
+                break
+            except PETSc.Error:
+                continue
+            finally:
+                probe.destroy()
+        A.destroy()
+    return _NORM_CACHE[key]
+
+
+_NORM_CACHE = {}
+
+
+def _configured_ksp(comm, A, solver_case, symmetric, prefix, amg_defaults=None):
+    """A KSP on ``A`` with the options of :func:`solve` (case, command line, defaults) applied.
+
+    Collective on ``comm``.  Unless the options choose the norm or the PC side themselves, the
+    Krylov method is made to test the true (unpreconditioned) residual where it can, so that
+    ``rtol`` means what the case says: ``||b - A x|| <= rtol ||b||``.
+    """
+    _clear_ours(prefix)
+    _push_case_options(prefix, solver_case)
+    _push_defaults(prefix, (BOOMERAMG_DEFAULTS if symmetric else ()) if amg_defaults is None else amg_defaults)
+    ksp = PETSc.KSP().create(comm)
+    ksp.setOptionsPrefix(prefix)
+    ksp.setOperators(A)
+    ksp_type = solver_case.get("ksp_type", "auto")
+    ksp.setType(("cg" if symmetric else "gmres") if ksp_type == "auto" else ksp_type)
+    pc = ksp.getPC()
+    pc.setType(solver_case.get("pc_type", "hypre"))
+    if pc.getType() == "hypre":
+        pc.setHYPREType("boomeramg")
+    atol = solver_case.get("atol", 0.0) or PETSc.DEFAULT
+    ksp.setTolerances(rtol=solver_case.get("rtol", 1e-8), atol=atol,
+                      max_it=solver_case.get("max_it", 10000))
+    ksp.setFromOptions()
+    given = PETSc.Options().getAll()
+    if prefix + "ksp_norm_type" not in given and prefix + "ksp_pc_side" not in given:
+        setting = _norm_settings(ksp.getType(), ksp.getPCSide())
+        if setting is not None:
+            ksp.setPCSide(setting[1])
+            ksp.setNormType(setting[0])
+    return ksp
+
+
+def _hypre_operator(A, pc):
+    """Whether the solve should run on a MATHYPRE copy of ``A`` (see :func:`solve`)."""
+    return pc.getType() == "hypre" and A.getType() in ("seqaij", "mpiaij")
+
+
+def solve(comm, A, b, solver_case, symmetric, prefix="sph_", nullspace=None, keep_matrix=False,
+          amg_defaults=None, preconditioner=None):
+    """Solve ``A x = b`` with KSP; return ``(x_local, info)``.
+
+    Collective.  ``x_local`` is a numpy copy of this rank's entries; ``info`` holds the
+    iterations, the converged reason (integer and name), ``converged``, the final residual
+    norm, the KSP and PC types actually used and the setup/solve seconds.
+
+    With a hypre preconditioner the matrix is handed to hypre once: ``A`` (AIJ) is converted to
+    PETSc's MATHYPRE type, which the Krylov method multiplies with and BoomerAMG builds its
+    hierarchy from (PCHYPRE would otherwise keep a private hypre copy next to ``A``: two
+    copies of the matrix at the memory peak).  Unless ``keep_matrix`` is true, ``A`` is then
+    destroyed, so the caller may only call ``A.destroy()`` (a no-op) after the solve.  The
+    conversion is timed as part of the setup, where PCHYPRE does it too.
+
+    ``amg_defaults`` is the table of BoomerAMG defaults (default: :data:`BOOMERAMG_DEFAULTS` for
+    a symmetric matrix, none, i.e. hypre's own, otherwise).
+
+    ``preconditioner``, a matrix of ``A``'s layout, is the one the preconditioner is built from
+    in place of ``A`` (``KSPSetOperators(A, P)``); it is handed to hypre and destroyed after the
+    solve, while ``A`` stays an AIJ matrix that the Krylov method multiplies with (and that the
+    caller destroys).
+    """
+    import time
+    ksp = _configured_ksp(comm, A, solver_case, symmetric, prefix, amg_defaults)
+    pc = ksp.getPC()
+    b_norm = b.norm()          # of the data as given (the projection below may remove most of it)
+    if nullspace is not None:
+        # Singular system: project the right-hand side on the range (the least-squares solution
+        # for incompatible data; the caller reports the compatibility it measured).
+        A.setNullSpace(nullspace)
+        nullspace.remove(b)
+    x = b.duplicate()
+    a_norm = _norm_bound(A)
+    t0 = time.perf_counter()
+    console.started("ksp_setup")
+    op = A
+    if preconditioner is not None:
+        pmat = preconditioner
+        if _hypre_operator(preconditioner, pc):
+            pmat = preconditioner.convert("hypre", PETSc.Mat())
+            preconditioner.destroy()
+        ksp.setOperators(A, pmat)
+    elif _hypre_operator(A, pc):
+        op = A.convert("hypre", PETSc.Mat())
+        if symmetric:
+            op.setOption(PETSc.Mat.Option.SYMMETRIC, True)
+        if nullspace is not None:
+            op.setNullSpace(nullspace)
+        ksp.setOperators(op)
+        if not keep_matrix:
+            A.destroy()
+    ksp.setUp()
+    t1 = time.perf_counter()
+    console.done("ksp_setup", t1 - t0)
+    monitor = console.ksp_monitor(solver_case.get("rtol", 1e-8))
+    if monitor is not None:
+        ksp.setMonitor(monitor)
+    console.started("ksp_solve")
+    ksp.solve(b, x)
+    t2 = time.perf_counter()
+    console.done("ksp_solve", t2 - t1)
+    reason = int(ksp.getConvergedReason())
+    # The true residual, measured whatever the Krylov method tested: a preconditioned residual
+    # (left-preconditioned GMRES with a broken BoomerAMG), no residual at all (preonly, a fixed
+    # number of Richardson steps) or a loose atol can all end "converged" with a wrong solution.
+    res = b.duplicate()
+    op.mult(x, res)
+    res.aypx(-1.0, b)                        # b - A x
+    true_rel = res.norm() / b_norm if b_norm > 0 else res.norm()
+    res.destroy()
+    rtol_used, atol_used = (float(t) for t in ksp.getTolerances()[:2])
+    # What b - A x can be computed to in floating point (componentwise gamma (|b| + |A||x|)): a
+    # true residual below it cannot be told from zero.
+    rounding = (np.finfo(float).eps * (a_norm[1] + 2) * (b_norm + a_norm[0] * x.norm()) / b_norm
+                if b_norm > 0 else 0.0)
+    converged, failure = reason > 0, None
+    if converged:
+        failure = true_residual_failure(true_rel, rtol_used, atol_used, b_norm, reason_name(reason), rounding)
+        converged = failure is None
+    info = {
+        "iterations": int(ksp.getIterationNumber()),
+        "reason": reason,
+        "reason_name": reason_name(reason) if failure is None else "DIVERGED_TRUE_RESIDUAL",
+        "petsc_reason_name": reason_name(reason),
+        "converged": converged,
+        "true_residual_relative": float(true_rel),
+        "true_residual_rounding": float(rounding),
+        "residual_norm": float(ksp.getResidualNorm()),
+        "ksp_type": ksp.getType(),
+        "pc_type": ksp.getPC().getType(),
+        "rtol": rtol_used,
+        "norm_type": _NORM_NAMES.get(int(ksp.getNormType()), str(int(ksp.getNormType()))),
+        "pc_side": _SIDE_NAMES.get(int(ksp.getPCSide()), str(int(ksp.getPCSide()))),
+        "setup_seconds": t1 - t0,
+        "solve_seconds": t2 - t1,
+    }
+    if failure is not None:
+        info["failure"] = failure
+    if info["pc_type"] == "hypre":
+        info["hypre_type"] = ksp.getPC().getHYPREType()
+    out = x.getArray().copy()
+    x.destroy()
+    ksp.destroy()
+    if op is not A:
+        op.destroy()
+    if preconditioner is not None:
+        pmat.destroy()
+    del pc
+    _collect_garbage(comm)
+    return out, info
+
+
+def _collect_garbage(comm):
+    """Destroy the parallel PETSc objects whose Python wrappers were dropped.  Collective.
+
+    petsc4py (3.18 on) defers the destruction of a parallel object until a collective cleanup:
+    the PC wrapper of :func:`solve` outlives ``ksp.destroy()``, so without this the PC, and
+    with it the operator and the whole AMG hierarchy, stayed alive until the process ended
+    (measured: the memory of the solve never came back for the output stage, nor between the
+    solves of a study).  Older petsc4py destroys at once and has no cleanup to call.
+    """
+    cleanup = getattr(PETSc, "garbage_cleanup", None)
+    if cleanup is not None:
+        cleanup(comm)

@@ -1,0 +1,307 @@
+"""PETSc's matrices and vectors of a solve, from this rank's rows in CSR form.
+
+:func:`create_matrix` makes an MPIAIJ matrix that keeps our arrays; :func:`create_hypre_matrix`
+streams the rows into a MATHYPRE matrix, one copy of the matrix at a time (the memory peak of a
+3D run on several ranks); :func:`hypre_matrix_wanted` says which of the two a solve gets.
+"""
+
+import numpy as np
+from mpi4py import MPI
+from petsc4py import PETSc
+
+from ..resources import release_freed_memory
+from .library import _libpetsc
+
+
+def _rows_sorted(indptr, indices, block=1 << 20):
+    """True if the column indices increase strictly within every row (CSR).
+
+    Checked in blocks of entries, so that the temporaries stay small.
+    """
+    indices = np.asarray(indices)
+    n = len(indices)
+    if n < 2:
+        return True
+    starts = np.asarray(indptr[1:-1])
+    starts = starts[(starts > 0) & (starts < n)]          # a row may start below the last one
+    for lo in range(1, n, block):
+        hi = min(lo + block, n)
+        up = indices[lo:hi] > indices[lo - 1:hi - 1]
+        first, last = np.searchsorted(starts, [lo, hi])
+        up[starts[first:last] - lo] = True
+        if not up.all():
+            return False
+    return True
+
+
+def _sorted_rows(indptr, indices, data):
+    """A copy of the CSR with columns sorted within rows (scipy's canonical format)."""
+    import scipy.sparse as sp
+    n_cols = int(np.max(indices, initial=0)) + 1
+    c = sp.csr_matrix((data, indices, indptr), shape=(len(indptr) - 1, n_cols))
+    c.sort_indices()
+    return c.indptr, c.indices, c.data
+
+
+def split_rows(row0, n_local, indptr, indices, data):
+    """Split owned CSR rows (global, sorted columns) into PETSc's diagonal and off-diagonal blocks.
+
+    Returns ``((di, dj, da), (oi, oj, oa))`` in PETSc's integer type: the diagonal block with
+    local column numbers ``column - row0`` and the off-diagonal block with global ones, each
+    with its own row pointers and columns still sorted within rows.  One pass over the entries;
+    the off-diagonal entries (couplings to other ranks) are few.
+    """
+    it = PETSc.IntType
+    indptr = np.asarray(indptr)
+    indices = np.asarray(indices)
+    data = np.asarray(data, dtype=PETSc.ScalarType)
+    outside = indices < row0
+    outside |= indices >= row0 + n_local
+    off_pos = np.flatnonzero(outside)
+    off_rows = np.searchsorted(indptr, off_pos, side="right") - 1
+    off_count = np.bincount(off_rows, minlength=n_local)
+    oi = np.zeros(n_local + 1, dtype=it)
+    np.cumsum(off_count, out=oi[1:])
+    di = np.zeros(n_local + 1, dtype=it)
+    np.cumsum(np.diff(indptr) - off_count, out=di[1:])
+    oj = indices[off_pos].astype(it)
+    oa = data[off_pos]
+    del off_pos, off_rows, off_count
+    if len(oj):
+        inside = np.logical_not(outside, out=outside)
+        dj = indices[inside].astype(it, copy=False)
+        da = data[inside]
+        del inside
+    else:
+        del outside
+        dj = indices.astype(it, copy=True)
+        da = data.copy()
+    if row0:
+        dj -= it(row0)
+    return (di, dj, da), (oi, oj, oa)
+
+
+def create_matrix(comm, n_local, n_global, indptr, indices, data, symmetric=False):
+    """Return an assembled MPIAIJ matrix from this rank's owned rows in CSR form.
+
+    Collective.
+
+    Parameters
+    ----------
+    comm : mpi4py communicator
+    n_local, n_global : int
+        Owned rows (and columns) on this rank, and in all.  Rank r owns the contiguous block of
+        global numbers that starts at the exclusive prefix sum of ``n_local``.
+    indptr, indices, data : arrays
+        Local row pointers, *global* column indices (no duplicates) and values.  Columns in any
+        order within a row; sorted rows (what :mod:`sphpoisson.assembly` and :mod:`sphpoisson.fd`
+        build) are used as they are, others are sorted first.
+    symmetric : bool
+        Flag the matrix symmetric (CG, and the transpose null space falls back on the null space).
+
+    No copy of the entries through PETSc's preallocation: the matrix is made from arrays that
+    it keeps (``MatCreateMPIAIJWithSplitArrays``; on one rank ``MatCreateSeqAIJWithArrays``, which
+    then shares the caller's arrays when they already have PETSc's types, so they must not be
+    changed while the matrix lives).
+    """
+    it = PETSc.IntType
+    if not _rows_sorted(indptr, indices):
+        indptr, indices, data = _sorted_rows(indptr, indices, data)
+    size = ((n_local, n_global), (n_local, n_global))
+    if comm.Get_size() == 1:
+        csr = (np.ascontiguousarray(indptr, dtype=it), np.ascontiguousarray(indices, dtype=it),
+               np.ascontiguousarray(data, dtype=PETSc.ScalarType))
+    else:
+        row0 = comm.exscan(n_local) or 0
+        csr = split_rows(row0, n_local, indptr, indices, data)
+    A = PETSc.Mat().createAIJWithArrays(size, csr, comm=comm)
+    del csr
+    A.assemble()
+    if symmetric:
+        A.setOption(PETSc.Mat.Option.SYMMETRIC, True)
+    return A
+
+
+def hypre_matrix_wanted(comm, solver_case, prefix="sph_"):
+    """Whether :func:`create_hypre_matrix` should build the matrix of a solve.
+
+    Collective.  True on more than one rank when the solve's preconditioner is hypre (the
+    command line, then ``[solver.petsc]``, then ``solver.pc_type``, as :func:`~sphpoisson.solver.ksp.solve` resolves
+    it) and this PETSc offers ``MatHYPRESetPreallocation``.  On one rank PETSc 3.18 gives hypre
+    only row sizes (``HYPRE_IJMatrixSetRowSizes``), so hypre fills an auxiliary copy first and
+    streaming would save nothing: the AIJ matrix of :func:`create_matrix`, which shares our
+    arrays there, is as small.  Every rank decides alike (same options, same size).
+    """
+    given = PETSc.Options().getAll()        # not getString: that would mark the option used
+    pc_type = given.get(prefix + "pc_type", solver_case.get("petsc", {}).get("pc_type",
+                                                                         solver_case.get("pc_type", "hypre")))
+    return comm.Get_size() > 1 and str(pc_type) == "hypre" and _hypre_preallocation() is not None
+
+
+def _hypre_preallocation():
+    """PETSc's ``MatHYPRESetPreallocation`` through ctypes (petsc4py 3.18's ``setPreallocationNNZ``
+    leaves a MATHYPRE matrix unallocated), or None where this PETSc has none."""
+    import ctypes
+    lib = _libpetsc()
+    fn = getattr(lib, "MatHYPRESetPreallocation", None) if lib is not None else None
+    if fn is None:
+        return None
+    pint = ctypes.c_int64 if np.dtype(PETSc.IntType).itemsize == 8 else ctypes.c_int32
+    fn.argtypes = [ctypes.c_void_p, pint, ctypes.c_void_p, pint, ctypes.c_void_p]
+    fn.restype = ctypes.c_int
+    return fn
+
+
+def _diagonal_counts(row0, n_local, indptr, indices, block):
+    """Entries per row inside the diagonal block ``[row0, row0 + n_local)``, in blocks of rows."""
+    it = PETSc.IntType
+    dnnz = np.empty(n_local, dtype=it)
+    for lo in range(0, n_local, block):
+        hi = min(lo + block, n_local)
+        p0, p1 = int(indptr[lo]), int(indptr[hi])
+        cols = indices[p0:p1]
+        inside = np.zeros(p1 - p0 + 1, dtype=np.int64)
+        np.cumsum((cols >= row0) & (cols < row0 + n_local), out=inside[1:])
+        ends = np.asarray(indptr[lo:hi + 1], dtype=np.int64) - p0
+        dnnz[lo:hi] = np.diff(inside[ends])
+    return dnnz
+
+
+def create_hypre_matrix(comm, n_local, n_global, indptr, indices, data, symmetric=False, blocks=16):
+    """Return an assembled MATHYPRE matrix from this rank's owned rows, consuming ``indices`` and ``data``.
+
+    Collective.  The arguments are those of :func:`create_matrix` (global columns, no
+    duplicates), but the rows go to hypre without an AIJ matrix in between: hypre's arrays are
+    preallocated with the exact diagonal/off-diagonal counts of every row (with
+    ``MAT_SORTED_FULL``, so hypre writes the rows straight into its CSR, no auxiliary copy),
+    then filled with ``blocks`` blocks of rows from the last to the first, and after each block
+    ``indices`` and ``data`` are shrunk in place (``ndarray.resize``, a ``realloc`` that returns
+    the tail's pages) to the rows still to go.  At any moment the rank holds one copy of the
+    matrix and one block, where :func:`create_matrix` followed by :func:`~sphpoisson.solver.ksp.solve`'s conversion
+    holds two.  ``indices``/``data`` must be arrays that own their memory and have no other
+    views (what :mod:`sphpoisson.assembly` returns); otherwise they are left whole, and freed
+    with the caller's last reference.  After each block the freed pages go back to the OS
+    (:func:`sphpoisson.resources.release_freed_memory`): arrays served from inside the heap would
+    keep them resident.  :func:`~sphpoisson.solver.ksp.solve` hands the result to hypre as it is.
+    """
+    it = PETSc.IntType
+    if not _rows_sorted(indptr, indices):
+        indptr, indices, data = _sorted_rows(indptr, indices, data)
+    indptr = np.asarray(indptr)
+    row0 = comm.exscan(n_local) or 0
+    block = max(-(-n_local // max(blocks, 1)), 1)
+    # One C pass where the columns are int32 (the assembly's rows): diagonal-block counts and the
+    # largest absolute row sum; numpy by blocks otherwise.
+    row_max = None
+    if np.dtype(it) == np.int32 and np.asarray(indices).dtype == np.int32:
+        from ..compiled import row_stats
+        dnnz, row_max = row_stats(indptr, indices, data, row0, n_local)
+    else:
+        dnnz = _diagonal_counts(row0, n_local, indptr, indices, block)
+    onnz = (np.diff(indptr) - dnnz).astype(it)
+    A = PETSc.Mat().create(comm=comm)
+    A.setSizes(((n_local, n_global), (n_local, n_global)))
+    A.setType("hypre")
+    # Set before the preallocation: it decides whether hypre keeps an auxiliary copy.
+    A.setOption(PETSc.Mat.Option.SORTED_FULL, True)
+    A.setOption(PETSc.Mat.Option.NO_OFF_PROC_ENTRIES, True)
+    if _hypre_preallocation()(A.handle, 0, dnnz.ctypes.data, 0, onnz.ctypes.data) != 0:
+        A.destroy()
+        raise RuntimeError("MatHYPRESetPreallocation failed")
+    del dnnz, onnz
+    shrink = all(isinstance(a, np.ndarray) and a.flags.owndata and a.flags.c_contiguous for a in (indices, data))
+    # ||A||_1 and ||A||_inf for the rounding bound of solve (MATHYPRE has no MatNorm), summed
+    # as the blocks go: |a| by row, and by column unless the matrix is symmetric (then the two
+    # norms agree); the columns of other ranks through a vector.
+    col_abs = None if symmetric else PETSc.Vec().createMPI((n_local, n_global), comm=comm)
+    if col_abs is not None:
+        col_abs.set(0.0)
+        own_cols = np.zeros(n_local)
+    sum_rows = row_max is None
+    row_max = row_max or 0.0
+    for hi in range(n_local, 0, -block):
+        lo = max(hi - block, 0)
+        p0, p1 = int(indptr[lo]), int(indptr[hi])
+        ptr = (indptr[lo:hi + 1] - p0).astype(it)
+        cols = np.asarray(indices[p0:p1], dtype=it)
+        vals = np.asarray(data[p0:p1], dtype=PETSc.ScalarType)
+        A.setValuesIJV(ptr, cols, vals, rowmap=np.arange(row0 + lo, row0 + hi, dtype=it))
+        if sum_rows or col_abs is not None:
+            mag = np.abs(vals)
+        if sum_rows:
+            run = np.empty(len(mag) + 1)
+            run[0] = 0.0
+            np.cumsum(mag, out=run[1:])
+            row_max = max(row_max, float(np.max(np.diff(run[ptr]), initial=0.0)))
+            del run
+        if col_abs is not None:
+            mine = (cols >= row0) & (cols < row0 + n_local)
+            _add_bins(own_cols, cols[mine] - row0, mag[mine])
+            if not mine.all():
+                away = ~mine
+                col_abs.setValues(cols[away], mag[away], addv=PETSc.InsertMode.ADD_VALUES)
+            del mine
+        del cols, vals
+        if shrink:
+            try:
+                indices.resize(p0, refcheck=False)
+                data.resize(p0, refcheck=False)
+            except ValueError:        # pragma: no cover - a view of the arrays exists
+                shrink = False
+            release_freed_memory()    # arrays inside the heap: their tail is freed, not unmapped
+    A.assemble()
+    norm_inf = comm.allreduce(row_max, op=MPI.MAX)
+    norm_1 = norm_inf
+    if col_abs is not None:
+        col_abs.assemblyBegin()
+        col_abs.assemblyEnd()
+        with col_abs as values:
+            values += own_cols
+        norm_1 = col_abs.max()[1] if n_global else 0.0
+        col_abs.destroy()
+    nnz = comm.allreduce(int(indptr[-1]))
+    A.setAttr(_NORM_BOUND, (float(np.sqrt(norm_1 * norm_inf)), nnz / max(n_global, 1)))
+    if symmetric:
+        A.setOption(PETSc.Mat.Option.SYMMETRIC, True)
+    return A
+
+
+_NORM_BOUND = "sph_norm_bound"     # the attribute that carries _norm_bound's figures
+
+
+def _add_bins(target, index, weights):
+    """``target[index] += weights`` (repeated indices summed)."""
+    if len(index):
+        add = np.bincount(index, weights=weights)
+        target[:len(add)] += add
+
+
+def _norm_bound(A):
+    """``(sqrt(||A||_1 ||A||_inf), mean entries per row)``: ``|| |A| |x| ||_2`` is at most the first
+    times ``||x||_2``.  ``(0, 0)`` for a matrix type without norms, unless
+    :func:`create_hypre_matrix` summed them.  Collective."""
+    given = A.getAttr(_NORM_BOUND)
+    if given is not None:
+        return given
+    try:
+        info = A.getInfo(PETSc.Mat.InfoType.GLOBAL_SUM)
+        per_row = info["nz_used"] / max(A.getSize()[0], 1)
+        inf = A.norm(PETSc.NormType.NORM_INFINITY)
+        known, symmetric = A.isSymmetricKnown()
+        # A symmetric matrix has ||A||_1 = ||A||_inf: one pass, and no column sums across ranks.
+        one = inf if known and symmetric else A.norm(PETSc.NormType.NORM_1)
+        return float(np.sqrt(one * inf)), per_row
+    except PETSc.Error:
+        return 0.0, 0.0
+
+
+def vector(comm, values, n_global):
+    """A distributed PETSc vector holding this rank's ``values``.  Collective."""
+    v = PETSc.Vec().createMPI((len(values), n_global), comm=comm)
+    v.setArray(np.ascontiguousarray(values, dtype=PETSc.ScalarType))
+    return v
+
+
+def constant_nullspace(comm):
+    """The null space of the constants (pure Neumann, fully periodic).  Collective."""
+    return PETSc.NullSpace().create(constant=True, comm=comm)
