@@ -69,6 +69,7 @@ from .errors import CaseError, guarded
 from .halo import gather_halo
 from .neighbours import pair_chunks
 from .partition import Partition, partition
+from .particle_set import HeldParticles, ParticleSet
 from .particles import DUMMY, INTERIOR, WALL, Particles, id_slice
 
 #: File kind codes, the same numbers as the pipeline's particle kinds.
@@ -447,7 +448,7 @@ def load(comm, case, rows=None):
 
 
 # --------------------------------------------------------------------------------------------
-# Building: the dict of pipeline.build_particles, for a scene
+# Building: the particle set of pipeline.build_particles, for a scene
 # --------------------------------------------------------------------------------------------
 
 
@@ -605,11 +606,11 @@ def _neumann_layer(comm, part, dx):
 def build_particles(comm, case, timer, exact=None, rows=None):
     """Read, validate and partition a scene, gather the halo, link the boundary particles.
 
-    Collective.  Returns the dict of :func:`sphpoisson.pipeline.build_particles` (``lattice`` a
-    :class:`Spacing`, ``domain`` and ``walls`` None, ``conditions`` a
-    :class:`GivenConditions`) plus ``fields``: the problem's entries given as fields, as
-    :class:`PointField` objects at the owned particles.  ``rows`` are the API's arrays instead
-    of the file.
+    Collective.  Returns the :class:`~sphpoisson.particle_set.ParticleSet` of
+    :func:`sphpoisson.pipeline.build_particles` (``lattice`` a :class:`Spacing`, ``domain`` and
+    ``walls`` None, ``conditions`` a :class:`GivenConditions`) with ``fields``: the problem's
+    entries given as fields, as :class:`PointField` objects at the owned particles, and
+    ``scene``.  ``rows`` are the API's arrays instead of the file.
     """
     dim = case["domain"]["dim"]
     kernel = kernels.get(case["sph"]["kernel"], dim)
@@ -637,6 +638,6 @@ def build_particles(comm, case, timer, exact=None, rows=None):
         fields = {role: PointField(part.particles.x, scene.fetch(comm, part.particles.gid, role), f"problem.{role}")
                   for role in _fields(case)}
         links = given_links(comm, scene, part, held, unknown, dx, fields.get("exact", exact))
-    return {"lattice": Spacing(dim, dx), "domain": None, "walls": None, "conditions": GivenConditions(scene),
-            "kernel": kernel, "h": h, "layers": (0,) * dim, "part": part, "held": held, "unknown": unknown,
-            "links": links, "n_ghosts": len(ghosts), "n_images": 0, "fields": fields, "scene": scene}
+    return ParticleSet(lattice=Spacing(dim, dx), domain=None, walls=None, conditions=GivenConditions(scene),
+                       kernel=kernel, h=h, layers=(0,) * dim, part=part, held=HeldParticles(held, unknown, links),
+                       n_ghosts=len(ghosts), n_images=0, fields=fields, scene=scene)

@@ -1,0 +1,195 @@
+"""The discretisation stage of an SPH solve: the problem's data at the particles and the rows.
+
+:func:`discretise_sph` builds the particle set and assembles this rank's rows (CSR and
+right-hand side) into a :class:`Discretisation`; the PETSc matrix is made from it by the solve
+(:mod:`sphpoisson.pipeline.solve`), so that tests can inspect the rows.
+"""
+
+import dataclasses
+import functools
+
+import numpy as np
+
+from .. import boundary
+from ..errors import CaseError
+from ..expressions import compile_expression
+from ..particles import INTERIOR
+from ..timing import StageTimer
+from .particles import build_particles, searching
+
+
+@dataclasses.dataclass(frozen=True)
+class Problem:
+    """The data of ``lap(u) = f``: ``source`` (f) and ``exact`` (the exact solution, None if the
+    case gives none), each an object with ``at(points)``: a compiled expression, or a scene's
+    :class:`~sphpoisson.scene.PointField` at the owned particles."""
+
+    source: object
+    exact: object
+
+    def with_fields(self, fields):
+        """This problem with the entries a scene gives as fields (``{"source"|"exact": field}``)."""
+        return dataclasses.replace(self, **fields) if fields else self
+
+
+def compile_problem(case):
+    """The case's :class:`Problem`, its expressions compiled once (None for those the task does
+    not use, and for fields of a scene file, which :mod:`sphpoisson.scene` provides with the
+    particles)."""
+    return Problem(**{k: compile_expression(case["problem"][k], f"problem.{k}")
+                      if isinstance(case["problem"][k], str) else None for k in ("exact", "source")})
+
+
+@dataclasses.dataclass
+class Discretisation:
+    """What :func:`discretise_sph` returns: the particle set and this rank's rows.
+
+    Attributes
+    ----------
+    particles : sphpoisson.particle_set.ParticleSet
+    problem : Problem
+        The source and the exact solution, a scene's fields included.
+    rows : ndarray of int64
+        The owned particles that are unknowns (rows), as indices into ``particles.part``.
+    system : sphpoisson.assembly.Rows
+        The rows in CSR form (global columns), the right-hand side, the neighbour counts and,
+        when asked for, the kernel moments; ``symmetric`` says whether the matrix is.
+    fallback_rows : ndarray of bool
+        The rows where a corrected Laplacian fell back to MCG (all False for a pair form).
+
+    Also read as a mapping of the names in :data:`KEYS` (``d["system"]``, ``d["held"]``), which
+    the tests that inspect a discretisation use.
+    """
+
+    particles: object
+    problem: Problem
+    rows: np.ndarray
+    system: object
+    fallback_rows: np.ndarray
+
+    #: ``{name: attribute path}`` of the mapping reads.
+    KEYS = {"particles": "particles", "problem": "problem", "rows": "rows", "system": "system",
+            "fallback_rows": "fallback_rows", "held": "particles.held.particles",
+            "unknown": "particles.held.unknown", "links": "particles.held.links",
+            **{k: f"particles.{k}" for k in ("lattice", "domain", "walls", "conditions", "kernel", "h",
+                                              "layers", "part", "n_ghosts", "n_images", "fields", "scene")}}
+
+    def __getitem__(self, key):
+        value = self
+        for name in self.KEYS[key].split("."):
+            value = getattr(value, name)
+        return value
+
+
+def _assembly_form(case, particles, rows):
+    """The case's Laplacian as the assembly takes it: ``(form, couplings)``.
+
+    ``couplings`` are the weights of the boundary rows' couplings where the form has its own
+    (the corrected forms), None for the pair weights.
+    """
+    from .. import laplacians
+    kind = laplacians.kind(case["sph"]["laplacian"])
+    kernel, h, held = particles.kernel, particles.h, particles.held.particles
+    if kind == "corrected":
+        form = laplacians.row_form(case["sph"]["laplacian"])(kernel, h, case["sph"])
+        return form, functools.partial(form.coupling_weights, held, rows)
+    if kind == "renormalized":
+        # (s_i L u)_i = f_i is assembled as (L u)_i = f_i / s_i: the matrix stays MCG's.
+        return laplacians.renormalized.RenormalizedForm(kernel, h, case["sph"]), None
+    return laplacians.PairForm(kernel, h, case["sph"]), None
+
+
+@searching
+def discretise_sph(comm, case, timer, scene_rows=None):
+    """Generate, partition and assemble the SPH system of a case.
+
+    Collective.  Returns the :class:`Discretisation`; the matrix itself is created by the caller
+    (:func:`~sphpoisson.pipeline.solve_sph`), so tests can inspect the rows.  ``scene_rows``: a
+    scene's arrays (:func:`~sphpoisson.pipeline.build_particles`).
+    """
+    from .. import laplacians
+    from ..assembly import assemble_rows
+    from ..boundary import rows as boundary_rows
+    problem = compile_problem(case)
+    particles = build_particles(comm, case, timer, exact=problem.exact, scene_rows=scene_rows)
+    problem = problem.with_fields(particles.fields)
+    part, held, links = particles.part, particles.held.particles, particles.held.links
+    kernel, h = particles.kernel, particles.h
+    with timer.stage("assembly"):
+        rows = np.flatnonzero(part.unknown >= 0)
+        f = _finite_problem_data(comm, case, problem, particles)
+        # The assembly takes every boundary particle as a known value (its offset); the boundary
+        # rows stage then adds the couplings of those linked to unknowns (images, extrapolations).
+        form, couplings = _assembly_form(case, particles, rows)
+        column = np.where(held.kind == INTERIOR, links.own, -1)
+        sys_rows = assemble_rows(held, column, links.offset, rows, part.row0, part.n_global, kernel, h,
+                                 case["sph"], f, form=form,
+                                 moments=bool(case["diagnostics"]["consistency"]), engine=case["sph"]["engine"])
+        pair = laplacians.kind(case["sph"]["laplacian"]) == "pair"
+        fallback = np.zeros(len(rows), dtype=bool) if pair else form.rows.fallback
+        sys_rows.indptr, sys_rows.indices, sys_rows.data = boundary_rows.add_couplings(
+            sys_rows.indptr, sys_rows.indices, sys_rows.data, part.n_global, held, links, rows, kernel,
+            h, case["sph"], weights=couplings)
+    # Report the neighbour search on its own: the benchmark compares search + assembly with KSP;
+    # the moment sums of the consistency diagnostics, taken in the same pass, count as theirs.
+    timer.seconds["assembly"] -= sys_rows.search_seconds + sys_rows.moment_seconds
+    timer.seconds["neighbours"] = sys_rows.search_seconds
+    if sys_rows.moments is not None:
+        timer.seconds["consistency"] = sys_rows.moment_seconds
+    sys_rows.symmetric = sys_rows.symmetric and boundary.is_symmetric(case, particles.conditions, particles.domain)
+    return Discretisation(particles=particles, problem=problem, rows=rows, system=sys_rows, fallback_rows=fallback)
+
+
+def _finite_problem_data(comm, case, problem, particles):
+    """The source at the rows; stops every rank with one message if it or the boundary data
+    (``problem.exact``, condition values) is not finite at some particle.  Collective."""
+    part, held, links = particles.part, particles.held.particles, particles.held.links
+    x_rows = part.particles.x[part.unknown >= 0]
+    f = problem.source.at(x_rows)
+    _require_finite(comm, "problem.source", x_rows, f)
+    given = any(c["value"] for c in case["boundary"]["conditions"].values())
+    _require_finite(comm, "problem.exact" + (" or boundary.conditions" if given else ""), held.x, links.offset)
+    return f
+
+
+def finite_field(comm, field, held):
+    """Value, gradient and Laplacian of an operators field at the held particles; stops every
+    rank with one message where one is not finite.  Collective."""
+    value, gradient, lap = field.derivatives(held.x)
+    for what, a in (("value", value), ("gradient", gradient), ("Laplacian", lap)):
+        _require_finite(comm, "operators.field" + ("" if what == "value" else f" ({what})"), held.x,
+                        a if a.ndim == 1 else a.sum(axis=1))
+    return value, gradient, lap
+
+
+def check_data(comm, case):
+    """What ``sphpoisson check`` validates beyond the case file: the data at every particle.
+
+    Collective.  Builds the particle set of an SPH case (no matrix, no solve) and stops every
+    rank with one ``CaseError`` where ``problem.source``, ``problem.exact``, a boundary condition
+    value or ``operators.field`` is not a finite number at some particle, as ``run`` would.
+    """
+    if case["method"] != "sph":
+        return
+    timer = StageTimer()
+    if case["task"] == "operators":
+        field = compile_expression(case["operators"]["field"], "operators.field")
+        finite_field(comm, field, build_particles(comm, case, timer, exact=field).held.particles)
+    else:
+        problem = compile_problem(case)
+        particles = build_particles(comm, case, timer, exact=problem.exact)
+        _finite_problem_data(comm, case, problem.with_fields(particles.fields), particles)
+
+
+def _require_finite(comm, key, x, values):
+    """Stop every rank with one message if an expression is not finite somewhere.  Collective.
+
+    The bad points may all sit on one rank; the count and a first example are agreed on by all.
+    """
+    bad = ~np.isfinite(values)
+    first = tuple(np.round(x[np.argmax(bad)], 6).tolist()) if bad.any() else None
+    counts = comm.allgather((int(bad.sum()), first))
+    total = sum(c for c, _ in counts)
+    if total:
+        where = next(p for c, p in counts if c)
+        raise CaseError(f"{key}: not a finite number at {total} particle(s), e.g. at {where}")

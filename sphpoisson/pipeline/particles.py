@@ -1,0 +1,105 @@
+"""The particle stage of an SPH run: generate, partition, gather the halo, build the images."""
+
+import functools
+
+import numpy as np
+
+from .. import boundary, kernels, neighbours, scene
+from ..errors import guarded
+from ..halo import gather_halo
+from ..particle_set import HeldParticles, ParticleSet
+from ..partition import partition
+from ..particles import Lattice, Particles, generate_interior, id_slice
+
+
+def smoothing_length(case, lattice):
+    """``h`` of a lattice case: ``sph.h_over_dx`` times the lattice spacing."""
+    return case["sph"]["h_over_dx"] * lattice.spacing
+
+
+def build_particles(comm, case, timer, exact=None, scene_rows=None):
+    """Generate and partition the particles of an SPH case, gather the halo, build the images.
+
+    Collective.  Returns the :class:`~sphpoisson.particle_set.ParticleSet`: its ``held``
+    particles are the owned ones, the halo copies, then the image particles, with their unknown
+    numbers and :class:`~sphpoisson.boundary.Links`.  A scene (``particles.file``, or
+    ``scene_rows`` given by the Python API) is built by :func:`sphpoisson.scene.build_particles`.
+    The stages ``particles``, ``partition``, ``halo`` and ``boundary`` are timed on ``timer``.
+    """
+    if case["particles"]["file"]:
+        return scene.build_particles(comm, case, timer, exact=exact, rows=scene_rows)
+    from ..geometry.domain import make_domain
+    rank, size = comm.Get_rank(), comm.Get_size()
+    lattice = Lattice.from_case(case)
+    dim = lattice.dim
+    kernel = kernels.get(case["sph"]["kernel"], dim)
+    h = smoothing_length(case, lattice)
+    radius = kernel.support * h
+    periodic = case["boundary"]["periodic"]
+    domain = make_domain(case["domain"]["shape"], case["domain"]["box"], case["domain"]["file"])
+    walls = boundary.wall_geometry(domain, periodic)
+    cond = boundary.Conditions(case, walls, exact)
+    with timer.stage("particles"):
+        nlayers = boundary.layers(case, lattice, radius)
+        interior = generate_interior(case, lattice, *id_slice(lattice.count, rank, size), domain=domain)
+        if case["particles"]["distribution"] == "chaotic" and domain.shape != "box":
+            interior.volume[:] = domain.measure / max(comm.allreduce(len(interior)), 1)
+        interior = boundary.pin(case, cond, walls, lattice, interior)
+        n_static = boundary.static_count(case, walls if domain.shape == "box" else domain, lattice, nlayers)
+        static = boundary.static_particles(case, domain if boundary.on_wall(case["boundary"]["method"]) else walls,
+                                           lattice, nlayers, radius, *id_slice(n_static, rank, size))
+        local = Particles.concat([interior, static], dim)
+    with timer.stage("partition"):
+        pad = np.asarray(nlayers) * lattice.dx
+        part = partition(comm, local, lattice.lo - pad, lattice.hi + pad)
+    with timer.stage("halo"):
+        # A relative margin so that pairs exactly at the support radius are never lost.
+        ghosts, ghost_unknown = gather_halo(comm, part, radius * (1 + 1e-9))
+        held = Particles.concat([part.particles, ghosts], dim)
+        unknown = np.concatenate([part.unknown, ghost_unknown])
+    with timer.stage("boundary"):
+        need_layer = (boundary.mirrors(case["boundary"]["method"]) or bool(periodic)
+                      or bool(np.any(cond.neumann & cond.present)))
+        n_images = 0
+        if need_layer:
+            layer = boundary.gather_layer(comm, part, walls, domain, [("x", "y", "z").index(a) for a in periodic],
+                                          max(2.0 * radius + 2.0 * lattice.spacing,
+                                              (boundary.COMPACT6_SITES + 1.0) * lattice.spacing))
+        else:
+            layer = None
+        links = _guard(comm, lambda: boundary.boundary_links(case, cond, walls, held, unknown, layer, lattice.spacing))
+        if need_layer:
+            images, image_links = _guard(comm, lambda: boundary.build_images(case, cond, walls, domain, layer, radius,
+                                                                              lattice.spacing))
+            keep = _near_rows(part, images.x, radius * (1 + 1e-9))
+            images = images.take(keep)
+            image_links = image_links.take(keep)
+            held = Particles.concat([held, images], dim)
+            links = boundary.Links.concat([links, image_links])
+            n_images = len(images)
+    return ParticleSet(lattice=lattice, domain=domain, walls=walls, conditions=cond, kernel=kernel, h=h,
+                       layers=nlayers, part=part, held=HeldParticles(held, unknown, links),
+                       n_ghosts=len(ghosts), n_images=n_images)
+
+
+def searching(fn):
+    """Run a collective stage of ``(comm, case, ...)`` under the case's neighbour search."""
+    @functools.wraps(fn)
+    def run_with_search(comm, case, *args, **kwargs):
+        with neighbours.searching(case["sph"]["neighbour_search"]):
+            return fn(comm, case, *args, **kwargs)
+    return run_with_search
+
+
+def _guard(comm, fn):
+    """Run ``fn``; a ValueError on any rank becomes one CaseError on every rank.  Collective."""
+    return guarded(comm, fn)
+
+
+def _near_rows(part, x, radius):
+    """Indices of the points ``x`` within ``radius`` of this rank's rows' bounding box."""
+    rows = part.particles.x[part.unknown >= 0]
+    if not len(rows) or not len(x):
+        return np.zeros(0, dtype=np.int64)
+    lo, hi = rows.min(axis=0) - radius, rows.max(axis=0) + radius
+    return np.flatnonzero(np.all((x >= lo) & (x <= hi), axis=1))

@@ -1,0 +1,198 @@
+"""The SPH solve: the discretisation's rows into PETSc, the KSP solve, the errors, the fields.
+
+:func:`solve_sph` is a handful of calls, in the order that keeps the memory peak low: the
+diagnostics that need the held particles, the singular-system handling, the held particles
+released, the matrix made (our rows freed as PETSc takes them), the solve, PETSc's objects
+destroyed, then the errors, the output arrays and the summary.
+"""
+
+import numpy as np
+
+from .. import resources, solver
+from ..diagnostics import relative_errors
+from . import singular
+from .diagnose import consistency_diagnostics
+from .discretise import discretise_sph
+from .particles import searching
+from .results import error_keys, min_mean_max, on_rows, owned_values, particle_arrays, particle_set_summary
+
+#: Fraction of rows above which the MCG fallback of a corrected Laplacian is reported.
+FALLBACK_WARN = 0.01
+
+
+@searching
+def solve_sph(comm, case, timer, scene_rows=None):
+    """Discretise and solve an SPH case.  Collective.  Returns (fields, summary-part).
+
+    Without an exact solution (``problem.exact``) there are no error norms (``error`` is None,
+    no ``u_exact``/``error`` arrays); the residual and the diagnostics stay.
+    """
+    disc = discretise_sph(comm, case, timer, scene_rows=scene_rows)
+    particles, part, s = disc.particles, disc.particles.part, disc.system
+    owned = part.particles
+    diag_fields, diag_summary = {}, {}
+    # Moments that carry everything (the nearest neighbour too) are turned into residuals once
+    # the matrix is in PETSc and the held particles are gone: their temporaries then never
+    # stand on top of our rows (the memory peak of a 3D run).
+    late = bool(case["diagnostics"]["consistency"]) and s.moments is not None and "nearest" in s.moments
+    if case["diagnostics"]["consistency"] and not late:
+        diag_fields, diag_summary = consistency_diagnostics(comm, case, particles, timer, sums=s.moments)
+        s.moments = None
+    owned_links = particles.held.links.take(np.arange(len(owned)))   # a copy: the held arrays go below
+    pure_neumann = particles.conditions.pure_neumann      # no Dirichlet part: defined up to a constant
+    neumann = singular.compatibility(comm, disc) if pure_neumann else None
+    dropped = singular.pin_unknown_zero(part, s) if pure_neumann and not s.symmetric else None
+    # The held particles and their halo are not needed past this point: free them before the
+    # matrix and the AMG hierarchy are built (the memory peak).
+    particles.release_held()
+    resources.release_freed_memory()      # their pages, inside the heap, would stay resident
+    local_nnz = s.nnz
+    with timer.stage("assembly"):
+        A, b = _petsc_system(comm, case, part, s)
+    if late:
+        diag_fields, diag_summary = consistency_diagnostics(comm, case, particles, timer, sums=s.moments)
+        s.moments = None
+    resources.release_freed_memory()      # what the stages before freed, before hypre's hierarchy
+    problem = solver.LinearProblem(comm, A, b, s.symmetric,
+                                   nullspace=solver.constant_nullspace(comm) if pure_neumann and dropped is None else None)
+    del A, b
+    u, info = problem.solve(case["solver"], prefix="sph_", amg_defaults=amg_table(case, s.symmetric, owned.x.shape[1]))
+    timer.seconds["ksp_setup"] = info.pop("setup_seconds")
+    timer.seconds["ksp_solve"] = info.pop("solve_seconds")
+    problem.destroy()
+    resources.release_freed_memory()      # hypre's matrix and hierarchy, before the output's arrays
+    with timer.stage("errors"):
+        u, u_exact, errors = _errors(comm, disc, u, dropped, neumann)
+        u_all = owned_values(comm, part, u, owned_links)
+    fields = _fields(comm, case, disc, u_all, u_exact, diag_fields)
+    out = _summary(comm, case, disc, local_nnz, info, errors, neumann, diag_summary)
+    out["warnings"] = sph_warnings(comm, case, particles, s.neighbours, out)
+    return fields, out
+
+
+def _petsc_system(comm, case, part, s):
+    """PETSc's matrix and right-hand side of the rows ``s``, whose CSR arrays are then let go
+    (PETSc holds its own copy: ours are freed before hypre builds its hierarchy).  Collective."""
+    # With hypre on several ranks our rows stream into hypre's matrix, ours shrinking as
+    # they go: one copy of the matrix at a time, where an AIJ matrix converted for hypre
+    # makes two (the memory peak of a 3D run).  The AIJ matrix serves the other cases.
+    make = solver.create_hypre_matrix if solver.hypre_matrix_wanted(comm, case["solver"]) else solver.create_matrix
+    A = make(comm, part.n_local, part.n_global, s.indptr, s.indices, s.data, symmetric=s.symmetric)
+    b = solver.vector(comm, s.rhs, part.n_global)
+    s.indptr = s.indices = s.data = None
+    return A, b
+
+
+def amg_table(case, symmetric, dim):
+    """The BoomerAMG defaults of an SPH solve (tables of :mod:`sphpoisson.solver.options`).
+
+    The PMIS table for the corrected forms and for CG on a 2D disordered set, the 3D table for
+    CG in 3D, the lattice table for CG on a 2D lattice (None: the default of a symmetric
+    matrix), hypre's own for the other GMRES solves (None).
+    """
+    from .. import laplacians
+    p = case["particles"]
+    disordered = (bool(p["file"]) or p["distribution"] == "chaotic"
+                  or (p["distribution"] == "perturbed" and p["eta"] > 0))
+    if laplacians.kind(case["sph"]["laplacian"]) == "corrected":
+        return solver.BOOMERAMG_PMIS_DEFAULTS
+    if symmetric and dim == 3:
+        return solver.BOOMERAMG_3D_DEFAULTS
+    if symmetric and disordered:
+        return solver.BOOMERAMG_PMIS_DEFAULTS
+    return None
+
+
+def _errors(comm, disc, u, dropped, neumann):
+    """The solution fixed where it is defined up to a constant, the exact solution at the owned
+    particles (None without one) and the error norms (None without one).  Collective.
+
+    A dropped equation's residual and the mean shift go into ``neumann``.
+    """
+    part, rows, exact = disc.particles.part, disc.rows, disc.problem.exact
+    owned = part.particles
+    u_exact = exact.at(owned.x) if exact is not None else None
+    vol = owned.volume[rows]
+    if dropped is not None:
+        neumann["dropped_equation_residual_relative"] = singular.dropped_residual(comm, part, u, dropped, neumann)
+    if neumann is not None:
+        # Defined up to a constant: compare zero-mean (volume-weighted) solutions (zero mean
+        # itself without an exact solution).
+        shift = singular.zero_mean_shift(comm, u, vol, u_exact[rows] if exact is not None else None)
+        u = u + shift
+        neumann["mean_shift"] = float(shift)
+    errors = relative_errors(comm, u, u_exact[rows], vol) if exact is not None else None
+    return u, u_exact, errors
+
+
+def _fields(comm, case, disc, u_all, u_exact, diag_fields):
+    """The output arrays of the owned particles."""
+    owned, rows, s = disc.particles.part.particles, disc.rows, disc.system
+    neigh = np.zeros(len(owned), dtype=np.int32)
+    neigh[rows] = s.neighbours
+    return {
+        "points": owned.x,
+        "arrays": {"u": u_all,
+                   **({"u_exact": u_exact, "error": u_all - u_exact} if u_exact is not None else {}),
+                   **({"source": on_rows({"f": disc.problem.source.at(owned.x[rows])}, rows, len(owned))["f"]}
+                      if case["particles"]["file"] else {}),
+                   **particle_arrays(comm, owned.kind.astype(np.int32), owned.gid, owned.volume),
+                   "neighbours": neigh,
+                   **on_rows({**diag_fields, "laplacian_fallback": disc.fallback_rows.astype(np.int8)},
+                             rows, len(owned))},
+    }
+
+
+def _summary(comm, case, disc, local_nnz, info, errors, neumann, diag_summary):
+    """The SPH solve's part of the summary.  Collective."""
+    particles, s = disc.particles, disc.system
+    loads = comm.allgather(particles.part.n_local)
+    return {
+        **particle_set_summary(comm, particles),
+        "nnz": comm.allreduce(local_nnz), "neighbours": min_mean_max(comm, s.neighbours), "ksp": info,
+        "error": error_keys(errors) if errors else None,
+        "exact_solution": disc.problem.exact is not None,
+        "laplacian": {"form": case["sph"]["laplacian"],
+                      "fallback_rows": comm.allreduce(int(disc.fallback_rows.sum()))},
+        "partition": {"unknowns_per_rank": loads,
+                      "imbalance": max(loads) / (sum(loads) / len(loads)) if sum(loads) else 1.0,
+                      "halo_copies": comm.allreduce(particles.n_ghosts)},
+        "boundary": {"method": case["boundary"]["method"],
+                     "shape": "file" if case["particles"]["file"] else case["domain"]["shape"],
+                     "images": comm.allreduce(particles.n_images), "symmetric": s.symmetric,
+                     "pure_neumann": bool(neumann is not None), **({"compatibility": neumann} if neumann else {})},
+        **diag_summary,
+    }
+
+
+def sph_warnings(comm, case, particles, row_neighbours, result):
+    """Conditions under which a run succeeds but its error may not mean what it seems.  Collective.
+
+    * a corrected Laplacian fell back to MCG on more than 1 % of the rows;
+    * rows whose support holds fewer neighbours than the second-order Taylor monomials
+      (``dim + dim (dim + 1) / 2``: 2 in 1D, 5 in 2D, 9 in 3D), below which no Laplacian can be
+      consistent there;
+    * a lattice too small for any particle's support to lie inside the domain
+      (``n < 2 support h/dx + 1`` on some axis): every row is a boundary row.
+
+    ``particles`` is the :class:`~sphpoisson.particle_set.ParticleSet` of the solve.
+    """
+    dim = particles.lattice.dim
+    warnings = []
+    n_rows = result["n_particles"]
+    fallback = result["laplacian"]["fallback_rows"]
+    if n_rows and fallback > FALLBACK_WARN * n_rows:
+        warnings.append(f"sph.laplacian = {case['sph']['laplacian']!r} fell back to MCG on {fallback} of "
+                        f"{n_rows} rows ({100 * fallback / n_rows:.0f} %): the solve is mostly MCG's")
+    need = dim + dim * (dim + 1) // 2
+    few = comm.allreduce(int(np.sum(np.asarray(row_neighbours) < need)))
+    if few:
+        sph = case["sph"]
+        setting = f"sph.h = {sph['h']:g}" if sph["h"] else f"sph.h_over_dx = {sph['h_over_dx']:g}"
+        warnings.append(f"{few} of {n_rows} rows have fewer than {need} neighbours ({setting}): their "
+                        f"Laplacian cannot be consistent")
+    reach = particles.kernel.support * case["sph"]["h_over_dx"]
+    if not case["particles"]["file"] and min(case["particles"]["n"]) < 2 * reach + 1:
+        warnings.append(f"particles.n = {case['particles']['n']} is too small for the error to mean much: no "
+                        f"particle's support ({reach:.2g} dx) lies inside the domain")
+    return warnings
