@@ -309,16 +309,17 @@ def test_the_assembly_sums_the_consistency_moments_of_an_operator_pass(comm, pat
     from sphpoisson.timing import StageTimer
     case = load_case(os.path.join(ROOT, "cases", path), sets + [f"sph.engine={engine}"])
     d = pipeline.discretise_sph(comm, case, StageTimer())
-    rows = np.flatnonzero(d["part"].unknown >= 0)
-    _, ref, _ = operators.evaluate(d["held"], rows, d["kernel"], d["h"], case["sph"], [], None, None)
-    got = d["system"].moments
+    rows = np.flatnonzero(d.particles.part.unknown >= 0)
+    _, ref, _ = operators.evaluate(d.particles.held.particles, rows, d.particles.kernel, d.particles.h, case["sph"],
+                                   [], None, None)
+    got = d.system.moments
     worst = max(float(np.abs(got[k] - ref[k]).max(initial=0.0)) for k in ref)
     assert comm.allreduce(worst, op=MPI.MAX) < 1e-12
     # The nearest neighbour, where one lies in the support, is the k-d tree's.
     from sphpoisson.consistency import nearest_distances
-    nn = nearest_distances(d["held"].x, d["held"].x[rows])
+    nn = nearest_distances(d.particles.held.particles.x, d.particles.held.particles.x[rows])
     found = np.isfinite(got["nearest"])
     assert found.mean() > 0.99 and np.all(got["nearest"][~found] == np.inf)
     np.testing.assert_array_equal(got["nearest"][found], nn[found])
     case["diagnostics"]["consistency"] = False
-    assert pipeline.discretise_sph(comm, case, StageTimer())["system"].moments is None
+    assert pipeline.discretise_sph(comm, case, StageTimer()).system.moments is None

@@ -72,7 +72,7 @@ def test_rows_without_couplings_to_other_ranks(comm):
 
 def _system(comm, *overrides):
     d = discretise(comm, "particles.n=[24,24]", *overrides)
-    s, part = d["system"], d["part"]
+    s, part = d.system, d.particles.part
     A = solver.create_matrix(comm, part.n_local, part.n_global, s.indptr, s.indices, s.data, symmetric=s.symmetric)
     b = solver.vector(comm, s.rhs, part.n_global)
     return A, b, s, part
@@ -143,7 +143,7 @@ def test_streamed_hypre_matrix_solves_as_the_converted_aij_one(comm):
     u_ref, info_ref = solver.solve(comm, A, b, case, symmetric=True)
     A.destroy()
     d = discretise(comm, "particles.n=[24,24]", "particles.distribution=perturbed", "particles.eta=0.3")
-    s = d["system"]
+    s = d.system
     H = solver.create_hypre_matrix(comm, part.n_local, part.n_global, s.indptr, s.indices, s.data, symmetric=True)
     u, info = solver.solve(comm, H, b, case, symmetric=True)
     assert info["iterations"] == info_ref["iterations"] and info["converged"]

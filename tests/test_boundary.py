@@ -189,7 +189,7 @@ def _matrix(comm, *overrides):
     from sph_helpers import discretise
     from sphpoisson import solver
     d = discretise(comm, "particles.n=[20,20]", "sph.laplacian=mea", *overrides)
-    s, part = d["system"], d["part"]
+    s, part = d.system, d.particles.part
     return solver.create_matrix(comm, part.n_local, part.n_global, s.indptr, s.indices, s.data), s
 
 

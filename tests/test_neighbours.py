@@ -167,7 +167,7 @@ def test_searches_give_the_same_system_on_any_ranks(comm, name):
     from sph_helpers import collective_assert, discretise, same_solution_on_any_ranks
     systems = {}
     for search in sorted(SEARCHES):
-        s = discretise(comm, *PIPELINE_SETS[name], f"sph.neighbour_search={search}")["system"]
+        s = discretise(comm, *PIPELINE_SETS[name], f"sph.neighbour_search={search}").system
         systems[search] = (s.indptr, s.indices, s.data)
     ref = systems["kdtree"]
     ok = all(np.array_equal(p, ref[0]) and np.array_equal(c, ref[1])

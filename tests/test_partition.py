@@ -15,7 +15,7 @@ CASE = ("particles.n=[37,23]", "particles.distribution=perturbed", "particles.et
 @pytest.mark.mpi
 def test_ownership_and_numbering_match_one_rank(comm):
     d = discretise(comm, *CASE)
-    p, part = d["part"].particles, d["part"]
+    p, part = d.particles.part.particles, d.particles.part
     rows = p.kind == INTERIOR
     # contiguous block of unknowns starting at the prefix sum
     starts = comm.allgather(part.row0)
@@ -25,7 +25,7 @@ def test_ownership_and_numbering_match_one_rank(comm):
     world = gather_by_id(comm, p.gid, part.unknown)
     ok = True
     if comm.Get_rank() == 0:
-        s = discretise(MPI.COMM_SELF, *CASE)["part"]
+        s = discretise(MPI.COMM_SELF, *CASE).particles.part
         order = np.argsort(s.particles.gid)
         # every particle owned exactly once, and the same unknown number as on one rank
         ok = (np.array_equal(world[0], s.particles.gid[order])
@@ -36,13 +36,13 @@ def test_ownership_and_numbering_match_one_rank(comm):
 @pytest.mark.mpi
 def test_halo_gives_every_row_its_full_neighbourhood(comm):
     d = discretise(comm, *CASE)
-    p, part = d["part"].particles, d["part"]
-    radius = d["kernel"].support * d["h"]
+    p, part = d.particles.part.particles, d.particles.part
+    radius = d.particles.kernel.support * d.particles.h
     allx = np.concatenate(comm.allgather(p.x))
     tree = cKDTree(allx)
-    rows_x = p.x[d["rows"]]
+    rows_x = p.x[d.rows]
     brute = np.array([len(n) - 1 for n in tree.query_ball_point(rows_x, radius * (1 - 1e-12))])
-    ok = np.array_equal(d["system"].neighbours, brute)
+    ok = np.array_equal(d.system.neighbours, brute)
     assert comm.allreduce(ok, op=MPI.LAND)
 
 

@@ -107,7 +107,7 @@ def test_matrix_symmetric_positive_definite(comm, form, dist):
     from sphpoisson import solver
     eta = ["particles.eta=0.4999"] if dist == "perturbed" else []
     d = discretise(comm, "particles.n=[20,20]", f"particles.distribution={dist}", f"sph.laplacian={form}", *eta)
-    s, part = d["system"], d["part"]
+    s, part = d.system, d.particles.part
     A = solver.create_matrix(comm, part.n_local, part.n_global, s.indptr, s.indices, s.data)
     assert A.isSymmetric(1e-12)
     diag = A.getDiagonal()

@@ -56,9 +56,6 @@ class Discretisation:
         when asked for, the kernel moments; ``symmetric`` says whether the matrix is.
     fallback_rows : ndarray of bool
         The rows where a corrected Laplacian fell back to MCG (all False for a pair form).
-
-    Also read as a mapping of the names in :data:`KEYS` (``d["system"]``, ``d["held"]``), which
-    the tests that inspect a discretisation use.
     """
 
     particles: object
@@ -66,19 +63,6 @@ class Discretisation:
     rows: np.ndarray
     system: object
     fallback_rows: np.ndarray
-
-    #: ``{name: attribute path}`` of the mapping reads.
-    KEYS = {"particles": "particles", "problem": "problem", "rows": "rows", "system": "system",
-            "fallback_rows": "fallback_rows", "held": "particles.held.particles",
-            "unknown": "particles.held.unknown", "links": "particles.held.links",
-            **{k: f"particles.{k}" for k in ("lattice", "domain", "walls", "conditions", "kernel", "h",
-                                              "layers", "part", "n_ghosts", "n_images", "fields", "scene")}}
-
-    def __getitem__(self, key):
-        value = self
-        for name in self.KEYS[key].split("."):
-            value = getattr(value, name)
-        return value
 
 
 def _assembly_form(case, particles, rows):
