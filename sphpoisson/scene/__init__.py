@@ -63,14 +63,14 @@ from dataclasses import dataclass, field
 import numpy as np
 from mpi4py import MPI
 
-from . import kernels
-from .boundary import Links, mls_coefficients
-from .errors import CaseError, guarded
-from .halo import gather_halo
-from .neighbours import pair_chunks
-from .partition import Partition, partition
-from .particle_set import HeldParticles, ParticleSet
-from .particles import DUMMY, INTERIOR, WALL, Particles, id_slice
+from .. import kernels
+from ..boundary import Links, mls_coefficients
+from ..errors import CaseError, guarded
+from ..halo import gather_halo
+from ..neighbours import pair_chunks
+from ..partition import Partition, partition
+from ..particle_set import HeldParticles, ParticleSet
+from ..particles import DUMMY, INTERIOR, WALL, Particles, id_slice
 
 #: File kind codes, the same numbers as the pipeline's particle kinds.
 UNKNOWN, DIRICHLET, NEUMANN = INTERIOR, DUMMY, WALL
@@ -213,7 +213,7 @@ def _read_npz(comm, path, wanted):
 def _read_pvtu(comm, path, wanted):
     """The pieces of a ``.pvtu`` shared among the ranks in order, each read whole."""
     import meshio
-    from .output import _NUMPY_TYPES, _piece_size
+    from ..output import _NUMPY_TYPES, _piece_size
     rank, size = comm.Get_rank(), comm.Get_size()
 
     def read():
@@ -586,7 +586,7 @@ def _neumann_layer(comm, part, dx):
     within ``MLS_RADIUS * dx`` of them.
     """
     from scipy.spatial import cKDTree
-    from .boundary import MLS_RADIUS
+    from ..boundary import MLS_RADIUS
     p = part.particles
     walls = np.concatenate(comm.allgather(p.x[p.kind == NEUMANN]))
     rows = np.flatnonzero(p.kind == INTERIOR)
