@@ -1,0 +1,214 @@
+"""Building a scene's particle set: the :class:`~sphpoisson.particle_set.ParticleSet` of
+:func:`sphpoisson.pipeline.build_particles`, for a scene.
+
+The scene is partitioned like any other particle set, its volumes estimated where the file has
+none, its halo gathered, and its boundary particles linked to the unknowns
+(:func:`given_links`, the rules of :mod:`sphpoisson.scene`).
+"""
+
+from dataclasses import dataclass
+
+import numpy as np
+from mpi4py import MPI
+
+from .. import kernels
+from ..boundary import Links, mls_coefficients
+from ..errors import CaseError
+from ..halo import gather_halo
+from ..neighbours import pair_chunks
+from ..partition import Partition, partition
+from ..particle_set import HeldParticles, ParticleSet
+from ..particles import INTERIOR, Particles
+from .checks import DIRICHLET, NEUMANN, UNKNOWN, field_names, load
+
+
+class PointField:
+    """A point array known at given positions (the owned particles), looked up by position.
+
+    Stands where an expression stands (``at(points)``): the pipeline evaluates the source and
+    the exact solution at owned particles only, whose positions are unique (coincident
+    particles are refused).
+    """
+
+    def __init__(self, x, values, key):
+        from scipy.spatial import cKDTree
+        self.tree, self.values, self.key = cKDTree(x), np.asarray(values, dtype=np.float64), key
+
+    def at(self, points):
+        dist, idx = self.tree.query(np.asarray(points, dtype=np.float64))
+        if len(idx) and np.max(dist) > 0:
+            raise ValueError(f"{self.key}: a field of the scene is only known at its own particles")
+        return self.values[idx]
+
+
+@dataclass(frozen=True)
+class Spacing:
+    """What the pipeline reads of a lattice, for a scene: its dimension and ``dx``."""
+
+    dim: int
+    spacing: float
+
+    @property
+    def dx(self):
+        return np.full(self.dim, self.spacing)
+
+
+class GivenConditions:
+    """The boundary conditions of a scene, as the pipeline asks them of :class:`boundary.Conditions`."""
+
+    def __init__(self, scene):
+        self.parts = ("dirichlet", "neumann")
+        self.neumann = np.array([False, True])
+        self.present = np.array([scene.n_dirichlet > 0, scene.n_neumann > 0])
+        self.periodic = ()
+
+    @property
+    def pure_neumann(self):
+        return not self.present[0]
+
+
+def _bounds(comm, x, dim):
+    lo = np.full(dim, np.inf) if not len(x) else x.min(axis=0)
+    hi = np.full(dim, -np.inf) if not len(x) else x.max(axis=0)
+    comm.Allreduce(MPI.IN_PLACE, lo, op=MPI.MIN)
+    comm.Allreduce(MPI.IN_PLACE, hi, op=MPI.MAX)
+    pad = 1e-9 * max(float(np.max(hi - lo)), 1e-300)
+    return lo - pad, hi + pad
+
+
+def _coincident(comm, scene, owned):
+    """Stop every rank if two particles share a position.  Collective."""
+    from scipy.spatial import cKDTree
+    pairs = cKDTree(owned.x).query_pairs(0.0, output_type="ndarray") if len(owned) > 1 else np.zeros((0, 2), int)
+    ids = owned.gid[pairs]
+    first = tuple(int(v) for v in ids[np.argmin(ids.min(axis=1))]) if len(ids) else None
+    mine = (len(np.unique(ids)), first)
+    found = [m for m in comm.allgather(mine) if m[0]]
+    if found:
+        a, b = sorted(found[0][1])
+        raise CaseError(f"particles.file {scene.path}: points: coincident particles (the same position) at "
+                        f"{sum(m[0] for m in found)} particle(s), e.g. rows {a} and {b}")
+
+
+def _as_rows_partition(part):
+    """``part`` with every owned particle as a row, so that the halo covers every one's support."""
+    p = part.particles
+    everyone = Particles(p.x, p.volume, np.full(len(p), INTERIOR, np.int8), p.gid)
+    return Partition(everyone, part.unknown, part.n_local, part.n_global, part.row0)
+
+
+def _shepard_volumes(comm, part, kernel, h):
+    """``V_i = 1 / sum_j W(r_ij, h)`` of every owned particle, over every particle.  Collective."""
+    ghosts, _ = gather_halo(comm, _as_rows_partition(part), kernel.support * h * (1 + 1e-9))
+    own = part.particles.x
+    all_x = np.concatenate([own, ghosts.x])
+    total = np.zeros(len(own))
+    chunk = 1 << 15
+    for start, i, j, r in pair_chunks(own, all_x, kernel.support * h, chunk=chunk):
+        m = min(chunk, len(own) - start)
+        total[start:start + m] += np.bincount(i, weights=kernel.W(r, h), minlength=m)
+    return 1.0 / total
+
+
+def _mean_spacing(comm, volume, dim):
+    s = comm.allreduce(np.array([np.sum(volume ** (1.0 / dim)), len(volume)], dtype=np.float64))
+    return float(s[0] / s[1])
+
+
+def given_links(comm, scene, part, held, unknown, dx, exact):
+    """Links of every held particle of a scene (its boundary particles' data).  Collective.
+
+    Kind 1: the known value (array, else ``problem.exact``); kind 2: the one-sided Neumann rule
+    of :mod:`sphpoisson.scene`, with the unknowns near every kind 2 particle gathered on every rank
+    in file-id order, so that the links are the same on every rank count.
+    """
+    links = Links.interior(unknown)
+    dirichlet = np.flatnonzero(held.kind == DIRICHLET)
+    if "value" in scene.data:
+        g = scene.fetch(comm, held.gid[dirichlet], "value")
+    else:
+        g = exact.at(held.x[dirichlet]) if not isinstance(exact, PointField) else \
+            scene.fetch(comm, held.gid[dirichlet], "exact")
+    links = links.replaced(dirichlet, Links(np.full(len(dirichlet), -1), np.zeros(len(dirichlet)), g))
+    if not scene.n_neumann:
+        return links
+    neu = np.flatnonzero(held.kind == NEUMANN)
+    normal = scene.fetch(comm, held.gid[neu], "normal")
+    if "flux" in scene.data:
+        q = scene.fetch(comm, held.gid[neu], "flux")
+    else:
+        q = np.einsum("na,na->n", exact.derivatives(held.x[neu])[1], normal)
+    xs, us = _neumann_layer(comm, part, dx)
+    if not len(xs):
+        raise CaseError(f"particles.file {scene.path}: no unknown near the Neumann (kind 2) particles")
+    x = held.x[neu]
+    i1, c1 = mls_coefficients(xs, x - dx * normal, dx)
+    i2, c2 = mls_coefficients(xs, x - 2.0 * dx * normal, dx)
+    ext = Links.padded(np.hstack([us[i1], us[i2]]), np.hstack([4.0 / 3.0 * c1, -1.0 / 3.0 * c2]),
+                       2.0 * dx * q / 3.0)
+    return links.replaced(neu, ext)
+
+
+def _neumann_layer(comm, part, dx):
+    """Unknowns within reach of the MLS probes of any kind 2 particle, on every rank, by file id.
+
+    Collective.  The probes lie ``dx`` and ``2 dx`` inside a particle; the MLS fits use points
+    within ``MLS_RADIUS * dx`` of them.
+    """
+    from scipy.spatial import cKDTree
+    from ..boundary import MLS_RADIUS
+    p = part.particles
+    walls = np.concatenate(comm.allgather(p.x[p.kind == NEUMANN]))
+    rows = np.flatnonzero(p.kind == INTERIOR)
+    near = np.zeros(len(rows), dtype=bool)
+    if len(walls) and len(rows):
+        dist, _ = cKDTree(walls).query(p.x[rows], distance_upper_bound=(2.0 + MLS_RADIUS) * dx * (1 + 1e-9))
+        near = np.isfinite(dist)
+    mine = rows[near]
+    chunks = comm.allgather((p.x[mine], p.gid[mine], part.unknown[mine]))
+    x = np.concatenate([c[0] for c in chunks])
+    gid = np.concatenate([c[1] for c in chunks])
+    unknown = np.concatenate([c[2] for c in chunks])
+    order = np.argsort(gid, kind="stable")
+    return x[order], unknown[order]
+
+
+def build_particles(comm, case, timer, exact=None, rows=None):
+    """Read, validate and partition a scene, gather the halo, link the boundary particles.
+
+    Collective.  Returns the :class:`~sphpoisson.particle_set.ParticleSet` of
+    :func:`sphpoisson.pipeline.build_particles` (``lattice`` a :class:`Spacing`, ``domain`` and
+    ``walls`` None, ``conditions`` a :class:`GivenConditions`) with ``fields``: the problem's
+    entries given as fields, as :class:`PointField` objects at the owned particles, and
+    ``scene``.  ``rows`` are the API's arrays instead of the file.
+    """
+    dim = case["domain"]["dim"]
+    kernel = kernels.get(case["sph"]["kernel"], dim)
+    sph = case["sph"]
+    with timer.stage("particles"):
+        scene = load(comm, case, rows)
+    with timer.stage("partition"):
+        lo, hi = _bounds(comm, scene.particles.x, dim)
+        part = partition(comm, scene.particles, lo, hi)
+        # Before any pair search (which refuses coincident particles).  Particles at one position
+        # have one Morton key, hence one owner: the owned particles alone show every such pair.
+        _coincident(comm, scene, part.particles)
+        if not scene.has_volume:
+            n_total = comm.allreduce(len(part.particles))
+            dx0 = (float(np.prod(np.maximum(hi - lo, 1e-300))) / max(n_total, 1)) ** (1.0 / dim)
+            part.particles.volume[:] = _shepard_volumes(comm, part, kernel, sph["h"] or sph["h_over_dx"] * dx0)
+        dx = _mean_spacing(comm, part.particles.volume[part.particles.kind == UNKNOWN], dim)
+        h = sph["h"] or sph["h_over_dx"] * dx
+    radius = kernel.support * h
+    with timer.stage("halo"):
+        ghosts, ghost_unknown = gather_halo(comm, part, radius * (1 + 1e-9))
+        held = Particles.concat([part.particles, ghosts], dim)
+        unknown = np.concatenate([part.unknown, ghost_unknown])
+    with timer.stage("boundary"):
+        fields = {role: PointField(part.particles.x, scene.fetch(comm, part.particles.gid, role), f"problem.{role}")
+                  for role in field_names(case)}
+        links = given_links(comm, scene, part, held, unknown, dx, fields.get("exact", exact))
+    return ParticleSet(lattice=Spacing(dim, dx), domain=None, walls=None, conditions=GivenConditions(scene),
+                       kernel=kernel, h=h, layers=(0,) * dim, part=part, held=HeldParticles(held, unknown, links),
+                       n_ghosts=len(ghosts), n_images=0, fields=fields, scene=scene)
+

@@ -1,0 +1,198 @@
+"""Checking a scene's arrays: one collective check per property, one message naming the file and the array.
+
+:func:`load` reads (or takes) this rank's rows and returns the validated :class:`Scene`.
+Bad files stop every rank with one :class:`~sphpoisson.errors.CaseError` naming the file and the
+array: a missing array, points of the wrong dimension, positions that are not finite, coincident
+particles, kind values outside 0-2, volumes that are not positive, data that are not finite.
+"""
+
+from dataclasses import dataclass
+
+import numpy as np
+from mpi4py import MPI
+
+from ..errors import CaseError, guarded
+from ..particles import DUMMY, INTERIOR, WALL, Particles
+from .formats import AXES, read_rows
+
+#: File kind codes, the same numbers as the pipeline's particle kinds.
+UNKNOWN, DIRICHLET, NEUMANN = INTERIOR, DUMMY, WALL
+
+
+def _require(comm, rows, what, bad, detail=None):
+    """Stop every rank if ``bad`` (a mask over ``rows``) holds anywhere.  Collective.
+
+    The message: ``particles.file <file>: <what> at <count> particle(s), e.g. row <r><detail>``,
+    the example being the first bad row of the file.
+    """
+    bad = np.asarray(bad, dtype=bool)
+    k = int(np.argmax(bad)) if bad.any() else -1
+    mine = (int(bad.sum()), rows.start + k if k >= 0 else None, detail(k) if k >= 0 and detail else "")
+    found = [m for m in comm.allgather(mine) if m[0]]
+    if found:
+        total = sum(m[0] for m in found)
+        raise CaseError(f"particles.file {rows.label}: {what} at {total} particle(s), e.g. row {found[0][1]}"
+                        f"{found[0][2]}")
+
+
+def _fail(rows, what):
+    raise CaseError(f"particles.file {rows.label}: {what}")
+
+
+def _scalar(rows, name):
+    a = rows.arrays[name]
+    if a.ndim == 2 and a.shape[1] == 1:
+        a = a[:, 0]
+    if a.ndim != 1:
+        _fail(rows, f"array {name!r}: expected one value per particle, got {a.shape[1]} components")
+    return np.asarray(a, dtype=np.float64)
+
+
+def _present(comm, rows, name):
+    """Whether the file has array ``name`` (the same answer on every rank).  Collective."""
+    return bool(comm.allreduce(name in rows.arrays, op=MPI.LOR))
+
+
+def _count(comm, mask):
+    return int(comm.allreduce(int(np.count_nonzero(mask))))
+
+
+def _positions(comm, rows, dim):
+    x = rows.x
+    if x.ndim != 2 or x.shape[1] < dim:
+        got = x.shape[1] if x.ndim == 2 else 1
+        guarded(comm, lambda: _fail(rows, f"points: {got} coordinate(s) per particle, domain.dim = {dim} needs "
+                                          f"{dim}"))
+    _require(comm, rows, "points: not a finite position", ~np.all(np.isfinite(x), axis=1))
+    if x.shape[1] > dim:
+        _require(comm, rows, f"points: wrong dimension: domain.dim = {dim} but coordinate {AXES[dim]} is not 0",
+                 np.any(x[:, dim:] != 0.0, axis=1))
+    return np.ascontiguousarray(x[:, :dim])
+
+
+def _lengths(comm, rows):
+    """Stop every rank if an array has not one entry per point.  Collective."""
+    names = sorted(set().union(*comm.allgather(set(rows.arrays))))
+    for name in names:
+        a = rows.arrays.get(name)
+        short = a is not None and len(a) != len(rows)
+        if comm.allreduce(short, op=MPI.LOR):
+            total = comm.allreduce(len(a) if a is not None else 0)
+            guarded(comm, lambda: _fail(rows, f"array {name!r}: {total} entries for {rows.n_total} points"))
+
+
+def _kinds(comm, rows, name):
+    if not _present(comm, rows, name):
+        return np.zeros(len(rows), np.int8)
+    k = guarded(comm, lambda: _scalar(rows, name))
+    bad = ~np.isin(k, (UNKNOWN, DIRICHLET, NEUMANN))
+    _require(comm, rows, f"array {name!r} (particles.kind): a kind outside 0, 1, 2 (0 unknown, 1 Dirichlet, "
+             f"2 Neumann)", bad, lambda i: f" (kind {k[i]:g})")
+    return k.astype(np.int8)
+
+
+def field_names(case):
+    """``{"source" | "exact": array name}`` of the problem's entries given as fields."""
+    return {k: v["field"] for k, v in case["problem"].items() if isinstance(v, dict)}
+
+
+@dataclass
+class Scene:
+    """This rank's rows of a validated scene: particles (file ids) and the data arrays.
+
+    ``data`` maps the roles ``value``, ``flux``, ``normal``, ``source``, ``exact`` to this rank's
+    rows of their arrays (only the roles the file provides); ``starts`` the first row of every
+    rank, for :meth:`fetch`.
+    """
+
+    path: str
+    particles: Particles
+    data: dict
+    starts: np.ndarray
+    has_volume: bool
+    n_unknowns: int
+    n_dirichlet: int
+    n_neumann: int
+
+    def fetch(self, comm, gid, role):
+        """The ``role`` data of the particles with file ids ``gid`` (any rank's).  Collective."""
+        gid = np.asarray(gid, dtype=np.int64)
+        size = comm.Get_size()
+        owner = np.searchsorted(self.starts, gid, side="right") - 1
+        order = np.argsort(owner, kind="stable")
+        asked = comm.alltoall(np.split(gid[order], np.cumsum(np.bincount(owner, minlength=size))[:-1]))
+        start = self.starts[comm.Get_rank()]
+        replies = comm.alltoall([self.data[role][np.asarray(a, dtype=np.int64) - start] for a in asked])
+        tail = self.data[role].shape[1:]
+        out = np.empty((len(gid),) + tail)
+        out[order] = np.concatenate(replies) if replies else np.empty((0,) + tail)
+        return out
+
+
+def load(comm, case, rows=None):
+    """Read (or take ``rows``, the API's arrays) and validate a scene.  Collective.
+
+    Raises :class:`CaseError` on every rank, naming the file and the array, for a bad file.
+    """
+    p, dim = case["particles"], case["domain"]["dim"]
+    names = {"volume": p["volume"], "kind": p["kind"], "value": p["value"], "flux": p["flux"],
+             "normal": p["normal"]}
+    fields = field_names(case)
+    if rows is None:
+        rows = read_rows(comm, p["file"], set(names.values()) | set(fields.values()))
+    _lengths(comm, rows)
+    x = _positions(comm, rows, dim)
+    kind = _kinds(comm, rows, names["kind"])
+    n_kind = [_count(comm, kind == k) for k in (UNKNOWN, DIRICHLET, NEUMANN)]
+    if not n_kind[0]:
+        guarded(comm, lambda: _fail(rows, f"no unknowns: no particle of kind 0 (array {names['kind']!r})"))
+    if not n_kind[1]:
+        guarded(comm, lambda: _fail(rows, f"no Dirichlet particle (kind 1, array {names['kind']!r}): the "
+                                          "solution would be defined up to a constant only (pure Neumann "
+                                          "scenes are not supported)"))
+    has_volume = _present(comm, rows, names["volume"])
+    volume = np.full(len(rows), np.nan)
+    if has_volume:
+        volume = guarded(comm, lambda: _scalar(rows, names["volume"]))
+        _require(comm, rows, f"array {names['volume']!r} (particles.volume): not a positive finite volume",
+                 ~(np.isfinite(volume) & (volume > 0)))
+    data = {}
+    needs = {"value": (DIRICHLET, "the Dirichlet value of kind 1 particles", "problem.exact"),
+             "flux": (NEUMANN, "the normal derivative at kind 2 particles", "problem.exact (an expression)"),
+             "normal": (NEUMANN, "the outward normal at kind 2 particles", None)}
+    for role, (k, what, fallback) in needs.items():
+        name = names[role]
+        if not n_kind[k]:
+            continue
+        if not _present(comm, rows, name):
+            exact = case["problem"]["exact"]
+            if fallback and (isinstance(exact, str) or (role == "value" and exact)):
+                continue                          # taken from problem.exact
+            guarded(comm, lambda: _fail(rows, f"no array {name!r} (particles.{role}: {what})"
+                                              + (f" and no {fallback} to take it from" if fallback else "")))
+        if role == "normal":
+            a = rows.arrays[name]
+            if a.ndim != 2 or a.shape[1] < dim:
+                guarded(comm, lambda: _fail(rows, f"array {name!r} (particles.normal): wrong dimension: needs "
+                                                  f"{dim} components per particle, got "
+                                                  f"{a.shape[1] if a.ndim == 2 else 1}"))
+            a = np.asarray(a[:, :dim], dtype=np.float64)
+            length = np.linalg.norm(a, axis=1)
+            _require(comm, rows, f"array {name!r} (particles.normal): not a finite non-zero normal",
+                     (kind == k) & ~(np.isfinite(length) & (length > 0)))
+            data[role] = np.where((kind == k)[:, None], a / np.where(length > 0, length, 1.0)[:, None], 0.0)
+        else:
+            a = guarded(comm, lambda: _scalar(rows, name))
+            _require(comm, rows, f"array {name!r} (particles.{role}): not a finite number",
+                     (kind == k) & ~np.isfinite(a))
+            data[role] = a
+    for role, name in fields.items():
+        if not _present(comm, rows, name):
+            guarded(comm, lambda: _fail(rows, f"no array {name!r} (problem.{role} = {{field = {name!r}}})"))
+        a = guarded(comm, lambda: _scalar(rows, name))
+        where = kind == UNKNOWN if role == "source" else np.ones(len(a), bool)
+        _require(comm, rows, f"array {name!r} (problem.{role}): not a finite number", where & ~np.isfinite(a))
+        data[role] = a
+    gid = rows.start + np.arange(len(rows), dtype=np.int64)
+    starts = np.array(comm.allgather(rows.start), dtype=np.int64)
+    return Scene(rows.label, Particles(x, volume, kind, gid), data, starts, has_volume, *n_kind)
