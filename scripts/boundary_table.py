@@ -98,7 +98,7 @@ place.  It declares what the pipeline asks of it; whatever it leaves out takes t
 
 | declared | default | what it decides |
 |---|---|---|
-| `name`, `doc` | (required) | the value of `boundary.method` (`case.py` validates against `boundary.names()`) and its line in `sphpoisson info` |
+| `name`, `doc` | (required) | the value of `boundary.method` (`case/boundary_keys.py` validates against `boundary.names()`) and its line in `sphpoisson info` |
 | `layers(case, lattice, support_radius)` | no layers | lattice cells per axis padding the partition box |
 | `count(case, domain, lattice, layers)` | 0 | the size of the id range the static particles are drawn from, split between the ranks |
 | `static_particles(case, domain, lattice, layers, support_radius, start, stop)` | none | the boundary particles with ids in `[start, stop)`, generated with the interior and partitioned with it |
