@@ -19,6 +19,9 @@ so a new kernel or form is still one registry entry and both engines use it.
   counts give each row its exact length, so nothing waits in a pending list and nothing is
   concatenated at the end); :func:`finish_rows` puts the diagonals in and sorts each row.
 * :func:`add_moments` - the kernel moments of the consistency diagnostics, both ends of a pair.
+* :func:`fm_moments`, :func:`fm_rows`, :func:`fm_weights` - the Fatehi-Manzari form
+  (:mod:`sphpoisson.laplacians.fatehi_manzari`, whose numpy passes they are tested against): its
+  moments summed into both rows of a pair, each row's small solves, then both rows' weights.
 
 The C loops take particle indices as int32 (offsets as int64): a rank holds fewer than 2**31
 particles.  Why not numba: it was tried first and measured on the 2-core machine; importing
@@ -161,3 +164,67 @@ def row_stats(indptr, indices, data, row0, n_local):
     worst = _pairloops.row_stats(indptr, np.ascontiguousarray(indices, dtype=_INDEX),
                                  np.ascontiguousarray(data, dtype=np.float64), row0, n_local, dnnz)
     return dnnz, worst
+
+
+def _monomial_table(monomials, degree):
+    return np.ascontiguousarray(np.array(monomials, dtype=np.int32).reshape(-1, degree))
+
+
+def fm_moments(a, b, r, dw, x, vol, v0, g_lo, g_hi, odd, even, total):
+    """The Fatehi-Manzari moments of the rows ``[g_lo, g_hi)`` over the pairs ``(a, b)``.
+
+    ``total[row]`` holds ``S`` then ``U`` (one component per monomial of ``odd``, degree 3) then
+    ``R`` (``even``, degree 4) of :class:`sphpoisson.laplacians.fatehi_manzari.Moments`: with
+    ``e`` the direction from ``b`` to ``a``, row ``a`` adds ``V_b dW`` times ``e^3``, ``r^2 e^3``
+    and ``r e^4``, row ``b`` the same with ``V_a`` and ``-e``.  ``v0 > 0``: every volume is ``v0``.
+    """
+    x = np.ascontiguousarray(x, dtype=np.float64)
+    _pairloops.fm_moments(a, b, r, np.ascontiguousarray(dw, dtype=np.float64), x, x.shape[1],
+                          np.ascontiguousarray(vol, dtype=np.float64), v0, g_lo, g_hi,
+                          _monomial_table(odd, 3), _monomial_table(even, 4), total)
+
+
+def _component_table(monomials, d):
+    """``table[(a d + b) d + ...]``: the index in ``monomials`` (sorted axis tuples) of the
+    monomial with axes ``a, b, ...`` in any order."""
+    degree = len(monomials[0])
+    where = {mono: k for k, mono in enumerate(monomials)}
+    table = np.empty(d ** degree, dtype=np.int32)
+    for flat in range(d ** degree):
+        axes = np.unravel_index(flat, (d,) * degree)
+        table[flat] = where[tuple(sorted(int(x) for x in axes))]
+    return table
+
+
+def fm_rows(total, d, odd, even, singular_condition, cancelled, coef):
+    """The row tensors of the Fatehi-Manzari form from the moments of :func:`fm_moments`.
+
+    Row ``k`` of ``coef`` (a C-contiguous (m, width) block) receives the coefficients of the
+    quadratic ``e . B e`` (one per pair of axes, off-diagonal ones doubled) then ``c``, as
+    :func:`sphpoisson.laplacians.fatehi_manzari.row_tensors` computes them (its tests and
+    thresholds: ``singular_condition``, ``cancelled``).  Returns the rows that fall back to MCG
+    (their coefficients zero).
+    """
+    if not coef.flags.c_contiguous:
+        raise ValueError("fm_rows: coef must be C-contiguous")
+    bad = np.zeros(len(total), dtype=np.uint8)
+    _pairloops.fm_rows(np.ascontiguousarray(total, dtype=np.float64), d, _component_table(odd, d),
+                       _component_table(even, d), float(singular_condition), float(cancelled), coef,
+                       coef.shape[1], bad)
+    return bad.view(bool)
+
+
+def fm_weights(a, b, r, dw, x, vol, v0, coef, quad):
+    """``(V_a w_ab, V_b w_ba)`` of the Fatehi-Manzari form for the pairs ``(a, b)``.
+
+    ``coef[k]`` holds particle ``k``'s coefficients of the quadratic ``e . B e`` (one per pair of
+    axes in ``quad``) followed by its vector ``c`` (zero off the rows):
+    ``V_a w_ab = -V_a V_b dW [2 (e . B_a e) / r + c_a . e]`` and
+    ``V_b w_ba = -V_a V_b dW [2 (e . B_b e) / r - c_b . e]``, ``e`` from ``b`` to ``a``.
+    """
+    x = np.ascontiguousarray(x, dtype=np.float64)
+    s = np.empty(len(r))
+    t = np.empty(len(r))
+    _pairloops.fm_weights(a, b, r, np.ascontiguousarray(dw, dtype=np.float64), x, x.shape[1],
+                          np.ascontiguousarray(vol, dtype=np.float64), v0, coef, _monomial_table(quad, 2), s, t)
+    return s, t

@@ -162,3 +162,34 @@ def test_a_particle_with_two_neighbours_falls_back():
     t = fatehi_manzari.fm_tensors(held, np.arange(3), kernels.get("cubic_spline", 2), h)
     assert t.fallback.all()
     assert all(np.all(q == 0.0) for q in t.q + t.c)
+
+
+@pytest.mark.parametrize("d", [1, 2, 3])
+def test_the_compiled_row_tensors_are_the_numpy_ones(d):
+    """``compiled.fm_rows`` (the compiled engine's small solves) against ``row_tensors`` on the
+    moments of random neighbourhoods of 1 to 40 neighbours: the same fallback rows (too few
+    neighbours, cancelled systems) and the same coefficients to round-off."""
+    from sphpoisson import compiled
+    from sphpoisson.batched import SINGULAR_CONDITION
+    from sphpoisson.laplacians import fatehi_manzari as fm
+    rng = np.random.default_rng(d)
+    m = 400
+    counts = rng.integers(1, 41, size=m)
+    rows = np.repeat(np.arange(m), counts)
+    e = rng.standard_normal((len(rows), d))
+    e /= np.linalg.norm(e, axis=1, keepdims=True)
+    r = rng.uniform(0.1, 1.0, size=len(rows))
+    kv = -rng.uniform(0.5, 2.0, size=len(rows))          # V_j dW (dW <= 0)
+    moments = fm.Moments(m, d)
+    moments.add(0, m, rows, kv, r, list(e.T))
+    reference = fm.row_tensors(moments)
+    total = np.ascontiguousarray(np.concatenate([moments.S, moments.U, moments.R]).T)
+    n_quad = len(fm._monomials(d, 2))
+    coef = np.full((m, n_quad + d), np.nan)
+    bad = compiled.fm_rows(total, d, fm._monomials(d, 3), fm._monomials(d, 4), SINGULAR_CONDITION,
+                           fm.CANCELLED, coef)
+    assert np.array_equal(bad, reference.fallback)
+    assert 0 < bad.sum() < m                              # both kinds of row are there
+    want = np.column_stack(reference.q + reference.c)
+    scale = np.abs(want).max(axis=1, keepdims=True) + 1e-300
+    assert np.all(np.abs(coef - want) <= 1e-9 * scale)

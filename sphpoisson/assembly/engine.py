@@ -58,6 +58,7 @@ def assemble_rows(held, unknown, boundary_value, rows, row0, n_global, kernel, h
     symmetric = form.symmetric
     m = len(rows)
     num = number_held(held, unknown, boundary_value, rows, row0, n_global)
+    num.engine = engine
     if engine == "compiled":
         return _assemble_compiled(num, held, rows, kernel, h, source, chunk, form, moments)
     if engine != "numpy":

@@ -17,7 +17,8 @@ class Numbering:
     Interior particles come first, by global unknown number, then the boundary ones; the rows
     are the block ``[g_lo, g_hi)``.  ``x``/``vol`` are in this order, ``column[a]`` is the global
     column of interior index ``a``, ``bvalue[a - n_int]`` the value of boundary index ``a``,
-    ``order[a]`` the held index of ``a``.
+    ``order[a]`` the held index of ``a``; ``engine`` is the assembly's (:data:`ENGINES
+    <sphpoisson.assembly.ENGINES>`), for a form that has compiled passes of its own.
     """
 
     x: np.ndarray
@@ -28,6 +29,7 @@ class Numbering:
     n_int: int
     g_lo: int
     g_hi: int
+    engine: str = "numpy"
 
     @property
     def uniform(self):

@@ -33,6 +33,7 @@ from itertools import combinations_with_replacement
 
 import numpy as np
 
+from .. import compiled
 from ..assembly import pair_sides
 from ..batched import SINGULAR_CONDITION, singular  # noqa: F401
 from ..neighbours import DEFAULT_CHUNK
@@ -155,7 +156,8 @@ def _det_inv(A):
     """Determinant and inverse of a batch of small matrices given as a k x k list of (m,) arrays.
 
     Closed form (cofactors) up to 3x3, numpy beyond; singular rows give inf/nan (the caller
-    tests them with :func:`sphpoisson.batched.singular`).
+    tests them with :func:`sphpoisson.batched.singular`; beyond 3x3 the rows that test fails are
+    not inverted).
     """
     k = len(A)
     if k == 1:
@@ -175,7 +177,9 @@ def _det_inv(A):
     stack = np.stack([np.stack(row, axis=-1) for row in A], axis=-2)      # (m, k, k)
     det = np.linalg.det(stack)
     inv = np.full_like(stack, np.nan)
-    ok = np.isfinite(det) & (det != 0.0)
+    # Only the rows the singularity test passes: a determinant of round-off (a rank-deficient
+    # neighbourhood) is not zero, but LAPACK's inverse of its matrix stops on an exact zero pivot.
+    ok = np.isfinite(det) & (det != 0.0) & ~singular(det, np.linalg.norm(stack.reshape(len(stack), -1), axis=1), k)
     inv[ok] = np.linalg.inv(stack[ok])
     return det, [[inv[:, a, b] for b in range(k)] for a in range(k)]
 
@@ -263,7 +267,9 @@ class FatehiManzariForm:
     :meth:`prepare` makes the first pass over the unordered pairs (the moments of both rows of a
     pair, as in the module notes), keeps the pairs and replays them to the assembly, so the pairs
     are searched once; :meth:`weights` gives ``V_a w_ab`` and ``V_b w_ba`` from the tensors of
-    rows ``a`` and ``b``.  Rows whose systems are singular take the MCG weights.
+    rows ``a`` and ``b``.  Rows whose systems are singular take the MCG weights.  Under the
+    compiled engine both passes run in :func:`sphpoisson.compiled.fm_moments` and
+    :func:`~sphpoisson.compiled.fm_weights`; the numpy passes are their reference.
     :meth:`coupling_weights` gives the weights of linked boundary particles
     (:func:`sphpoisson.boundary.rows.add_couplings`).
     """
@@ -279,8 +285,61 @@ class FatehiManzariForm:
     def prepare(self, num, pairs, chunk):
         d = num.x.shape[1]
         g_lo, g_hi = num.g_lo, num.g_hi
-        self.cols = [np.ascontiguousarray(num.x[:, k]) for k in range(d)]
         self.g_lo = g_lo
+        self.compiled = num.engine == "compiled"
+        uniform = num.uniform
+        self.v0 = float(num.vol[0]) if uniform else None
+        # The coefficients by numbered index (zero off the rows), so pairs index them directly:
+        # one row of q then c per particle for the compiled passes, a column per component for numpy.
+        n_held = len(num.x)
+        n_quad = len(_monomials(d, 2))
+        if self.compiled:
+            kept, total = self._compiled_moments(num, pairs)
+            self.coef = np.zeros((n_held, n_quad + d))
+            fallback = compiled.fm_rows(total, d, _monomials(d, 3), _monomials(d, 4), SINGULAR_CONDITION,
+                                        CANCELLED, self.coef[g_lo:g_hi])
+            del total
+            self.q = [self.coef[:, col] for col in range(n_quad)]
+            self.c = [self.coef[:, n_quad + o] for o in range(d)]
+        else:
+            self.cols = [np.ascontiguousarray(num.x[:, k]) for k in range(d)]
+            kept, moments = self._moments(num, pairs, chunk)
+            t = row_tensors(moments)
+            del moments
+            fallback = t.fallback
+
+            def padded(x):
+                out = np.zeros(n_held, dtype=x.dtype)
+                out[g_lo:g_hi] = x
+                return out
+
+            self.q = [padded(x) for x in t.q]
+            self.c = [padded(x) for x in t.c]
+        self.fallback_rows = fallback
+        if fallback.any():
+            self.fallback = np.zeros(n_held, dtype=bool)
+            self.fallback[g_lo:g_hi] = fallback
+        else:
+            self.fallback = None
+        return kept
+
+    def _compiled_moments(self, num, pairs):
+        """The first pass in C: every chunk kept for the replay, its moments summed into both
+        rows of each pair (row by row: ``S``, ``U``, ``R`` of :class:`Moments`)."""
+        d, m = num.x.shape[1], num.g_hi - num.g_lo
+        odd, even = _monomials(d, 3), _monomials(d, 4)
+        total = np.zeros((m, 2 * len(odd) + len(even)))
+        kept = []
+        for start, a, b, r, n_in in pairs:
+            kept.append((start, a, b, r, n_in))
+            compiled.fm_moments(a, b, r, self.kernel.dW(r, self.h), num.x, num.vol, self.v0 or 0.0, num.g_lo,
+                                num.g_hi, odd, even, total)
+        return kept, total
+
+    def _moments(self, num, pairs, chunk):
+        """The first pass in numpy (the reference of :meth:`_compiled_moments`)."""
+        d = num.x.shape[1]
+        g_lo, g_hi = num.g_lo, num.g_hi
         moments = Moments(g_hi - g_lo, d)
         uniform = num.uniform
         kept, later = [], []
@@ -300,26 +359,18 @@ class FatehiManzariForm:
             del later
             moments.add(0, g_hi - g_lo, ib, num.vol[a] * self.kernel.dW(r, self.h), r,
                         [(col[ib + g_lo] - col[a]) / r for col in self.cols])
-        t = row_tensors(moments)
-        self.fallback_rows = t.fallback
-        # The coefficients by numbered index (zero off the rows), so pairs index them directly.
-        n_held = len(num.x)
-
-        def padded(x):
-            out = np.zeros(n_held, dtype=x.dtype)
-            out[g_lo:g_hi] = x
-            return out
-
-        self.q = [padded(x) for x in t.q]
-        self.c = [padded(x) for x in t.c]
-        self.fallback = padded(t.fallback) if t.fallback.any() else None
-        self.v0 = float(num.vol[0]) if uniform else None
-        return kept
+        return kept, moments
 
     def weights(self, num, a, b, r, dW=None):
-        d = len(self.cols)
         if dW is None:
             dW = self.kernel.dW(r, self.h)
+        if self.compiled:
+            qa, qb = compiled.fm_weights(a, b, r, dW, num.x, num.vol, self.v0 or 0.0, self.coef,
+                                         _monomials(num.x.shape[1], 2))
+            if self.fallback is not None:
+                mcg_fallback(self, num, self.fallback, a, b, r, qa, qb)
+            return qa, qb
+        d = len(self.cols)
         e = self._directions(num, a, b, r)
         qa, qb = np.zeros(len(r)), np.zeros(len(r))
         for col, (o, p) in enumerate(_monomials(d, 2)):
