@@ -70,13 +70,12 @@ def _shape(key, v, case):
 
 
 def boundary_parts(shape, dim, file=None):
-    """Names of the boundary parts a condition can be given for (a mesh's: its tags, ``file``)."""
+    """Names of the boundary parts a condition can be given for: the shape's ``part_names``,
+    a mesh's the tags of its ``file``."""
     if shape == "mesh":
         return _surface("domain.file", file, dim).parts
-    if shape != "box":
-        return ("wall",)
-    from ..geometry.shapes import box_parts
-    return box_parts(dim)
+    from ..geometry.shapes import shape_class
+    return tuple(shape_class(shape).part_names(dim))
 
 
 def _surface(key, path, dim):

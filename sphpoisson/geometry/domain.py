@@ -80,7 +80,8 @@ class Domain:
     A shape declares, as class attributes, ``shape`` (its name in
     :data:`~sphpoisson.geometry.shapes.SHAPES`), ``dims`` (the dimensions it exists in: what
     ``domain.shape`` is validated against), ``doc`` (one line) and, if it is read from
-    ``domain.file``, ``reads_file = True``.
+    ``domain.file``, ``reads_file = True``; a shape whose boundary is more than one part,
+    ``wall``, says so in :meth:`part_names` (what ``boundary.conditions`` may name).
 
     Attributes
     ----------
@@ -117,6 +118,12 @@ class Domain:
 
     def __repr__(self):
         return f"<Domain {self.shape} {self.box.tolist()}>"
+
+    @classmethod
+    def part_names(cls, dim):
+        """The names of the shape's boundary parts in ``dim`` dimensions (its ``parts``; what
+        ``boundary.conditions`` may name, checked before a domain is built): one part, ``wall``."""
+        return ("wall",)
 
     @property
     def box(self):

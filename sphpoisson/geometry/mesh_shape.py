@@ -214,6 +214,11 @@ class MeshShape(Domain):
     reads_file = True
     doc = "the region enclosed by the closed surface (3D) or polyline (2D) in domain.file; parts from its tags, else wall"
 
+    @classmethod
+    def part_names(cls, dim):
+        """A mesh's parts are the tags of its file (:func:`~sphpoisson.geometry.mesh_file.read_surface`)."""
+        raise TypeError("the parts of domain.shape = \"mesh\" are the tags of domain.file: read them with read_surface")
+
     def __init__(self, lo, hi, file):
         super().__init__(lo, hi)
         self.surface = read_surface(file, self.dim)

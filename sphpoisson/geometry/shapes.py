@@ -69,10 +69,14 @@ class Box(AxisFacets):
     dims = (1, 2, 3)
     doc = "the box domain.box (1D/2D/3D); parts xmin, xmax, ymin, ymax, zmin, zmax"
 
+    @classmethod
+    def part_names(cls, dim):
+        return box_parts(dim)
+
     def __init__(self, lo, hi):
         super().__init__(lo, hi)
         d = self.dim
-        self.parts = box_parts(d)
+        self.parts = self.part_names(d)
         side = self.hi - self.lo
         self.measure = float(np.prod(side))
         self.boundary_measure = float(sum(2 * np.prod(np.delete(side, a)) for a in range(d)))
@@ -190,7 +194,7 @@ class LShape(AxisFacets):
 
     def __init__(self, lo, hi):
         super().__init__(lo, hi)
-        self.parts = ("wall",)
+        self.parts = self.part_names(self.dim)
         (lx, ly), (hx, hy) = self.lo, self.hi
         self.mid = 0.5 * (self.lo + self.hi)
         xm, ym = self.mid
@@ -291,7 +295,7 @@ class _Round(Domain):
 
     def __init__(self, lo, hi):
         super().__init__(lo, hi)
-        self.parts = ("wall",)
+        self.parts = self.part_names(self.dim)
         self.centre = 0.5 * (self.lo + self.hi)
         self.radius = 0.5 * float(np.min(self.hi - self.lo))
 
