@@ -100,7 +100,7 @@ def main():
     ap.add_argument("--repeat", type=int, default=3, help="repetitions of each timing (best is kept)")
     ap.add_argument("--small-n", type=int, default=120, help="cells per axis of the end-to-end case")
     ap.add_argument("--corrected", action=argparse.BooleanOptionalAction, default=True,
-                    help="also the corrected Laplacian at eta = 0.4999 (issue 5; default on)")
+                    help="also the corrected Laplacian at eta = 0.4999 (default on)")
     ap.add_argument("--three-d", type=int, default=100, metavar="N",
                     help="cells per axis of the 3D cube solved as run beside FD (0: skip; default 100)")
     ap.add_argument("--scale", action="store_true", help="time and memory per unknown as N grows (see above)")
@@ -176,7 +176,7 @@ def main():
             _check(f"3D {n3}^3 SPH / FD total as run", s3["timings"]["total"] / f3["timings"]["total"], 2.5)
             _check(f"3D {n3}^3 SPH peak memory per unknown as run [B]", s3["memory"]["bytes_per_unknown"], 1536)
         if args.corrected:
-            # Issue 5: the Fatehi-Manzari Laplacian on the most disordered perturbed set, same size,
+            # The Fatehi-Manzari Laplacian on the most disordered perturbed set, same size,
             # and every other solvable form on the same set for comparison (one run each).
             disorder = ('particles.distribution="perturbed"', "particles.eta=0.4999")
             fm = min((run(args.ranks, os.path.join(tmp, "fm"), *common, *bare, 'sph.laplacian="fatehi_manzari"',

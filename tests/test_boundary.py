@@ -1,4 +1,4 @@
-"""Boundary treatments and conditions against manufactured solutions (issue 4).
+"""Boundary treatments and conditions against manufactured solutions.
 
 Theory (sph-corrections-bc-poisson.md §4, §6): with the support covered by boundary particles
 that carry exact data (dummy) or an exact mirror (ghost2 on planar walls), the MEA solution

@@ -1,4 +1,4 @@
-"""Corrected Laplacians (issue 5): exactness theory guarantees, and second-order Poisson solutions
+"""Corrected Laplacians: exactness theory guarantees, and second-order Poisson solutions
 on disordered and random particles where MCG and MEA stall.
 
 Theory (sph-math.md §2.6, sph-corrections-bc-poisson.md §3.6, §6.2): the Fatehi-Manzari operator

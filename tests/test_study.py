@@ -1,4 +1,4 @@
-"""Studies (issue 6): resumable sweeps, recorded failures, reports whose orders match the solver
+"""Studies: resumable sweeps, recorded failures, reports whose orders match the solver
 tests, plots read back as images.
 
 The command-line tests start ``mpirun -n 2 sphpoisson study`` themselves (serial pytest only);

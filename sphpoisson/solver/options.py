@@ -28,7 +28,7 @@ BOOMERAMG_DEFAULTS = (
 )
 # For the GMRES solves of the corrected Laplacians (``fatehi_manzari`` and the others; the other
 # matrices that are not SPD keep hypre's defaults: the indefinite second-derivative form, for
-# one, stops converging in 10,000 iterations with these).  Measured on the issue-5 benchmark
+# one, stops converging in 10,000 iterations with these).  Measured with `scripts/bench`
 # (Fatehi-Manzari, eta = 0.4999, 1024^2, 2 ranks; KSP setup + solve, GMRES iterations):
 # hypre's defaults 4.84 s (11), HMIS + ext+i (P_max 4) + the hybrid Gauss-Seidel above 2.30 s
 # (9), plus one level of aggressive coarsening 1.91 s (16), PMIS with two paths 1.81 s (15):
