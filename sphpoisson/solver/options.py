@@ -41,6 +41,11 @@ BOOMERAMG_DEFAULTS = (
 # 1024^2 2.51 s -> 1.62 s, eta = 0.3215 512^2 0.59 -> 0.47 s, chaotic h = 2 dx 512^2 1.14 ->
 # 0.94 s; on the lattice it loses (0.96 s -> 1.45 s), so the lattice keeps BOOMERAMG_DEFAULTS.
 # The smoother stays the symmetric forward/backward pair, so the V-cycle suits CG.
+# Rechecked on today's Fatehi-Manzari matrix (1024^2, eta = 0.4999, 2 ranks, one quiet sitting;
+# KSP setup + solve): this table 0.74 + 2.53 s (21 iterations); without aggressive coarsening
+# 1.56 + 1.77 s (12), the same total, and likewise for MCG's CG; HMIS, strong threshold 0.3-0.5,
+# truncation 0.3, forward-only or l1 smoothers, V(0,1) cycles and AIR restriction all cost
+# more; P_max 3, 6 or 8 took 36-44 iterations.
 BOOMERAMG_PMIS_DEFAULTS = (
     BOOMERAMG_DEFAULTS[0],
     BOOMERAMG_DEFAULTS[1],
