@@ -15,7 +15,7 @@ cycle (``tests/test_layers.py`` checks both; the plan is docs/layout-plan.md):
 4. engine: assembly solver
 5. forms: laplacians operators
 6. boundary: boundary fd
-7. case: case schema output outdir render compare scene
+7. case: case schema output writers outdir render compare scene
 8. pipeline: pipeline
 9. drivers: api studies
 10. cli: cli __main__

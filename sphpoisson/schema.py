@@ -12,6 +12,8 @@ the schema is for editors, other tools and the reference.  The summary's schema 
 import json
 import os
 
+from .writers import WRITERS
+
 DRAFT = "https://json-schema.org/draft/2020-12/schema"
 
 # What each case key means (the case-key reference and the schema's descriptions).
@@ -79,7 +81,7 @@ KEY_DOCS = {
     "diagnostics.consistency": "consistency residuals C_i^j and disorder measures of the particle set: true, "
                                "false, or a list of the residuals to report",
     "output.dir": "output directory (default: out/<name>; --out overrides it)",
-    "output.vtu": "write the particle fields (solution.pvd/.pvtu/pieces); false writes summary.json and run.log only",
+    **{f"output.{name}": writer.doc for name, writer in WRITERS.items()},
     "output.compression": "compression of the VTU pieces' binary arrays (ParaView reads all three): none "
                           "(fastest: 6x faster to write than zlib, 4x the size, docs/output.md), zlib, lzma "
                           "(smallest, 10x slower than zlib)",

@@ -121,7 +121,7 @@ def run_case(comm, case, out_dir=None, argv=None, t_start=None, progress=None, w
 
 
 def _run(comm, case, out_dir, argv, t_start, progress, write=True, scene_rows=None):
-    from .. import output
+    from .. import output, writers
     from ..console import format_summary, warning_lines
     timer = StageTimer()
     t_start = time.perf_counter() if t_start is None else t_start
@@ -145,15 +145,8 @@ def _run(comm, case, out_dir, argv, t_start, progress, write=True, scene_rows=No
         files = []
         t_out = time.perf_counter()
         progress.stage_started("output")
-        if case["output"]["vtu"]:
-            output.write_pvtu(comm, str(stage_dir), "solution", fields["points"], fields["arrays"],
-                              compression=case["output"]["compression"])
-            files = ["solution.pvtu", "solution.pvd", "solution/"]
-            if {"u", "error"} <= set(fields["arrays"]):
-                if comm.Get_rank() == 0:
-                    output.write_paraview_state(os.path.join(str(stage_dir), "view.py"), final_dir,
-                                                case["domain"]["dim"])
-                files.append("view.py")
+        for writer in writers.enabled(case):
+            files += writer.write(comm, stage_dir, final_dir, case, fields["points"], fields["arrays"])
         # "output" in the summary: the field files (the summary itself is written after).
         timer.seconds["output"] = time.perf_counter() - t_out
         progress.stage_done("output", timer.seconds["output"])
