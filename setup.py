@@ -1,10 +1,14 @@
-"""The one compiled part of sphpoisson: the assembly's pair loops (sphpoisson/_pairloops.c).
+"""The compiled parts of sphpoisson: the assembly's pair loops (sphpoisson/_pairloops.c) and the
+Fatehi-Manzari form's (sphpoisson/_fmloops.c), which share sphpoisson/_buffers.h.
 
 Everything else is declared in pyproject.toml; setuptools needs this file only for the
-extension, which uses Python.h alone (Debian's python3-dev) and no numpy headers.
+extensions, which use Python.h alone (Debian's python3-dev) and no numpy headers.
 """
 
 from setuptools import Extension, setup
 
-setup(ext_modules=[Extension("sphpoisson._pairloops", ["sphpoisson/_pairloops.c"],
-                             extra_compile_args=["-O3", "-std=c99", "-Wall", "-Wno-unused-parameter"])])
+_FLAGS = ["-O3", "-std=c99", "-Wall", "-Wno-unused-parameter"]
+
+setup(ext_modules=[Extension(f"sphpoisson.{name}", [f"sphpoisson/{name}.c"], depends=["sphpoisson/_buffers.h"],
+                             extra_compile_args=_FLAGS)
+                   for name in ("_pairloops", "_fmloops")])

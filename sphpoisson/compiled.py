@@ -3,10 +3,12 @@
 The numpy assembly (:func:`sphpoisson.assembly.assemble_rows` with ``engine="numpy"``) spends
 most of its time on bookkeeping, not arithmetic: candidate pairs from k-d trees, index lists,
 counting sorts, ``np.add.at``.  This module replaces exactly that bookkeeping with loops in C
-(``sphpoisson/_pairloops.c``, built by pip with the package), and nothing else: the kernels
+(``sphpoisson/_pairloops.c``, built by pip with the package).  The kernels
 (:mod:`sphpoisson.kernels`) and the Laplacian forms (:mod:`sphpoisson.laplacians`) stay numpy
-functions evaluated on the pair arrays of each chunk,
-so a new kernel or form is still one registry entry and both engines use it.
+functions evaluated on the pair arrays of each chunk, so a new kernel or form is still one
+registry entry and both engines use it; the one exception is the Fatehi-Manzari form, whose
+moment sums, small solves and weights were most of its assembly in numpy and have loops of their
+own (``sphpoisson/_fmloops.c``), its numpy passes staying their reference.
 
 * :class:`CellPairs` - a cell list over the held particles (cells at least one support radius
   wide, points listed cell by cell by increasing index).  :meth:`CellPairs.count` counts every
@@ -32,7 +34,7 @@ the small default case.
 
 import numpy as np
 
-from . import _pairloops
+from . import _fmloops, _pairloops
 
 # Cells per held particle at most: a sparse or elongated set gets wider cells (any width above
 # the radius finds the same pairs), so the cell arrays stay O(n).
@@ -179,7 +181,7 @@ def fm_moments(a, b, r, dw, x, vol, v0, g_lo, g_hi, odd, even, total):
     and ``r e^4``, row ``b`` the same with ``V_a`` and ``-e``.  ``v0 > 0``: every volume is ``v0``.
     """
     x = np.ascontiguousarray(x, dtype=np.float64)
-    _pairloops.fm_moments(a, b, r, np.ascontiguousarray(dw, dtype=np.float64), x, x.shape[1],
+    _fmloops.fm_moments(a, b, r, np.ascontiguousarray(dw, dtype=np.float64), x, x.shape[1],
                           np.ascontiguousarray(vol, dtype=np.float64), v0, g_lo, g_hi,
                           _monomial_table(odd, 3), _monomial_table(even, 4), total)
 
@@ -208,7 +210,7 @@ def fm_rows(total, d, odd, even, singular_condition, cancelled, coef):
     if not coef.flags.c_contiguous:
         raise ValueError("fm_rows: coef must be C-contiguous")
     bad = np.zeros(len(total), dtype=np.uint8)
-    _pairloops.fm_rows(np.ascontiguousarray(total, dtype=np.float64), d, _component_table(odd, d),
+    _fmloops.fm_rows(np.ascontiguousarray(total, dtype=np.float64), d, _component_table(odd, d),
                        _component_table(even, d), float(singular_condition), float(cancelled), coef,
                        coef.shape[1], bad)
     return bad.view(bool)
@@ -225,6 +227,6 @@ def fm_weights(a, b, r, dw, x, vol, v0, coef, quad):
     x = np.ascontiguousarray(x, dtype=np.float64)
     s = np.empty(len(r))
     t = np.empty(len(r))
-    _pairloops.fm_weights(a, b, r, np.ascontiguousarray(dw, dtype=np.float64), x, x.shape[1],
+    _fmloops.fm_weights(a, b, r, np.ascontiguousarray(dw, dtype=np.float64), x, x.shape[1],
                           np.ascontiguousarray(vol, dtype=np.float64), v0, coef, _monomial_table(quad, 2), s, t)
     return s, t
