@@ -35,7 +35,7 @@ import numpy as np
 
 from .. import compiled
 from ..assembly import pair_sides
-from ..batched import SINGULAR_CONDITION, singular  # noqa: F401
+from ..batched import SINGULAR_CONDITION, singular
 from ..neighbours import DEFAULT_CHUNK
 from .pairwise import mcg
 from .registry import register
@@ -268,7 +268,8 @@ class FatehiManzariForm:
     pair, as in the module notes), keeps the pairs and replays them to the assembly, so the pairs
     are searched once; :meth:`weights` gives ``V_a w_ab`` and ``V_b w_ba`` from the tensors of
     rows ``a`` and ``b``.  Rows whose systems are singular take the MCG weights.  Under the
-    compiled engine both passes run in :func:`sphpoisson.compiled.fm_moments` and
+    compiled engine the moments, the row solves and the weights run in
+    :func:`sphpoisson.compiled.fm_moments`, :func:`~sphpoisson.compiled.fm_rows` and
     :func:`~sphpoisson.compiled.fm_weights`; the numpy passes are their reference.
     :meth:`coupling_weights` gives the weights of linked boundary particles
     (:func:`sphpoisson.boundary.rows.add_couplings`).
