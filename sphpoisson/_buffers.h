@@ -44,6 +44,23 @@ static void release(Buf *bufs, int n)
             PyBuffer_Release(&bufs[k].view);
 }
 
+/* The buffers of the n arguments o[k] (get_buffer, any length), writable where bit k of
+ * `writable` is set; on a failure those taken are released and -1 returned. */
+static int get_buffers(PyObject **o, Buf *b, int n, const char **names, const Py_ssize_t *sizes,
+                       unsigned writable)
+{
+    memset(b, 0, sizeof(Buf) * n);
+    for (int k = 0; k < n; k++)
+        if (get_buffer(o[k], &b[k], sizes[k], -1, (writable >> k) & 1u, names[k]) < 0) {
+            release(b, n);
+            return -1;
+        }
+    return 0;
+}
+
+/* The bits of the arguments k .. n - 1 (the outputs, which come last). */
+#define FROM_ARG(k, n) ((1u << (n)) - (1u << (k)))
+
 #define DATA(b, type) ((type *)(b).view.buf)
 #define COUNT(b) ((b).view.len / (b).view.itemsize)
 

@@ -27,14 +27,10 @@ static PyObject *fm_moments(PyObject *self, PyObject *args)
                           &g_lo, &g_hi, &o[6], &o[7], &o[8]))
         return NULL;
     Buf b[9];
-    memset(b, 0, sizeof b);
     const char *names[9] = {"a", "b", "r", "dw", "x", "vol", "odd", "even", "total"};
     const Py_ssize_t sizes[9] = {4, 4, 8, 8, 8, 8, 4, 4, 8};
-    for (int k = 0; k < 9; k++)
-        if (get_buffer(o[k], &b[k], sizes[k], -1, k == 8, names[k]) < 0) {
-            release(b, 9);
-            return NULL;
-        }
+    if (get_buffers(o, b, 9, names, sizes, 1u << 8) < 0)
+        return NULL;
     const Py_ssize_t n = COUNT(b[0]), m = g_hi - g_lo;
     const Py_ssize_t n_odd = COUNT(b[6]) / 3, n_even = COUNT(b[7]) / 4, ncomp = 2 * n_odd + n_even;
     if (d < 1 || d > 3 || COUNT(b[1]) != n || COUNT(b[2]) != n || COUNT(b[3]) != n || COUNT(b[8]) < m * ncomp) {
@@ -89,14 +85,10 @@ static PyObject *fm_weights(PyObject *self, PyObject *args)
                           &o[7], &o[8], &o[9]))
         return NULL;
     Buf b[10];
-    memset(b, 0, sizeof b);
     const char *names[10] = {"a", "b", "r", "dw", "x", "vol", "coef", "quad", "s", "t"};
     const Py_ssize_t sizes[10] = {4, 4, 8, 8, 8, 8, 8, 4, 8, 8};
-    for (int k = 0; k < 10; k++)
-        if (get_buffer(o[k], &b[k], sizes[k], -1, k >= 8, names[k]) < 0) {
-            release(b, 10);
-            return NULL;
-        }
+    if (get_buffers(o, b, 10, names, sizes, FROM_ARG(8, 10)) < 0)
+        return NULL;
     const Py_ssize_t n = COUNT(b[0]), n_quad = COUNT(b[7]) / 2, width = n_quad + d;
     if (d < 1 || d > 3 || COUNT(b[1]) != n || COUNT(b[2]) != n || COUNT(b[3]) != n || COUNT(b[8]) < n ||
         COUNT(b[9]) < n) {
@@ -238,14 +230,10 @@ static PyObject *fm_rows(PyObject *self, PyObject *args)
     if (!PyArg_ParseTuple(args, "OnOOddOnO", &o[0], &d, &o[1], &o[2], &limit, &cancelled, &o[3], &width, &o[4]))
         return NULL;
     Buf b[5];
-    memset(b, 0, sizeof b);
     const char *names[5] = {"total", "idx3", "idx4", "coef", "bad"};
     const Py_ssize_t sizes[5] = {8, 4, 4, 8, 1};
-    for (int k = 0; k < 5; k++)
-        if (get_buffer(o[k], &b[k], sizes[k], -1, k >= 3, names[k]) < 0) {
-            release(b, 5);
-            return NULL;
-        }
+    if (get_buffers(o, b, 5, names, sizes, FROM_ARG(3, 5)) < 0)
+        return NULL;
     const int dd = (int)d, np_ = dd * (dd + 1) / 2;
     const Py_ssize_t m = COUNT(b[4]);
     const int32_t *idx3 = DATA(b[1], int32_t), *idx4 = DATA(b[2], int32_t);

@@ -17,15 +17,11 @@ static PyObject *visit(PyObject *self, PyObject *args)
                           &o[8], &o[9], &o[10]))
         return NULL;
     Buf b[11];
-    memset(b, 0, sizeof b);
     const char *names[11] = {"x3", "order", "xs", "cell_start", "lo3", "dims3", "a_out", "b_out",
                              "r_out", "n_int_partners", "n_partners"};
     const Py_ssize_t sizes[11] = {8, 4, 8, 8, 8, 8, 4, 4, 8, 4, 4};
-    for (int k = 0; k < 11; k++)
-        if (get_buffer(o[k], &b[k], sizes[k], -1, k >= 6, names[k]) < 0) {
-            release(b, 11);
-            return NULL;
-        }
+    if (get_buffers(o, b, 11, names, sizes, FROM_ARG(6, 11)) < 0)
+        return NULL;
     const double *x = DATA(b[0], double), *xs = DATA(b[2], double), *lo = DATA(b[4], double);
     const int32_t *order = DATA(b[1], int32_t);
     const int64_t *cell_start = DATA(b[3], int64_t), *dims = DATA(b[5], int64_t);
@@ -126,14 +122,10 @@ static PyObject *cells(PyObject *self, PyObject *args)
     if (!PyArg_ParseTuple(args, "OOdOOOO", &o[0], &o[1], &inv, &o[2], &o[3], &o[4], &o[5]))
         return NULL;
     Buf b[6];
-    memset(b, 0, sizeof b);
     const char *names[6] = {"x3", "lo3", "dims3", "order", "cell_start", "xs"};
     const Py_ssize_t sizes[6] = {8, 8, 8, 4, 8, 8};
-    for (int k = 0; k < 6; k++)
-        if (get_buffer(o[k], &b[k], sizes[k], -1, k >= 3, names[k]) < 0) {
-            release(b, 6);
-            return NULL;
-        }
+    if (get_buffers(o, b, 6, names, sizes, FROM_ARG(3, 6)) < 0)
+        return NULL;
     const Py_ssize_t n = COUNT(b[0]) / 3;
     const double *x = DATA(b[0], double), *lo = DATA(b[1], double);
     const int64_t *dims = DATA(b[2], int64_t);
@@ -190,14 +182,10 @@ static PyObject *scatter(PyObject *self, PyObject *args)
                           &o[5], &o[6], &o[7], &o[8], &o[9], &o[10]))
         return NULL;
     Buf b[11];
-    memset(b, 0, sizeof b);
     const char *names[11] = {"a", "b", "s", "t", "column", "bvalue", "fill", "indices", "data", "diag", "rhs"};
     const Py_ssize_t sizes[11] = {4, 4, 8, 8, 4, 8, 8, 4, 8, 8, 8};
-    for (int k = 0; k < 11; k++)
-        if (get_buffer(o[k], &b[k], sizes[k], -1, k >= 6, names[k]) < 0) {
-            release(b, 11);
-            return NULL;
-        }
+    if (get_buffers(o, b, 11, names, sizes, FROM_ARG(6, 11)) < 0)
+        return NULL;
     const Py_ssize_t n = COUNT(b[0]), m = g_hi - g_lo;
     if (COUNT(b[1]) != n || COUNT(b[2]) != n || COUNT(b[3]) != n || COUNT(b[6]) < m || COUNT(b[9]) < m ||
         COUNT(b[10]) < m || COUNT(b[4]) < n_int) {
@@ -254,14 +242,10 @@ static PyObject *finish(PyObject *self, PyObject *args)
     if (!PyArg_ParseTuple(args, "OOOOO", &o[0], &o[1], &o[2], &o[3], &o[4]))
         return NULL;
     Buf b[5];
-    memset(b, 0, sizeof b);
     const char *names[5] = {"indptr", "indices", "data", "diag", "own_column"};
     const Py_ssize_t sizes[5] = {8, 4, 8, 8, 4};
-    for (int k = 0; k < 5; k++)
-        if (get_buffer(o[k], &b[k], sizes[k], -1, k == 1 || k == 2, names[k]) < 0) {
-            release(b, 5);
-            return NULL;
-        }
+    if (get_buffers(o, b, 5, names, sizes, 1u << 1 | 1u << 2) < 0)
+        return NULL;
     const Py_ssize_t m = COUNT(b[0]) - 1;
     const int64_t *indptr = DATA(b[0], int64_t);
     if (m < 0 || COUNT(b[3]) < m || COUNT(b[4]) < m || COUNT(b[1]) < indptr[m] || COUNT(b[2]) < indptr[m]) {
@@ -306,14 +290,10 @@ static PyObject *moments(PyObject *self, PyObject *args)
                           &g_lo, &g_hi, &o[7], &o[8]))
         return NULL;
     Buf b[9];
-    memset(b, 0, sizeof b);
     const char *names[9] = {"a", "b", "r", "w", "q", "x", "vol", "total", "nearest"};
     const Py_ssize_t sizes[9] = {4, 4, 8, 8, 8, 8, 8, 8, 8};
-    for (int k = 0; k < 9; k++)
-        if (get_buffer(o[k], &b[k], sizes[k], -1, k >= 7, names[k]) < 0) {
-            release(b, 9);
-            return NULL;
-        }
+    if (get_buffers(o, b, 9, names, sizes, FROM_ARG(7, 9)) < 0)
+        return NULL;
     const Py_ssize_t n = COUNT(b[0]), m = g_hi - g_lo, ncomp = 1 + 2 * d + d * (d + 1) / 2;
     if (d < 1 || d > 3 || COUNT(b[1]) != n || COUNT(b[2]) != n || COUNT(b[3]) != n || COUNT(b[4]) != n ||
         COUNT(b[7]) < m * ncomp || COUNT(b[8]) < m) {
@@ -366,14 +346,10 @@ static PyObject *row_stats(PyObject *self, PyObject *args)
     if (!PyArg_ParseTuple(args, "OOOnnO", &o[0], &o[1], &o[2], &row0, &n_local, &o[3]))
         return NULL;
     Buf b[4];
-    memset(b, 0, sizeof b);
     const char *names[4] = {"indptr", "indices", "data", "dnnz"};
     const Py_ssize_t sizes[4] = {8, 4, 8, 4};
-    for (int k = 0; k < 4; k++)
-        if (get_buffer(o[k], &b[k], sizes[k], -1, k == 3, names[k]) < 0) {
-            release(b, 4);
-            return NULL;
-        }
+    if (get_buffers(o, b, 4, names, sizes, 1u << 3) < 0)
+        return NULL;
     const Py_ssize_t m = COUNT(b[0]) - 1;
     const int64_t *indptr = DATA(b[0], int64_t);
     if (m < 0 || COUNT(b[3]) < m || COUNT(b[1]) < indptr[m] || COUNT(b[2]) < indptr[m]) {
