@@ -10,10 +10,9 @@ make it non-symmetric (GMRES).
 A new treatment is a class here, ending with its ``register(...)`` line (docs/boundary.md).
 """
 
-import math
-
 import numpy as np
 
+from ..geometry.domain import extended_count, layers
 from ..particles import DUMMY, INTERIOR, PINNED, WALL, Particles
 from .registry import Treatment, has_neumann, register
 
@@ -140,22 +139,12 @@ register(Ghost12())
 
 
 def dummy_layers(case, lattice, support_radius):
-    """Dummy layers per axis: ``ceil(kappa h / dx_a)`` or ``boundary.layers``; 0 on periodic axes."""
+    """Dummy layers per axis: ``boundary.layers``, or as many as cover the support
+    (:func:`sphpoisson.geometry.domain.layers`); 0 on periodic axes."""
     fixed = case["boundary"]["layers"]
     periodic = case["boundary"]["periodic"]
-    out = []
-    for a, dxa in enumerate(lattice.dx):
-        if ("x", "y", "z")[a] in periodic:
-            out.append(0)
-        else:
-            # A small tolerance: kappa*h/dx is often an integer in exact arithmetic (e.g. 2 * 1.5).
-            out.append(fixed or int(math.ceil(support_radius / dxa - 1e-9)))
-    return tuple(out)
-
-
-def extended_count(lattice, nlayers):
-    """Number of cells of the lattice extended by ``nlayers`` on both sides of each axis."""
-    return int(np.prod([n + 2 * L for n, L in zip(lattice.n, nlayers)], dtype=np.int64))
+    cover = layers(lattice.dx, support_radius)
+    return tuple(0 if ("x", "y", "z")[a] in periodic else (fixed or cover[a]) for a in range(lattice.dim))
 
 
 def _box_dummies(lattice, nlayers, start, stop):
@@ -191,7 +180,7 @@ class Dummy(Treatment):
         return dummy_layers(case, lattice, support_radius)
 
     def count(self, case, domain, lattice, layers):
-        return extended_count(lattice, layers)
+        return extended_count(lattice.n, layers)
 
     def static_particles(self, case, domain, lattice, layers, support_radius, start, stop):
         if not any(layers):

@@ -22,7 +22,6 @@
 the runs in sweep order (:attr:`Study.runs`); running them is :func:`sphpoisson.studies.study.run_study`.
 """
 
-import copy
 import hashlib
 import itertools
 import json
@@ -258,8 +257,3 @@ class Study:
     def varied(self):
         """The varied keys, in the order of the study file (``method`` last, when FD runs exist)."""
         return list(self.values) + (["method"] if self.reference and "method" not in self.values else [])
-
-
-def copy_base(study):
-    """The base raw case (a deep copy), for tools that want to rebuild a run's case."""
-    return copy.deepcopy(study.base_raw)

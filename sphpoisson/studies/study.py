@@ -23,7 +23,7 @@ import time
 from ..errors import CaseError, SphPoissonError
 from .plan import Study
 
-__all__ = ["Study", "append_result", "csv_columns", "load_records", "read_results", "row_of", "run_study",
+__all__ = ["Study", "append_result", "csv_columns", "read_results", "row_of", "run_study",
            "write_csv"]
 
 #: Stages of the SPH and FD pipelines, in the order of the CSV columns.
@@ -272,10 +272,3 @@ def write_csv(path, study, records):
     for rec in records:
         w.writerow(row_of(study, rec))
     atomic_write_text(path, buf.getvalue())
-
-
-def load_records(study):
-    """The records of a finished study directory, in sweep order (missing runs left out)."""
-    got = {r["key"]: r for r in read_results(os.path.join(study.out_dir, "results.jsonl"))
-           if r.get("study") == study.fingerprint}
-    return [got[r["key"]] for r in study.runs if r["key"] in got]
