@@ -378,7 +378,72 @@ static PyObject *row_stats(PyObject *self, PyObject *args)
     return PyFloat_FromDouble(worst);
 }
 
+/* drop_small(indptr int64, indices, data, row0, tol, out_indptr int64, out_indices, out_data) -> kept:
+ * the rows without their off-diagonal entries |a_ij| < tol |a_ii| (row i's diagonal column is
+ * row0 + i), the dropped entries of a row added to its diagonal so that every row sum stays; a
+ * row without a diagonal entry is copied whole.  The outputs hold at least as many entries as the
+ * input; the number written is returned. */
+static PyObject *drop_small(PyObject *self, PyObject *args)
+{
+    PyObject *o[6];
+    Py_ssize_t row0;
+    double tol;
+    if (!PyArg_ParseTuple(args, "OOOndOOO", &o[0], &o[1], &o[2], &row0, &tol, &o[3], &o[4], &o[5]))
+        return NULL;
+    Buf b[6];
+    const char *names[6] = {"indptr", "indices", "data", "out_indptr", "out_indices", "out_data"};
+    const Py_ssize_t sizes[6] = {8, 4, 8, 8, 4, 8};
+    if (get_buffers(o, b, 6, names, sizes, (1u << 3) | (1u << 4) | (1u << 5)) < 0)
+        return NULL;
+    const Py_ssize_t m = COUNT(b[0]) - 1;
+    const int64_t *indptr = DATA(b[0], int64_t);
+    if (m < 0 || COUNT(b[1]) < indptr[m] || COUNT(b[2]) < indptr[m] || COUNT(b[3]) < m + 1
+        || COUNT(b[4]) < indptr[m] || COUNT(b[5]) < indptr[m]) {
+        release(b, 6);
+        PyErr_SetString(PyExc_ValueError, "drop_small: array lengths disagree");
+        return NULL;
+    }
+    const int32_t *indices = DATA(b[1], int32_t);
+    const double *data = DATA(b[2], double);
+    int64_t *out_ptr = DATA(b[3], int64_t);
+    int32_t *out_j = DATA(b[4], int32_t);
+    double *out_v = DATA(b[5], double);
+    int64_t w = 0;
+    Py_BEGIN_ALLOW_THREADS
+    out_ptr[0] = 0;
+    for (Py_ssize_t i = 0; i < m; i++) {
+        const int64_t col = row0 + i;
+        int64_t kd = -1;
+        for (int64_t k = indptr[i]; k < indptr[i + 1]; k++)
+            if (indices[k] == col) {
+                kd = k;
+                break;
+            }
+        const double limit = kd < 0 ? 0.0 : tol * fabs(data[kd]);
+        double lumped = 0.0;
+        int64_t wd = -1;
+        for (int64_t k = indptr[i]; k < indptr[i + 1]; k++) {
+            if (k != kd && fabs(data[k]) < limit) {
+                lumped += data[k];
+                continue;
+            }
+            if (k == kd)
+                wd = w;
+            out_j[w] = indices[k];
+            out_v[w] = data[k];
+            w++;
+        }
+        if (wd >= 0)
+            out_v[wd] += lumped;
+        out_ptr[i + 1] = w;
+    }
+    Py_END_ALLOW_THREADS
+    release(b, 6);
+    return PyLong_FromLongLong((long long)w);
+}
+
 static PyMethodDef methods[] = {
+    {"drop_small", drop_small, METH_VARARGS, "The rows without their small off-diagonal entries, lumped."},
     {"row_stats", row_stats, METH_VARARGS, "Diagonal-block entries per row and the largest absolute row sum."},
     {"cells", cells, METH_VARARGS, "The points sorted by cell, the cell starts, the sorted coordinates."},
     {"visit", visit, METH_VARARGS, "Pairs a < b of a range of a that touch a row (cell list)."},

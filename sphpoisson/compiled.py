@@ -168,6 +168,24 @@ def row_stats(indptr, indices, data, row0, n_local):
     return dnnz, worst
 
 
+def drop_small(indptr, indices, data, row0, tol):
+    """CSR rows (global int32 columns, the diagonal of row ``i`` in column ``row0 + i``) without
+    their off-diagonal entries ``|a_ij| < tol |a_ii|``, each row's dropped entries added to its
+    diagonal (row sums kept); rows without a diagonal entry are kept whole.  One pass; returns
+    new ``(indptr int64, indices, data)``."""
+    indptr = np.ascontiguousarray(indptr, dtype=np.int64)
+    nnz = int(indptr[-1])
+    out_ptr = np.empty(len(indptr), dtype=np.int64)
+    out_j = np.empty(nnz, dtype=_INDEX)          # reserved, not touched: only what is kept is written
+    out_v = np.empty(nnz)
+    kept = _pairloops.drop_small(indptr, np.ascontiguousarray(indices, dtype=_INDEX),
+                                 np.ascontiguousarray(data, dtype=np.float64), row0, float(tol),
+                                 out_ptr, out_j, out_v)
+    out_j.resize(kept, refcheck=False)
+    out_v.resize(kept, refcheck=False)
+    return out_ptr, out_j, out_v
+
+
 def _monomial_table(monomials, degree):
     return np.ascontiguousarray(np.array(monomials, dtype=np.int32).reshape(-1, degree))
 

@@ -75,6 +75,11 @@ KEY_DOCS = {
     "solver.max_it": "most Krylov iterations",
     "solver.ksp_type": 'Krylov method; "auto": CG for a symmetric matrix, GMRES otherwise',
     "solver.pc_type": 'preconditioner; "hypre" is BoomerAMG',
+    "solver.pc_drop": ('build the preconditioner from a copy of the matrix without the off-diagonal entries '
+                       'smaller than this fraction of their row\'s diagonal (each row\'s dropped entries added '
+                       'to its diagonal, so row sums stay); 0: from the matrix itself; "auto": 0.02 for the '
+                       'GMRES solves of the corrected Laplacians with BoomerAMG, 0 otherwise; a matrix that is '
+                       'not symmetric only'),
     "solver.petsc": "any PETSc option without its leading '-', under the prefix sph_ (fd_ for method = \"fd\")",
     "operators.field": 'the field the operators are applied to (task = "operators")',
     "operators.apply": "the operators to evaluate (default: all; sphpoisson info lists them)",

@@ -290,3 +290,49 @@ def test_the_boomeramg_defaults_each_solve_gets(overrides, coarsening):
     assert s["ksp"]["converged"]
     used = solver.options_used().get("sph_pc_hypre_boomeramg_coarsen_type")
     assert used == coarsening, (used, s["ksp"]["ksp_type"])
+
+
+def _rows_with_offsets(seed=3, m=60, n_global=200, row0=70):
+    """CSR rows ``[row0, row0 + m)`` of a random matrix with columns on other ranks, sorted rows,
+    diagonals of either sign and one row without its diagonal."""
+    rng = np.random.default_rng(seed)
+    B = sp.random(m, n_global, density=0.08, random_state=rng, format="lil")
+    for i in range(m):
+        B[i, row0 + i] = rng.choice([-1.0, 1.0]) * (1.0 + rng.random())
+    B[7, row0 + 7] = 0.0                      # no diagonal entry at all (kept whole)
+    B = B.tocsr()
+    B.eliminate_zeros()
+    B.sort_indices()
+    return B, row0
+
+
+@pytest.mark.parametrize("tol", [0.0, 0.05, 0.3, 0.9])
+def test_drop_small_entries_drops_exactly_the_small_ones_and_keeps_row_sums(tol):
+    B, row0 = _rows_with_offsets()
+    m = B.shape[0]
+    out = {}
+    for engine in ("compiled", "numpy"):
+        ip, ix, dv = solver.drop_small_entries(B.indptr.astype(np.int64), B.indices.astype(np.int32), B.data,
+                                               row0, tol, engine=engine, block=16)
+        out[engine] = sp.csr_matrix((dv, ix, ip), shape=B.shape)
+        assert np.all(np.diff(ix[ip[1]:ip[2]]) > 0)                   # rows stay sorted
+    C, R = out["compiled"], out["numpy"]
+    assert np.array_equal(C.indptr, R.indptr) and np.array_equal(C.indices, R.indices)
+    np.testing.assert_allclose(C.data, R.data, rtol=1e-15, atol=0)
+    np.testing.assert_allclose(np.asarray(C.sum(axis=1)).ravel(), np.asarray(B.sum(axis=1)).ravel(),
+                               rtol=1e-13, atol=1e-13)
+    for i in range(m):
+        row = B.getrow(i)
+        diag = B[i, row0 + i]
+        kept = set(C.getrow(i).indices)
+        for j, a in zip(row.indices, row.data):
+            if j == row0 + i or diag == 0:
+                assert j in kept
+            else:
+                assert (j in kept) == (abs(a) >= tol * abs(diag)), (i, j, a, diag)
+            if j in kept and j != row0 + i:
+                assert C[i, j] == a                                  # kept entries unchanged
+    if tol == 0.0:
+        assert C.nnz == B.nnz
+    if tol == 0.9:
+        assert C.nnz < B.nnz // 2

@@ -266,6 +266,13 @@ BAD = [
          expect=["solver.petsc.ksp_type: PETSc rejects the options"]),
     Spec("rtol-zero", {"solver.rtol": 0.0}, expect=["solver.rtol: must be > 0"]),
     Spec("rtol-zero-via-set", args=["--set", "solver.rtol=0"], expect=["solver.rtol: must be > 0"]),
+    Spec("pc-drop-too-large", {"solver.pc_drop": 1.5}, expect=["solver.pc_drop: must be < 1 (got 1.5)"]),
+    Spec("pc-drop-word", {"solver.pc_drop": "fast"},
+         expect=["solver.pc_drop: expected a number or 'auto', got string 'fast'"]),
+    # found once the matrix is known to be symmetric (after the assembly), on every rank alike
+    Spec("pc-drop-symmetric-matrix", {"solver.pc_drop": 0.02},
+         expect=['solver.pc_drop: 0.02 needs a matrix that is not symmetric; this one is '
+                 '(sph.laplacian = "mcg" with boundary.method = "dummy")']),
     # the same message on other rank counts
     Spec("h_over_dx-too-large-1-rank", {"sph.h_over_dx": 5.0}, ranks=1,
          expect=["sph.h_over_dx: must be <= 4"]),

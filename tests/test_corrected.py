@@ -134,6 +134,39 @@ def test_corrected_solutions_do_not_depend_on_the_rank_count(comm, overrides):
     collective_assert(comm, ok and s["ksp"]["converged"])
 
 
+@pytest.mark.mpi
+@pytest.mark.parametrize("overrides", [(*ETA, *SIN), (*ETA, *MIXED, "boundary.method=ghost2"), (*CHAOTIC, *SIN)],
+                         ids=["eta-dirichlet", "eta-mixed", "chaotic"])
+def test_a_preconditioner_from_the_filtered_matrix_solves_the_same_system(comm, overrides):
+    """``solver.pc_drop``: BoomerAMG built from the Fatehi-Manzari matrix without its small
+    entries (the default, "auto") solves the very system that the matrix's own BoomerAMG solves,
+    on any rank count; the summary says what the preconditioner was built from."""
+    base = ("particles.n=[40,36]", "sph.laplacian=fatehi_manzari", "solver.rtol=1e-12", *overrides)
+    fields, s = solve(comm, *base)
+    assert s["ksp"]["converged"] and s["ksp"]["pc_drop"] == 0.02
+    assert 0 < s["ksp"]["pc_nnz"] < 0.8 * s["nnz"], (s["ksp"]["pc_nnz"], s["nnz"])
+    world = gather_by_id(comm, fields["arrays"]["global_id"], fields["arrays"]["u"])
+    ok = True
+    if comm.Get_rank() == 0:
+        f0, s0 = solve(MPI.COMM_SELF, *base, "solver.pc_drop=0")
+        ref = gather_by_id(MPI.COMM_SELF, f0["arrays"]["global_id"], f0["arrays"]["u"])
+        ok = (s0["ksp"]["converged"] and s0["ksp"]["pc_drop"] == 0.0 and s0["ksp"]["pc_nnz"] == s0["nnz"]
+              and np.array_equal(world[0], ref[0])
+              and np.max(np.abs(world[1] - ref[1])) <= 1e-9 * np.max(np.abs(ref[1])))
+    collective_assert(comm, ok, "the filtered preconditioner changed the solution")
+
+
+def test_the_drop_tolerance_is_only_automatic_for_the_corrected_gmres_solves():
+    _, s = solve(MPI.COMM_SELF, "particles.n=[20,20]", *ETA, *SIN)                     # MCG: symmetric
+    assert s["ksp"]["pc_drop"] == 0.0 and s["ksp"]["pc_nnz"] == s["nnz"]
+    _, s = solve(MPI.COMM_SELF, "particles.n=[20,20]", "sph.laplacian=fatehi_manzari", *ETA, *SIN,
+                 "solver.pc_type=jacobi")                                               # not BoomerAMG
+    assert s["ksp"]["pc_drop"] == 0.0 and s["ksp"]["converged"]
+    _, s = solve(MPI.COMM_SELF, "particles.n=[20,20]", "sph.laplacian=fatehi_manzari", *ETA, *SIN,
+                 "solver.pc_drop=0.1")                                                  # given: used
+    assert s["ksp"]["pc_drop"] == 0.1 and s["ksp"]["pc_nnz"] < s["nnz"] and s["ksp"]["converged"]
+
+
 @pytest.mark.parametrize("particle_set", [ETA, CHAOTIC], ids=["eta0.4999", "chaotic"])
 def test_fpm_and_inverse_kernel_through_the_operators_task(particle_set):
     """FPM value and gradient reproduce linear fields on any set, walls (truncated) included, when

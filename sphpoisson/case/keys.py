@@ -9,7 +9,7 @@ from .boundary_keys import _boundary_names, _conditions, _periodic
 from .domain_keys import _box, _counts, _mesh_file, _shape
 from .method_keys import (_consistency, _expression, _expression_or_field, _kernel_names, _laplacian_names,
                           _operator_list, _petsc_table, _petsc_type, _search_names)
-from .values import _boolean, _choice_of_integers, _integer, _number, _string
+from .values import _boolean, _choice_of_integers, _integer, _number, _number_or, _string
 from ..writers import WRITERS
 
 
@@ -51,6 +51,7 @@ SCHEMA = {
     "solver.max_it": (10000, _integer(1, 10**7)),
     "solver.ksp_type": ("auto", _petsc_type("ksp")),
     "solver.pc_type": ("hypre", _petsc_type("pc")),
+    "solver.pc_drop": ("auto", _number_or("auto", 0, 1, hi_open=True)),
     "solver.petsc": ({}, _petsc_table),
     "operators.field": (None, _expression),
     "operators.apply": (None, _operator_list),

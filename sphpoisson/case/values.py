@@ -50,6 +50,20 @@ def _number(lo=None, hi=None, lo_open=False, hi_open=False):
     return check
 
 
+def _number_or(word, lo=None, hi=None, lo_open=False, hi_open=False):
+    """A number in a range (:func:`_number`), or the string ``word`` (such as ``"auto"``)."""
+    number = _number(lo, hi, lo_open, hi_open)
+
+    def check(key, v, case):
+        if v == word:
+            return v
+        if isinstance(v, str):
+            _fail(key, f"expected a number or {word!r}, got {_describe(v)}")
+        return number(key, v, case)
+    check.json = {"oneOf": [number.json, {"const": word}]}
+    return check
+
+
 def _integer(lo=None, hi=None):
     def check(key, v, case):
         if isinstance(v, bool) or not isinstance(v, int):

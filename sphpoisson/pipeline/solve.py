@@ -10,6 +10,7 @@ import numpy as np
 
 from .. import resources, solver
 from ..diagnostics import relative_errors
+from ..errors import CaseError
 from . import singular
 from .diagnose import consistency_diagnostics
 from .discretise import discretise_sph
@@ -47,16 +48,19 @@ def solve_sph(comm, case, timer, scene_rows=None):
     particles.release_held()
     resources.release_freed_memory()      # their pages, inside the heap, would stay resident
     local_nnz = s.nnz
+    drop = pc_drop(case, s.symmetric)
     with timer.stage("assembly"):
-        A, b = _petsc_system(comm, case, part, s)
+        A, b, P, pc_nnz = _petsc_system(comm, case, part, s, drop)
     if late:
         diag_fields, diag_summary = consistency_diagnostics(comm, case, particles, timer, sums=s.moments)
         s.moments = None
     resources.release_freed_memory()      # what the stages before freed, before hypre's hierarchy
-    problem = solver.LinearProblem(comm, A, b, s.symmetric,
+    problem = solver.LinearProblem(comm, A, b, s.symmetric, preconditioner=P,
                                    nullspace=solver.constant_nullspace(comm) if pure_neumann and dropped is None else None)
-    del A, b
+    del A, b, P
     u, info = problem.solve(case["solver"], prefix="sph_", amg_defaults=amg_table(case, s.symmetric, owned.x.shape[1]))
+    info["pc_drop"] = drop
+    info["pc_nnz"] = pc_nnz if pc_nnz is not None else comm.allreduce(local_nnz)
     timer.seconds["ksp_setup"] = info.pop("setup_seconds")
     timer.seconds["ksp_solve"] = info.pop("solve_seconds")
     problem.destroy()
@@ -70,17 +74,57 @@ def solve_sph(comm, case, timer, scene_rows=None):
     return fields, out
 
 
-def _petsc_system(comm, case, part, s):
-    """PETSc's matrix and right-hand side of the rows ``s``, whose CSR arrays are then let go
-    (PETSc holds its own copy: ours are freed before hypre builds its hierarchy).  Collective."""
+def _petsc_system(comm, case, part, s, drop=0.0):
+    """PETSc's matrix, right-hand side and preconditioner matrix of the rows ``s``, whose CSR
+    arrays are then let go (PETSc holds its own copy: ours are freed before hypre builds its
+    hierarchy).  Returns ``(A, b, P, pc_nnz)``: ``P`` is None unless ``drop > 0``, when it is
+    the copy of the rows without their small entries (:func:`~sphpoisson.solver.drop_small_entries`)
+    that the preconditioner is built from, and ``pc_nnz`` the global entries of the matrix the
+    preconditioner is built from.  Collective."""
     # With hypre on several ranks our rows stream into hypre's matrix, ours shrinking as
     # they go: one copy of the matrix at a time, where an AIJ matrix converted for hypre
-    # makes two (the memory peak of a 3D run).  The AIJ matrix serves the other cases.
-    make = solver.create_hypre_matrix if solver.hypre_matrix_wanted(comm, case["solver"]) else solver.create_matrix
+    # makes two (the memory peak of a 3D run).  The AIJ matrix serves the other cases, and
+    # the operator of a solve whose preconditioner has a matrix of its own (only multiplied).
+    to_hypre = solver.hypre_matrix_wanted(comm, case["solver"])
+    P, pc_nnz = None, None
+    if drop > 0:
+        rows = solver.drop_small_entries(s.indptr, s.indices, s.data, part.row0, drop, engine=case["sph"]["engine"])
+        pc_nnz = comm.allreduce(int(rows[0][-1]))
+        P = (solver.create_hypre_matrix(comm, part.n_local, part.n_global, *rows, norms=False) if to_hypre
+             else solver.create_matrix(comm, part.n_local, part.n_global, *rows))
+        del rows
+    make = solver.create_hypre_matrix if to_hypre and P is None else solver.create_matrix
     A = make(comm, part.n_local, part.n_global, s.indptr, s.indices, s.data, symmetric=s.symmetric)
     b = solver.vector(comm, s.rhs, part.n_global)
     s.indptr = s.indices = s.data = None
-    return A, b
+    return A, b, P, pc_nnz
+
+
+# solver.pc_drop = "auto": the tolerance for the GMRES solves of the corrected Laplacians with
+# BoomerAMG.  Measured at 1024^2, eta = 0.4999, 2 ranks (Fatehi-Manzari, KSP setup + solve,
+# GMRES iterations, two rounds): the matrix itself 3.12-3.28 s (21), drop 0.01 2.65-2.88 s (22),
+# 0.02 2.57-2.93 s (24), 0.03 2.65-2.76 s (26), 0.05 3.29-3.54 s (35).
+AUTO_PC_DROP = 0.02
+
+
+def pc_drop(case, symmetric):
+    """The ``solver.pc_drop`` of a solve: the case's number, or for ``"auto"`` :data:`AUTO_PC_DROP`
+    where the matrix is not symmetric, its Laplacian a corrected one and the preconditioner
+    BoomerAMG, 0 otherwise.  A positive value for a symmetric matrix is a :class:`CaseError`: the
+    filtered copy would not be symmetric, and CG needs a symmetric preconditioner.  Every rank
+    decides alike."""
+    from .. import laplacians
+    given = case["solver"]["pc_drop"]
+    if given == "auto":
+        corrected = laplacians.kind(case["sph"]["laplacian"]) == "corrected"
+        hypre = solver.effective_pc_type(case["solver"]) == "hypre"
+        return AUTO_PC_DROP if corrected and hypre and not symmetric else 0.0
+    if given > 0 and symmetric:
+        raise CaseError(f"solver.pc_drop: {given:g} needs a matrix that is not symmetric; this one is "
+                        f"(sph.laplacian = \"{case['sph']['laplacian']}\" with boundary.method = "
+                        f"\"{case['boundary']['method']}\"), and dropping entries row by row would make "
+                        "its preconditioner unsymmetric (set 0 or \"auto\")")
+    return float(given)
 
 
 def amg_table(case, symmetric, dim):

@@ -81,6 +81,51 @@ def split_rows(row0, n_local, indptr, indices, data):
     return (di, dj, da), (oi, oj, oa)
 
 
+def drop_small_entries(indptr, indices, data, row0, tol, engine="compiled", block=1 << 18):
+    """A copy of CSR rows without their off-diagonal entries ``|a_ij| < tol |a_ii|``.
+
+    The rows are this rank's (global columns, row ``i``'s diagonal in column ``row0 + i``).  The
+    entries dropped from a row are added to its diagonal, so every row sum stays (and with it a
+    constant null space); a row without a diagonal entry is copied whole.  This is the matrix a
+    preconditioner may be built from in place of the operator itself (``solver.pc_drop``): fewer
+    entries make the AMG setup and every V-cycle cheaper, at a few more Krylov iterations.  The
+    drop test uses each row's own diagonal, so the copy of a symmetric matrix is not symmetric in
+    general.  ``engine``: ``"compiled"`` (one C pass, int32 columns) or ``"numpy"`` (the
+    reference, by blocks of ``block`` rows).  Returns ``(indptr, indices, data)``.
+    """
+    indices = np.asarray(indices)
+    if engine == "compiled" and indices.dtype == np.int32:
+        from ..compiled import drop_small
+        return drop_small(indptr, indices, data, row0, tol)
+    indptr = np.asarray(indptr, dtype=np.int64)
+    data = np.asarray(data, dtype=np.float64)
+    m = len(indptr) - 1
+    counts = np.empty(m, dtype=np.int64)
+    parts_j, parts_v = [], []
+    for lo in range(0, m, block):
+        hi = min(lo + block, m)
+        p0, p1 = int(indptr[lo]), int(indptr[hi])
+        row = np.repeat(np.arange(lo, hi), np.diff(indptr[lo:hi + 1]))
+        cols, vals = indices[p0:p1], data[p0:p1]
+        on_diag = cols == row + row0
+        diag = np.zeros(hi - lo)
+        has_diag = np.zeros(hi - lo, dtype=bool)
+        diag[row[on_diag] - lo] = vals[on_diag]
+        has_diag[row[on_diag] - lo] = True
+        drop = ~on_diag & has_diag[row - lo] & (np.abs(vals) < tol * np.abs(diag[row - lo]))
+        lumped = np.bincount(row[drop] - lo, weights=vals[drop], minlength=hi - lo)
+        keep = ~drop
+        kept_vals = vals[keep]
+        kept_vals[on_diag[keep]] += lumped[row[keep & on_diag] - lo]
+        parts_j.append(cols[keep])
+        parts_v.append(kept_vals)
+        counts[lo:hi] = np.bincount(row[keep] - lo, minlength=hi - lo)
+    out_ptr = np.zeros(m + 1, dtype=np.int64)
+    np.cumsum(counts, out=out_ptr[1:])
+    cat = (lambda parts, dtype: np.concatenate(parts) if parts else np.zeros(0, dtype=dtype))
+    return out_ptr, cat(parts_j, indices.dtype), cat(parts_v, np.float64)
+
+
 def create_matrix(comm, n_local, n_global, indptr, indices, data, symmetric=False):
     """Return an assembled MPIAIJ matrix from this rank's owned rows in CSR form.
 
@@ -132,10 +177,16 @@ def hypre_matrix_wanted(comm, solver_case, prefix="sph_"):
     streaming would save nothing: the AIJ matrix of :func:`create_matrix`, which shares our
     arrays there, is as small.  Every rank decides alike (same options, same size).
     """
+    return (comm.Get_size() > 1 and effective_pc_type(solver_case, prefix) == "hypre"
+            and _hypre_preallocation() is not None)
+
+
+def effective_pc_type(solver_case, prefix="sph_"):
+    """The preconditioner type a solve will use: the command line, then ``[solver.petsc]``,
+    then ``solver.pc_type``, as :func:`~sphpoisson.solver.ksp.solve` resolves it.  Not collective."""
     given = PETSc.Options().getAll()        # not getString: that would mark the option used
-    pc_type = given.get(prefix + "pc_type", solver_case.get("petsc", {}).get("pc_type",
-                                                                         solver_case.get("pc_type", "hypre")))
-    return comm.Get_size() > 1 and str(pc_type) == "hypre" and _hypre_preallocation() is not None
+    return str(given.get(prefix + "pc_type", solver_case.get("petsc", {}).get("pc_type",
+                                                                         solver_case.get("pc_type", "hypre"))))
 
 
 def _hypre_preallocation():
@@ -167,7 +218,7 @@ def _diagonal_counts(row0, n_local, indptr, indices, block):
     return dnnz
 
 
-def create_hypre_matrix(comm, n_local, n_global, indptr, indices, data, symmetric=False, blocks=16):
+def create_hypre_matrix(comm, n_local, n_global, indptr, indices, data, symmetric=False, blocks=16, norms=True):
     """Return an assembled MATHYPRE matrix from this rank's owned rows, consuming ``indices`` and ``data``.
 
     Collective.  The arguments are those of :func:`create_matrix` (global columns, no
@@ -183,6 +234,8 @@ def create_hypre_matrix(comm, n_local, n_global, indptr, indices, data, symmetri
     with the caller's last reference.  After each block the freed pages go back to the OS
     (:func:`sphpoisson.resources.release_freed_memory`): arrays served from inside the heap would
     keep them resident.  :func:`~sphpoisson.solver.ksp.solve` hands the result to hypre as it is.
+    ``norms``: sum ``||A||_1`` and ``||A||_inf`` on the way (the rounding bound of the solve's true
+    residual); a matrix that only builds the preconditioner needs neither.
     """
     it = PETSc.IntType
     if not _rows_sorted(indptr, indices):
@@ -213,11 +266,11 @@ def create_hypre_matrix(comm, n_local, n_global, indptr, indices, data, symmetri
     # ||A||_1 and ||A||_inf for the rounding bound of solve (MATHYPRE has no MatNorm), summed
     # as the blocks go: |a| by row, and by column unless the matrix is symmetric (then the two
     # norms agree); the columns of other ranks through a vector.
-    col_abs = None if symmetric else PETSc.Vec().createMPI((n_local, n_global), comm=comm)
+    col_abs = None if symmetric or not norms else PETSc.Vec().createMPI((n_local, n_global), comm=comm)
     if col_abs is not None:
         col_abs.set(0.0)
         own_cols = np.zeros(n_local)
-    sum_rows = row_max is None
+    sum_rows = row_max is None and norms
     row_max = row_max or 0.0
     for hi in range(n_local, 0, -block):
         lo = max(hi - block, 0)
@@ -259,8 +312,9 @@ def create_hypre_matrix(comm, n_local, n_global, indptr, indices, data, symmetri
             values += own_cols
         norm_1 = col_abs.max()[1] if n_global else 0.0
         col_abs.destroy()
-    nnz = comm.allreduce(int(indptr[-1]))
-    A.setAttr(_NORM_BOUND, (float(np.sqrt(norm_1 * norm_inf)), nnz / max(n_global, 1)))
+    if norms:
+        nnz = comm.allreduce(int(indptr[-1]))
+        A.setAttr(_NORM_BOUND, (float(np.sqrt(norm_1 * norm_inf)), nnz / max(n_global, 1)))
     if symmetric:
         A.setOption(PETSc.Mat.Option.SYMMETRIC, True)
     return A
