@@ -87,9 +87,9 @@ KEY_DOCS = {
                                "false, or a list of the residuals to report",
     "output.dir": "output directory (default: out/<name>; --out overrides it)",
     **{f"output.{name}": writer.doc for name, writer in WRITERS.items()},
-    "output.compression": "compression of the VTU pieces' binary arrays (ParaView reads all three): none "
-                          "(fastest: 6x faster to write than zlib, 4x the size, docs/output.md), zlib, lzma "
-                          "(smallest, 10x slower than zlib)",
+    "output.compression": "compression of the VTU pieces' binary arrays, by VTK's compressors (ParaView reads "
+                          "all four; docs/output.md): lz4 (as fast to write as none here, 2.7x smaller), none, "
+                          "zlib (4x slower than lz4, 1.6x smaller), lzma (smallest, 12x slower than zlib)",
 }
 
 

@@ -12,7 +12,7 @@ import pytest
 
 from sphpoisson.outdir import MARKER
 from sphpoisson import output
-from sphpoisson.output import (atomic_write_json, atomic_write_text, read_pvd, read_pvtu,
+from sphpoisson.output import (atomic_write_json, atomic_write_text, piece_header, read_pvd, read_pvtu,
                                staged_output, write_pvtu)
 
 pytestmark = pytest.mark.mpi
@@ -90,7 +90,7 @@ def test_pvtu_and_pvd_structure(comm, mpi_tmp_path):
 
     # The declarations must match what each piece actually contains, or ParaView rejects it.
     for s in sources:
-        piece = ET.parse(mpi_tmp_path / s).getroot()
+        piece = piece_header(mpi_tmp_path / s)
         in_piece = {a.get("Name"): (a.get("type"), a.get("NumberOfComponents", "1"))
                     for a in piece.iterfind(".//PointData/DataArray")}
         assert in_piece == EXPECTED_TYPES, s
@@ -141,12 +141,25 @@ def test_piece_write_failure_raises_on_every_rank(comm, mpi_tmp_path, monkeypatc
         raise OSError("disk full")
 
     if comm.rank == comm.size - 1:
-        monkeypatch.setattr(output.meshio, "write", broken)
+        monkeypatch.setattr(output, "_write_piece", broken)
     with pytest.raises(RuntimeError, match="disk full"):
         write_pvtu(comm, mpi_tmp_path, "broken", np.ones((2, 3)), {"a": np.ones(2)})
     comm.Barrier()
     assert not (mpi_tmp_path / "broken.pvtu").exists()
     assert not list(mpi_tmp_path.rglob("*.tmp"))
+
+
+def test_a_piece_vtk_cannot_write_is_an_error_with_vtks_message(tmp_path, capfd):
+    with pytest.raises(OSError, match="VTK's writer could not write .*missing/piece.vtu: .*"):
+        output._write_piece(tmp_path / "missing" / "piece.vtu", np.ones((2, 3)), {"a": np.ones(2)}, "none")
+    assert capfd.readouterr().err == ""                   # VTK printed nothing of its own
+
+
+def test_a_piece_vtk_cannot_read_is_an_error_with_vtks_message(tmp_path, capfd):
+    (tmp_path / "bad.vtu").write_text("<VTKFile type='UnstructuredGrid'><UnstructuredGrid><Piece")
+    with pytest.raises(ValueError, match="bad.vtu: VTK cannot read it as an unstructured grid"):
+        output.read_piece(tmp_path / "bad.vtu")
+    assert capfd.readouterr().err == ""
 
 
 def _leftovers(parent):

@@ -119,13 +119,14 @@ def test_fd_run_reads_back_through_vtk(comm, mpi_tmp_path):
 
 
 @pytest.mark.mpi
-@pytest.mark.parametrize("compression", ["none", "zlib", "lzma"])
+@pytest.mark.parametrize("compression", ["none", "lz4", "zlib", "lzma"])
 def test_every_compression_reads_back_through_vtk(comm, mpi_tmp_path, compression):
     out = mpi_tmp_path / compression
     summary = _run(comm, POISSON, out, "particles.n=[16,16]", f"output.compression={compression!r}")
     if comm.rank == 0:
         _check_run(out, summary)
         header = (out / "solution" / "piece_0000.vtu").read_bytes()[:400]
-        named = {"none": None, "zlib": b"vtkZLibDataCompressor", "lzma": b"vtkLZMADataCompressor"}[compression]
+        named = {"none": None, "lz4": b"vtkLZ4DataCompressor", "zlib": b"vtkZLibDataCompressor",
+                 "lzma": b"vtkLZMADataCompressor"}[compression]
         assert (b"compressor" not in header) if named is None else (named in header)
     comm.Barrier()

@@ -10,6 +10,7 @@ from .domain_keys import _box, _counts, _mesh_file, _shape
 from .method_keys import (_consistency, _expression, _expression_or_field, _kernel_names, _laplacian_names,
                           _operator_list, _petsc_table, _petsc_type, _search_names)
 from .values import _boolean, _choice_of_integers, _integer, _number, _number_or, _string
+from ..output import COMPRESSION
 from ..writers import WRITERS
 
 
@@ -58,7 +59,7 @@ SCHEMA = {
     "diagnostics.consistency": (True, _consistency),
     "output.dir": (None, _string(nonempty=True)),
     **{f"output.{name}": (writer.default, _boolean) for name, writer in WRITERS.items()},   # sphpoisson.writers
-    "output.compression": ("none", _string({"none", "zlib", "lzma"})),
+    "output.compression": ("lz4", _string(set(COMPRESSION))),
 }
 
 REQUIRED = {"solve": ("problem.source",), "operators": ("operators.field",)}

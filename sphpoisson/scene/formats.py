@@ -7,11 +7,13 @@ Formats (by the file's suffix), and how a file is shared among the ranks:
   reads only its slice of rows.  Compressed members (``numpy.savez_compressed``) cannot be
   sliced: every rank decompresses the whole member and keeps its slice.
 * ``.pvtu`` (a run's output): the pieces are shared among the ranks, each rank reads whole
-  pieces (meshio), so a run's output is read back in parallel by as many ranks as it has pieces.
+  pieces (VTK's reader), so a run's output is read back in parallel by as many ranks as it has
+  pieces.
+* ``.vtu``: VTK's reader (it decodes every compressor VTK writes, LZ4 included); rank 0 reads it
+  and sends each rank its slice.
 * ``.csv``: a header row naming the columns, positions ``x``, ``y`` (and ``z``), vector arrays
   as ``<name>_x``, ``<name>_y`` (, ``<name>_z``).  Rank 0 reads it and sends each rank its slice.
-* every other suffix: meshio's readers (``.vtu``, ``.vtk``, ``.xdmf``, ...), points and
-  point data.  meshio reads a file whole, so rank 0 reads it and sends each rank its slice:
+* every other suffix: meshio's readers (``.vtk``, ``.xdmf``, ...), points and point data.  meshio reads a file whole, so rank 0 reads it and sends each rank its slice:
   only rank 0 needs the memory of the whole file.
 
 The particle ids are the rows of the file (pieces of a ``.pvtu`` in order), so the particle set
@@ -85,6 +87,20 @@ def _read_meshio(comm, path, wanted):
             raise _file_error(path, exc) from None
         return np.asarray(mesh.points, dtype=np.float64), {k: np.asarray(v) for k, v in mesh.point_data.items()
                                                            if k in wanted}
+    return _scatter(comm, path, read)
+
+
+def _read_vtu(comm, path, wanted):
+    """A ``.vtu`` file through VTK's reader (every compressor VTK writes, LZ4 included), read by
+    rank 0 and shared out as meshio's formats are."""
+    from ..output import read_piece
+
+    def read():
+        try:
+            x, data = read_piece(path)
+        except (OSError, ValueError) as exc:
+            raise _file_error(path, exc) from None
+        return x, {k: v for k, v in data.items() if k in wanted}
     return _scatter(comm, path, read)
 
 
@@ -164,8 +180,7 @@ def _read_npz(comm, path, wanted):
 
 def _read_pvtu(comm, path, wanted):
     """The pieces of a ``.pvtu`` shared among the ranks in order, each read whole."""
-    import meshio
-    from ..output import _NUMPY_TYPES, _piece_size
+    from ..output import _NUMPY_TYPES, _piece_size, read_piece
     rank, size = comm.Get_rank(), comm.Get_size()
 
     def read():
@@ -182,14 +197,14 @@ def _read_pvtu(comm, path, wanted):
             x, arrays = [np.empty((0, 3))], {k: [] for k in wanted if k in specs}
             for s, m in zip(sources[a:b], sizes[a:b]):
                 if m == 0:
-                    continue            # meshio cannot read zero-point pieces
-                mesh = meshio.read(s, file_format="vtu")
-                x.append(mesh.points)
+                    continue            # zero-point pieces contribute nothing
+                piece_points, piece_data = read_piece(s)
+                x.append(piece_points)
                 for k in arrays:
-                    arrays[k].append(mesh.point_data[k])
+                    arrays[k].append(piece_data[k])
         except CaseError:
             raise
-        except (Exception, SystemExit) as exc:      # XML, meshio (even SystemExit) and file errors
+        except (Exception, SystemExit) as exc:      # XML, VTK and file errors
             raise _file_error(path, exc) from None
         out = {}
         for k, parts in arrays.items():
@@ -199,7 +214,7 @@ def _read_pvtu(comm, path, wanted):
     return guarded(comm, read)
 
 
-READERS = {".npz": _read_npz, ".csv": _read_csv, ".pvtu": _read_pvtu}
+READERS = {".npz": _read_npz, ".csv": _read_csv, ".pvtu": _read_pvtu, ".vtu": _read_vtu}
 
 
 def read_rows(comm, path, wanted):
