@@ -192,12 +192,17 @@ def main():
             _check("fatehi_manzari eta = 0.4999 total / FD total, bare", r, 2.5)
             print("every form at eta = 0.4999, same size (one run each; the indefinite second_derivative form "
                   "is left out: thousands of iterations):")
-            print("  form             ksp    iterations  KSP setup+solve [s]  total [s]  total/FD  L2 error")
-            for form in ("mcg", "mea", "renormalized", "fatehi_manzari"):
-                s = fm if form == "fatehi_manzari" else \
-                    run(args.ranks, os.path.join(tmp, form), *common, *bare, f'sph.laplacian="{form}"', *disorder)[0]
+            print("  form                        ksp    iterations  KSP setup+solve [s]  total [s]  total/FD  L2 error")
+            # The last row: BoomerAMG built from the matrix itself (solver.pc_drop = 0), not from
+            # its copy without the small entries (the default of the corrected forms).
+            for label, form, extra in (("mcg", "mcg", ()), ("mea", "mea", ()), ("renormalized", "renormalized", ()),
+                                       ("fatehi_manzari", "fatehi_manzari", ()),
+                                       ("fatehi_manzari pc_drop=0", "fatehi_manzari", ("solver.pc_drop=0",))):
+                s = fm if label == "fatehi_manzari" else \
+                    run(args.ranks, os.path.join(tmp, form), *common, *bare, f'sph.laplacian="{form}"', *disorder,
+                        *extra)[0]
                 t = s["timings"]
-                print(f"  {form:16s} {s['ksp']['ksp_type']:6s} {s['ksp']['iterations']:10d}  "
+                print(f"  {label:27s} {s['ksp']['ksp_type']:6s} {s['ksp']['iterations']:10d}  "
                       f"{t['ksp_setup'] + t['ksp_solve']:19.3f}  {t['total']:9.3f}  "
                       f"{t['total'] / fd['timings']['total']:8.2f}  {s['error']['l2']:.3e}")
     finally:

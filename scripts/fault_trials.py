@@ -124,10 +124,26 @@ def _complete(snap):
             pieces = [p.get("Source") for p in root.iter("Piece")]
             if not pieces or any(p not in snap for p in pieces) or "solution.pvd" not in snap:
                 return False
-            for p in pieces:
-                ET.fromstring(snap[p])
+            if not all(_piece_readable(snap[p]) for p in pieces):
+                return False
     except (ValueError, ET.ParseError, KeyError):
         return False
+    return True
+
+
+def _piece_readable(data):
+    """Whether a piece is whole: it ends as VTK's writer ends a file, and VTK's reader reads every
+    array of it (the arrays are raw bytes: the file is not XML to parse)."""
+    from sphpoisson.output import read_piece
+    if not data.rstrip().endswith(b"</VTKFile>"):
+        return False
+    with tempfile.NamedTemporaryFile(suffix=".vtu") as f:
+        f.write(data)
+        f.flush()
+        try:
+            read_piece(f.name)
+        except ValueError:
+            return False
     return True
 
 

@@ -177,14 +177,15 @@ def field_difference(run_a, run_b, field):
 
 
 def write_vtu(path, points, arrays):
-    """One VTU file of the matched particles (vertex cells), written atomically.  Not collective."""
-    import meshio
-    from .output import atomic_write
-    mesh = meshio.Mesh(points, [("vertex", np.arange(len(points)).reshape(-1, 1))], point_data=arrays)
+    """One VTU file of the matched particles (vertex cells, VTK's writer as for a run's pieces,
+    zlib-compressed), written atomically.  Not collective."""
+    from .output import write_piece, atomic_write
     directory = os.path.dirname(os.path.abspath(path))
     if not os.path.isdir(directory):
         raise CaseError(f"--vtu: the directory {directory!r} does not exist")
-    atomic_write(path, lambda tmp: meshio.write(tmp, mesh, file_format="vtu", binary=True, compression="zlib"))
+    points = np.pad(np.asarray(points, dtype=np.float64), ((0, 0), (0, 3 - np.shape(points)[1])))
+    arrays = {k: np.ascontiguousarray(v) for k, v in arrays.items()}
+    atomic_write(path, lambda tmp: write_piece(tmp, points, arrays, "zlib"))
     return path
 
 

@@ -103,7 +103,7 @@ COMPRESSION = {"none": "SetCompressorTypeToNone", "lz4": "SetCompressorTypeToLZ4
                "zlib": "SetCompressorTypeToZLib", "lzma": "SetCompressorTypeToLZMA"}
 
 
-def _write_piece(path, pts, arrays, compression):
+def write_piece(path, pts, arrays, compression):
     """Write one non-empty piece with VTK's XML writer: one vertex cell per point, every array
     raw (not base64) in the file's appended section, through VTK's compressor if asked, 64-bit
     block headers.
@@ -227,7 +227,7 @@ def write_pvtu(comm, directory, name, points, point_data, compression="lz4"):
     try:
         piece.parent.mkdir(parents=True, exist_ok=True)
         if len(pts):
-            atomic_write(piece, lambda tmp: _write_piece(tmp, pts, arrays, compression))
+            atomic_write(piece, lambda tmp: write_piece(tmp, pts, arrays, compression))
         else:
             atomic_write_text(piece, _empty_vtu(specs))
     except Exception as exc:  # reported collectively so the other ranks do not hang

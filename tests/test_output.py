@@ -141,7 +141,7 @@ def test_piece_write_failure_raises_on_every_rank(comm, mpi_tmp_path, monkeypatc
         raise OSError("disk full")
 
     if comm.rank == comm.size - 1:
-        monkeypatch.setattr(output, "_write_piece", broken)
+        monkeypatch.setattr(output, "write_piece", broken)
     with pytest.raises(RuntimeError, match="disk full"):
         write_pvtu(comm, mpi_tmp_path, "broken", np.ones((2, 3)), {"a": np.ones(2)})
     comm.Barrier()
@@ -151,7 +151,7 @@ def test_piece_write_failure_raises_on_every_rank(comm, mpi_tmp_path, monkeypatc
 
 def test_a_piece_vtk_cannot_write_is_an_error_with_vtks_message(tmp_path, capfd):
     with pytest.raises(OSError, match="VTK's writer could not write .*missing/piece.vtu: .*"):
-        output._write_piece(tmp_path / "missing" / "piece.vtu", np.ones((2, 3)), {"a": np.ones(2)}, "none")
+        output.write_piece(tmp_path / "missing" / "piece.vtu", np.ones((2, 3)), {"a": np.ones(2)}, "none")
     assert capfd.readouterr().err == ""                   # VTK printed nothing of its own
 
 
