@@ -102,7 +102,7 @@ def main():
     ap.add_argument("--corrected", action=argparse.BooleanOptionalAction, default=True,
                     help="also the corrected Laplacian at eta = 0.4999 (default on)")
     ap.add_argument("--three-d", type=int, default=100, metavar="N",
-                    help="cells per axis of the 3D cube solved as run beside FD (0: skip; default 100)")
+                    help="cells per axis of the 3D cube solved as run beside FD, best of 2 (0: skip; default 100)")
     ap.add_argument("--scale", action="store_true", help="time and memory per unknown as N grows (see above)")
     ap.add_argument("--scale-2d", type=int, nargs="*", default=[1024, 2048, 4096], metavar="N",
                     help="cells per axis of the 2D sizes of --scale")
@@ -168,8 +168,11 @@ def main():
             cube = (f"domain.dim=3", f"particles.n={[n3] * 3}", "domain.box=[[0.0,1.0],[0.0,1.0],[0.0,1.0]]",
                     'problem.exact="sin(pi*x)*sin(pi*y)*sin(pi*z)"',
                     'problem.source="-3*pi^2*sin(pi*x)*sin(pi*y)*sin(pi*z)"')
-            s3 = run(args.ranks, os.path.join(tmp, "sph3"), *cube, vtu=True)[0]
-            f3 = run(args.ranks, os.path.join(tmp, "fd3"), *cube, 'method="fd"', vtu=True)[0]
+            # Best of two (the 2D cases take the best of --repeat): a single 3D run pays whatever
+            # first touches of memory the VM charges in that minute.
+            s3, f3 = (min((run(args.ranks, os.path.join(tmp, name), *cube, *extra, vtu=True)[0] for _ in range(2)),
+                          key=lambda s: s["timings"]["total"])
+                      for name, extra in (("sph3", ()), ("fd3", ('method="fd"',))))
             for label, s in ((f"SPH 3D", s3), ("FD 3D", f3)):
                 print(f"{label:10s} " + "  ".join(f"{k} {v:.3f}" for k, v in s["timings"].items()) +
                       f"   | iterations {s['ksp']['iterations']}, {s['memory']['bytes_per_unknown']:.0f} B/unknown")
