@@ -164,7 +164,8 @@ def summary_schema():
     ksp = _object(("iterations", "reason", "reason_name", "converged", "ksp_type", "pc_type"),
                   iterations=_INT, reason=_INT, reason_name=_STR, converged={"type": "boolean"},
                   ksp_type=_STR, pc_type=_STR, true_residual_relative={"type": ["number", "null"]},
-                  rtol=_NUMBER, petsc_reason_name=_STR, failure={"type": ["string", "null"]})
+                  rtol=_NUMBER, petsc_reason_name=_STR, failure={"type": ["string", "null"]},
+                  pc_drop={"type": "number", "minimum": 0, "exclusiveMaximum": 1}, pc_nnz=_INT)
     versions = _object(("sphpoisson", "python", "numpy", "scipy", "petsc", "petsc4py", "hypre", "mpi4py", "mpi"),
                        **{k: _STR for k in ("sphpoisson", "python", "numpy", "scipy", "petsc", "petsc4py",
                                             "mpi4py", "mpi")}, hypre={"type": ["string", "null"]})
