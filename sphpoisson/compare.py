@@ -179,12 +179,11 @@ def field_difference(run_a, run_b, field):
 def write_vtu(path, points, arrays):
     """One VTU file of the matched particles (vertex cells, VTK's writer as for a run's pieces,
     zlib-compressed), written atomically.  Not collective."""
-    from .output import write_piece, atomic_write
+    from .output import atomic_write, prepare_piece, write_piece
     directory = os.path.dirname(os.path.abspath(path))
     if not os.path.isdir(directory):
         raise CaseError(f"--vtu: the directory {directory!r} does not exist")
-    points = np.pad(np.asarray(points, dtype=np.float64), ((0, 0), (0, 3 - np.shape(points)[1])))
-    arrays = {k: np.ascontiguousarray(v) for k, v in arrays.items()}
+    points, arrays, _ = prepare_piece(os.path.basename(path), points, arrays)
     atomic_write(path, lambda tmp: write_piece(tmp, points, arrays, "zlib"))
     return path
 

@@ -35,7 +35,7 @@ def _check_all(comm, error, what, exc_type=RuntimeError):
         raise exc_type(f"{what} failed on " + "; ".join(failed)) from error
 
 
-def _prepare(name, points, point_data):
+def prepare_piece(name, points, point_data):
     """Validate this rank's input; return padded points, arrays and [(name, vtk type, ncomp)]."""
     if not isinstance(name, str) or not name or "/" in name or os.sep in name:
         raise ValueError(f"name must be a non-empty file name, got {name!r}")
@@ -214,7 +214,7 @@ def write_pvtu(comm, directory, name, points, point_data, compression="lz4"):
     directory = Path(directory)
     specs, error = None, None
     try:
-        pts, arrays, specs = _prepare(name, points, point_data)
+        pts, arrays, specs = prepare_piece(name, points, point_data)
     except ValueError as exc:
         error = exc
     _check_all(comm, error, "write_pvtu input validation", ValueError)

@@ -315,7 +315,7 @@ def test_drop_small_entries_drops_exactly_the_small_ones_and_keeps_row_sums(tol)
         ip, ix, dv = solver.drop_small_entries(B.indptr.astype(np.int64), B.indices.astype(np.int32), B.data,
                                                row0, tol, engine=engine, block=16)
         out[engine] = sp.csr_matrix((dv, ix, ip), shape=B.shape)
-        assert np.all(np.diff(ix[ip[1]:ip[2]]) > 0)                   # rows stay sorted
+        assert all(np.all(np.diff(ix[ip[i]:ip[i + 1]]) > 0) for i in range(m))      # rows stay sorted
     C, R = out["compiled"], out["numpy"]
     assert np.array_equal(C.indptr, R.indptr) and np.array_equal(C.indices, R.indices)
     np.testing.assert_allclose(C.data, R.data, rtol=1e-15, atol=0)

@@ -60,7 +60,6 @@ def solve_sph(comm, case, timer, scene_rows=None):
     del A, b, P
     u, info = problem.solve(case["solver"], prefix="sph_", amg_defaults=amg_table(case, s.symmetric, owned.x.shape[1]))
     info["pc_drop"] = drop
-    info["pc_nnz"] = pc_nnz if pc_nnz is not None else comm.allreduce(local_nnz)
     timer.seconds["ksp_setup"] = info.pop("setup_seconds")
     timer.seconds["ksp_solve"] = info.pop("solve_seconds")
     problem.destroy()
@@ -70,6 +69,7 @@ def solve_sph(comm, case, timer, scene_rows=None):
         u_all = owned_values(comm, part, u, owned_links)
     fields = _fields(comm, case, disc, u_all, u_exact, diag_fields)
     out = _summary(comm, case, disc, local_nnz, info, errors, neumann, diag_summary)
+    out["ksp"]["pc_nnz"] = out["nnz"] if pc_nnz is None else pc_nnz      # None: built from the matrix itself
     out["warnings"] = sph_warnings(comm, case, particles, s.neighbours, out)
     return fields, out
 
