@@ -13,7 +13,9 @@ returns, which it does only if every rank keeps taking part.  So:
 * Another rank that is signalled directly (``kill -INT <pid>``) passes the signal on to rank 0
   (when rank 0 runs on the same host) and keeps computing, so that rank 0 gets out of any
   collective it is in and ends the job as above; if rank 0 has not done so within
-  :data:`GRACE` seconds, or runs on another host, the rank ends itself the same way.
+  :data:`GRACE` seconds, or runs on another host, the rank ends itself the same way.  A signal
+  that comes before the ranks know each other's process ids (:func:`set_peers`) is passed on
+  as soon as they do.
 * A signal from the launcher (``mpirun`` forwards SIGINT/SIGTERM as SIGTERM to every rank, and
   sends SIGTERM when another rank has exited) is acted on by rank 0 alone; the others wait to be
   ended, so that the job prints one message.
@@ -39,14 +41,24 @@ _critical = threading.RLock()
 _peers = {}            # pid -> rank of the ranks on this host; set by set_peers
 _rank0_pid = [None]
 _received = []         # the signals this process got
+_pending = []          # a signal a rank other than 0 got before set_peers, to pass on to rank 0
+_peers_known = threading.Lock()     # set_peers against the watcher thread
+
+
+_RANK_VARIABLES = ("OMPI_COMM_WORLD_RANK", "PMI_RANK", "PMIX_RANK", "MV2_COMM_WORLD_RANK")   # launchers' own
 
 
 def launcher_rank():
     """This process's rank as the MPI launcher tells it, before MPI is initialised."""
-    for var in ("OMPI_COMM_WORLD_RANK", "PMI_RANK", "PMIX_RANK", "MV2_COMM_WORLD_RANK"):
+    for var in _RANK_VARIABLES:
         if os.environ.get(var, "").isdigit():
             return int(os.environ[var])
     return 0
+
+
+def _launched():
+    """Whether an MPI launcher started this process (its rank variables are set)."""
+    return any(os.environ.get(var, "").isdigit() for var in _RANK_VARIABLES)
 
 
 def install():
@@ -62,13 +74,29 @@ def install():
 
 
 def set_peers(comm):
-    """Learn the process ids of the ranks on this host (rank 0's above all).  Collective."""
+    """Learn the process ids of the ranks on this host (rank 0's above all).  Collective.
+
+    A signal this rank got before (not rank 0) is passed on to rank 0 now."""
     import socket
     here = socket.gethostname()
     everyone = comm.allgather((here, os.getpid()))
-    _peers.clear()
-    _peers.update({pid: r for r, (host, pid) in enumerate(everyone) if host == here})
-    _rank0_pid[0] = everyone[0][1] if everyone[0][0] == here else None
+    with _peers_known:
+        _rank0_pid[0] = everyone[0][1] if everyone[0][0] == here else None
+        _peers.clear()
+        _peers.update({pid: r for r, (host, pid) in enumerate(everyone) if host == here})
+        if _pending and launcher_rank() != 0:
+            _pass_on(_pending[0])
+
+
+def _pass_on(signum):
+    """Send ``signum`` on to rank 0 if it runs on this host; whether it was sent."""
+    if _rank0_pid[0] is None or _rank0_pid[0] == os.getpid():
+        return False
+    try:
+        os.kill(_rank0_pid[0], signum)
+    except OSError:
+        return False
+    return True
 
 
 @contextlib.contextmanager
@@ -115,15 +143,18 @@ def _on_signal(signum, sender):
     if rank != 0:
         if sender == os.getppid():
             return                 # the launcher is ending the job: rank 0 got the signal too
-        if _rank0_pid[0] is not None and _rank0_pid[0] != os.getpid():
-            try:
-                os.kill(_rank0_pid[0], signum)
-            except OSError:
-                pass
-            else:
+        with _peers_known:
+            if not _peers:
+                # Before the ranks know each other: set_peers passes the signal on to rank 0
+                # as soon as it can (ending here would make two lines: this rank's, then rank
+                # 0's when the launcher ends it).
+                _pending.append(signum)
                 threading.Timer(GRACE, _terminate, (signum, f"sent to rank {rank}")).start()
                 return
-    if sender == os.getppid() and _peers:
+        if _pass_on(signum):
+            threading.Timer(GRACE, _terminate, (signum, f"sent to rank {rank}")).start()
+            return
+    if sender == os.getppid() and (_peers or _launched()):
         where = "sent by the launcher"
     else:
         where = f"sent to rank {_peers.get(sender, rank) if sender != os.getpid() else rank}"
