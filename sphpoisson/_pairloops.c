@@ -378,36 +378,58 @@ static PyObject *row_stats(PyObject *self, PyObject *args)
     return PyFloat_FromDouble(worst);
 }
 
-/* drop_small(indptr int64, indices, data, row0, tol, out_indptr int64, out_indices, out_data) -> kept:
+/* |a_jj| of column j: scale[j - row0] inside [row0, row0 + n_scale), else off_scale at j's place in
+ * the sorted off_cols (0 where j is in neither). */
+static double column_scale(int64_t j, Py_ssize_t row0, const double *scale, Py_ssize_t n_scale,
+                           const int32_t *off_cols, const double *off_scale, Py_ssize_t n_off)
+{
+    if (j >= row0 && j < row0 + n_scale)
+        return scale[j - row0];
+    Py_ssize_t lo = 0, hi = n_off;
+    while (lo < hi) {
+        const Py_ssize_t mid = lo + (hi - lo) / 2;
+        if (off_cols[mid] < j)
+            lo = mid + 1;
+        else
+            hi = mid;
+    }
+    return lo < n_off && off_cols[lo] == j ? off_scale[lo] : 0.0;
+}
+
+/* drop_small(indptr int64, indices, data, row0, tol, scale, off_cols, off_scale, out_indptr int64,
+ *            out_indices, out_data) -> kept:
  * the rows without their off-diagonal entries |a_ij| < tol |a_ii| (row i's diagonal column is
- * row0 + i), the dropped entries of a row added to its diagonal so that every row sum stays; a
- * row without a diagonal entry is copied whole.  The outputs hold at least as many entries as the
- * input; the number written is returned. */
+ * row0 + i) or, where scale is not empty, |a_ij| < tol sqrt(|a_ii| |a_jj|) with |a_jj| from
+ * column_scale (a test that is the same for a_ij and a_ji); the dropped entries of a row are added
+ * to its diagonal so that every row sum stays; a row without a diagonal entry is copied whole.
+ * The outputs hold at least as many entries as the input; the number written is returned. */
 static PyObject *drop_small(PyObject *self, PyObject *args)
 {
-    PyObject *o[6];
+    PyObject *o[9];
     Py_ssize_t row0;
     double tol;
-    if (!PyArg_ParseTuple(args, "OOOndOOO", &o[0], &o[1], &o[2], &row0, &tol, &o[3], &o[4], &o[5]))
+    if (!PyArg_ParseTuple(args, "OOOndOOOOOO", &o[0], &o[1], &o[2], &row0, &tol, &o[3], &o[4], &o[5], &o[6],
+                          &o[7], &o[8]))
         return NULL;
-    Buf b[6];
-    const char *names[6] = {"indptr", "indices", "data", "out_indptr", "out_indices", "out_data"};
-    const Py_ssize_t sizes[6] = {8, 4, 8, 8, 4, 8};
-    if (get_buffers(o, b, 6, names, sizes, (1u << 3) | (1u << 4) | (1u << 5)) < 0)
+    Buf b[9];
+    const char *names[9] = {"indptr", "indices", "data", "scale", "off_cols", "off_scale", "out_indptr",
+                            "out_indices", "out_data"};
+    const Py_ssize_t sizes[9] = {8, 4, 8, 8, 4, 8, 8, 4, 8};
+    if (get_buffers(o, b, 9, names, sizes, FROM_ARG(6, 9)) < 0)
         return NULL;
-    const Py_ssize_t m = COUNT(b[0]) - 1;
+    const Py_ssize_t m = COUNT(b[0]) - 1, n_scale = COUNT(b[3]), n_off = COUNT(b[4]);
     const int64_t *indptr = DATA(b[0], int64_t);
-    if (m < 0 || COUNT(b[1]) < indptr[m] || COUNT(b[2]) < indptr[m] || COUNT(b[3]) < m + 1
-        || COUNT(b[4]) < indptr[m] || COUNT(b[5]) < indptr[m]) {
-        release(b, 6);
+    if (m < 0 || COUNT(b[1]) < indptr[m] || COUNT(b[2]) < indptr[m] || COUNT(b[5]) != n_off
+        || COUNT(b[6]) < m + 1 || COUNT(b[7]) < indptr[m] || COUNT(b[8]) < indptr[m]) {
+        release(b, 9);
         PyErr_SetString(PyExc_ValueError, "drop_small: array lengths disagree");
         return NULL;
     }
-    const int32_t *indices = DATA(b[1], int32_t);
-    const double *data = DATA(b[2], double);
-    int64_t *out_ptr = DATA(b[3], int64_t);
-    int32_t *out_j = DATA(b[4], int32_t);
-    double *out_v = DATA(b[5], double);
+    const int32_t *indices = DATA(b[1], int32_t), *off_cols = DATA(b[4], int32_t);
+    const double *data = DATA(b[2], double), *scale = DATA(b[3], double), *off_scale = DATA(b[5], double);
+    int64_t *out_ptr = DATA(b[6], int64_t);
+    int32_t *out_j = DATA(b[7], int32_t);
+    double *out_v = DATA(b[8], double);
     int64_t w = 0;
     Py_BEGIN_ALLOW_THREADS
     out_ptr[0] = 0;
@@ -419,13 +441,20 @@ static PyObject *drop_small(PyObject *self, PyObject *args)
                 kd = k;
                 break;
             }
-        const double limit = kd < 0 ? 0.0 : tol * fabs(data[kd]);
+        const double a_ii = kd < 0 ? 0.0 : fabs(data[kd]);
         double lumped = 0.0;
         int64_t wd = -1;
         for (int64_t k = indptr[i]; k < indptr[i + 1]; k++) {
-            if (k != kd && fabs(data[k]) < limit) {
-                lumped += data[k];
-                continue;
+            if (k != kd && kd >= 0) {
+                const double a = fabs(data[k]);
+                const int small = n_scale ? a * a < tol * tol * a_ii *
+                                                column_scale(indices[k], row0, scale, n_scale, off_cols,
+                                                             off_scale, n_off)
+                                          : a < tol * a_ii;
+                if (small) {
+                    lumped += data[k];
+                    continue;
+                }
             }
             if (k == kd)
                 wd = w;
@@ -438,12 +467,112 @@ static PyObject *drop_small(PyObject *self, PyObject *args)
         out_ptr[i + 1] = w;
     }
     Py_END_ALLOW_THREADS
+    release(b, 9);
+    return PyLong_FromLongLong((long long)w);
+}
+
+/* upper_counts(indptr int64, indices, data, row0, n_local, diag, out_diag, out_off) -> max row sum:
+ * for every row i the entries with a column >= row0 + i, inside the diagonal block
+ * [row0, row0 + n_local) into out_diag and beyond it into out_off (int32: the preallocation of a
+ * matrix that keeps the upper triangle), |a_ii| into diag (0 without a diagonal entry), and the
+ * largest sum_j |a_ij| of a row returned. */
+static PyObject *upper_counts(PyObject *self, PyObject *args)
+{
+    PyObject *o[6];
+    Py_ssize_t row0, n_local;
+    if (!PyArg_ParseTuple(args, "OOOnnOOO", &o[0], &o[1], &o[2], &row0, &n_local, &o[3], &o[4], &o[5]))
+        return NULL;
+    Buf b[6];
+    const char *names[6] = {"indptr", "indices", "data", "diag", "out_diag", "out_off"};
+    const Py_ssize_t sizes[6] = {8, 4, 8, 8, 4, 4};
+    if (get_buffers(o, b, 6, names, sizes, FROM_ARG(3, 6)) < 0)
+        return NULL;
+    const Py_ssize_t m = COUNT(b[0]) - 1;
+    const int64_t *indptr = DATA(b[0], int64_t);
+    if (m < 0 || COUNT(b[1]) < indptr[m] || COUNT(b[2]) < indptr[m] || COUNT(b[3]) < m || COUNT(b[4]) < m
+        || COUNT(b[5]) < m) {
+        release(b, 6);
+        PyErr_SetString(PyExc_ValueError, "upper_counts: array lengths disagree");
+        return NULL;
+    }
+    const int32_t *indices = DATA(b[1], int32_t);
+    const double *data = DATA(b[2], double);
+    double *diag = DATA(b[3], double);
+    int32_t *out_diag = DATA(b[4], int32_t), *out_off = DATA(b[5], int32_t);
+    double worst = 0.0;
+    Py_BEGIN_ALLOW_THREADS
+    for (Py_ssize_t i = 0; i < m; i++) {
+        const int64_t row = row0 + i;
+        int32_t inside = 0, beyond = 0;
+        double sum = 0.0, d = 0.0;
+        for (int64_t k = indptr[i]; k < indptr[i + 1]; k++) {
+            const int64_t j = indices[k];
+            sum += fabs(data[k]);
+            if (j == row)
+                d = fabs(data[k]);
+            if (j >= row) {
+                inside += j < row0 + n_local;
+                beyond += j >= row0 + n_local;
+            }
+        }
+        out_diag[i] = inside;
+        out_off[i] = beyond;
+        diag[i] = d;
+        if (sum > worst)
+            worst = sum;
+    }
+    Py_END_ALLOW_THREADS
     release(b, 6);
+    return PyFloat_FromDouble(worst);
+}
+
+/* keep_upper(indptr int64, indices, data, row0) -> kept: the entries of every row i with a column
+ * >= row0 + i moved to the front of the arrays, in place and in order (a write never overtakes
+ * the read), indptr rewritten to match; the number kept is returned. */
+static PyObject *keep_upper(PyObject *self, PyObject *args)
+{
+    PyObject *o[3];
+    Py_ssize_t row0;
+    if (!PyArg_ParseTuple(args, "OOOn", &o[0], &o[1], &o[2], &row0))
+        return NULL;
+    Buf b[3];
+    const char *names[3] = {"indptr", "indices", "data"};
+    const Py_ssize_t sizes[3] = {8, 4, 8};
+    if (get_buffers(o, b, 3, names, sizes, 7u) < 0)
+        return NULL;
+    const Py_ssize_t m = COUNT(b[0]) - 1;
+    int64_t *indptr = DATA(b[0], int64_t);
+    if (m < 0 || COUNT(b[1]) < indptr[m] || COUNT(b[2]) < indptr[m]) {
+        release(b, 3);
+        PyErr_SetString(PyExc_ValueError, "keep_upper: array lengths disagree");
+        return NULL;
+    }
+    int32_t *indices = DATA(b[1], int32_t);
+    double *data = DATA(b[2], double);
+    int64_t w = 0;
+    Py_BEGIN_ALLOW_THREADS
+    int64_t start = indptr[0];
+    indptr[0] = 0;
+    for (Py_ssize_t i = 0; i < m; i++) {
+        const int64_t end = indptr[i + 1], row = row0 + i;
+        for (int64_t k = start; k < end; k++)
+            if (indices[k] >= row) {
+                indices[w] = indices[k];
+                data[w] = data[k];
+                w++;
+            }
+        start = end;
+        indptr[i + 1] = w;
+    }
+    Py_END_ALLOW_THREADS
+    release(b, 3);
     return PyLong_FromLongLong((long long)w);
 }
 
 static PyMethodDef methods[] = {
     {"drop_small", drop_small, METH_VARARGS, "The rows without their small off-diagonal entries, lumped."},
+    {"keep_upper", keep_upper, METH_VARARGS, "The upper triangle of the rows, in place."},
+    {"upper_counts", upper_counts, METH_VARARGS, "Upper-triangle entries per row, the diagonal, the largest row sum."},
     {"row_stats", row_stats, METH_VARARGS, "Diagonal-block entries per row and the largest absolute row sum."},
     {"cells", cells, METH_VARARGS, "The points sorted by cell, the cell starts, the sorted coordinates."},
     {"visit", visit, METH_VARARGS, "Pairs a < b of a range of a that touch a row (cell list)."},

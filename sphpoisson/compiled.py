@@ -168,22 +168,46 @@ def row_stats(indptr, indices, data, row0, n_local):
     return dnnz, worst
 
 
-def drop_small(indptr, indices, data, row0, tol):
+def drop_small(indptr, indices, data, row0, tol, scale=None, off_cols=None, off_scale=None):
     """CSR rows (global int32 columns, the diagonal of row ``i`` in column ``row0 + i``) without
-    their off-diagonal entries ``|a_ij| < tol |a_ii|``, each row's dropped entries added to its
-    diagonal (row sums kept); rows without a diagonal entry are kept whole.  One pass; returns
-    new ``(indptr int64, indices, data)``."""
+    their off-diagonal entries ``|a_ij| < tol |a_ii|`` or, given ``scale``, ``|a_ij| < tol
+    sqrt(|a_ii| |a_jj|)``, ``|a_jj|`` being ``scale[j - row0]`` for this rank's columns and
+    ``off_scale`` at ``j``'s place in the sorted ``off_cols`` for the others (0 for a column in
+    neither).  Each row's dropped entries are added to its diagonal (row sums kept); rows without
+    a diagonal entry are kept whole.  One pass; returns new ``(indptr int64, indices, data)``."""
     indptr = np.ascontiguousarray(indptr, dtype=np.int64)
     nnz = int(indptr[-1])
     out_ptr = np.empty(len(indptr), dtype=np.int64)
     out_j = np.empty(nnz, dtype=_INDEX)          # reserved, not touched: only what is kept is written
     out_v = np.empty(nnz)
+    f64 = (lambda a: np.ascontiguousarray(np.zeros(0) if a is None else a, dtype=np.float64))
     kept = _pairloops.drop_small(indptr, np.ascontiguousarray(indices, dtype=_INDEX),
-                                 np.ascontiguousarray(data, dtype=np.float64), row0, float(tol),
-                                 out_ptr, out_j, out_v)
+                                 np.ascontiguousarray(data, dtype=np.float64), row0, float(tol), f64(scale),
+                                 np.ascontiguousarray(np.zeros(0) if off_cols is None else off_cols, dtype=_INDEX),
+                                 f64(off_scale), out_ptr, out_j, out_v)
     out_j.resize(kept, refcheck=False)
     out_v.resize(kept, refcheck=False)
     return out_ptr, out_j, out_v
+
+
+def keep_upper(indptr, indices, data, row0):
+    """Keep the entries of CSR rows (global int32 columns) in columns ``>= row0 + i`` of their row
+    ``i``, in place: ``indptr`` (int64) is rewritten and the kept entries moved to the front of
+    ``indices`` and ``data`` (which are not resized).  Returns the number kept."""
+    return _pairloops.keep_upper(indptr, indices, data, row0)
+
+
+def upper_counts(indptr, indices, data, row0, n_local):
+    """``(d_nnz, o_nnz, diagonal, norm_inf)`` of CSR rows with global int32 columns: the entries
+    of row ``i`` with a column ``>= row0 + i`` inside the diagonal block ``[row0, row0 + n_local)``
+    and beyond it (int32: the preallocation of a matrix that keeps the upper triangle), ``|a_ii|``
+    (0 without a diagonal entry) and ``max_i sum_j |a_ij|``, one pass."""
+    indptr = np.ascontiguousarray(indptr, dtype=np.int64)
+    m = len(indptr) - 1
+    diag, d_nnz, o_nnz = np.empty(m), np.empty(m, dtype=np.int32), np.empty(m, dtype=np.int32)
+    worst = _pairloops.upper_counts(indptr, np.ascontiguousarray(indices, dtype=_INDEX),
+                                    np.ascontiguousarray(data, dtype=np.float64), row0, n_local, diag, d_nnz, o_nnz)
+    return d_nnz, o_nnz, diag, worst
 
 
 def _monomial_table(monomials, degree):

@@ -336,3 +336,85 @@ def test_drop_small_entries_drops_exactly_the_small_ones_and_keeps_row_sums(tol)
         assert C.nnz == B.nnz
     if tol == 0.9:
         assert C.nnz < B.nnz // 2
+
+
+def _symmetric_rows(comm, n=120, seed=11):
+    """This rank's rows of a random symmetric, diagonally dominant matrix (a graph Laplacian plus
+    a diagonal shift, with entries spanning three decades) and the whole matrix."""
+    rng = np.random.default_rng(seed)
+    U = sp.random(n, n, density=10.0 / n, random_state=rng, format="csr")
+    U.data = 10.0 ** rng.uniform(-3, 0, U.nnz)
+    L = sp.triu(U, 1)
+    L = L + L.T
+    B = (sp.diags(np.asarray(abs(L).sum(axis=1)).ravel() + 0.5) - L).tocsr()
+    B.sort_indices()
+    lo, hi, mine = _my_rows(comm, B)
+    return B, lo, hi, mine
+
+
+@pytest.mark.mpi
+@pytest.mark.parametrize("tol", [0.0, 0.02, 0.2])
+def test_the_symmetric_drop_keeps_a_symmetric_matrix_symmetric(comm, tol):
+    """With :func:`solver.column_scales` the drop test is ``|a_ij| < tol sqrt(|a_ii| |a_jj|)``: the
+    filtered copy of a symmetric matrix is symmetric on any split (the other ranks' diagonals
+    come through the scatter), both engines agree, and every row sum is kept."""
+    B, lo, hi, mine = _symmetric_rows(comm)
+    n = B.shape[0]
+    diag = B.diagonal()
+    counts = solver.upper_triangle_counts(mine.indptr.astype(np.int64), mine.indices.astype(np.int32), mine.data,
+                                          lo, hi - lo)
+    scales = solver.column_scales(comm, hi - lo, n, mine.indices.astype(np.int32), counts[2])
+    np.testing.assert_array_equal(scales[0], np.abs(diag[lo:hi]))
+    np.testing.assert_array_equal(scales[2], np.abs(diag[scales[1]]))
+    out = {}
+    for engine in ("compiled", "numpy"):
+        ip, ix, dv = solver.drop_small_entries(mine.indptr.astype(np.int64), mine.indices.astype(np.int32),
+                                               mine.data, lo, tol, engine=engine, block=7, scales=scales)
+        out[engine] = sp.csr_matrix((dv, ix, ip), shape=(hi - lo, n))
+    C, R = out["compiled"], out["numpy"]
+    assert np.array_equal(C.indptr, R.indptr) and np.array_equal(C.indices, R.indices)
+    np.testing.assert_allclose(C.data, R.data, rtol=1e-15, atol=0)
+    whole = sp.vstack(comm.allgather(C)).tocsr()
+    assert abs(whole - whole.T).max() == 0.0                        # symmetric, bit for bit
+    np.testing.assert_allclose(np.asarray(whole.sum(axis=1)).ravel(), np.asarray(B.sum(axis=1)).ravel(),
+                               rtol=1e-13, atol=1e-13)
+    off = sp.triu(B, 1).tocoo()
+    small = np.abs(off.data) < tol * np.sqrt(diag[off.row] * diag[off.col])
+    kept = np.asarray(whole[off.row, off.col]).ravel() != 0
+    assert np.array_equal(kept, ~small)
+    if tol == 0.2:
+        assert 0 < small.sum() < len(small)
+
+
+@pytest.mark.mpi
+def test_the_upper_triangle_matrix_is_the_symmetric_matrix_and_consumes_the_rows(comm):
+    """:func:`solver.create_upper_matrix` (SBAIJ, the upper triangle in place) multiplies like the
+    whole matrix, carries its norm bound, and shrinks the rows it is given; the in-place and the
+    copying cuts give the same rows, and both engines count the same preallocation."""
+    B, lo, hi, mine = _symmetric_rows(comm, seed=4)
+    n = B.shape[0]
+    ref = [solver.upper_triangle(mine.indptr.copy(), mine.indices.astype(np.int64), mine.data.copy(), lo)]
+    indptr, indices, data = mine.indptr.astype(np.int64), mine.indices.astype(np.int32), mine.data.copy()
+    got = solver.upper_triangle(indptr.copy(), indices.copy(), data.copy(), lo)
+    for a, b in zip(ref[0], got):
+        np.testing.assert_array_equal(a, b)
+    up = sp.csr_matrix((got[2], got[1], got[0]), shape=(hi - lo, n))
+    assert np.array_equal(up.toarray(), sp.triu(B, 0).tocsr()[lo:hi].toarray())
+    counts = solver.upper_triangle_counts(indptr, indices, data, lo, hi - lo)
+    numpy_counts = solver.upper_triangle_counts(indptr, indices, data, lo, hi - lo, engine="numpy", block=5)
+    for a, b in zip(counts, numpy_counts):
+        np.testing.assert_array_equal(a, b)
+    assert counts[3] == pytest.approx(abs(B[lo:hi]).sum(axis=1).max(), rel=1e-14)
+    A = solver.create_upper_matrix(comm, hi - lo, n, indptr, indices, data, counts, blocks=3)
+    assert len(indices) == 0 and len(data) == 0                     # consumed
+    assert A.getType() in ("seqsbaij", "mpisbaij") and A.isSymmetricKnown() == (True, True)
+    x = np.random.default_rng(comm.Get_rank()).random(hi - lo)
+    xv, yv = solver.vector(comm, x, n), solver.vector(comm, np.zeros(hi - lo), n)
+    A.mult(xv, yv)
+    whole_x = np.concatenate(comm.allgather(x))
+    np.testing.assert_allclose(yv.getArray(), (B @ whole_x)[lo:hi], rtol=1e-13, atol=1e-13)
+    bound, per_row = solver._norm_bound(A)
+    assert per_row == pytest.approx(B.nnz / n)
+    assert bound == pytest.approx(abs(B).sum(axis=1).max(), rel=1e-14)
+    for obj in (A, xv, yv):
+        obj.destroy()

@@ -269,10 +269,6 @@ BAD = [
     Spec("pc-drop-too-large", {"solver.pc_drop": 1.5}, expect=["solver.pc_drop: must be < 1 (got 1.5)"]),
     Spec("pc-drop-word", {"solver.pc_drop": "fast"},
          expect=["solver.pc_drop: expected a number or 'auto', got string 'fast'"]),
-    # found once the matrix is known to be symmetric (after the assembly), on every rank alike
-    Spec("pc-drop-symmetric-matrix", {"solver.pc_drop": 0.02},
-         expect=['solver.pc_drop: 0.02 needs a matrix that is not symmetric; this one is '
-                 '(sph.laplacian = "mcg" with boundary.method = "dummy")']),
     # the same message on other rank counts
     Spec("h_over_dx-too-large-1-rank", {"sph.h_over_dx": 5.0}, ranks=1,
          expect=["sph.h_over_dx: must be <= 4"]),

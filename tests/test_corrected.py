@@ -28,6 +28,9 @@ SIN3 = ("domain.dim=3", "domain.box=[[0,1],[0,1],[0,1]]", 'problem.exact="sin(pi
 MIXED3 = ("domain.dim=3", "domain.box=[[0,1],[0,1],[0,1]]", 'problem.exact="sin(pi*x)*cos(pi*y)*sin(pi*z)"',
           'problem.source="-3*pi^2*sin(pi*x)*cos(pi*y)*sin(pi*z)"',
           'boundary.conditions.ymin={type="neumann"}', 'boundary.conditions.ymax={type="neumann"}')
+PERIODIC3 = ("domain.dim=3", "domain.box=[[0,1],[0,1],[0,1]]", 'boundary.periodic=["x","y","z"]',
+             'problem.exact="sin(2*pi*x)*sin(2*pi*y)*sin(2*pi*z)"',
+             'problem.source="-12*pi^2*sin(2*pi*x)*sin(2*pi*y)*sin(2*pi*z)"')      # singular: constants
 ETA = ("particles.distribution=perturbed", "particles.eta=0.4999")
 CHAOTIC = ("particles.distribution=chaotic", "sph.h_over_dx=2.0")
 
@@ -154,6 +157,39 @@ def test_a_preconditioner_from_the_filtered_matrix_solves_the_same_system(comm, 
               and np.array_equal(world[0], ref[0])
               and np.max(np.abs(world[1] - ref[1])) <= 1e-9 * np.max(np.abs(ref[1])))
     collective_assert(comm, ok, "the filtered preconditioner changed the solution")
+
+
+@pytest.mark.mpi
+@pytest.mark.parametrize("overrides", [SIN3, PERIODIC3, (*SIN3, *ETA)], ids=["dirichlet", "periodic", "eta"])
+def test_3d_cg_with_a_filtered_preconditioner_and_the_upper_triangle_solves_the_same_system(comm, overrides):
+    """3D MCG ("auto"): CG on the matrix kept as its upper triangle (SBAIJ), BoomerAMG on the
+    copy filtered by the symmetric test, gives the solution of the whole matrix with its own
+    BoomerAMG, on any rank count; the summary says what the preconditioner was built from."""
+    base = ("particles.n=[14,13,12]", "solver.rtol=1e-12", *overrides)
+    fields, s = solve(comm, *base)
+    assert s["boundary"]["symmetric"] and s["ksp"]["ksp_type"] == "cg" and s["ksp"]["converged"]
+    assert s["ksp"]["pc_drop"] == 0.02 and 0 < s["ksp"]["pc_nnz"] < 0.5 * s["nnz"], (s["ksp"], s["nnz"])
+    world = gather_by_id(comm, fields["arrays"]["global_id"], fields["arrays"]["u"])
+    ok = True
+    if comm.Get_rank() == 0:
+        f0, s0 = solve(MPI.COMM_SELF, *base, "solver.pc_drop=0")
+        ref = gather_by_id(MPI.COMM_SELF, f0["arrays"]["global_id"], f0["arrays"]["u"])
+        ok = (s0["ksp"]["converged"] and s0["ksp"]["pc_nnz"] == s0["nnz"] == s["nnz"]
+              and np.array_equal(world[0], ref[0])
+              and np.max(np.abs(world[1] - ref[1])) <= 1e-9 * np.max(np.abs(ref[1])))
+    collective_assert(comm, ok, "the filtered preconditioner changed the solution")
+
+
+def test_a_drop_tolerance_given_for_a_symmetric_2d_matrix_is_used():
+    """A positive ``solver.pc_drop`` with CG in 2D (where "auto" keeps the matrix) builds BoomerAMG
+    from the symmetric filtered copy and solves the same system."""
+    base = ("particles.n=[24,20]", "solver.rtol=1e-12", *SIN)
+    f0, s0 = solve(MPI.COMM_SELF, *base)
+    f1, s1 = solve(MPI.COMM_SELF, *base, "solver.pc_drop=0.05")
+    assert s0["ksp"]["pc_drop"] == 0.0 and s1["ksp"]["pc_drop"] == 0.05 and s1["ksp"]["ksp_type"] == "cg"
+    assert s1["ksp"]["converged"] and s1["ksp"]["pc_nnz"] < s1["nnz"]
+    u0, u1 = f0["arrays"]["u"], f1["arrays"]["u"]
+    assert np.max(np.abs(u1 - u0)) <= 1e-9 * np.max(np.abs(u0))
 
 
 def test_the_drop_tolerance_is_only_automatic_for_the_corrected_gmres_solves():

@@ -10,7 +10,6 @@ import numpy as np
 
 from .. import resources, solver
 from ..diagnostics import relative_errors
-from ..errors import CaseError
 from . import singular
 from .diagnose import consistency_diagnostics
 from .discretise import discretise_sph
@@ -48,7 +47,7 @@ def solve_sph(comm, case, timer, scene_rows=None):
     particles.release_held()
     resources.release_freed_memory()      # their pages, inside the heap, would stay resident
     local_nnz = s.nnz
-    drop = pc_drop(case, s.symmetric)
+    drop = pc_drop(case, s.symmetric, owned.x.shape[1])
     with timer.stage("assembly"):
         A, b, P, pc_nnz = _petsc_system(comm, case, part, s, drop)
     if late:
@@ -86,15 +85,30 @@ def _petsc_system(comm, case, part, s, drop=0.0):
     # makes two (the memory peak of a 3D run).  The AIJ matrix serves the other cases, and
     # the operator of a solve whose preconditioner has a matrix of its own (only multiplied).
     to_hypre = solver.hypre_matrix_wanted(comm, case["solver"])
-    P, pc_nnz = None, None
+    engine = case["sph"]["engine"]
+    P, pc_nnz, upper, scales = None, None, None, None
+    if drop > 0 and s.symmetric:
+        # A symmetric drop test (the copy stays symmetric for CG), and the operator kept as its
+        # upper triangle: the preconditioner has a matrix of its own, so the whole one is only
+        # multiplied with.
+        upper = solver.upper_triangle_counts(s.indptr, s.indices, s.data, part.row0, part.n_local, engine=engine)
+        scales = solver.column_scales(comm, part.n_local, part.n_global, s.indices, upper[2])
     if drop > 0:
-        rows = solver.drop_small_entries(s.indptr, s.indices, s.data, part.row0, drop, engine=case["sph"]["engine"])
+        rows = solver.drop_small_entries(s.indptr, s.indices, s.data, part.row0, drop, engine=engine, scales=scales)
+        del scales
+        if upper is not None:         # cut to the upper triangle before hypre's copy is made
+            s.indptr, s.indices, s.data = solver.upper_triangle(s.indptr, s.indices, s.data, part.row0)
+            resources.release_freed_memory()
         pc_nnz = comm.allreduce(int(rows[0][-1]))
         P = (solver.create_hypre_matrix(comm, part.n_local, part.n_global, *rows, norms=False) if to_hypre
              else solver.create_matrix(comm, part.n_local, part.n_global, *rows))
         del rows
-    make = solver.create_hypre_matrix if to_hypre and P is None else solver.create_matrix
-    A = make(comm, part.n_local, part.n_global, s.indptr, s.indices, s.data, symmetric=s.symmetric)
+        resources.release_freed_memory()
+    if upper is not None:
+        A = solver.create_upper_matrix(comm, part.n_local, part.n_global, s.indptr, s.indices, s.data, upper)
+    else:
+        make = solver.create_hypre_matrix if to_hypre and P is None else solver.create_matrix
+        A = make(comm, part.n_local, part.n_global, s.indptr, s.indices, s.data, symmetric=s.symmetric)
     b = solver.vector(comm, s.rhs, part.n_global)
     s.indptr = s.indices = s.data = None
     return A, b, P, pc_nnz
@@ -104,26 +118,26 @@ def _petsc_system(comm, case, part, s, drop=0.0):
 # BoomerAMG.  Measured at 1024^2, eta = 0.4999, 2 ranks (Fatehi-Manzari, KSP setup + solve,
 # GMRES iterations, two rounds): the matrix itself 3.12-3.28 s (21), drop 0.01 2.65-2.88 s (22),
 # 0.02 2.57-2.93 s (24), 0.03 2.65-2.76 s (26), 0.05 3.29-3.54 s (35).
+# The same tolerance for the CG solves of 3D sets with BoomerAMG (MCG, 80^3, h = 1.3 dx, 2 ranks,
+# KSP setup + solve, CG iterations; 77 entries per row): the matrix itself 3.3-3.7 s (12), drop
+# 0.01 2.0 s (11, 26 entries per row kept), 0.02 1.7-1.8 s (12, 19 kept), 0.04 2.0 s (19, 7 kept).
+# In 2D the lattice's 21 entries per row become 9, and the measured gain was within the noise.
 AUTO_PC_DROP = 0.02
 
 
-def pc_drop(case, symmetric):
+def pc_drop(case, symmetric, dim):
     """The ``solver.pc_drop`` of a solve: the case's number, or for ``"auto"`` :data:`AUTO_PC_DROP`
-    where the matrix is not symmetric, its Laplacian a corrected one and the preconditioner
-    BoomerAMG, 0 otherwise.  A positive value for a symmetric matrix is a :class:`CaseError`: the
-    filtered copy would not be symmetric, and CG needs a symmetric preconditioner.  Every rank
-    decides alike."""
+    where the preconditioner is BoomerAMG and either the matrix is not symmetric and its
+    Laplacian a corrected one, or the matrix is symmetric and the set 3D; 0 otherwise.  Every
+    rank decides alike.  A symmetric matrix is filtered with a symmetric test (see
+    :func:`~sphpoisson.solver.drop_small_entries`), so that CG's preconditioner stays symmetric."""
     from .. import laplacians
     given = case["solver"]["pc_drop"]
     if given == "auto":
+        if solver.effective_pc_type(case["solver"]) != "hypre":
+            return 0.0
         corrected = laplacians.kind(case["sph"]["laplacian"]) == "corrected"
-        hypre = solver.effective_pc_type(case["solver"]) == "hypre"
-        return AUTO_PC_DROP if corrected and hypre and not symmetric else 0.0
-    if given > 0 and symmetric:
-        raise CaseError(f"solver.pc_drop: {given:g} needs a matrix that is not symmetric; this one is "
-                        f"(sph.laplacian = \"{case['sph']['laplacian']}\" with boundary.method = "
-                        f"\"{case['boundary']['method']}\"), and dropping entries row by row would make "
-                        "its preconditioner unsymmetric (set 0 or \"auto\")")
+        return AUTO_PC_DROP if (corrected and not symmetric) or (symmetric and dim == 3) else 0.0
     return float(given)
 
 

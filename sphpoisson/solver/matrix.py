@@ -3,6 +3,9 @@
 :func:`create_matrix` makes an MPIAIJ matrix that keeps our arrays; :func:`create_hypre_matrix`
 streams the rows into a MATHYPRE matrix, one copy of the matrix at a time (the memory peak of a
 3D run on several ranks); :func:`hypre_matrix_wanted` says which of the two a solve gets.
+:func:`create_upper_matrix` streams a symmetric matrix into one that keeps its upper triangle
+(the operator of a solve whose preconditioner has a matrix of its own, from
+:func:`drop_small_entries`).
 """
 
 import numpy as np
@@ -81,22 +84,27 @@ def split_rows(row0, n_local, indptr, indices, data):
     return (di, dj, da), (oi, oj, oa)
 
 
-def drop_small_entries(indptr, indices, data, row0, tol, engine="compiled", block=1 << 18):
+def drop_small_entries(indptr, indices, data, row0, tol, engine="compiled", block=1 << 18, scales=None):
     """A copy of CSR rows without their off-diagonal entries ``|a_ij| < tol |a_ii|``.
 
     The rows are this rank's (global columns, row ``i``'s diagonal in column ``row0 + i``).  The
     entries dropped from a row are added to its diagonal, so every row sum stays (and with it a
     constant null space); a row without a diagonal entry is copied whole.  This is the matrix a
     preconditioner may be built from in place of the operator itself (``solver.pc_drop``): fewer
-    entries make the AMG setup and every V-cycle cheaper, at a few more Krylov iterations.  The
-    drop test uses each row's own diagonal, so the copy of a symmetric matrix is not symmetric in
-    general.  ``engine``: ``"compiled"`` (one C pass, int32 columns) or ``"numpy"`` (the
+    entries make the AMG setup and every V-cycle cheaper, at a few more Krylov iterations.
+
+    The test uses each row's own diagonal, so the copy of a symmetric matrix is not symmetric in
+    general; given ``scales`` (:func:`column_scales`), it is ``|a_ij| < tol sqrt(|a_ii| |a_jj|)``
+    instead, the same for ``a_ij`` and ``a_ji``: the copy of a symmetric matrix is symmetric, and
+    of a diagonally dominant one diagonally dominant (lumping keeps it so), which CG needs of its
+    preconditioner.  ``engine``: ``"compiled"`` (one C pass, int32 columns) or ``"numpy"`` (the
     reference, by blocks of ``block`` rows).  Returns ``(indptr, indices, data)``.
     """
     indices = np.asarray(indices)
+    scale, off_cols, off_scale = scales if scales is not None else (None, None, None)
     if engine == "compiled" and indices.dtype == np.int32:
         from ..compiled import drop_small
-        return drop_small(indptr, indices, data, row0, tol)
+        return drop_small(indptr, indices, data, row0, tol, scale, off_cols, off_scale)
     indptr = np.asarray(indptr, dtype=np.int64)
     data = np.asarray(data, dtype=np.float64)
     m = len(indptr) - 1
@@ -112,7 +120,10 @@ def drop_small_entries(indptr, indices, data, row0, tol, engine="compiled", bloc
         has_diag = np.zeros(hi - lo, dtype=bool)
         diag[row[on_diag] - lo] = vals[on_diag]
         has_diag[row[on_diag] - lo] = True
-        drop = ~on_diag & has_diag[row - lo] & (np.abs(vals) < tol * np.abs(diag[row - lo]))
+        limit = tol * np.abs(diag[row - lo])
+        if scale is not None:
+            limit = tol * np.sqrt(np.abs(diag[row - lo]) * _column_values(cols, row0, scale, off_cols, off_scale))
+        drop = ~on_diag & has_diag[row - lo] & (np.abs(vals) < limit)
         lumped = np.bincount(row[drop] - lo, weights=vals[drop], minlength=hi - lo)
         keep = ~drop
         kept_vals = vals[keep]
@@ -124,6 +135,153 @@ def drop_small_entries(indptr, indices, data, row0, tol, engine="compiled", bloc
     np.cumsum(counts, out=out_ptr[1:])
     cat = (lambda parts, dtype: np.concatenate(parts) if parts else np.zeros(0, dtype=dtype))
     return out_ptr, cat(parts_j, indices.dtype), cat(parts_v, np.float64)
+
+
+def _column_values(cols, row0, local, off_cols, off_values):
+    """``local[j - row0]`` for the columns ``j`` of this rank, the value at ``j``'s place in the
+    sorted ``off_cols`` for the others, 0 for a column in neither."""
+    cols = np.asarray(cols, dtype=np.int64)
+    out = np.zeros(len(cols))
+    mine = (cols >= row0) & (cols < row0 + len(local))
+    out[mine] = np.asarray(local)[cols[mine] - row0]
+    if len(off_cols):
+        at = np.minimum(np.searchsorted(off_cols, cols[~mine]), len(off_cols) - 1)
+        found = np.asarray(off_cols)[at] == cols[~mine]
+        out[np.flatnonzero(~mine)[found]] = np.asarray(off_values)[at[found]]
+    return out
+
+
+def upper_triangle_counts(indptr, indices, data, row0, n_local, engine="compiled", block=1 << 18):
+    """``(d_nnz, o_nnz, diagonal, norm_inf)`` of this rank's CSR rows (global columns): the
+    entries of row ``i`` in columns ``>= row0 + i`` inside the diagonal block ``[row0, row0 +
+    n_local)`` and beyond it (what a matrix that keeps the upper triangle preallocates), ``|a_ii|``
+    (0 without a diagonal entry) and ``max_i sum_j |a_ij|``.  ``engine`` as in
+    :func:`drop_small_entries`."""
+    indices = np.asarray(indices)
+    if engine == "compiled" and indices.dtype == np.int32:
+        from ..compiled import upper_counts
+        return upper_counts(indptr, indices, data, row0, n_local)
+    indptr = np.asarray(indptr, dtype=np.int64)
+    data = np.asarray(data, dtype=np.float64)
+    m = len(indptr) - 1
+    d_nnz, o_nnz, diag = np.zeros(m, dtype=np.int32), np.zeros(m, dtype=np.int32), np.zeros(m)
+    worst = 0.0
+    for lo in range(0, m, block):
+        hi = min(lo + block, m)
+        p0, p1 = int(indptr[lo]), int(indptr[hi])
+        row = np.repeat(np.arange(lo, hi), np.diff(indptr[lo:hi + 1]))
+        cols, vals = indices[p0:p1].astype(np.int64), np.abs(data[p0:p1])
+        upper = cols >= row + row0
+        inside = cols < row0 + n_local
+        d_nnz[lo:hi] = np.bincount(row[upper & inside] - lo, minlength=hi - lo)
+        o_nnz[lo:hi] = np.bincount(row[upper & ~inside] - lo, minlength=hi - lo)
+        on_diag = cols == row + row0
+        diag[row[on_diag]] = vals[on_diag]
+        worst = max(worst, float(np.max(np.bincount(row - lo, weights=vals, minlength=hi - lo), initial=0.0)))
+    return d_nnz, o_nnz, diag, worst
+
+
+def column_scales(comm, n_local, n_global, indices, diagonal):
+    """The ``scales`` of :func:`drop_small_entries`: ``(diagonal, off_cols, off_diagonal)``, the
+    other ranks' columns that this rank's rows reach (sorted) and their rows' ``|a_jj|``.
+
+    Collective (a PETSc scatter of the diagonal).  Rank r owns the global numbers from the
+    exclusive prefix sum of ``n_local``.
+    """
+    row0 = comm.exscan(n_local) or 0
+    indices = np.asarray(indices)
+    parts = []
+    for lo in range(0, len(indices), 1 << 22):        # blocks: no mask as long as the matrix
+        cols = indices[lo:lo + (1 << 22)]
+        parts.append(np.unique(cols[(cols < row0) | (cols >= row0 + n_local)]))
+    off_cols = np.unique(np.concatenate(parts)).astype(np.int32) if parts else np.zeros(0, dtype=np.int32)
+    del parts
+    d = PETSc.Vec().createMPI((n_local, n_global), comm=comm)
+    d.setArray(np.ascontiguousarray(diagonal, dtype=PETSc.ScalarType))
+    got = PETSc.Vec().createSeq(len(off_cols), comm=PETSc.COMM_SELF)
+    where = PETSc.IS().createGeneral(off_cols.astype(PETSc.IntType), comm=PETSc.COMM_SELF)
+    scatter = PETSc.Scatter().create(d, where, got, None)
+    scatter.scatter(d, got, addv=PETSc.InsertMode.INSERT_VALUES)
+    off_diagonal = got.getArray().copy()
+    for obj in (scatter, where, got, d):
+        obj.destroy()
+    return np.asarray(diagonal), off_cols, off_diagonal
+
+
+def upper_triangle(indptr, indices, data, row0):
+    """``(indptr, indices, data)`` of the entries of CSR rows in columns ``>= row0 + i`` of their
+    row ``i`` (global columns), with new int64 row pointers: in place (and the arrays shrunk) where ``indices`` (int32) and ``data`` (float64)
+    own their memory, a copy otherwise."""
+    owned = all(isinstance(a, np.ndarray) and a.flags.owndata and a.flags.c_contiguous and a.flags.writeable
+                for a in (indices, data))
+    if owned and indices.dtype == np.int32 and data.dtype == np.float64:
+        from ..compiled import keep_upper
+        indptr = np.array(indptr, dtype=np.int64)
+        kept = keep_upper(indptr, indices, data, row0)
+        try:
+            indices.resize(kept, refcheck=False)
+            data.resize(kept, refcheck=False)
+        except ValueError:        # pragma: no cover - a view of the arrays exists
+            pass
+        return indptr, indices, data
+    indptr = np.asarray(indptr, dtype=np.int64)
+    row = np.repeat(np.arange(len(indptr) - 1, dtype=np.int64), np.diff(indptr)) + row0
+    upper = np.asarray(indices) >= row
+    ptr = np.zeros(len(indptr), dtype=np.int64)
+    np.cumsum(np.bincount(row[upper] - row0, minlength=len(indptr) - 1), out=ptr[1:])
+    return ptr, np.asarray(indices)[upper], np.asarray(data)[upper]
+
+
+def create_upper_matrix(comm, n_local, n_global, indptr, indices, data, counts, blocks=16):
+    """Return an assembled symmetric (SBAIJ) matrix from this rank's owned rows of a symmetric
+    matrix, consuming ``indices`` and ``data``.
+
+    Collective.  Only the upper triangle is kept (PETSc's ``MATSBAIJ``, block size 1): half the
+    memory of the whole matrix, for an operator that the Krylov method only multiplies with while
+    its preconditioner is built from another matrix (``solver.pc_drop``).  The arguments are those
+    of :func:`create_hypre_matrix`, plus ``counts``, :func:`upper_triangle_counts`' results
+    (``(d_nnz, o_nnz, diagonal, norm_inf)``), and the matrix is the upper triangle reflected:
+    symmetric rows give the matrix itself.
+
+    The rows are first cut to their upper triangle in place (one C pass where the columns are
+    int32 and ``indices`` and ``data`` own their memory) and the arrays shrunk to it, so that PETSc's preallocated copy (which it
+    zeroes, touching all its pages at once) stands beside half the matrix, not all of it.  Then
+    the rows go in by ``blocks`` blocks from the last to the first, ``indices`` and ``data``
+    shrinking behind them, as in :func:`create_hypre_matrix`.
+    """
+    it = PETSc.IntType
+    if not _rows_sorted(indptr, indices):
+        indptr, indices, data = _sorted_rows(indptr, indices, data)
+    d_nnz, o_nnz, _, norm_inf = counts
+    row0 = comm.exscan(n_local) or 0
+    nnz = comm.allreduce(int(np.asarray(indptr)[-1]))
+    indptr, indices, data = upper_triangle(indptr, indices, data, row0)      # a no-op pass on upper rows
+    release_freed_memory()
+    A = PETSc.Mat().createSBAIJ(((n_local, n_global), (n_local, n_global)), 1,
+                                nnz=(np.asarray(d_nnz, dtype=it), np.asarray(o_nnz, dtype=it)), comm=comm)
+    A.setOption(PETSc.Mat.Option.IGNORE_LOWER_TRIANGULAR, True)
+    A.setOption(PETSc.Mat.Option.NO_OFF_PROC_ENTRIES, True)
+    shrink = all(isinstance(a, np.ndarray) and a.flags.owndata and a.flags.c_contiguous for a in (indices, data))
+    block = max(-(-n_local // max(blocks, 1)), 1)
+    for hi in range(n_local, 0, -block):
+        lo = max(hi - block, 0)
+        p0, p1 = int(indptr[lo]), int(indptr[hi])
+        A.setValuesIJV((indptr[lo:hi + 1] - p0).astype(it), np.asarray(indices[p0:p1], dtype=it),
+                       np.asarray(data[p0:p1], dtype=PETSc.ScalarType),
+                       rowmap=np.arange(row0 + lo, row0 + hi, dtype=it))
+        if shrink:
+            try:
+                indices.resize(p0, refcheck=False)
+                data.resize(p0, refcheck=False)
+            except ValueError:        # pragma: no cover - a view of the arrays exists
+                shrink = False
+            release_freed_memory()
+    A.assemble()
+    A.setOption(PETSc.Mat.Option.SYMMETRIC, True)
+    # The rounding bound of solve: ||A||_1 = ||A||_inf for a symmetric matrix, and the entries per
+    # row of the whole matrix (PETSc's info counts the stored triangle only).
+    A.setAttr(_NORM_BOUND, (float(comm.allreduce(norm_inf, op=MPI.MAX)), nnz / max(n_global, 1)))
+    return A
 
 
 def create_matrix(comm, n_local, n_global, indptr, indices, data, symmetric=False):
