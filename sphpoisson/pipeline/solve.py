@@ -79,7 +79,9 @@ def _petsc_system(comm, case, part, s, drop=0.0):
     hierarchy).  Returns ``(A, b, P, pc_nnz)``: ``P`` is None unless ``drop > 0``, when it is
     the copy of the rows without their small entries (:func:`~sphpoisson.solver.drop_small_entries`)
     that the preconditioner is built from, and ``pc_nnz`` the global entries of the matrix the
-    preconditioner is built from.  Collective."""
+    preconditioner is built from; ``A`` is then, for a symmetric matrix, its upper triangle
+    (:func:`~sphpoisson.solver.create_upper_matrix`, the copy filtered by the symmetric test of
+    :func:`~sphpoisson.solver.drop_small_entries`).  Collective."""
     # With hypre on several ranks our rows stream into hypre's matrix, ours shrinking as
     # they go: one copy of the matrix at a time, where an AIJ matrix converted for hypre
     # makes two (the memory peak of a 3D run).  The AIJ matrix serves the other cases, and
