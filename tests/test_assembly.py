@@ -171,6 +171,21 @@ def test_fast_assembly_matches_the_pairwise_reference(comm, name, engine):
 
 
 @pytest.mark.mpi
+def test_compiled_rows_agree_at_any_chunk_size_in_3d(comm):
+    """The compiled engine's default chunk follows the pairs per particle (about 6,700 particles in
+    3D at h = 1.3 dx, for memory, where 2D keeps 16,384): the rows have the same entries at any
+    chunk size, and the same values but for the order of the diagonal's sums."""
+    cube = ("domain.dim=3", "domain.box=[[0,1],[0,1],[0,1]]", "particles.n=[22,21,20]",
+            'problem.exact="x*y*z"', 'problem.source="0"', "particles.distribution=perturbed", "particles.eta=0.3")
+    _, results = _assembled(comm, *cube, chunks=(None, 16384, 57), engine="compiled")
+    first = results[0]
+    for other in results[1:]:
+        assert np.array_equal(first.indptr, other.indptr) and np.array_equal(first.indices, other.indices)
+        np.testing.assert_allclose(other.data, first.data, rtol=0, atol=1e-13 * np.max(np.abs(first.data)))
+        np.testing.assert_allclose(other.rhs, first.rhs, rtol=0, atol=1e-13 * np.max(np.abs(first.rhs)))
+
+
+@pytest.mark.mpi
 def test_search_time_is_reported_and_rows_are_sorted_for_petsc(comm):
     args, (rows,) = _assembled(comm, "particles.n=[16,16]")
     assert rows.search_seconds > 0.0

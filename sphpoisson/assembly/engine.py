@@ -11,6 +11,11 @@ from .moments import RowMoments
 from .numbering import number_held, row_pairs
 
 DEFAULT_CHUNK = 1 << 14   # particles per chunk of the pair search: its entries stay in cache
+# The compiled engine's chunks hold at most about this many pairs (fewer particles per chunk where
+# each has many partners): a chunk's pair arrays and the form's temporaries over them, ~70 B a
+# pair, stand on top of the CSR rows at the assembly's memory peak.  3D at h = 1.3 dx (39 pairs a
+# particle): 16384 particles made 50 MiB, 6700 make 20 MiB.
+PAIRS_PER_CHUNK = 1 << 18
 
 
 ENGINES = ("compiled", "numpy")
@@ -36,7 +41,9 @@ def assemble_rows(held, unknown, boundary_value, rows, row0, n_global, kernel, h
     source : ndarray
         ``f`` at the rows.
     chunk : int, optional
-        Particles per chunk of the pair search (bounds the pair arrays in memory).
+        Particles per chunk of the pair search (bounds the pair arrays in memory); by default
+        :data:`DEFAULT_CHUNK`, and for the compiled engine fewer where a chunk would hold more
+        than about :data:`PAIRS_PER_CHUNK` pairs.
     form : optional
         The pair weights, an object with ``symmetric``, ``prepare(num, pairs, chunk)`` and
         ``weights(num, a, b, r, dW=None)`` (``dW``: the kernel's ``dW/dr`` at ``r`` where the
@@ -51,7 +58,6 @@ def assemble_rows(held, unknown, boundary_value, rows, row0, n_global, kernel, h
         numpy (the reference; its search is the run's ``sph.neighbour_search``).  The kernel and
         the form's weights are the same numpy functions in both.
     """
-    chunk = chunk or DEFAULT_CHUNK
     if form is None:
         raise TypeError("assemble_rows needs a form (sphpoisson.laplacians.PairForm for a pair-weight "
                         "Laplacian)")
@@ -61,6 +67,7 @@ def assemble_rows(held, unknown, boundary_value, rows, row0, n_global, kernel, h
     num.engine = engine
     if engine == "compiled":
         return _assemble_compiled(num, held, rows, kernel, h, source, chunk, form, moments)
+    chunk = chunk or DEFAULT_CHUNK
     if engine != "numpy":
         raise ValueError(f"assemble_rows: unknown engine {engine!r}; choose one of {', '.join(ENGINES)}")
     n_int, g_lo, g_hi, column, bvalue = num.n_int, num.g_lo, num.g_hi, num.column, num.bvalue
@@ -197,6 +204,9 @@ def _assemble_compiled(num, held, rows, kernel, h, source, chunk, form, moments)
     cells = compiled.CellPairs(num, kernel.support * h)
     n_int_partners, n_partners = cells.count()
     search = [clock() - t]                    # the seconds of the search: this pass, then the chunks
+    if chunk is None:
+        pairs_per_particle = max(int(np.sum(n_partners, dtype=np.int64)), 1) / max(2 * m, 1)
+        chunk = int(min(DEFAULT_CHUNK, max(1024, PAIRS_PER_CHUNK / pairs_per_particle)))
     indptr = np.zeros(m + 1, dtype=np.int64)
     np.cumsum(n_int_partners, out=indptr[1:])
     indptr[1:] += np.arange(1, m + 1)                   # and the diagonal

@@ -95,20 +95,23 @@ def _petsc_system(comm, case, part, s, drop=0.0):
         # multiplied with.
         upper = solver.upper_triangle_counts(s.indptr, s.indices, s.data, part.row0, part.n_local, engine=engine)
         scales = solver.column_scales(comm, part.n_local, part.n_global, s.indices, upper[2])
+    A = None
     if drop > 0:
         rows = solver.drop_small_entries(s.indptr, s.indices, s.data, part.row0, drop, engine=engine, scales=scales)
         del scales
-        if upper is not None:         # cut to the upper triangle before hypre's copy is made
+        if upper is not None:
+            # Our rows cut to their upper triangle in place, then PETSc's copy of it (which PETSc
+            # zeroes whole on allocation) made before hypre's copy of the filtered rows: the
+            # three never stand together.
             s.indptr, s.indices, s.data = solver.upper_triangle(s.indptr, s.indices, s.data, part.row0)
             resources.release_freed_memory()
+            A = solver.create_upper_matrix(comm, part.n_local, part.n_global, s.indptr, s.indices, s.data, upper)
         pc_nnz = comm.allreduce(int(rows[0][-1]))
         P = (solver.create_hypre_matrix(comm, part.n_local, part.n_global, *rows, norms=False) if to_hypre
              else solver.create_matrix(comm, part.n_local, part.n_global, *rows))
         del rows
         resources.release_freed_memory()
-    if upper is not None:
-        A = solver.create_upper_matrix(comm, part.n_local, part.n_global, s.indptr, s.indices, s.data, upper)
-    else:
+    if A is None:
         make = solver.create_hypre_matrix if to_hypre and P is None else solver.create_matrix
         A = make(comm, part.n_local, part.n_global, s.indptr, s.indices, s.data, symmetric=s.symmetric)
     b = solver.vector(comm, s.rhs, part.n_global)
