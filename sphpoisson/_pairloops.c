@@ -569,8 +569,71 @@ static PyObject *keep_upper(PyObject *self, PyObject *args)
     return PyLong_FromLongLong((long long)w);
 }
 
+/* split_block(indptr int64, indices, data, row0, n_local, off_ptr int64, off_j, off_v) -> n_inside:
+ * the entries of every row inside the diagonal block [row0, row0 + n_local) moved to the front of
+ * the arrays in place and in order, their columns made local (column - row0), indptr rewritten to
+ * match; the other entries copied, in order, into off_ptr/off_j/off_v (global columns), which hold
+ * at least as many as there are.  PETSc's split arrays (MatCreateMPIAIJWithSplitArrays) without a
+ * second copy of the diagonal block. */
+static PyObject *split_block(PyObject *self, PyObject *args)
+{
+    PyObject *o[6];
+    Py_ssize_t row0, n_local;
+    if (!PyArg_ParseTuple(args, "OOOnnOOO", &o[0], &o[1], &o[2], &row0, &n_local, &o[3], &o[4], &o[5]))
+        return NULL;
+    Buf b[6];
+    const char *names[6] = {"indptr", "indices", "data", "off_ptr", "off_j", "off_v"};
+    const Py_ssize_t sizes[6] = {8, 4, 8, 8, 4, 8};
+    if (get_buffers(o, b, 6, names, sizes, 0x3fu) < 0)
+        return NULL;
+    const Py_ssize_t m = COUNT(b[0]) - 1, cap = COUNT(b[4]);
+    int64_t *indptr = DATA(b[0], int64_t), *off_ptr = DATA(b[3], int64_t);
+    if (m < 0 || COUNT(b[1]) < indptr[m] || COUNT(b[2]) < indptr[m] || COUNT(b[3]) < m + 1 || COUNT(b[5]) < cap) {
+        release(b, 6);
+        PyErr_SetString(PyExc_ValueError, "split_block: array lengths disagree");
+        return NULL;
+    }
+    int32_t *indices = DATA(b[1], int32_t), *off_j = DATA(b[4], int32_t);
+    double *data = DATA(b[2], double), *off_v = DATA(b[5], double);
+    int64_t w = 0, wo = 0;
+    int overflow = 0;
+    Py_BEGIN_ALLOW_THREADS
+    int64_t start = indptr[0];
+    indptr[0] = 0;
+    off_ptr[0] = 0;
+    for (Py_ssize_t i = 0; i < m && !overflow; i++) {
+        const int64_t end = indptr[i + 1];
+        for (int64_t k = start; k < end; k++) {
+            const int64_t j = indices[k];
+            if (j >= row0 && j < row0 + n_local) {
+                indices[w] = (int32_t)(j - row0);
+                data[w] = data[k];
+                w++;
+            } else if (wo < cap) {
+                off_j[wo] = indices[k];
+                off_v[wo] = data[k];
+                wo++;
+            } else {
+                overflow = 1;
+                break;
+            }
+        }
+        start = end;
+        indptr[i + 1] = w;
+        off_ptr[i + 1] = wo;
+    }
+    Py_END_ALLOW_THREADS
+    release(b, 6);
+    if (overflow) {
+        PyErr_SetString(PyExc_ValueError, "split_block: more entries outside the block than off_j holds");
+        return NULL;
+    }
+    return PyLong_FromLongLong((long long)w);
+}
+
 static PyMethodDef methods[] = {
     {"drop_small", drop_small, METH_VARARGS, "The rows without their small off-diagonal entries, lumped."},
+    {"split_block", split_block, METH_VARARGS, "The diagonal block in place, the rest copied out."},
     {"keep_upper", keep_upper, METH_VARARGS, "The upper triangle of the rows, in place."},
     {"upper_counts", upper_counts, METH_VARARGS, "Upper-triangle entries per row, the diagonal, the largest row sum."},
     {"row_stats", row_stats, METH_VARARGS, "Diagonal-block entries per row and the largest absolute row sum."},

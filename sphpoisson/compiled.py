@@ -197,6 +197,19 @@ def keep_upper(indptr, indices, data, row0):
     return _pairloops.keep_upper(indptr, indices, data, row0)
 
 
+def split_block(indptr, indices, data, row0, n_local, n_off):
+    """Split CSR rows (global int32 columns, int64 ``indptr``) in place into PETSc's diagonal and
+    off-diagonal blocks: the entries inside ``[row0, row0 + n_local)`` are moved to the front of
+    ``indices``/``data`` with local columns and ``indptr`` rewritten (the arrays are not
+    resized); the others, ``n_off`` of them, are returned as new ``(off_ptr, off_j, off_v)``
+    with global columns.  Returns ``(n_inside, (off_ptr, off_j, off_v))``."""
+    off_ptr = np.empty(len(indptr), dtype=np.int64)
+    off_j = np.empty(n_off, dtype=_INDEX)
+    off_v = np.empty(n_off)
+    inside = _pairloops.split_block(indptr, indices, data, row0, n_local, off_ptr, off_j, off_v)
+    return inside, (off_ptr, off_j, off_v)
+
+
 def upper_counts(indptr, indices, data, row0, n_local):
     """``(d_nnz, o_nnz, diagonal, norm_inf)`` of CSR rows with global int32 columns: the entries
     of row ``i`` with a column ``>= row0 + i`` inside the diagonal block ``[row0, row0 + n_local)``

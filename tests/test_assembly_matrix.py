@@ -388,9 +388,10 @@ def test_the_symmetric_drop_keeps_a_symmetric_matrix_symmetric(comm, tol):
 
 @pytest.mark.mpi
 def test_the_upper_triangle_matrix_is_the_symmetric_matrix_and_consumes_the_rows(comm):
-    """:func:`solver.create_upper_matrix` (SBAIJ, the upper triangle in place) multiplies like the
-    whole matrix, carries its norm bound, and shrinks the rows it is given; the in-place and the
-    copying cuts give the same rows, and both engines count the same preallocation."""
+    """:func:`solver.create_upper_matrix` (the upper triangle, cut and split in place) multiplies like
+    the whole matrix, has its diagonal, carries its norm bound, and keeps the rows it is given
+    without a copy; the in-place and the copying cuts give the same rows, and both engines count
+    the same entries."""
     B, lo, hi, mine = _symmetric_rows(comm, seed=4)
     n = B.shape[0]
     ref = [solver.upper_triangle(mine.indptr.copy(), mine.indices.astype(np.int64), mine.data.copy(), lo)]
@@ -405,14 +406,23 @@ def test_the_upper_triangle_matrix_is_the_symmetric_matrix_and_consumes_the_rows
     for a, b in zip(counts, numpy_counts):
         np.testing.assert_array_equal(a, b)
     assert counts[3] == pytest.approx(abs(B[lo:hi]).sum(axis=1).max(), rel=1e-14)
-    A = solver.create_upper_matrix(comm, hi - lo, n, indptr, indices, data, counts, blocks=3)
-    assert len(indices) == 0 and len(data) == 0                     # consumed
-    assert A.getType() in ("seqsbaij", "mpisbaij") and A.isSymmetricKnown() == (True, True)
+    A = solver.create_upper_matrix(comm, hi - lo, n, indptr, indices, data, counts)
+    # No copy: our arrays now hold the diagonal block of the triangle, which the matrix keeps.
+    assert len(indices) == len(data) == int(counts[0].sum())
+    assert A.getType() == "python" and A.isSymmetricKnown() == (True, True)
     x = np.random.default_rng(comm.Get_rank()).random(hi - lo)
     xv, yv = solver.vector(comm, x, n), solver.vector(comm, np.zeros(hi - lo), n)
     A.mult(xv, yv)
     whole_x = np.concatenate(comm.allgather(x))
     np.testing.assert_allclose(yv.getArray(), (B @ whole_x)[lo:hi], rtol=1e-13, atol=1e-13)
+    A.getDiagonal(yv)
+    np.testing.assert_array_equal(yv.getArray(), B.diagonal()[lo:hi])
+    copied = solver.create_upper_matrix(comm, hi - lo, n, mine.indptr, mine.indices.astype(np.int64), mine.data,
+                                        counts)                         # the copying path
+    xv.set(1.0)
+    copied.mult(xv, yv)
+    np.testing.assert_allclose(yv.getArray(), np.asarray(B[lo:hi].sum(axis=1)).ravel(), rtol=1e-13, atol=1e-13)
+    copied.destroy()
     bound, per_row = solver._norm_bound(A)
     assert per_row == pytest.approx(B.nnz / n)
     assert bound == pytest.approx(abs(B).sum(axis=1).max(), rel=1e-14)

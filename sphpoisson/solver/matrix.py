@@ -3,9 +3,8 @@
 :func:`create_matrix` makes an MPIAIJ matrix that keeps our arrays; :func:`create_hypre_matrix`
 streams the rows into a MATHYPRE matrix, one copy of the matrix at a time (the memory peak of a
 3D run on several ranks); :func:`hypre_matrix_wanted` says which of the two a solve gets.
-:func:`create_upper_matrix` streams a symmetric matrix into one that keeps its upper triangle
-(the operator of a solve whose preconditioner has a matrix of its own, from
-:func:`drop_small_entries`).
+:func:`create_upper_matrix` keeps a symmetric matrix as its upper triangle, on our arrays (the
+operator of a solve whose preconditioner has a matrix of its own, from :func:`drop_small_entries`).
 """
 
 import numpy as np
@@ -232,56 +231,90 @@ def upper_triangle(indptr, indices, data, row0):
     return ptr, np.asarray(indices)[upper], np.asarray(data)[upper]
 
 
-def create_upper_matrix(comm, n_local, n_global, indptr, indices, data, counts, blocks=16):
-    """Return an assembled symmetric (SBAIJ) matrix from this rank's owned rows of a symmetric
-    matrix, consuming ``indices`` and ``data``.
+def create_upper_matrix(comm, n_local, n_global, indptr, indices, data, counts):
+    """Return the symmetric matrix of this rank's owned rows of a symmetric matrix, kept as its
+    upper triangle ``U``: a PETSc "python" matrix that multiplies with ``U + U^T - D`` (``D`` the
+    diagonal), consuming ``indptr``, ``indices`` and ``data``.
 
-    Collective.  Only the upper triangle is kept (PETSc's ``MATSBAIJ``, block size 1): half the
-    memory of the whole matrix, for an operator that the Krylov method only multiplies with while
-    its preconditioner is built from another matrix (``solver.pc_drop``).  The arguments are those
-    of :func:`create_hypre_matrix`, plus ``counts``, :func:`upper_triangle_counts`' results
-    (``(d_nnz, o_nnz, diagonal, norm_inf)``), and the matrix is the upper triangle reflected:
-    symmetric rows give the matrix itself.
+    Collective.  Half the memory of the whole matrix, for an operator that the Krylov method only
+    multiplies with while its preconditioner is built from another matrix (``solver.pc_drop``).
+    The arguments are those of :func:`create_hypre_matrix`, plus ``counts``,
+    :func:`upper_triangle_counts`' results (``(d_nnz, o_nnz, diagonal, norm_inf)``); symmetric rows
+    give the matrix itself.
 
-    The rows are first cut to their upper triangle in place (one C pass where the columns are
-    int32 and ``indices`` and ``data`` own their memory) and the arrays shrunk to it, so that PETSc's preallocated copy (which it
-    zeroes, touching all its pages at once) stands beside half the matrix, not all of it.  Then
-    the rows go in by ``blocks`` blocks from the last to the first, ``indices`` and ``data``
-    shrinking behind them, as in :func:`create_hypre_matrix`.
+    No copy of the triangle: the rows are cut to it in place (:func:`upper_triangle`), then split
+    in place into PETSc's diagonal block (kept in ``indices``/``data``, with local columns) and
+    the few entries beyond it (:func:`sphpoisson.compiled.split_block`), and ``U`` is an AIJ
+    matrix on those arrays (``MatCreateMPIAIJWithSplitArrays``; on one rank
+    ``MatCreateSeqAIJWithArrays``), so the caller must not use them again.  PETSc's own symmetric
+    format (SBAIJ) would copy them into arrays it zeroes on allocation, all its pages at once:
+    a second half matrix at the memory peak.  This needs int32 columns and float64 values that
+    own their memory; otherwise the triangle is split into new arrays (:func:`create_matrix`).
     """
     it = PETSc.IntType
     if not _rows_sorted(indptr, indices):
         indptr, indices, data = _sorted_rows(indptr, indices, data)
-    d_nnz, o_nnz, _, norm_inf = counts
+    _, o_nnz, _, norm_inf = counts
     row0 = comm.exscan(n_local) or 0
     nnz = comm.allreduce(int(np.asarray(indptr)[-1]))
     indptr, indices, data = upper_triangle(indptr, indices, data, row0)      # a no-op pass on upper rows
     release_freed_memory()
-    A = PETSc.Mat().createSBAIJ(((n_local, n_global), (n_local, n_global)), 1,
-                                nnz=(np.asarray(d_nnz, dtype=it), np.asarray(o_nnz, dtype=it)), comm=comm)
-    A.setOption(PETSc.Mat.Option.IGNORE_LOWER_TRIANGULAR, True)
-    A.setOption(PETSc.Mat.Option.NO_OFF_PROC_ENTRIES, True)
-    shrink = all(isinstance(a, np.ndarray) and a.flags.owndata and a.flags.c_contiguous for a in (indices, data))
-    block = max(-(-n_local // max(blocks, 1)), 1)
-    for hi in range(n_local, 0, -block):
-        lo = max(hi - block, 0)
-        p0, p1 = int(indptr[lo]), int(indptr[hi])
-        A.setValuesIJV((indptr[lo:hi + 1] - p0).astype(it), np.asarray(indices[p0:p1], dtype=it),
-                       np.asarray(data[p0:p1], dtype=PETSc.ScalarType),
-                       rowmap=np.arange(row0 + lo, row0 + hi, dtype=it))
-        if shrink:
-            try:
-                indices.resize(p0, refcheck=False)
-                data.resize(p0, refcheck=False)
-            except ValueError:        # pragma: no cover - a view of the arrays exists
-                shrink = False
-            release_freed_memory()
-    A.assemble()
+    size = ((n_local, n_global), (n_local, n_global))
+    in_place = (np.dtype(it) == np.int32 and indices.dtype == np.int32 and data.dtype == np.float64
+                and all(a.flags.owndata and a.flags.c_contiguous and a.flags.writeable for a in (indices, data)))
+    if in_place:
+        from ..compiled import split_block
+        inside, off = split_block(indptr, indices, data, row0, n_local, int(np.sum(o_nnz, dtype=np.int64)))
+        try:
+            indices.resize(inside, refcheck=False)
+            data.resize(inside, refcheck=False)
+        except ValueError:        # pragma: no cover - a view of the arrays exists
+            pass
+        release_freed_memory()
+        block = (indptr.astype(it), indices, data)
+        csr = (block, (off[0].astype(it), off[1], off[2])) if comm.Get_size() > 1 else block
+        U = PETSc.Mat().createAIJWithArrays(size, csr, comm=comm)
+        del csr, block, off
+        U.assemble()
+    else:
+        U = create_matrix(comm, n_local, n_global, indptr, indices, data)
+    del indptr, indices, data
+    diagonal = U.createVecLeft()
+    U.getDiagonal(diagonal)
+    A = PETSc.Mat().createPython(size, _UpperTriangleOperator(U, diagonal), comm=comm)
+    A.setUp()
     A.setOption(PETSc.Mat.Option.SYMMETRIC, True)
     # The rounding bound of solve: ||A||_1 = ||A||_inf for a symmetric matrix, and the entries per
-    # row of the whole matrix (PETSc's info counts the stored triangle only).
+    # row of the whole matrix.
     A.setAttr(_NORM_BOUND, (float(comm.allreduce(norm_inf, op=MPI.MAX)), nnz / max(n_global, 1)))
     return A
+
+
+class _UpperTriangleOperator:
+    """The context of :func:`create_upper_matrix`'s matrix: ``y = U x + U^T x - D x``."""
+
+    def __init__(self, upper, diagonal):
+        self.upper, self.diagonal, self.work = upper, diagonal, None
+
+    def mult(self, mat, x, y):
+        self.upper.mult(x, y)
+        self.upper.multTransposeAdd(x, y, y)
+        if self.work is None:
+            self.work = x.duplicate()
+        self.work.pointwiseMult(self.diagonal, x)
+        y.axpy(-1.0, self.work)
+
+    def multTranspose(self, mat, x, y):
+        self.mult(mat, x, y)
+
+    def getDiagonal(self, mat, d):
+        self.diagonal.copy(d)
+
+    def destroy(self, mat):
+        for obj in (self.upper, self.diagonal, self.work):
+            if obj is not None:
+                obj.destroy()
+        self.upper = self.diagonal = self.work = None
 
 
 def create_matrix(comm, n_local, n_global, indptr, indices, data, symmetric=False):
