@@ -5,23 +5,31 @@
 #include "_buffers.h"
 
 /* visit(x3, order, xs, cell_start, lo3, inv, dims3, radius, a0, a1, block_end, g_lo, g_hi, n_int,
- *       emit, a_out, b_out, r_out, n_int_partners, n_partners) -> (n_front, n_back) */
+ *       emit, a_out, b_out, r_out, n_int_partners, n_partners, column, upper) -> (n_front, n_back)
+ * upper (counting only): a row counts an interior partner only where the partner's column is
+ * above its own (the rows' upper triangle). */
 static PyObject *visit(PyObject *self, PyObject *args)
 {
-    PyObject *o[11];
+    PyObject *o[12];
     double inv, radius;
     Py_ssize_t a0, a1, block_end, g_lo, g_hi, n_int;
-    int emit;
-    if (!PyArg_ParseTuple(args, "OOOOOdOdnnnnnnpOOOOO", &o[0], &o[1], &o[2], &o[3], &o[4], &inv, &o[5],
+    int emit, upper;
+    if (!PyArg_ParseTuple(args, "OOOOOdOdnnnnnnpOOOOOOp", &o[0], &o[1], &o[2], &o[3], &o[4], &inv, &o[5],
                           &radius, &a0, &a1, &block_end, &g_lo, &g_hi, &n_int, &emit, &o[6], &o[7],
-                          &o[8], &o[9], &o[10]))
+                          &o[8], &o[9], &o[10], &o[11], &upper))
         return NULL;
-    Buf b[11];
-    const char *names[11] = {"x3", "order", "xs", "cell_start", "lo3", "dims3", "a_out", "b_out",
-                             "r_out", "n_int_partners", "n_partners"};
-    const Py_ssize_t sizes[11] = {8, 4, 8, 8, 8, 8, 4, 4, 8, 4, 4};
-    if (get_buffers(o, b, 11, names, sizes, FROM_ARG(6, 11)) < 0)
+    Buf b[12];
+    const char *names[12] = {"x3", "order", "xs", "cell_start", "lo3", "dims3", "a_out", "b_out",
+                             "r_out", "n_int_partners", "n_partners", "column"};
+    const Py_ssize_t sizes[12] = {8, 4, 8, 8, 8, 8, 4, 4, 8, 4, 4, 4};
+    if (get_buffers(o, b, 12, names, sizes, FROM_ARG(6, 11)) < 0)
         return NULL;
+    const int32_t *column = DATA(b[11], int32_t);
+    if (upper && COUNT(b[11]) < n_int) {
+        release(b, 12);
+        PyErr_SetString(PyExc_ValueError, "visit: column too short");
+        return NULL;
+    }
     const double *x = DATA(b[0], double), *xs = DATA(b[2], double), *lo = DATA(b[4], double);
     const int32_t *order = DATA(b[1], int32_t);
     const int64_t *cell_start = DATA(b[3], int64_t), *dims = DATA(b[5], int64_t);
@@ -32,7 +40,7 @@ static PyObject *visit(PyObject *self, PyObject *args)
     if (COUNT(b[0]) < 3 * a1 || COUNT(b[5]) < 3 || COUNT(b[4]) < 3 ||
         (emit && (COUNT(b[6]) < cap || COUNT(b[7]) < cap)) ||
         (!emit && (COUNT(b[9]) < g_hi - g_lo || COUNT(b[10]) < g_hi - g_lo))) {
-        release(b, 11);
+        release(b, 12);
         PyErr_SetString(PyExc_ValueError, "visit: arrays too short");
         return NULL;
     }
@@ -87,12 +95,13 @@ static PyObject *visit(PyObject *self, PyObject *args)
                 } else {
                     if (a_is_row) {
                         n_p[a - g_lo]++;
-                        if (bb < n_int)
+                        if (bb < n_int && (!upper || column[bb] > column[a]))
                             n_intp[a - g_lo]++;
                     }
                     if (bb >= g_lo && bb < g_hi) {
                         n_p[bb - g_lo]++;
-                        n_intp[bb - g_lo]++;
+                        if (!upper || column[a] > column[bb])
+                            n_intp[bb - g_lo]++;
                     }
                 }
             }
@@ -106,7 +115,7 @@ static PyObject *visit(PyObject *self, PyObject *args)
         memmove(r_out + front, r_out + back, (size_t)(cap - back) * sizeof *r_out);
     }
     Py_END_ALLOW_THREADS
-    release(b, 11);
+    release(b, 12);
     if (overflow)
         return Py_BuildValue("nn", (Py_ssize_t)-1, (Py_ssize_t)-1);
     return Py_BuildValue("nn", front, cap - back);
@@ -173,13 +182,16 @@ static PyObject *cells(PyObject *self, PyObject *args)
     Py_RETURN_NONE;
 }
 
-/* scatter(a, b, s, t, g_lo, g_hi, n_int, column, bvalue, fill, indices, data, diag, rhs) */
+/* scatter(a, b, s, t, g_lo, g_hi, n_int, column, bvalue, fill, indices, data, diag, rhs, upper):
+ * upper: an entry goes into a row only where its column is above the row's own (the counting of
+ * visit with upper), while the diagonal and the right-hand side take every pair. */
 static PyObject *scatter(PyObject *self, PyObject *args)
 {
     PyObject *o[11];
     Py_ssize_t g_lo, g_hi, n_int;
-    if (!PyArg_ParseTuple(args, "OOOOnnnOOOOOOO", &o[0], &o[1], &o[2], &o[3], &g_lo, &g_hi, &n_int, &o[4],
-                          &o[5], &o[6], &o[7], &o[8], &o[9], &o[10]))
+    int upper;
+    if (!PyArg_ParseTuple(args, "OOOOnnnOOOOOOOp", &o[0], &o[1], &o[2], &o[3], &g_lo, &g_hi, &n_int, &o[4],
+                          &o[5], &o[6], &o[7], &o[8], &o[9], &o[10], &upper))
         return NULL;
     Buf b[11];
     const char *names[11] = {"a", "b", "s", "t", "column", "bvalue", "fill", "indices", "data", "diag", "rhs"};
@@ -209,7 +221,7 @@ static PyObject *scatter(PyObject *self, PyObject *args)
             diag[ri] += w;
             if (j >= n_int)
                 rhs[ri] += w * bvalue[j - n_int];
-            else {
+            else if (!upper || column[j] > column[i]) {
                 const int64_t k = fill[ri]++;
                 if (k >= nnz) { bad = 1; break; }
                 indices[k] = column[j];
@@ -220,6 +232,8 @@ static PyObject *scatter(PyObject *self, PyObject *args)
             const int64_t rj = j - g_lo;
             const double w = t[p];
             diag[rj] += w;
+            if (upper && column[i] <= column[j])
+                continue;
             const int64_t k = fill[rj]++;
             if (k >= nnz) { bad = 1; break; }
             indices[k] = column[i];
@@ -378,13 +392,13 @@ static PyObject *row_stats(PyObject *self, PyObject *args)
     return PyFloat_FromDouble(worst);
 }
 
-/* |a_jj| of column j: scale[j - row0] inside [row0, row0 + n_scale), else off_scale at j's place in
- * the sorted off_cols (0 where j is in neither). */
-static double column_scale(int64_t j, Py_ssize_t row0, const double *scale, Py_ssize_t n_scale,
-                           const int32_t *off_cols, const double *off_scale, Py_ssize_t n_off)
+/* Where column j's numbers are: its index in [row0, row0 + n_scale) (>= 0), or -2 - its place in
+ * the sorted off_cols, or -1 where it is in neither. */
+static Py_ssize_t column_slot(int64_t j, Py_ssize_t row0, Py_ssize_t n_scale, const int32_t *off_cols,
+                              Py_ssize_t n_off)
 {
     if (j >= row0 && j < row0 + n_scale)
-        return scale[j - row0];
+        return j - row0;
     Py_ssize_t lo = 0, hi = n_off;
     while (lo < hi) {
         const Py_ssize_t mid = lo + (hi - lo) / 2;
@@ -393,35 +407,40 @@ static double column_scale(int64_t j, Py_ssize_t row0, const double *scale, Py_s
         else
             hi = mid;
     }
-    return lo < n_off && off_cols[lo] == j ? off_scale[lo] : 0.0;
+    return lo < n_off && off_cols[lo] == j ? -2 - lo : -1;
 }
 
 /* drop_small(indptr int64, indices, data, row0, tol, scale, off_cols, off_scale, out_indptr int64,
- *            out_indices, out_data) -> kept:
+ *            out_indices, out_data, col_lump, off_lump) -> kept:
  * the rows without their off-diagonal entries |a_ij| < tol |a_ii| (row i's diagonal column is
  * row0 + i) or, where scale is not empty, |a_ij| < tol sqrt(|a_ii| |a_jj|) with |a_jj| from
- * column_scale (a test that is the same for a_ij and a_ji); the dropped entries of a row are added
- * to its diagonal so that every row sum stays; a row without a diagonal entry is copied whole.
- * The outputs hold at least as many entries as the input; the number written is returned. */
+ * scale[j - row0] or off_scale at j's place in the sorted off_cols (0 where j is in neither: kept
+ * unless a_ij is 0); the dropped entries of a row are added to its diagonal so that every row sum
+ * stays; a row without a diagonal entry is copied whole.  Where col_lump (n_scale) and off_lump
+ * (n_off) are given, each dropped a_ij is also added to its column's (the rows of an upper
+ * triangle: their mirrored entries' rows).  The outputs hold at least as many entries as the
+ * input; the number written is returned. */
 static PyObject *drop_small(PyObject *self, PyObject *args)
 {
-    PyObject *o[9];
+    PyObject *o[11];
     Py_ssize_t row0;
     double tol;
-    if (!PyArg_ParseTuple(args, "OOOndOOOOOO", &o[0], &o[1], &o[2], &row0, &tol, &o[3], &o[4], &o[5], &o[6],
-                          &o[7], &o[8]))
+    if (!PyArg_ParseTuple(args, "OOOndOOOOOOOO", &o[0], &o[1], &o[2], &row0, &tol, &o[3], &o[4], &o[5], &o[6],
+                          &o[7], &o[8], &o[9], &o[10]))
         return NULL;
-    Buf b[9];
-    const char *names[9] = {"indptr", "indices", "data", "scale", "off_cols", "off_scale", "out_indptr",
-                            "out_indices", "out_data"};
-    const Py_ssize_t sizes[9] = {8, 4, 8, 8, 4, 8, 8, 4, 8};
-    if (get_buffers(o, b, 9, names, sizes, FROM_ARG(6, 9)) < 0)
+    Buf b[11];
+    const char *names[11] = {"indptr", "indices", "data", "scale", "off_cols", "off_scale", "out_indptr",
+                             "out_indices", "out_data", "col_lump", "off_lump"};
+    const Py_ssize_t sizes[11] = {8, 4, 8, 8, 4, 8, 8, 4, 8, 8, 8};
+    if (get_buffers(o, b, 11, names, sizes, FROM_ARG(6, 11)) < 0)
         return NULL;
     const Py_ssize_t m = COUNT(b[0]) - 1, n_scale = COUNT(b[3]), n_off = COUNT(b[4]);
+    const int lumps = COUNT(b[9]) > 0 || COUNT(b[10]) > 0;
     const int64_t *indptr = DATA(b[0], int64_t);
     if (m < 0 || COUNT(b[1]) < indptr[m] || COUNT(b[2]) < indptr[m] || COUNT(b[5]) != n_off
-        || COUNT(b[6]) < m + 1 || COUNT(b[7]) < indptr[m] || COUNT(b[8]) < indptr[m]) {
-        release(b, 9);
+        || COUNT(b[6]) < m + 1 || COUNT(b[7]) < indptr[m] || COUNT(b[8]) < indptr[m]
+        || (lumps && (COUNT(b[9]) != n_scale || COUNT(b[10]) != n_off || n_scale == 0))) {
+        release(b, 11);
         PyErr_SetString(PyExc_ValueError, "drop_small: array lengths disagree");
         return NULL;
     }
@@ -429,7 +448,7 @@ static PyObject *drop_small(PyObject *self, PyObject *args)
     const double *data = DATA(b[2], double), *scale = DATA(b[3], double), *off_scale = DATA(b[5], double);
     int64_t *out_ptr = DATA(b[6], int64_t);
     int32_t *out_j = DATA(b[7], int32_t);
-    double *out_v = DATA(b[8], double);
+    double *out_v = DATA(b[8], double), *col_lump = DATA(b[9], double), *off_lump = DATA(b[10], double);
     int64_t w = 0;
     Py_BEGIN_ALLOW_THREADS
     out_ptr[0] = 0;
@@ -447,12 +466,20 @@ static PyObject *drop_small(PyObject *self, PyObject *args)
         for (int64_t k = indptr[i]; k < indptr[i + 1]; k++) {
             if (k != kd && kd >= 0) {
                 const double a = fabs(data[k]);
-                const int small = n_scale ? a * a < tol * tol * a_ii *
-                                                column_scale(indices[k], row0, scale, n_scale, off_cols,
-                                                             off_scale, n_off)
-                                          : a < tol * a_ii;
+                Py_ssize_t slot = -1;
+                int small;
+                if (n_scale) {
+                    slot = column_slot(indices[k], row0, n_scale, off_cols, n_off);
+                    const double a_jj = slot >= 0 ? scale[slot] : (slot <= -2 ? off_scale[-2 - slot] : 0.0);
+                    small = a * a < tol * tol * a_ii * a_jj;
+                } else
+                    small = a < tol * a_ii;
                 if (small) {
                     lumped += data[k];
+                    if (lumps && slot >= 0)
+                        col_lump[slot] += data[k];
+                    else if (lumps && slot <= -2)
+                        off_lump[-2 - slot] += data[k];
                     continue;
                 }
             }
@@ -467,7 +494,7 @@ static PyObject *drop_small(PyObject *self, PyObject *args)
         out_ptr[i + 1] = w;
     }
     Py_END_ALLOW_THREADS
-    release(b, 9);
+    release(b, 11);
     return PyLong_FromLongLong((long long)w);
 }
 
@@ -631,8 +658,85 @@ static PyObject *split_block(PyObject *self, PyObject *args)
     return PyLong_FromLongLong((long long)w);
 }
 
+/* mirror_upper(kp int64, kj, kv, row0, recv_ptr int64, recv_j, recv_v, out_ptr int64, fill int64,
+ *              out_j, out_v): the whole rows of a symmetric matrix from this rank's rows of its upper
+ * triangle (kp/kj/kv, sorted, global columns) and the mirrored entries that other ranks' rows send
+ * (recv: CSR by this rank's rows, columns below row0, sorted).  out_ptr holds the whole rows'
+ * pointers; each row gets the received entries, then the mirrors of the rows above it on this
+ * rank (in their order, so by column), then its own: sorted.  fill is scratch (n_local). */
+static PyObject *mirror_upper(PyObject *self, PyObject *args)
+{
+    PyObject *o[10];
+    Py_ssize_t row0;
+    if (!PyArg_ParseTuple(args, "OOOnOOOOOOO", &o[0], &o[1], &o[2], &row0, &o[3], &o[4], &o[5], &o[6], &o[7],
+                          &o[8], &o[9]))
+        return NULL;
+    Buf b[10];
+    const char *names[10] = {"kp", "kj", "kv", "recv_ptr", "recv_j", "recv_v", "out_ptr", "fill", "out_j",
+                             "out_v"};
+    const Py_ssize_t sizes[10] = {8, 4, 8, 8, 4, 8, 8, 8, 4, 8};
+    if (get_buffers(o, b, 10, names, sizes, FROM_ARG(7, 10)) < 0)
+        return NULL;
+    const Py_ssize_t m = COUNT(b[0]) - 1;
+    const int64_t *kp = DATA(b[0], int64_t), *rp = DATA(b[3], int64_t), *op = DATA(b[6], int64_t);
+    if (m < 0 || COUNT(b[3]) != m + 1 || COUNT(b[6]) != m + 1 || COUNT(b[7]) < m || COUNT(b[1]) < kp[m] ||
+        COUNT(b[2]) < kp[m] || COUNT(b[4]) < rp[m] || COUNT(b[5]) < rp[m] || COUNT(b[8]) < op[m] ||
+        COUNT(b[9]) < op[m]) {
+        release(b, 10);
+        PyErr_SetString(PyExc_ValueError, "mirror_upper: array lengths disagree");
+        return NULL;
+    }
+    const int32_t *kj = DATA(b[1], int32_t), *rj = DATA(b[4], int32_t);
+    const double *kv = DATA(b[2], double), *rv = DATA(b[5], double);
+    int64_t *fill = DATA(b[7], int64_t);
+    int32_t *out_j = DATA(b[8], int32_t);
+    double *out_v = DATA(b[9], double);
+    int bad = 0;
+    Py_BEGIN_ALLOW_THREADS
+    for (Py_ssize_t r = 0; r < m; r++) {
+        int64_t w = op[r];
+        for (int64_t k = rp[r]; k < rp[r + 1]; k++, w++) {
+            out_j[w] = rj[k];
+            out_v[w] = rv[k];
+        }
+        fill[r] = w;
+    }
+    for (Py_ssize_t i = 0; i < m && !bad; i++)
+        for (int64_t k = kp[i]; k < kp[i + 1]; k++) {
+            const int64_t j = (int64_t)kj[k] - row0;
+            if (j <= i || j >= m)
+                continue;                        /* the diagonal, or another rank's row */
+            const int64_t w = fill[j]++;
+            if (w >= op[j + 1]) {
+                bad = 1;
+                break;
+            }
+            out_j[w] = (int32_t)(row0 + i);
+            out_v[w] = kv[k];
+        }
+    for (Py_ssize_t i = 0; i < m && !bad; i++) {
+        int64_t w = fill[i];
+        if (w + (kp[i + 1] - kp[i]) != op[i + 1]) {
+            bad = 1;
+            break;
+        }
+        for (int64_t k = kp[i]; k < kp[i + 1]; k++, w++) {
+            out_j[w] = kj[k];
+            out_v[w] = kv[k];
+        }
+    }
+    Py_END_ALLOW_THREADS
+    release(b, 10);
+    if (bad) {
+        PyErr_SetString(PyExc_ValueError, "mirror_upper: the rows' counts disagree with out_ptr");
+        return NULL;
+    }
+    Py_RETURN_NONE;
+}
+
 static PyMethodDef methods[] = {
     {"drop_small", drop_small, METH_VARARGS, "The rows without their small off-diagonal entries, lumped."},
+    {"mirror_upper", mirror_upper, METH_VARARGS, "The whole rows from the upper triangle's."},
     {"split_block", split_block, METH_VARARGS, "The diagonal block in place, the rest copied out."},
     {"keep_upper", keep_upper, METH_VARARGS, "The upper triangle of the rows, in place."},
     {"upper_counts", upper_counts, METH_VARARGS, "Upper-triangle entries per row, the diagonal, the largest row sum."},

@@ -89,18 +89,22 @@ class CellPairs:
         _pairloops.cells(self.x3, self.lo3, self.inv, self.dims3, self.order, self.cell_start, self.xs)
         self._capacity = 0
 
-    def _visit(self, a0, a1, block_end, emit, a_out, b_out, r_out, n_int_partners, n_partners):
+    def _visit(self, a0, a1, block_end, emit, a_out, b_out, r_out, n_int_partners, n_partners, column=None):
         return _pairloops.visit(self.x3, self.order, self.xs, self.cell_start, self.lo3, self.inv, self.dims3,
                                 self.radius, a0, a1, block_end, self.g_lo, self.g_hi, self.n_int, emit,
-                                a_out, b_out, r_out, n_int_partners, n_partners)
+                                a_out, b_out, r_out, n_int_partners, n_partners,
+                                np.zeros(0, dtype=_INDEX) if column is None else column, column is not None)
 
-    def count(self):
-        """``(interior, all)`` partners of every row (``g_hi - g_lo`` each, int32)."""
+    def count(self, column=None):
+        """``(interior, all)`` partners of every row (``g_hi - g_lo`` each, int32).  Given the
+        interior particles' ``column`` (int32), a row counts an interior partner only where that
+        partner's column is above its own: the entries of the rows' upper triangle."""
         m = self.g_hi - self.g_lo
         n_int_partners = np.zeros(m, dtype=np.int32)
         n_partners = np.zeros(m, dtype=np.int32)
         none_i, none_r = np.zeros(0, dtype=_INDEX), np.zeros(0)
-        self._visit(0, self.g_hi, self.g_hi, False, none_i, none_i, none_r, n_int_partners, n_partners)
+        self._visit(0, self.g_hi, self.g_hi, False, none_i, none_i, none_r, n_int_partners, n_partners,
+                    None if column is None else np.ascontiguousarray(column, dtype=_INDEX))
         return n_int_partners, n_partners
 
     def chunks(self, chunk):
@@ -126,18 +130,19 @@ class CellPairs:
             yield start, a, b, r, n_in
 
 
-def scatter_pairs(a, b, s, t, g_lo, g_hi, n_int, column, bvalue, fill, indices, data, diag, rhs):
+def scatter_pairs(a, b, s, t, g_lo, g_hi, n_int, column, bvalue, fill, indices, data, diag, rhs, upper=False):
     """Add the pairs ``a < b`` of one chunk to the rows ``[g_lo, g_hi)``.
 
     ``s = V_a w_ab`` (row ``a``), ``t = V_b w_ba`` (row ``b``; ``s`` itself for a symmetric
     form).  A row's interior partner ``j`` (``j < n_int``) becomes the entry
     ``(column[j], -V_i w_ij)`` at the row's next free slot ``fill``; every partner adds
     ``V_i w_ij`` to the row's ``diag``, and a boundary partner (value ``bvalue[j - n_int]``)
-    adds ``V_i w_ij u_j`` to its ``rhs``.
+    adds ``V_i w_ij u_j`` to its ``rhs``.  ``upper``: only the entries whose column is above the
+    row's own are written (the slots :meth:`CellPairs.count` counts with ``column``).
     """
     _pairloops.scatter(a, b, np.ascontiguousarray(s, dtype=np.float64), np.ascontiguousarray(t, dtype=np.float64),
                        g_lo, g_hi, n_int, column, np.ascontiguousarray(bvalue, dtype=np.float64), fill, indices,
-                       data, diag, rhs)
+                       data, diag, rhs, bool(upper))
 
 
 def finish_rows(indptr, indices, data, diag, own_column):
@@ -168,23 +173,27 @@ def row_stats(indptr, indices, data, row0, n_local):
     return dnnz, worst
 
 
-def drop_small(indptr, indices, data, row0, tol, scale=None, off_cols=None, off_scale=None):
+def drop_small(indptr, indices, data, row0, tol, scale=None, off_cols=None, off_scale=None, lumps=None):
     """CSR rows (global int32 columns, the diagonal of row ``i`` in column ``row0 + i``) without
     their off-diagonal entries ``|a_ij| < tol |a_ii|`` or, given ``scale``, ``|a_ij| < tol
     sqrt(|a_ii| |a_jj|)``, ``|a_jj|`` being ``scale[j - row0]`` for this rank's columns and
     ``off_scale`` at ``j``'s place in the sorted ``off_cols`` for the others (0 for a column in
     neither).  Each row's dropped entries are added to its diagonal (row sums kept); rows without
-    a diagonal entry are kept whole.  One pass; returns new ``(indptr int64, indices, data)``."""
+    a diagonal entry are kept whole.  ``lumps``: ``(col_lump, off_lump)``, float64 arrays of
+    ``scale``'s and ``off_cols``' lengths, to which each dropped entry is also added at its column
+    (for the rows of an upper triangle, whose mirrored entries are dropped too).  One pass;
+    returns new ``(indptr int64, indices, data)``."""
     indptr = np.ascontiguousarray(indptr, dtype=np.int64)
     nnz = int(indptr[-1])
     out_ptr = np.empty(len(indptr), dtype=np.int64)
     out_j = np.empty(nnz, dtype=_INDEX)          # reserved, not touched: only what is kept is written
     out_v = np.empty(nnz)
     f64 = (lambda a: np.ascontiguousarray(np.zeros(0) if a is None else a, dtype=np.float64))
+    col_lump, off_lump = lumps if lumps is not None else (np.zeros(0), np.zeros(0))
     kept = _pairloops.drop_small(indptr, np.ascontiguousarray(indices, dtype=_INDEX),
                                  np.ascontiguousarray(data, dtype=np.float64), row0, float(tol), f64(scale),
                                  np.ascontiguousarray(np.zeros(0) if off_cols is None else off_cols, dtype=_INDEX),
-                                 f64(off_scale), out_ptr, out_j, out_v)
+                                 f64(off_scale), out_ptr, out_j, out_v, col_lump, off_lump)
     out_j.resize(kept, refcheck=False)
     out_v.resize(kept, refcheck=False)
     return out_ptr, out_j, out_v
@@ -195,6 +204,32 @@ def keep_upper(indptr, indices, data, row0):
     ``i``, in place: ``indptr`` (int64) is rewritten and the kept entries moved to the front of
     ``indices`` and ``data`` (which are not resized).  Returns the number kept."""
     return _pairloops.keep_upper(indptr, indices, data, row0)
+
+
+def mirror_upper(kp, kj, kv, row0, received):
+    """The whole rows of a symmetric matrix from this rank's rows of its upper triangle (CSR,
+    int64 ``kp``, int32 global columns, sorted) and ``received``, the mirrored entries of other
+    ranks' rows in this rank's rows (a CSR ``(ptr, cols, vals)`` of columns below ``row0``,
+    sorted).  Returns ``(indptr int64, indices int32, data)``, sorted rows."""
+    m = len(kp) - 1
+    kj = np.ascontiguousarray(kj, dtype=_INDEX)
+    # The mirrors each row gets from this rank: its column's count among the upper rows' entries
+    # in this rank's columns, less its own diagonal.
+    mine = kj[kj < row0 + m]
+    mirrored = np.bincount(mine - row0, minlength=m)
+    del mine
+    own = np.flatnonzero(np.diff(kp) > 0)
+    mirrored[own[kj[np.asarray(kp[:-1])[own]] == row0 + own]] -= 1
+    out_ptr = np.zeros(m + 1, dtype=np.int64)
+    np.cumsum(np.diff(received[0]) + mirrored + np.diff(kp), out=out_ptr[1:])
+    out_j = np.empty(int(out_ptr[-1]), dtype=_INDEX)
+    out_v = np.empty(int(out_ptr[-1]))
+    _pairloops.mirror_upper(np.ascontiguousarray(kp, dtype=np.int64), kj, np.ascontiguousarray(kv, dtype=np.float64),
+                            row0, np.ascontiguousarray(received[0], dtype=np.int64),
+                            np.ascontiguousarray(received[1], dtype=_INDEX),
+                            np.ascontiguousarray(received[2], dtype=np.float64), out_ptr, np.empty(m, dtype=np.int64),
+                            out_j, out_v)
+    return out_ptr, out_j, out_v
 
 
 def split_block(indptr, indices, data, row0, n_local, n_off):

@@ -39,11 +39,15 @@ NAMES = ("C_0^0", "C_1^0", "C_0^1", "C_1^1")
 RENAMED = {"c00": "C_0^0", "c01": "C_1^0", "c10": "C_0^1", "c11": "C_1^1"}
 
 
-def residuals(sums, h):
-    """Per-particle residuals from the moment sums.  Not collective."""
+def residuals(sums, h, block=1 << 16):
+    """Per-particle residuals from the moment sums.  Not collective.  ``C_1^1`` by blocks of
+    ``block`` rows: its temporaries are three matrices a row (the memory peak of a 3D run with
+    the diagnostics on, where they come after the matrix)."""
     M = sums["M"]
     d = M.shape[1] if M.ndim == 3 else 0
-    c11 = np.linalg.norm(np.swapaxes(M, 1, 2) - np.eye(d), axis=(1, 2)) if len(M) else np.zeros(0)
+    c11 = np.zeros(len(M))
+    for lo in range(0, len(M), block):
+        c11[lo:lo + block] = np.linalg.norm(np.swapaxes(M[lo:lo + block], 1, 2) - np.eye(d), axis=(1, 2))
     return {"C_0^0": sums["m0"] - 1.0, "C_1^0": np.linalg.norm(sums["m1"], axis=1) / h,
             "C_0^1": h * np.linalg.norm(sums["g0"], axis=1), "C_1^1": c11}
 

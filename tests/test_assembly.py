@@ -186,6 +186,29 @@ def test_compiled_rows_agree_at_any_chunk_size_in_3d(comm):
 
 
 @pytest.mark.mpi
+@pytest.mark.parametrize("name", ["cube", "uniform-mcg", "perturbed-mcg", "chaotic-mcg-h2"])
+def test_upper_rows_are_the_upper_triangle_of_the_whole_rows(comm, name):
+    """``upper=True``: the compiled engine writes only the entries at or above each row's diagonal,
+    exactly those of its whole rows (same pairs, same order: the same bits), right-hand side and
+    diagonal included; the numpy engine's cut of its own rows agrees to round-off; ``nnz``, summed
+    over the ranks, counts the whole matrix."""
+    cube = ("domain.dim=3", "domain.box=[[0,1],[0,1],[0,1]]", "particles.n=[13,12,11]",
+            'problem.exact="x*y*z"', 'problem.source="0"', "particles.distribution=perturbed", "particles.eta=0.3")
+    args, (whole,) = _assembled(comm, *(cube if name == "cube" else CASES[name]), engine="compiled")
+    form = laplacians.PairForm(*args[6:9])
+    upper = assembly.assemble_rows(*args, form=form, engine="compiled", upper=True)
+    row0 = args[4]
+    ip, ix, dv = assembly.engine.upper_triangle_rows(whole.indptr, whole.indices, whole.data, row0)
+    assert upper.upper and np.array_equal(upper.indptr, ip) and np.array_equal(upper.indices, ix)
+    assert np.array_equal(upper.data, dv) and np.array_equal(upper.rhs, whole.rhs)
+    assert comm.allreduce(upper.nnz) == comm.allreduce(whole.nnz)          # the whole matrix's, summed
+    assert np.array_equal(upper.neighbours, whole.neighbours)
+    reference = assembly.assemble_rows(*args, form=laplacians.PairForm(*args[6:9]), engine="numpy", upper=True)
+    assert np.array_equal(reference.indptr, upper.indptr) and np.array_equal(reference.indices, upper.indices)
+    np.testing.assert_allclose(reference.data, upper.data, rtol=0, atol=1e-12 * np.max(np.abs(upper.data)))
+
+
+@pytest.mark.mpi
 def test_search_time_is_reported_and_rows_are_sorted_for_petsc(comm):
     args, (rows,) = _assembled(comm, "particles.n=[16,16]")
     assert rows.search_seconds > 0.0

@@ -406,7 +406,7 @@ def test_the_upper_triangle_matrix_is_the_symmetric_matrix_and_consumes_the_rows
     for a, b in zip(counts, numpy_counts):
         np.testing.assert_array_equal(a, b)
     assert counts[3] == pytest.approx(abs(B[lo:hi]).sum(axis=1).max(), rel=1e-14)
-    A = solver.create_upper_matrix(comm, hi - lo, n, indptr, indices, data, counts)
+    A = solver.create_upper_matrix(comm, hi - lo, n, indptr, indices, data)
     # No copy: our arrays now hold the diagonal block of the triangle, which the matrix keeps.
     assert len(indices) == len(data) == int(counts[0].sum())
     assert A.getType() == "python" and A.isSymmetricKnown() == (True, True)
@@ -417,8 +417,8 @@ def test_the_upper_triangle_matrix_is_the_symmetric_matrix_and_consumes_the_rows
     np.testing.assert_allclose(yv.getArray(), (B @ whole_x)[lo:hi], rtol=1e-13, atol=1e-13)
     A.getDiagonal(yv)
     np.testing.assert_array_equal(yv.getArray(), B.diagonal()[lo:hi])
-    copied = solver.create_upper_matrix(comm, hi - lo, n, mine.indptr, mine.indices.astype(np.int64), mine.data,
-                                        counts)                         # the copying path
+    copied = solver.create_upper_matrix(comm, hi - lo, n, mine.indptr, mine.indices.astype(np.int64),
+                                        mine.data)                      # the copying path
     xv.set(1.0)
     copied.mult(xv, yv)
     np.testing.assert_allclose(yv.getArray(), np.asarray(B[lo:hi].sum(axis=1)).ravel(), rtol=1e-13, atol=1e-13)
@@ -428,3 +428,29 @@ def test_the_upper_triangle_matrix_is_the_symmetric_matrix_and_consumes_the_rows
     assert bound == pytest.approx(abs(B).sum(axis=1).max(), rel=1e-14)
     for obj in (A, xv, yv):
         obj.destroy()
+
+
+@pytest.mark.mpi
+@pytest.mark.parametrize("engine", ["compiled", "numpy"])
+@pytest.mark.parametrize("tol", [0.0, 0.02, 0.2])
+def test_the_filtered_copy_from_the_upper_triangle_is_the_one_from_the_whole_rows(comm, tol, engine):
+    """:func:`solver.filtered_from_upper`: the symmetric copy made from this rank's rows of the upper
+    triangle (dropped entries lumped into both diagonals, kept ones mirrored across ranks) has the
+    entries of the copy made from the whole rows, and its values to round-off."""
+    B, lo, hi, mine = _symmetric_rows(comm, seed=8)
+    n = B.shape[0]
+    whole_rows = (mine.indptr.astype(np.int64), mine.indices.astype(np.int32), mine.data)
+    counts = solver.upper_triangle_counts(*whole_rows, lo, hi - lo)
+    ref = solver.drop_small_entries(*whole_rows, lo, tol, scales=solver.column_scales(comm, hi - lo, n, whole_rows[1],
+                                                                                      counts[2]))
+    up = solver.upper_triangle(whole_rows[0].copy(), whole_rows[1].copy(), whole_rows[2].copy(), lo)
+    up_counts = solver.upper_triangle_counts(*up, lo, hi - lo)
+    scales = solver.column_scales(comm, hi - lo, n, up[1], up_counts[2])
+    got = solver.filtered_from_upper(comm, hi - lo, n, *up, tol, scales, engine=engine)
+    R = sp.csr_matrix((ref[2], ref[1], ref[0]), shape=(hi - lo, n))
+    G = sp.csr_matrix((got[2], got[1], got[0]), shape=(hi - lo, n))
+    same = np.array_equal(R.indptr, G.indptr) and np.array_equal(R.indices, G.indices)
+    close = same and np.allclose(G.data, R.data, rtol=1e-13, atol=1e-14)
+    collective_assert(comm, same and close, "the copies differ")
+    if tol == 0.2:
+        assert comm.allreduce(G.nnz) < B.nnz

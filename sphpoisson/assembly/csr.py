@@ -58,10 +58,15 @@ class Rows:
     search_seconds: float = 0.0   # of which spent in the neighbour search
     moments: dict = None          # the kernel moments of the rows, when asked (RowMoments.sums)
     moment_seconds: float = 0.0   # of which spent summing them
+    upper: bool = False           # only the entries at or above the diagonal (a symmetric matrix)
 
     @property
     def nnz(self):
-        return int(self.indptr[-1])
+        """The entries of these rows; of an upper triangle, twice its entries less the diagonal, which
+        summed over the ranks is the whole matrix's count (a rank's rows alone may hold more or
+        fewer of the mirrored entries' partners)."""
+        stored = int(self.indptr[-1])
+        return 2 * stored - (len(self.indptr) - 1) if self.upper else stored
 
 
 class CsrOutput:

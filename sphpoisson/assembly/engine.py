@@ -22,7 +22,7 @@ ENGINES = ("compiled", "numpy")
 
 
 def assemble_rows(held, unknown, boundary_value, rows, row0, n_global, kernel, h, sph, source,
-                  chunk=None, form=None, moments=False, engine="compiled"):
+                  chunk=None, form=None, moments=False, engine="compiled", upper=False):
     """Build the CSR rows of the owned interior particles.  Not collective.
 
     Parameters
@@ -57,6 +57,11 @@ def assemble_rows(held, unknown, boundary_value, rows, row0, n_global, kernel, h
         Who runs the pair search and the scatters: the C loops of :mod:`sphpoisson.compiled`, or
         numpy (the reference; its search is the run's ``sph.neighbour_search``).  The kernel and
         the form's weights are the same numpy functions in both.
+    upper : bool
+        Keep only each row's entries in columns at or above its own (the upper triangle of a
+        symmetric matrix, half its memory; ``Rows.upper``, and ``Rows.nnz`` still counts the
+        whole matrix's entries).  The compiled engine never holds the rest; the numpy engine
+        assembles the whole rows and cuts them (the reference).
     """
     if form is None:
         raise TypeError("assemble_rows needs a form (sphpoisson.laplacians.PairForm for a pair-weight "
@@ -66,8 +71,14 @@ def assemble_rows(held, unknown, boundary_value, rows, row0, n_global, kernel, h
     num = number_held(held, unknown, boundary_value, rows, row0, n_global)
     num.engine = engine
     if engine == "compiled":
-        return _assemble_compiled(num, held, rows, kernel, h, source, chunk, form, moments)
+        return _assemble_compiled(num, held, rows, kernel, h, source, chunk, form, moments, upper)
     chunk = chunk or DEFAULT_CHUNK
+    if upper:
+        whole = assemble_rows(held, unknown, boundary_value, rows, row0, n_global, kernel, h, sph, source,
+                              chunk=chunk, form=form, moments=moments, engine=engine)
+        whole.indptr, whole.indices, whole.data = upper_triangle_rows(whole.indptr, whole.indices, whole.data, row0)
+        whole.upper = True
+        return whole
     if engine != "numpy":
         raise ValueError(f"assemble_rows: unknown engine {engine!r}; choose one of {', '.join(ENGINES)}")
     n_int, g_lo, g_hi, column, bvalue = num.n_int, num.g_lo, num.g_hi, num.column, num.bvalue
@@ -186,7 +197,18 @@ def assemble_rows(held, unknown, boundary_value, rows, row0, n_global, kernel, h
     return Rows(indptr, indices, data, rhs, neighbours, symmetric, search[0], sums.sums(), sums.seconds)
 
 
-def _assemble_compiled(num, held, rows, kernel, h, source, chunk, form, moments):
+def upper_triangle_rows(indptr, indices, data, row0):
+    """A copy of CSR rows (row ``i`` of column ``row0 + i``) without their entries in columns
+    below their own."""
+    indptr = np.asarray(indptr, dtype=np.int64)
+    row = np.repeat(np.arange(len(indptr) - 1, dtype=np.int64), np.diff(indptr)) + row0
+    keep = np.asarray(indices) >= row
+    ptr = np.zeros(len(indptr), dtype=np.int64)
+    np.cumsum(np.bincount(row[keep] - row0, minlength=len(indptr) - 1), out=ptr[1:])
+    return ptr.astype(index_type(int(ptr[-1]) + 1)), np.asarray(indices)[keep], np.asarray(data)[keep]
+
+
+def _assemble_compiled(num, held, rows, kernel, h, source, chunk, form, moments, upper=False):
     """:func:`assemble_rows` with the loops of :mod:`sphpoisson.compiled`.
 
     The partners of every row are counted first (a pass of the search that stores no pair), so
@@ -202,7 +224,7 @@ def _assemble_compiled(num, held, rows, kernel, h, source, chunk, form, moments)
     m = g_hi - g_lo
     t = clock()
     cells = compiled.CellPairs(num, kernel.support * h)
-    n_int_partners, n_partners = cells.count()
+    n_int_partners, n_partners = cells.count(num.column if upper else None)
     search = [clock() - t]                    # the seconds of the search: this pass, then the chunks
     if chunk is None:
         pairs_per_particle = max(int(np.sum(n_partners, dtype=np.int64)), 1) / max(2 * m, 1)
@@ -225,15 +247,16 @@ def _assemble_compiled(num, held, rows, kernel, h, source, chunk, form, moments)
         s, t_ba = form.weights(num, a, b, r, dW=dw)
         del r, dw
         compiled.scatter_pairs(a, b, s, t_ba, g_lo, g_hi, n_int, num.column, num.bvalue, fill, indices, data,
-                               diag, rhs)
+                               diag, rhs, upper=upper)
         del a, b, s, t_ba
     if not np.array_equal(fill, indptr[1:]):     # pragma: no cover - internal invariant
         raise RuntimeError("assemble_rows: the pairs scattered differ from the pairs counted")
     compiled.finish_rows(indptr, indices, data, diag, num.column[g_lo:g_hi])
     indptr = indptr.astype(index_type(int(indptr[-1]) + 1))
     if sums is None:
-        return Rows(indptr, indices, data, rhs, n_partners, form.symmetric, search[0])
-    return Rows(indptr, indices, data, rhs, n_partners, form.symmetric, search[0], sums.sums(), sums.seconds)
+        return Rows(indptr, indices, data, rhs, n_partners, form.symmetric, search[0], upper=upper)
+    return Rows(indptr, indices, data, rhs, n_partners, form.symmetric, search[0], sums.sums(), sums.seconds,
+                upper=upper)
 
 
 def _touched(n, dtype):

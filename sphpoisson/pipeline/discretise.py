@@ -10,7 +10,7 @@ import functools
 
 import numpy as np
 
-from .. import boundary
+from .. import boundary, solver
 from ..errors import CaseError
 from ..expressions import compile_expression
 from ..particles import INTERIOR
@@ -79,12 +79,14 @@ def _assembly_form(case, particles, rows):
 
 
 @searching
-def discretise_sph(comm, case, timer, scene_rows=None):
+def discretise_sph(comm, case, timer, scene_rows=None, upper_if_symmetric=False):
     """Generate, partition and assemble the SPH system of a case.
 
     Collective.  Returns the :class:`Discretisation`; the matrix itself is created by the caller
     (:func:`~sphpoisson.pipeline.solve_sph`), so tests can inspect the rows.  ``scene_rows``: a
-    scene's arrays (:func:`~sphpoisson.pipeline.build_particles`).
+    scene's arrays (:func:`~sphpoisson.pipeline.build_particles`).  ``upper_if_symmetric``: where
+    the matrix is symmetric, keep only its upper triangle (``system.upper``; half the memory of
+    the rows, for a solve that builds its preconditioner from a filtered copy).
     """
     from ..assembly import assemble_rows
     from ..boundary import rows as boundary_rows
@@ -100,13 +102,19 @@ def discretise_sph(comm, case, timer, scene_rows=None):
         # rows stage then adds the couplings of those linked to unknowns (images, extrapolations).
         form, couplings = _assembly_form(case, particles, rows)
         column = np.where(held.kind == INTERIOR, links.own, -1)
+        upper = upper_if_symmetric and form.symmetric and boundary.is_symmetric(case, particles.conditions,
+                                                                                particles.domain)
         sys_rows = assemble_rows(held, column, links.offset, rows, part.row0, part.n_global, kernel, h,
                                  case["sph"], f, form=form,
-                                 moments=bool(case["diagnostics"]["consistency"]), engine=case["sph"]["engine"])
+                                 moments=bool(case["diagnostics"]["consistency"]), engine=case["sph"]["engine"],
+                                 upper=upper)
         fallback = form.fallback_rows
         sys_rows.indptr, sys_rows.indices, sys_rows.data = boundary_rows.add_couplings(
             sys_rows.indptr, sys_rows.indices, sys_rows.data, part.n_global, held, links, rows, kernel,
             h, case["sph"], weights=couplings)
+        if upper:             # couplings go into both triangles: the upper one's are the matrix's
+            sys_rows.indptr, sys_rows.indices, sys_rows.data = solver.upper_triangle(
+                sys_rows.indptr, sys_rows.indices, sys_rows.data, part.row0)
     # Report the neighbour search on its own: the benchmark compares search + assembly with KSP;
     # the moment sums of the consistency diagnostics, taken in the same pass, count as theirs.
     timer.seconds["assembly"] -= sys_rows.search_seconds + sys_rows.moment_seconds

@@ -27,7 +27,10 @@ def solve_sph(comm, case, timer, scene_rows=None):
     Without an exact solution (``problem.exact``) there are no error norms (``error`` is None,
     no ``u_exact``/``error`` arrays); the residual and the diagnostics stay.
     """
-    disc = discretise_sph(comm, case, timer, scene_rows=scene_rows)
+    # A symmetric matrix whose preconditioner is built from a filtered copy is assembled as its
+    # upper triangle (the operator is then multiplied as U + U^T - D): the memory peak of 3D runs.
+    disc = discretise_sph(comm, case, timer, scene_rows=scene_rows,
+                          upper_if_symmetric=pc_drop(case, True, case["domain"]["dim"]) > 0)
     particles, part, s = disc.particles, disc.particles.part, disc.system
     owned = part.particles
     diag_fields, diag_summary = {}, {}
@@ -79,33 +82,37 @@ def _petsc_system(comm, case, part, s, drop=0.0):
     hierarchy).  Returns ``(A, b, P, pc_nnz)``: ``P`` is None unless ``drop > 0``, when it is
     the copy of the rows without their small entries (:func:`~sphpoisson.solver.drop_small_entries`)
     that the preconditioner is built from, and ``pc_nnz`` the global entries of the matrix the
-    preconditioner is built from; ``A`` is then, for a symmetric matrix, its upper triangle
-    (:func:`~sphpoisson.solver.create_upper_matrix`, the copy filtered by the symmetric test of
-    :func:`~sphpoisson.solver.drop_small_entries`).  Collective."""
+    preconditioner is built from.  Rows that are the upper triangle of a symmetric matrix
+    (``s.upper``) give that copy through :func:`~sphpoisson.solver.filtered_from_upper` and an
+    ``A`` that keeps them (:func:`~sphpoisson.solver.create_upper_matrix`).  Collective."""
     # With hypre on several ranks our rows stream into hypre's matrix, ours shrinking as
     # they go: one copy of the matrix at a time, where an AIJ matrix converted for hypre
     # makes two (the memory peak of a 3D run).  The AIJ matrix serves the other cases, and
     # the operator of a solve whose preconditioner has a matrix of its own (only multiplied).
     to_hypre = solver.hypre_matrix_wanted(comm, case["solver"])
     engine = case["sph"]["engine"]
-    P, pc_nnz, upper, scales = None, None, None, None
-    if drop > 0 and s.symmetric:
-        # A symmetric drop test (the copy stays symmetric for CG), and the operator kept as its
-        # upper triangle: the preconditioner has a matrix of its own, so the whole one is only
-        # multiplied with.
-        upper = solver.upper_triangle_counts(s.indptr, s.indices, s.data, part.row0, part.n_local, engine=engine)
-        scales = solver.column_scales(comm, part.n_local, part.n_global, s.indices, upper[2])
-    A = None
+    A, P, pc_nnz = None, None, None
     if drop > 0:
-        rows = solver.drop_small_entries(s.indptr, s.indices, s.data, part.row0, drop, engine=engine, scales=scales)
-        del scales
-        if upper is not None:
-            # Our rows cut to their upper triangle in place, then PETSc's copy of it (which PETSc
-            # zeroes whole on allocation) made before hypre's copy of the filtered rows: the
-            # three never stand together.
-            s.indptr, s.indices, s.data = solver.upper_triangle(s.indptr, s.indices, s.data, part.row0)
-            resources.release_freed_memory()
-            A = solver.create_upper_matrix(comm, part.n_local, part.n_global, s.indptr, s.indices, s.data, upper)
+        if s.upper:
+            # The filtered copy's whole rows from the triangle, then the operator on the
+            # triangle's own arrays, then hypre's copy: never two copies of the triangle.
+            diagonal = solver.upper_triangle_counts(s.indptr, s.indices, s.data, part.row0, part.n_local,
+                                                    engine=engine)[2]
+            scales = solver.column_scales(comm, part.n_local, part.n_global, s.indices, diagonal)
+            rows = solver.filtered_from_upper(comm, part.n_local, part.n_global, s.indptr, s.indices, s.data,
+                                              drop, scales, engine=engine)
+            del scales, diagonal
+            A = solver.create_upper_matrix(comm, part.n_local, part.n_global, s.indptr, s.indices, s.data)
+            s.indptr = s.indices = s.data = None
+        else:
+            scales = None
+            if s.symmetric:       # whole rows of a symmetric matrix: the symmetric test all the same
+                diagonal = solver.upper_triangle_counts(s.indptr, s.indices, s.data, part.row0, part.n_local,
+                                                        engine=engine)[2]
+                scales = solver.column_scales(comm, part.n_local, part.n_global, s.indices, diagonal)
+            rows = solver.drop_small_entries(s.indptr, s.indices, s.data, part.row0, drop, engine=engine,
+                                             scales=scales)
+        resources.release_freed_memory()
         pc_nnz = comm.allreduce(int(rows[0][-1]))
         P = (solver.create_hypre_matrix(comm, part.n_local, part.n_global, *rows, norms=False) if to_hypre
              else solver.create_matrix(comm, part.n_local, part.n_global, *rows))

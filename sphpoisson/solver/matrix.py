@@ -207,6 +207,108 @@ def column_scales(comm, n_local, n_global, indices, diagonal):
     return np.asarray(diagonal), off_cols, off_diagonal
 
 
+def filtered_from_upper(comm, n_local, n_global, indptr, indices, data, tol, scales, engine="compiled"):
+    """The whole rows of :func:`drop_small_entries`' symmetric copy (``scales`` given) of a
+    symmetric matrix, from this rank's rows of its upper triangle.
+
+    Collective.  Each upper entry is tested once, by the rank of its row; a dropped ``a_ij`` goes
+    into both ``a_ii`` and ``a_jj`` (the latter through a PETSc vector where row ``j`` is another
+    rank's), and a kept one into both rows (the mirrored entries of another rank's rows through
+    one all-to-all).  Returns ``(indptr int64, indices int32, data)``, the rows sorted: the same
+    entries as the copy made from the whole rows, the lumped diagonals equal to round-off.
+    """
+    import scipy.sparse as sp
+    it = PETSc.IntType
+    row0 = comm.exscan(n_local) or 0
+    scale, off_cols, off_scale = scales
+    col_lump, off_lump = np.zeros(n_local), np.zeros(len(off_cols))
+    if engine == "compiled" and np.asarray(indices).dtype == np.int32:
+        from ..compiled import drop_small
+        kp, kj, kv = drop_small(indptr, indices, data, row0, tol, scale, off_cols, off_scale,
+                                lumps=(col_lump, off_lump))
+    else:
+        kp, kj, kv = drop_small_entries(indptr, indices, data, row0, tol, engine="numpy", scales=scales)
+        _dropped_by_column(indptr, indices, data, row0, tol, scales, col_lump, off_lump)
+    # The dropped entries of other ranks' rows in this rank's columns.
+    lumps = PETSc.Vec().createMPI((n_local, n_global), comm=comm)
+    lumps.set(0.0)
+    if len(off_cols):
+        lumps.setValues(off_cols.astype(it), off_lump, addv=PETSc.InsertMode.ADD_VALUES)
+    lumps.assemblyBegin()
+    lumps.assemblyEnd()
+    col_lump += lumps.getArray()
+    lumps.destroy()
+    first = kp[:-1][np.diff(kp) > 0]
+    own = np.flatnonzero(np.diff(kp) > 0)
+    on_diag = kj[first] == row0 + own
+    kv[first[on_diag]] += col_lump[own[on_diag]]
+    del first, own, on_diag, col_lump
+    received = _mirror_to_other_ranks(comm, row0, n_local, kp, kj, kv)
+    if engine == "compiled" and kj.dtype == np.int32:
+        from ..compiled import mirror_upper
+        return mirror_upper(kp, kj, kv, row0, received)
+    # The reference: the mirrored entries of this rank's rows through scipy.
+    rows = np.repeat(np.arange(n_local, dtype=np.int64), np.diff(kp))
+    mine = (kj != rows + row0) & (kj < row0 + n_local)
+    mirrored = sp.csr_matrix((kv[mine], (kj[mine] - row0, rows[mine] + row0)), shape=(n_local, n_global))
+    other = sp.csr_matrix((received[2], received[1], received[0]), shape=(n_local, n_global))
+    whole = sp.csr_matrix((kv, kj, kp), shape=(n_local, n_global)) + mirrored + other
+    whole.sort_indices()
+    return whole.indptr.astype(np.int64), whole.indices.astype(np.int32, copy=False), whole.data
+
+
+def _mirror_to_other_ranks(comm, row0, n_local, kp, kj, kv):
+    """The mirrored entries ``(j, i, a_ij)`` of this rank's upper rows ``i`` whose column ``j`` is
+    another rank's row, sent to that rank (one all-to-all); returns what this rank receives, a
+    CSR ``(ptr int64, cols int32, vals)`` of its rows, sorted.  Collective."""
+    starts = np.asarray(comm.allgather(row0), dtype=np.int64)
+    away = np.flatnonzero(kj >= row0 + n_local)
+    cols = np.asarray(kj[away], dtype=np.int64)
+    rows = np.searchsorted(kp, away, side="right") - 1
+    owner = np.searchsorted(starts, cols, side="right") - 1
+    order = np.argsort(owner, kind="stable")
+    counts = np.bincount(owner, minlength=comm.Get_size())
+    send = (cols[order].astype(np.int32), (rows + row0)[order].astype(np.int32), np.asarray(kv)[away][order])
+    del rows, away, cols, owner, order
+    got = comm.alltoall(counts.tolist())
+    recv = [np.empty(sum(got), dtype=t) for t in (np.int32, np.int32, np.float64)]
+    for out, buf, mpi in zip(recv, send, (MPI.INT32_T, MPI.INT32_T, MPI.DOUBLE)):
+        comm.Alltoallv([np.ascontiguousarray(buf), (counts, None), mpi], [out, (got, None), mpi])
+    r = recv[0].astype(np.int64) - row0
+    order = np.lexsort((recv[1], r))
+    ptr = np.zeros(n_local + 1, dtype=np.int64)
+    np.cumsum(np.bincount(r, minlength=n_local), out=ptr[1:])
+    return ptr, recv[1][order], recv[2][order]
+
+
+def _dropped_by_column(indptr, indices, data, row0, tol, scales, col_lump, off_lump, block=1 << 18):
+    """The numpy reference of the column sums that :func:`~sphpoisson.compiled.drop_small` adds up
+    with ``lumps``: each dropped entry of the rows added at its column (this rank's into
+    ``col_lump``, the others' into ``off_lump`` at their place in the sorted ``off_cols``)."""
+    scale, off_cols, off_scale = scales
+    indptr = np.asarray(indptr, dtype=np.int64)
+    indices = np.asarray(indices)
+    data = np.asarray(data, dtype=np.float64)
+    m = len(indptr) - 1
+    for lo in range(0, m, block):
+        hi = min(lo + block, m)
+        p0, p1 = int(indptr[lo]), int(indptr[hi])
+        row = np.repeat(np.arange(lo, hi), np.diff(indptr[lo:hi + 1]))
+        cols, vals = indices[p0:p1].astype(np.int64), data[p0:p1]
+        on_diag = cols == row + row0
+        diag = np.zeros(hi - lo)
+        has_diag = np.zeros(hi - lo, dtype=bool)
+        diag[row[on_diag] - lo] = vals[on_diag]
+        has_diag[row[on_diag] - lo] = True
+        limit = tol * np.sqrt(np.abs(diag[row - lo]) * _column_values(cols, row0, scale, off_cols, off_scale))
+        drop = ~on_diag & has_diag[row - lo] & (np.abs(vals) < limit)
+        local = drop & (cols >= row0) & (cols < row0 + len(scale))
+        np.add.at(col_lump, cols[local] - row0, vals[local])
+        away = drop & ~local
+        if away.any():
+            np.add.at(off_lump, np.searchsorted(off_cols, cols[away]), vals[away])
+
+
 def upper_triangle(indptr, indices, data, row0):
     """``(indptr, indices, data)`` of the entries of CSR rows in columns ``>= row0 + i`` of their
     row ``i`` (global columns), with new int64 row pointers: in place (and the arrays shrunk) where ``indices`` (int32) and ``data`` (float64)
@@ -231,16 +333,16 @@ def upper_triangle(indptr, indices, data, row0):
     return ptr, np.asarray(indices)[upper], np.asarray(data)[upper]
 
 
-def create_upper_matrix(comm, n_local, n_global, indptr, indices, data, counts):
+def create_upper_matrix(comm, n_local, n_global, indptr, indices, data):
     """Return the symmetric matrix of this rank's owned rows of a symmetric matrix, kept as its
     upper triangle ``U``: a PETSc "python" matrix that multiplies with ``U + U^T - D`` (``D`` the
     diagonal), consuming ``indptr``, ``indices`` and ``data``.
 
     Collective.  Half the memory of the whole matrix, for an operator that the Krylov method only
     multiplies with while its preconditioner is built from another matrix (``solver.pc_drop``).
-    The arguments are those of :func:`create_hypre_matrix`, plus ``counts``,
-    :func:`upper_triangle_counts`' results (``(d_nnz, o_nnz, diagonal, norm_inf)``); symmetric rows
-    give the matrix itself.
+    The arguments are those of :func:`create_hypre_matrix`: the whole rows or their upper
+    triangle (the lower entries are dropped, so the rows of a symmetric matrix give the matrix
+    itself).
 
     No copy of the triangle: the rows are cut to it in place (:func:`upper_triangle`), then split
     in place into PETSc's diagonal block (kept in ``indices``/``data``, with local columns) and
@@ -254,17 +356,19 @@ def create_upper_matrix(comm, n_local, n_global, indptr, indices, data, counts):
     it = PETSc.IntType
     if not _rows_sorted(indptr, indices):
         indptr, indices, data = _sorted_rows(indptr, indices, data)
-    _, o_nnz, _, norm_inf = counts
     row0 = comm.exscan(n_local) or 0
-    nnz = comm.allreduce(int(np.asarray(indptr)[-1]))
     indptr, indices, data = upper_triangle(indptr, indices, data, row0)      # a no-op pass on upper rows
     release_freed_memory()
+    # The rounding bound of solve: ||A||_1 = ||A||_inf for a symmetric matrix, and the entries per
+    # row of the whole matrix (each strict upper entry twice).
+    norm_inf, n_off = _symmetric_norm_inf(comm, row0, n_local, n_global, indptr, indices, data)
+    nnz = 2 * comm.allreduce(int(indptr[-1])) - n_global
     size = ((n_local, n_global), (n_local, n_global))
     in_place = (np.dtype(it) == np.int32 and indices.dtype == np.int32 and data.dtype == np.float64
                 and all(a.flags.owndata and a.flags.c_contiguous and a.flags.writeable for a in (indices, data)))
     if in_place:
         from ..compiled import split_block
-        inside, off = split_block(indptr, indices, data, row0, n_local, int(np.sum(o_nnz, dtype=np.int64)))
+        inside, off = split_block(indptr, indices, data, row0, n_local, n_off)
         try:
             indices.resize(inside, refcheck=False)
             data.resize(inside, refcheck=False)
@@ -284,10 +388,41 @@ def create_upper_matrix(comm, n_local, n_global, indptr, indices, data, counts):
     A = PETSc.Mat().createPython(size, _UpperTriangleOperator(U, diagonal), comm=comm)
     A.setUp()
     A.setOption(PETSc.Mat.Option.SYMMETRIC, True)
-    # The rounding bound of solve: ||A||_1 = ||A||_inf for a symmetric matrix, and the entries per
-    # row of the whole matrix.
-    A.setAttr(_NORM_BOUND, (float(comm.allreduce(norm_inf, op=MPI.MAX)), nnz / max(n_global, 1)))
+    A.setAttr(_NORM_BOUND, (norm_inf, nnz / max(n_global, 1)))
     return A
+
+
+def _symmetric_norm_inf(comm, row0, n_local, n_global, indptr, indices, data, block=1 << 14):
+    """``(max_i sum_j |a_ij|, entries beyond the diagonal block)`` of the symmetric matrix whose
+    upper triangle these rows are: each row's own sum plus its column's in the strict upper
+    triangle (the other ranks' columns through a PETSc vector).  By blocks of ``block`` rows.
+    Collective."""
+    indptr = np.asarray(indptr, dtype=np.int64)
+    row_abs, col_abs = np.zeros(n_local), np.zeros(n_local)
+    away_cols, away_vals = [np.zeros(0, dtype=np.int64)], [np.zeros(0)]
+    for lo in range(0, n_local, block):
+        hi = min(lo + block, n_local)
+        p0, p1 = int(indptr[lo]), int(indptr[hi])
+        row = np.repeat(np.arange(lo, hi), np.diff(indptr[lo:hi + 1]))
+        cols, vals = np.asarray(indices[p0:p1], dtype=np.int64), np.abs(data[p0:p1])
+        _add_bins(row_abs, row, vals)
+        strict = cols != row + row0
+        local = strict & (cols < row0 + n_local)
+        _add_bins(col_abs, cols[local] - row0, vals[local])
+        away = strict & ~local
+        away_cols.append(cols[away])
+        away_vals.append(vals[away])
+    away_cols, away_vals = np.concatenate(away_cols), np.concatenate(away_vals)
+    sums = PETSc.Vec().createMPI((n_local, n_global), comm=comm)
+    sums.set(0.0)
+    if len(away_cols):
+        sums.setValues(away_cols.astype(PETSc.IntType), away_vals, addv=PETSc.InsertMode.ADD_VALUES)
+    sums.assemblyBegin()
+    sums.assemblyEnd()
+    col_abs += sums.getArray()
+    sums.destroy()
+    norm = float(np.max(row_abs + col_abs, initial=0.0))
+    return comm.allreduce(norm, op=MPI.MAX), len(away_cols)
 
 
 class _UpperTriangleOperator:
