@@ -160,11 +160,13 @@ def test_a_preconditioner_from_the_filtered_matrix_solves_the_same_system(comm, 
 
 
 @pytest.mark.mpi
-@pytest.mark.parametrize("overrides", [SIN3, PERIODIC3, (*SIN3, *ETA)], ids=["dirichlet", "periodic", "eta"])
+@pytest.mark.parametrize("overrides", [SIN3, PERIODIC3, (*SIN3, *ETA), (*SIN3, "boundary.method=ghost2")],
+                         ids=["dirichlet", "periodic", "eta", "ghost2-images"])
 def test_3d_cg_with_a_filtered_preconditioner_and_the_upper_triangle_solves_the_same_system(comm, overrides):
-    """3D MCG ("auto"): CG on the matrix kept as its upper triangle (SBAIJ), BoomerAMG on the
+    """3D MCG ("auto"): CG on the matrix kept as its upper triangle (U + U^T - D), BoomerAMG on the
     copy filtered by the symmetric test, gives the solution of the whole matrix with its own
-    BoomerAMG, on any rank count; the summary says what the preconditioner was built from."""
+    BoomerAMG, on any rank count (mirror images too, whose couplings the boundary rows add to both
+    triangles); the summary says what the preconditioner was built from."""
     base = ("particles.n=[14,13,12]", "solver.rtol=1e-12", *overrides)
     fields, s = solve(comm, *base)
     assert s["boundary"]["symmetric"] and s["ksp"]["ksp_type"] == "cg" and s["ksp"]["converged"]
