@@ -76,12 +76,13 @@ KEY_DOCS = {
     "solver.ksp_type": 'Krylov method; "auto": CG for a symmetric matrix, GMRES otherwise',
     "solver.pc_type": 'preconditioner; "hypre" is BoomerAMG',
     "solver.pc_drop": ('build the preconditioner from a copy of the matrix without the off-diagonal entries '
-                       'smaller than this fraction of their row\'s diagonal (of sqrt(|a_ii a_jj|) for a symmetric '
-                       'matrix, so that the copy stays symmetric for CG; each row\'s dropped entries added to its '
-                       'diagonal, so row sums stay); a symmetric matrix is then kept as its upper triangle; 0: '
-                       'from the matrix itself; "auto": 0.02 with BoomerAMG for the GMRES solves of the corrected '
-                       'Laplacians and for CG in 3D, 0 otherwise; larger values weaken the preconditioner (0.05: '
-                       '35 GMRES iterations instead of 24 at 1024^2; 0.3 did not converge on a 20^2 perturbed set)'),
+                       'smaller than this fraction of their row\'s diagonal (for a symmetric matrix, of the square '
+                       'root of the product of the two diagonals, so that the copy stays symmetric for CG; each '
+                       'row\'s dropped entries added to its diagonal, so row sums stay); a symmetric matrix is then '
+                       'kept as its upper triangle; 0: from the matrix itself; "auto": 0.02 with BoomerAMG for the '
+                       'GMRES solves of the corrected Laplacians and for CG in 3D, 0 otherwise; larger values weaken '
+                       'the preconditioner (0.05: 35 GMRES iterations instead of 24 at 1024^2; 0.3 did not converge '
+                       'on a 20^2 perturbed set)'),
     "solver.petsc": "any PETSc option without its leading '-', under the prefix sph_ (fd_ for method = \"fd\")",
     "operators.field": 'the field the operators are applied to (task = "operators")',
     "operators.apply": "the operators to evaluate (default: all; sphpoisson info lists them)",
