@@ -28,20 +28,23 @@ def _my_rows(comm, B):
 
 
 @pytest.mark.mpi
-@pytest.mark.parametrize("shuffle", [False, True])
-def test_create_matrix_equals_the_csr_rows(comm, shuffle):
+@pytest.mark.parametrize("shuffle, consume", [(False, False), (True, False), (False, True)])
+def test_create_matrix_equals_the_csr_rows(comm, shuffle, consume):
+    """Also with ``consume``: the split into PETSc's blocks made in place in our arrays."""
     n = 97
     B = _global_matrix(n)
     lo, hi, mine = _my_rows(comm, B)
-    indptr, indices, data = mine.indptr.copy(), mine.indices.copy(), mine.data.copy()
+    indptr, indices, data = mine.indptr.copy(), mine.indices.astype(np.int32), mine.data.copy()
     if shuffle:           # any order within a row is accepted
         rng = np.random.default_rng(comm.Get_rank())
         for r in range(hi - lo):
             p = slice(indptr[r], indptr[r + 1])
             perm = rng.permutation(indptr[r + 1] - indptr[r])
             indices[p], data[p] = indices[p][perm], data[p][perm]
-    A = solver.create_matrix(comm, hi - lo, n, indptr, indices, data, symmetric=True)
+    A = solver.create_matrix(comm, hi - lo, n, indptr, indices, data, symmetric=True, consume=consume)
     assert A.getSize() == (n, n) and A.getOwnershipRange() == (lo, hi)
+    if consume and comm.Get_size() > 1:           # our arrays hold the diagonal block now
+        assert len(indices) == int(((mine.indices >= lo) & (mine.indices < hi)).sum())
     v = np.arange(1.0, n + 1.0)
     x, y = A.createVecs()
     x.setArray(v[lo:hi])

@@ -115,12 +115,15 @@ def _petsc_system(comm, case, part, s, drop=0.0):
         resources.release_freed_memory()
         pc_nnz = comm.allreduce(int(rows[0][-1]))
         P = (solver.create_hypre_matrix(comm, part.n_local, part.n_global, *rows, norms=False) if to_hypre
-             else solver.create_matrix(comm, part.n_local, part.n_global, *rows))
+             else solver.create_matrix(comm, part.n_local, part.n_global, *rows, consume=True))
         del rows
         resources.release_freed_memory()
-    if A is None:
-        make = solver.create_hypre_matrix if to_hypre and P is None else solver.create_matrix
-        A = make(comm, part.n_local, part.n_global, s.indptr, s.indices, s.data, symmetric=s.symmetric)
+    if A is None and to_hypre and P is None:
+        A = solver.create_hypre_matrix(comm, part.n_local, part.n_global, s.indptr, s.indices, s.data,
+                                       symmetric=s.symmetric)
+    elif A is None:
+        A = solver.create_matrix(comm, part.n_local, part.n_global, s.indptr, s.indices, s.data, symmetric=s.symmetric,
+                                 consume=True)
     b = solver.vector(comm, s.rhs, part.n_global)
     s.indptr = s.indices = s.data = None
     return A, b, P, pc_nnz

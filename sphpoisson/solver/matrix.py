@@ -353,7 +353,6 @@ def create_upper_matrix(comm, n_local, n_global, indptr, indices, data):
     a second half matrix at the memory peak.  This needs int32 columns and float64 values that
     own their memory; otherwise the triangle is split into new arrays (:func:`create_matrix`).
     """
-    it = PETSc.IntType
     if not _rows_sorted(indptr, indices):
         indptr, indices, data = _sorted_rows(indptr, indices, data)
     row0 = comm.exscan(n_local) or 0
@@ -361,31 +360,14 @@ def create_upper_matrix(comm, n_local, n_global, indptr, indices, data):
     release_freed_memory()
     # The rounding bound of solve: ||A||_1 = ||A||_inf for a symmetric matrix, and the entries per
     # row of the whole matrix (each strict upper entry twice).
-    norm_inf, n_off = _symmetric_norm_inf(comm, row0, n_local, n_global, indptr, indices, data)
+    norm_inf = _symmetric_norm_inf(comm, row0, n_local, n_global, indptr, indices, data)
     nnz = 2 * comm.allreduce(int(indptr[-1])) - n_global
-    size = ((n_local, n_global), (n_local, n_global))
-    in_place = (np.dtype(it) == np.int32 and indices.dtype == np.int32 and data.dtype == np.float64
-                and all(a.flags.owndata and a.flags.c_contiguous and a.flags.writeable for a in (indices, data)))
-    if in_place:
-        from ..compiled import split_block
-        inside, off = split_block(indptr, indices, data, row0, n_local, n_off)
-        try:
-            indices.resize(inside, refcheck=False)
-            data.resize(inside, refcheck=False)
-        except ValueError:        # pragma: no cover - a view of the arrays exists
-            pass
-        release_freed_memory()
-        block = (indptr.astype(it), indices, data)
-        csr = (block, (off[0].astype(it), off[1], off[2])) if comm.Get_size() > 1 else block
-        U = PETSc.Mat().createAIJWithArrays(size, csr, comm=comm)
-        del csr, block, off
-        U.assemble()
-    else:
-        U = create_matrix(comm, n_local, n_global, indptr, indices, data)
+    U = create_matrix(comm, n_local, n_global, indptr, indices, data, consume=True)
     del indptr, indices, data
     diagonal = U.createVecLeft()
     U.getDiagonal(diagonal)
-    A = PETSc.Mat().createPython(size, _UpperTriangleOperator(U, diagonal), comm=comm)
+    A = PETSc.Mat().createPython(((n_local, n_global), (n_local, n_global)), _UpperTriangleOperator(U, diagonal),
+                                 comm=comm)
     A.setUp()
     A.setOption(PETSc.Mat.Option.SYMMETRIC, True)
     A.setAttr(_NORM_BOUND, (norm_inf, nnz / max(n_global, 1)))
@@ -393,8 +375,7 @@ def create_upper_matrix(comm, n_local, n_global, indptr, indices, data):
 
 
 def _symmetric_norm_inf(comm, row0, n_local, n_global, indptr, indices, data, block=1 << 14):
-    """``(max_i sum_j |a_ij|, entries beyond the diagonal block)`` of the symmetric matrix whose
-    upper triangle these rows are: each row's own sum plus its column's in the strict upper
+    """``max_i sum_j |a_ij|`` of the symmetric matrix whose upper triangle these rows are: each row's own sum plus its column's in the strict upper
     triangle (the other ranks' columns through a PETSc vector).  By blocks of ``block`` rows.
     Collective."""
     indptr = np.asarray(indptr, dtype=np.int64)
@@ -422,7 +403,7 @@ def _symmetric_norm_inf(comm, row0, n_local, n_global, indptr, indices, data, bl
     col_abs += sums.getArray()
     sums.destroy()
     norm = float(np.max(row_abs + col_abs, initial=0.0))
-    return comm.allreduce(norm, op=MPI.MAX), len(away_cols)
+    return comm.allreduce(norm, op=MPI.MAX)
 
 
 class _UpperTriangleOperator:
@@ -452,7 +433,7 @@ class _UpperTriangleOperator:
         self.upper = self.diagonal = self.work = None
 
 
-def create_matrix(comm, n_local, n_global, indptr, indices, data, symmetric=False):
+def create_matrix(comm, n_local, n_global, indptr, indices, data, symmetric=False, consume=False):
     """Return an assembled MPIAIJ matrix from this rank's owned rows in CSR form.
 
     Collective.
@@ -474,17 +455,42 @@ def create_matrix(comm, n_local, n_global, indptr, indices, data, symmetric=Fals
     it keeps (``MatCreateMPIAIJWithSplitArrays``; on one rank ``MatCreateSeqAIJWithArrays``, which
     then shares the caller's arrays when they already have PETSc's types, so they must not be
     changed while the matrix lives).
+
+    ``consume``: the caller gives ``indptr``, ``indices`` and ``data`` up.  On several ranks the
+    split into PETSc's blocks is then made in place (:func:`sphpoisson.compiled.split_block`: the
+    diagonal block stays in ``indices``/``data`` with local columns, only the entries beyond it
+    are copied out) where the columns are int32 and the values float64 arrays that own their
+    memory, instead of into a second copy of the rows (:func:`split_rows`).
     """
     it = PETSc.IntType
     if not _rows_sorted(indptr, indices):
         indptr, indices, data = _sorted_rows(indptr, indices, data)
     size = ((n_local, n_global), (n_local, n_global))
-    if comm.Get_size() == 1:
+    in_place = (consume and comm.Get_size() > 1 and np.dtype(it) == np.int32 and isinstance(indices, np.ndarray)
+                and isinstance(data, np.ndarray) and indices.dtype == np.int32 and data.dtype == np.float64
+                and all(a.flags.owndata and a.flags.c_contiguous and a.flags.writeable for a in (indices, data)))
+    if in_place:
+        from ..compiled import split_block
+        row0 = comm.exscan(n_local) or 0
+        indptr = np.array(indptr, dtype=np.int64)
+        n_off = sum(int(np.count_nonzero((indices[lo:lo + (1 << 22)] < row0)
+                                         | (indices[lo:lo + (1 << 22)] >= row0 + n_local)))
+                    for lo in range(0, len(indices), 1 << 22))
+        inside, off = split_block(indptr, indices, data, row0, n_local, n_off)
+        try:
+            indices.resize(inside, refcheck=False)
+            data.resize(inside, refcheck=False)
+        except ValueError:        # pragma: no cover - a view of the arrays exists
+            pass
+        release_freed_memory()
+        csr = ((indptr.astype(it), indices, data), (off[0].astype(it), off[1], off[2]))
+    elif comm.Get_size() == 1:
         csr = (np.ascontiguousarray(indptr, dtype=it), np.ascontiguousarray(indices, dtype=it),
                np.ascontiguousarray(data, dtype=PETSc.ScalarType))
     else:
         row0 = comm.exscan(n_local) or 0
         csr = split_rows(row0, n_local, indptr, indices, data)
+    del indptr, indices, data
     A = PETSc.Mat().createAIJWithArrays(size, csr, comm=comm)
     del csr
     A.assemble()
