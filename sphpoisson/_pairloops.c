@@ -498,59 +498,41 @@ static PyObject *drop_small(PyObject *self, PyObject *args)
     return PyLong_FromLongLong((long long)w);
 }
 
-/* upper_counts(indptr int64, indices, data, row0, n_local, diag, out_diag, out_off) -> max row sum:
- * for every row i the entries with a column >= row0 + i, inside the diagonal block
- * [row0, row0 + n_local) into out_diag and beyond it into out_off (int32: the preallocation of a
- * matrix that keeps the upper triangle), |a_ii| into diag (0 without a diagonal entry), and the
- * largest sum_j |a_ij| of a row returned. */
-static PyObject *upper_counts(PyObject *self, PyObject *args)
+/* abs_diagonal(indptr int64, indices, data, row0, diag): |a_ii| of every row i (its column is
+ * row0 + i) into diag, 0 for a row without a diagonal entry. */
+static PyObject *abs_diagonal(PyObject *self, PyObject *args)
 {
-    PyObject *o[6];
-    Py_ssize_t row0, n_local;
-    if (!PyArg_ParseTuple(args, "OOOnnOOO", &o[0], &o[1], &o[2], &row0, &n_local, &o[3], &o[4], &o[5]))
+    PyObject *o[4];
+    Py_ssize_t row0;
+    if (!PyArg_ParseTuple(args, "OOOnO", &o[0], &o[1], &o[2], &row0, &o[3]))
         return NULL;
-    Buf b[6];
-    const char *names[6] = {"indptr", "indices", "data", "diag", "out_diag", "out_off"};
-    const Py_ssize_t sizes[6] = {8, 4, 8, 8, 4, 4};
-    if (get_buffers(o, b, 6, names, sizes, FROM_ARG(3, 6)) < 0)
+    Buf b[4];
+    const char *names[4] = {"indptr", "indices", "data", "diag"};
+    const Py_ssize_t sizes[4] = {8, 4, 8, 8};
+    if (get_buffers(o, b, 4, names, sizes, FROM_ARG(3, 4)) < 0)
         return NULL;
     const Py_ssize_t m = COUNT(b[0]) - 1;
     const int64_t *indptr = DATA(b[0], int64_t);
-    if (m < 0 || COUNT(b[1]) < indptr[m] || COUNT(b[2]) < indptr[m] || COUNT(b[3]) < m || COUNT(b[4]) < m
-        || COUNT(b[5]) < m) {
-        release(b, 6);
-        PyErr_SetString(PyExc_ValueError, "upper_counts: array lengths disagree");
+    if (m < 0 || COUNT(b[1]) < indptr[m] || COUNT(b[2]) < indptr[m] || COUNT(b[3]) < m) {
+        release(b, 4);
+        PyErr_SetString(PyExc_ValueError, "abs_diagonal: array lengths disagree");
         return NULL;
     }
     const int32_t *indices = DATA(b[1], int32_t);
     const double *data = DATA(b[2], double);
     double *diag = DATA(b[3], double);
-    int32_t *out_diag = DATA(b[4], int32_t), *out_off = DATA(b[5], int32_t);
-    double worst = 0.0;
     Py_BEGIN_ALLOW_THREADS
     for (Py_ssize_t i = 0; i < m; i++) {
-        const int64_t row = row0 + i;
-        int32_t inside = 0, beyond = 0;
-        double sum = 0.0, d = 0.0;
-        for (int64_t k = indptr[i]; k < indptr[i + 1]; k++) {
-            const int64_t j = indices[k];
-            sum += fabs(data[k]);
-            if (j == row)
-                d = fabs(data[k]);
-            if (j >= row) {
-                inside += j < row0 + n_local;
-                beyond += j >= row0 + n_local;
+        diag[i] = 0.0;
+        for (int64_t k = indptr[i]; k < indptr[i + 1]; k++)
+            if (indices[k] == row0 + i) {
+                diag[i] = fabs(data[k]);
+                break;
             }
-        }
-        out_diag[i] = inside;
-        out_off[i] = beyond;
-        diag[i] = d;
-        if (sum > worst)
-            worst = sum;
     }
     Py_END_ALLOW_THREADS
-    release(b, 6);
-    return PyFloat_FromDouble(worst);
+    release(b, 4);
+    Py_RETURN_NONE;
 }
 
 /* keep_upper(indptr int64, indices, data, row0) -> kept: the entries of every row i with a column
@@ -739,7 +721,7 @@ static PyMethodDef methods[] = {
     {"mirror_upper", mirror_upper, METH_VARARGS, "The whole rows from the upper triangle's."},
     {"split_block", split_block, METH_VARARGS, "The diagonal block in place, the rest copied out."},
     {"keep_upper", keep_upper, METH_VARARGS, "The upper triangle of the rows, in place."},
-    {"upper_counts", upper_counts, METH_VARARGS, "Upper-triangle entries per row, the diagonal, the largest row sum."},
+    {"abs_diagonal", abs_diagonal, METH_VARARGS, "|a_ii| of every row."},
     {"row_stats", row_stats, METH_VARARGS, "Diagonal-block entries per row and the largest absolute row sum."},
     {"cells", cells, METH_VARARGS, "The points sorted by cell, the cell starts, the sorted coordinates."},
     {"visit", visit, METH_VARARGS, "Pairs a < b of a range of a that touch a row (cell list)."},

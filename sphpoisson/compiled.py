@@ -245,17 +245,14 @@ def split_block(indptr, indices, data, row0, n_local, n_off):
     return inside, (off_ptr, off_j, off_v)
 
 
-def upper_counts(indptr, indices, data, row0, n_local):
-    """``(d_nnz, o_nnz, diagonal, norm_inf)`` of CSR rows with global int32 columns: the entries
-    of row ``i`` with a column ``>= row0 + i`` inside the diagonal block ``[row0, row0 + n_local)``
-    and beyond it (int32: the preallocation of a matrix that keeps the upper triangle), ``|a_ii|``
-    (0 without a diagonal entry) and ``max_i sum_j |a_ij|``, one pass."""
+def abs_diagonal(indptr, indices, data, row0):
+    """``|a_ii|`` of CSR rows with global int32 columns (row ``i``'s diagonal in column
+    ``row0 + i``; 0 for a row without one), one pass."""
     indptr = np.ascontiguousarray(indptr, dtype=np.int64)
-    m = len(indptr) - 1
-    diag, d_nnz, o_nnz = np.empty(m), np.empty(m, dtype=np.int32), np.empty(m, dtype=np.int32)
-    worst = _pairloops.upper_counts(indptr, np.ascontiguousarray(indices, dtype=_INDEX),
-                                    np.ascontiguousarray(data, dtype=np.float64), row0, n_local, diag, d_nnz, o_nnz)
-    return d_nnz, o_nnz, diag, worst
+    diag = np.empty(len(indptr) - 1)
+    _pairloops.abs_diagonal(indptr, np.ascontiguousarray(indices, dtype=_INDEX),
+                            np.ascontiguousarray(data, dtype=np.float64), row0, diag)
+    return diag
 
 
 def _monomial_table(monomials, degree):

@@ -16,7 +16,7 @@ from mpi4py import MPI
 import sph_helpers  # noqa: F401  (initialises petsc4py)
 from conftest import ROOT
 from sph_helpers import case_with
-from sphpoisson import assembly, laplacians
+from sphpoisson import assembly, laplacians, solver
 from sphpoisson.laplacians import fatehi_manzari, renormalized
 from sphpoisson.neighbours import CoincidentParticles, pair_chunks
 from sphpoisson.particles import INTERIOR, Particles
@@ -198,7 +198,7 @@ def test_upper_rows_are_the_upper_triangle_of_the_whole_rows(comm, name):
     form = laplacians.PairForm(*args[6:9])
     upper = assembly.assemble_rows(*args, form=form, engine="compiled", upper=True)
     row0 = args[4]
-    ip, ix, dv = assembly.engine.upper_triangle_rows(whole.indptr, whole.indices, whole.data, row0)
+    ip, ix, dv = solver.upper_triangle(whole.indptr, whole.indices.astype(np.int64), whole.data, row0)    # a copy
     assert upper.upper and np.array_equal(upper.indptr, ip) and np.array_equal(upper.indices, ix)
     assert np.array_equal(upper.data, dv) and np.array_equal(upper.rhs, whole.rhs)
     assert comm.allreduce(upper.nnz) == comm.allreduce(whole.nnz)          # the whole matrix's, summed

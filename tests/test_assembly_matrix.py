@@ -364,9 +364,10 @@ def test_the_symmetric_drop_keeps_a_symmetric_matrix_symmetric(comm, tol):
     B, lo, hi, mine = _symmetric_rows(comm)
     n = B.shape[0]
     diag = B.diagonal()
-    counts = solver.upper_triangle_counts(mine.indptr.astype(np.int64), mine.indices.astype(np.int32), mine.data,
-                                          lo, hi - lo)
-    scales = solver.column_scales(comm, hi - lo, n, mine.indices.astype(np.int32), counts[2])
+    rows = (mine.indptr.astype(np.int64), mine.indices.astype(np.int32), mine.data)
+    diagonal = solver.row_diagonal(*rows, lo)
+    np.testing.assert_array_equal(solver.row_diagonal(*rows, lo, engine="numpy", block=5), diagonal)
+    scales = solver.column_scales(comm, hi - lo, n, mine.indices.astype(np.int32), diagonal)
     np.testing.assert_array_equal(scales[0], np.abs(diag[lo:hi]))
     np.testing.assert_array_equal(scales[2], np.abs(diag[scales[1]]))
     out = {}
@@ -393,8 +394,7 @@ def test_the_symmetric_drop_keeps_a_symmetric_matrix_symmetric(comm, tol):
 def test_the_upper_triangle_matrix_is_the_symmetric_matrix_and_consumes_the_rows(comm):
     """:func:`solver.create_upper_matrix` (the upper triangle, cut and split in place) multiplies like
     the whole matrix, has its diagonal, carries its norm bound, and keeps the rows it is given
-    without a copy; the in-place and the copying cuts give the same rows, and both engines count
-    the same entries."""
+    without a copy; the in-place and the copying cuts give the same rows."""
     B, lo, hi, mine = _symmetric_rows(comm, seed=4)
     n = B.shape[0]
     ref = [solver.upper_triangle(mine.indptr.copy(), mine.indices.astype(np.int64), mine.data.copy(), lo)]
@@ -404,14 +404,10 @@ def test_the_upper_triangle_matrix_is_the_symmetric_matrix_and_consumes_the_rows
         np.testing.assert_array_equal(a, b)
     up = sp.csr_matrix((got[2], got[1], got[0]), shape=(hi - lo, n))
     assert np.array_equal(up.toarray(), sp.triu(B, 0).tocsr()[lo:hi].toarray())
-    counts = solver.upper_triangle_counts(indptr, indices, data, lo, hi - lo)
-    numpy_counts = solver.upper_triangle_counts(indptr, indices, data, lo, hi - lo, engine="numpy", block=5)
-    for a, b in zip(counts, numpy_counts):
-        np.testing.assert_array_equal(a, b)
-    assert counts[3] == pytest.approx(abs(B[lo:hi]).sum(axis=1).max(), rel=1e-14)
     A = solver.create_upper_matrix(comm, hi - lo, n, indptr, indices, data)
     # No copy: our arrays now hold the diagonal block of the triangle, which the matrix keeps.
-    assert len(indices) == len(data) == int(counts[0].sum())
+    block = sp.triu(B, 0).tocsr()[lo:hi, lo:hi].nnz if comm.Get_size() > 1 else up.nnz
+    assert len(indices) == len(data) == block
     assert A.getType() == "python" and A.isSymmetricKnown() == (True, True)
     x = np.random.default_rng(comm.Get_rank()).random(hi - lo)
     xv, yv = solver.vector(comm, x, n), solver.vector(comm, np.zeros(hi - lo), n)
@@ -443,12 +439,10 @@ def test_the_filtered_copy_from_the_upper_triangle_is_the_one_from_the_whole_row
     B, lo, hi, mine = _symmetric_rows(comm, seed=8)
     n = B.shape[0]
     whole_rows = (mine.indptr.astype(np.int64), mine.indices.astype(np.int32), mine.data)
-    counts = solver.upper_triangle_counts(*whole_rows, lo, hi - lo)
-    ref = solver.drop_small_entries(*whole_rows, lo, tol, scales=solver.column_scales(comm, hi - lo, n, whole_rows[1],
-                                                                                      counts[2]))
+    ref = solver.drop_small_entries(*whole_rows, lo, tol, scales=solver.column_scales(
+        comm, hi - lo, n, whole_rows[1], solver.row_diagonal(*whole_rows, lo)))
     up = solver.upper_triangle(whole_rows[0].copy(), whole_rows[1].copy(), whole_rows[2].copy(), lo)
-    up_counts = solver.upper_triangle_counts(*up, lo, hi - lo)
-    scales = solver.column_scales(comm, hi - lo, n, up[1], up_counts[2])
+    scales = solver.column_scales(comm, hi - lo, n, up[1], solver.row_diagonal(*up, lo, engine=engine))
     got = solver.filtered_from_upper(comm, hi - lo, n, *up, tol, scales, engine=engine)
     R = sp.csr_matrix((ref[2], ref[1], ref[0]), shape=(hi - lo, n))
     G = sp.csr_matrix((got[2], got[1], got[0]), shape=(hi - lo, n))

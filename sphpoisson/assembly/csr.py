@@ -125,3 +125,28 @@ def bincount_into(target, index, weights=None):
     if len(index):
         add = np.bincount(index, weights=weights)
         target[:len(add)] += add
+
+
+def upper_triangle(indptr, indices, data, row0):
+    """``(indptr, indices, data)`` of the entries of CSR rows in columns ``>= row0 + i`` of their
+    row ``i`` (global columns), with new int64 row pointers: in place (one C pass, the arrays
+    shrunk) where ``indices`` (int32) and ``data`` (float64) own their memory, a copy otherwise
+    (numpy; the reference engine's rows)."""
+    owned = all(isinstance(a, np.ndarray) and a.flags.owndata and a.flags.c_contiguous and a.flags.writeable
+                for a in (indices, data))
+    if owned and indices.dtype == np.int32 and data.dtype == np.float64:
+        from ..compiled import keep_upper
+        indptr = np.array(indptr, dtype=np.int64)
+        kept = keep_upper(indptr, indices, data, row0)
+        try:
+            indices.resize(kept, refcheck=False)
+            data.resize(kept, refcheck=False)
+        except ValueError:        # pragma: no cover - a view of the arrays exists
+            pass
+        return indptr, indices, data
+    indptr = np.asarray(indptr, dtype=np.int64)
+    row = np.repeat(np.arange(len(indptr) - 1, dtype=np.int64), np.diff(indptr)) + row0
+    upper = np.asarray(indices) >= row
+    ptr = np.zeros(len(indptr), dtype=np.int64)
+    np.cumsum(np.bincount(row[upper] - row0, minlength=len(indptr) - 1), out=ptr[1:])
+    return ptr, np.asarray(indices)[upper], np.asarray(data)[upper]

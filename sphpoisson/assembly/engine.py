@@ -6,7 +6,7 @@ import time
 import numpy as np
 
 from ..neighbours import index_type
-from .csr import CsrOutput, Rows, bincount_into, sorted_csr
+from .csr import CsrOutput, Rows, bincount_into, sorted_csr, upper_triangle
 from .moments import RowMoments
 from .numbering import number_held, row_pairs
 
@@ -76,7 +76,7 @@ def assemble_rows(held, unknown, boundary_value, rows, row0, n_global, kernel, h
     if upper:
         whole = assemble_rows(held, unknown, boundary_value, rows, row0, n_global, kernel, h, sph, source,
                               chunk=chunk, form=form, moments=moments, engine=engine)
-        whole.indptr, whole.indices, whole.data = upper_triangle_rows(whole.indptr, whole.indices, whole.data, row0)
+        whole.indptr, whole.indices, whole.data = upper_triangle(whole.indptr, whole.indices, whole.data, row0)
         whole.upper = True
         return whole
     if engine != "numpy":
@@ -195,17 +195,6 @@ def assemble_rows(held, unknown, boundary_value, rows, row0, n_global, kernel, h
     if sums is None:
         return Rows(indptr, indices, data, rhs, neighbours, symmetric, search[0])
     return Rows(indptr, indices, data, rhs, neighbours, symmetric, search[0], sums.sums(), sums.seconds)
-
-
-def upper_triangle_rows(indptr, indices, data, row0):
-    """A copy of CSR rows (row ``i`` of column ``row0 + i``) without their entries in columns
-    below their own."""
-    indptr = np.asarray(indptr, dtype=np.int64)
-    row = np.repeat(np.arange(len(indptr) - 1, dtype=np.int64), np.diff(indptr)) + row0
-    keep = np.asarray(indices) >= row
-    ptr = np.zeros(len(indptr), dtype=np.int64)
-    np.cumsum(np.bincount(row[keep] - row0, minlength=len(indptr) - 1), out=ptr[1:])
-    return ptr.astype(index_type(int(ptr[-1]) + 1)), np.asarray(indices)[keep], np.asarray(data)[keep]
 
 
 def _assemble_compiled(num, held, rows, kernel, h, source, chunk, form, moments, upper=False):

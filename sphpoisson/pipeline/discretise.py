@@ -102,8 +102,8 @@ def discretise_sph(comm, case, timer, scene_rows=None, upper_if_symmetric=False)
         # rows stage then adds the couplings of those linked to unknowns (images, extrapolations).
         form, couplings = _assembly_form(case, particles, rows)
         column = np.where(held.kind == INTERIOR, links.own, -1)
-        upper = upper_if_symmetric and form.symmetric and boundary.is_symmetric(case, particles.conditions,
-                                                                                particles.domain)
+        symmetric = form.symmetric and boundary.is_symmetric(case, particles.conditions, particles.domain)
+        upper = upper_if_symmetric and symmetric
         sys_rows = assemble_rows(held, column, links.offset, rows, part.row0, part.n_global, kernel, h,
                                  case["sph"], f, form=form,
                                  moments=bool(case["diagnostics"]["consistency"]), engine=case["sph"]["engine"],
@@ -121,7 +121,7 @@ def discretise_sph(comm, case, timer, scene_rows=None, upper_if_symmetric=False)
     timer.seconds["neighbours"] = sys_rows.search_seconds
     if sys_rows.moments is not None:
         timer.seconds["consistency"] = sys_rows.moment_seconds
-    sys_rows.symmetric = sys_rows.symmetric and boundary.is_symmetric(case, particles.conditions, particles.domain)
+    sys_rows.symmetric = symmetric
     return Discretisation(particles=particles, problem=problem, rows=rows, system=sys_rows, fallback_rows=fallback)
 
 

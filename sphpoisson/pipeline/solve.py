@@ -29,8 +29,8 @@ def solve_sph(comm, case, timer, scene_rows=None):
     """
     # A symmetric matrix whose preconditioner is built from a filtered copy is assembled as its
     # upper triangle (the operator is then multiplied as U + U^T - D): the memory peak of 3D runs.
-    disc = discretise_sph(comm, case, timer, scene_rows=scene_rows,
-                          upper_if_symmetric=pc_drop(case, True, case["domain"]["dim"]) > 0)
+    drop_if_symmetric = pc_drop(case, True, case["domain"]["dim"])
+    disc = discretise_sph(comm, case, timer, scene_rows=scene_rows, upper_if_symmetric=drop_if_symmetric > 0)
     particles, part, s = disc.particles, disc.particles.part, disc.system
     owned = part.particles
     diag_fields, diag_summary = {}, {}
@@ -50,7 +50,7 @@ def solve_sph(comm, case, timer, scene_rows=None):
     particles.release_held()
     resources.release_freed_memory()      # their pages, inside the heap, would stay resident
     local_nnz = s.nnz
-    drop = pc_drop(case, s.symmetric, owned.x.shape[1])
+    drop = drop_if_symmetric if s.symmetric else pc_drop(case, False, case["domain"]["dim"])
     with timer.stage("assembly"):
         A, b, P, pc_nnz = _petsc_system(comm, case, part, s, drop)
     if late:
@@ -96,22 +96,15 @@ def _petsc_system(comm, case, part, s, drop=0.0):
         if s.upper:
             # The filtered copy's whole rows from the triangle, then the operator on the
             # triangle's own arrays, then hypre's copy: never two copies of the triangle.
-            diagonal = solver.upper_triangle_counts(s.indptr, s.indices, s.data, part.row0, part.n_local,
-                                                    engine=engine)[2]
+            diagonal = solver.row_diagonal(s.indptr, s.indices, s.data, part.row0, engine=engine)
             scales = solver.column_scales(comm, part.n_local, part.n_global, s.indices, diagonal)
             rows = solver.filtered_from_upper(comm, part.n_local, part.n_global, s.indptr, s.indices, s.data,
                                               drop, scales, engine=engine)
             del scales, diagonal
             A = solver.create_upper_matrix(comm, part.n_local, part.n_global, s.indptr, s.indices, s.data)
             s.indptr = s.indices = s.data = None
-        else:
-            scales = None
-            if s.symmetric:       # whole rows of a symmetric matrix: the symmetric test all the same
-                diagonal = solver.upper_triangle_counts(s.indptr, s.indices, s.data, part.row0, part.n_local,
-                                                        engine=engine)[2]
-                scales = solver.column_scales(comm, part.n_local, part.n_global, s.indices, diagonal)
-            rows = solver.drop_small_entries(s.indptr, s.indices, s.data, part.row0, drop, engine=engine,
-                                             scales=scales)
+        else:                     # not symmetric (a symmetric matrix with a drop is assembled upper)
+            rows = solver.drop_small_entries(s.indptr, s.indices, s.data, part.row0, drop, engine=engine)
         resources.release_freed_memory()
         pc_nnz = comm.allreduce(int(rows[0][-1]))
         P = (solver.create_hypre_matrix(comm, part.n_local, part.n_global, *rows, norms=False) if to_hypre

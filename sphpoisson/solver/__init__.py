@@ -22,8 +22,8 @@ from .grid import BoxGrid
 from .ksp import reason_name, solve, true_residual_failure
 from .library import hypre_version, log_view, petsc_configuration, versions
 from .matrix import (column_scales, constant_nullspace, create_hypre_matrix, create_matrix, create_upper_matrix,
-                     drop_small_entries, effective_pc_type, filtered_from_upper, hypre_matrix_wanted, split_rows,
-                     upper_triangle, upper_triangle_counts, vector)
+                     drop_small_entries, effective_pc_type, filtered_from_upper, hypre_matrix_wanted, row_diagonal,
+                     split_rows, upper_triangle, vector)
 from .options import BOOMERAMG_3D_DEFAULTS, BOOMERAMG_DEFAULTS, BOOMERAMG_PMIS_DEFAULTS, options_used
 from .problem import LinearProblem
 # Internals that the tests of the matrices and of the options database check directly.
@@ -34,5 +34,5 @@ __all__ = ["BOOMERAMG_3D_DEFAULTS", "BOOMERAMG_DEFAULTS", "BOOMERAMG_PMIS_DEFAUL
            "check_options", "column_scales", "constant_nullspace", "create_hypre_matrix", "create_matrix",
            "create_upper_matrix", "drop_small_entries", "effective_pc_type", "filtered_from_upper",
            "hypre_matrix_wanted",
-           "hypre_version", "log_view", "options_used", "petsc_configuration", "reason_name", "solve",
-           "split_rows", "true_residual_failure", "upper_triangle", "upper_triangle_counts", "vector", "versions"]
+           "hypre_version", "log_view", "options_used", "petsc_configuration", "reason_name", "row_diagonal",
+           "solve", "split_rows", "true_residual_failure", "upper_triangle", "vector", "versions"]

@@ -11,6 +11,7 @@ import numpy as np
 from mpi4py import MPI
 from petsc4py import PETSc
 
+from ..assembly.csr import upper_triangle
 from ..resources import release_freed_memory
 from .library import _libpetsc
 
@@ -83,7 +84,7 @@ def split_rows(row0, n_local, indptr, indices, data):
     return (di, dj, da), (oi, oj, oa)
 
 
-def drop_small_entries(indptr, indices, data, row0, tol, engine="compiled", block=1 << 18, scales=None):
+def drop_small_entries(indptr, indices, data, row0, tol, engine="compiled", block=1 << 18, scales=None, lumps=None):
     """A copy of CSR rows without their off-diagonal entries ``|a_ij| < tol |a_ii|``.
 
     The rows are this rank's (global columns, row ``i``'s diagonal in column ``row0 + i``).  The
@@ -96,14 +97,17 @@ def drop_small_entries(indptr, indices, data, row0, tol, engine="compiled", bloc
     general; given ``scales`` (:func:`column_scales`), it is ``|a_ij| < tol sqrt(|a_ii| |a_jj|)``
     instead, the same for ``a_ij`` and ``a_ji``: the copy of a symmetric matrix is symmetric, and
     of a diagonally dominant one diagonally dominant (lumping keeps it so), which CG needs of its
-    preconditioner.  ``engine``: ``"compiled"`` (one C pass, int32 columns) or ``"numpy"`` (the
-    reference, by blocks of ``block`` rows).  Returns ``(indptr, indices, data)``.
+    preconditioner.  ``lumps`` (with ``scales``): ``(col_lump, off_lump)``, float64 arrays of the
+    lengths of ``scales``' first two, to which each dropped ``a_ij`` is also added at its column
+    ``j`` (rows of an upper triangle, whose mirrored entries go too: :func:`filtered_from_upper`).
+    ``engine``: ``"compiled"`` (one C pass, int32 columns) or ``"numpy"`` (the reference, by
+    blocks of ``block`` rows).  Returns ``(indptr, indices, data)``.
     """
     indices = np.asarray(indices)
     scale, off_cols, off_scale = scales if scales is not None else (None, None, None)
     if engine == "compiled" and indices.dtype == np.int32:
         from ..compiled import drop_small
-        return drop_small(indptr, indices, data, row0, tol, scale, off_cols, off_scale)
+        return drop_small(indptr, indices, data, row0, tol, scale, off_cols, off_scale, lumps=lumps)
     indptr = np.asarray(indptr, dtype=np.int64)
     data = np.asarray(data, dtype=np.float64)
     m = len(indptr) - 1
@@ -123,6 +127,8 @@ def drop_small_entries(indptr, indices, data, row0, tol, engine="compiled", bloc
         if scale is not None:
             limit = tol * np.sqrt(np.abs(diag[row - lo]) * _column_values(cols, row0, scale, off_cols, off_scale))
         drop = ~on_diag & has_diag[row - lo] & (np.abs(vals) < limit)
+        if lumps is not None:
+            _add_at_columns(lumps, cols[drop], vals[drop], row0, off_cols)
         lumped = np.bincount(row[drop] - lo, weights=vals[drop], minlength=hi - lo)
         keep = ~drop
         kept_vals = vals[keep]
@@ -134,6 +140,17 @@ def drop_small_entries(indptr, indices, data, row0, tol, engine="compiled", bloc
     np.cumsum(counts, out=out_ptr[1:])
     cat = (lambda parts, dtype: np.concatenate(parts) if parts else np.zeros(0, dtype=dtype))
     return out_ptr, cat(parts_j, indices.dtype), cat(parts_v, np.float64)
+
+
+def _add_at_columns(lumps, cols, vals, row0, off_cols):
+    """``lumps[0][j - row0] += v`` for this rank's columns ``j``, ``lumps[1]`` at ``j``'s place in
+    the sorted ``off_cols`` for the others (repeated columns summed)."""
+    cols = np.asarray(cols, dtype=np.int64)
+    local, off_lump = lumps
+    mine = (cols >= row0) & (cols < row0 + len(local))
+    np.add.at(local, cols[mine] - row0, vals[mine])
+    if not mine.all():
+        np.add.at(off_lump, np.searchsorted(off_cols, cols[~mine]), vals[~mine])
 
 
 def _column_values(cols, row0, local, off_cols, off_values):
@@ -150,34 +167,24 @@ def _column_values(cols, row0, local, off_cols, off_values):
     return out
 
 
-def upper_triangle_counts(indptr, indices, data, row0, n_local, engine="compiled", block=1 << 18):
-    """``(d_nnz, o_nnz, diagonal, norm_inf)`` of this rank's CSR rows (global columns): the
-    entries of row ``i`` in columns ``>= row0 + i`` inside the diagonal block ``[row0, row0 +
-    n_local)`` and beyond it (what a matrix that keeps the upper triangle preallocates), ``|a_ii|``
-    (0 without a diagonal entry) and ``max_i sum_j |a_ij|``.  ``engine`` as in
-    :func:`drop_small_entries`."""
+def row_diagonal(indptr, indices, data, row0, engine="compiled", block=1 << 18):
+    """``|a_ii|`` of this rank's CSR rows (global columns, row ``i``'s diagonal in column
+    ``row0 + i``; 0 for a row without one): the ``diagonal`` of :func:`column_scales`.
+    ``engine`` as in :func:`drop_small_entries`."""
     indices = np.asarray(indices)
     if engine == "compiled" and indices.dtype == np.int32:
-        from ..compiled import upper_counts
-        return upper_counts(indptr, indices, data, row0, n_local)
+        from ..compiled import abs_diagonal
+        return abs_diagonal(indptr, indices, data, row0)
     indptr = np.asarray(indptr, dtype=np.int64)
-    data = np.asarray(data, dtype=np.float64)
     m = len(indptr) - 1
-    d_nnz, o_nnz, diag = np.zeros(m, dtype=np.int32), np.zeros(m, dtype=np.int32), np.zeros(m)
-    worst = 0.0
+    diag = np.zeros(m)
     for lo in range(0, m, block):
         hi = min(lo + block, m)
         p0, p1 = int(indptr[lo]), int(indptr[hi])
         row = np.repeat(np.arange(lo, hi), np.diff(indptr[lo:hi + 1]))
-        cols, vals = indices[p0:p1].astype(np.int64), np.abs(data[p0:p1])
-        upper = cols >= row + row0
-        inside = cols < row0 + n_local
-        d_nnz[lo:hi] = np.bincount(row[upper & inside] - lo, minlength=hi - lo)
-        o_nnz[lo:hi] = np.bincount(row[upper & ~inside] - lo, minlength=hi - lo)
-        on_diag = cols == row + row0
-        diag[row[on_diag]] = vals[on_diag]
-        worst = max(worst, float(np.max(np.bincount(row - lo, weights=vals, minlength=hi - lo), initial=0.0)))
-    return d_nnz, o_nnz, diag, worst
+        on_diag = indices[p0:p1] == row + row0
+        diag[row[on_diag]] = np.abs(np.asarray(data[p0:p1])[on_diag])
+    return diag
 
 
 def column_scales(comm, n_local, n_global, indices, diagonal):
@@ -220,15 +227,10 @@ def filtered_from_upper(comm, n_local, n_global, indptr, indices, data, tol, sca
     import scipy.sparse as sp
     it = PETSc.IntType
     row0 = comm.exscan(n_local) or 0
-    scale, off_cols, off_scale = scales
+    off_cols = scales[1]
     col_lump, off_lump = np.zeros(n_local), np.zeros(len(off_cols))
-    if engine == "compiled" and np.asarray(indices).dtype == np.int32:
-        from ..compiled import drop_small
-        kp, kj, kv = drop_small(indptr, indices, data, row0, tol, scale, off_cols, off_scale,
-                                lumps=(col_lump, off_lump))
-    else:
-        kp, kj, kv = drop_small_entries(indptr, indices, data, row0, tol, engine="numpy", scales=scales)
-        _dropped_by_column(indptr, indices, data, row0, tol, scales, col_lump, off_lump)
+    kp, kj, kv = drop_small_entries(indptr, indices, data, row0, tol, engine=engine, scales=scales,
+                                    lumps=(col_lump, off_lump))
     # The dropped entries of other ranks' rows in this rank's columns.
     lumps = PETSc.Vec().createMPI((n_local, n_global), comm=comm)
     lumps.set(0.0)
@@ -279,58 +281,6 @@ def _mirror_to_other_ranks(comm, row0, n_local, kp, kj, kv):
     ptr = np.zeros(n_local + 1, dtype=np.int64)
     np.cumsum(np.bincount(r, minlength=n_local), out=ptr[1:])
     return ptr, recv[1][order], recv[2][order]
-
-
-def _dropped_by_column(indptr, indices, data, row0, tol, scales, col_lump, off_lump, block=1 << 18):
-    """The numpy reference of the column sums that :func:`~sphpoisson.compiled.drop_small` adds up
-    with ``lumps``: each dropped entry of the rows added at its column (this rank's into
-    ``col_lump``, the others' into ``off_lump`` at their place in the sorted ``off_cols``)."""
-    scale, off_cols, off_scale = scales
-    indptr = np.asarray(indptr, dtype=np.int64)
-    indices = np.asarray(indices)
-    data = np.asarray(data, dtype=np.float64)
-    m = len(indptr) - 1
-    for lo in range(0, m, block):
-        hi = min(lo + block, m)
-        p0, p1 = int(indptr[lo]), int(indptr[hi])
-        row = np.repeat(np.arange(lo, hi), np.diff(indptr[lo:hi + 1]))
-        cols, vals = indices[p0:p1].astype(np.int64), data[p0:p1]
-        on_diag = cols == row + row0
-        diag = np.zeros(hi - lo)
-        has_diag = np.zeros(hi - lo, dtype=bool)
-        diag[row[on_diag] - lo] = vals[on_diag]
-        has_diag[row[on_diag] - lo] = True
-        limit = tol * np.sqrt(np.abs(diag[row - lo]) * _column_values(cols, row0, scale, off_cols, off_scale))
-        drop = ~on_diag & has_diag[row - lo] & (np.abs(vals) < limit)
-        local = drop & (cols >= row0) & (cols < row0 + len(scale))
-        np.add.at(col_lump, cols[local] - row0, vals[local])
-        away = drop & ~local
-        if away.any():
-            np.add.at(off_lump, np.searchsorted(off_cols, cols[away]), vals[away])
-
-
-def upper_triangle(indptr, indices, data, row0):
-    """``(indptr, indices, data)`` of the entries of CSR rows in columns ``>= row0 + i`` of their
-    row ``i`` (global columns), with new int64 row pointers: in place (and the arrays shrunk) where ``indices`` (int32) and ``data`` (float64)
-    own their memory, a copy otherwise."""
-    owned = all(isinstance(a, np.ndarray) and a.flags.owndata and a.flags.c_contiguous and a.flags.writeable
-                for a in (indices, data))
-    if owned and indices.dtype == np.int32 and data.dtype == np.float64:
-        from ..compiled import keep_upper
-        indptr = np.array(indptr, dtype=np.int64)
-        kept = keep_upper(indptr, indices, data, row0)
-        try:
-            indices.resize(kept, refcheck=False)
-            data.resize(kept, refcheck=False)
-        except ValueError:        # pragma: no cover - a view of the arrays exists
-            pass
-        return indptr, indices, data
-    indptr = np.asarray(indptr, dtype=np.int64)
-    row = np.repeat(np.arange(len(indptr) - 1, dtype=np.int64), np.diff(indptr)) + row0
-    upper = np.asarray(indices) >= row
-    ptr = np.zeros(len(indptr), dtype=np.int64)
-    np.cumsum(np.bincount(row[upper] - row0, minlength=len(indptr) - 1), out=ptr[1:])
-    return ptr, np.asarray(indices)[upper], np.asarray(data)[upper]
 
 
 def create_upper_matrix(comm, n_local, n_global, indptr, indices, data):
