@@ -15,6 +15,47 @@ static inline double monomial(const double *e, const int32_t *mono, int degree)
     return v;
 }
 
+/* The moments of both rows of pairs [0, n) into total (see fm_moments); inlined with constant
+ * d, n_odd and n_even where the caller gives them. */
+static inline __attribute__((always_inline)) void moments_of_pairs(
+    const int32_t *pa, const int32_t *pb, const double *r, const double *dw, const double *x,
+    const double *vol, double v0, Py_ssize_t g_lo, Py_ssize_t g_hi, const int32_t *odd,
+    const int32_t *even, double *total, Py_ssize_t n, const int d, const int n_odd, const int n_even)
+{
+    const int ncomp = 2 * n_odd + n_even;
+    for (Py_ssize_t p = 0; p < n; p++) {
+        const int64_t i = pa[p], j = pb[p];
+        const int a_row = i >= g_lo && i < g_hi, b_row = j >= g_lo && j < g_hi;
+        if (!a_row && !b_row)
+            continue;
+        double e[3], odd_pw[10], even_pw[15];
+        for (int k = 0; k < d; k++)
+            e[k] = (x[i * d + k] - x[j * d + k]) / r[p];      /* from b to a: row a's direction */
+        /* The monomials once for both rows: row b's direction is -e, which flips the sign of
+         * the odd ones exactly and leaves the even ones as they are. */
+        for (int c = 0; c < n_odd; c++)
+            odd_pw[c] = monomial(e, odd + 3 * c, 3);
+        for (int c = 0; c < n_even; c++)
+            even_pw[c] = monomial(e, even + 4 * c, 4);
+        for (int end = 0; end < 2; end++) {
+            if (!(end == 0 ? a_row : b_row))
+                continue;
+            const int64_t row = end == 0 ? i : j, other = end == 0 ? j : i;
+            const double kv = (v0 > 0.0 ? v0 : vol[other]) * dw[p];
+            const double kr = kv * r[p], kr2 = kr * r[p];
+            /* (-kv) pw == kv (-pw) bit for bit: row b adds the odd terms with kv negated. */
+            const double kvo = end == 0 ? kv : -kv, kr2o = end == 0 ? kr2 : -kr2;
+            double *t = total + (row - g_lo) * ncomp;
+            for (int c = 0; c < n_odd; c++) {
+                t[c] += kvo * odd_pw[c];
+                t[n_odd + c] += kr2o * odd_pw[c];
+            }
+            for (int c = 0; c < n_even; c++)
+                t[2 * n_odd + c] += kr * even_pw[c];
+        }
+    }
+}
+
 /* fm_moments(a, b, r, dw, x, d, vol, v0, g_lo, g_hi, odd, even, total): the Fatehi-Manzari
  * moments S (odd), U (odd) and R (even) of both rows of every pair, row by row in `total`
  * (m x (2 n_odd + n_even)). */
@@ -33,7 +74,9 @@ static PyObject *fm_moments(PyObject *self, PyObject *args)
         return NULL;
     const Py_ssize_t n = COUNT(b[0]), m = g_hi - g_lo;
     const Py_ssize_t n_odd = COUNT(b[6]) / 3, n_even = COUNT(b[7]) / 4, ncomp = 2 * n_odd + n_even;
-    if (d < 1 || d > 3 || COUNT(b[1]) != n || COUNT(b[2]) != n || COUNT(b[3]) != n || COUNT(b[8]) < m * ncomp) {
+    /* at most 10 odd and 15 even monomials (3D) */
+    if (d < 1 || d > 3 || COUNT(b[1]) != n || COUNT(b[2]) != n || COUNT(b[3]) != n || COUNT(b[8]) < m * ncomp
+        || n_odd > 10 || n_even > 15) {
         release(b, 9);
         PyErr_SetString(PyExc_ValueError, "fm_moments: array lengths disagree");
         return NULL;
@@ -44,30 +87,15 @@ static PyObject *fm_moments(PyObject *self, PyObject *args)
     const double *vol = DATA(b[5], double);
     double *total = DATA(b[8], double);
     Py_BEGIN_ALLOW_THREADS
-    for (Py_ssize_t p = 0; p < n; p++) {
-        const int64_t i = pa[p], j = pb[p];
-        double e[3], ne[3];
-        for (int k = 0; k < d; k++) {
-            e[k] = (x[i * d + k] - x[j * d + k]) / r[p];      /* from b to a: row a's direction */
-            ne[k] = -e[k];
-        }
-        for (int end = 0; end < 2; end++) {
-            const int64_t row = end == 0 ? i : j, other = end == 0 ? j : i;
-            if (row < g_lo || row >= g_hi)
-                continue;
-            const double *ee = end == 0 ? e : ne;
-            const double kv = (v0 > 0.0 ? v0 : vol[other]) * dw[p];
-            const double kr = kv * r[p], kr2 = kr * r[p];
-            double *t = total + (row - g_lo) * ncomp;
-            for (Py_ssize_t c = 0; c < n_odd; c++) {
-                const double pw = monomial(ee, odd + 3 * c, 3);
-                t[c] += kv * pw;
-                t[n_odd + c] += kr2 * pw;
-            }
-            for (Py_ssize_t c = 0; c < n_even; c++)
-                t[2 * n_odd + c] += kr * monomial(ee, even + 4 * c, 4);
-        }
-    }
+    /* With the counts known at compile time the loops unroll (2D: 4 odd and 5 even monomials,
+     * 3D: 10 and 15); other tables take the general loop. */
+    if (d == 2 && n_odd == 4 && n_even == 5)
+        moments_of_pairs(pa, pb, r, dw, x, vol, v0, g_lo, g_hi, odd, even, total, n, 2, 4, 5);
+    else if (d == 3 && n_odd == 10 && n_even == 15)
+        moments_of_pairs(pa, pb, r, dw, x, vol, v0, g_lo, g_hi, odd, even, total, n, 3, 10, 15);
+    else
+        moments_of_pairs(pa, pb, r, dw, x, vol, v0, g_lo, g_hi, odd, even, total, n, (int)d, (int)n_odd,
+                         (int)n_even);
     Py_END_ALLOW_THREADS
     release(b, 9);
     Py_RETURN_NONE;

@@ -143,6 +143,10 @@ CASES = {
     "3d-fatehi-manzari": ("domain.dim=3", "domain.box=[[0,1],[0,1],[0,1]]", "particles.n=[8,7,9]",
                           "particles.distribution=perturbed", "particles.eta=0.4999", 'problem.exact="x*y*z"',
                           'problem.source="0"', "sph.laplacian=fatehi_manzari"),
+    # 1D: the compiled moments' general loop (2D and 3D have theirs unrolled).
+    "1d-fatehi-manzari": ("domain.dim=1", "domain.box=[[0,1]]", "particles.n=[41]", "particles.distribution=perturbed",
+                          "particles.eta=0.4999", 'problem.exact="x"', 'problem.source="0"',
+                          "sph.laplacian=fatehi_manzari"),
     "perturbed-renormalized": ("particles.n=[23,19]", "particles.distribution=perturbed", "particles.eta=0.4999",
                                "sph.laplacian=renormalized"),
     # The moment-system forms (sphpoisson/laplacians/moment_systems.py), 2D and 3D.
