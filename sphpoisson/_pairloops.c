@@ -4,6 +4,46 @@
  */
 #include "_buffers.h"
 
+/* count_pairs(a, b, g_lo, g_hi, n_int, n_int_partners, n_partners): the partners of every row
+ * [g_lo, g_hi) among the pairs a < b, added as visit's counting pass adds them (whole rows):
+ * every pair touching a row counts for it, as an interior partner where the other particle is
+ * below n_int. */
+static PyObject *count_pairs(PyObject *self, PyObject *args)
+{
+    PyObject *o[4];
+    Py_ssize_t g_lo, g_hi, n_int;
+    if (!PyArg_ParseTuple(args, "OOnnnOO", &o[0], &o[1], &g_lo, &g_hi, &n_int, &o[2], &o[3]))
+        return NULL;
+    Buf b[4];
+    const char *names[4] = {"a", "b", "n_int_partners", "n_partners"};
+    const Py_ssize_t sizes[4] = {4, 4, 4, 4};
+    if (get_buffers(o, b, 4, names, sizes, FROM_ARG(2, 4)) < 0)
+        return NULL;
+    const Py_ssize_t n = COUNT(b[0]);
+    if (COUNT(b[1]) != n || COUNT(b[2]) < g_hi - g_lo || COUNT(b[3]) < g_hi - g_lo) {
+        release(b, 4);
+        PyErr_SetString(PyExc_ValueError, "count_pairs: array lengths disagree");
+        return NULL;
+    }
+    const int32_t *pa = DATA(b[0], int32_t), *pb = DATA(b[1], int32_t);
+    int32_t *n_intp = DATA(b[2], int32_t), *n_p = DATA(b[3], int32_t);
+    Py_BEGIN_ALLOW_THREADS
+    for (Py_ssize_t p = 0; p < n; p++) {
+        const int64_t i = pa[p], j = pb[p];
+        if (i >= g_lo && i < g_hi) {
+            n_p[i - g_lo]++;
+            n_intp[i - g_lo] += j < n_int;
+        }
+        if (j >= g_lo && j < g_hi) {
+            n_p[j - g_lo]++;
+            n_intp[j - g_lo] += i < n_int;
+        }
+    }
+    Py_END_ALLOW_THREADS
+    release(b, 4);
+    Py_RETURN_NONE;
+}
+
 /* visit(x3, order, xs, cell_start, lo3, inv, dims3, radius, a0, a1, block_end, g_lo, g_hi, n_int,
  *       emit, a_out, b_out, r_out, n_int_partners, n_partners, column, upper) -> (n_front, n_back)
  * upper (counting only): a row counts an interior partner only where the partner's column is
@@ -725,6 +765,7 @@ static PyMethodDef methods[] = {
     {"row_stats", row_stats, METH_VARARGS, "Diagonal-block entries per row and the largest absolute row sum."},
     {"cells", cells, METH_VARARGS, "The points sorted by cell, the cell starts, the sorted coordinates."},
     {"visit", visit, METH_VARARGS, "Pairs a < b of a range of a that touch a row (cell list)."},
+    {"count_pairs", count_pairs, METH_VARARGS, "The partners of the rows among given pairs."},
     {"scatter", scatter, METH_VARARGS, "Pair entries of one chunk into the CSR rows."},
     {"finish", finish, METH_VARARGS, "Diagonals into the rows; rows sorted by column."},
     {"moments", moments, METH_VARARGS, "Kernel moments of the rows over one chunk of pairs."},

@@ -12,7 +12,8 @@ own (``sphpoisson/_fmloops.c``), its numpy passes staying their reference.
 
 * :class:`CellPairs` - a cell list over the held particles (cells at least one support radius
   wide, points listed cell by cell by increasing index).  :meth:`CellPairs.count` counts every
-  row's partners without storing a pair; :meth:`CellPairs.chunks` yields the pairs ``a < b``
+  row's partners without storing a pair (:func:`count_pairs` counts them from pairs a form
+  kept); :meth:`CellPairs.chunks` yields the pairs ``a < b``
   that touch a row in the chunk format of :func:`sphpoisson.neighbours.unique_pair_chunks`
   (partners inside the chunk first).  The predicate is the numpy one: the float64 distance
   summed as :func:`sphpoisson.neighbours.distances` sums it, ``r <= radius``, so both engines
@@ -88,6 +89,14 @@ class CellPairs:
         self.xs = np.empty((n, 3))                     # coordinates in cell order: read in sequence
         _pairloops.cells(self.x3, self.lo3, self.inv, self.dims3, self.order, self.cell_start, self.xs)
         self._capacity = 0
+        self._dim, self._n, self._cells = d, n, int(np.prod(dims))
+
+    def pairs_per_particle(self):
+        """An estimate, before any search, of the pairs ``a < b`` per particle: the mean number
+        of points per cell times the ball of the radius over a cell's volume, halved (a lattice
+        filling its box: within a fraction of a percent at a million points)."""
+        ball = {1: 2.0, 2: np.pi, 3: 4.0 * np.pi / 3.0}[self._dim] * self.radius ** self._dim
+        return 0.5 * self._n / max(self._cells, 1) * ball * self.inv ** self._dim
 
     def _visit(self, a0, a1, block_end, emit, a_out, b_out, r_out, n_int_partners, n_partners, column=None):
         return _pairloops.visit(self.x3, self.order, self.xs, self.cell_start, self.lo3, self.inv, self.dims3,
@@ -128,6 +137,17 @@ class CellPairs:
             # The next chunk is alike: reserve this one's size with a margin.
             self._capacity = max(self._capacity, int(1.25 * (n_in + n_out)) + 1024)
             yield start, a, b, r, n_in
+
+
+def count_pairs(chunks, g_lo, g_hi, n_int):
+    """``(interior, all)`` partners of every row ``[g_lo, g_hi)`` among the pairs of ``chunks``
+    (``(start, a, b, r, n_in)`` items): what :meth:`CellPairs.count` counts, from pairs already
+    found."""
+    n_int_partners = np.zeros(g_hi - g_lo, dtype=np.int32)
+    n_partners = np.zeros(g_hi - g_lo, dtype=np.int32)
+    for _, a, b, _, _ in chunks:
+        _pairloops.count_pairs(a, b, g_lo, g_hi, n_int, n_int_partners, n_partners)
+    return n_int_partners, n_partners
 
 
 def scatter_pairs(a, b, s, t, g_lo, g_hi, n_int, column, bvalue, fill, indices, data, diag, rhs, upper=False):

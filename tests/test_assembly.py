@@ -144,9 +144,9 @@ CASES = {
                           "particles.distribution=perturbed", "particles.eta=0.4999", 'problem.exact="x*y*z"',
                           'problem.source="0"', "sph.laplacian=fatehi_manzari"),
     # 1D: the compiled moments' general loop (2D and 3D have theirs unrolled).
-    "1d-fatehi-manzari": ("domain.dim=1", "domain.box=[[0,1]]", "particles.n=[41]", "particles.distribution=perturbed",
-                          "particles.eta=0.4999", 'problem.exact="x"', 'problem.source="0"',
-                          "sph.laplacian=fatehi_manzari"),
+    "1d-fatehi-manzari": ("domain.dim=1", "domain.box=[[0,1]]", "particles.n=[41]",
+                          "particles.distribution=perturbed", "particles.eta=0.4999", 'problem.exact="x"',
+                          'problem.source="0"', "sph.laplacian=fatehi_manzari"),
     "perturbed-renormalized": ("particles.n=[23,19]", "particles.distribution=perturbed", "particles.eta=0.4999",
                                "sph.laplacian=renormalized"),
     # The moment-system forms (sphpoisson/laplacians/moment_systems.py), 2D and 3D.
@@ -172,6 +172,27 @@ def test_fast_assembly_matches_the_pairwise_reference(comm, name, engine):
     args, results = _assembled(comm, *CASES[name], chunks=(None, 37, 200), engine=engine)
     ok = all(_compare(args, r) for r in results)
     assert comm.allreduce(ok, op=MPI.LAND), f"{name}: fast assembly differs from the reference"
+
+
+@pytest.mark.mpi
+@pytest.mark.parametrize("name", ["perturbed-fatehi-manzari", "disk-ghost2-fatehi-manzari", "3d-fatehi-manzari",
+                                  "perturbed-renormalized", "perturbed-fpm"])
+def test_rows_counted_from_kept_pairs_are_those_of_the_counting_search(comm, name):
+    """A form that keeps its pairs (``keeps_pairs``) has its rows' lengths counted from them
+    (``compiled.count_pairs``), not by a counting pass of the search: the same rows, bit for bit,
+    as with the counting pass, at the default chunk and a small one."""
+    args, _ = _assembled(comm, *CASES[name], engine="compiled")
+    ok = True
+    for chunk in (None, 37):
+        replayed = laplacians.assembly_form(args[8]["laplacian"], *args[6:9])
+        counted = laplacians.assembly_form(args[8]["laplacian"], *args[6:9])
+        assert replayed.keeps_pairs
+        counted.keeps_pairs = False
+        a = assembly.assemble_rows(*args, chunk=chunk, form=replayed, engine="compiled")
+        b = assembly.assemble_rows(*args, chunk=chunk, form=counted, engine="compiled")
+        ok &= all(np.array_equal(getattr(a, k), getattr(b, k))
+                  for k in ("indptr", "indices", "data", "rhs", "neighbours"))
+    assert comm.allreduce(ok, op=MPI.LAND), f"{name}: the replayed count changes the rows"
 
 
 @pytest.mark.mpi

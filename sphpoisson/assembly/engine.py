@@ -200,9 +200,10 @@ def assemble_rows(held, unknown, boundary_value, rows, row0, n_global, kernel, h
 def _assemble_compiled(num, held, rows, kernel, h, source, chunk, form, moments, upper=False):
     """:func:`assemble_rows` with the loops of :mod:`sphpoisson.compiled`.
 
-    The partners of every row are counted first (a pass of the search that stores no pair), so
-    each row gets its exact slots in the final arrays; the chunks of pairs are then scattered
-    straight into them, and each row is sorted once at the end.
+    The partners of every row are counted first (a pass of the search that stores no pair, or,
+    for a form that keeps the pairs, a pass over those), so each row gets its exact slots in the
+    final arrays; the chunks of pairs are then scattered straight into them, and each row is
+    sorted once at the end.
     """
     from .. import compiled
     if num.column.dtype != np.int32:
@@ -213,11 +214,25 @@ def _assemble_compiled(num, held, rows, kernel, h, source, chunk, form, moments,
     m = g_hi - g_lo
     t = clock()
     cells = compiled.CellPairs(num, kernel.support * h)
-    n_int_partners, n_partners = cells.count(num.column if upper else None)
-    search = [clock() - t]                    # the seconds of the search: this pass, then the chunks
-    if chunk is None:
-        pairs_per_particle = max(int(np.sum(n_partners, dtype=np.int64)), 1) / max(2 * m, 1)
-        chunk = int(min(DEFAULT_CHUNK, max(1024, PAIRS_PER_CHUNK / pairs_per_particle)))
+    # A form that keeps every pair for a second pass (form.keeps_pairs) is handed the pairs
+    # first and the rows' lengths are counted from what it kept; otherwise a counting pass of
+    # the search comes first, so that the chunks can be scattered as they come.
+    replay = getattr(form, "keeps_pairs", False) and not upper
+    if replay:
+        search = [clock() - t]
+        if chunk is None:
+            chunk = int(min(DEFAULT_CHUNK, max(1024, PAIRS_PER_CHUNK / max(cells.pairs_per_particle(), 1.0))))
+        pairs = row_pairs(num, cells.radius, chunk, search, source=cells.chunks(chunk))
+        chunks = form.prepare(num, pairs, chunk)
+        t = clock()
+        n_int_partners, n_partners = compiled.count_pairs(chunks, g_lo, g_hi, n_int)
+        search[0] += clock() - t
+    else:
+        n_int_partners, n_partners = cells.count(num.column if upper else None)
+        search = [clock() - t]                # the seconds of the search: this pass, then the chunks
+        if chunk is None:
+            pairs_per_particle = max(int(np.sum(n_partners, dtype=np.int64)), 1) / max(2 * m, 1)
+            chunk = int(min(DEFAULT_CHUNK, max(1024, PAIRS_PER_CHUNK / pairs_per_particle)))
     indptr = np.zeros(m + 1, dtype=np.int64)
     np.cumsum(n_int_partners, out=indptr[1:])
     indptr[1:] += np.arange(1, m + 1)                   # and the diagonal
@@ -226,8 +241,9 @@ def _assemble_compiled(num, held, rows, kernel, h, source, chunk, form, moments,
     fill = indptr[:-1] + 1                    # slot 0 of every row is its diagonal
     diag = np.zeros(m)
     sums = RowMoments(num, kernel, h) if moments else None
-    pairs = row_pairs(num, cells.radius, chunk, search, source=cells.chunks(chunk))
-    chunks = form.prepare(num, pairs, chunk)
+    if not replay:
+        pairs = row_pairs(num, cells.radius, chunk, search, source=cells.chunks(chunk))
+        chunks = form.prepare(num, pairs, chunk)
     # After prepare: a form may divide the source by what it summed there.
     divisor = getattr(form, "source_divisor", None)     # (s_i L u)_i = f_i assembled as (L u)_i = f_i / s_i
     rhs = -held.volume[rows] * (source if divisor is None else source / divisor)

@@ -276,6 +276,7 @@ class FatehiManzariForm:
     """
 
     symmetric = False
+    keeps_pairs = True
 
     def __init__(self, kernel, h, sph):
         self.kernel, self.h, self.sph = kernel, h, sph

@@ -73,6 +73,7 @@ class MomentForm:
     the moments.  Subclasses set ``name``."""
 
     symmetric = False
+    keeps_pairs = True
 
     def __init__(self, kernel, h, sph):
         self.kernel, self.h, self.sph = kernel, h, sph

@@ -24,6 +24,8 @@ class RenormalizedForm(PairForm):
     keeps them for the assembly, so the pairs are searched once.
     """
 
+    keeps_pairs = True
+
     def prepare(self, num, pairs, chunk):
         super().prepare(num, pairs, chunk)
         d = num.x.shape[1]
