@@ -244,6 +244,100 @@ static int is_singular(double det, double frob, int k, double limit)
     return !isfinite(proxy) || proxy > limit;
 }
 
+/* One row of fm_rows: its q then c into out (zero where it fails), 1 returned where the row
+ * falls back to MCG.  Inlined with a constant dd where the caller gives one, so that the small
+ * loops unroll. */
+static inline __attribute__((always_inline)) int fm_row(const double *t, double *out, const int dd,
+                                                        const int32_t *idx3, const int32_t *idx4, int n_odd,
+                                                        double limit, double cancelled)
+{
+    const int np_ = dd * (dd + 1) / 2;
+    int pa[6], pb[6];                       /* the pairs (a <= b) in the order of _monomials(d, 2) */
+    {
+        int k = 0;
+        for (int a = 0; a < dd; a++)
+            for (int c = a; c < dd; c++) {
+                pa[k] = a;
+                pb[k++] = c;
+            }
+    }
+#define S_(x, y, z) t[idx3[((x) * dd + (y)) * dd + (z)]]
+#define U_(x, y, z) t[n_odd + idx3[((x) * dd + (y)) * dd + (z)]]
+#define R_(x, y, z, w) t[2 * n_odd + idx4[(((x) * dd + (y)) * dd + (z)) * dd + (w)]]
+    double M[9], L[9], T[3 * 6], C[36], Ci[36], Rp[36], bs[6], gamma[3];
+    int fail = 0;
+    for (int a = 0; a < dd; a++)
+        for (int c = 0; c < dd; c++) {
+            double s = 0.0;
+            for (int q = 0; q < dd; q++)
+                s += R_(q, q, a, c);
+            M[a * dd + c] = -s;
+        }
+    const double det_m = det_inv(M, dd, L);
+    fail = is_singular(det_m, frobenius(M, dd * dd), dd, limit);
+    if (!fail) {
+        for (int a = 0; a < dd; a++)
+            for (int k = 0; k < np_; k++) {
+                double s = 0.0;
+                for (int c = 0; c < dd; c++)
+                    s += L[a * dd + c] * U_(c, pa[k], pb[k]);
+                T[a * np_ + k] = s;
+            }
+        for (int r = 0; r < np_; r++)           /* row mn, column op */
+            for (int k = 0; k < np_; k++) {
+                const double factor = pa[k] == pb[k] ? 1.0 : 2.0;
+                const double rr = R_(pa[k], pb[k], pa[r], pb[r]);
+                double s = 0.0;
+                for (int a = 0; a < dd; a++)
+                    s += S_(pa[k], pb[k], a) * T[a * np_ + r];
+                C[r * np_ + k] = (rr + s) * factor;
+                Rp[r * np_ + k] = rr * factor;
+            }
+        const double det_c = det_inv(C, np_, Ci);
+        const double frob_c = frobenius(C, np_ * np_);
+        fail = is_singular(det_c, frob_c, np_, limit) || frob_c <= cancelled * frobenius(Rp, np_ * np_);
+    }
+    if (!fail) {
+        for (int k = 0; k < np_; k++) {
+            double s = 0.0;
+            for (int r = 0; r < np_; r++)
+                if (pa[r] == pb[r])
+                    s += Ci[k * np_ + r];
+            bs[k] = -s;
+        }
+        for (int a = 0; a < dd; a++) {
+            double s = 0.0;
+            for (int q = 0; q < dd; q++)
+                for (int p = 0; p < dd; p++) {
+                    const int lo = q < p ? q : p, hi = q < p ? p : q;
+                    int k = 0;
+                    while (pa[k] != lo || pb[k] != hi)
+                        k++;
+                    s += S_(q, a, p) * bs[k];
+                }
+            gamma[a] = 2.0 * s;
+        }
+        for (int k = 0; k < np_; k++)
+            out[k] = bs[k] * (pa[k] == pb[k] ? 1.0 : 2.0);
+        for (int a = 0; a < dd; a++) {
+            double s = 0.0;
+            for (int c = 0; c < dd; c++)
+                s += L[c * dd + a] * gamma[c];
+            out[np_ + a] = s;
+        }
+        for (int k = 0; k < np_ + dd; k++)
+            if (!isfinite(out[k]))
+                fail = 1;
+    }
+    if (fail)
+        for (int k = 0; k < np_ + dd; k++)
+            out[k] = 0.0;
+#undef S_
+#undef U_
+#undef R_
+    return fail;
+}
+
 /* fm_rows(total, d, idx3, idx4, limit, cancelled, coef, width, bad): the row tensors of the
  * Fatehi-Manzari form from the moments of fm_moments (sphpoisson.laplacians.fatehi_manzari.
  * row_tensors is the reference): per row the quadratic's coefficients q then c into the first
@@ -282,96 +376,16 @@ static PyObject *fm_rows(PyObject *self, PyObject *args)
     const double *total = DATA(b[0], double);
     double *coef = DATA(b[3], double);
     uint8_t *bad = DATA(b[4], uint8_t);
-    int pa[6], pb[6];                       /* the pairs (a <= b) in the order of _monomials(d, 2) */
-    {
-        int k = 0;
-        for (int a = 0; a < dd; a++)
-            for (int c = a; c < dd; c++) {
-                pa[k] = a;
-                pb[k++] = c;
-            }
-    }
-#define S_(x, y, z) t[idx3[((x) * dd + (y)) * dd + (z)]]
-#define U_(x, y, z) t[n_odd + idx3[((x) * dd + (y)) * dd + (z)]]
-#define R_(x, y, z, w) t[2 * n_odd + idx4[(((x) * dd + (y)) * dd + (z)) * dd + (w)]]
     Py_BEGIN_ALLOW_THREADS
     for (Py_ssize_t row = 0; row < m; row++) {
         const double *t = total + row * ncomp;
         double *out = coef + row * width;
-        double M[9], L[9], T[3 * 6], C[36], Ci[36], Rp[36], bs[6], gamma[3];
-        int fail = 0;
-        for (int a = 0; a < dd; a++)
-            for (int c = 0; c < dd; c++) {
-                double s = 0.0;
-                for (int q = 0; q < dd; q++)
-                    s += R_(q, q, a, c);
-                M[a * dd + c] = -s;
-            }
-        const double det_m = det_inv(M, dd, L);
-        fail = is_singular(det_m, frobenius(M, dd * dd), dd, limit);
-        if (!fail) {
-            for (int a = 0; a < dd; a++)
-                for (int k = 0; k < np_; k++) {
-                    double s = 0.0;
-                    for (int c = 0; c < dd; c++)
-                        s += L[a * dd + c] * U_(c, pa[k], pb[k]);
-                    T[a * np_ + k] = s;
-                }
-            for (int r = 0; r < np_; r++)           /* row mn, column op */
-                for (int k = 0; k < np_; k++) {
-                    const double factor = pa[k] == pb[k] ? 1.0 : 2.0;
-                    const double rr = R_(pa[k], pb[k], pa[r], pb[r]);
-                    double s = 0.0;
-                    for (int a = 0; a < dd; a++)
-                        s += S_(pa[k], pb[k], a) * T[a * np_ + r];
-                    C[r * np_ + k] = (rr + s) * factor;
-                    Rp[r * np_ + k] = rr * factor;
-                }
-            const double det_c = det_inv(C, np_, Ci);
-            const double frob_c = frobenius(C, np_ * np_);
-            fail = is_singular(det_c, frob_c, np_, limit) || frob_c <= cancelled * frobenius(Rp, np_ * np_);
-        }
-        if (!fail) {
-            for (int k = 0; k < np_; k++) {
-                double s = 0.0;
-                for (int r = 0; r < np_; r++)
-                    if (pa[r] == pb[r])
-                        s += Ci[k * np_ + r];
-                bs[k] = -s;
-            }
-            for (int a = 0; a < dd; a++) {
-                double s = 0.0;
-                for (int q = 0; q < dd; q++)
-                    for (int p = 0; p < dd; p++) {
-                        const int lo = q < p ? q : p, hi = q < p ? p : q;
-                        int k = 0;
-                        while (pa[k] != lo || pb[k] != hi)
-                            k++;
-                        s += S_(q, a, p) * bs[k];
-                    }
-                gamma[a] = 2.0 * s;
-            }
-            for (int k = 0; k < np_; k++)
-                out[k] = bs[k] * (pa[k] == pb[k] ? 1.0 : 2.0);
-            for (int a = 0; a < dd; a++) {
-                double s = 0.0;
-                for (int c = 0; c < dd; c++)
-                    s += L[c * dd + a] * gamma[c];
-                out[np_ + a] = s;
-            }
-            for (int k = 0; k < np_ + dd; k++)
-                if (!isfinite(out[k]))
-                    fail = 1;
-        }
+        const int fail = dd == 2 ? fm_row(t, out, 2, idx3, idx4, n_odd, limit, cancelled)
+                       : dd == 3 ? fm_row(t, out, 3, idx3, idx4, n_odd, limit, cancelled)
+                       : fm_row(t, out, dd, idx3, idx4, n_odd, limit, cancelled);
         bad[row] = (uint8_t)fail;
-        if (fail)
-            for (int k = 0; k < np_ + dd; k++)
-                out[k] = 0.0;
     }
     Py_END_ALLOW_THREADS
-#undef S_
-#undef U_
-#undef R_
     release(b, 5);
     Py_RETURN_NONE;
 }

@@ -503,6 +503,21 @@ static PyObject *drop_small(PyObject *self, PyObject *args)
         const double a_ii = kd < 0 ? 0.0 : fabs(data[kd]);
         double lumped = 0.0;
         int64_t wd = -1;
+        if (!n_scale && kd >= 0) {
+            /* The row-wise test without branches on its outcome (about half the entries go,
+             * in no order a branch predictor could follow): every entry is written, the
+             * write position advances past the kept ones only. */
+            const double limit = tol * a_ii;
+            for (int64_t k = indptr[i]; k < indptr[i + 1]; k++) {
+                const double v = data[k];
+                const int keep = k == kd || !(fabs(v) < limit);
+                lumped += keep ? 0.0 : v;
+                wd = k == kd ? w : wd;
+                out_j[w] = indices[k];
+                out_v[w] = v;
+                w += keep;
+            }
+        } else
         for (int64_t k = indptr[i]; k < indptr[i + 1]; k++) {
             if (k != kd && kd >= 0) {
                 const double a = fabs(data[k]);
