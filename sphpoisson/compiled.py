@@ -141,12 +141,12 @@ class CellPairs:
 
 def count_pairs(chunks, g_lo, g_hi, n_int):
     """``(interior, all)`` partners of every row ``[g_lo, g_hi)`` among the pairs of ``chunks``
-    (``(start, a, b, r, n_in)`` items): what :meth:`CellPairs.count` counts, from pairs already
+    (``(start, a, b, r, n_in, ...)`` items): what :meth:`CellPairs.count` counts, from pairs already
     found."""
     n_int_partners = np.zeros(g_hi - g_lo, dtype=np.int32)
     n_partners = np.zeros(g_hi - g_lo, dtype=np.int32)
-    for _, a, b, _, _ in chunks:
-        _pairloops.count_pairs(a, b, g_lo, g_hi, n_int, n_int_partners, n_partners)
+    for item in chunks:
+        _pairloops.count_pairs(item[1], item[2], g_lo, g_hi, n_int, n_int_partners, n_partners)
     return n_int_partners, n_partners
 
 

@@ -247,8 +247,12 @@ def _assemble_compiled(num, held, rows, kernel, h, source, chunk, form, moments,
     # After prepare: a form may divide the source by what it summed there.
     divisor = getattr(form, "source_divisor", None)     # (s_i L u)_i = f_i assembled as (L u)_i = f_i / s_i
     rhs = -held.volume[rows] * (source if divisor is None else source / divisor)
-    for start, a, b, r, n_in in chunks:
-        dw = sums.add(a, b, r, engine="compiled") if sums is not None else None
+    # A kept chunk may carry the dW/dr of its pairs that the form's first pass evaluated; each
+    # is let go once scattered.
+    for item in (_consumed(chunks) if isinstance(chunks, list) else chunks):
+        start, a, b, r, n_in = item[:5]
+        dw = sums.add(a, b, r, engine="compiled") if sums is not None else (item[5] if len(item) > 5 else None)
+        del item
         s, t_ba = form.weights(num, a, b, r, dW=dw)
         del r, dw
         compiled.scatter_pairs(a, b, s, t_ba, g_lo, g_hi, n_int, num.column, num.bvalue, fill, indices, data,
@@ -262,6 +266,13 @@ def _assemble_compiled(num, held, rows, kernel, h, source, chunk, form, moments,
         return Rows(indptr, indices, data, rhs, n_partners, form.symmetric, search[0], upper=upper)
     return Rows(indptr, indices, data, rhs, n_partners, form.symmetric, search[0], sums.sums(), sums.seconds,
                 upper=upper)
+
+
+def _consumed(items):
+    """The items of a list in order, each dropped from it as it is yielded (freed once used)."""
+    items.reverse()
+    while items:
+        yield items.pop()
 
 
 def _touched(n, dtype):

@@ -326,16 +326,18 @@ class FatehiManzariForm:
         return kept
 
     def _compiled_moments(self, num, pairs):
-        """The first pass in C: every chunk kept for the replay, its moments summed into both
+        """The first pass in C: every chunk kept for the replay with its ``dW/dr`` (the weights
+        need it again: evaluating it twice cost 0.07 s a pass at 1024^2 on 2 ranks, keeping it
+        8 B a pair, below the run's memory peak, which is hypre's), its moments summed into both
         rows of each pair (row by row: ``S``, ``U``, ``R`` of :class:`Moments`)."""
         d, m = num.x.shape[1], num.g_hi - num.g_lo
         odd, even = _monomials(d, 3), _monomials(d, 4)
         total = np.zeros((m, 2 * len(odd) + len(even)))
         kept = []
         for start, a, b, r, n_in in pairs:
-            kept.append((start, a, b, r, n_in))
-            compiled.fm_moments(a, b, r, self.kernel.dW(r, self.h), num.x, num.vol, self.v0 or 0.0, num.g_lo,
-                                num.g_hi, odd, even, total)
+            dw = self.kernel.dW(r, self.h)
+            kept.append((start, a, b, r, n_in, dw))       # dW kept for the weights' pass
+            compiled.fm_moments(a, b, r, dw, num.x, num.vol, self.v0 or 0.0, num.g_lo, num.g_hi, odd, even, total)
         return kept, total
 
     def _moments(self, num, pairs, chunk):

@@ -66,9 +66,10 @@ class PairForm:
 
     The protocol of every assembly form (the row-dependent ones of :mod:`sphpoisson.laplacians`
     too): ``symmetric``; :meth:`prepare` may consume the pair stream (and hand back a replay of
-    it) once the numbering is known, and a form whose replay is a list of every chunk says so
-    with ``keeps_pairs`` (the compiled engine then counts the rows' partners from it instead of
-    a counting pass of the search); :meth:`weights` gives both entries of a pair; after
+    it, whose items may carry a sixth element, the chunk's ``dW/dr``, handed back to
+    :meth:`weights`) once the numbering is known; a form whose replay is a list of every chunk
+    says so with ``keeps_pairs`` (the compiled engine then counts the rows' partners from it
+    instead of a counting pass of the search); :meth:`weights` gives both entries of a pair; after
     ``prepare``, ``fallback_rows`` marks the rows that took MCG's weights (none here);
     ``coupling_weights`` gives the weights of linked boundary particles, None where the pair
     weights serve.
