@@ -590,6 +590,53 @@ static PyObject *abs_diagonal(PyObject *self, PyObject *args)
     Py_RETURN_NONE;
 }
 
+/* abs_sums(indptr int32, indices int32, data, row_sums, col_sums): row_sums[i] += |a_ik| over the
+ * entries of row i and col_sums[j] += |a_ij| at their columns j (below len(col_sums)), one pass:
+ * the row and column sums of the 1- and infinity-norms. */
+static PyObject *abs_sums(PyObject *self, PyObject *args)
+{
+    PyObject *o[5];
+    if (!PyArg_ParseTuple(args, "OOOOO", &o[0], &o[1], &o[2], &o[3], &o[4]))
+        return NULL;
+    Buf b[5];
+    const char *names[5] = {"indptr", "indices", "data", "row_sums", "col_sums"};
+    const Py_ssize_t sizes[5] = {4, 4, 8, 8, 8};
+    if (get_buffers(o, b, 5, names, sizes, FROM_ARG(3, 5)) < 0)
+        return NULL;
+    const Py_ssize_t m = COUNT(b[0]) - 1, n_cols = COUNT(b[4]);
+    const int32_t *indptr = DATA(b[0], int32_t), *indices = DATA(b[1], int32_t);
+    if (m < 0 || COUNT(b[3]) < m || COUNT(b[1]) < indptr[m] || COUNT(b[2]) < indptr[m]) {
+        release(b, 5);
+        PyErr_SetString(PyExc_ValueError, "abs_sums: array lengths disagree");
+        return NULL;
+    }
+    const double *data = DATA(b[2], double);
+    double *row_sums = DATA(b[3], double), *col_sums = DATA(b[4], double);
+    int outside = 0;
+    Py_BEGIN_ALLOW_THREADS
+    for (Py_ssize_t i = 0; i < m; i++) {
+        double s = 0.0;
+        for (int32_t k = indptr[i]; k < indptr[i + 1]; k++) {
+            const double a = fabs(data[k]);
+            const int32_t j = indices[k];
+            s += a;
+            if (j < 0 || j >= n_cols) {
+                outside = 1;
+                continue;
+            }
+            col_sums[j] += a;
+        }
+        row_sums[i] += s;
+    }
+    Py_END_ALLOW_THREADS
+    release(b, 5);
+    if (outside) {
+        PyErr_SetString(PyExc_ValueError, "abs_sums: a column beyond col_sums");
+        return NULL;
+    }
+    Py_RETURN_NONE;
+}
+
 /* keep_upper(indptr int64, indices, data, row0) -> kept: the entries of every row i with a column
  * >= row0 + i moved to the front of the arrays, in place and in order (a write never overtakes
  * the read), indptr rewritten to match; the number kept is returned. */
@@ -777,6 +824,7 @@ static PyMethodDef methods[] = {
     {"split_block", split_block, METH_VARARGS, "The diagonal block in place, the rest copied out."},
     {"keep_upper", keep_upper, METH_VARARGS, "The upper triangle of the rows, in place."},
     {"abs_diagonal", abs_diagonal, METH_VARARGS, "|a_ii| of every row."},
+    {"abs_sums", abs_sums, METH_VARARGS, "Absolute row and column sums of CSR rows."},
     {"row_stats", row_stats, METH_VARARGS, "Diagonal-block entries per row and the largest absolute row sum."},
     {"cells", cells, METH_VARARGS, "The points sorted by cell, the cell starts, the sorted coordinates."},
     {"visit", visit, METH_VARARGS, "Pairs a < b of a range of a that touch a row (cell list)."},

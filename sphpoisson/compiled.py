@@ -275,6 +275,13 @@ def abs_diagonal(indptr, indices, data, row0):
     return diag
 
 
+def abs_sums(indptr, indices, data, row_sums, col_sums):
+    """``row_sums[i] += sum_k |a_ik|`` and ``col_sums[j] += |a_ij|`` over CSR rows (int32 row
+    pointers and columns, every column below ``len(col_sums)``), one pass."""
+    _pairloops.abs_sums(np.ascontiguousarray(indptr, dtype=_INDEX), np.ascontiguousarray(indices, dtype=_INDEX),
+                        np.ascontiguousarray(data, dtype=np.float64), row_sums, col_sums)
+
+
 def _monomial_table(monomials, degree):
     return np.ascontiguousarray(np.array(monomials, dtype=np.int32).reshape(-1, degree))
 

@@ -140,6 +140,31 @@ def test_streamed_hypre_matrix_equals_the_aij_one_and_consumes_the_rows(comm, bl
 
 
 @pytest.mark.mpi
+@pytest.mark.parametrize("consume", [False, True])
+@pytest.mark.parametrize("symmetric", [True, False])
+def test_create_matrix_sums_the_norms_of_the_rounding_bound(comm, symmetric, consume):
+    """``norms=True``: ``sqrt(||A||_1 ||A||_inf)`` and the entries per row from our blocks, the
+    columns of other ranks included, as PETSc's MatNorm gives them (and the dense sums)."""
+    n = 97
+    B = _global_matrix(n)
+    if not symmetric:                 # column sums unlike the row sums
+        B = (B + 3.0 * sp.triu(B, 1)).tocsr()
+        B.sort_indices()
+    lo, hi, mine = _my_rows(comm, B)
+    rows = (mine.indptr.copy(), mine.indices.copy(), mine.data.copy())
+    A = solver.create_matrix(comm, hi - lo, n, *rows, symmetric=symmetric, consume=consume, norms=True)
+    ref = solver.create_matrix(comm, hi - lo, n, mine.indptr.copy(), mine.indices.copy(), mine.data.copy(),
+                               symmetric=symmetric)
+    bound, per_row = solver._norm_bound(A)
+    petsc_bound, petsc_per_row = solver._norm_bound(ref)          # MatNorm
+    dense = np.sqrt(abs(B).sum(axis=0).max() * abs(B).sum(axis=1).max())
+    assert bound == pytest.approx(dense, rel=1e-13) and bound == pytest.approx(petsc_bound, rel=1e-13)
+    assert per_row == pytest.approx(B.nnz / n) and per_row == pytest.approx(petsc_per_row)
+    for o in (A, ref):
+        o.destroy()
+
+
+@pytest.mark.mpi
 def test_streamed_hypre_matrix_solves_as_the_converted_aij_one(comm):
     case = {"rtol": 1e-10, "atol": 0.0, "max_it": 500, "ksp_type": "auto", "pc_type": "hypre", "petsc": {}}
     A, b, s, part = _system(comm, "particles.distribution=perturbed", "particles.eta=0.3")

@@ -116,7 +116,7 @@ def _petsc_system(comm, case, part, s, drop=0.0):
                                        symmetric=s.symmetric)
     elif A is None:
         A = solver.create_matrix(comm, part.n_local, part.n_global, s.indptr, s.indices, s.data, symmetric=s.symmetric,
-                                 consume=True)
+                                 consume=True, norms=True)
     b = solver.vector(comm, s.rhs, part.n_global)
     s.indptr = s.indices = s.data = None
     return A, b, P, pc_nnz

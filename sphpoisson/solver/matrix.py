@@ -383,7 +383,7 @@ class _UpperTriangleOperator:
         self.upper = self.diagonal = self.work = None
 
 
-def create_matrix(comm, n_local, n_global, indptr, indices, data, symmetric=False, consume=False):
+def create_matrix(comm, n_local, n_global, indptr, indices, data, symmetric=False, consume=False, norms=False):
     """Return an assembled MPIAIJ matrix from this rank's owned rows in CSR form.
 
     Collective.
@@ -411,6 +411,10 @@ def create_matrix(comm, n_local, n_global, indptr, indices, data, symmetric=Fals
     diagonal block stays in ``indices``/``data`` with local columns, only the entries beyond it
     are copied out) where the columns are int32 and the values float64 arrays that own their
     memory, instead of into a second copy of the rows (:func:`split_rows`).
+
+    ``norms``: sum ``||A||_1`` and ``||A||_inf`` from PETSc's blocks (:func:`_block_norms`) for
+    the rounding bound of :func:`~sphpoisson.solver.ksp.solve` (PETSc's own ``NORM_1`` of an
+    MPIAIJ matrix reduces a vector of every global column over the ranks).
     """
     it = PETSc.IntType
     if not _rows_sorted(indptr, indices):
@@ -441,12 +445,54 @@ def create_matrix(comm, n_local, n_global, indptr, indices, data, symmetric=Fals
         row0 = comm.exscan(n_local) or 0
         csr = split_rows(row0, n_local, indptr, indices, data)
     del indptr, indices, data
+    # Before the matrix is made: PETSc renumbers the off-diagonal block's columns in our arrays.
+    bound = _block_norms(comm, n_local, n_global, *(csr if comm.Get_size() > 1 else (csr, None)),
+                         symmetric=symmetric) if norms else None
     A = PETSc.Mat().createAIJWithArrays(size, csr, comm=comm)
+    if bound is not None:
+        A.setAttr(_NORM_BOUND, bound)
     del csr
     A.assemble()
     if symmetric:
         A.setOption(PETSc.Mat.Option.SYMMETRIC, True)
     return A
+
+
+def _block_norms(comm, n_local, n_global, diagonal, off, symmetric=False):
+    """What :func:`_norm_bound` gives of the matrix of PETSc's blocks ``diagonal`` (row pointers,
+    local columns, values) and ``off`` (global columns; None on one rank): ``||A||_inf`` from the
+    row sums, ``||A||_1`` from the column sums, those of other ranks' columns added through a
+    vector (equal to the first where ``symmetric``).  Collective."""
+    row_sums, col_sums = np.zeros(n_local), np.zeros(n_local)
+    if np.asarray(diagonal[1]).dtype == np.int32:
+        from ..compiled import abs_sums
+        abs_sums(*diagonal, row_sums, col_sums)
+    else:                                                 # 64-bit PETSc indices: numpy
+        mag = np.abs(diagonal[2])
+        row_sums += np.bincount(np.repeat(np.arange(n_local), np.diff(diagonal[0])), weights=mag, minlength=n_local)
+        col_sums += np.bincount(diagonal[1], weights=mag, minlength=n_local)
+    nnz = len(diagonal[1])
+    away = None
+    if off is not None and len(off[1]):
+        mag = np.abs(off[2])
+        row_sums += np.bincount(np.repeat(np.arange(n_local), np.diff(off[0])), weights=mag, minlength=n_local)
+        away = (np.asarray(off[1]), mag)
+        nnz += len(off[1])
+    norm_inf = comm.allreduce(float(row_sums.max(initial=0.0)), op=MPI.MAX)
+    norm_1 = norm_inf
+    if not symmetric:
+        sums = PETSc.Vec().createMPI((n_local, n_global), comm=comm)
+        sums.set(0.0)
+        if away is not None:
+            sums.setValues(away[0].astype(PETSc.IntType), away[1], addv=PETSc.InsertMode.ADD_VALUES)
+        sums.assemblyBegin()
+        sums.assemblyEnd()
+        with sums as values:
+            values += col_sums
+        norm_1 = sums.max()[1] if n_global else 0.0
+        sums.destroy()
+    nnz = comm.allreduce(nnz)
+    return float(np.sqrt(norm_1 * norm_inf)), nnz / max(n_global, 1)
 
 
 def hypre_matrix_wanted(comm, solver_case, prefix="sph_"):
