@@ -93,8 +93,9 @@ class CellPairs:
 
     def pairs_per_particle(self):
         """An estimate, before any search, of the pairs ``a < b`` per particle: the mean number
-        of points per cell times the ball of the radius over a cell's volume, halved (a lattice
-        filling its box: within a fraction of a percent at a million points)."""
+        of points per cell times the ball of the radius over a cell's volume, halved.  Measured at
+        h = 1.3 dx: 10.6 against 10.0 on a 1024^2 lattice, 38.5 against 40 on a 60^3 one, 8.3
+        against 10 in a disk (cells of the box left empty); it only sizes the chunks."""
         ball = {1: 2.0, 2: np.pi, 3: 4.0 * np.pi / 3.0}[self._dim] * self.radius ** self._dim
         return 0.5 * self._n / max(self._cells, 1) * ball * self.inv ** self._dim
 
