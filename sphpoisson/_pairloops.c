@@ -637,6 +637,59 @@ static PyObject *abs_sums(PyObject *self, PyObject *args)
     Py_RETURN_NONE;
 }
 
+/* rows_sorted(indptr int64, indices int32) -> bool: the columns increase strictly within every
+ * row. */
+static PyObject *rows_sorted(PyObject *self, PyObject *args)
+{
+    PyObject *o[2];
+    if (!PyArg_ParseTuple(args, "OO", &o[0], &o[1]))
+        return NULL;
+    Buf b[2];
+    const char *names[2] = {"indptr", "indices"};
+    const Py_ssize_t sizes[2] = {8, 4};
+    if (get_buffers(o, b, 2, names, sizes, 0) < 0)
+        return NULL;
+    const Py_ssize_t m = COUNT(b[0]) - 1;
+    const int64_t *indptr = DATA(b[0], int64_t);
+    if (m < 0 || COUNT(b[1]) < indptr[m]) {
+        release(b, 2);
+        PyErr_SetString(PyExc_ValueError, "rows_sorted: array lengths disagree");
+        return NULL;
+    }
+    const int32_t *indices = DATA(b[1], int32_t);
+    int sorted = 1;
+    Py_BEGIN_ALLOW_THREADS
+    for (Py_ssize_t i = 0; i < m && sorted; i++)
+        for (int64_t k = indptr[i] + 1; k < indptr[i + 1]; k++)
+            sorted &= indices[k] > indices[k - 1];
+    Py_END_ALLOW_THREADS
+    release(b, 2);
+    return PyBool_FromLong(sorted);
+}
+
+/* count_outside(indices int32, lo, hi) -> n: the entries outside [lo, hi). */
+static PyObject *count_outside(PyObject *self, PyObject *args)
+{
+    PyObject *o[1];
+    Py_ssize_t lo, hi;
+    if (!PyArg_ParseTuple(args, "Onn", &o[0], &lo, &hi))
+        return NULL;
+    Buf b[1];
+    const char *names[1] = {"indices"};
+    const Py_ssize_t sizes[1] = {4};
+    if (get_buffers(o, b, 1, names, sizes, 0) < 0)
+        return NULL;
+    const Py_ssize_t n = COUNT(b[0]);
+    const int32_t *indices = DATA(b[0], int32_t);
+    Py_ssize_t outside = 0;
+    Py_BEGIN_ALLOW_THREADS
+    for (Py_ssize_t k = 0; k < n; k++)
+        outside += indices[k] < lo || indices[k] >= hi;
+    Py_END_ALLOW_THREADS
+    release(b, 1);
+    return PyLong_FromSsize_t(outside);
+}
+
 /* keep_upper(indptr int64, indices, data, row0) -> kept: the entries of every row i with a column
  * >= row0 + i moved to the front of the arrays, in place and in order (a write never overtakes
  * the read), indptr rewritten to match; the number kept is returned. */
@@ -825,6 +878,8 @@ static PyMethodDef methods[] = {
     {"keep_upper", keep_upper, METH_VARARGS, "The upper triangle of the rows, in place."},
     {"abs_diagonal", abs_diagonal, METH_VARARGS, "|a_ii| of every row."},
     {"abs_sums", abs_sums, METH_VARARGS, "Absolute row and column sums of CSR rows."},
+    {"rows_sorted", rows_sorted, METH_VARARGS, "Whether the columns increase within every row."},
+    {"count_outside", count_outside, METH_VARARGS, "The entries outside a range of columns."},
     {"row_stats", row_stats, METH_VARARGS, "Diagonal-block entries per row and the largest absolute row sum."},
     {"cells", cells, METH_VARARGS, "The points sorted by cell, the cell starts, the sorted coordinates."},
     {"visit", visit, METH_VARARGS, "Pairs a < b of a range of a that touch a row (cell list)."},

@@ -283,6 +283,16 @@ def abs_sums(indptr, indices, data, row_sums, col_sums):
                         np.ascontiguousarray(data, dtype=np.float64), row_sums, col_sums)
 
 
+def rows_sorted(indptr, indices):
+    """Whether the columns (int32) increase strictly within every CSR row, one pass."""
+    return _pairloops.rows_sorted(np.ascontiguousarray(indptr, dtype=np.int64), indices)
+
+
+def count_outside(indices, lo, hi):
+    """The int32 ``indices`` outside ``[lo, hi)``."""
+    return _pairloops.count_outside(indices, lo, hi)
+
+
 def _monomial_table(monomials, degree):
     return np.ascontiguousarray(np.array(monomials, dtype=np.int32).reshape(-1, degree))
 

@@ -255,13 +255,14 @@ def test_boomeramg_defaults_yield_to_given_options(comm):
         o.destroy()
 
 
-def test_rows_sorted_check_against_brute_force():
+@pytest.mark.parametrize("index_type", [np.int32, np.int64], ids=["compiled", "numpy"])
+def test_rows_sorted_check_against_brute_force(index_type):
     rng = np.random.default_rng(2)
     for _ in range(300):
         m, n = int(rng.integers(1, 30)), int(rng.integers(1, 40))
         A = sp.random(m, n, density=rng.random(), random_state=rng, format="csr")
         A.sort_indices()
-        ip, ix = A.indptr, A.indices.copy()
+        ip, ix = A.indptr, A.indices.astype(index_type)
         block = int(rng.integers(1, 8))
         assert solver._rows_sorted(ip, ix, block=block)
         if A.nnz > 1:

@@ -19,9 +19,13 @@ from .library import _libpetsc
 def _rows_sorted(indptr, indices, block=1 << 20):
     """True if the column indices increase strictly within every row (CSR).
 
-    Checked in blocks of entries, so that the temporaries stay small.
+    One C pass for int32 columns in contiguous arrays; otherwise numpy, by blocks of entries,
+    so that the temporaries stay small.
     """
     indices = np.asarray(indices)
+    if indices.dtype == np.int32 and indices.flags.c_contiguous:
+        from ..compiled import rows_sorted
+        return rows_sorted(indptr, indices)
     n = len(indices)
     if n < 2:
         return True
@@ -424,12 +428,10 @@ def create_matrix(comm, n_local, n_global, indptr, indices, data, symmetric=Fals
                 and isinstance(data, np.ndarray) and indices.dtype == np.int32 and data.dtype == np.float64
                 and all(a.flags.owndata and a.flags.c_contiguous and a.flags.writeable for a in (indices, data)))
     if in_place:
-        from ..compiled import split_block
+        from ..compiled import count_outside, split_block
         row0 = comm.exscan(n_local) or 0
         indptr = np.array(indptr, dtype=np.int64)
-        n_off = sum(int(np.count_nonzero((indices[lo:lo + (1 << 22)] < row0)
-                                         | (indices[lo:lo + (1 << 22)] >= row0 + n_local)))
-                    for lo in range(0, len(indices), 1 << 22))
+        n_off = count_outside(indices, row0, row0 + n_local)
         inside, off = split_block(indptr, indices, data, row0, n_local, n_off)
         try:
             indices.resize(inside, refcheck=False)
