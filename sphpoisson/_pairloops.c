@@ -681,10 +681,27 @@ static PyObject *count_outside(PyObject *self, PyObject *args)
         return NULL;
     const Py_ssize_t n = COUNT(b[0]);
     const int32_t *indices = DATA(b[0], int32_t);
+    if (hi <= lo || lo > INT32_MAX || hi <= INT32_MIN) {        /* nothing is inside */
+        release(b, 1);
+        return PyLong_FromSsize_t(n);
+    }
+    /* 32-bit compares counted in blocks, which SSE2 vectorises (64-bit compares it cannot). */
+    const int32_t lo32 = (int32_t)(lo < INT32_MIN ? INT32_MIN : lo);
+    const int open_top = hi > INT32_MAX;                 /* no upper bound within int32 */
+    const int32_t hi32 = open_top ? INT32_MAX : (int32_t)hi;
     Py_ssize_t outside = 0;
     Py_BEGIN_ALLOW_THREADS
-    for (Py_ssize_t k = 0; k < n; k++)
-        outside += indices[k] < lo || indices[k] >= hi;
+    for (Py_ssize_t start = 0; start < n; start += 1 << 20) {
+        const Py_ssize_t end = start + (1 << 20) < n ? start + (1 << 20) : n;
+        int32_t block = 0;
+        if (open_top)
+            for (Py_ssize_t k = start; k < end; k++)
+                block += indices[k] < lo32;
+        else
+            for (Py_ssize_t k = start; k < end; k++)
+                block += (indices[k] < lo32) | (indices[k] >= hi32);
+        outside += block;
+    }
     Py_END_ALLOW_THREADS
     release(b, 1);
     return PyLong_FromSsize_t(outside);

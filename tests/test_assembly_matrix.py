@@ -255,6 +255,16 @@ def test_boomeramg_defaults_yield_to_given_options(comm):
         o.destroy()
 
 
+def test_count_outside_against_numpy():
+    from sphpoisson.compiled import count_outside
+    rng = np.random.default_rng(4)
+    x = rng.integers(-50, 3_000_000, 2_500_000).astype(np.int32)      # more than one block of 2**20
+    x[:3] = [np.iinfo(np.int32).min, np.iinfo(np.int32).max, 0]
+    for lo, hi in ((100, 2_000_000), (0, 2**31), (-2**40, 7), (5, 5), (9, 3), (2**31, 2**32), (-2**40, -2**35),
+                   (np.iinfo(np.int32).min, np.iinfo(np.int32).max)):
+        assert count_outside(x, lo, hi) == int(np.count_nonzero((x < lo) | (x >= hi))), (lo, hi)
+
+
 @pytest.mark.parametrize("index_type", [np.int32, np.int64], ids=["compiled", "numpy"])
 def test_rows_sorted_check_against_brute_force(index_type):
     rng = np.random.default_rng(2)
