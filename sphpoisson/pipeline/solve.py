@@ -107,7 +107,12 @@ def _petsc_system(comm, case, part, s, drop=0.0):
             rows = solver.drop_small_entries(s.indptr, s.indices, s.data, part.row0, drop, engine=engine)
         resources.release_freed_memory()
         pc_nnz = comm.allreduce(int(rows[0][-1]))
-        P = (solver.create_hypre_matrix(comm, part.n_local, part.n_global, *rows, norms=False) if to_hypre
+        # The copy streams into hypre where its memory matters: the upper triangle's, the peak of
+        # a 3D run.  A form that is not symmetric peaks in its assembly, over its kept pairs, and
+        # its copy goes through an AIJ matrix on our arrays, which the solve converts (PETSc
+        # copies the blocks into hypre's arrays whole): 1024^2 Fatehi-Manzari on 2 ranks, this
+        # stage 0.03-0.17 s shorter in four interleaved pairs, the peak unchanged.
+        P = (solver.create_hypre_matrix(comm, part.n_local, part.n_global, *rows, norms=False) if to_hypre and s.upper
              else solver.create_matrix(comm, part.n_local, part.n_global, *rows, consume=True))
         del rows
         resources.release_freed_memory()
