@@ -7,7 +7,7 @@ the lattice sites inside one support radius (``2R``, ``pi R^2``, ``4/3 pi R^3`` 
 measured (peak resident memory summed over 2 ranks, since the rows stream into hypre's matrix
 on several ranks: one copy of the matrix at a time): 2D, cubic spline, h = 1.3 dx (m = 21) at
 1024^2, 0.87 KB per unknown for MCG bare (0.92 KB with the consistency diagnostics and VTU
-output) and 1.54 KB for Fatehi-Manzari at eta = 0.4999; 3D, h = 1.3 dx (m = 74) at 100^3,
+output) and 1.15 KB for Fatehi-Manzari at eta = 0.4999; 3D, h = 1.3 dx (m = 74) at 100^3,
 1.40 KB per unknown bare and 1.45 KB with the diagnostics, and at 160^3 1.24 KB bare (the upper
 triangle assembled and kept, BoomerAMG built from a filtered copy: ``solver.pc_drop``; 1.88 KB
 with hypre's copy of the whole matrix).  The finite-difference reference has a stencil of ``2 dim + 1``.  A case is
