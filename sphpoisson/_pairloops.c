@@ -503,7 +503,12 @@ static PyObject *drop_small(PyObject *self, PyObject *args)
         const double a_ii = kd < 0 ? 0.0 : fabs(data[kd]);
         double lumped = 0.0;
         int64_t wd = -1;
-        if (!n_scale && kd >= 0) {
+        if (kd < 0) {                        /* no diagonal: the row whole */
+            for (int64_t k = indptr[i]; k < indptr[i + 1]; k++) {
+                out_j[w] = indices[k];
+                out_v[w++] = data[k];
+            }
+        } else if (!n_scale) {
             /* The row-wise test without branches on its outcome (about half the entries go,
              * in no order a branch predictor could follow): every entry is written, the
              * write position advances past the kept ones only. */
@@ -517,32 +522,28 @@ static PyObject *drop_small(PyObject *self, PyObject *args)
                 out_v[w] = v;
                 w += keep;
             }
-        } else
-        for (int64_t k = indptr[i]; k < indptr[i + 1]; k++) {
-            if (k != kd && kd >= 0) {
-                const double a = fabs(data[k]);
-                Py_ssize_t slot = -1;
-                int small;
-                if (n_scale) {
-                    slot = column_slot(indices[k], row0, n_scale, off_cols, n_off);
+        } else {
+            /* The symmetric test, |a_ij| < tol sqrt(|a_ii| |a_jj|), its drops lumped at their
+             * columns too where asked. */
+            for (int64_t k = indptr[i]; k < indptr[i + 1]; k++) {
+                if (k != kd) {
+                    const Py_ssize_t slot = column_slot(indices[k], row0, n_scale, off_cols, n_off);
+                    const double a = fabs(data[k]);
                     const double a_jj = slot >= 0 ? scale[slot] : (slot <= -2 ? off_scale[-2 - slot] : 0.0);
-                    small = a * a < tol * tol * a_ii * a_jj;
+                    if (a * a < tol * tol * a_ii * a_jj) {
+                        lumped += data[k];
+                        if (lumps && slot >= 0)
+                            col_lump[slot] += data[k];
+                        else if (lumps && slot <= -2)
+                            off_lump[-2 - slot] += data[k];
+                        continue;
+                    }
                 } else
-                    small = a < tol * a_ii;
-                if (small) {
-                    lumped += data[k];
-                    if (lumps && slot >= 0)
-                        col_lump[slot] += data[k];
-                    else if (lumps && slot <= -2)
-                        off_lump[-2 - slot] += data[k];
-                    continue;
-                }
+                    wd = w;
+                out_j[w] = indices[k];
+                out_v[w] = data[k];
+                w++;
             }
-            if (k == kd)
-                wd = w;
-            out_j[w] = indices[k];
-            out_v[w] = data[k];
-            w++;
         }
         if (wd >= 0)
             out_v[wd] += lumped;

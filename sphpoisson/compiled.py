@@ -89,7 +89,7 @@ class CellPairs:
         self.xs = np.empty((n, 3))                     # coordinates in cell order: read in sequence
         _pairloops.cells(self.x3, self.lo3, self.inv, self.dims3, self.order, self.cell_start, self.xs)
         self._capacity = 0
-        self._dim, self._n, self._cells = d, n, int(np.prod(dims))
+        self._dim = d
 
     def pairs_per_particle(self):
         """An estimate, before any search, of the pairs ``a < b`` per particle: the mean number
@@ -97,7 +97,8 @@ class CellPairs:
         h = 1.3 dx: 10.6 against 10.0 on a 1024^2 lattice, 38.5 against 40 on a 60^3 one, 8.3
         against 10 in a disk (cells of the box left empty); it only sizes the chunks."""
         ball = {1: 2.0, 2: np.pi, 3: 4.0 * np.pi / 3.0}[self._dim] * self.radius ** self._dim
-        return 0.5 * self._n / max(self._cells, 1) * ball * self.inv ** self._dim
+        points_per_cell = len(self.order) / max(len(self.cell_start) - 1, 1)
+        return 0.5 * points_per_cell * ball * self.inv ** self._dim
 
     def _visit(self, a0, a1, block_end, emit, a_out, b_out, r_out, n_int_partners, n_partners, column=None):
         return _pairloops.visit(self.x3, self.order, self.xs, self.cell_start, self.lo3, self.inv, self.dims3,

@@ -329,9 +329,9 @@ def create_upper_matrix(comm, n_local, n_global, indptr, indices, data):
 
 
 def _symmetric_norm_inf(comm, row0, n_local, n_global, indptr, indices, data, block=1 << 14):
-    """``max_i sum_j |a_ij|`` of the symmetric matrix whose upper triangle these rows are: each row's own sum plus its column's in the strict upper
-    triangle (the other ranks' columns through a PETSc vector).  By blocks of ``block`` rows.
-    Collective."""
+    """``max_i sum_j |a_ij|`` of the symmetric matrix whose upper triangle these rows are: each
+    row's own sum plus its column's in the strict upper triangle (the other ranks' columns
+    through a PETSc vector).  By blocks of ``block`` rows.  Collective."""
     indptr = np.asarray(indptr, dtype=np.int64)
     row_abs, col_abs = np.zeros(n_local), np.zeros(n_local)
     away_cols, away_vals = [np.zeros(0, dtype=np.int64)], [np.zeros(0)]
@@ -465,34 +465,45 @@ def _block_norms(comm, n_local, n_global, diagonal, off, symmetric=False):
     local columns, values) and ``off`` (global columns; None on one rank): ``||A||_inf`` from the
     row sums, ``||A||_1`` from the column sums, those of other ranks' columns added through a
     vector (equal to the first where ``symmetric``).  Collective."""
+    def by_row(ptr, mag):
+        return np.bincount(np.repeat(np.arange(n_local), np.diff(ptr)), weights=mag, minlength=n_local)
+
     row_sums, col_sums = np.zeros(n_local), np.zeros(n_local)
     if np.asarray(diagonal[1]).dtype == np.int32:
         from ..compiled import abs_sums
         abs_sums(*diagonal, row_sums, col_sums)
     else:                                                 # 64-bit PETSc indices: numpy
         mag = np.abs(diagonal[2])
-        row_sums += np.bincount(np.repeat(np.arange(n_local), np.diff(diagonal[0])), weights=mag, minlength=n_local)
+        row_sums += by_row(diagonal[0], mag)
         col_sums += np.bincount(diagonal[1], weights=mag, minlength=n_local)
     nnz = len(diagonal[1])
-    away = None
+    col_abs = None if symmetric else PETSc.Vec().createMPI((n_local, n_global), comm=comm)
+    if col_abs is not None:
+        col_abs.set(0.0)
     if off is not None and len(off[1]):
         mag = np.abs(off[2])
-        row_sums += np.bincount(np.repeat(np.arange(n_local), np.diff(off[0])), weights=mag, minlength=n_local)
-        away = (np.asarray(off[1]), mag)
+        row_sums += by_row(off[0], mag)
+        if col_abs is not None:
+            col_abs.setValues(np.asarray(off[1]).astype(PETSc.IntType), mag, addv=PETSc.InsertMode.ADD_VALUES)
         nnz += len(off[1])
-    norm_inf = comm.allreduce(float(row_sums.max(initial=0.0)), op=MPI.MAX)
+    return _norm_figures(comm, n_global, float(row_sums.max(initial=0.0)), nnz, col_abs, col_sums)
+
+
+def _norm_figures(comm, n_global, row_max, nnz, col_abs=None, own_cols=None):
+    """``(sqrt(||A||_1 ||A||_inf), mean entries per row)`` (:func:`_norm_bound`) from what each
+    rank summed over its rows: its largest absolute row sum ``row_max``, its entries ``nnz`` and,
+    unless the matrix is symmetric (``col_abs`` None: the two norms agree), its absolute column
+    sums, ``own_cols`` for its own columns and the other ranks' added into the vector ``col_abs``
+    (assembled and destroyed here).  Collective."""
+    norm_inf = comm.allreduce(row_max, op=MPI.MAX)
     norm_1 = norm_inf
-    if not symmetric:
-        sums = PETSc.Vec().createMPI((n_local, n_global), comm=comm)
-        sums.set(0.0)
-        if away is not None:
-            sums.setValues(away[0].astype(PETSc.IntType), away[1], addv=PETSc.InsertMode.ADD_VALUES)
-        sums.assemblyBegin()
-        sums.assemblyEnd()
-        with sums as values:
-            values += col_sums
-        norm_1 = sums.max()[1] if n_global else 0.0
-        sums.destroy()
+    if col_abs is not None:
+        col_abs.assemblyBegin()
+        col_abs.assemblyEnd()
+        with col_abs as values:
+            values += own_cols
+        norm_1 = col_abs.max()[1] if n_global else 0.0
+        col_abs.destroy()
     nnz = comm.allreduce(nnz)
     return float(np.sqrt(norm_1 * norm_inf)), nnz / max(n_global, 1)
 
@@ -597,6 +608,7 @@ def create_hypre_matrix(comm, n_local, n_global, indptr, indices, data, symmetri
     # as the blocks go: |a| by row, and by column unless the matrix is symmetric (then the two
     # norms agree); the columns of other ranks through a vector.
     col_abs = None if symmetric or not norms else PETSc.Vec().createMPI((n_local, n_global), comm=comm)
+    own_cols = None
     if col_abs is not None:
         col_abs.set(0.0)
         own_cols = np.zeros(n_local)
@@ -633,18 +645,8 @@ def create_hypre_matrix(comm, n_local, n_global, indptr, indices, data, symmetri
                 shrink = False
             release_freed_memory()    # arrays inside the heap: their tail is freed, not unmapped
     A.assemble()
-    norm_inf = comm.allreduce(row_max, op=MPI.MAX)
-    norm_1 = norm_inf
-    if col_abs is not None:
-        col_abs.assemblyBegin()
-        col_abs.assemblyEnd()
-        with col_abs as values:
-            values += own_cols
-        norm_1 = col_abs.max()[1] if n_global else 0.0
-        col_abs.destroy()
     if norms:
-        nnz = comm.allreduce(int(indptr[-1]))
-        A.setAttr(_NORM_BOUND, (float(np.sqrt(norm_1 * norm_inf)), nnz / max(n_global, 1)))
+        A.setAttr(_NORM_BOUND, _norm_figures(comm, n_global, row_max, int(indptr[-1]), col_abs, own_cols))
     if symmetric:
         A.setOption(PETSc.Mat.Option.SYMMETRIC, True)
     return A
