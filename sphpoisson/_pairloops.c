@@ -85,6 +85,15 @@ static PyObject *visit(PyObject *self, PyObject *args)
         return NULL;
     }
     const int64_t nx = dims[0], ny = dims[1], nz = dims[2];
+    /* sqrt is correctly rounded, so sqrt(r2) <= radius implies r2 <= radius^2 (1 + 2.3 eps): a
+     * squared distance above r2_max is outside whatever the rounding, and the rest are decided
+     * by the test on sqrt(r2) that the numpy predicate makes. */
+    const double r2_max = radius * radius * (1.0 + 1e-12);
+    /* On a flat grid (1D, 2D) a third of the candidates is a pair, in no order a branch
+     * predictor follows: they are emitted without a branch on the outcome.  In 3D the ball fills
+     * a sixth of the 27 cells, and skipping the rest before the square root costs less
+     * (1024^2 perturbed: 28 -> 19 ns a pair; 80^3: 43 -> 33 ns with the skip, 36 without). */
+    const int branchless = emit && nz == 1;
     Py_ssize_t front = 0, back = cap;
     int overflow = 0;
     Py_BEGIN_ALLOW_THREADS
@@ -101,9 +110,16 @@ static PyObject *visit(PyObject *self, PyObject *args)
         for (int64_t iz = cz > 0 ? cz - 1 : 0; iz <= (cz + 1 < nz ? cz + 1 : nz - 1); iz++) {
             const int64_t c = (ix * ny + iy) * nz + iz;
             const int64_t first = cell_start[c], end = cell_start[c + 1];
-            int64_t s = end;
-            while (s > first && order[s - 1] > a)       /* indices increase within a cell */
-                s--;
+            /* The partners b > a: indices increase within a cell, so a cell is often wholly
+             * past a or wholly before it; otherwise its first b > a is searched for. */
+            if (first == end || order[end - 1] <= a)
+                continue;
+            int64_t s = first;
+            if (order[first] <= a) {
+                s = end - 1;
+                while (order[s - 1] > a)
+                    s--;
+            }
             for (int64_t q = s; q < end; q++) {
                 const int64_t bb = order[q];
                 if (!a_is_row) {
@@ -114,7 +130,31 @@ static PyObject *visit(PyObject *self, PyObject *args)
                 }
                 /* The sum of numpy's distances() (0 + dx^2 + dy^2 [+ dz^2]; + 0.0 is exact). */
                 const double dx = xa - xs[3 * q], dy = ya - xs[3 * q + 1], dz = za - xs[3 * q + 2];
-                const double r = sqrt(dx * dx + dy * dy + dz * dz);
+                const double r2 = dx * dx + dy * dy + dz * dz;
+                if (branchless) {
+                    if (front >= back) {
+                        overflow = 1;
+                        break;
+                    }
+                    /* Every candidate is written at the front, which moves past the pairs
+                     * inside the block only; a pair beyond the block (rare) goes to the back. */
+                    const double r = sqrt(r2);
+                    const int keep = r <= radius, inside = bb < block_end;
+                    a_out[front] = (int32_t)a;
+                    b_out[front] = (int32_t)bb;
+                    r_out[front] = r;
+                    front += keep & inside;
+                    if (keep & !inside) {
+                        --back;
+                        a_out[back] = (int32_t)a;
+                        b_out[back] = (int32_t)bb;
+                        r_out[back] = r;
+                    }
+                    continue;
+                }
+                if (r2 > r2_max)                 /* surely outside: no square root */
+                    continue;
+                const double r = sqrt(r2);
                 if (r > radius)
                     continue;
                 if (emit) {

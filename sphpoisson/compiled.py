@@ -41,6 +41,7 @@ from . import _fmloops, _pairloops
 # the radius finds the same pairs), so the cell arrays stay O(n).
 _MAX_CELLS_PER_POINT = 4
 _INDEX = np.int32
+_CELL_DIVISIONS = 1
 
 
 def _check_size(n):
@@ -70,7 +71,7 @@ class CellPairs:
         extent = (x.max(axis=0) - lo) if n else np.zeros(d)
         # Cells one radius wide (with a relative margin, so that a point exactly one radius away
         # is never two cells off), widened until the grid has at most a few cells per point.
-        width = self.radius * (1.0 + 1e-9) + 1e-300
+        width = self.radius * (1.0 + 1e-9) / _CELL_DIVISIONS + 1e-300
         while np.prod(np.floor(extent / width) + 1.0) > _MAX_CELLS_PER_POINT * max(n, 1):
             width *= 1.5
         self.inv = 1.0 / width
@@ -123,6 +124,8 @@ class CellPairs:
         ``g_hi``, as :func:`sphpoisson.neighbours.unique_pair_chunks` does, keeping only the pairs
         that touch a row (those :func:`sphpoisson.assembly.row_pairs` keeps)."""
         none = np.zeros(0, dtype=np.int32)
+        if not self._capacity:            # the first chunk's room from the estimate, not by doubling
+            self._capacity = int(1.25 * self.pairs_per_particle() * chunk) + 1024
         for start in range(0, self.g_hi, chunk):
             end = min(start + chunk, self.g_hi)
             while True:

@@ -175,3 +175,40 @@ def test_searches_give_the_same_system_on_any_ranks(comm, name):
              for p, c, v in systems.values())
     collective_assert(comm, comm.allreduce(ok, op=__import__("mpi4py").MPI.LAND), f"{name}: systems differ")
     same_solution_on_any_ranks(comm, *PIPELINE_SETS[name], "sph.neighbour_search=cells")
+
+
+@pytest.mark.parametrize("kind, dim, eta, reach", SETS + [("uniform", 1, 0.0, 3.0), ("perturbed", 1, 0.4999, 2.6)])
+def test_the_compiled_cell_search_finds_the_same_pairs(kind, dim, eta, reach):
+    """``compiled.CellPairs`` (the compiled engine's search: without a branch on the outcome in
+    1D and 2D, with a squared-distance test before the root in 3D) against the full distance
+    table: the pairs that touch the rows ``[g_lo, g_hi)``, those ending inside their chunk first,
+    with numpy's float64 distances, at any chunk size; and again from room for 1024 pairs, which
+    the search must double until its chunk fits."""
+    from types import SimpleNamespace
+
+    from sphpoisson.compiled import CellPairs
+    x = _points(kind, n=900 if dim < 3 else 729, dim=dim, eta=eta)
+    radius = reach / round(len(x) ** (1.0 / dim))
+    g_lo, g_hi = len(x) // 5, 4 * len(x) // 5
+    want = {(a, b) for a, b in _reference_pairs(x, radius) if g_lo <= a < g_hi or g_lo <= b < g_hi}
+    num = SimpleNamespace(x=x, g_lo=g_lo, g_hi=g_hi, n_int=len(x))
+    for chunk, capacity in ((57, None), (1 << 14, None), (1 << 14, 1)):
+        cells = CellPairs(num, radius)
+        retries = []
+        if capacity is not None:
+            cells._capacity = capacity
+
+            def visit_noting_retries(*args, visit=cells._visit):
+                found = visit(*args)
+                retries.append(found[0] < 0)           # (-1, -1): the room was too small
+                return found
+            cells._visit = visit_noting_retries
+        got = []
+        for start, a, b, r, n_in in cells.chunks(chunk):
+            assert np.all(a < b) and np.all((a >= start) & (a < start + chunk))
+            assert np.all(b[:n_in] < start + chunk) and np.all(b[n_in:] >= start + chunk)
+            assert np.array_equal(r, distances(x, a, b))
+            got.extend(zip(a.tolist(), b.tolist()))
+        assert len(got) == len(set(got)) and set(got) == want, chunk
+        if capacity is not None:          # one chunk of more than 1024 pairs: the room was doubled
+            assert len(want) > 1024 and any(retries)
