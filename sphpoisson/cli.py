@@ -227,20 +227,6 @@ def _compare(args):
     return compare(args.runs, field=args.field, vtu=args.vtu)
 
 
-def _return_freed_memory_to_os():
-    """Make glibc serve large blocks by mmap, so freed pair arrays go back to the OS.
-
-    glibc's dynamic mmap threshold otherwise grows to 32 MB after the first large free, and the
-    chunked pair arrays of the assembly then stay in the heap: the peak resident memory measured
-    (and seen by a batch system) would be that of every chunk at once.
-    """
-    try:
-        import ctypes
-        ctypes.CDLL("libc.so.6").mallopt(-3, 1 << 20)    # M_MMAP_THRESHOLD = 1 MiB
-    except (OSError, AttributeError):
-        pass
-
-
 def _no_huge_page_advice():
     """Stop numpy from asking the kernel for transparent huge pages (``madvise``).
 
@@ -272,7 +258,6 @@ def main(argv=None):
 
 def _main(argv, t_start):
     """The commands, once the signals are taken care of; returns the exit status."""
-    _return_freed_memory_to_os()
     _no_huge_page_advice()
     argv = list(sys.argv[1:] if argv is None else argv)
     ours, petsc_args = split_petsc_args(argv)

@@ -28,10 +28,14 @@ PER_RANK = 50 << 20        # the interpreter, numpy, PETSc and MPI of one rank
 def release_freed_memory():
     """Hand the pages of freed heap blocks back to the OS (glibc's ``malloc_trim``; elsewhere a no-op).
 
-    Not collective.  A large array is served from the heap, not by mmap, whenever the heap has
-    a free block big enough (the particles, halo and search of a run leave a heap of hundreds
-    of MB), and pages freed inside the heap stay resident: the peak memory would count them
-    again under the matrix.  ``malloc_trim`` returns every free page, not only the top's.
+    Not collective.  Once PETSc is loaded, glibc neither maps large blocks apart nor trims the
+    heap by itself: Debian's PETSc links ``libsuperlu_dist``, whose CombBLAS static initialiser
+    sets ``M_MMAP_MAX = 0`` and ``M_TRIM_THRESHOLD = -1`` for the whole process (measured: a
+    freed 400 MB array stays resident until this call).  Every array then comes from the heap,
+    so the pages that the particles, halo and search of a run free would be counted again under
+    the matrix; ``malloc_trim`` returns every free page, not only the top's.  The chunk-sized
+    temporaries of the assembly gain from it: reused heap blocks take no page faults, where a
+    1 MiB mmap threshold made a cubic-spline ``dW`` of 170,000 pairs 2.6x slower.
     """
     global _TRIM
     if _TRIM is None:
