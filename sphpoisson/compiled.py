@@ -36,6 +36,7 @@ the small default case.
 import numpy as np
 
 from . import _fmloops, _pairloops
+from .particles import bounding_box
 
 # Cells per held particle at most: a sparse or elongated set gets wider cells (any width above
 # the radius finds the same pairs), so the cell arrays stay O(n).
@@ -67,8 +68,8 @@ class CellPairs:
         _check_size(n)
         self.radius = float(radius)
         self.g_lo, self.g_hi, self.n_int = int(num.g_lo), int(num.g_hi), int(num.n_int)
-        lo = x.min(axis=0) if n else np.zeros(d)
-        extent = (x.max(axis=0) - lo) if n else np.zeros(d)
+        lo, hi = bounding_box(x) if n else (np.zeros(d), np.zeros(d))
+        extent = hi - lo
         # Cells one radius wide (with a relative margin, so that a point exactly one radius away
         # is never two cells off), widened until the grid has at most a few cells per point.
         width = self.radius * (1.0 + 1e-9) / _CELL_DIVISIONS + 1e-300

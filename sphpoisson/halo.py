@@ -9,7 +9,7 @@ find no pairs.  Copies carry their global id and unknown number, so rows can add
 import numpy as np
 
 from .partition import _pack, _unpack, exchange
-from .particles import INTERIOR
+from .particles import INTERIOR, bounding_box
 
 
 def gather_halo(comm, part, radius):
@@ -22,7 +22,8 @@ def gather_halo(comm, part, radius):
     rows = p.x[p.kind == INTERIOR]
     box = np.full(2 * dim, np.nan)
     if len(rows):
-        box = np.concatenate([rows.min(axis=0) - radius, rows.max(axis=0) + radius])
+        lo, hi = bounding_box(rows)
+        box = np.concatenate([lo - radius, hi + radius])
     boxes = np.array(comm.allgather(box))
     dest, src = [], []
     for r in range(size):      # loop over ranks, not particles

@@ -40,6 +40,8 @@ import itertools
 import numpy as np
 from scipy.spatial import cKDTree
 
+from .particles import bounding_box
+
 #: The recruitment method of the current run (see :func:`searching`).
 _SEARCH = contextvars.ContextVar("neighbour_search", default="kdtree")
 #: Relative slack of the candidate searches (their pairs are then filtered exactly).
@@ -99,9 +101,9 @@ class CellSearch:
         points = np.asarray(points, dtype=np.float64)
         self.dim = points.shape[1]
         self.size = max(radius * (1.0 + _SLACK), 1e-300)
-        self.lo = points.min(axis=0) if len(points) else np.zeros(self.dim)
+        self.lo = bounding_box(points)[0] if len(points) else np.zeros(self.dim)
         cells = self._cells(points)
-        self.shape = (cells.max(axis=0) + 1) if len(points) else np.ones(self.dim, dtype=np.int64)
+        self.shape = (bounding_box(cells)[1] + 1) if len(points) else np.ones(self.dim, dtype=np.int64)
         self.stride = np.concatenate(([1], np.cumprod(self.shape)[:-1])).astype(np.int64)
         keys = cells @ self.stride
         self.order = np.argsort(keys, kind="stable")

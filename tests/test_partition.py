@@ -6,7 +6,7 @@ from mpi4py import MPI
 from scipy.spatial import cKDTree
 
 from sph_helpers import collective_assert, discretise, gather_by_id
-from sphpoisson.particles import INTERIOR, uniform01
+from sphpoisson.particles import INTERIOR, bounding_box, uniform01
 from sphpoisson.partition import morton_keys
 
 CASE = ("particles.n=[37,23]", "particles.distribution=perturbed", "particles.eta=0.4999")
@@ -73,3 +73,14 @@ def test_curve_order_is_the_lexsort_by_key_then_id():
             key[rng.integers(0, 1000, ties)] = key[rng.integers(0, 1000, ties)]
         gid = rng.permutation(1000).astype(np.int64)
         np.testing.assert_array_equal(_curve_order(key, gid), np.lexsort((gid, key)))
+
+
+@pytest.mark.parametrize("dim", [1, 2, 3])
+def test_bounding_box_is_numpys_column_extremes(dim):
+    """``particles.bounding_box`` (column by column) gives numpy's ``min/max(axis=0)`` exactly,
+    on a C-ordered array, a strided view and a single point."""
+    x = np.random.default_rng(dim).normal(size=(1001, dim)) * [10.0 ** k for k in range(dim)]
+    for pts in (x, x[::3], x[:1], np.asfortranarray(x)):
+        lo, hi = bounding_box(pts)
+        assert np.array_equal(lo, pts.min(axis=0)) and np.array_equal(hi, pts.max(axis=0))
+        assert lo.shape == hi.shape == (dim,)

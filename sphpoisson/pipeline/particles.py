@@ -9,7 +9,7 @@ from ..errors import guarded
 from ..halo import gather_halo
 from ..particle_set import HeldParticles, ParticleSet
 from ..partition import partition
-from ..particles import Lattice, Particles, generate_interior, id_slice
+from ..particles import Lattice, Particles, bounding_box, generate_interior, id_slice
 
 
 def smoothing_length(case, lattice):
@@ -100,5 +100,6 @@ def _near_rows(part, x, radius):
     rows = part.particles.x[part.unknown >= 0]
     if not len(rows) or not len(x):
         return np.zeros(0, dtype=np.int64)
-    lo, hi = rows.min(axis=0) - radius, rows.max(axis=0) + radius
+    lo, hi = bounding_box(rows)
+    lo, hi = lo - radius, hi + radius
     return np.flatnonzero(np.all((x >= lo) & (x <= hi), axis=1))

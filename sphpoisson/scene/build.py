@@ -18,7 +18,7 @@ from ..halo import gather_halo
 from ..neighbours import pair_chunks
 from ..partition import Partition, partition
 from ..particle_set import HeldParticles, ParticleSet
-from ..particles import INTERIOR, Particles
+from ..particles import INTERIOR, Particles, bounding_box
 from .checks import DIRICHLET, NEUMANN, UNKNOWN, field_names, load
 
 
@@ -68,8 +68,7 @@ class GivenConditions:
 
 
 def _bounds(comm, x, dim):
-    lo = np.full(dim, np.inf) if not len(x) else x.min(axis=0)
-    hi = np.full(dim, -np.inf) if not len(x) else x.max(axis=0)
+    lo, hi = (np.full(dim, np.inf), np.full(dim, -np.inf)) if not len(x) else bounding_box(x)
     comm.Allreduce(MPI.IN_PLACE, lo, op=MPI.MIN)
     comm.Allreduce(MPI.IN_PLACE, hi, op=MPI.MAX)
     pad = 1e-9 * max(float(np.max(hi - lo)), 1e-300)
