@@ -42,7 +42,6 @@ from .particles import bounding_box
 # the radius finds the same pairs), so the cell arrays stay O(n).
 _MAX_CELLS_PER_POINT = 4
 _INDEX = np.int32
-_CELL_DIVISIONS = 1
 
 
 def _check_size(n):
@@ -72,7 +71,7 @@ class CellPairs:
         extent = hi - lo
         # Cells one radius wide (with a relative margin, so that a point exactly one radius away
         # is never two cells off), widened until the grid has at most a few cells per point.
-        width = self.radius * (1.0 + 1e-9) / _CELL_DIVISIONS + 1e-300
+        width = self.radius * (1.0 + 1e-9) + 1e-300
         while np.prod(np.floor(extent / width) + 1.0) > _MAX_CELLS_PER_POINT * max(n, 1):
             width *= 1.5
         self.inv = 1.0 / width

@@ -21,9 +21,9 @@ def test_release_freed_memory_returns_a_freed_arrays_pages():
     whatever glibc does by itself (with Debian's PETSc loaded it keeps every freed heap page)."""
     from petsc4py import PETSc  # noqa: F401
     big = np.ones(25_000_000)
-    small = np.ones(1000)                  # allocated after it: above it in the heap
+    above = np.ones(1000)          # allocated after it, above it in the heap: no top to cut off
     with_array = _resident_mib()
     del big
     resources.release_freed_memory()
     assert _resident_mib() < with_array - 150
-    assert small.sum() == 1000.0
+    del above
