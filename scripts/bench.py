@@ -12,9 +12,11 @@ SPH/FD <= 2.5 and <= 1.5 KB per unknown.
 
 ``--scale`` instead measures growth (1M -> 4M -> 16M unknowns in 2D, 1M -> 4M in 3D by default):
 for each size the SPH solve as run, the same bare, and the FD solve of the same size with and
-without its VTU output, printing time per stage, microseconds and peak bytes per unknown, and
-SPH/FD; then the time per unknown of the largest 2D size against the smallest (target <= 1.3x)
-and its memory per unknown (target <= 1 KB).
+without its VTU output, printing time per stage, microseconds and peak bytes per unknown, the
+CPU microseconds per unknown (user and system, all processes of the run) and SPH/FD; then the
+time per unknown of the largest 2D size against the smallest (target <= 1.3x), the same for the
+CPU times, and its memory per unknown (target <= 1 KB).  It first prints what this machine
+charges for the first touch of fresh memory against a refill.
 
 Figures are measured here, in this run; nothing is compared with stored numbers.
 """
@@ -22,6 +24,7 @@ Figures are measured here, in this run; nothing is compared with stored numbers.
 import argparse
 import json
 import os
+import resource
 import shutil
 import statistics
 import subprocess
@@ -38,12 +41,34 @@ def run(ranks, out, *sets, extra=(), vtu=False):
            "--out", out, "--quiet", "--set", f"output.vtu={'true' if vtu else 'false'}",
            *[a for s in sets for a in ("--set", s)], *extra]
     t = time.perf_counter()
+    before = resource.getrusage(resource.RUSAGE_CHILDREN)
     proc = subprocess.run(cmd, capture_output=True, text=True)
+    after = resource.getrusage(resource.RUSAGE_CHILDREN)
     wall = time.perf_counter() - t
     if proc.returncode != 0:
         sys.exit(f"bench: {' '.join(cmd)} failed ({proc.returncode}):\n{proc.stderr}")
     with open(os.path.join(out, "summary.json")) as fh:
-        return json.load(fh), wall
+        summary = json.load(fh)
+    # CPU seconds of mpirun and its ranks (reaped by it), user and system: the system share is
+    # mostly the kernel's page faults, which is where this VM's first touches of memory show.
+    summary["cpu"] = {"user": after.ru_utime - before.ru_utime, "system": after.ru_stime - before.ru_stime}
+    return summary, wall
+
+
+def first_touch_seconds_per_gib(gib=1.0):
+    """Seconds per GiB to fill fresh memory, then to fill it again once freed: what the machine
+    charges for memory a process touches for the first time (on this project's VM, memory idle
+    for a few seconds is handed back to the host and its first touch costs ~20x a refill)."""
+    import numpy as np
+    n = int(gib * (1 << 30)) // 8
+    seconds = []
+    for _ in range(2):
+        t = time.perf_counter()
+        a = np.empty(n)
+        a.fill(1.0)
+        seconds.append((time.perf_counter() - t) / gib)
+        del a
+    return seconds
 
 
 SCALE_STAGES = ("particles", "partition", "neighbours", "assembly", "consistency", "ksp_setup", "ksp_solve",
@@ -55,9 +80,11 @@ def scale(args, tmp):
     sizes = [(2, n) for n in args.scale_2d] + [(3, n) for n in args.scale_3d]
     print(f"# sphpoisson --scale, {args.ranks} ranks, u = sin(pi x) sin(pi y) [sin(pi z)], cubic spline, "
           "h/dx 1.3, MCG, dummy walls, rtol 1e-8, one run each")
-    print("| case | unknowns | run | total [s] | us/unknown | B/unknown | "
+    fresh, reused = first_touch_seconds_per_gib()
+    print(f"# first touch of 1 GiB of fresh memory: {fresh:.2f} s/GiB; again at once, freed: {reused:.2f} s/GiB")
+    print("| case | unknowns | run | total [s] | us/unknown | user cpu-us/unknown | system cpu-us/unknown | B/unknown | "
           + " | ".join(SCALE_STAGES) + " | iterations | SPH/FD |")
-    print("|" + "---|" * (8 + len(SCALE_STAGES)))
+    print("|" + "---|" * (10 + len(SCALE_STAGES)))
     per_unknown = {}
     for dim, n in sizes:
         shape = [f"domain.dim={dim}", f"particles.n={[n] * dim}"]
@@ -73,17 +100,22 @@ def scale(args, tmp):
             t, unknowns = s["timings"], s["n_particles"]
             fd = runs["FD as run" if "as run" in label else "FD bare"]["timings"]["total"]
             ratio = f"{t['total'] / fd:.2f}" if label.startswith("SPH") else ""
+            cpu = s["cpu"]
             print(f"| {dim}D {n}^{dim} | {unknowns} | {label} | {t['total']:.2f} | {1e6 * t['total'] / unknowns:.2f} | "
+                  f"{1e6 * cpu['user'] / unknowns:.2f} | {1e6 * cpu['system'] / unknowns:.2f} | "
                   f"{s['memory']['bytes_per_unknown']:.0f} | "
                   + " | ".join(f"{t[k]:.2f}" if k in t else "-" for k in SCALE_STAGES)
                   + f" | {s['ksp']['iterations']} | {ratio} |", flush=True)
-            per_unknown[(dim, n, label)] = (t["total"] / unknowns, s["memory"]["bytes_per_unknown"])
+            per_unknown[(dim, n, label)] = (t["total"] / unknowns, s["memory"]["bytes_per_unknown"],
+                                            cpu["user"] / unknowns, cpu["system"] / unknowns)
     sizes_2d = sorted(args.scale_2d)
     if len(sizes_2d) > 1:
         small, large = sizes_2d[0], sizes_2d[-1]
         for label in ("SPH as run", "SPH bare"):
             growth = per_unknown[(2, large, label)][0] / per_unknown[(2, small, label)][0]
-            _check(f"{label}: time per unknown at {large}^2 / at {small}^2", growth, 1.3)
+            big, base = per_unknown[(2, large, label)], per_unknown[(2, small, label)]
+            _check(f"{label}: time per unknown at {large}^2 / at {small}^2", growth, 1.3,
+                   f"CPU per unknown: user {big[2] / base[2]:.2f}x, system {big[3] / base[3]:.2f}x")
             _check(f"{label}: peak memory per unknown at {large}^2 [B]", per_unknown[(2, large, label)][1], 1024)
 
 
