@@ -40,14 +40,36 @@ RENAMED = {"c00": "C_0^0", "c01": "C_1^0", "c10": "C_0^1", "c11": "C_1^1"}
 
 
 def residuals(sums, h, block=1 << 16):
-    """Per-particle residuals from the moment sums.  Not collective.  ``C_1^1`` by blocks of
-    ``block`` rows: its temporaries are three matrices a row (the memory peak of a 3D run with
-    the diagnostics on, where they come after the matrix)."""
-    M = sums["M"]
-    d = M.shape[1] if M.ndim == 3 else 0
-    c11 = np.zeros(len(M))
-    for lo in range(0, len(M), block):
-        c11[lo:lo + block] = np.linalg.norm(np.swapaxes(M[lo:lo + block], 1, 2) - np.eye(d), axis=(1, 2))
+    """Per-particle residuals from the moment sums.  Not collective.
+
+    ``sums`` hold ``M`` (rows, d, d) whole, as :func:`sphpoisson.operators.moments` gives it, or
+    its distinct components ``M_upper`` (rows, d (d + 1) / 2, in the order ``(k, l), k <= l``)
+    as the assembly sums them (:class:`sphpoisson.assembly.moments.RowMoments`; ``M`` is
+    symmetric there by construction).  From ``M``, ``C_1^1`` is taken by blocks of ``block``
+    rows: its temporaries are three matrices a row (the memory peak of a 3D run with the
+    diagnostics on, where they come after the matrix); from ``M_upper`` as
+    ``sqrt(sum_k (M_kk - 1)^2 + 2 sum_{k<l} M_kl^2)``, a column at a time.
+    """
+    if "M" in sums:
+        M = sums["M"]
+        d = M.shape[1] if M.ndim == 3 else 0
+        c11 = np.zeros(len(M))
+        for lo in range(0, len(M), block):
+            c11[lo:lo + block] = np.linalg.norm(np.swapaxes(M[lo:lo + block], 1, 2) - np.eye(d), axis=(1, 2))
+    else:
+        upper = sums["M_upper"]
+        d = sums["m1"].shape[1]
+        c11 = np.zeros(len(upper))
+        term = np.empty(len(upper))
+        for c, (k, l) in enumerate((k, l) for k in range(d) for l in range(k, d)):
+            if k == l:
+                np.subtract(upper[:, c], 1.0, out=term)
+                c11 += term * term
+            else:
+                np.multiply(upper[:, c], upper[:, c], out=term)
+                term *= 2.0
+                c11 += term
+        np.sqrt(c11, out=c11)
     return {"C_0^0": sums["m0"] - 1.0, "C_1^0": np.linalg.norm(sums["m1"], axis=1) / h,
             "C_0^1": h * np.linalg.norm(sums["g0"], axis=1), "C_1^1": c11}
 

@@ -376,7 +376,14 @@ def test_the_assembly_sums_the_consistency_moments_of_an_operator_pass(comm, pat
     _, ref, _ = operators.evaluate(d.particles.held.particles, rows, d.particles.kernel, d.particles.h, case["sph"],
                                    [], None, None)
     got = d.system.moments
-    worst = max(float(np.abs(got[k] - ref[k]).max(initial=0.0)) for k in ref)
+    # M comes as its distinct components, (k, l) with k <= l; the full matrix is symmetric.
+    dim = ref["m1"].shape[1]
+    pairs = [(k, l) for k in range(dim) for l in range(k, dim)]
+    ref_upper = np.stack([ref["M"][:, k, l] for k, l in pairs], axis=1)
+    assert "M" not in got and got["M_upper"].shape == ref_upper.shape
+    worst = max([float(np.abs(got[k] - ref[k]).max(initial=0.0)) for k in ref if k != "M"]
+                + [float(np.abs(got["M_upper"] - ref_upper).max(initial=0.0)),
+                   float(np.abs(ref["M"] - np.swapaxes(ref["M"], 1, 2)).max(initial=0.0))])
     assert comm.allreduce(worst, op=MPI.MAX) < 1e-12
     # The nearest neighbour, where one lies in the support, is the k-d tree's.
     from sphpoisson.consistency import nearest_distances

@@ -76,6 +76,26 @@ def test_operator_errors_are_the_consistency_residuals(comm, distribution, eta):
     np.testing.assert_allclose(a["gplus"][m], 2.0 * a["g0"][m], rtol=1e-10, atol=1e-9)
 
 
+@pytest.mark.parametrize("dim", [1, 2, 3])
+def test_c11_from_the_distinct_components_of_m_is_that_of_the_whole_matrix(dim):
+    """The assembly hands over M as its distinct components (it is symmetric): C_1^1 from them
+    is the Frobenius norm of M^T - I that the whole matrix gives, residual by residual."""
+    from sphpoisson.consistency import residuals
+    rng = np.random.default_rng(dim)
+    n = 1000
+    a = rng.normal(size=(n, dim, dim))
+    M = np.eye(dim) + 0.1 * (a + np.swapaxes(a, 1, 2))
+    M[:5] = np.eye(dim)                       # exact rows: C_1^1 = 0
+    pairs = [(k, l) for k in range(dim) for l in range(k, dim)]
+    base = {"m0": 1.0 + rng.normal(size=n), "m1": rng.normal(size=(n, dim)), "g0": rng.normal(size=(n, dim))}
+    whole = residuals({**base, "M": M}, 0.1, block=64)
+    upper = residuals({**base, "M_upper": np.stack([M[:, k, l] for k, l in pairs], axis=1)}, 0.1)
+    assert set(whole) == set(upper)
+    for name in whole:
+        np.testing.assert_allclose(upper[name], whole[name], rtol=1e-13, atol=1e-15)
+    assert np.all(upper["C_1^1"][:5] == 0.0) and np.all(upper["C_1^1"][5:] > 0.0)
+
+
 @pytest.mark.mpi
 def test_gminus_error_on_a_linear_field_is_c11_times_the_gradient(comm):
     """G- of a linear field g.x is M_i g = (C11 + I)^T g, so its error is bounded by ||C11||_F |g|."""

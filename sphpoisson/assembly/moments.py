@@ -70,15 +70,19 @@ class RowMoments:
         return dw
 
     def sums(self):
-        """The sums as :func:`sphpoisson.operators.moments` gives them, the self term included."""
+        """The sums as :func:`sphpoisson.operators.moments` gives them, the self term included,
+        but for ``M``: its distinct components ``M_upper`` (rows, ``len(pairs)``, in the order
+        ``(k, l), k <= l``), from which :func:`sphpoisson.consistency.residuals` takes ``C_1^1``.
+
+        Call once: the self term is added to the accumulated ``m0`` in place, and ``m1``, ``g0``
+        and ``M_upper`` are views of the accumulator, not copies of it (the sums are taken at the
+        memory peak of the assembly, and a copy of them was 72 bytes a row more in 2D, 128 in 3D).
+        """
         num, d = self.num, self.d
-        # The compiled loop sums into by_row alone (total stays zero, its pages never touched):
-        # read it through a transposed view rather than adding a copy of it (3D memory).
+        # The compiled loop sums into by_row alone (total stays zero, its pages never touched).
         total = self.by_row.T if self.by_row is not None else self.total
         vol = num.vol[num.g_lo:num.g_hi]
-        M = np.empty((len(vol), d, d))
-        for c, (k, l) in enumerate(self.pairs):
-            M[:, k, l] = M[:, l, k] = total[1 + 2 * d + c]
-        return {"m0": total[0] + vol * float(self.kernel.W(np.zeros(1), self.h)[0]),
-                "m1": total[1:1 + d].T.copy(), "g0": total[1 + d:1 + 2 * d].T.copy(), "M": M,
-                "nearest": self.nearest}
+        m0 = total[0]
+        m0 += vol * float(self.kernel.W(np.zeros(1), self.h)[0])
+        return {"m0": m0, "m1": total[1:1 + d].T, "g0": total[1 + d:1 + 2 * d].T,
+                "M_upper": total[1 + 2 * d:].T, "nearest": self.nearest}
