@@ -53,11 +53,28 @@ def morton_keys(x, lo, hi):
     return key
 
 
-def _pack(p, extra=()):
-    """Pack particles into one float64 matrix; ids travel bit-exactly as float64 views."""
-    cols = [p.x, p.volume[:, None], p.kind.astype(np.float64)[:, None], p.gid.view(np.float64)[:, None]]
+_PACK_ROWS = 1 << 16     # rows gathered at a time: the blocks' temporaries stay in cache
+
+
+def _pack(p, extra=(), order=None):
+    """Pack particles into one float64 matrix, rows in ``order`` (default: as they are); ids travel
+    bit-exactly as float64 views.
+
+    Gathered block by block straight into the one matrix: a whole-array stack and then a
+    reordered copy of it were two more arrays of the full size, whose first touches cost this
+    VM most of a 16M-particle partition."""
+    cols = [p.x, p.volume[:, None], p.kind[:, None], p.gid.view(np.float64)[:, None]]
     cols += [c.view(np.float64)[:, None] if c.dtype == np.int64 else c[:, None] for c in extra]
-    return np.ascontiguousarray(np.hstack(cols)) if len(p) else np.empty((0, sum(c.shape[1] for c in cols)))
+    n, width = len(p), sum(c.shape[1] for c in cols)
+    out = np.empty((n, width))
+    for start in range(0, n, _PACK_ROWS):
+        rows = slice(start, min(start + _PACK_ROWS, n))
+        index = rows if order is None else order[rows]
+        k = 0
+        for c in cols:
+            out[rows, k:k + c.shape[1]] = c[index]
+            k += c.shape[1]
+    return out
 
 
 def _unpack(buf, dim, n_extra=0):
@@ -67,15 +84,27 @@ def _unpack(buf, dim, n_extra=0):
     return p, extra
 
 
+def destination_order(dest, size):
+    """The stable order of ``dest`` (ranks below ``size``): a radix sort on 16 bits where they fit."""
+    small = np.int16 if size <= np.iinfo(np.int16).max else np.int64
+    return np.argsort(dest.astype(small, copy=False), kind="stable")
+
+
 def exchange(comm, buf, dest):
     """Send row ``k`` of ``buf`` to rank ``dest[k]``; return the rows received, in source-rank order.
 
     Collective.
     """
-    size, ncol = comm.Get_size(), buf.shape[1]
-    order = np.argsort(dest, kind="stable")
-    send = np.ascontiguousarray(buf[order])
-    counts = np.bincount(dest, minlength=size).astype(np.int64)
+    size = comm.Get_size()
+    order = destination_order(dest, size)
+    return exchange_sorted(comm, np.ascontiguousarray(buf[order]), np.bincount(dest, minlength=size))
+
+
+def exchange_sorted(comm, send, counts):
+    """:func:`exchange` of rows already in destination order (``send``, C-contiguous): the rows
+    for rank 0 first, then rank 1's, ...; ``counts[r]`` rows for rank ``r``.  Collective."""
+    size, ncol = comm.Get_size(), send.shape[1]
+    counts = np.asarray(counts, dtype=np.int64)
     recv_counts = np.empty(size, dtype=np.int64)
     comm.Alltoall(counts, recv_counts)
     recv = np.empty((int(recv_counts.sum()), ncol), dtype=np.float64)
@@ -133,8 +162,13 @@ def partition(comm, particles, lo, hi):
     mid = np.cumsum(hist) - 0.5 * hist
     owner_of_bin = np.minimum((mid * size / max(total, 1)).astype(np.int64), size - 1)
     # The keys travel with the particles (bit for bit, as an int64 view) instead of being recomputed.
-    recv = exchange(comm, _pack(particles, extra=(key.view(np.int64),)), owner_of_bin[bins])
-    del key, bins
+    dest = owner_of_bin[bins]
+    del bins
+    send = _pack(particles, extra=(key.view(np.int64),), order=destination_order(dest, size))
+    counts = np.bincount(dest, minlength=size)
+    del key, dest             # they travel in send: not held beside the received rows
+    recv = exchange_sorted(comm, send, counts)
+    del send
     mine, (mine_key,) = _unpack(recv, dim, n_extra=1)
     del recv
     mine = mine.take(_curve_order(mine_key.view(np.uint64), mine.gid))

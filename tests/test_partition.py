@@ -76,6 +76,32 @@ def test_curve_order_is_the_lexsort_by_key_then_id():
 
 
 @pytest.mark.parametrize("dim", [1, 2, 3])
+def test_packing_in_destination_order_is_the_stacked_rows_reordered(dim):
+    # The rows are gathered block by block straight into destination order; they must be the
+    # whole stack of the columns reordered by a stable sort of the destinations, bit for bit
+    # (ids and keys travel as float64 views), over several blocks and a partial last one.
+    from sphpoisson.partition import _PACK_ROWS, _pack, _unpack, destination_order
+    from sphpoisson.particles import Particles
+    rng = np.random.default_rng(dim)
+    n = 2 * _PACK_ROWS + 77
+    p = Particles(rng.random((n, dim)), rng.random(n), rng.integers(0, 3, n).astype(np.int8),
+                  rng.permutation(n).astype(np.int64) + 2**53 + 1)          # ids a float64 cannot hold
+    key = rng.integers(0, 2**63 - 1, n, dtype=np.int64)
+    dest = rng.integers(0, 5, n)
+    order = destination_order(dest, 5)
+    np.testing.assert_array_equal(order, np.argsort(dest, kind="stable"))
+    packed = _pack(p, extra=(key,), order=order)
+    stacked = np.hstack([p.x, p.volume[:, None], p.kind.astype(np.float64)[:, None],
+                         p.gid.view(np.float64)[:, None], key.view(np.float64)[:, None]])[order]
+    np.testing.assert_array_equal(packed.view(np.int64), stacked.view(np.int64))
+    back, (back_key,) = _unpack(packed, dim, n_extra=1)
+    np.testing.assert_array_equal(back.gid, p.gid[order])
+    np.testing.assert_array_equal(back.kind, p.kind[order])
+    np.testing.assert_array_equal(back_key.view(np.int64), key[order])
+    assert _pack(p.take(np.arange(0)), extra=(key[:0],)).shape == (0, dim + 4)
+
+
+@pytest.mark.parametrize("dim", [1, 2, 3])
 def test_bounding_box_is_numpys_column_extremes(dim):
     """``particles.bounding_box`` (column by column) gives numpy's ``min/max(axis=0)`` exactly,
     on a C-ordered array, a strided view and a single point."""
