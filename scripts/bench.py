@@ -12,7 +12,7 @@ SPH/FD <= 2.5 and <= 1.5 KB per unknown.
 
 ``--scale`` instead measures growth (1M -> 4M -> 16M unknowns in 2D, 1M -> 4M in 3D by default):
 for each size the SPH solve as run, the same bare, and the FD solve of the same size with and
-without its VTU output, printing time per stage, microseconds and peak bytes per unknown, the
+without its VTU output (one run each; the smallest 2D size, the baseline of the growth, the best of 3), printing time per stage, microseconds and peak bytes per unknown, the
 CPU microseconds per unknown (user and system, all processes of the run) and SPH/FD; then the
 time per unknown of the largest 2D size against the smallest (target <= 1.3x), the same for the
 CPU times, and its memory per unknown (target <= 1 KB).  It first prints what this machine
@@ -79,7 +79,7 @@ def scale(args, tmp):
     """Time and memory per unknown as the problem grows, SPH and FD side by side."""
     sizes = [(2, n) for n in args.scale_2d] + [(3, n) for n in args.scale_3d]
     print(f"# sphpoisson --scale, {args.ranks} ranks, u = sin(pi x) sin(pi y) [sin(pi z)], cubic spline, "
-          "h/dx 1.3, MCG, dummy walls, rtol 1e-8, one run each")
+          f"h/dx 1.3, MCG, dummy walls, rtol 1e-8, one run each (2D {min(args.scale_2d, default=0)}: best of 3)")
     fresh, reused = first_touch_seconds_per_gib()
     print(f"# first touch of 1 GiB of fresh memory: {fresh:.2f} s/GiB; again at once, freed: {reused:.2f} s/GiB")
     print("| case | unknowns | run | total [s] | us/unknown | user cpu-us/unknown | system cpu-us/unknown | B/unknown | "
@@ -92,10 +92,16 @@ def scale(args, tmp):
             shape += ["domain.box=[[0.0,1.0],[0.0,1.0],[0.0,1.0]]", 'problem.exact="sin(pi*x)*sin(pi*y)*sin(pi*z)"',
                       'problem.source="-3*pi^2*sin(pi*x)*sin(pi*y)*sin(pi*z)"']
         out = os.path.join(tmp, f"scale{dim}")
-        runs = {"SPH as run": run(args.ranks, out, *shape, vtu=True)[0],
-                "SPH bare": run(args.ranks, out, *shape, "diagnostics.consistency=false")[0],
-                "FD as run": run(args.ranks, out, *shape, 'method="fd"', vtu=True)[0],
-                "FD bare": run(args.ranks, out, *shape, 'method="fd"')[0]}
+        # The baseline of the growth (the smallest 2D size) is the best of 3, every other size
+        # one run: a slow baseline run cannot flatter the growth, a fast one only makes it harsher.
+        repeat = 3 if dim == 2 and n == min(args.scale_2d) else 1
+
+        def best(*sets, vtu=False):
+            return min((run(args.ranks, out, *shape, *sets, vtu=vtu)[0] for _ in range(repeat)),
+                       key=lambda s: s["timings"]["total"])
+
+        runs = {"SPH as run": best(vtu=True), "SPH bare": best("diagnostics.consistency=false"),
+                "FD as run": best('method="fd"', vtu=True), "FD bare": best('method="fd"')}
         for label, s in runs.items():
             t, unknowns = s["timings"], s["n_particles"]
             fd = runs["FD as run" if "as run" in label else "FD bare"]["timings"]["total"]
