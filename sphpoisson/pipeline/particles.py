@@ -49,7 +49,6 @@ def build_particles(comm, case, timer, exact=None, scene_rows=None):
         static = boundary.static_particles(case, domain if boundary.treatment(case).on_wall else walls,
                                            lattice, nlayers, radius, *id_slice(n_static, rank, size))
         local = Particles.concat([interior, static], dim)
-        del interior, static      # copied into local: not held through the partition
     with timer.stage("partition"):
         pad = np.asarray(nlayers) * lattice.dx
         part = partition(comm, local, lattice.lo - pad, lattice.hi + pad)
