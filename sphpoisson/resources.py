@@ -18,6 +18,8 @@ on: it could never run, and would otherwise die after minutes with a MemoryError
 import math
 import socket
 
+import numpy as np
+
 from .errors import CaseError
 
 BASE = 200                 # bytes per unknown independent of the neighbours (vectors, ids, output)
@@ -50,6 +52,26 @@ def release_freed_memory():
 
 
 _TRIM = None
+
+
+def outside_heap(a):
+    """A copy of the array ``a`` in memory mapped on its own, apart from the heap.  Not collective.
+
+    For arrays that must outlive the KSP setup but are made after the matrix: in the heap they
+    split the blocks the stages before freed, and BoomerAMG's setup, which frees and takes blocks
+    as it goes (and is never trimmed meanwhile), then grows the heap past them.  Measured at
+    2048^2 on 2 ranks: the four residual fields of the consistency diagnostics (17 MB each a rank)
+    raised the KSP's peak by 200 MB a rank in the heap, and by their own size mapped apart.  The
+    mapping is unmapped when the last array on it goes.
+    """
+    import mmap
+    a = np.asarray(a)
+    if a.nbytes == 0:
+        return a.copy()
+    mapping = mmap.mmap(-1, a.nbytes, flags=mmap.MAP_PRIVATE)       # anonymous, private
+    out = np.frombuffer(mapping, dtype=a.dtype, count=a.size).reshape(a.shape)
+    out[...] = a
+    return out
 
 
 def neighbours(dim, radius):

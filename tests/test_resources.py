@@ -27,3 +27,34 @@ def test_release_freed_memory_returns_a_freed_arrays_pages():
     resources.release_freed_memory()
     assert _resident_mib() < with_array - 150
     del above
+
+
+def _mapping_of(address):
+    """The line of /proc/self/maps whose range holds ``address``."""
+    with open("/proc/self/maps") as f:
+        for line in f:
+            lo, hi = (int(v, 16) for v in line.split()[0].split("-"))
+            if lo <= address < hi:
+                return line
+    raise AssertionError(f"no mapping holds {address:#x}")
+
+
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="/proc/self/maps")
+@pytest.mark.parametrize("shape, dtype", [((1000,), np.float64), ((300, 3), np.float64), ((7,), np.int32),
+                                          ((0,), np.float64)])
+def test_outside_heap_copies_an_array_into_a_mapping_of_its_own(shape, dtype):
+    """The copy holds the same values, shape and dtype, is writable, and lives in an anonymous
+    mapping apart from the heap (while PETSc is loaded glibc serves even large arrays from the
+    heap: the copy beside it must not be)."""
+    from petsc4py import PETSc  # noqa: F401
+    a = (np.arange(int(np.prod(shape))) * 3 + 1).astype(dtype).reshape(shape)
+    b = resources.outside_heap(a)
+    assert b.shape == a.shape and b.dtype == a.dtype
+    np.testing.assert_array_equal(b, a)
+    if a.size == 0:
+        return
+    assert "[heap]" in _mapping_of(np.ones(1_000_000).ctypes.data)        # the heap, for comparison
+    where = _mapping_of(b.ctypes.data)
+    assert "[heap]" not in where and len(where.split()) == 5              # anonymous: no path
+    b[...] = 0
+    assert not np.any(b) and np.all(a == (np.arange(a.size) * 3 + 1).astype(dtype).reshape(shape))

@@ -2,6 +2,7 @@
 
 import numpy as np
 
+from .. import resources
 from ..particles import lattice_sites
 
 
@@ -37,6 +38,7 @@ def consistency_diagnostics(comm, case, particles, timer, sums=None):
                                         _lattice_displacement(case, particles.lattice, part.particles, rows))
         # The residuals come from one set of sums; only the requested ones are reported.
         names = consistency.requested(case["diagnostics"]["consistency"] or True)
-        per = {name: per[name] for name in names}
+        # Held through the solve for the output: apart from the heap that the solve reuses.
+        per = {name: resources.outside_heap(per[name]) for name in names}
         summary = {"consistency": consistency.summarise(comm, per), "disorder": disorder}
     return per, summary
