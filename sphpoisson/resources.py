@@ -16,6 +16,7 @@ on: it could never run, and would otherwise die after minutes with a MemoryError
 """
 
 import math
+import mmap
 import socket
 
 import numpy as np
@@ -64,7 +65,6 @@ def outside_heap(a):
     raised the KSP's peak by 200 MB a rank in the heap, and by their own size mapped apart.  The
     mapping is unmapped when the last array on it goes.
     """
-    import mmap
     a = np.asarray(a)
     if a.nbytes == 0:
         return a.copy()

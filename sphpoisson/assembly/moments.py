@@ -30,6 +30,7 @@ class RowMoments:
         # Equal volumes: one number (Numbering.uniform scans every held volume: once, not per chunk).
         self.v0 = float(num.vol[0]) if num.uniform else None
         self.seconds = 0.0
+        self.taken = False          # sums() adds the self term in place: once
 
     def add(self, a, b, r, engine="numpy"):
         """Add the pairs ``(a, b)`` at distances ``r`` (numbered as in :class:`Numbering`) and
@@ -78,6 +79,9 @@ class RowMoments:
         and ``M_upper`` are views of the accumulator, not copies of it (the sums are taken at the
         memory peak of the assembly, and a copy of them was 72 bytes a row more in 2D, 128 in 3D).
         """
+        if self.taken:               # pragma: no cover - internal invariant
+            raise RuntimeError("RowMoments.sums: the sums were already taken (their m0 holds the self term)")
+        self.taken = True
         num, d = self.num, self.d
         # The compiled loop sums into by_row alone (total stays zero, its pages never touched).
         total = self.by_row.T if self.by_row is not None else self.total
