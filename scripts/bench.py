@@ -12,8 +12,9 @@ SPH/FD <= 2.5 and <= 1.5 KB per unknown.
 
 ``--scale`` instead measures growth (1M -> 4M -> 16M unknowns in 2D, 1M -> 4M in 3D by default):
 for each size the SPH solve as run, the same bare, and the FD solve of the same size with and
-without its VTU output (one run each; the smallest 2D size, the baseline of the growth, the best of 3), printing time per stage, microseconds and peak bytes per unknown, the
-CPU microseconds per unknown (user and system, all processes of the run) and SPH/FD; then the
+without its VTU output (one run each; the smallest 2D size, the baseline of the growth, the best
+of 3), printing time per stage, microseconds and peak bytes per unknown, the CPU microseconds
+per unknown (user and system, all processes of the run) and SPH/FD; then the
 time per unknown of the largest 2D size against the smallest (target <= 1.3x), the same for the
 CPU times, and its memory per unknown (target <= 1 KB).  It first prints what this machine
 charges for the first touch of fresh memory against a refill.
@@ -118,11 +119,10 @@ def scale(args, tmp):
     if len(sizes_2d) > 1:
         small, large = sizes_2d[0], sizes_2d[-1]
         for label in ("SPH as run", "SPH bare"):
-            growth = per_unknown[(2, large, label)][0] / per_unknown[(2, small, label)][0]
             big, base = per_unknown[(2, large, label)], per_unknown[(2, small, label)]
-            _check(f"{label}: time per unknown at {large}^2 / at {small}^2", growth, 1.3,
+            _check(f"{label}: time per unknown at {large}^2 / at {small}^2", big[0] / base[0], 1.3,
                    f"CPU per unknown: user {big[2] / base[2]:.2f}x, system {big[3] / base[3]:.2f}x")
-            _check(f"{label}: peak memory per unknown at {large}^2 [B]", per_unknown[(2, large, label)][1], 1024)
+            _check(f"{label}: peak memory per unknown at {large}^2 [B]", big[1], 1024)
 
 
 def _check(what, value, limit, extra=""):

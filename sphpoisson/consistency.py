@@ -39,11 +39,17 @@ NAMES = ("C_0^0", "C_1^0", "C_0^1", "C_1^1")
 RENAMED = {"c00": "C_0^0", "c01": "C_1^0", "c10": "C_0^1", "c11": "C_1^1"}
 
 
+def symmetric_components(d):
+    """The distinct components ``(k, l), k <= l`` of a symmetric ``d x d`` matrix, in the order
+    the moment sums hold them (``M_upper``; the compiled moment loop writes the same order)."""
+    return [(k, l) for k in range(d) for l in range(k, d)]
+
+
 def residuals(sums, h, block=1 << 16):
     """Per-particle residuals from the moment sums.  Not collective.
 
     ``sums`` hold ``M`` (rows, d, d) whole, as :func:`sphpoisson.operators.moments` gives it, or
-    its distinct components ``M_upper`` (rows, d (d + 1) / 2, in the order ``(k, l), k <= l``)
+    its distinct components ``M_upper`` (rows, d (d + 1) / 2, in :func:`symmetric_components`' order)
     as the assembly sums them (:class:`sphpoisson.assembly.moments.RowMoments`; ``M`` is
     symmetric there by construction).  From ``M``, ``C_1^1`` is taken by blocks of ``block``
     rows: its temporaries are three matrices a row (the memory peak of a 3D run with the
@@ -61,7 +67,7 @@ def residuals(sums, h, block=1 << 16):
         d = sums["m1"].shape[1]
         c11 = np.zeros(len(upper))
         term = np.empty(len(upper))
-        for c, (k, l) in enumerate((k, l) for k in range(d) for l in range(k, d)):
+        for c, (k, l) in enumerate(symmetric_components(d)):
             if k == l:
                 np.subtract(upper[:, c], 1.0, out=term)
                 c11 += term * term

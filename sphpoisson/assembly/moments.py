@@ -5,6 +5,8 @@ import time
 
 import numpy as np
 
+from ..consistency import symmetric_components
+
 
 class RowMoments:
     """The kernel moments of every row, summed over the assembly's own pairs.
@@ -22,7 +24,7 @@ class RowMoments:
     def __init__(self, num, kernel, h):
         m, d = num.g_hi - num.g_lo, num.x.shape[1]
         self.num, self.kernel, self.h, self.d = num, kernel, h, d
-        self.pairs = [(k, l) for k in range(d) for l in range(k, d)]
+        self.pairs = symmetric_components(d)
         # Rows of components: m0, m1 (d), g0 (d), the distinct components of M.
         self.total = np.zeros((1 + 2 * d + len(self.pairs), m))
         self.by_row = None        # the same sums row by row, (m, components), for the compiled loop
@@ -72,8 +74,8 @@ class RowMoments:
 
     def sums(self):
         """The sums as :func:`sphpoisson.operators.moments` gives them, the self term included,
-        but for ``M``: its distinct components ``M_upper`` (rows, ``len(pairs)``, in the order
-        ``(k, l), k <= l``), from which :func:`sphpoisson.consistency.residuals` takes ``C_1^1``.
+        but for ``M``: its distinct components ``M_upper`` (rows, ``len(pairs)``, in the order of
+        :func:`~sphpoisson.consistency.symmetric_components`), from which :func:`sphpoisson.consistency.residuals` takes ``C_1^1``.
 
         Call once: the self term is added to the accumulated ``m0`` in place, and ``m1``, ``g0``
         and ``M_upper`` are views of the accumulator, not copies of it (the sums are taken at the
