@@ -12,12 +12,15 @@ SPH/FD <= 2.5 and <= 1.5 KB per unknown.
 
 ``--scale`` instead measures growth (1M -> 4M -> 16M unknowns in 2D, 1M -> 4M in 3D by default):
 for each size the SPH solve as run, the same bare, and the FD solve of the same size with and
-without its VTU output (one run each; the smallest 2D size, the baseline of the growth, the best
-of 3), printing time per stage, microseconds and peak bytes per unknown, the CPU microseconds
-per unknown (user and system, all processes of the run) and SPH/FD; then the
-time per unknown of the largest 2D size against the smallest (target <= 1.3x), the same for the
-CPU times, and its memory per unknown (target <= 1 KB).  It first prints what this machine
-charges for the first touch of fresh memory against a refill.
+without its VTU output, each the best of ``--scale-repeat`` runs back to back (default 3, every
+size alike), printing time per stage, microseconds and peak bytes per unknown, the CPU
+microseconds per unknown (user and system, all processes of the run), SPH/FD and the total of
+the first of the runs; then the time per unknown of the largest 2D size against the smallest
+(target <= 1.3x), the same for the CPU times and for the first runs, and its memory per unknown
+(target <= 1 KB).  It first prints what this machine charges for the first touch of fresh memory
+against a refill: on a VM that hands freed memory back to its host, the first run of a size pays
+for every page it touches, the runs after it (memory freed seconds before) mostly do not, at any
+size, so the growth compares the best with the best, and the first runs are printed beside it.
 
 Figures are measured here, in this run; nothing is compared with stored numbers.
 """
@@ -80,12 +83,12 @@ def scale(args, tmp):
     """Time and memory per unknown as the problem grows, SPH and FD side by side."""
     sizes = [(2, n) for n in args.scale_2d] + [(3, n) for n in args.scale_3d]
     print(f"# sphpoisson --scale, {args.ranks} ranks, u = sin(pi x) sin(pi y) [sin(pi z)], cubic spline, "
-          f"h/dx 1.3, MCG, dummy walls, rtol 1e-8, one run each (2D {min(args.scale_2d, default=0)}: best of 3)")
+          f"h/dx 1.3, MCG, dummy walls, rtol 1e-8, best of {args.scale_repeat} runs back to back")
     fresh, reused = first_touch_seconds_per_gib()
     print(f"# first touch of 1 GiB of fresh memory: {fresh:.2f} s/GiB; again at once, freed: {reused:.2f} s/GiB")
     print("| case | unknowns | run | total [s] | us/unknown | user cpu-us/unknown | system cpu-us/unknown | B/unknown | "
-          + " | ".join(SCALE_STAGES) + " | iterations | SPH/FD |")
-    print("|" + "---|" * (10 + len(SCALE_STAGES)))
+          + " | ".join(SCALE_STAGES) + " | iterations | SPH/FD | first run [s] |")
+    print("|" + "---|" * (11 + len(SCALE_STAGES)))
     per_unknown = {}
     for dim, n in sizes:
         shape = [f"domain.dim={dim}", f"particles.n={[n] * dim}"]
@@ -93,13 +96,12 @@ def scale(args, tmp):
             shape += ["domain.box=[[0.0,1.0],[0.0,1.0],[0.0,1.0]]", 'problem.exact="sin(pi*x)*sin(pi*y)*sin(pi*z)"',
                       'problem.source="-3*pi^2*sin(pi*x)*sin(pi*y)*sin(pi*z)"']
         out = os.path.join(tmp, f"scale{dim}")
-        # The baseline of the growth (the smallest 2D size) is the best of 3, every other size
-        # one run: a slow baseline run cannot flatter the growth, a fast one only makes it harsher.
-        repeat = 3 if dim == 2 and n == min(args.scale_2d) else 1
 
         def best(*sets, vtu=False):
-            return min((run(args.ranks, out, *shape, *sets, vtu=vtu)[0] for _ in range(repeat)),
-                       key=lambda s: s["timings"]["total"])
+            """The fastest of the runs, with the total of the first of them."""
+            runs = [run(args.ranks, out, *shape, *sets, vtu=vtu)[0] for _ in range(args.scale_repeat)]
+            fastest = min(runs, key=lambda s: s["timings"]["total"])
+            return dict(fastest, first_total=runs[0]["timings"]["total"])
 
         runs = {"SPH as run": best(vtu=True), "SPH bare": best("diagnostics.consistency=false"),
                 "FD as run": best('method="fd"', vtu=True), "FD bare": best('method="fd"')}
@@ -112,16 +114,18 @@ def scale(args, tmp):
                   f"{1e6 * cpu['user'] / unknowns:.2f} | {1e6 * cpu['system'] / unknowns:.2f} | "
                   f"{s['memory']['bytes_per_unknown']:.0f} | "
                   + " | ".join(f"{t[k]:.2f}" if k in t else "-" for k in SCALE_STAGES)
-                  + f" | {s['ksp']['iterations']} | {ratio} |", flush=True)
+                  + f" | {s['ksp']['iterations']} | {ratio} | {s['first_total']:.2f} |", flush=True)
             per_unknown[(dim, n, label)] = (t["total"] / unknowns, s["memory"]["bytes_per_unknown"],
-                                            cpu["user"] / unknowns, cpu["system"] / unknowns)
+                                            cpu["user"] / unknowns, cpu["system"] / unknowns,
+                                            s["first_total"] / unknowns)
     sizes_2d = sorted(args.scale_2d)
     if len(sizes_2d) > 1:
         small, large = sizes_2d[0], sizes_2d[-1]
         for label in ("SPH as run", "SPH bare"):
             big, base = per_unknown[(2, large, label)], per_unknown[(2, small, label)]
             _check(f"{label}: time per unknown at {large}^2 / at {small}^2", big[0] / base[0], 1.3,
-                   f"CPU per unknown: user {big[2] / base[2]:.2f}x, system {big[3] / base[3]:.2f}x")
+                   f"CPU per unknown: user {big[2] / base[2]:.2f}x, system {big[3] / base[3]:.2f}x; "
+                   f"first runs {big[4] / base[4]:.2f}x")
             _check(f"{label}: peak memory per unknown at {large}^2 [B]", big[1], 1024)
 
 
@@ -146,7 +150,11 @@ def main():
                     help="cells per axis of the 2D sizes of --scale")
     ap.add_argument("--scale-3d", type=int, nargs="*", default=[100, 160], metavar="N",
                     help="cells per axis of the 3D sizes of --scale")
+    ap.add_argument("--scale-repeat", type=int, default=3, metavar="K",
+                    help="runs of each size and form in --scale, back to back; the fastest is kept (default 3)")
     args = ap.parse_args()
+    if args.scale_repeat < 1:
+        ap.error("--scale-repeat: at least 1 run")
     tmp = tempfile.mkdtemp(prefix="sphpoisson-bench-")
     if args.scale:
         try:
