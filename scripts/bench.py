@@ -59,6 +59,13 @@ def run(ranks, out, *sets, extra=(), vtu=False):
     return summary, wall
 
 
+def best_of(k, ranks, out, *sets, vtu=False):
+    """The summary of the fastest of ``k`` runs made back to back (by total), with the total of
+    the first of them as ``first_total``."""
+    runs = [run(ranks, out, *sets, vtu=vtu)[0] for _ in range(k)]
+    return dict(min(runs, key=lambda s: s["timings"]["total"]), first_total=runs[0]["timings"]["total"])
+
+
 def first_touch_seconds_per_gib(gib=1.0):
     """Seconds per GiB to fill fresh memory, then to fill it again once freed: what the machine
     charges for memory a process touches for the first time (on this project's VM, memory idle
@@ -98,10 +105,7 @@ def scale(args, tmp):
         out = os.path.join(tmp, f"scale{dim}")
 
         def best(*sets, vtu=False):
-            """The fastest of the runs, with the total of the first of them."""
-            runs = [run(args.ranks, out, *shape, *sets, vtu=vtu)[0] for _ in range(args.scale_repeat)]
-            fastest = min(runs, key=lambda s: s["timings"]["total"])
-            return dict(fastest, first_total=runs[0]["timings"]["total"])
+            return best_of(args.scale_repeat, args.ranks, out, *shape, *sets, vtu=vtu)
 
         runs = {"SPH as run": best(vtu=True), "SPH bare": best("diagnostics.consistency=false"),
                 "FD as run": best('method="fd"', vtu=True), "FD bare": best('method="fd"')}
@@ -153,8 +157,9 @@ def main():
     ap.add_argument("--scale-repeat", type=int, default=3, metavar="K",
                     help="runs of each size and form in --scale, back to back; the fastest is kept (default 3)")
     args = ap.parse_args()
-    if args.scale_repeat < 1:
-        ap.error("--scale-repeat: at least 1 run")
+    for name in ("repeat", "scale_repeat"):
+        if getattr(args, name) < 1:
+            ap.error(f"--{name.replace('_', '-')}: at least 1 run")
     tmp = tempfile.mkdtemp(prefix="sphpoisson-bench-")
     if args.scale:
         try:
@@ -168,8 +173,7 @@ def main():
         bare = ("diagnostics.consistency=false",)      # "bare": diagnostics and VTU off
 
         def best(label, *sets, vtu=False):
-            return min((run(args.ranks, os.path.join(tmp, label), *common, *sets, vtu=vtu)[0]
-                        for _ in range(args.repeat)), key=lambda s: s["timings"]["total"])
+            return best_of(args.repeat, args.ranks, os.path.join(tmp, label), *common, *sets, vtu=vtu)
 
         # As a user runs it (the defaults: consistency diagnostics and VTU output on), then bare.
         sph_run, fd_run = best("sph_run", vtu=True), best("fd_run", 'method="fd"', vtu=True)
@@ -216,8 +220,7 @@ def main():
                     'problem.source="-3*pi^2*sin(pi*x)*sin(pi*y)*sin(pi*z)"')
             # Best of two (the 2D cases take the best of --repeat): a single 3D run pays whatever
             # first touches of memory the VM charges in that minute.
-            s3, f3 = (min((run(args.ranks, os.path.join(tmp, name), *cube, *extra, vtu=True)[0] for _ in range(2)),
-                          key=lambda s: s["timings"]["total"])
+            s3, f3 = (best_of(2, args.ranks, os.path.join(tmp, name), *cube, *extra, vtu=True)
                       for name, extra in (("sph3", ()), ("fd3", ('method="fd"',))))
             for label, s in ((f"SPH 3D", s3), ("FD 3D", f3)):
                 print(f"{label:10s} " + "  ".join(f"{k} {v:.3f}" for k, v in s["timings"].items()) +
@@ -228,9 +231,8 @@ def main():
             # The Fatehi-Manzari Laplacian on the most disordered perturbed set, same size,
             # and every other solvable form on the same set for comparison (one run each).
             disorder = ('particles.distribution="perturbed"', "particles.eta=0.4999")
-            fm = min((run(args.ranks, os.path.join(tmp, "fm"), *common, *bare, 'sph.laplacian="fatehi_manzari"',
-                          *disorder)[0]
-                      for _ in range(max(1, min(args.repeat, 2)))), key=lambda s: s["timings"]["total"])
+            fm = best_of(max(1, min(args.repeat, 2)), args.ranks, os.path.join(tmp, "fm"), *common, *bare,
+                         'sph.laplacian="fatehi_manzari"', *disorder)
             t = fm["timings"]
             its = fm["ksp"]["iterations"]
             r = t["total"] / fd["timings"]["total"]
