@@ -25,6 +25,10 @@ own (``sphpoisson/_fmloops.c``), its numpy passes staying their reference.
 * :func:`fm_moments`, :func:`fm_rows`, :func:`fm_weights` - the Fatehi-Manzari form
   (:mod:`sphpoisson.laplacians.fatehi_manzari`, whose numpy passes they are tested against): its
   moments summed into both rows of a pair, each row's small solves, then both rows' weights.
+* :func:`gmls_neighbours`, :func:`gmls_rows`, :func:`gmls_weights` - the GMLS form
+  (:mod:`sphpoisson.laplacians.gmls`, whose numpy passes they are tested against): each row's
+  neighbour list from the pairs, each row's least-squares system by Householder QR, then both
+  rows' weights (``sphpoisson/_gmlsloops.c``).
 
 The C loops take particle indices as int32 (offsets as int64): a rank holds fewer than 2**31
 particles.  Why not numba: it was tried first and measured on the 2-core machine; importing
@@ -35,7 +39,7 @@ the small default case.
 
 import numpy as np
 
-from . import _fmloops, _pairloops
+from . import _fmloops, _gmlsloops, _pairloops
 from .particles import bounding_box
 
 # Cells per held particle at most: a sparse or elongated set gets wider cells (any width above
@@ -358,4 +362,59 @@ def fm_weights(a, b, r, dw, x, vol, v0, coef, quad):
     t = np.empty(len(r))
     _fmloops.fm_weights(a, b, r, np.ascontiguousarray(dw, dtype=np.float64), x, x.shape[1],
                           np.ascontiguousarray(vol, dtype=np.float64), v0, coef, _monomial_table(quad, 2), s, t)
+    return s, t
+
+
+def gmls_neighbours(chunks, g_lo, g_hi):
+    """Every row's neighbours from the pairs ``(a, b)`` of ``chunks`` (items ``(start, a, b, r,
+    ...)``): ``(ptr, nbr, dist)``, the neighbours of row ``g_lo + k`` being
+    ``nbr[ptr[k]:ptr[k + 1]]`` (numbered indices, int32) at distances ``dist`` there, in the
+    order the pairs come."""
+    m = g_hi - g_lo
+    count = np.zeros(m, dtype=np.int64)
+    for item in chunks:
+        _gmlsloops.gmls_count(item[1], item[2], g_lo, g_hi, count)
+    ptr = np.zeros(m + 1, dtype=np.int64)
+    np.cumsum(count, out=ptr[1:])
+    nbr = np.empty(int(ptr[-1]), dtype=_INDEX)
+    dist = np.empty(int(ptr[-1]))
+    fill = ptr[:-1].copy()
+    for item in chunks:
+        _gmlsloops.gmls_fill(item[1], item[2], np.ascontiguousarray(item[3], dtype=np.float64), g_lo, g_hi, fill,
+                             nbr, dist)
+    return ptr, nbr, dist
+
+
+def gmls_rows(ptr, nbr, omega, x, g_lo, radius, exponents, target, limit, coef):
+    """The coefficients of the GMLS rows ``g_lo + k`` into ``coef`` (n_held x monomials, C order).
+
+    Row ``i``'s least-squares system has one point per neighbour ``j`` (``nbr[ptr[k]:ptr[k+1]]``,
+    weight ``omega`` there); its matrix
+    ``diag(sqrt(omega)) P``, ``P`` the monomials of ``exponents`` at ``(x_j - x_i) / radius``, is
+    factorised by Householder QR and ``coef[i] = R^-1 R^-T target / radius^2``.  Returns the
+    Frobenius condition of each row's matrix and the rows that fall back (rank-deficient, fewer
+    points than monomials, or a condition above ``limit``; their coefficients zero).
+    """
+    if not coef.flags.c_contiguous:
+        raise ValueError("gmls_rows: coef must be C-contiguous")
+    m = len(ptr) - 1
+    cond = np.empty(m)
+    bad = np.zeros(m, dtype=np.uint8)
+    x = np.ascontiguousarray(x, dtype=np.float64)
+    _gmlsloops.gmls_rows(ptr, nbr, np.ascontiguousarray(omega, dtype=np.float64), x, x.shape[1], g_lo,
+                         float(radius), np.ascontiguousarray(exponents, dtype=np.int32),
+                         np.ascontiguousarray(target, dtype=np.float64), float(limit), coef, cond, bad)
+    return cond, bad.view(bool)
+
+
+def gmls_weights(a, b, omega, x, radius, vol, v0, coef, exponents):
+    """``(V_a w_ab, V_b w_ba)`` of the GMLS form for the pairs ``(a, b)``:
+    ``w_ab = omega p((x_b - x_a) / radius) . coef[a]``, ``w_ba`` with ``-xi`` and ``coef[b]``
+    (``v0 > 0``: every volume is ``v0``)."""
+    x = np.ascontiguousarray(x, dtype=np.float64)
+    s = np.empty(len(a))
+    t = np.empty(len(a))
+    _gmlsloops.gmls_weights(a, b, np.ascontiguousarray(omega, dtype=np.float64), x, x.shape[1], float(radius),
+                            np.ascontiguousarray(vol, dtype=np.float64), float(v0), coef,
+                            np.ascontiguousarray(exponents, dtype=np.int32), s, t)
     return s, t

@@ -45,10 +45,14 @@ KEY_DOCS = {
                       "from problem.exact)",
     "particles.normal": "name of the scene file's array of outward normals at kind 2 particles",
     "sph.kernel": "smoothing kernel (sphpoisson info lists them with their support)",
-    "sph.h_over_dx": "smoothing length h in units of dx (a scene file: dx = mean of volume^(1/dim))",
+    "sph.h_over_dx": "smoothing length h in units of dx (a scene file: dx = mean of volume^(1/dim)); default 1.3, "
+                     "for gmls the h whose support holds twice the monomials of sph.order on average (2D, cubic "
+                     "spline: 1.27, 1.83, 2.40 for orders 2, 4, 6; 3D: 1.07, 1.50, 1.93)",
+    "sph.order": "order of the gmls Laplacian: exact for the Laplacian of every polynomial of degree order + 1 "
+                 "(only with sph.laplacian = \"gmls\")",
     "sph.h": "absolute smoothing length, instead of sph.h_over_dx (scene files only)",
     "sph.laplacian": "Laplacian form: mcg (Brookshaw), mea (Morris), second_derivative, or a corrected "
-                     "form (renormalized, fatehi_manzari, fpm, cspm, inverse_kernel)",
+                     "form (renormalized, fatehi_manzari, fpm, cspm, inverse_kernel, gmls)",
     "sph.regularization": "MEA's regularisation: r^2 + regularization * h^2 in the denominator",
     "sph.neighbour_search": 'how neighbour pairs are found: "kdtree" (scipy cKDTree), "cells" (a cell list as '
                             'SPH codes use) or "brute" (all pairs, small sets); the pairs are identical',

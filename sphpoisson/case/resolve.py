@@ -83,6 +83,8 @@ def _derived_default(key, case):
         return [[0.0, 1.0] for _ in range(dim)]
     if key == "particles.n":
         return [64] * dim
+    if key == "sph.h_over_dx":
+        return default_h_over_dx(case)
     if key == "output.dir":
         return os.path.join("out", case["name"])
     if key == "operators.apply":
@@ -127,14 +129,28 @@ def _scene_checks(case, flat):
         table, _, leaf = key.rpartition(".")
         if key in flat and case[table][leaf] != _default_value(key, case):
             _fail(key, "describes a built-in particle set; the particles come from particles.file")
-    if flat.get("sph.h") is not None and case["sph"]["h_over_dx"] != SCHEMA["sph.h_over_dx"][0]:
+    if flat.get("sph.h") is not None and case["sph"]["h_over_dx"] != default_h_over_dx(case):
         _fail("sph.h", "give sph.h (absolute) or sph.h_over_dx, not both")
     if case["method"] != "sph" or case["task"] != "solve":
         _fail("particles.file", "scene files are solved by method = \"sph\", task = \"solve\"")
 
 
+def default_h_over_dx(case):
+    """``sph.h_over_dx`` where the case leaves it out: 1.3, and for ``gmls`` the value of
+    :func:`sphpoisson.laplacians.gmls.default_h_over_dx` (its neighbour count rule)."""
+    sph = case["sph"]
+    if sph["laplacian"] != "gmls":
+        return 1.3
+    from .. import kernels
+    from ..laplacians import gmls
+    dim = case["domain"]["dim"]
+    return gmls.default_h_over_dx(dim, sph["order"], kernels.get(sph["kernel"], dim).support)
+
+
 def _cross_checks(case, flat):
     p = case["particles"]
+    if "sph.order" in flat and case["sph"]["laplacian"] != "gmls" and case["sph"]["order"] != SCHEMA["sph.order"][0]:
+        _fail("sph.order", f"is the order of sph.laplacian = \"gmls\" (the laplacian is {case['sph']['laplacian']!r})")
     _scene_checks(case, flat)
     if (case["task"] == "solve" and case["method"] == "sph" and not p["file"] and not case["problem"]["exact"]
             and any(c["value"] is None for c in case["boundary"]["conditions"].values())):

@@ -8,6 +8,8 @@
 * :mod:`~sphpoisson.laplacians.fatehi_manzari`: ``fatehi_manzari`` (exact for quadratics);
 * :mod:`~sphpoisson.laplacians.moment_systems`: ``fpm``, ``cspm``, ``inverse_kernel`` (a small
   moment system per row);
+* :mod:`~sphpoisson.laplacians.gmls`: ``gmls`` (exact for the Laplacian of every polynomial of
+  degree ``sph.order + 1``: order 2, 4 or 6 on any particle set);
 * :mod:`~sphpoisson.laplacians.rows`: what the row-dependent forms share (their MCG fallback).
 
 The forms stand on the assembly engine (:mod:`sphpoisson.assembly`: pairs, rows, chunks), which
@@ -15,7 +17,7 @@ knows none of them.  A new form is one module here that ends in :func:`register`
 name in the import line below.
 """
 
-from . import pairwise, renormalized, fatehi_manzari, moment_systems  # noqa: F401 (they register)
+from . import pairwise, renormalized, fatehi_manzari, moment_systems, gmls  # noqa: F401 (they register)
 from .pairwise import PairForm
 from .registry import REGISTRY, LaplacianSpec, get, is_symmetric, kind, names, register, row_form, weights
 

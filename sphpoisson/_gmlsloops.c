@@ -1,0 +1,347 @@
+/* The GMLS Laplacian's loops in C: each row's neighbour list from the pairs, each row's weighted
+ * least-squares system factorised by Householder QR, and both rows' weights of every pair.
+ * Wrapped by sphpoisson/compiled.py (gmls_count, gmls_fill, gmls_rows, gmls_weights);
+ * sphpoisson/laplacians/gmls.py holds the numpy passes they are tested against.  Indices of
+ * particles are int32, offsets int64.
+ */
+#include "_buffers.h"
+
+#define MAX_DEGREE 15
+
+/* The monomials xi^alpha of one offset (expo: n_mono x d exponents), from the powers of its
+ * components. */
+static inline void monomials(const double *xi, int d, const int32_t *expo, Py_ssize_t n_mono, int degree,
+                             double *out)
+{
+    double pw[3][MAX_DEGREE + 1];
+    for (int k = 0; k < d; k++) {
+        pw[k][0] = 1.0;
+        for (int e = 1; e <= degree; e++)
+            pw[k][e] = pw[k][e - 1] * xi[k];
+    }
+    for (Py_ssize_t c = 0; c < n_mono; c++) {
+        double v = pw[0][expo[c * d]];
+        for (int k = 1; k < d; k++)
+            v *= pw[k][expo[c * d + k]];
+        out[c] = v;
+    }
+}
+
+static int max_degree(const int32_t *expo, Py_ssize_t n_mono, int d)
+{
+    int degree = 0;
+    for (Py_ssize_t c = 0; c < n_mono; c++) {
+        int s = 0;
+        for (int k = 0; k < d; k++)
+            s += expo[c * d + k];
+        if (s > degree)
+            degree = s;
+    }
+    return degree;
+}
+
+/* gmls_count(a, b, g_lo, g_hi, count): count[row - g_lo] += 1 for every end of a pair that is
+ * a row. */
+static PyObject *gmls_count(PyObject *self, PyObject *args)
+{
+    PyObject *o[3];
+    Py_ssize_t g_lo, g_hi;
+    if (!PyArg_ParseTuple(args, "OOnnO", &o[0], &o[1], &g_lo, &g_hi, &o[2]))
+        return NULL;
+    Buf b[3];
+    const char *names[3] = {"a", "b", "count"};
+    const Py_ssize_t sizes[3] = {4, 4, 8};
+    if (get_buffers(o, b, 3, names, sizes, FROM_ARG(2, 3)) < 0)
+        return NULL;
+    const Py_ssize_t n = COUNT(b[0]);
+    if (COUNT(b[1]) != n || COUNT(b[2]) < g_hi - g_lo) {
+        release(b, 3);
+        PyErr_SetString(PyExc_ValueError, "gmls_count: array lengths disagree");
+        return NULL;
+    }
+    const int32_t *pa = DATA(b[0], int32_t), *pb = DATA(b[1], int32_t);
+    int64_t *count = DATA(b[2], int64_t);
+    for (Py_ssize_t p = 0; p < n; p++) {
+        if (pa[p] >= g_lo && pa[p] < g_hi)
+            count[pa[p] - g_lo]++;
+        if (pb[p] >= g_lo && pb[p] < g_hi)
+            count[pb[p] - g_lo]++;
+    }
+    release(b, 3);
+    Py_RETURN_NONE;
+}
+
+/* gmls_fill(a, b, r, g_lo, g_hi, fill, nbr, dist): every end of a pair that is a row gets the
+ * other end and the distance at slot fill[row - g_lo], which then moves on. */
+static PyObject *gmls_fill(PyObject *self, PyObject *args)
+{
+    PyObject *o[6];
+    Py_ssize_t g_lo, g_hi;
+    if (!PyArg_ParseTuple(args, "OOOnnOOO", &o[0], &o[1], &o[2], &g_lo, &g_hi, &o[3], &o[4], &o[5]))
+        return NULL;
+    Buf b[6];
+    const char *names[6] = {"a", "b", "r", "fill", "nbr", "dist"};
+    const Py_ssize_t sizes[6] = {4, 4, 8, 8, 4, 8};
+    if (get_buffers(o, b, 6, names, sizes, FROM_ARG(3, 6)) < 0)
+        return NULL;
+    const Py_ssize_t n = COUNT(b[0]), slots = COUNT(b[4]);
+    if (COUNT(b[1]) != n || COUNT(b[2]) != n || COUNT(b[3]) < g_hi - g_lo || COUNT(b[5]) < slots) {
+        release(b, 6);
+        PyErr_SetString(PyExc_ValueError, "gmls_fill: array lengths disagree");
+        return NULL;
+    }
+    const int32_t *pa = DATA(b[0], int32_t), *pb = DATA(b[1], int32_t);
+    const double *r = DATA(b[2], double);
+    int64_t *fill = DATA(b[3], int64_t);
+    int32_t *nbr = DATA(b[4], int32_t);
+    double *dist = DATA(b[5], double);
+    int overflow = 0;
+    for (Py_ssize_t p = 0; p < n && !overflow; p++) {
+        const int32_t ends[2][2] = {{pa[p], pb[p]}, {pb[p], pa[p]}};
+        for (int e = 0; e < 2; e++) {
+            const int32_t row = ends[e][0];
+            if (row < g_lo || row >= g_hi)
+                continue;
+            const int64_t slot = fill[row - g_lo]++;
+            if (slot >= slots) {
+                overflow = 1;
+                break;
+            }
+            nbr[slot] = ends[e][1];
+            dist[slot] = r[p];
+        }
+    }
+    release(b, 6);
+    if (overflow) {
+        PyErr_SetString(PyExc_ValueError, "gmls_fill: more pairs than counted");
+        return NULL;
+    }
+    Py_RETURN_NONE;
+}
+
+/* One row: A = diag(sqrt(omega)) P (n x M, column-major in `a`) factorised by Householder QR in
+ * place; then c = R^-1 R^-T t (the normal equations' solution without forming them) and the
+ * Frobenius condition ||R||_F ||R^-1||_F of A.  Returns 1 where A is rank-deficient. */
+static int solve_row(double *a, Py_ssize_t n, Py_ssize_t M, const double *t, double *c, double *cond,
+                     double *work)
+{
+    double frob2 = 0.0;
+    for (Py_ssize_t k = 0; k < n * M; k++)
+        frob2 += a[k] * a[k];
+    for (Py_ssize_t col = 0; col < M; col++) {
+        double *v = a + col * n;
+        double norm2 = 0.0;
+        for (Py_ssize_t r = col; r < n; r++)
+            norm2 += v[r] * v[r];
+        const double norm = sqrt(norm2);
+        if (!(norm > 1e-14 * sqrt(frob2)))
+            return 1;
+        const double alpha = v[col] > 0.0 ? -norm : norm;
+        v[col] -= alpha;
+        const double vtv = norm2 - 2.0 * alpha * (v[col] + alpha) + alpha * alpha;   /* |v|^2 */
+        for (Py_ssize_t other = col + 1; other < M; other++) {
+            double *w = a + other * n, dot = 0.0;
+            for (Py_ssize_t r = col; r < n; r++)
+                dot += v[r] * w[r];
+            const double f = 2.0 * dot / vtv;
+            for (Py_ssize_t r = col; r < n; r++)
+                w[r] -= f * v[r];
+        }
+        work[col] = alpha;                 /* R's diagonal; R[i][j] = a[j * n + i] above it */
+    }
+#define R_(i, j) ((i) == (j) ? work[i] : a[(j) * n + (i)])
+    /* R^T y = t, then R c = y. */
+    double *y = work + M;
+    for (Py_ssize_t i = 0; i < M; i++) {
+        double s = t[i];
+        for (Py_ssize_t k = 0; k < i; k++)
+            s -= R_(k, i) * y[k];
+        y[i] = s / work[i];
+    }
+    for (Py_ssize_t i = M - 1; i >= 0; i--) {
+        double s = y[i];
+        for (Py_ssize_t k = i + 1; k < M; k++)
+            s -= R_(i, k) * c[k];
+        c[i] = s / work[i];
+    }
+    /* ||R^-1||_F: the columns of R^-1, each by back substitution on a unit vector. */
+    double inv2 = 0.0;
+    double *x = y;
+    for (Py_ssize_t j = 0; j < M; j++) {
+        for (Py_ssize_t i = j; i >= 0; i--) {
+            double s = i == j ? 1.0 : 0.0;
+            for (Py_ssize_t k = i + 1; k <= j; k++)
+                s -= R_(i, k) * x[k];
+            x[i] = s / work[i];
+            inv2 += x[i] * x[i];
+        }
+    }
+#undef R_
+    *cond = sqrt(frob2 * inv2);
+    return !isfinite(*cond);
+}
+
+/* gmls_rows(ptr, nbr, omega, x, d, g_lo, radius, expo, target, limit, coef, cond, bad): the
+ * coefficients c_i (coef[(g_lo + k) * M ...], M = monomials) of rows k = 0 .. m - 1, whose
+ * neighbours are nbr[ptr[k]:ptr[k + 1]] with least-squares weights omega there: the row's weight
+ * of neighbour j is omega_j p((x_j - x_i) / radius) . c_i.  target: the Laplacian of each
+ * monomial at 0, divided by radius^2 on the way out.  cond[k]: the Frobenius condition of the
+ * row's system; bad[k] = 1 (and c_i zero) where it is rank-deficient, has fewer points than
+ * monomials or a condition above limit. */
+static PyObject *gmls_rows(PyObject *self, PyObject *args)
+{
+    PyObject *o[9];
+    Py_ssize_t d, g_lo;
+    double radius, limit;
+    if (!PyArg_ParseTuple(args, "OOOOnndOOdOOO", &o[0], &o[1], &o[2], &o[3], &d, &g_lo, &radius, &o[4], &o[5],
+                          &limit, &o[6], &o[7], &o[8]))
+        return NULL;
+    Buf b[9];
+    const char *names[9] = {"ptr", "nbr", "omega", "x", "expo", "target", "coef", "cond", "bad"};
+    const Py_ssize_t sizes[9] = {8, 4, 8, 8, 4, 8, 8, 8, 1};
+    if (get_buffers(o, b, 9, names, sizes, FROM_ARG(6, 9)) < 0)
+        return NULL;
+    const Py_ssize_t m = COUNT(b[0]) - 1, M = COUNT(b[5]);
+    const int64_t *ptr = DATA(b[0], int64_t);
+    const int32_t *expo = DATA(b[4], int32_t);
+    if (d < 1 || d > 3 || m < 0 || M < 1 || COUNT(b[4]) != M * d || COUNT(b[7]) < m || COUNT(b[8]) < m ||
+        COUNT(b[6]) < (g_lo + m) * M || (m > 0 && (COUNT(b[1]) < ptr[m] || COUNT(b[2]) < ptr[m]))) {
+        release(b, 9);
+        PyErr_SetString(PyExc_ValueError, "gmls_rows: array lengths disagree");
+        return NULL;
+    }
+    const int degree = max_degree(expo, M, (int)d);
+    if (degree > MAX_DEGREE) {
+        release(b, 9);
+        PyErr_SetString(PyExc_ValueError, "gmls_rows: degree too high");
+        return NULL;
+    }
+    Py_ssize_t widest = 0;
+    for (Py_ssize_t k = 0; k < m; k++)
+        if (ptr[k + 1] - ptr[k] > widest)
+            widest = ptr[k + 1] - ptr[k];
+    const int32_t *nbr = DATA(b[1], int32_t);
+    const double *omega = DATA(b[2], double), *x = DATA(b[3], double), *target = DATA(b[5], double);
+    double *coef = DATA(b[6], double), *cond = DATA(b[7], double);
+    uint8_t *bad = DATA(b[8], uint8_t);
+    double *a = malloc(sizeof(double) * (widest * M + 3 * M));
+    if (a == NULL) {
+        release(b, 9);
+        return PyErr_NoMemory();
+    }
+    double *work = a + widest * M, *p = work + 2 * M;
+    const double scale = 1.0 / (radius * radius);
+    Py_BEGIN_ALLOW_THREADS
+    for (Py_ssize_t k = 0; k < m; k++) {
+        const Py_ssize_t n = ptr[k + 1] - ptr[k];
+        const int64_t i = g_lo + k;
+        double *c = coef + i * M;
+        int fail = n < M;
+        if (!fail) {
+            for (Py_ssize_t e = 0; e < n; e++) {
+                const int64_t slot = ptr[k] + e, j = nbr[slot];
+                double xi[3];
+                for (int q = 0; q < d; q++)
+                    xi[q] = (x[j * d + q] - x[i * d + q]) / radius;
+                monomials(xi, (int)d, expo, M, degree, p);
+                const double s = sqrt(omega[slot]);
+                for (Py_ssize_t col = 0; col < M; col++)
+                    a[col * n + e] = s * p[col];
+            }
+            fail = solve_row(a, n, M, target, c, &cond[k], work);
+            fail = fail || !(cond[k] <= limit);
+        } else {
+            cond[k] = INFINITY;
+        }
+        if (fail)
+            for (Py_ssize_t col = 0; col < M; col++)
+                c[col] = 0.0;
+        else
+            for (Py_ssize_t col = 0; col < M; col++)
+                c[col] *= scale;
+        bad[k] = (uint8_t)fail;
+    }
+    Py_END_ALLOW_THREADS
+    free(a);
+    release(b, 9);
+    Py_RETURN_NONE;
+}
+
+/* gmls_weights(a, b, omega, x, d, radius, vol, v0, coef, expo, s, t): V_a w_ab and V_b w_ba of
+ * every pair, w_ab = omega p((x_b - x_a) / radius) . c_a and w_ba the same with -xi and c_b
+ * (coef: n_held x M, zero off the rows; v0 > 0: every volume is v0). */
+static PyObject *gmls_weights(PyObject *self, PyObject *args)
+{
+    PyObject *o[9];
+    Py_ssize_t d;
+    double radius, v0;
+    if (!PyArg_ParseTuple(args, "OOOOndOdOOOO", &o[0], &o[1], &o[2], &o[3], &d, &radius, &o[4], &v0, &o[5],
+                          &o[6], &o[7], &o[8]))
+        return NULL;
+    Buf b[9];
+    const char *names[9] = {"a", "b", "omega", "x", "vol", "coef", "expo", "s", "t"};
+    const Py_ssize_t sizes[9] = {4, 4, 8, 8, 8, 8, 4, 8, 8};
+    if (get_buffers(o, b, 9, names, sizes, FROM_ARG(7, 9)) < 0)
+        return NULL;
+    const Py_ssize_t n = COUNT(b[0]), M = d > 0 ? COUNT(b[6]) / d : 0;
+    if (d < 1 || d > 3 || COUNT(b[1]) != n || COUNT(b[2]) != n || COUNT(b[7]) < n || COUNT(b[8]) < n) {
+        release(b, 9);
+        PyErr_SetString(PyExc_ValueError, "gmls_weights: array lengths disagree");
+        return NULL;
+    }
+    const int32_t *pa = DATA(b[0], int32_t), *pb = DATA(b[1], int32_t), *expo = DATA(b[6], int32_t);
+    const double *omega = DATA(b[2], double), *x = DATA(b[3], double), *vol = DATA(b[4], double);
+    const double *coef = DATA(b[5], double);
+    double *s = DATA(b[7], double), *t = DATA(b[8], double);
+    const int degree = max_degree(expo, M, (int)d);
+    double *parity = malloc(sizeof(double) * 2 * (M + 1));
+    if (parity == NULL || degree > MAX_DEGREE) {
+        free(parity);
+        release(b, 9);
+        if (degree > MAX_DEGREE) {
+            PyErr_SetString(PyExc_ValueError, "gmls_weights: degree too high");
+            return NULL;
+        }
+        return PyErr_NoMemory();
+    }
+    double *p = parity + M + 1;
+    for (Py_ssize_t c = 0; c < M; c++) {
+        int deg = 0;
+        for (int q = 0; q < d; q++)
+            deg += expo[c * d + q];
+        parity[c] = deg % 2 ? -1.0 : 1.0;          /* p(-xi) = (-1)^|alpha| p(xi) */
+    }
+    Py_BEGIN_ALLOW_THREADS
+    for (Py_ssize_t k = 0; k < n; k++) {
+        const int64_t i = pa[k], j = pb[k];
+        double xi[3];
+        for (int q = 0; q < d; q++)
+            xi[q] = (x[j * d + q] - x[i * d + q]) / radius;
+        monomials(xi, (int)d, expo, M, degree, p);
+        const double *ca = coef + i * M, *cb = coef + j * M;
+        double sa = 0.0, sb = 0.0;
+        for (Py_ssize_t c = 0; c < M; c++) {
+            sa += ca[c] * p[c];
+            sb += cb[c] * parity[c] * p[c];
+        }
+        s[k] = (v0 > 0.0 ? v0 : vol[i]) * omega[k] * sa;
+        t[k] = (v0 > 0.0 ? v0 : vol[j]) * omega[k] * sb;
+    }
+    Py_END_ALLOW_THREADS
+    free(parity);
+    release(b, 9);
+    Py_RETURN_NONE;
+}
+
+static PyMethodDef methods[] = {
+    {"gmls_count", gmls_count, METH_VARARGS, "Neighbours of every row over one chunk of pairs."},
+    {"gmls_fill", gmls_fill, METH_VARARGS, "Each row's neighbours and distances from one chunk of pairs."},
+    {"gmls_rows", gmls_rows, METH_VARARGS, "GMLS row coefficients by Householder QR."},
+    {"gmls_weights", gmls_weights, METH_VARARGS, "GMLS weights of both rows of every pair."},
+    {NULL, NULL, 0, NULL}
+};
+
+static struct PyModuleDef module = {PyModuleDef_HEAD_INIT, "_gmlsloops",
+                                    "The GMLS passes (see sphpoisson/compiled.py).", -1, methods};
+
+PyMODINIT_FUNC PyInit__gmlsloops(void) { return PyModule_Create(&module); }
