@@ -7,7 +7,7 @@ extensions, which use Python.h alone (Debian's python3-dev) and no numpy headers
 
 from setuptools import Extension, setup
 
-_FLAGS = ["-O3", "-std=c99", "-Wall", "-Wno-unused-parameter"]
+_FLAGS = ["-O3", "-std=c99", "-Wall", "-Wno-unused-parameter", "-fopenmp-simd"]
 
 setup(ext_modules=[Extension(f"sphpoisson.{name}", [f"sphpoisson/{name}.c"], depends=["sphpoisson/_buffers.h"],
                              extra_compile_args=_FLAGS)

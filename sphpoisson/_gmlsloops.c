@@ -129,8 +129,9 @@ static int solve_row(double *a, Py_ssize_t n, Py_ssize_t M, const double *t, dou
     for (Py_ssize_t k = 0; k < n * M; k++)
         frob2 += a[k] * a[k];
     for (Py_ssize_t col = 0; col < M; col++) {
-        double *v = a + col * n;
+        double *restrict v = a + col * n;
         double norm2 = 0.0;
+#pragma omp simd reduction(+:norm2)
         for (Py_ssize_t r = col; r < n; r++)
             norm2 += v[r] * v[r];
         const double norm = sqrt(norm2);
@@ -138,12 +139,14 @@ static int solve_row(double *a, Py_ssize_t n, Py_ssize_t M, const double *t, dou
             return 1;
         const double alpha = v[col] > 0.0 ? -norm : norm;
         v[col] -= alpha;
-        const double vtv = norm2 - 2.0 * alpha * (v[col] + alpha) + alpha * alpha;   /* |v|^2 */
+        const double f0 = 2.0 / (norm2 - 2.0 * alpha * (v[col] + alpha) + alpha * alpha);   /* 2 / |v|^2 */
         for (Py_ssize_t other = col + 1; other < M; other++) {
-            double *w = a + other * n, dot = 0.0;
+            double *restrict w = a + other * n, dot = 0.0;
+#pragma omp simd reduction(+:dot)
             for (Py_ssize_t r = col; r < n; r++)
                 dot += v[r] * w[r];
-            const double f = 2.0 * dot / vtv;
+            const double f = f0 * dot;
+#pragma omp simd
             for (Py_ssize_t r = col; r < n; r++)
                 w[r] -= f * v[r];
         }

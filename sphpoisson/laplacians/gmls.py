@@ -47,6 +47,7 @@ import numpy as np
 
 from .. import compiled
 from ..neighbours import DEFAULT_CHUNK
+from ..solver.options import BOOMERAMG_GMLS_DEFAULTS
 from .pairwise import mcg
 from .registry import register
 from .rows import mcg_fallback, mcg_where, pairs_of_rows
@@ -260,10 +261,9 @@ class GmlsForm:
         ptr = np.zeros(len(rows) + 1, dtype=np.int64)
         np.cumsum(np.bincount(row, minlength=len(rows)), out=ptr[1:])
         xi = (held.x[nbr] - held.x[rows][row]) / self.rho
-        omega = self.omega(dist)
-        w0 = 0.0 if __import__("os").environ.get("GMLS_DIFF") else float(self.omega(np.zeros(1))[0])
-        coef, _, bad = row_coefficients(ptr, xi, omega, w0, self.expo)
-        w = omega * np.einsum("pm,pm->p", monomial_values(xi, self.expo), coef[row]) / (self.rho * self.rho)
+        weight = self.omega(dist)
+        coef, _, bad = row_coefficients(ptr, xi, weight, self.expo)
+        w = weight * np.einsum("pm,pm->p", monomial_values(xi, self.expo), coef[row]) / (self.rho * self.rho)
         w = mcg_where(bad[row], w, self.kernel, self.h, self.sph, dist, held.volume[nbr])
         out = np.bincount(row, weights=w * (field[nbr] - field[rows][row]), minlength=len(rows))
         return out, bad
@@ -272,4 +272,4 @@ class GmlsForm:
 register("gmls", mcg, False,
          "generalized moving least squares, exact for the Laplacian of every polynomial of degree sph.order + 1 "
          "(order 2, 4 or 6 on any particle set; non-symmetric: GMRES)",
-         kind="corrected", assembler=GmlsForm)
+         kind="corrected", assembler=GmlsForm, amg=BOOMERAMG_GMLS_DEFAULTS, pc_drop=0.0)

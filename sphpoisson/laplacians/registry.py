@@ -36,6 +36,11 @@ class LaplacianSpec:
         ``prepare(num, pairs, chunk)`` and ``weights(num, a, b, r, dW=None)``
         (:func:`sphpoisson.assembly.assemble_rows`); None for a pair form, which
         :class:`~sphpoisson.laplacians.pairwise.PairForm` assembles from ``weights``.
+    amg : tuple, optional
+        The BoomerAMG defaults of the form's solves (a table of :mod:`sphpoisson.solver.options`);
+        None: the pipeline's rule by kind, symmetry and set.
+    pc_drop : float, optional
+        The ``solver.pc_drop`` that ``"auto"`` means for the form; None: the pipeline's rule.
     """
 
     name: str
@@ -44,6 +49,8 @@ class LaplacianSpec:
     doc: str
     kind: str = "pair"
     assembler: Optional[type] = None
+    amg: Optional[tuple] = None
+    pc_drop: Optional[float] = None
 
     def __post_init__(self):
         if self.kind not in KINDS:
@@ -55,11 +62,11 @@ class LaplacianSpec:
 REGISTRY = {}
 
 
-def register(name, weights, symmetric, doc, kind="pair", assembler=None):
+def register(name, weights, symmetric, doc, kind="pair", assembler=None, amg=None, pc_drop=None):
     """Add the form ``name`` and return its :class:`LaplacianSpec` (see there for the fields)."""
     if name in REGISTRY:
         raise ValueError(f"Laplacian form {name!r} is registered twice")
-    spec = REGISTRY[name] = LaplacianSpec(name, weights, symmetric, doc, kind, assembler)
+    spec = REGISTRY[name] = LaplacianSpec(name, weights, symmetric, doc, kind, assembler, amg, pc_drop)
     return spec
 
 

@@ -139,8 +139,8 @@ AUTO_PC_DROP = 0.02
 
 
 def pc_drop(case, symmetric, dim):
-    """The ``solver.pc_drop`` of a solve: the case's number, or for ``"auto"`` :data:`AUTO_PC_DROP`
-    where the preconditioner is BoomerAMG and either the matrix is not symmetric and its
+    """The ``solver.pc_drop`` of a solve: the case's number, or for ``"auto"`` the form's own
+    where its spec gives one (``gmls``: 0), else :data:`AUTO_PC_DROP` where the preconditioner is BoomerAMG and either the matrix is not symmetric and its
     Laplacian a corrected one, or the matrix is symmetric and the set 3D; 0 otherwise.  Every
     rank decides alike.  A symmetric matrix is filtered with a symmetric test (see
     :func:`~sphpoisson.solver.drop_small_entries`), so that CG's preconditioner stays symmetric."""
@@ -149,6 +149,9 @@ def pc_drop(case, symmetric, dim):
     if given == "auto":
         if solver.effective_pc_type(case["solver"]) != "hypre":
             return 0.0
+        spec = laplacians.get(case["sph"]["laplacian"])
+        if spec.pc_drop is not None:
+            return spec.pc_drop
         corrected = laplacians.kind(case["sph"]["laplacian"]) == "corrected"
         return AUTO_PC_DROP if (corrected and not symmetric) or (symmetric and dim == 3) else 0.0
     return float(given)
@@ -157,7 +160,8 @@ def pc_drop(case, symmetric, dim):
 def amg_table(case, symmetric, dim):
     """The BoomerAMG defaults of an SPH solve (tables of :mod:`sphpoisson.solver.options`).
 
-    The PMIS table for the corrected forms and for CG on a 2D disordered set, the 3D table for
+    The form's own table where its spec names one (``gmls``), the PMIS table for the other
+    corrected forms and for CG on a 2D disordered set, the 3D table for
     CG in 3D, the lattice table for CG on a 2D lattice (None: the default of a symmetric
     matrix), hypre's own for the other GMRES solves (None).
     """
@@ -165,6 +169,9 @@ def amg_table(case, symmetric, dim):
     p = case["particles"]
     disordered = (bool(p["file"]) or p["distribution"] == "chaotic"
                   or (p["distribution"] == "perturbed" and p["eta"] > 0))
+    spec = laplacians.get(case["sph"]["laplacian"])
+    if spec.amg is not None:
+        return spec.amg
     if laplacians.kind(case["sph"]["laplacian"]) == "corrected":
         return solver.BOOMERAMG_PMIS_DEFAULTS
     if symmetric and dim == 3:

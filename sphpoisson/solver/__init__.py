@@ -24,13 +24,14 @@ from .library import hypre_version, log_view, petsc_configuration, versions
 from .matrix import (column_scales, constant_nullspace, create_hypre_matrix, create_matrix, create_upper_matrix,
                      drop_small_entries, effective_pc_type, filtered_from_upper, hypre_matrix_wanted, row_diagonal,
                      split_rows, upper_triangle, vector)
-from .options import BOOMERAMG_3D_DEFAULTS, BOOMERAMG_DEFAULTS, BOOMERAMG_PMIS_DEFAULTS, options_used
+from .options import (BOOMERAMG_3D_DEFAULTS, BOOMERAMG_DEFAULTS, BOOMERAMG_GMLS_DEFAULTS, BOOMERAMG_PMIS_DEFAULTS,
+                      options_used)
 from .problem import LinearProblem
 # Internals that the tests of the matrices and of the options database check directly.
 from .matrix import _norm_bound, _rows_sorted  # noqa: F401
 from .options import _OURS, _clear_ours, _push_case_options, _push_defaults  # noqa: F401
 
-__all__ = ["BOOMERAMG_3D_DEFAULTS", "BOOMERAMG_DEFAULTS", "BOOMERAMG_PMIS_DEFAULTS", "BoxGrid", "LinearProblem",
+__all__ = ["BOOMERAMG_3D_DEFAULTS", "BOOMERAMG_DEFAULTS", "BOOMERAMG_GMLS_DEFAULTS", "BOOMERAMG_PMIS_DEFAULTS", "BoxGrid", "LinearProblem",
            "check_options", "column_scales", "constant_nullspace", "create_hypre_matrix", "create_matrix",
            "create_upper_matrix", "drop_small_entries", "effective_pc_type", "filtered_from_upper",
            "hypre_matrix_wanted",

@@ -70,6 +70,18 @@ BOOMERAMG_3D_DEFAULTS = (
     {"pc_hypre_boomeramg_interp_type": "ext+i", "pc_hypre_boomeramg_P_max": "4"},
     {"pc_hypre_boomeramg_agg_nl": "1", "pc_hypre_boomeramg_agg_num_paths": "2"},
 )
+# For the GMRES solves of the GMLS Laplacian (42 entries per row in 2D at order 4, about half
+# of the off-diagonal ones positive): the PMIS table without aggressive coarsening and without
+# a filtered copy (solver.pc_drop 0).  Measured at 256^2, 2 ranks, rtol 1e-12 (KSP setup +
+# solve, GMRES iterations; eta = 0.3 / 0.4999): the PMIS table with the 0.02 drop 0.23 s (35) /
+# 0.32 s (40), this table 0.29 s (16) / 0.35 s (21), hypre's defaults 0.76 s (16) / 0.79 s (21).
+# Half the iterations for the same time; the iteration count is what grows with the set.
+BOOMERAMG_GMLS_DEFAULTS = (
+    BOOMERAMG_DEFAULTS[0],
+    BOOMERAMG_DEFAULTS[1],
+    {"pc_hypre_boomeramg_coarsen_type": "PMIS"},
+    {"pc_hypre_boomeramg_interp_type": "ext+i", "pc_hypre_boomeramg_P_max": "4"},
+)
 _OURS = set()      # options database keys set by a case or by our defaults (not the command line)
 
 
