@@ -119,11 +119,32 @@ static PyObject *gmls_fill(PyObject *self, PyObject *args)
     Py_RETURN_NONE;
 }
 
+/* (R^T R)^-1 rhs into out, R the upper triangle left by householder_qr (diagonal in diag). */
+static void normal_solve(const double *a, Py_ssize_t n, Py_ssize_t M, const double *diag, const double *rhs,
+                         double *y, double *out)
+{
+#define R_(i, j) ((i) == (j) ? diag[i] : a[(j) * n + (i)])
+    for (Py_ssize_t i = 0; i < M; i++) {
+        double s = rhs[i];
+        for (Py_ssize_t k = 0; k < i; k++)
+            s -= R_(k, i) * y[k];
+        y[i] = s / diag[i];
+    }
+    for (Py_ssize_t i = M - 1; i >= 0; i--) {
+        double s = y[i];
+        for (Py_ssize_t k = i + 1; k < M; k++)
+            s -= R_(i, k) * out[k];
+        out[i] = s / diag[i];
+    }
+#undef R_
+}
+
 /* One row: A = diag(sqrt(omega)) P (n x M, column-major in `a`) factorised by Householder QR in
- * place; then c = R^-1 R^-T t (the normal equations' solution without forming them) and the
- * Frobenius condition ||R||_F ||R^-1||_F of A.  Returns 1 where A is rank-deficient. */
+ * place; then c = R^-1 R^-T t (the normal equations' solution without forming them), with
+ * g != NULL also e = R^-1 R^-T g (into e), and the Frobenius condition ||R||_F ||R^-1||_F of A.
+ * Returns 1 where A is rank-deficient. */
 static int solve_row(double *a, Py_ssize_t n, Py_ssize_t M, const double *t, double *c, double *cond,
-                     double *work)
+                     double *work, const double *g, double *e)
 {
     double frob2 = 0.0;
     for (Py_ssize_t k = 0; k < n * M; k++)
@@ -152,22 +173,12 @@ static int solve_row(double *a, Py_ssize_t n, Py_ssize_t M, const double *t, dou
         }
         work[col] = alpha;                 /* R's diagonal; R[i][j] = a[j * n + i] above it */
     }
-#define R_(i, j) ((i) == (j) ? work[i] : a[(j) * n + (i)])
-    /* R^T y = t, then R c = y. */
     double *y = work + M;
-    for (Py_ssize_t i = 0; i < M; i++) {
-        double s = t[i];
-        for (Py_ssize_t k = 0; k < i; k++)
-            s -= R_(k, i) * y[k];
-        y[i] = s / work[i];
-    }
-    for (Py_ssize_t i = M - 1; i >= 0; i--) {
-        double s = y[i];
-        for (Py_ssize_t k = i + 1; k < M; k++)
-            s -= R_(i, k) * c[k];
-        c[i] = s / work[i];
-    }
+    normal_solve(a, n, M, work, t, y, c);
+    if (g != NULL)
+        normal_solve(a, n, M, work, g, y, e);
     /* ||R^-1||_F: the columns of R^-1, each by back substitution on a unit vector. */
+#define R_(i, j) ((i) == (j) ? work[i] : a[(j) * n + (i)])
     double inv2 = 0.0;
     double *x = y;
     for (Py_ssize_t j = 0; j < M; j++) {
@@ -184,38 +195,102 @@ static int solve_row(double *a, Py_ssize_t n, Py_ssize_t M, const double *t, dou
     return !isfinite(*cond);
 }
 
-/* gmls_rows(ptr, nbr, omega, x, d, g_lo, radius, expo, target, limit, coef, cond, bad): the
- * coefficients c_i (coef[(g_lo + k) * M ...], M = monomials) of rows k = 0 .. m - 1, whose
- * neighbours are nbr[ptr[k]:ptr[k + 1]] with least-squares weights omega there: the row's weight
- * of neighbour j is omega_j p((x_j - x_i) / radius) . c_i.  target: the Laplacian of each
- * monomial at 0, divided by radius^2 on the way out.  cond[k]: the Frobenius condition of the
- * row's system; bad[k] = 1 (and c_i zero) where it is rank-deficient, has fewer points than
- * monomials or a condition above limit. */
+/* The derivative along `normal` of every monomial at xi (expo: M x d). */
+static void normal_derivatives(const double *xi, const double *normal, int d, const int32_t *expo, Py_ssize_t M,
+                               int degree, double *out)
+{
+    double pw[3][MAX_DEGREE + 1];
+    for (int k = 0; k < d; k++) {
+        pw[k][0] = 1.0;
+        for (int e = 1; e <= degree; e++)
+            pw[k][e] = pw[k][e - 1] * xi[k];
+    }
+    for (Py_ssize_t c = 0; c < M; c++) {
+        double sum = 0.0;
+        for (int a = 0; a < d; a++) {
+            const int ea = expo[c * d + a];
+            if (ea == 0 || normal[a] == 0.0)
+                continue;
+            double v = ea * pw[a][ea - 1] * normal[a];
+            for (int k = 0; k < d; k++)
+                if (k != a)
+                    v *= pw[k][expo[c * d + k]];
+            sum += v;
+        }
+        out[c] = sum;
+    }
+}
+
+/* The k-th smallest of v[0 .. n-1] (0-based; v is reordered). */
+static double kth_smallest(double *v, Py_ssize_t n, Py_ssize_t k)
+{
+    Py_ssize_t lo = 0, hi = n - 1;
+    while (lo < hi) {
+        const double pivot = v[(lo + hi) / 2];
+        Py_ssize_t i = lo, j = hi;
+        while (i <= j) {
+            while (v[i] < pivot)
+                i++;
+            while (v[j] > pivot)
+                j--;
+            if (i <= j) {
+                const double t = v[i];
+                v[i] = v[j];
+                v[j] = t;
+                i++;
+                j--;
+            }
+        }
+        if (k <= j)
+            hi = j;
+        else if (k >= i)
+            lo = i;
+        else
+            break;
+    }
+    return v[k];
+}
+
+/* gmls_rows(ptr, nbr, dist, x, d, g_lo, nearest, reach, shape, expo, target, limit, foot, normal,
+ * coef, radius, cond, bad, flux_weight): the fit of rows k = 0 .. m - 1, whose neighbours are nbr[ptr[k]:ptr[k + 1]] at
+ * distances dist there.  The row's radius rho_i (radius[g_lo + k]) is the distance of its
+ * nearest-th neighbour, at most reach; its points are the neighbours within rho_i, weighted
+ * omega = exp(-(shape r / rho_i)^2), and its weight of neighbour j is
+ * omega_j p((x_j - x_i) / rho_i) . c_i with c_i in coef[(g_lo + k) * M ...] (M = monomials).
+ * target: the Laplacian of each monomial at 0, divided by rho_i^2 on the way out.  cond[k]:
+ * the Frobenius condition of the row's system; bad[k] = 1 (and c_i zero) where it is
+ * rank-deficient, has fewer points than monomials or a condition above limit.  A row whose
+ * foot (m x d: the offset of its nearest Neumann wall point, NaN for none) lies within rho_i also
+ * honours the flux there, n . grad p(foot) = q (normal: m x d): its coefficients become
+ * c - (c . g / g . e) e with g the normal derivatives of the monomials at the foot and
+ * e = (A^T A)^-1 g, and flux_weight[k] = (c . g / g . e) / rho_i, the weight of q in its row. */
 static PyObject *gmls_rows(PyObject *self, PyObject *args)
 {
-    PyObject *o[9];
-    Py_ssize_t d, g_lo;
-    double radius, limit;
-    if (!PyArg_ParseTuple(args, "OOOOnndOOdOOO", &o[0], &o[1], &o[2], &o[3], &d, &g_lo, &radius, &o[4], &o[5],
-                          &limit, &o[6], &o[7], &o[8]))
+    PyObject *o[13];
+    Py_ssize_t d, g_lo, nearest;
+    double reach, shape, limit;
+    if (!PyArg_ParseTuple(args, "OOOOnnnddOOdOOOOOOO", &o[0], &o[1], &o[2], &o[3], &d, &g_lo, &nearest, &reach,
+                          &shape, &o[4], &o[5], &limit, &o[6], &o[7], &o[8], &o[9], &o[10], &o[11], &o[12]))
         return NULL;
-    Buf b[9];
-    const char *names[9] = {"ptr", "nbr", "omega", "x", "expo", "target", "coef", "cond", "bad"};
-    const Py_ssize_t sizes[9] = {8, 4, 8, 8, 4, 8, 8, 8, 1};
-    if (get_buffers(o, b, 9, names, sizes, FROM_ARG(6, 9)) < 0)
+    Buf b[13];
+    const char *names[13] = {"ptr", "nbr", "dist", "x", "expo", "target", "foot", "normal", "coef", "radius",
+                             "cond", "bad", "flux_weight"};
+    const Py_ssize_t sizes[13] = {8, 4, 8, 8, 4, 8, 8, 8, 8, 8, 8, 1, 8};
+    if (get_buffers(o, b, 13, names, sizes, FROM_ARG(8, 13)) < 0)
         return NULL;
     const Py_ssize_t m = COUNT(b[0]) - 1, M = COUNT(b[5]);
     const int64_t *ptr = DATA(b[0], int64_t);
     const int32_t *expo = DATA(b[4], int32_t);
-    if (d < 1 || d > 3 || m < 0 || M < 1 || COUNT(b[4]) != M * d || COUNT(b[7]) < m || COUNT(b[8]) < m ||
-        COUNT(b[6]) < (g_lo + m) * M || (m > 0 && (COUNT(b[1]) < ptr[m] || COUNT(b[2]) < ptr[m]))) {
-        release(b, 9);
+    if (d < 1 || d > 3 || m < 0 || M < 1 || nearest < 1 || COUNT(b[4]) != M * d || COUNT(b[10]) < m ||
+        COUNT(b[11]) < m || COUNT(b[8]) < (g_lo + m) * M || COUNT(b[9]) < g_lo + m || COUNT(b[6]) < m * d ||
+        COUNT(b[7]) < m * d || COUNT(b[12]) < m || (m > 0 && (COUNT(b[1]) < ptr[m] || COUNT(b[2]) < ptr[m]))) {
+        release(b, 13);
         PyErr_SetString(PyExc_ValueError, "gmls_rows: array lengths disagree");
         return NULL;
     }
     const int degree = max_degree(expo, M, (int)d);
     if (degree > MAX_DEGREE) {
-        release(b, 9);
+        release(b, 13);
         PyErr_SetString(PyExc_ValueError, "gmls_rows: degree too high");
         return NULL;
     }
@@ -224,115 +299,155 @@ static PyObject *gmls_rows(PyObject *self, PyObject *args)
         if (ptr[k + 1] - ptr[k] > widest)
             widest = ptr[k + 1] - ptr[k];
     const int32_t *nbr = DATA(b[1], int32_t);
-    const double *omega = DATA(b[2], double), *x = DATA(b[3], double), *target = DATA(b[5], double);
-    double *coef = DATA(b[6], double), *cond = DATA(b[7], double);
-    uint8_t *bad = DATA(b[8], uint8_t);
-    double *a = malloc(sizeof(double) * (widest * M + 3 * M));
+    const double *dist = DATA(b[2], double), *x = DATA(b[3], double), *target = DATA(b[5], double);
+    const double *foot = DATA(b[6], double), *normal = DATA(b[7], double);
+    double *coef = DATA(b[8], double), *radius = DATA(b[9], double), *cond = DATA(b[10], double);
+    uint8_t *bad = DATA(b[11], uint8_t);
+    double *flux_weight = DATA(b[12], double);
+    double *a = malloc(sizeof(double) * (widest * M + 5 * M + widest + 1));
     if (a == NULL) {
-        release(b, 9);
+        release(b, 13);
         return PyErr_NoMemory();
     }
-    double *work = a + widest * M, *p = work + 2 * M;
-    const double scale = 1.0 / (radius * radius);
+    double *work = a + widest * M, *p = work + 2 * M, *g = p + M, *e = g + M, *sel = e + M;
     Py_BEGIN_ALLOW_THREADS
     for (Py_ssize_t k = 0; k < m; k++) {
-        const Py_ssize_t n = ptr[k + 1] - ptr[k];
+        const Py_ssize_t count = ptr[k + 1] - ptr[k];
         const int64_t i = g_lo + k;
         double *c = coef + i * M;
+        double rho = reach;
+        if (count >= nearest) {
+            memcpy(sel, dist + ptr[k], sizeof(double) * count);
+            const double r_k = kth_smallest(sel, count, nearest - 1);
+            if (r_k < rho)
+                rho = r_k;
+        }
+        radius[i] = rho;
+        Py_ssize_t n = 0;
+        for (Py_ssize_t e = 0; e < count; e++) {
+            const int64_t slot = ptr[k] + e, j = nbr[slot];
+            if (!(dist[slot] <= rho))
+                continue;
+            double xi[3];
+            for (int q = 0; q < d; q++)
+                xi[q] = (x[j * d + q] - x[i * d + q]) / rho;
+            monomials(xi, (int)d, expo, M, degree, p);
+            const double t = shape * dist[slot] / rho, s = exp(-0.5 * t * t);     /* sqrt(omega) */
+            for (Py_ssize_t col = 0; col < M; col++)
+                a[col * widest + n] = s * p[col];
+            n++;
+        }
+        /* Compact the columns to a leading dimension of n. */
+        if (n < widest)
+            for (Py_ssize_t col = 1; col < M; col++)
+                memmove(a + col * n, a + col * widest, sizeof(double) * n);
+        /* The flux constraint where the row's foot lies within its fit. */
+        const double *fk = foot + k * d;
+        double fr2 = 0.0, fxi[3];
+        for (int q = 0; q < d; q++) {
+            fxi[q] = fk[q] / rho;
+            fr2 += fxi[q] * fxi[q];
+        }
+        const int constrained = fr2 <= 1.0;           /* false for NaN: no Neumann wall near */
+        if (constrained)
+            normal_derivatives(fxi, normal + k * d, (int)d, expo, M, degree, g);
         int fail = n < M;
+        flux_weight[k] = 0.0;
         if (!fail) {
-            for (Py_ssize_t e = 0; e < n; e++) {
-                const int64_t slot = ptr[k] + e, j = nbr[slot];
-                double xi[3];
-                for (int q = 0; q < d; q++)
-                    xi[q] = (x[j * d + q] - x[i * d + q]) / radius;
-                monomials(xi, (int)d, expo, M, degree, p);
-                const double s = sqrt(omega[slot]);
-                for (Py_ssize_t col = 0; col < M; col++)
-                    a[col * n + e] = s * p[col];
-            }
-            fail = solve_row(a, n, M, target, c, &cond[k], work);
+            fail = solve_row(a, n, M, target, c, &cond[k], work, constrained ? g : NULL, e);
             fail = fail || !(cond[k] <= limit);
+            if (!fail && constrained) {
+                double cg = 0.0, ge = 0.0;
+                for (Py_ssize_t col = 0; col < M; col++) {
+                    cg += c[col] * g[col];
+                    ge += g[col] * e[col];
+                }
+                const double f = cg / ge;
+                fail = !isfinite(f);
+                for (Py_ssize_t col = 0; col < M; col++)
+                    c[col] -= f * e[col];
+                flux_weight[k] = fail ? 0.0 : f / rho;
+            }
         } else {
             cond[k] = INFINITY;
         }
+        const double scale = 1.0 / (rho * rho);
+        for (Py_ssize_t col = 0; col < M; col++)
+            c[col] = fail ? 0.0 : c[col] * scale;
         if (fail)
-            for (Py_ssize_t col = 0; col < M; col++)
-                c[col] = 0.0;
-        else
-            for (Py_ssize_t col = 0; col < M; col++)
-                c[col] *= scale;
+            flux_weight[k] = 0.0;
         bad[k] = (uint8_t)fail;
     }
     Py_END_ALLOW_THREADS
     free(a);
-    release(b, 9);
+    release(b, 13);
     Py_RETURN_NONE;
 }
 
-/* gmls_weights(a, b, omega, x, d, radius, vol, v0, coef, expo, s, t): V_a w_ab and V_b w_ba of
- * every pair, w_ab = omega p((x_b - x_a) / radius) . c_a and w_ba the same with -xi and c_b
- * (coef: n_held x M, zero off the rows; v0 > 0: every volume is v0). */
+/* gmls_weights(a, b, r, x, d, radius, shape, vol, v0, coef, expo, s, t): V_a w_ab and V_b w_ba of
+ * every pair, w_ab = omega(r / rho_a) p((x_b - x_a) / rho_a) . c_a (zero beyond rho_a) and w_ba the
+ * same from b's side (radius: rho per particle, zero off the rows; coef: n_held x M, zero off the
+ * rows; v0 > 0: every volume is v0). */
 static PyObject *gmls_weights(PyObject *self, PyObject *args)
 {
-    PyObject *o[9];
+    PyObject *o[10];
     Py_ssize_t d;
-    double radius, v0;
-    if (!PyArg_ParseTuple(args, "OOOOndOdOOOO", &o[0], &o[1], &o[2], &o[3], &d, &radius, &o[4], &v0, &o[5],
-                          &o[6], &o[7], &o[8]))
+    double shape, v0;
+    if (!PyArg_ParseTuple(args, "OOOOnOdOdOOOO", &o[0], &o[1], &o[2], &o[3], &d, &o[4], &shape, &o[5], &v0,
+                          &o[6], &o[7], &o[8], &o[9]))
         return NULL;
-    Buf b[9];
-    const char *names[9] = {"a", "b", "omega", "x", "vol", "coef", "expo", "s", "t"};
-    const Py_ssize_t sizes[9] = {4, 4, 8, 8, 8, 8, 4, 8, 8};
-    if (get_buffers(o, b, 9, names, sizes, FROM_ARG(7, 9)) < 0)
+    Buf b[10];
+    const char *names[10] = {"a", "b", "r", "x", "radius", "vol", "coef", "expo", "s", "t"};
+    const Py_ssize_t sizes[10] = {4, 4, 8, 8, 8, 8, 8, 4, 8, 8};
+    if (get_buffers(o, b, 10, names, sizes, FROM_ARG(8, 10)) < 0)
         return NULL;
-    const Py_ssize_t n = COUNT(b[0]), M = d > 0 ? COUNT(b[6]) / d : 0;
-    if (d < 1 || d > 3 || COUNT(b[1]) != n || COUNT(b[2]) != n || COUNT(b[7]) < n || COUNT(b[8]) < n) {
-        release(b, 9);
+    const Py_ssize_t n = COUNT(b[0]), M = d > 0 ? COUNT(b[7]) / d : 0;
+    if (d < 1 || d > 3 || COUNT(b[1]) != n || COUNT(b[2]) != n || COUNT(b[8]) < n || COUNT(b[9]) < n) {
+        release(b, 10);
         PyErr_SetString(PyExc_ValueError, "gmls_weights: array lengths disagree");
         return NULL;
     }
-    const int32_t *pa = DATA(b[0], int32_t), *pb = DATA(b[1], int32_t), *expo = DATA(b[6], int32_t);
-    const double *omega = DATA(b[2], double), *x = DATA(b[3], double), *vol = DATA(b[4], double);
-    const double *coef = DATA(b[5], double);
-    double *s = DATA(b[7], double), *t = DATA(b[8], double);
+    const int32_t *pa = DATA(b[0], int32_t), *pb = DATA(b[1], int32_t), *expo = DATA(b[7], int32_t);
+    const double *r = DATA(b[2], double), *x = DATA(b[3], double), *radius = DATA(b[4], double);
+    const double *vol = DATA(b[5], double), *coef = DATA(b[6], double);
+    double *s = DATA(b[8], double), *t = DATA(b[9], double);
     const int degree = max_degree(expo, M, (int)d);
-    double *parity = malloc(sizeof(double) * 2 * (M + 1));
-    if (parity == NULL || degree > MAX_DEGREE) {
-        free(parity);
-        release(b, 9);
+    double *p = malloc(sizeof(double) * (M + 1));
+    if (p == NULL || degree > MAX_DEGREE) {
+        free(p);
+        release(b, 10);
         if (degree > MAX_DEGREE) {
             PyErr_SetString(PyExc_ValueError, "gmls_weights: degree too high");
             return NULL;
         }
         return PyErr_NoMemory();
     }
-    double *p = parity + M + 1;
-    for (Py_ssize_t c = 0; c < M; c++) {
-        int deg = 0;
-        for (int q = 0; q < d; q++)
-            deg += expo[c * d + q];
-        parity[c] = deg % 2 ? -1.0 : 1.0;          /* p(-xi) = (-1)^|alpha| p(xi) */
-    }
     Py_BEGIN_ALLOW_THREADS
     for (Py_ssize_t k = 0; k < n; k++) {
-        const int64_t i = pa[k], j = pb[k];
-        double xi[3];
-        for (int q = 0; q < d; q++)
-            xi[q] = (x[j * d + q] - x[i * d + q]) / radius;
-        monomials(xi, (int)d, expo, M, degree, p);
-        const double *ca = coef + i * M, *cb = coef + j * M;
-        double sa = 0.0, sb = 0.0;
-        for (Py_ssize_t c = 0; c < M; c++) {
-            sa += ca[c] * p[c];
-            sb += cb[c] * parity[c] * p[c];
+        const int64_t ends[2] = {pa[k], pb[k]};
+        double *out[2] = {s + k, t + k};
+        for (int e = 0; e < 2; e++) {
+            const int64_t i = ends[e], j = ends[1 - e];
+            const double rho = radius[i];
+            if (!(r[k] <= rho)) {
+                *out[e] = 0.0;
+                continue;
+            }
+            double xi[3];
+            for (int q = 0; q < d; q++)
+                xi[q] = (x[j * d + q] - x[i * d + q]) / rho;
+            monomials(xi, (int)d, expo, M, degree, p);
+            const double *ci = coef + i * M;
+            double sum = 0.0;
+            for (Py_ssize_t c = 0; c < M; c++)
+                sum += ci[c] * p[c];
+            const double q = shape * r[k] / rho;
+            *out[e] = (v0 > 0.0 ? v0 : vol[i]) * exp(-q * q) * sum;
         }
-        s[k] = (v0 > 0.0 ? v0 : vol[i]) * omega[k] * sa;
-        t[k] = (v0 > 0.0 ? v0 : vol[j]) * omega[k] * sb;
     }
     Py_END_ALLOW_THREADS
-    free(parity);
-    release(b, 9);
+    free(p);
+    release(b, 10);
     Py_RETURN_NONE;
 }
 

@@ -385,36 +385,47 @@ def gmls_neighbours(chunks, g_lo, g_hi):
     return ptr, nbr, dist
 
 
-def gmls_rows(ptr, nbr, omega, x, g_lo, radius, exponents, target, limit, coef):
-    """The coefficients of the GMLS rows ``g_lo + k`` into ``coef`` (n_held x monomials, C order).
+def gmls_rows(ptr, nbr, dist, x, g_lo, nearest, reach, shape, exponents, target, limit, coef, radius, foot=None,
+              normal=None):
+    """The fits of the GMLS rows ``g_lo + k`` (:mod:`sphpoisson.laplacians.gmls`).
 
-    Row ``i``'s least-squares system has one point per neighbour ``j`` (``nbr[ptr[k]:ptr[k+1]]``,
-    weight ``omega`` there); its matrix
-    ``diag(sqrt(omega)) P``, ``P`` the monomials of ``exponents`` at ``(x_j - x_i) / radius``, is
-    factorised by Householder QR and ``coef[i] = R^-1 R^-T target / radius^2``.  Returns the
-    Frobenius condition of each row's matrix and the rows that fall back (rank-deficient, fewer
-    points than monomials, or a condition above ``limit``; their coefficients zero).
+    Row ``i``'s neighbours are ``nbr[ptr[k]:ptr[k+1]]`` at distances ``dist`` there; its radius
+    ``rho_i`` (into ``radius[i]``) is the distance of its ``nearest``-th neighbour, at most
+    ``reach``; its points are the neighbours within ``rho_i``, weighted
+    ``exp(-(shape r / rho_i)^2)``, and its matrix ``diag(sqrt(omega)) P``, ``P`` the monomials of
+    ``exponents`` at ``(x_j - x_i) / rho_i``, is factorised by Householder QR:
+    ``coef[i] = R^-1 R^-T target / rho_i^2`` (``coef``: n_held x monomials, C order).  Returns the
+    Frobenius condition of each row's matrix, the rows that fall back (rank-deficient, fewer
+    points than monomials, or a condition above ``limit``; their coefficients zero) and each row's
+    weight of the flux: a row whose ``foot`` (the offset of its nearest Neumann wall point, NaN
+    for none; ``normal`` the wall's there) lies within ``rho_i`` fits under the constraint
+    ``n . grad p(foot) = q`` and its Laplacian gains ``flux_weight q``.
     """
     if not coef.flags.c_contiguous:
         raise ValueError("gmls_rows: coef must be C-contiguous")
     m = len(ptr) - 1
+    d = x.shape[1]
     cond = np.empty(m)
     bad = np.zeros(m, dtype=np.uint8)
+    flux_weight = np.zeros(m)
     x = np.ascontiguousarray(x, dtype=np.float64)
-    _gmlsloops.gmls_rows(ptr, nbr, np.ascontiguousarray(omega, dtype=np.float64), x, x.shape[1], g_lo,
-                         float(radius), np.ascontiguousarray(exponents, dtype=np.int32),
-                         np.ascontiguousarray(target, dtype=np.float64), float(limit), coef, cond, bad)
-    return cond, bad.view(bool)
+    foot = np.full((m, d), np.nan) if foot is None else np.ascontiguousarray(foot, dtype=np.float64)
+    normal = np.zeros((m, d)) if normal is None else np.ascontiguousarray(normal, dtype=np.float64)
+    _gmlsloops.gmls_rows(ptr, nbr, np.ascontiguousarray(dist, dtype=np.float64), x, d, g_lo, int(nearest),
+                         float(reach), float(shape), np.ascontiguousarray(exponents, dtype=np.int32),
+                         np.ascontiguousarray(target, dtype=np.float64), float(limit), foot, normal, coef, radius,
+                         cond, bad, flux_weight)
+    return cond, bad.view(bool), flux_weight
 
 
-def gmls_weights(a, b, omega, x, radius, vol, v0, coef, exponents):
+def gmls_weights(a, b, r, x, radius, shape, vol, v0, coef, exponents):
     """``(V_a w_ab, V_b w_ba)`` of the GMLS form for the pairs ``(a, b)``:
-    ``w_ab = omega p((x_b - x_a) / radius) . coef[a]``, ``w_ba`` with ``-xi`` and ``coef[b]``
-    (``v0 > 0``: every volume is ``v0``)."""
+    ``w_ab = exp(-(shape r / rho_a)^2) p((x_b - x_a) / rho_a) . coef[a]`` (0 beyond ``rho_a =
+    radius[a]``), ``w_ba`` from ``b``'s side (``v0 > 0``: every volume is ``v0``)."""
     x = np.ascontiguousarray(x, dtype=np.float64)
     s = np.empty(len(a))
     t = np.empty(len(a))
-    _gmlsloops.gmls_weights(a, b, np.ascontiguousarray(omega, dtype=np.float64), x, x.shape[1], float(radius),
+    _gmlsloops.gmls_weights(a, b, np.ascontiguousarray(r, dtype=np.float64), x, x.shape[1], radius, float(shape),
                             np.ascontiguousarray(vol, dtype=np.float64), float(v0), coef,
                             np.ascontiguousarray(exponents, dtype=np.int32), s, t)
     return s, t

@@ -61,8 +61,10 @@ KEY_DOCS = {
                   'sph.neighbour_search); kernels and forms are the same numpy functions in both',
     "fd.order": 'order of the finite-difference reference (method = "fd"): 2 (5/7-point), 4 (compact '
                 "Mehrstellen), 6 (compact sixth order with its right-hand-side correction)",
-    "boundary.neumann": 'closure of Neumann walls: "mls" (quadratic moving least squares links) or "compact6" '
-                        "(the reference study's sixth-order compact closure, lattice-aligned box walls)",
+    "boundary.neumann": 'closure of Neumann walls: "mls" (quadratic moving least squares links), "compact6" '
+                        "(the reference study's sixth-order compact closure, lattice-aligned box walls) or "
+                        '"gmls" (a fit of degree sph.order + 1 that honours the flux); default "gmls" with '
+                        'sph.laplacian = "gmls", "mls" otherwise',
     "boundary.method": 'boundary particles: "none", "ghost1" (a wall layer), "ghost2" (mirror images), "ghost12" '
                        '(both, as the reference study), "dummy" (layers of fixed particles outside the walls) '
                        'or "given" (those of the scene file, particles.file)',

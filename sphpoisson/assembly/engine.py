@@ -87,8 +87,7 @@ def assemble_rows(held, unknown, boundary_value, rows, row0, n_global, kernel, h
     search = [0.0]
     chunks = form.prepare(num, row_pairs(num, kernel.support * h, chunk, search), chunk)
 
-    divisor = getattr(form, "source_divisor", None)     # (s_i L u)_i = f_i assembled as (L u)_i = f_i / s_i
-    rhs = -held.volume[rows] * (source if divisor is None else source / divisor)
+    rhs = _source_rhs(held, rows, source, form)
     boundary_diag = np.zeros(m)            # sum of V_i w_ij over the boundary partners j of row i
     neighbours = np.zeros(m, dtype=np.int32)
     out = CsrOutput(m, col_type)
@@ -245,8 +244,7 @@ def _assemble_compiled(num, held, rows, kernel, h, source, chunk, form, moments,
         pairs = row_pairs(num, cells.radius, chunk, search, source=cells.chunks(chunk))
         chunks = form.prepare(num, pairs, chunk)
     # After prepare: a form may divide the source by what it summed there.
-    divisor = getattr(form, "source_divisor", None)     # (s_i L u)_i = f_i assembled as (L u)_i = f_i / s_i
-    rhs = -held.volume[rows] * (source if divisor is None else source / divisor)
+    rhs = _source_rhs(held, rows, source, form)
     # A kept chunk may carry the dW/dr of its pairs that the form's first pass evaluated; each
     # is let go once scattered.
     for item in (_consumed(chunks) if isinstance(chunks, list) else chunks):
@@ -266,6 +264,16 @@ def _assemble_compiled(num, held, rows, kernel, h, source, chunk, form, moments,
         return Rows(indptr, indices, data, rhs, n_partners, form.symmetric, search[0], upper=upper)
     return Rows(indptr, indices, data, rhs, n_partners, form.symmetric, search[0], sums.sums(), sums.seconds,
                 upper=upper)
+
+
+def _source_rhs(held, rows, source, form):
+    """``-V_i f_i``, with what the form's :meth:`prepare` asked of the source: a divisor
+    (``(s_i L u)_i = f_i`` assembled as ``(L u)_i = f_i / s_i``) or a shift (``(L u)_i + t_i =
+    f_i``: a known term of the row, such as a flux).  After ``prepare``."""
+    divisor = getattr(form, "source_divisor", None)
+    shift = getattr(form, "source_shift", None)
+    f = source if divisor is None else source / divisor
+    return -held.volume[rows] * (f if shift is None else f - shift)
 
 
 def _consumed(items):

@@ -227,6 +227,85 @@ def _extrapolated(cond, domain, x, part, kind, layer_x, layer_unknown, dx):
     return Links.padded(link, scale, offset)
 
 
+def _frame(normal):
+    """Orthonormal frames (n, d, d) whose first column is ``normal``: the Householder reflection
+    that maps the first axis onto it."""
+    n, d = normal.shape
+    v = normal.copy()
+    v[:, 0] -= 1.0
+    vv = np.einsum("na,na->n", v, v)
+    frame = np.broadcast_to(np.eye(d), (n, d, d)).copy()
+    far = vv > 1e-24                                  # the normal is not the first axis itself
+    frame[far] -= 2.0 * v[far, :, None] * v[far, None, :] / vv[far, None, None]
+    return frame
+
+
+def gmls_neumann_links(xs, us, targets, foot, normal, q, order, known=None):
+    """Neumann links at ``order``: ``u(target)`` from a polynomial fit that honours the flux.
+
+    Around each wall point ``foot`` (outward ``normal``, flux ``q = du/dn``) the polynomial ``p``
+    of degree ``order + 1`` in ``eta = F^T (x - foot) / rho`` (``F`` a frame whose first axis is
+    the normal) whose linear coefficient along the normal is fixed by the flux, ``rho q``, and
+    whose other coefficients fit the data nearest the foot by weighted least squares: the
+    unknowns ``us`` at the points ``xs`` and the known values ``known = (x, value)`` (Dirichlet
+    particles near a corner), twice as many points as free coefficients, ``rho`` the distance of
+    the last, weights :func:`sphpoisson.laplacians.gmls.omega` (an SVD, no normal equations).
+    Nearest points rather than a fixed radius: next to a corner a fixed ball holds a quarter of
+    its points and the fit would extrapolate far.  The link is ``p(target)``: affine in the
+    unknowns, the known values and ``q``, exact for every polynomial of that degree, so the
+    boundary particles carry values of the interior rows' order.  Targets whose fit is
+    rank-deficient return False in ``found`` and keep their other links.  Not collective.
+
+    Returns ``(found, links)`` for the targets found.
+    """
+    from scipy.spatial import cKDTree
+    from ..laplacians import gmls
+    n, d = targets.shape
+    expo = gmls.exponents(d, gmls.degree(order))
+    along = int(np.flatnonzero((expo[:, 0] == 1) & (expo.sum(axis=1) == 1))[0])   # eta_0: fixed by q
+    free = np.delete(np.arange(len(expo)), along)
+    kx, kv = known if known is not None else (np.zeros((0, d)), np.zeros(0))
+    px = np.concatenate([xs, kx])
+    # Data k: an unknown (link us[k]) or a known value (link -1, value kv).
+    plink = np.concatenate([np.asarray(us, dtype=np.int64), np.full(len(kx), -1, np.int64)])
+    pval = np.concatenate([np.zeros(len(xs)), kv])
+    k = int(min(len(px), 2 * len(free)))
+    frames = _frame(normal)
+    found = np.zeros(n, dtype=bool)
+    link = np.full((n, k), -1, dtype=np.int64)
+    scale = np.zeros((n, k))
+    offset = np.zeros(n)
+    if k < len(free):
+        return found, Links.padded(link[:0], scale[:0], offset[:0])
+    tree = cKDTree(px)
+    block = max(1, (1 << 22) // max(k * len(expo), 1))       # bounds the (block, k, monomials) arrays
+    for s in range(0, n, block):
+        t = slice(s, s + block)
+        dist, idx = tree.query(foot[t], k=k)
+        dist, idx = dist.reshape(-1, k), idx.reshape(-1, k)
+        rho = dist[:, -1] * (1.0 + 1e-9)
+        sw = np.sqrt(gmls.omega(dist / rho[:, None]))
+        eta = np.einsum("nka,nab->nkb", px[idx] - foot[t, None, :], frames[t]) / rho[:, None, None]
+        P = gmls.monomial_values(eta.reshape(-1, d), expo).reshape(len(idx), k, len(expo))
+        at = gmls.monomial_values(np.einsum("na,nab->nb", targets[t] - foot[t], frames[t]) / rho[:, None], expo)
+        A = P[:, :, free] * sw[:, :, None]
+        u, sv, vt = np.linalg.svd(A, full_matrices=False)
+        with np.errstate(divide="ignore", invalid="ignore"):
+            ok = sv[:, -1] > sv[:, 0] / gmls.CONDITION_LIMIT
+            # c_j = sqrt(omega_j) (U S^-1 V^T b)_j, b the free monomials at the target.
+            y = np.einsum("nmf,nf->nm", vt, at[:, free]) / sv
+        c = sw * np.einsum("nkm,nm->nk", u, np.where(ok[:, None], y, 0.0))
+        rows = np.arange(s, min(s + block, n))[ok]
+        found[rows] = True
+        link[rows] = plink[idx[ok]]
+        scale[rows] = np.where(plink[idx[ok]] >= 0, c[ok], 0.0)
+        # p(target) = rho q eta_0(target) + b . a, with a fitted to (data - rho q eta_0).
+        rq = rho[ok] * q[t][ok]
+        offset[rows] = rq * (at[ok, along] - np.einsum("nk,nk->n", c[ok], P[ok, :, along])) + \
+            np.einsum("nk,nk->n", c[ok], pval[idx[ok]])
+    return found, Links.padded(link[found], scale[found], offset[found])
+
+
 def boundary_links(case, cond, domain, held, unknown, layer, dx):
     """Links of every held particle.  Not collective (deterministic from the gathered layer)."""
     links = Links.interior(unknown)
@@ -248,6 +327,17 @@ def boundary_links(case, cond, domain, held, unknown, layer, dx):
         if case["boundary"].get("neumann") == "compact6":
             found, c6 = compact6_links(cond, domain, xn, part[neumann], layer["x"], layer["unknown"], dx)
             links = links.replaced(n_idx[found], c6)
+        elif case["boundary"].get("neumann") == "gmls":
+            foot, normal, _ = domain.closest(xn)
+            inner = layer["unknown"] >= 0
+            # The layer's Dirichlet particles are data of known value (a corner's fit needs them).
+            outer = np.flatnonzero(~inner & (layer["kind"] != INTERIOR))
+            _, _, outer_part = domain.closest(layer["x"][outer])
+            outer = outer[~cond.neumann[outer_part]]
+            known = (layer["x"][outer], cond.dirichlet(outer_part[~cond.neumann[outer_part]], layer["x"][outer]))
+            found, fit = gmls_neumann_links(layer["x"][inner], layer["unknown"][inner], xn, foot, normal,
+                                            cond.flux(part[neumann], foot, normal), case["sph"]["order"], known)
+            links = links.replaced(n_idx[found], fit)
     return links
 
 

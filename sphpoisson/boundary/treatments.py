@@ -57,7 +57,7 @@ class NoTreatment(Treatment):
 register(NoTreatment())
 
 
-def _wall_particles(case, domain, lattice, start, stop):
+def _wall_particles(case, domain, lattice, start, stop, with_part=False):
     x, normal, part, weight = domain.wall_points(lattice.dx)
     # Zero-weight points (box corners and edges, already covered by the faces) carry no volume.
     keep = ~np.isin(part, [k for k, p in enumerate(domain.parts) if p[0] in case["boundary"]["periodic"]])
@@ -65,8 +65,9 @@ def _wall_particles(case, domain, lattice, start, stop):
     ids = np.flatnonzero(keep)
     ids = ids[(ids >= start) & (ids < stop)]
     # Half of a wall particle's cell lies outside: volume = (boundary measure) * dx / 2.
-    return Particles(x[ids], weight[ids] * 0.5 * lattice.spacing, np.full(len(ids), WALL, np.int8),
-                     2 * lattice.count + ids)
+    walls = Particles(x[ids], weight[ids] * 0.5 * lattice.spacing, np.full(len(ids), WALL, np.int8),
+                      2 * lattice.count + ids)
+    return (walls, part[ids]) if with_part else walls
 
 
 class Ghost1(Treatment):
@@ -164,13 +165,44 @@ def _box_dummies(lattice, nlayers, start, stop):
     return Particles(x, np.full(n, lattice.volume), np.full(n, DUMMY, np.int8), lattice.count + e)
 
 
+def _gmls_neumann_walls(case, domain, lattice, dummies, total, start, stop):
+    """The boundary particles of a ``gmls`` Neumann closure: the dummies of the Dirichlet walls,
+    and on the Neumann walls the wall particles of ``ghost1`` instead of dummies.
+
+    A Neumann boundary particle's value is a fit of the interior that honours the flux
+    (:func:`~sphpoisson.boundary.links.gmls_neumann_links`), and the rows next to a Neumann wall
+    fit under the flux themselves (:meth:`sphpoisson.laplacians.gmls.GmlsForm.constrain`).  On
+    the wall the fit interpolates; beyond it, it extrapolates, and its coefficients grow fast with
+    the depth (order 4: sum |c| 3 at half a spacing, 90 at 1.5, 1500 at 3.5): deep dummies made
+    the matrix unstable (eigenvalues of the wrong sign), and one layer half a spacing out left
+    rows with negative diagonals; with wall particles and constrained rows GMRES + BoomerAMG
+    takes 15-18 iterations from 32^2 to 256^2 at eta = 0.3 (measured on a mixed box).  This
+    rank's wall particles are its share ``[start, stop)`` of the dummies' id range (``total``),
+    scaled to the wall points'.
+    """
+    conds = case["boundary"]["conditions"]
+    neumann = np.array([conds.get(p, {}).get("type") == "neumann" for p in domain.parts] + [False])
+    if not neumann.any():
+        return dummies
+    if len(dummies):
+        _, _, part = domain.closest(dummies.x)
+        dummies = dummies.take(np.flatnonzero(~neumann[part]))
+    n_wall = len(domain.wall_points(lattice.dx)[0])
+    walls, part = _wall_particles(case, domain, lattice, start * n_wall // max(total, 1),
+                                  stop * n_wall // max(total, 1), with_part=True)
+    return Particles.concat([dummies, walls.take(np.flatnonzero(neumann[part]))], lattice.dim)
+
+
 class Dummy(Treatment):
     """``dummy``: fixed lattice layers outside the walls covering the support (kind ``DUMMY``).
 
     Dirichlet: the condition's value at the dummy's own position (exact data); Neumann: the value
     at the dummy's mirror point plus ``2 delta q`` (``delta`` its distance beyond the wall), the
     mirror value a quadratic moving-least-squares interpolant of the interior particles nearby,
-    so a link to several unknowns (``_extrapolated`` in :mod:`sphpoisson.boundary.links`).
+    so a link to several unknowns (``_extrapolated`` in :mod:`sphpoisson.boundary.links`).  With
+    ``boundary.neumann = "gmls"`` the Neumann walls get the wall particles of ``ghost1`` instead
+    of dummies (:func:`_gmls_neumann_walls`), each carrying the fit of
+    :func:`~sphpoisson.boundary.links.gmls_neumann_links`.
     """
 
     name = "dummy"
@@ -186,10 +218,15 @@ class Dummy(Treatment):
         if not any(layers):
             return Particles.concat([], lattice.dim)
         if domain.shape == "box":
-            return _box_dummies(lattice, layers, start, stop)
-        idx, x = domain.dummy_sites(lattice.lo, lattice.dx, lattice.n, support_radius, start, stop, nlayers=layers)
-        n = len(idx)
-        return Particles(x, np.full(n, lattice.volume), np.full(n, DUMMY, np.int8), lattice.count + idx)
+            dummies = _box_dummies(lattice, layers, start, stop)
+        else:
+            idx, x = domain.dummy_sites(lattice.lo, lattice.dx, lattice.n, support_radius, start, stop, nlayers=layers)
+            n = len(idx)
+            dummies = Particles(x, np.full(n, lattice.volume), np.full(n, DUMMY, np.int8), lattice.count + idx)
+        if case["boundary"]["neumann"] == "gmls":
+            dummies = _gmls_neumann_walls(case, domain, lattice, dummies, self.count(case, domain, lattice, layers),
+                                          start, stop)
+        return dummies
 
     def is_symmetric(self, cond, domain):
         return not has_neumann(cond)

@@ -45,7 +45,7 @@ SCHEMA = {
     "boundary.layers": (0, _integer(0, 64)),
     "boundary.periodic": ([], _periodic),
     "boundary.conditions": ({}, _conditions),
-    "boundary.neumann": ("mls", _string({"mls", "compact6"})),
+    "boundary.neumann": (None, _string({"mls", "compact6", "gmls"})),
     "problem.exact": (None, _expression_or_field),
     "problem.source": (None, _expression_or_field),
     "solver.rtol": (1e-8, _number(0.0, 1.0, lo_open=True, hi_open=True)),

@@ -85,6 +85,8 @@ def _derived_default(key, case):
         return [64] * dim
     if key == "sph.h_over_dx":
         return default_h_over_dx(case)
+    if key == "boundary.neumann":
+        return "gmls" if case["sph"]["laplacian"] == "gmls" else "mls"
     if key == "output.dir":
         return os.path.join("out", case["name"])
     if key == "operators.apply":

@@ -55,7 +55,7 @@ from .rows import mcg_fallback, mcg_where, pairs_of_rows
 ORDERS = (2, 4, 6)
 DEFAULT_ORDER = 4
 #: The Gaussian weight's shape: ``omega = exp(-(SHAPE |xi|)^2)`` inside the support.
-SHAPE = 3.0
+SHAPE = float(__import__("os").environ.get("GMLS_SHAPE", "3.0"))
 #: Frobenius condition of a row's scaled system above which the row falls back to MCG: the
 #: weights' relative error grows like the condition times the unit round-off.
 CONDITION_LIMIT = 1e10
@@ -92,20 +92,28 @@ def row_exponents(d, order):
 
 
 def neighbour_target(d, order):
-    """The mean number of lattice cells (row included) the support should hold:
-    twice :func:`monomial_count`."""
+    """The mean number of lattice cells (row included) a row's fit should hold: twice
+    :func:`monomial_count`."""
     return 2 * monomial_count(d, order)
 
 
-def omega(q):
-    """The least-squares weight at ``q = r / rho``: ``exp(-(SHAPE q)^2)``, zero beyond 1."""
-    q = np.asarray(q, dtype=np.float64)
-    return np.where(q <= 1.0, np.exp(-(SHAPE * q) ** 2), 0.0)
+def nearest_count(d, order):
+    """The neighbours within a row's fit radius: :func:`neighbour_target` less the row."""
+    return neighbour_target(d, order) - 1
+
+
+#: The search radius over the interior fit radius, ``2^(1/d)``: a half ball of the search radius
+#: holds as many cells as a whole ball of the fit radius, so a row next to a wall can widen its
+#: fit until it has its neighbours.
+def reach_factor(d):
+    """``2^(1/d)``: the search radius over the interior rows' fit radius."""
+    return 2.0 ** (1.0 / d)
 
 
 def default_h_over_dx(d, order, support):
-    """``sph.h_over_dx`` whose support (``support h``) holds :func:`neighbour_target` lattice
-    cells on average, rounded up to 0.01: 2D order 4 with the cubic spline (support 2h) 1.83."""
+    """``sph.h_over_dx`` whose support (``support h``, the search radius) is
+    :func:`reach_factor` times the radius of a ball of :func:`neighbour_target` lattice cells,
+    rounded up to 0.01: 2D order 4 with the cubic spline (support 2h) 2.59."""
     n = neighbour_target(d, order)
     if d == 1:
         radius = n / 2.0
@@ -113,7 +121,13 @@ def default_h_over_dx(d, order, support):
         radius = math.sqrt(n / math.pi)
     else:
         radius = (3.0 * n / (4.0 * math.pi)) ** (1.0 / 3.0)
-    return math.ceil(100.0 * radius / support - 1e-9) / 100.0
+    return math.ceil(100.0 * reach_factor(d) * radius / support - 1e-9) / 100.0
+
+
+def omega(q):
+    """The least-squares weight at ``q = r / rho``: ``exp(-(SHAPE q)^2)``, zero beyond 1."""
+    q = np.asarray(q, dtype=np.float64)
+    return np.where(q <= 1.0, np.exp(-(SHAPE * q) ** 2), 0.0)
 
 
 def monomial_values(xi, expo):
@@ -124,36 +138,90 @@ def monomial_values(xi, expo):
     return out
 
 
-def row_coefficients(ptr, xi, weight, expo, limit=CONDITION_LIMIT):
-    """The numpy reference of :func:`sphpoisson.compiled.gmls_rows` (without the ``1 / rho^2``).
+def fit_radius(ptr, dist, nearest, reach):
+    """Each row's fit radius: the distance of its ``nearest``-th neighbour (``dist[ptr[k]:
+    ptr[k + 1]]``), at most ``reach`` (and ``reach`` for a row with fewer neighbours)."""
+    m = len(ptr) - 1
+    counts = np.diff(ptr)
+    radius = np.full(m, float(reach))
+    enough = np.flatnonzero(counts >= nearest)
+    if len(enough):
+        row = np.repeat(np.arange(m), counts)
+        order = np.lexsort((dist, row))                  # by row, then by distance
+        radius[enough] = np.minimum(dist[order][ptr[enough] + nearest - 1], reach)
+    return radius
 
-    Row ``k``'s points are the offsets ``xi[ptr[k]:ptr[k + 1]]`` with weights ``weight`` there.
-    With the SVD ``U S V^T`` of ``A = Omega^1/2 Q``, ``c = V S^-2 V^T t`` and the condition is
-    ``||S||_2 ||S^-1||_2`` (Frobenius).  Rows are grouped by their number of points and solved
-    in batches.  Returns ``(coef (m, M), cond (m,), bad (m,))``.
+
+def normal_derivatives(xi, normal, expo):
+    """``n . grad q(xi)`` of every monomial for points ``xi`` and directions ``normal`` (n, d): (n, M)."""
+    out = np.zeros((len(xi), len(expo)))
+    for a in range(expo.shape[1]):
+        lowered = expo.copy()
+        lowered[:, a] = np.maximum(lowered[:, a] - 1, 0)
+        out += normal[:, a:a + 1] * expo[:, a] * monomial_values(xi, lowered)
+    return out
+
+
+def row_fits(ptr, offsets, dist, radius, expo, limit=CONDITION_LIMIT, foot=None, normal=None):
+    """The numpy reference of :func:`sphpoisson.compiled.gmls_rows`.
+
+    Row ``k``'s points are its neighbours within ``radius[k]`` (offsets ``x_j - x_i`` and
+    distances at ``ptr[k]:ptr[k + 1]``), scaled by it and weighted :func:`omega`.  With the SVD
+    ``U S V^T`` of ``A = Omega^1/2 Q``, ``c = V S^-2 V^T t / rho^2`` and the condition is
+    ``||S||_2 ||S^-1||_2`` (Frobenius).  A row whose ``foot`` (offset of its nearest Neumann wall
+    point, NaN for none) lies within its radius fits under the flux constraint (``normal`` there;
+    see :func:`sphpoisson.compiled.gmls_rows`).  Rows are grouped by their number of points and
+    solved in batches.  Returns ``(coef (m, M), cond (m,), bad (m,), flux_weight (m,))``.
     """
     m, n_mono = len(ptr) - 1, len(expo)
     target = laplacian_at_origin(expo)
+    row = np.repeat(np.arange(m), np.diff(ptr))
+    inside = dist <= radius[row]
+    row, offsets, dist = row[inside], offsets[inside], dist[inside]
+    counts = np.bincount(row, minlength=m)
+    start = np.zeros(m + 1, dtype=np.int64)
+    np.cumsum(counts, out=start[1:])
+    xi = offsets / radius[row][:, None]
+    weight = omega(dist / radius[row])
     coef = np.zeros((m, n_mono))
     cond = np.full(m, np.inf)
-    counts = np.diff(ptr)
+    flux_weight = np.zeros(m)
+    fxi = np.full((m, offsets.shape[1]), np.nan) if foot is None else foot / radius[:, None]
+    with np.errstate(invalid="ignore"):
+        constrained = np.sum(fxi ** 2, axis=1) <= 1.0
+    g = np.zeros((m, n_mono))
+    if constrained.any():
+        g[constrained] = normal_derivatives(fxi[constrained], normal[constrained], expo)
     for n in np.unique(counts):
         if n < n_mono:
             continue
         group = np.flatnonzero(counts == n)
         for s in range(0, len(group), _ROWS_PER_BLOCK):
             rows = group[s:s + _ROWS_PER_BLOCK]
-            slots = ptr[rows][:, None] + np.arange(n)
+            slots = start[rows][:, None] + np.arange(n)
             A = monomial_values(xi[slots.ravel()], expo).reshape(len(rows), n, n_mono) * \
                 np.sqrt(weight[slots])[:, :, None]
             _, sv, vt = np.linalg.svd(A, full_matrices=False)
             with np.errstate(divide="ignore", invalid="ignore"):
                 cond[rows] = np.sqrt(np.sum(sv ** 2, axis=1) * np.sum(sv ** -2.0, axis=1))
-                proj = np.einsum("gkm,m->gk", vt, target) / sv ** 2
-                coef[rows] = np.einsum("gkm,gk->gm", vt, proj)
-    bad = ~(cond <= limit)
+                # (A^T A)^-1 v = V S^-2 V^T v, for t and for the constraints' g.
+                c = np.einsum("gkm,gk->gm", vt, np.einsum("gkm,m->gk", vt, target) / sv ** 2)
+                e = np.einsum("gkm,gk->gm", vt, np.einsum("gkm,gm->gk", vt, g[rows]) / sv ** 2)
+                f = np.where(constrained[rows], np.einsum("gm,gm->g", c, g[rows]) / np.einsum("gm,gm->g", g[rows], e),
+                             0.0)
+            coef[rows] = (c - f[:, None] * e) / radius[rows, None] ** 2
+            flux_weight[rows] = f / radius[rows]
+    bad = ~(cond <= limit) | ~np.isfinite(flux_weight)
     coef[bad] = 0.0
-    return coef, cond, bad
+    flux_weight[bad] = 0.0
+    return coef, cond, bad, flux_weight
+
+
+def row_weights(x_row, x_nbr, r, radius, coef, expo):
+    """``w_ij = omega(r / rho_i) q((x_j - x_i) / rho_i) . c_i`` of pairs seen from their row ``i``
+    (``radius``, ``coef``: the row's; zero beyond ``rho_i``)."""
+    q = monomial_values((x_nbr - x_row) / radius[:, None], expo)
+    return omega(r / radius) * np.einsum("pm,pm->p", q, coef)
 
 
 def _neighbour_lists(chunks, g_lo, g_hi):
@@ -174,10 +242,11 @@ def _neighbour_lists(chunks, g_lo, g_hi):
 class GmlsForm:
     """The GMLS weights for :func:`sphpoisson.assembly.assemble_rows` (see the module notes).
 
-    :meth:`prepare` keeps the pairs, builds every row's neighbour list from them and solves each
-    row's system (``coef``: the row's ``c_i``, by numbered index); :meth:`weights` gives
-    ``V_a w_ab`` and ``V_b w_ba`` of each pair from the coefficients of rows ``a`` and ``b``.
-    ``row_condition`` holds each row's conditioning figure after :meth:`prepare`.
+    :meth:`prepare` builds every row's neighbour list from the pairs (all within the search
+    radius ``support h``), fits each row (its radius ``rho_i``, its coefficients ``c_i``, by
+    numbered index) and keeps the pairs within the fit radius of one of their rows;
+    :meth:`weights` gives ``V_a w_ab`` and ``V_b w_ba`` of each pair from the fits of rows ``a``
+    and ``b``.  ``row_condition`` holds each row's conditioning figure after :meth:`prepare`.
     """
 
     symmetric = False
@@ -186,17 +255,25 @@ class GmlsForm:
     def __init__(self, kernel, h, sph):
         self.kernel, self.h, self.sph = kernel, h, sph
         self.order = int(sph.get("order") or DEFAULT_ORDER)
-        self.rho = kernel.support * h
+        self.reach = kernel.support * h
         self.expo = None
         self.row_condition = None
+        self.neumann = None
+        self.source_shift = None
 
-    def omega(self, r):
-        """The least-squares weight of a point at distance ``r`` (:func:`omega`)."""
-        return omega(r / self.rho)
+    def constrain(self, foot, normal, flux):
+        """Fit the rows near a Neumann wall under its flux: ``foot`` (rows x d) the offset from
+        each row to its nearest Neumann wall point (NaN rows: none), ``normal`` the outward
+        normal there, ``flux`` the condition's ``du/dn``.  The rows whose foot lies within their
+        fit then carry ``flux_weight * flux`` in ``source_shift`` after :meth:`prepare`
+        (``L u_i + flux_weight_i q_i = f_i``)."""
+        self.neumann = (np.ascontiguousarray(foot, dtype=np.float64), np.ascontiguousarray(normal, dtype=np.float64),
+                        np.asarray(flux, dtype=np.float64))
 
     def _setup(self, d):
         self.expo = row_exponents(d, self.order)
         self.target = laplacian_at_origin(self.expo)
+        self.nearest = nearest_count(d, self.order)
 
     def prepare(self, num, pairs, chunk):
         d = num.x.shape[1]
@@ -207,51 +284,68 @@ class GmlsForm:
         self.v0 = float(num.vol[0]) if num.uniform else 0.0
         kept = [item[:5] for item in pairs]
         self.coef = np.zeros((len(num.x), len(self.expo)))
+        self.radius = np.zeros(len(num.x))
+        foot, normal, flux = self.neumann if self.neumann is not None else (None, None, None)
         if self.compiled:
             ptr, nbr, dist = compiled.gmls_neighbours(kept, g_lo, g_hi)
-            weight = self.omega(dist)
-            del dist
-            cond, bad = compiled.gmls_rows(ptr, nbr, weight, num.x, g_lo, self.rho, self.expo, self.target,
-                                           CONDITION_LIMIT, self.coef)
+            cond, bad, flux_weight = compiled.gmls_rows(ptr, nbr, dist, num.x, g_lo, self.nearest, self.reach, SHAPE,
+                                                        self.expo, self.target, CONDITION_LIMIT, self.coef, self.radius,
+                                                        foot, normal)
         else:
             ptr, nbr, dist = _neighbour_lists(kept, g_lo, g_hi)
             rows = np.repeat(np.arange(g_lo, g_hi), np.diff(ptr))
-            xi = (num.x[nbr] - num.x[rows]) / self.rho
-            coef, cond, bad = row_coefficients(ptr, xi, self.omega(dist), self.expo)
-            self.coef[g_lo:g_hi] = coef / (self.rho * self.rho)
+            radius = fit_radius(ptr, dist, self.nearest, self.reach)
+            coef, cond, bad, flux_weight = row_fits(ptr, num.x[nbr] - num.x[rows], dist, radius, self.expo,
+                                                    foot=foot, normal=normal)
+            self.coef[g_lo:g_hi] = coef
+            self.radius[g_lo:g_hi] = radius
+        del ptr, nbr, dist
+        self.flux_weight = flux_weight
+        self.source_shift = flux_weight * flux if flux is not None else None
         self.row_condition = cond
         self.fallback_rows = bad
         self.fallback = None
         if bad.any():
             self.fallback = np.zeros(len(num.x), dtype=bool)
             self.fallback[g_lo:g_hi] = bad
-        return kept
+            self.radius[g_lo:g_hi][bad] = self.reach       # MCG's weights reach the whole support
+        return [self._within_fits(item) for item in kept]
+
+    def _within_fits(self, item):
+        """A chunk of pairs without those beyond the fit radius of both their rows."""
+        start, a, b, r, n_in = item
+        keep = r <= np.maximum(self.radius[a], self.radius[b])
+        if keep.all():
+            return item
+        return start, a[keep], b[keep], r[keep], int(np.count_nonzero(keep[:n_in]))
 
     def weights(self, num, a, b, r, dW=None):
-        weight = self.omega(r)
         if self.compiled:
-            s, t = compiled.gmls_weights(a, b, weight, num.x, self.rho, num.vol, self.v0, self.coef, self.expo)
+            s, t = compiled.gmls_weights(a, b, r, num.x, self.radius, SHAPE, num.vol, self.v0, self.coef, self.expo)
         else:
-            p = monomial_values((num.x[b] - num.x[a]) / self.rho, self.expo)
-            parity = np.where(self.expo.sum(axis=1) % 2, -1.0, 1.0)        # q(-xi) = (-1)^|alpha| q(xi)
-            s = num.vol[a] * weight * np.einsum("pm,pm->p", p, self.coef[a])
-            t = num.vol[b] * weight * np.einsum("pm,pm->p", p * parity, self.coef[b])
+            s, t = (num.vol[i] * self._row_weights(num.x, i, j, r) for i, j in ((a, b), (b, a)))
         if self.fallback is not None:
             mcg_fallback(self, num, self.fallback, a, b, r, s, t)
         return s, t
 
+    def _row_weights(self, x, i, j, r):
+        """``w_ij`` of pairs seen from ``i`` (numbered), zero where ``i`` is no row."""
+        w = np.zeros(len(r))
+        mine = np.flatnonzero((self.radius[i] > 0) & (r <= self.radius[i]))
+        w[mine] = row_weights(x[i[mine]], x[j[mine]], r[mine], self.radius[i[mine]], self.coef[i[mine]], self.expo)
+        return w
+
     def coupling_weights(self, held, rows, i, j, r):
         """``w_ij`` of row ``rows[i]`` and held particle ``j`` (not scaled by ``V_i``)."""
-        xi = (held.x[j] - held.x[rows[i]]) / self.rho
-        w = self.omega(r) * np.einsum("pm,pm->p", monomial_values(xi, self.expo),
-                                                 self.coef[self.g_lo + np.asarray(i)])
+        k = self.g_lo + np.asarray(i)
+        rho = self.radius[k]
+        w = np.where(r <= rho, row_weights(held.x[rows[i]], held.x[j], r, rho, self.coef[k], self.expo), 0.0)
         return mcg_where(self.fallback_rows[i], w, self.kernel, self.h, self.sph, r, held.volume[j])
 
     def apply(self, held, rows, field, chunk=DEFAULT_CHUNK):
         """The Laplacian of ``field`` at ``rows`` from their full neighbourhoods (the numpy
         passes), and the rows that fell back to MCG.  Not collective."""
-        d = held.x.shape[1]
-        self._setup(d)
+        self._setup(held.x.shape[1])
         row, nbr, dist = [], [], []
         for start, m, i, j, r, x_ij, e, g in pairs_of_rows(held, rows, self.kernel, self.h, chunk):
             row.append(start + i), nbr.append(j), dist.append(r)
@@ -260,10 +354,11 @@ class GmlsForm:
         row, nbr, dist = row[order], nbr[order], dist[order]
         ptr = np.zeros(len(rows) + 1, dtype=np.int64)
         np.cumsum(np.bincount(row, minlength=len(rows)), out=ptr[1:])
-        xi = (held.x[nbr] - held.x[rows][row]) / self.rho
-        weight = self.omega(dist)
-        coef, _, bad = row_coefficients(ptr, xi, weight, self.expo)
-        w = weight * np.einsum("pm,pm->p", monomial_values(xi, self.expo), coef[row]) / (self.rho * self.rho)
+        x_rows = held.x[rows]
+        radius = fit_radius(ptr, dist, self.nearest, self.reach)
+        coef, _, bad = row_fits(ptr, held.x[nbr] - x_rows[row], dist, radius, self.expo)
+        w = np.where(dist <= radius[row], row_weights(x_rows[row], held.x[nbr], dist, radius[row], coef[row],
+                                                       self.expo), 0.0)
         w = mcg_where(bad[row], w, self.kernel, self.h, self.sph, dist, held.volume[nbr])
         out = np.bincount(row, weights=w * (field[nbr] - field[rows][row]), minlength=len(rows))
         return out, bad

@@ -74,8 +74,25 @@ def _assembly_form(case, particles, rows):
     from .. import laplacians
     held = particles.held.particles
     form = laplacians.assembly_form(case["sph"]["laplacian"], particles.kernel, particles.h, case["sph"])
+    if case["boundary"]["neumann"] == "gmls" and hasattr(form, "constrain"):
+        _flux_constraints(form, particles, held.x[rows])
     couplings = None if form.coupling_weights is None else functools.partial(form.coupling_weights, held, rows)
     return form, couplings
+
+
+def _flux_constraints(form, particles, x):
+    """Hand a form that fits its rows under the Neumann flux (``boundary.neumann = "gmls"``) each
+    row's nearest wall point where that wall is a Neumann one within the support: the offset,
+    the normal and the flux there (NaN offsets elsewhere)."""
+    cond = particles.conditions
+    foot, normal, part = particles.walls.closest(x) if len(x) else (x, x, np.zeros(0, dtype=np.int64))
+    offset = foot - x
+    near = cond.neumann[part] & (np.linalg.norm(offset, axis=1) <= particles.kernel.support * particles.h)
+    offset[~near] = np.nan
+    flux = np.zeros(len(x))
+    if near.any():
+        flux[near] = cond.flux(part[near], foot[near], normal[near])
+    form.constrain(offset, normal, flux)
 
 
 @searching
