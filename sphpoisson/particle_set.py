@@ -61,6 +61,9 @@ class ParticleSet:
         :class:`sphpoisson.scene.PointField` at the owned particles); empty otherwise.
     scene : sphpoisson.scene.Scene or None
         A scene's rows on this rank (None for a lattice case).
+    flux_points : tuple or None
+        A scene's Neumann (kind 2) particles this rank holds, ``(x, normal, flux)``: the wall a
+        scene has instead of a geometry (None for a lattice case or a scene without them).
     """
 
     lattice: object
@@ -76,6 +79,7 @@ class ParticleSet:
     n_images: int
     fields: dict = field(default_factory=dict)
     scene: object = None
+    flux_points: object = None
 
     def release_held(self):
         """Let go of the held particles, their unknown numbers and their links.  Not collective.

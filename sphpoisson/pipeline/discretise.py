@@ -83,15 +83,28 @@ def _assembly_form(case, particles, rows):
 def _flux_constraints(form, particles, x):
     """Hand a form that fits its rows under the Neumann flux (``boundary.neumann = "gmls"``) each
     row's nearest wall point where that wall is a Neumann one within the support: the offset,
-    the normal and the flux there (NaN offsets elsewhere)."""
-    cond = particles.conditions
-    foot, normal, part = particles.walls.closest(x) if len(x) else (x, x, np.zeros(0, dtype=np.int64))
-    offset = foot - x
-    near = cond.neumann[part] & (np.linalg.norm(offset, axis=1) <= particles.kernel.support * particles.h)
+    the normal and the flux there (NaN offsets elsewhere).  A scene file has no wall geometry:
+    its nearest Neumann (kind 2) particle stands for it."""
+    reach = particles.kernel.support * particles.h
+    if particles.walls is None:
+        if particles.flux_points is None or not len(x):
+            return
+        from scipy.spatial import cKDTree
+        wx, wn, wq = particles.flux_points
+        if not len(wx):
+            return
+        dist, k = cKDTree(wx).query(x)
+        offset, normal, flux = wx[k] - x, wn[k], wq[k].copy()
+        near = dist <= reach
+    else:
+        cond = particles.conditions
+        foot, normal, part = particles.walls.closest(x) if len(x) else (x, x, np.zeros(0, dtype=np.int64))
+        offset = foot - x
+        near = cond.neumann[part] & (np.linalg.norm(offset, axis=1) <= reach)
+        flux = np.zeros(len(x))
+        if near.any():
+            flux[near] = cond.flux(part[near], foot[near], normal[near])
     offset[~near] = np.nan
-    flux = np.zeros(len(x))
-    if near.any():
-        flux[near] = cond.flux(part[near], foot[near], normal[near])
     form.constrain(offset, normal, flux)
 
 

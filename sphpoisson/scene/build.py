@@ -12,7 +12,7 @@ import numpy as np
 from mpi4py import MPI
 
 from .. import kernels
-from ..boundary import Links, mls_coefficients
+from ..boundary import Links, gmls_neumann_links, mls_coefficients
 from ..errors import CaseError
 from ..halo import gather_halo
 from ..neighbours import pair_chunks
@@ -114,11 +114,13 @@ def _mean_spacing(comm, volume, dim):
     return float(s[0] / s[1])
 
 
-def given_links(comm, scene, part, held, unknown, dx, exact):
-    """Links of every held particle of a scene (its boundary particles' data).  Collective.
+def given_links(comm, scene, part, held, unknown, dx, exact, sph=None):
+    """Links of every held particle of a scene (its boundary particles' data) and its held kind 2
+    particles as ``(x, normal, flux)`` (None without any).  Collective.
 
     Kind 1: the known value (array, else ``problem.exact``); kind 2: the one-sided Neumann rule
-    of :mod:`sphpoisson.scene`, with the unknowns near every kind 2 particle gathered on every rank
+    of :mod:`sphpoisson.scene` (for ``sph.laplacian = "gmls"`` the flux-honouring fit of
+    :func:`sphpoisson.boundary.gmls_neumann_links`, of the rows' order), with the unknowns near every kind 2 particle gathered on every rank
     in file-id order, so that the links are the same on every rank count.
     """
     links = Links.interior(unknown)
@@ -130,29 +132,40 @@ def given_links(comm, scene, part, held, unknown, dx, exact):
             scene.fetch(comm, held.gid[dirichlet], "exact")
     links = links.replaced(dirichlet, Links(np.full(len(dirichlet), -1), np.zeros(len(dirichlet)), g))
     if not scene.n_neumann:
-        return links
+        return links, None
     neu = np.flatnonzero(held.kind == NEUMANN)
     normal = scene.fetch(comm, held.gid[neu], "normal")
     if "flux" in scene.data:
         q = scene.fetch(comm, held.gid[neu], "flux")
     else:
         q = np.einsum("na,na->n", exact.derivatives(held.x[neu])[1], normal)
-    xs, us = _neumann_layer(comm, part, dx)
+    gmls = sph is not None and sph["laplacian"] == "gmls"
+    xs, us = _neumann_layer(comm, part, dx, reach=GMLS_REACH if gmls else None)
     if not len(xs):
         raise CaseError(f"particles.file {scene.path}: no unknown near the Neumann (kind 2) particles")
     x = held.x[neu]
+    if gmls:
+        # On the wall a fit of the GMLS order that honours the flux (as on built-in walls).
+        found, fit = gmls_neumann_links(xs, us, x, x, normal, q, sph["order"])
+        if found.all():
+            return links.replaced(neu, fit), (x, normal, q)
     i1, c1 = mls_coefficients(xs, x - dx * normal, dx)
     i2, c2 = mls_coefficients(xs, x - 2.0 * dx * normal, dx)
     ext = Links.padded(np.hstack([us[i1], us[i2]]), np.hstack([4.0 / 3.0 * c1, -1.0 / 3.0 * c2]),
                        2.0 * dx * q / 3.0)
-    return links.replaced(neu, ext)
+    return links.replaced(neu, ext), (x, normal, q)
 
 
-def _neumann_layer(comm, part, dx):
+#: Spacings from a kind 2 particle within which the ``gmls`` Neumann fits find their points.
+GMLS_REACH = 8.0
+
+
+def _neumann_layer(comm, part, dx, reach=None):
     """Unknowns within reach of the MLS probes of any kind 2 particle, on every rank, by file id.
 
     Collective.  The probes lie ``dx`` and ``2 dx`` inside a particle; the MLS fits use points
-    within ``MLS_RADIUS * dx`` of them.
+    within ``MLS_RADIUS * dx`` of them.  ``reach``: the distance in spacings instead (the
+    ``gmls`` fits).
     """
     from scipy.spatial import cKDTree
     from ..boundary import MLS_RADIUS
@@ -161,7 +174,8 @@ def _neumann_layer(comm, part, dx):
     rows = np.flatnonzero(p.kind == INTERIOR)
     near = np.zeros(len(rows), dtype=bool)
     if len(walls) and len(rows):
-        dist, _ = cKDTree(walls).query(p.x[rows], distance_upper_bound=(2.0 + MLS_RADIUS) * dx * (1 + 1e-9))
+        within = (2.0 + MLS_RADIUS) if reach is None else reach
+        dist, _ = cKDTree(walls).query(p.x[rows], distance_upper_bound=within * dx * (1 + 1e-9))
         near = np.isfinite(dist)
     mine = rows[near]
     chunks = comm.allgather((p.x[mine], p.gid[mine], part.unknown[mine]))
@@ -206,8 +220,8 @@ def build_particles(comm, case, timer, exact=None, rows=None):
     with timer.stage("boundary"):
         fields = {role: PointField(part.particles.x, scene.fetch(comm, part.particles.gid, role), f"problem.{role}")
                   for role in field_names(case)}
-        links = given_links(comm, scene, part, held, unknown, dx, fields.get("exact", exact))
+        links, flux_points = given_links(comm, scene, part, held, unknown, dx, fields.get("exact", exact), sph)
     return ParticleSet(lattice=Spacing(dim, dx), domain=None, walls=None, conditions=GivenConditions(scene),
                        kernel=kernel, h=h, layers=(0,) * dim, part=part, held=HeldParticles(held, unknown, links),
-                       n_ghosts=len(ghosts), n_images=0, fields=fields, scene=scene)
+                       n_ghosts=len(ghosts), n_images=0, fields=fields, scene=scene, flux_points=flux_points)
 
