@@ -10,6 +10,12 @@ run and <= 1.6 bare, diagnostics <= 10 % of the SPH total, VTU output of 1M part
 bare peak memory <= 1 KB per unknown, default case < 1.5 s, Fatehi-Manzari <= 2.5x FD, 3D 100^3
 SPH/FD <= 2.5 and <= 1.5 KB per unknown.
 
+``--trade`` instead measures the trade of the GMLS Laplacian: error against the total time as
+a user runs it, for gmls order 4 against FD order 2 and order 6 against FD order 4 on the unit
+square (eta = 0.3), and gmls order 4 against Fatehi-Manzari on the disk, every run at rtol
+1e-12, each size the best of ``--trade-repeat``; each series is interpolated (log-log) to target
+errors and the times compared there, with memory per unknown.
+
 ``--scale`` instead measures growth (1M -> 4M -> 16M unknowns in 2D, 1M -> 4M in 3D by default):
 for each size the SPH solve as run, the same bare, and the FD solve of the same size with and
 without its VTU output, each the best of ``--scale-repeat`` runs back to back (default 3, every
@@ -40,8 +46,8 @@ ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 CASE = os.path.join(ROOT, "cases", "poisson2d.toml")
 
 
-def run(ranks, out, *sets, extra=(), vtu=False):
-    cmd = [shutil.which("mpirun"), "-n", str(ranks), shutil.which("sphpoisson"), "run", CASE,
+def run(ranks, out, *sets, extra=(), vtu=False, case=CASE):
+    cmd = [shutil.which("mpirun"), "-n", str(ranks), shutil.which("sphpoisson"), "run", case,
            "--out", out, "--quiet", "--set", f"output.vtu={'true' if vtu else 'false'}",
            *[a for s in sets for a in ("--set", s)], *extra]
     t = time.perf_counter()
@@ -59,10 +65,10 @@ def run(ranks, out, *sets, extra=(), vtu=False):
     return summary, wall
 
 
-def best_of(k, ranks, out, *sets, vtu=False):
+def best_of(k, ranks, out, *sets, vtu=False, case=CASE):
     """The summary of the fastest of ``k`` runs made back to back (by total), with the total of
     the first of them as ``first_total``."""
-    runs = [run(ranks, out, *sets, vtu=vtu)[0] for _ in range(k)]
+    runs = [run(ranks, out, *sets, vtu=vtu, case=case)[0] for _ in range(k)]
     return dict(min(runs, key=lambda s: s["timings"]["total"]), first_total=runs[0]["timings"]["total"])
 
 
@@ -133,6 +139,68 @@ def scale(args, tmp):
             _check(f"{label}: peak memory per unknown at {large}^2 [B]", big[1], 1024)
 
 
+GMLS_CASE = os.path.join(ROOT, "cases", "gmls.toml")
+
+
+def _series(args, tmp, label, sizes, *sets, case=CASE):
+    """``(n, L2 error, total seconds, bytes per unknown, iterations)`` of each size, as a user runs it
+    (diagnostics and VTU on), each the best of ``--trade-repeat`` runs."""
+    out = []
+    for n in sizes:
+        s = best_of(args.trade_repeat, args.ranks, os.path.join(tmp, f"{label}{n}"), f"particles.n=[{n},{n}]",
+                    "solver.rtol=1e-12", *sets, vtu=True, case=case)
+        out.append((n, s["error"]["l2"], s["timings"]["total"], s["memory"]["bytes_per_unknown"],
+                    s["ksp"]["iterations"]))
+        print(f"  {label:14s} {n:5d}^2  L2 {out[-1][1]:.3e}  total {out[-1][2]:7.3f} s  "
+              f"{out[-1][3]:8.0f} B/unknown  {out[-1][4]:3d} iterations", flush=True)
+    return out
+
+
+def _at_error(series, target):
+    """``(n, seconds, bytes per unknown)`` at ``target``, log-log interpolated between the two
+    runs whose errors bracket it (errors fall with n); None outside the measured range."""
+    import math
+    for (n0, e0, t0, m0, _), (n1, e1, t1, m1, _) in zip(series, series[1:]):
+        if e1 <= target <= e0 and e0 > e1:
+            f = math.log(e0 / target) / math.log(e0 / e1)
+            lerp = lambda a, b: math.exp(math.log(a) + f * (math.log(b) - math.log(a)))   # noqa: E731
+            return lerp(n0, n1), lerp(t0, t1), lerp(m0, m1)
+    return None
+
+
+def _trade_table(title, fast, slow, names, targets):
+    print(f"{title}\n  target   {names[0]}: N, total [s], B/unknown   {names[1]}: N, total [s], B/unknown   "
+          f"time {names[1]} / {names[0]}")
+    for eps in targets:
+        a, b = _at_error(fast, eps), _at_error(slow, eps)
+        cells = [f"{x[0]:6.0f}^2 {x[1]:8.3f} {x[2]:9.0f}" if x else f"{'not reached':>26s}" for x in (a, b)]
+        ratio = f"{b[1] / a[1]:.2f}x" if a and b else "-"
+        print(f"  {eps:.0e}   {cells[0]}      {cells[1]}      {ratio}")
+
+
+def trade(args, tmp):
+    """The speed-accuracy trade of the GMLS Laplacian against FD and Fatehi-Manzari, one sitting."""
+    print(f"# sphpoisson --trade, {args.ranks} ranks, as run (diagnostics and VTU on), rtol 1e-12, "
+          f"best of {args.trade_repeat}; sizes log-log interpolated to each target error")
+    wavy = ('particles.distribution="perturbed"', "particles.eta=0.3")
+    g4 = _series(args, tmp, "gmls order 4", args.trade_gmls4, *wavy, "sph.order=4", case=GMLS_CASE)
+    fd2 = _series(args, tmp, "FD order 2", args.trade_fd2, 'method="fd"', "fd.order=2",
+                  'particles.distribution="uniform"', "particles.eta=0", case=GMLS_CASE)
+    _trade_table("unit square, eta = 0.3: gmls order 4 against FD order 2", g4, fd2, ("gmls-4", "FD-2"),
+                 (1e-5, 1e-6, 1e-7, 1e-8))
+    g6 = _series(args, tmp, "gmls order 6", args.trade_gmls6, *wavy, "sph.order=6", case=GMLS_CASE)
+    fd4 = _series(args, tmp, "FD order 4", args.trade_fd4, 'method="fd"', "fd.order=4",
+                  'particles.distribution="uniform"', "particles.eta=0", case=GMLS_CASE)
+    _trade_table("unit square, eta = 0.3: gmls order 6 against FD order 4 (stretch: within 2x at 1e-8)", g6, fd4,
+                 ("gmls-6", "FD-4"), (1e-6, 1e-7, 1e-8, 1e-9))
+    disk = ('domain.shape="disk"',) + wavy
+    gd = _series(args, tmp, "disk gmls 4", args.trade_gmls4, *disk, case=GMLS_CASE)
+    fm = _series(args, tmp, "disk FM", args.trade_fm, *disk, 'sph.laplacian="fatehi_manzari"', "sph.h_over_dx=1.3",
+                 case=GMLS_CASE)
+    _trade_table("disk (no grid for FD), eta = 0.3: gmls order 4 against Fatehi-Manzari", gd, fm, ("gmls-4", "FM"),
+                 (1e-4, 1e-5, 1e-6))
+
+
 def _check(what, value, limit, extra=""):
     """One line: a measured figure, its target and whether it is met."""
     print(f"{what}: {value:.3g} (target <= {limit:g}: {'yes' if value <= limit else 'no'})"
@@ -156,11 +224,25 @@ def main():
                     help="cells per axis of the 3D sizes of --scale")
     ap.add_argument("--scale-repeat", type=int, default=3, metavar="K",
                     help="runs of each size and form in --scale, back to back; the fastest is kept (default 3)")
+    ap.add_argument("--trade", action="store_true",
+                    help="the GMLS trade: error against time for gmls orders 4 and 6, FD orders 2 and 4, and "
+                         "Fatehi-Manzari on the disk, interpolated to target errors")
+    ap.add_argument("--trade-repeat", type=int, default=2, metavar="K", help="runs of each --trade size (best kept)")
+    ap.add_argument("--trade-gmls4", type=int, nargs="*", default=[32, 48, 64, 96, 128, 192, 256], metavar="N")
+    ap.add_argument("--trade-gmls6", type=int, nargs="*", default=[24, 32, 48, 64, 96, 128], metavar="N")
+    ap.add_argument("--trade-fd2", type=int, nargs="*", default=[128, 256, 512, 1024, 2048], metavar="N")
+    ap.add_argument("--trade-fd4", type=int, nargs="*", default=[64, 128, 256, 512, 1024], metavar="N")
+    ap.add_argument("--trade-fm", type=int, nargs="*", default=[64, 128, 256, 512, 1024], metavar="N")
     args = ap.parse_args()
-    for name in ("repeat", "scale_repeat"):
+    for name in ("repeat", "scale_repeat", "trade_repeat"):
         if getattr(args, name) < 1:
             ap.error(f"--{name.replace('_', '-')}: at least 1 run")
     tmp = tempfile.mkdtemp(prefix="sphpoisson-bench-")
+    if args.trade:
+        try:
+            return trade(args, tmp)
+        finally:
+            shutil.rmtree(tmp, ignore_errors=True)
     if args.scale:
         try:
             return scale(args, tmp)

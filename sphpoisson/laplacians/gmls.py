@@ -350,13 +350,15 @@ class GmlsForm:
         for start, m, i, j, r, x_ij, e, g in pairs_of_rows(held, rows, self.kernel, self.h, chunk):
             row.append(start + i), nbr.append(j), dist.append(r)
         row, nbr, dist = (np.concatenate(x) for x in (row, nbr, dist))
-        order = np.argsort(row, kind="stable")
+        # Each row's neighbours by particle id: the fits' round-off then does not depend on the
+        # held order, i.e. on the rank count (rows with few neighbours are ill-conditioned).
+        order = np.lexsort((held.gid[nbr], row))
         row, nbr, dist = row[order], nbr[order], dist[order]
         ptr = np.zeros(len(rows) + 1, dtype=np.int64)
         np.cumsum(np.bincount(row, minlength=len(rows)), out=ptr[1:])
         x_rows = held.x[rows]
         radius = fit_radius(ptr, dist, self.nearest, self.reach)
-        coef, _, bad = row_fits(ptr, held.x[nbr] - x_rows[row], dist, radius, self.expo)
+        coef, _, bad, _ = row_fits(ptr, held.x[nbr] - x_rows[row], dist, radius, self.expo)
         w = np.where(dist <= radius[row], row_weights(x_rows[row], held.x[nbr], dist, radius[row], coef[row],
                                                        self.expo), 0.0)
         w = mcg_where(bad[row], w, self.kernel, self.h, self.sph, dist, held.volume[nbr])

@@ -233,8 +233,10 @@ def evaluate(held, rows, kernel, h, params, names, field, gradient, chunk=DEFAUL
             singular = singular | flagged[n]
     for n in names:
         if REGISTRY[n].whole is not None and n not in corrections.EXACT:
-            results[n], fallback = REGISTRY[n].whole(held, rows, kernel, h, params, field)
-            singular = singular | fallback
+            # A Laplacian form's own fallback rows (its small systems) are not the moment
+            # matrix's: they do not make the renormalised gradient fall back (a gmls form
+            # evaluated with the default h falls back everywhere).
+            results[n], _ = REGISTRY[n].whole(held, rows, kernel, h, params, field)
     if "grad_renormalized" in results:
         results["grad_renormalized"] = renormalise(sums["M"], results["grad_renormalized"], singular)
     return results, sums, singular

@@ -56,6 +56,9 @@ class Discretisation:
         when asked for, the kernel moments; ``symmetric`` says whether the matrix is.
     fallback_rows : ndarray of bool
         The rows where a corrected Laplacian fell back to MCG (all False for a pair form).
+    row_condition : ndarray or None
+        Each row's conditioning figure where the form computes one (``gmls``: the Frobenius
+        condition of its least-squares system), else None.
     """
 
     particles: object
@@ -63,6 +66,7 @@ class Discretisation:
     rows: np.ndarray
     system: object
     fallback_rows: np.ndarray
+    row_condition: object = None
 
 
 def _assembly_form(case, particles, rows):
@@ -152,7 +156,8 @@ def discretise_sph(comm, case, timer, scene_rows=None, upper_if_symmetric=False)
     if sys_rows.moments is not None:
         timer.seconds["consistency"] = sys_rows.moment_seconds
     sys_rows.symmetric = symmetric
-    return Discretisation(particles=particles, problem=problem, rows=rows, system=sys_rows, fallback_rows=fallback)
+    return Discretisation(particles=particles, problem=problem, rows=rows, system=sys_rows, fallback_rows=fallback,
+                          row_condition=getattr(form, "row_condition", None))
 
 
 def _finite_problem_data(comm, case, problem, particles):

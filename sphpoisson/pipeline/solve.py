@@ -230,8 +230,7 @@ def _summary(comm, case, disc, local_nnz, info, errors, neumann, diag_summary):
         "nnz": comm.allreduce(local_nnz), "neighbours": min_mean_max(comm, s.neighbours), "ksp": info,
         "error": error_keys(errors) if errors else None,
         "exact_solution": disc.problem.exact is not None,
-        "laplacian": {"form": case["sph"]["laplacian"],
-                      "fallback_rows": comm.allreduce(int(disc.fallback_rows.sum()))},
+        "laplacian": _laplacian_summary(comm, case, disc),
         "partition": {"unknowns_per_rank": loads,
                       "imbalance": max(loads) / (sum(loads) / len(loads)) if sum(loads) else 1.0,
                       "halo_copies": comm.allreduce(particles.n_ghosts)},
@@ -241,6 +240,27 @@ def _summary(comm, case, disc, local_nnz, info, errors, neumann, diag_summary):
                      "pure_neumann": bool(neumann is not None), **({"compatibility": neumann} if neumann else {})},
         **diag_summary,
     }
+
+
+def _gmls_hint(case, dim):
+    """What a gmls run whose rows fall back should change: its support."""
+    from ..case.resolve import default_h_over_dx
+    sph = case["sph"]
+    if sph["h"]:
+        return "; a larger sph.h gives its rows more neighbours"
+    return (f"; its rows need more neighbours: sph.h_over_dx = {sph['h_over_dx']:g}, the default for "
+            f"sph.order = {sph['order']} is {default_h_over_dx(case):g}")
+
+
+def _laplacian_summary(comm, case, disc):
+    """The form, its fallback rows and, for a form of an order (``gmls``), the order and the
+    rows' conditioning figures (finite ones: a fallback row has none).  Collective."""
+    out = {"form": case["sph"]["laplacian"], "fallback_rows": comm.allreduce(int(disc.fallback_rows.sum()))}
+    if disc.row_condition is not None:
+        cond = np.asarray(disc.row_condition)
+        out["order"] = case["sph"]["order"]
+        out["condition"] = min_mean_max(comm, cond[np.isfinite(cond)])
+    return out
 
 
 def sph_warnings(comm, case, particles, row_neighbours, result):
@@ -261,7 +281,8 @@ def sph_warnings(comm, case, particles, row_neighbours, result):
     fallback = result["laplacian"]["fallback_rows"]
     if n_rows and fallback > FALLBACK_WARN * n_rows:
         warnings.append(f"sph.laplacian = {case['sph']['laplacian']!r} fell back to MCG on {fallback} of "
-                        f"{n_rows} rows ({100 * fallback / n_rows:.0f} %): the solve is mostly MCG's")
+                        f"{n_rows} rows ({100 * fallback / n_rows:.0f} %): the solve is mostly MCG's"
+                        + (_gmls_hint(case, dim) if case["sph"]["laplacian"] == "gmls" else ""))
     need = dim + dim * (dim + 1) // 2
     few = comm.allreduce(int(np.sum(np.asarray(row_neighbours) < need)))
     if few:
