@@ -251,8 +251,8 @@ static double kth_smallest(double *v, Py_ssize_t n, Py_ssize_t k)
     return v[k];
 }
 
-/* gmls_rows(ptr, nbr, dist, x, d, g_lo, nearest, reach, shape, expo, target, limit, foot, normal,
- * coef, radius, cond, bad, flux_weight): the fit of rows k = 0 .. m - 1, whose neighbours are nbr[ptr[k]:ptr[k + 1]] at
+/* gmls_rows(ptr, nbr, dist, x, d, g_lo, nearest, nearest_constrained, reach, shape, expo, target,
+ * limit, foot, normal, coef, radius, cond, bad, flux_weight): the fit of rows k = 0 .. m - 1, whose neighbours are nbr[ptr[k]:ptr[k + 1]] at
  * distances dist there.  The row's radius rho_i (radius[g_lo + k]) is the distance of its
  * nearest-th neighbour, at most reach; its points are the neighbours within rho_i, weighted
  * omega = exp(-(shape r / rho_i)^2), and its weight of neighbour j is
@@ -261,16 +261,18 @@ static double kth_smallest(double *v, Py_ssize_t n, Py_ssize_t k)
  * the Frobenius condition of the row's system; bad[k] = 1 (and c_i zero) where it is
  * rank-deficient, has fewer points than monomials or a condition above limit.  A row whose
  * foot (m x d: the offset of its nearest Neumann wall point, NaN for none) lies within rho_i also
- * honours the flux there, n . grad p(foot) = q (normal: m x d): its coefficients become
+ * honours the flux there, n . grad p(foot) = q (normal: m x d), on its nearest_constrained
+ * nearest neighbours (instead of nearest): its coefficients become
  * c - (c . g / g . e) e with g the normal derivatives of the monomials at the foot and
  * e = (A^T A)^-1 g, and flux_weight[k] = (c . g / g . e) / rho_i, the weight of q in its row. */
 static PyObject *gmls_rows(PyObject *self, PyObject *args)
 {
     PyObject *o[13];
-    Py_ssize_t d, g_lo, nearest;
+    Py_ssize_t d, g_lo, nearest, nearest_constrained;
     double reach, shape, limit;
-    if (!PyArg_ParseTuple(args, "OOOOnnnddOOdOOOOOOO", &o[0], &o[1], &o[2], &o[3], &d, &g_lo, &nearest, &reach,
-                          &shape, &o[4], &o[5], &limit, &o[6], &o[7], &o[8], &o[9], &o[10], &o[11], &o[12]))
+    if (!PyArg_ParseTuple(args, "OOOOnnnnddOOdOOOOOOO", &o[0], &o[1], &o[2], &o[3], &d, &g_lo, &nearest,
+                          &nearest_constrained, &reach, &shape, &o[4], &o[5], &limit, &o[6], &o[7], &o[8], &o[9],
+                          &o[10], &o[11], &o[12]))
         return NULL;
     Buf b[13];
     const char *names[13] = {"ptr", "nbr", "dist", "x", "expo", "target", "foot", "normal", "coef", "radius",
@@ -281,7 +283,8 @@ static PyObject *gmls_rows(PyObject *self, PyObject *args)
     const Py_ssize_t m = COUNT(b[0]) - 1, M = COUNT(b[5]);
     const int64_t *ptr = DATA(b[0], int64_t);
     const int32_t *expo = DATA(b[4], int32_t);
-    if (d < 1 || d > 3 || m < 0 || M < 1 || nearest < 1 || COUNT(b[4]) != M * d || COUNT(b[10]) < m ||
+    if (d < 1 || d > 3 || m < 0 || M < 1 || nearest < 1 || nearest_constrained < 1 || COUNT(b[4]) != M * d ||
+        COUNT(b[10]) < m ||
         COUNT(b[11]) < m || COUNT(b[8]) < (g_lo + m) * M || COUNT(b[9]) < g_lo + m || COUNT(b[6]) < m * d ||
         COUNT(b[7]) < m * d || COUNT(b[12]) < m || (m > 0 && (COUNT(b[1]) < ptr[m] || COUNT(b[2]) < ptr[m]))) {
         release(b, 13);
@@ -316,9 +319,10 @@ static PyObject *gmls_rows(PyObject *self, PyObject *args)
         const int64_t i = g_lo + k;
         double *c = coef + i * M;
         double rho = reach;
-        if (count >= nearest) {
+        const Py_ssize_t want = isfinite(foot[k * d]) ? nearest_constrained : nearest;
+        if (count >= want) {
             memcpy(sel, dist + ptr[k], sizeof(double) * count);
-            const double r_k = kth_smallest(sel, count, nearest - 1);
+            const double r_k = kth_smallest(sel, count, want - 1);
             if (r_k < rho)
                 rho = r_k;
         }

@@ -386,7 +386,7 @@ def gmls_neighbours(chunks, g_lo, g_hi):
 
 
 def gmls_rows(ptr, nbr, dist, x, g_lo, nearest, reach, shape, exponents, target, limit, coef, radius, foot=None,
-              normal=None):
+              normal=None, nearest_constrained=None):
     """The fits of the GMLS rows ``g_lo + k`` (:mod:`sphpoisson.laplacians.gmls`).
 
     Row ``i``'s neighbours are ``nbr[ptr[k]:ptr[k+1]]`` at distances ``dist`` there; its radius
@@ -398,8 +398,9 @@ def gmls_rows(ptr, nbr, dist, x, g_lo, nearest, reach, shape, exponents, target,
     Frobenius condition of each row's matrix, the rows that fall back (rank-deficient, fewer
     points than monomials, or a condition above ``limit``; their coefficients zero) and each row's
     weight of the flux: a row whose ``foot`` (the offset of its nearest Neumann wall point, NaN
-    for none; ``normal`` the wall's there) lies within ``rho_i`` fits under the constraint
-    ``n . grad p(foot) = q`` and its Laplacian gains ``flux_weight q``.
+    for none; ``normal`` the wall's there) fits on its ``nearest_constrained`` nearest neighbours
+    (default ``nearest``) and, where the foot lies within ``rho_i``, under the constraint
+    ``n . grad p(foot) = q``: its Laplacian gains ``flux_weight q``.
     """
     if not coef.flags.c_contiguous:
         raise ValueError("gmls_rows: coef must be C-contiguous")
@@ -412,7 +413,7 @@ def gmls_rows(ptr, nbr, dist, x, g_lo, nearest, reach, shape, exponents, target,
     foot = np.full((m, d), np.nan) if foot is None else np.ascontiguousarray(foot, dtype=np.float64)
     normal = np.zeros((m, d)) if normal is None else np.ascontiguousarray(normal, dtype=np.float64)
     _gmlsloops.gmls_rows(ptr, nbr, np.ascontiguousarray(dist, dtype=np.float64), x, d, g_lo, int(nearest),
-                         float(reach), float(shape), np.ascontiguousarray(exponents, dtype=np.int32),
+                         int(nearest_constrained or nearest), float(reach), float(shape), np.ascontiguousarray(exponents, dtype=np.int32),
                          np.ascontiguousarray(target, dtype=np.float64), float(limit), foot, normal, coef, radius,
                          cond, bad, flux_weight)
     return cond, bad.view(bool), flux_weight

@@ -102,6 +102,19 @@ def nearest_count(d, order):
     return neighbour_target(d, order) - 1
 
 
+#: A row fitted under a Neumann flux takes this many times :func:`nearest_count` neighbours: its
+#: fit is one-sided, and with the usual count rows a fraction of a spacing from the wall at
+#: eta = 0.4999 had negative diagonals, GMRES + BoomerAMG needing 21-163 iterations from 32^2 to
+#: 256^2 on a mixed box; with 1.5 times as many 20-30 (at eta = 0.3: 14-16; 1.25 times: 26-43,
+#: every neighbour within the search radius: 17-39).
+CONSTRAINED_WIDENING = 1.5
+
+
+def constrained_count(d, order):
+    """The neighbours of a row fitted under a Neumann flux (:data:`CONSTRAINED_WIDENING`)."""
+    return int(CONSTRAINED_WIDENING * nearest_count(d, order))
+
+
 #: The search radius over the interior fit radius, ``2^(1/d)``: a half ball of the search radius
 #: holds as many cells as a whole ball of the fit radius, so a row next to a wall can widen its
 #: fit until it has its neighbours.
@@ -140,15 +153,17 @@ def monomial_values(xi, expo):
 
 def fit_radius(ptr, dist, nearest, reach):
     """Each row's fit radius: the distance of its ``nearest``-th neighbour (``dist[ptr[k]:
-    ptr[k + 1]]``), at most ``reach`` (and ``reach`` for a row with fewer neighbours)."""
+    ptr[k + 1]]``; ``nearest`` one count or one per row), at most ``reach`` (and ``reach`` for a
+    row with fewer neighbours)."""
     m = len(ptr) - 1
     counts = np.diff(ptr)
+    nearest = np.broadcast_to(np.asarray(nearest, dtype=np.int64), (m,))
     radius = np.full(m, float(reach))
     enough = np.flatnonzero(counts >= nearest)
     if len(enough):
         row = np.repeat(np.arange(m), counts)
         order = np.lexsort((dist, row))                  # by row, then by distance
-        radius[enough] = np.minimum(dist[order][ptr[enough] + nearest - 1], reach)
+        radius[enough] = np.minimum(dist[order][ptr[enough] + nearest[enough] - 1], reach)
     return radius
 
 
@@ -274,6 +289,7 @@ class GmlsForm:
         self.expo = row_exponents(d, self.order)
         self.target = laplacian_at_origin(self.expo)
         self.nearest = nearest_count(d, self.order)
+        self.nearest_constrained = constrained_count(d, self.order)
 
     def prepare(self, num, pairs, chunk):
         d = num.x.shape[1]
@@ -290,11 +306,13 @@ class GmlsForm:
             ptr, nbr, dist = compiled.gmls_neighbours(kept, g_lo, g_hi)
             cond, bad, flux_weight = compiled.gmls_rows(ptr, nbr, dist, num.x, g_lo, self.nearest, self.reach, SHAPE,
                                                         self.expo, self.target, CONDITION_LIMIT, self.coef, self.radius,
-                                                        foot, normal)
+                                                        foot, normal, self.nearest_constrained)
         else:
             ptr, nbr, dist = _neighbour_lists(kept, g_lo, g_hi)
             rows = np.repeat(np.arange(g_lo, g_hi), np.diff(ptr))
-            radius = fit_radius(ptr, dist, self.nearest, self.reach)
+            nearest = self.nearest if foot is None else \
+                np.where(np.isfinite(foot[:, 0]), self.nearest_constrained, self.nearest)
+            radius = fit_radius(ptr, dist, nearest, self.reach)
             coef, cond, bad, flux_weight = row_fits(ptr, num.x[nbr] - num.x[rows], dist, radius, self.expo,
                                                     foot=foot, normal=normal)
             self.coef[g_lo:g_hi] = coef
