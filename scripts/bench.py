@@ -14,7 +14,8 @@ SPH/FD <= 2.5 and <= 1.5 KB per unknown.
 a user runs it, for gmls order 4 against FD order 2 and order 6 against FD order 4 on the unit
 square (eta = 0.3), and gmls order 4 against Fatehi-Manzari on the disk, every run at rtol
 1e-12, each size the best of ``--trade-repeat``; each series is interpolated (log-log) to target
-errors and the times compared there, with memory per unknown.
+errors and the times compared there, with memory per unknown (after one uncounted run that
+warms the machine's caches).
 
 ``--scale`` instead measures growth (1M -> 4M -> 16M unknowns in 2D, 1M -> 4M in 3D by default):
 for each size the SPH solve as run, the same bare, and the FD solve of the same size with and
@@ -183,6 +184,8 @@ def trade(args, tmp):
     print(f"# sphpoisson --trade, {args.ranks} ranks, as run (diagnostics and VTU on), rtol 1e-12, "
           f"best of {args.trade_repeat}; sizes log-log interpolated to each target error")
     wavy = ('particles.distribution="perturbed"', "particles.eta=0.3")
+    # A run to warm the machine's caches (not counted): the first run of a sitting is slower.
+    run(args.ranks, os.path.join(tmp, "warm"), "particles.n=[32,32]", *wavy, vtu=True, case=GMLS_CASE)
     g4 = _series(args, tmp, "gmls order 4", args.trade_gmls4, *wavy, "sph.order=4", case=GMLS_CASE)
     fd2 = _series(args, tmp, "FD order 2", args.trade_fd2, 'method="fd"', "fd.order=2",
                   'particles.distribution="uniform"', "particles.eta=0", case=GMLS_CASE)
@@ -227,10 +230,10 @@ def main():
     ap.add_argument("--trade", action="store_true",
                     help="the GMLS trade: error against time for gmls orders 4 and 6, FD orders 2 and 4, and "
                          "Fatehi-Manzari on the disk, interpolated to target errors")
-    ap.add_argument("--trade-repeat", type=int, default=2, metavar="K", help="runs of each --trade size (best kept)")
+    ap.add_argument("--trade-repeat", type=int, default=3, metavar="K", help="runs of each --trade size (best kept)")
     ap.add_argument("--trade-gmls4", type=int, nargs="*", default=[32, 48, 64, 96, 128, 192, 256], metavar="N")
     ap.add_argument("--trade-gmls6", type=int, nargs="*", default=[24, 32, 48, 64, 96, 128], metavar="N")
-    ap.add_argument("--trade-fd2", type=int, nargs="*", default=[128, 256, 512, 1024, 2048], metavar="N")
+    ap.add_argument("--trade-fd2", type=int, nargs="*", default=[128, 256, 512, 1024, 2048, 4096], metavar="N")
     ap.add_argument("--trade-fd4", type=int, nargs="*", default=[64, 128, 256, 512, 1024], metavar="N")
     ap.add_argument("--trade-fm", type=int, nargs="*", default=[64, 128, 256, 512, 1024], metavar="N")
     args = ap.parse_args()

@@ -39,6 +39,7 @@ ROWS = [
     ("disk, order 4, eta 0.3", (32, 64, 128, 256), ('domain.shape="disk"',)),
     ("disk, order 4, eta 0.4999", (32, 64, 128, 256), ('domain.shape="disk"', "particles.eta=0.4999")),
     ("L-shape, order 4, eta 0.3", (32, 64, 128, 256), ('domain.shape="lshape"',)),
+    ("L-shape, order 4, eta 0.4999", (32, 64, 128, 256), ('domain.shape="lshape"', "particles.eta=0.4999")),
     ("mesh disk (disk.msh), order 4, eta 0.3", (32, 64, 128), ('domain.shape="mesh"', f'domain.file="{MESH}"')),
     ("box, order 6, eta 0.3", (24, 32, 48, 64, 96), ("sph.order=6",)),
     ("disk, order 6, eta 0.3", (24, 32, 48, 64, 96), ("sph.order=6", 'domain.shape="disk"')),
@@ -50,6 +51,8 @@ ROWS = [
     ("cube, order 4, eta 0.3", (12, 16, 24, 32), CUBE),
     ("cube, order 4, eta 0.4999", (12, 16, 24, 32), CUBE + ("particles.eta=0.4999",)),
     ("ball, order 4, eta 0.3", (12, 16, 24, 32), CUBE + ('domain.shape="ball"',)),
+    ("ball, order 4, eta 0.4999", (12, 16, 24, 32), CUBE + ('domain.shape="ball"', "particles.eta=0.4999")),
+    ("cube, order 4, mixed Dirichlet/Neumann, eta 0.3", (12, 16, 24), CUBE + MIXED),
 ]
 
 

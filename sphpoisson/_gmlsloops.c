@@ -8,17 +8,23 @@
 
 #define MAX_DEGREE 15
 
+/* pw[k][e] = xi_k^e for e <= degree. */
+static inline void powers(const double *xi, int d, int degree, double pw[3][MAX_DEGREE + 1])
+{
+    for (int k = 0; k < d; k++) {
+        pw[k][0] = 1.0;
+        for (int e = 1; e <= degree; e++)
+            pw[k][e] = pw[k][e - 1] * xi[k];
+    }
+}
+
 /* The monomials xi^alpha of one offset (expo: n_mono x d exponents), from the powers of its
  * components. */
 static inline void monomials(const double *xi, int d, const int32_t *expo, Py_ssize_t n_mono, int degree,
                              double *out)
 {
     double pw[3][MAX_DEGREE + 1];
-    for (int k = 0; k < d; k++) {
-        pw[k][0] = 1.0;
-        for (int e = 1; e <= degree; e++)
-            pw[k][e] = pw[k][e - 1] * xi[k];
-    }
+    powers(xi, d, degree, pw);
     for (Py_ssize_t c = 0; c < n_mono; c++) {
         double v = pw[0][expo[c * d]];
         for (int k = 1; k < d; k++)
@@ -200,11 +206,7 @@ static void normal_derivatives(const double *xi, const double *normal, int d, co
                                int degree, double *out)
 {
     double pw[3][MAX_DEGREE + 1];
-    for (int k = 0; k < d; k++) {
-        pw[k][0] = 1.0;
-        for (int e = 1; e <= degree; e++)
-            pw[k][e] = pw[k][e - 1] * xi[k];
-    }
+    powers(xi, d, degree, pw);
     for (Py_ssize_t c = 0; c < M; c++) {
         double sum = 0.0;
         for (int a = 0; a < d; a++) {
@@ -252,17 +254,17 @@ static double kth_smallest(double *v, Py_ssize_t n, Py_ssize_t k)
 }
 
 /* gmls_rows(ptr, nbr, dist, x, d, g_lo, nearest, nearest_constrained, reach, shape, expo, target,
- * limit, foot, normal, coef, radius, cond, bad, flux_weight): the fit of rows k = 0 .. m - 1, whose neighbours are nbr[ptr[k]:ptr[k + 1]] at
- * distances dist there.  The row's radius rho_i (radius[g_lo + k]) is the distance of its
- * nearest-th neighbour, at most reach; its points are the neighbours within rho_i, weighted
- * omega = exp(-(shape r / rho_i)^2), and its weight of neighbour j is
- * omega_j p((x_j - x_i) / rho_i) . c_i with c_i in coef[(g_lo + k) * M ...] (M = monomials).
- * target: the Laplacian of each monomial at 0, divided by rho_i^2 on the way out.  cond[k]:
- * the Frobenius condition of the row's system; bad[k] = 1 (and c_i zero) where it is
- * rank-deficient, has fewer points than monomials or a condition above limit.  A row whose
- * foot (m x d: the offset of its nearest Neumann wall point, NaN for none) lies within rho_i also
- * honours the flux there, n . grad p(foot) = q (normal: m x d), on its nearest_constrained
- * nearest neighbours (instead of nearest): its coefficients become
+ * limit, foot, normal, coef, radius, cond, bad, flux_weight): the fit of rows k = 0 .. m - 1,
+ * whose neighbours are nbr[ptr[k]:ptr[k + 1]] at distances dist there.  The row's radius rho_i
+ * (radius[g_lo + k]) is the distance of its nearest-th neighbour, at most reach; its points are
+ * the neighbours within rho_i, weighted omega = exp(-(shape r / rho_i)^2), and its weight of
+ * neighbour j is omega_j p((x_j - x_i) / rho_i) . c_i with c_i in coef[(g_lo + k) * M ...]
+ * (M = monomials).  target: the Laplacian of each monomial at 0, divided by rho_i^2 on the way
+ * out.  cond[k]: the Frobenius condition of the row's system; bad[k] = 1 (and c_i zero) where it
+ * is rank-deficient, has fewer points than monomials or a condition above limit.  A row whose
+ * foot (m x d: the offset of its nearest Neumann wall point, NaN for none) is given fits on its
+ * nearest_constrained nearest neighbours instead and, where the foot lies within rho_i, honours
+ * the flux there, n . grad p(foot) = q (normal: m x d): its coefficients become
  * c - (c . g / g . e) e with g the normal derivatives of the monomials at the foot and
  * e = (A^T A)^-1 g, and flux_weight[k] = (c . g / g . e) / rho_i, the weight of q in its row. */
 static PyObject *gmls_rows(PyObject *self, PyObject *args)

@@ -413,7 +413,8 @@ def gmls_rows(ptr, nbr, dist, x, g_lo, nearest, reach, shape, exponents, target,
     foot = np.full((m, d), np.nan) if foot is None else np.ascontiguousarray(foot, dtype=np.float64)
     normal = np.zeros((m, d)) if normal is None else np.ascontiguousarray(normal, dtype=np.float64)
     _gmlsloops.gmls_rows(ptr, nbr, np.ascontiguousarray(dist, dtype=np.float64), x, d, g_lo, int(nearest),
-                         int(nearest_constrained or nearest), float(reach), float(shape), np.ascontiguousarray(exponents, dtype=np.int32),
+                         int(nearest_constrained or nearest), float(reach), float(shape),
+                         np.ascontiguousarray(exponents, dtype=np.int32),
                          np.ascontiguousarray(target, dtype=np.float64), float(limit), foot, normal, coef, radius,
                          cond, bad, flux_weight)
     return cond, bad.view(bool), flux_weight

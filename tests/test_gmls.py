@@ -251,7 +251,8 @@ def _one_layer_disk(n, comm):
     points = np.vstack([x, wall])
     kind = np.r_[np.zeros(len(x), int), np.ones(m, int)]
     volume = np.r_[np.full(len(x), dx * dx), np.full(m, 0.5 * dx * dx)]
-    mine = slice(comm.Get_rank() * len(points) // comm.Get_size(), (comm.Get_rank() + 1) * len(points) // comm.Get_size())
+    rank, size = comm.Get_rank(), comm.Get_size()
+    mine = slice(rank * len(points) // size, (rank + 1) * len(points) // size)
     return points[mine], volume[mine], kind[mine]
 
 
