@@ -89,6 +89,11 @@ KEY_DOCS = {
                        'GMRES solves of the corrected Laplacians and for CG in 3D, 0 otherwise; larger values weaken '
                        'the preconditioner (0.05: 35 GMRES iterations instead of 24 at 1024^2; 0.3 did not converge '
                        'on a 20^2 perturbed set)'),
+    "solver.pc_matrix": ('the matrix the preconditioner is built from: "matrix" the solve\'s own (or its copy of '
+                         'solver.pc_drop), "mcg" the MCG Laplacian of the same particles, neighbours and boundary '
+                         'links (a low-order companion of a corrected or gmls matrix, solver.pc_drop then 0); '
+                         '"auto": "matrix" (the companion took more iterations wherever it was measured, '
+                         'docs/gmls.md)'),
     "solver.petsc": "any PETSc option without its leading '-', under the prefix sph_ (fd_ for method = \"fd\")",
     "operators.field": 'the field the operators are applied to (task = "operators")',
     "operators.apply": "the operators to evaluate (default: all; sphpoisson info lists them)",

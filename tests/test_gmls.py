@@ -283,6 +283,20 @@ def test_the_solution_is_the_same_on_any_rank_count(comm):
                       f"summary.laplacian: {summary['laplacian']}")
 
 
+@pytest.mark.mpi
+def test_a_companion_preconditioner_gives_the_same_solution(comm):
+    c = case(20, problem=WAVY, conditions=MIXED)
+    own_fields, own = solve_sph(comm, c, StageTimer())
+    c["solver"]["pc_matrix"] = "mcg"
+    comp_fields, comp = solve_sph(comm, c, StageTimer())
+    diff = comm.allreduce(float(np.max(np.abs(own_fields["arrays"]["u"] - comp_fields["arrays"]["u"]))), op=MPI.MAX)
+    collective_assert(comm, own["ksp"]["pc_matrix"] == "matrix" and comp["ksp"]["pc_matrix"] == "mcg",
+                      f"summary ksp.pc_matrix: {own['ksp']['pc_matrix']}, {comp['ksp']['pc_matrix']}")
+    collective_assert(comm, comp["ksp"]["converged"] and diff < 1e-9, f"companion solve differs by {diff:.2e}")
+    # The companion is MCG on the same neighbours: about as many entries, none of them the matrix's.
+    collective_assert(comm, 0.5 * own["nnz"] < comp["ksp"]["pc_nnz"] < 1.5 * own["nnz"], str(comp["ksp"]))
+
+
 # --- the case keys ----------------------------------------------------------------------------
 
 def test_defaults_follow_the_neighbour_count_rule():
@@ -302,3 +316,13 @@ def test_order_without_gmls_is_refused():
         resolve({"problem": dict(SIN), "sph": {"order": 6}})
     with pytest.raises(CaseError, match=r"^sph.order: must be one of 2, 4, 6 \(got 3\)$"):
         resolve({"problem": dict(SIN), "sph": {"laplacian": "gmls", "order": 3}})
+
+
+def test_a_companion_with_a_filtered_copy_or_fd_is_refused():
+    with pytest.raises(CaseError, match=r'^solver.pc_drop: filters the solve\'s own matrix for the preconditioner; '
+                                        r'with solver.pc_matrix = "mcg" the preconditioner is built from the '
+                                        r'companion: leave one of them out$'):
+        resolve({"problem": dict(SIN), "sph": {"laplacian": "gmls"}, "solver": {"pc_matrix": "mcg", "pc_drop": 0.02}})
+    with pytest.raises(CaseError, match=r'^solver.pc_matrix: "mcg" is a companion SPH matrix: it needs '
+                                        r'method = "sph", task = "solve"$'):
+        resolve({"problem": dict(SIN), "method": "fd", "solver": {"pc_matrix": "mcg"}})

@@ -54,6 +54,7 @@ SCHEMA = {
     "solver.ksp_type": ("auto", _petsc_type("ksp")),
     "solver.pc_type": ("hypre", _petsc_type("pc")),
     "solver.pc_drop": ("auto", _number_or("auto", 0, 1, hi_open=True)),
+    "solver.pc_matrix": ("auto", _string({"auto", "matrix", "mcg"})),
     "solver.petsc": ({}, _petsc_table),
     "operators.field": (None, _expression),
     "operators.apply": (None, _operator_list),

@@ -171,6 +171,7 @@ def _cross_checks(case, flat):
               f"(distribution is {p['distribution']!r})")
     if case["task"] == "operators" and case["method"] != "sph":
         _fail("task", "task = \"operators\" evaluates SPH operators; it needs method = \"sph\"")
+    _companion_checks(case)
     conds = case["boundary"]["conditions"]
     neumann = [p for p, c in conds.items() if c["type"] == "neumann"]
     if case["method"] == "fd":
@@ -189,6 +190,17 @@ def _cross_checks(case, flat):
     n_total = math.prod(p["n"])
     if n_total < 2:
         _fail("particles.n", f"needs at least 2 particles in all (got {p['n']})")
+
+
+def _companion_checks(case):
+    solver = case["solver"]
+    if solver["pc_matrix"] != "mcg":
+        return
+    if case["method"] != "sph" or case["task"] != "solve":
+        _fail("solver.pc_matrix", "\"mcg\" is a companion SPH matrix: it needs method = \"sph\", task = \"solve\"")
+    if solver["pc_drop"] != "auto" and solver["pc_drop"] > 0:
+        _fail("solver.pc_drop", "filters the solve's own matrix for the preconditioner; with solver.pc_matrix = "
+              "\"mcg\" the preconditioner is built from the companion: leave one of them out")
 
 
 def _fd_checks(case, neumann):

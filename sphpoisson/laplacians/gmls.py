@@ -276,6 +276,12 @@ class GmlsForm:
         self.neumann = None
         self.source_shift = None
 
+    @staticmethod
+    def companion_h(h, d):
+        """The smoothing length of a low-order companion of the same neighbours
+        (``solver.pc_matrix``): its support the interior rows' fit radius."""
+        return h / reach_factor(d)
+
     def constrain(self, foot, normal, flux):
         """Fit the rows near a Neumann wall under its flux: ``foot`` (rows x d) the offset from
         each row to its nearest Neumann wall point (NaN rows: none), ``normal`` the outward

@@ -59,6 +59,9 @@ class Discretisation:
     row_condition : ndarray or None
         Each row's conditioning figure where the form computes one (``gmls``: the Frobenius
         condition of its least-squares system), else None.
+    companion : sphpoisson.assembly.Rows or None
+        With ``solver.pc_matrix = "mcg"``, the MCG rows of the same particles, support and
+        boundary links, for the preconditioner to be built from; else None.
     """
 
     particles: object
@@ -67,6 +70,7 @@ class Discretisation:
     system: object
     fallback_rows: np.ndarray
     row_condition: object = None
+    companion: object = None
 
 
 def _assembly_form(case, particles, rows):
@@ -149,6 +153,9 @@ def discretise_sph(comm, case, timer, scene_rows=None, upper_if_symmetric=False)
         if upper:             # couplings go into both triangles: the upper one's are the matrix's
             sys_rows.indptr, sys_rows.indices, sys_rows.data = solver.upper_triangle(
                 sys_rows.indptr, sys_rows.indices, sys_rows.data, part.row0)
+        companion = None
+        if case["solver"]["pc_matrix"] == "mcg":
+            companion = _companion_rows(case, particles, column, rows, f)
     # Report the neighbour search on its own: the benchmark compares search + assembly with KSP;
     # the moment sums of the consistency diagnostics, taken in the same pass, count as theirs.
     timer.seconds["assembly"] -= sys_rows.search_seconds + sys_rows.moment_seconds
@@ -157,7 +164,29 @@ def discretise_sph(comm, case, timer, scene_rows=None, upper_if_symmetric=False)
         timer.seconds["consistency"] = sys_rows.moment_seconds
     sys_rows.symmetric = symmetric
     return Discretisation(particles=particles, problem=problem, rows=rows, system=sys_rows, fallback_rows=fallback,
-                          row_condition=getattr(form, "row_condition", None))
+                          row_condition=getattr(form, "row_condition", None), companion=companion)
+
+
+def _companion_rows(case, particles, column, rows, source):
+    """The MCG rows of the case's particles and boundary links (``solver.pc_matrix = "mcg"``): the
+    low-order matrix a preconditioner may be built from, over the same neighbours (a form whose
+    search reaches beyond its rows' fits, ``gmls``, gives the smoothing length of its fits:
+    ``companion_h``).  Not collective."""
+    from .. import laplacians
+    from ..assembly import assemble_rows
+    from ..boundary import rows as boundary_rows
+    part, held, links = particles.part, particles.held.particles, particles.held.links
+    sph = {**case["sph"], "laplacian": "mcg"}
+    assembler = laplacians.get(case["sph"]["laplacian"]).assembler
+    h = particles.h
+    if hasattr(assembler, "companion_h"):
+        h = assembler.companion_h(h, held.x.shape[1])
+    kernel = particles.kernel
+    comp = assemble_rows(held, column, links.offset, rows, part.row0, part.n_global, kernel, h, sph, source,
+                         form=laplacians.PairForm(kernel, h, sph), engine=case["sph"]["engine"])
+    comp.indptr, comp.indices, comp.data = boundary_rows.add_couplings(
+        comp.indptr, comp.indices, comp.data, part.n_global, held, links, rows, kernel, h, sph)
+    return comp
 
 
 def _finite_problem_data(comm, case, problem, particles):

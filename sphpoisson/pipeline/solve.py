@@ -51,8 +51,10 @@ def solve_sph(comm, case, timer, scene_rows=None):
     resources.release_freed_memory()      # their pages, inside the heap, would stay resident
     local_nnz = s.nnz
     drop = drop_if_symmetric if s.symmetric else pc_drop(case, False, case["domain"]["dim"])
+    companion, disc.companion = disc.companion, None
     with timer.stage("assembly"):
-        A, b, P, pc_nnz = _petsc_system(comm, case, part, s, drop)
+        A, b, P, pc_nnz = _petsc_system(comm, case, part, s, 0.0 if companion is not None else drop, companion)
+    del companion
     if late:
         diag_fields, diag_summary = consistency_diagnostics(comm, case, particles, timer, sums=s.moments)
         s.moments = None
@@ -61,7 +63,8 @@ def solve_sph(comm, case, timer, scene_rows=None):
                                    nullspace=solver.constant_nullspace(comm) if pure_neumann and dropped is None else None)
     del A, b, P
     u, info = problem.solve(case["solver"], prefix="sph_", amg_defaults=amg_table(case, s.symmetric, owned.x.shape[1]))
-    info["pc_drop"] = drop
+    info["pc_drop"] = 0.0 if pc_from_companion(case) else drop
+    info["pc_matrix"] = "mcg" if pc_from_companion(case) else "matrix"
     timer.seconds["ksp_setup"] = info.pop("setup_seconds")
     timer.seconds["ksp_solve"] = info.pop("solve_seconds")
     problem.destroy()
@@ -76,7 +79,12 @@ def solve_sph(comm, case, timer, scene_rows=None):
     return fields, out
 
 
-def _petsc_system(comm, case, part, s, drop=0.0):
+def pc_from_companion(case):
+    """Whether the preconditioner is built from the MCG companion (``solver.pc_matrix``)."""
+    return case["method"] == "sph" and case["solver"]["pc_matrix"] == "mcg"
+
+
+def _petsc_system(comm, case, part, s, drop=0.0, companion=None):
     """PETSc's matrix, right-hand side and preconditioner matrix of the rows ``s``, whose CSR
     arrays are then let go (PETSc holds its own copy: ours are freed before hypre builds its
     hierarchy).  Returns ``(A, b, P, pc_nnz)``: ``P`` is None unless ``drop > 0``, when it is
@@ -84,7 +92,9 @@ def _petsc_system(comm, case, part, s, drop=0.0):
     that the preconditioner is built from, and ``pc_nnz`` the global entries of the matrix the
     preconditioner is built from.  Rows that are the upper triangle of a symmetric matrix
     (``s.upper``) give that copy through :func:`~sphpoisson.solver.filtered_from_upper` and an
-    ``A`` that keeps them (:func:`~sphpoisson.solver.create_upper_matrix`).  Collective."""
+    ``A`` that keeps them (:func:`~sphpoisson.solver.create_upper_matrix`).  ``companion``: rows
+    (:func:`~sphpoisson.pipeline.discretise._companion_rows`) that ``P`` is made of instead, their
+    arrays handed over as those of ``s``.  Collective."""
     # With hypre on several ranks our rows stream into hypre's matrix, ours shrinking as
     # they go: one copy of the matrix at a time, where an AIJ matrix converted for hypre
     # makes two (the memory peak of a 3D run).  The AIJ matrix serves the other cases, and
@@ -92,7 +102,12 @@ def _petsc_system(comm, case, part, s, drop=0.0):
     to_hypre = solver.hypre_matrix_wanted(comm, case["solver"])
     engine = case["sph"]["engine"]
     A, P, pc_nnz = None, None, None
-    if drop > 0:
+    if companion is not None:
+        pc_nnz = comm.allreduce(int(companion.indptr[-1]))
+        P = solver.create_matrix(comm, part.n_local, part.n_global, companion.indptr, companion.indices,
+                                 companion.data, consume=True)
+        companion.indptr = companion.indices = companion.data = None
+    elif drop > 0:
         if s.upper:
             # The filtered copy's whole rows from the triangle, then the operator on the
             # triangle's own arrays, then hypre's copy: never two copies of the triangle.
