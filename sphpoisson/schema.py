@@ -46,8 +46,9 @@ KEY_DOCS = {
     "particles.normal": "name of the scene file's array of outward normals at kind 2 particles",
     "sph.kernel": "smoothing kernel (sphpoisson info lists them with their support)",
     "sph.h_over_dx": "smoothing length h in units of dx (a scene file: dx = mean of volume^(1/dim)); default 1.3, "
-                     "for gmls the h whose support holds twice the monomials of sph.order on average (2D, cubic "
-                     "spline: 1.27, 1.83, 2.40 for orders 2, 4, 6; 3D: 1.07, 1.50, 1.93)",
+                     "for gmls the h whose support (the search radius) is 2^(1/dim) times the radius of a ball of "
+                     "twice the monomials of sph.order (2D, cubic spline: 1.79, 2.59, 3.39 for orders 2, 4, 6; 3D: "
+                     "1.34, 1.89, 2.43)",
     "sph.order": "order of the gmls Laplacian: exact for the Laplacian of every polynomial of degree order + 1 "
                  "(only with sph.laplacian = \"gmls\")",
     "sph.h": "absolute smoothing length, instead of sph.h_over_dx (scene files only)",
