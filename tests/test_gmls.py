@@ -326,3 +326,37 @@ def test_a_companion_with_a_filtered_copy_or_fd_is_refused():
     with pytest.raises(CaseError, match=r'^solver.pc_matrix: "mcg" is a companion SPH matrix: it needs '
                                         r'method = "sph", task = "solve"$'):
         resolve({"problem": dict(SIN), "method": "fd", "solver": {"pc_matrix": "mcg"}})
+
+
+# --- the command line ------------------------------------------------------------------------
+
+def test_the_shipped_case_from_the_command_line_on_one_and_two_ranks(tmp_path):
+    """``mpirun -n R sphpoisson run cases/gmls.toml`` with a Neumann wall: exit 0, order 4 named in
+    the summary, the error of a fourth-order solve, and the same field on 1 and 2 ranks."""
+    import json
+    import os
+    import shutil
+    import subprocess
+    import sys
+    from conftest import ROOT, subprocess_env
+    from sphpoisson.output import read_pvtu
+    sph = shutil.which("sphpoisson") or os.path.join(os.path.dirname(sys.executable), "sphpoisson")
+    fields = {}
+    for ranks in (1, 2):
+        out = tmp_path / f"r{ranks}"
+        case = os.path.join(ROOT, "cases", "gmls.toml")
+        proc = subprocess.run([shutil.which("mpirun"), "-n", str(ranks), sph, "run", case, "--out", str(out),
+                               "--set", "particles.n=[24,24]", "--set", 'boundary.conditions.ymin={type="neumann"}'],
+                              capture_output=True, text=True, timeout=120, env=subprocess_env())
+        assert proc.returncode == 0, proc.stderr
+        with open(out / "summary.json") as fh:
+            summary = json.load(fh)
+        assert summary["laplacian"]["form"] == "gmls" and summary["laplacian"]["order"] == 4
+        assert summary["case"]["sph"]["h_over_dx"] == 2.59 and summary["case"]["boundary"]["neumann"] == "gmls"
+        assert summary["ksp"]["converged"] and summary["ksp"]["iterations"] <= 25
+        assert summary["error"]["l2"] < 1e-4, summary["error"]            # MCG, h = 1.3 dx, on this set: 6e-2
+        _, arrays = read_pvtu(str(out / "solution.pvtu"))
+        order = np.argsort(arrays["global_id"])
+        fields[ranks] = arrays["global_id"][order], arrays["u"][order]
+    assert np.array_equal(fields[1][0], fields[2][0])
+    assert np.max(np.abs(fields[1][1] - fields[2][1])) <= 1e-9 * np.max(np.abs(fields[1][1]))
