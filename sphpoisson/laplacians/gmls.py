@@ -19,16 +19,17 @@ lattice's symmetry is not counted on).  ``c_i`` comes from a Householder QR fact
 figure is the Frobenius condition ``||A||_F ||A^+||_F`` (``summary.laplacian.condition``).
 
 Two choices make the assembled matrix one that GMRES with BoomerAMG solves (measured on
-perturbed sets, eta = 0 to 0.4999, orders 2 to 6; docs/methods.md): the difference form, in
-which a neighbour that nearly coincides with the row gets a weight near zero (where the form
-with the row as one more point of the fit splits the central weight between them, and rows
-lose their diagonal), and a truncated Gaussian weight ``omega = exp(-9 |xi|^2)``, not the SPH
-kernel: with the cubic spline the stencil's Fourier symbol changes sign at high wave numbers
-and the matrix has eigenvalues of the wrong sign even on a lattice.
+perturbed sets, eta = 0 to 0.4999, orders 2 to 6; docs/gmls.md): the difference form, in which
+a neighbour that nearly coincides with the row gets a weight near zero (where the form with the
+row as one more point of the fit splits the central weight between them, and rows lose their
+diagonal), and fits on each row's nearest neighbours (below).  The weight is a truncated
+Gaussian ``omega = exp(-9 |xi|^2)``, not the SPH kernel (the kernel sets only the search radius).
 
-The neighbour count rule (:func:`default_h_over_dx`): the support holds on average twice the
-number of monomials with the constant, ``2 C(k + d, d)`` (2D: 20, 42, 72 for orders 2, 4, 6;
-3D: 40, 112, 240), which sets ``sph.h_over_dx``'s default for ``gmls``.  Rows whose system is
+The neighbour count rule (:func:`default_h_over_dx`): a row fits on its :func:`nearest_count`
+nearest neighbours, twice the number of monomials with the constant less the row,
+``2 C(k + d, d) - 1`` (2D: 19, 41, 71 for orders 2, 4, 6; 3D: 39, 111, 239), found within a
+search radius :func:`reach_factor` times the radius of a ball of that many lattice cells, which
+sets ``sph.h_over_dx``'s default for ``gmls``.  Rows whose system is
 rank-deficient, has fewer neighbours than monomials or a condition above
 :data:`CONDITION_LIMIT` fall back to the MCG weights (counted, flagged and warned about as for
 the other corrected forms).
@@ -55,7 +56,7 @@ from .rows import mcg_fallback, mcg_where, pairs_of_rows
 ORDERS = (2, 4, 6)
 DEFAULT_ORDER = 4
 #: The Gaussian weight's shape: ``omega = exp(-(SHAPE |xi|)^2)`` inside the support.
-SHAPE = float(__import__("os").environ.get("GMLS_SHAPE", "3.0"))
+SHAPE = 3.0
 #: Frobenius condition of a row's scaled system above which the row falls back to MCG: the
 #: weights' relative error grows like the condition times the unit round-off.
 CONDITION_LIMIT = 1e10
