@@ -116,11 +116,10 @@ def constrained_count(d, order):
     return int(CONSTRAINED_WIDENING * nearest_count(d, order))
 
 
-#: The search radius over the interior fit radius, ``2^(1/d)``: a half ball of the search radius
-#: holds as many cells as a whole ball of the fit radius, so a row next to a wall can widen its
-#: fit until it has its neighbours.
 def reach_factor(d):
-    """``2^(1/d)``: the search radius over the interior rows' fit radius."""
+    """``2^(1/d)``: the search radius over the interior rows' fit radius.  A half ball of the
+    search radius holds as many cells as a whole ball of the fit radius, so a row next to a wall
+    can widen its fit until it has its neighbours."""
     return 2.0 ** (1.0 / d)
 
 
