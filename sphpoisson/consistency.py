@@ -1,4 +1,4 @@
-"""Consistency residuals and disorder of a particle set (shared/research/sph-math.md §0.4, §3).
+"""Consistency residuals and disorder of a particle set (docs/methods.md, "Consistency diagnostics").
 
 Per evaluated particle i, from the kernel moments of :func:`sphpoisson.operators.moments`, the
 reference study's conditions ``C_i^j`` (``i`` the degree of the field reproduced, ``j`` the

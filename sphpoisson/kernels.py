@@ -7,9 +7,10 @@ written as ``W = sigma_d h^-d f(q)`` with ``q = r/h``; a new kernel is one entry
 dimension, plus ``shapes_by_dim`` where a dimension needs another shape function (the Wendland
 kernels in 1D).  All shape functions return exactly 0 for ``q >= support``.
 
-Normalisation constants are the exact ones of shared/research/sph-math.md §0.2 (re-derived by
-computer algebra and checked by quadrature in the tests).  Known defects of a kernel (the printed
-new quartic goes negative, the dome is only C0, the Gaussian is truncated) are kept as published
+Normalisation constants are the exact ones of each kernel's published form (its ``doc`` names the
+source; re-derived by computer algebra and checked by quadrature in the tests).  Known defects
+of a kernel (the printed new quartic goes negative, the dome is only C0, the Gaussian is
+truncated) are kept as published
 and stated in ``KernelSpec.defects``, which is folded into ``doc`` so that whatever prints ``doc``
 shows them.
 """

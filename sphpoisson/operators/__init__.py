@@ -1,6 +1,6 @@
 """SPH operators on particle fields, vectorised over neighbour pairs.
 
-Notation of shared/research/sph-math.md §0.1: ``x_ij = x_i - x_j``, ``grad_i W_ij = (dW/dr)
+Notation: ``x_ij = x_i - x_j``, ``grad_i W_ij = (dW/dr)
 x_ij / r``.  Every operator is a row sum over the pairs of the evaluated particles i (this
 rank's owned interior particles) and their neighbours j (everything the rank holds: owned,
 halo copies and boundary particles), so it runs on the solver's partition and halo and gives
