@@ -124,10 +124,9 @@ def main():
           f"GMRES iterations |")
     print("|---|---|---|---|---|")
     try:
-        for label, sizes, keys in ROWS:
+        for index, (label, sizes, keys) in enumerate(ROWS):
             sizes = sizes[:3] if args.quick else sizes
-            runs = [solve(args.ranks, os.path.join(tmp, f"{len(keys)}-{n}-{abs(hash(label))}"), n, keys)
-                    for n in sizes]
+            runs = [solve(args.ranks, os.path.join(tmp, f"row{index}-n{n}"), n, keys) for n in sizes]
             errors = np.array([s["error"]["l2"] for s in runs])
             fit = -np.polyfit(np.log(sizes), np.log(errors), 1)[0]
             last = np.log(errors[-2] / errors[-1]) / np.log(sizes[-1] / sizes[-2])

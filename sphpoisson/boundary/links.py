@@ -333,8 +333,9 @@ def boundary_links(case, cond, domain, held, unknown, layer, dx):
             # The layer's Dirichlet particles are data of known value (a corner's fit needs them).
             outer = np.flatnonzero(~inner & (layer["kind"] != INTERIOR))
             _, _, outer_part = domain.closest(layer["x"][outer])
-            outer = outer[~cond.neumann[outer_part]]
-            known = (layer["x"][outer], cond.dirichlet(outer_part[~cond.neumann[outer_part]], layer["x"][outer]))
+            dirichlet = ~cond.neumann[outer_part]
+            outer, outer_part = outer[dirichlet], outer_part[dirichlet]
+            known = (layer["x"][outer], cond.dirichlet(outer_part, layer["x"][outer]))
             found, fit = gmls_neumann_links(layer["x"][inner], layer["unknown"][inner], xn, foot, normal,
                                             cond.flux(part[neumann], foot, normal), case["sph"]["order"], known)
             links = links.replaced(n_idx[found], fit)

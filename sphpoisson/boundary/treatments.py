@@ -57,8 +57,8 @@ class NoTreatment(Treatment):
 register(NoTreatment())
 
 
-def _wall_particles(case, domain, lattice, start, stop, with_part=False):
-    x, normal, part, weight = domain.wall_points(lattice.dx)
+def _wall_particles(case, domain, lattice, start, stop, with_part=False, points=None):
+    x, normal, part, weight = domain.wall_points(lattice.dx) if points is None else points
     # Zero-weight points (box corners and edges, already covered by the faces) carry no volume.
     keep = ~np.isin(part, [k for k, p in enumerate(domain.parts) if p[0] in case["boundary"]["periodic"]])
     keep &= weight > 0
@@ -187,9 +187,10 @@ def _gmls_neumann_walls(case, domain, lattice, dummies, total, start, stop):
     if len(dummies):
         _, _, part = domain.closest(dummies.x)
         dummies = dummies.take(np.flatnonzero(~neumann[part]))
-    n_wall = len(domain.wall_points(lattice.dx)[0])
+    points = domain.wall_points(lattice.dx)
+    n_wall = len(points[0])
     walls, part = _wall_particles(case, domain, lattice, start * n_wall // max(total, 1),
-                                  stop * n_wall // max(total, 1), with_part=True)
+                                  stop * n_wall // max(total, 1), with_part=True, points=points)
     return Particles.concat([dummies, walls.take(np.flatnonzero(neumann[part]))], lattice.dim)
 
 

@@ -53,7 +53,6 @@ from .pairwise import mcg
 from .registry import register
 from .rows import mcg_fallback, mcg_where, pairs_of_rows
 
-ORDERS = (2, 4, 6)
 DEFAULT_ORDER = 4
 #: The Gaussian weight's shape: ``omega = exp(-(SHAPE |xi|)^2)`` inside the support.
 SHAPE = 3.0
@@ -239,6 +238,14 @@ def row_weights(x_row, x_nbr, r, radius, coef, expo):
     return omega(r / radius) * np.einsum("pm,pm->p", q, coef)
 
 
+def _by_row(m, row, nbr, dist, order):
+    """``(ptr, nbr, dist)`` of the entries ``(row, nbr, dist)`` of rows ``0 .. m - 1`` put in the
+    permutation ``order`` (which must sort them by row)."""
+    ptr = np.zeros(m + 1, dtype=np.int64)
+    np.cumsum(np.bincount(row.astype(np.int64), minlength=m), out=ptr[1:])
+    return ptr, nbr[order].astype(np.int32), dist[order]
+
+
 def _neighbour_lists(chunks, g_lo, g_hi):
     """The numpy reference of :func:`sphpoisson.compiled.gmls_neighbours`: ``(ptr, nbr, dist)``."""
     row, nbr, dist = [], [], []
@@ -248,10 +255,7 @@ def _neighbour_lists(chunks, g_lo, g_hi):
             keep = (mine >= g_lo) & (mine < g_hi)
             row.append(mine[keep] - g_lo), nbr.append(other[keep]), dist.append(r[keep])
     row, nbr, dist = (np.concatenate(x) if x else np.zeros(0) for x in (row, nbr, dist))
-    order = np.argsort(row, kind="stable")
-    ptr = np.zeros(g_hi - g_lo + 1, dtype=np.int64)
-    np.cumsum(np.bincount(row.astype(np.int64), minlength=g_hi - g_lo), out=ptr[1:])
-    return ptr, nbr[order].astype(np.int32), dist[order]
+    return _by_row(g_hi - g_lo, row, nbr, dist, np.argsort(row, kind="stable"))
 
 
 class GmlsForm:
@@ -324,7 +328,6 @@ class GmlsForm:
             self.coef[g_lo:g_hi] = coef
             self.radius[g_lo:g_hi] = radius
         del ptr, nbr, dist
-        self.flux_weight = flux_weight
         self.source_shift = flux_weight * flux if flux is not None else None
         self.row_condition = cond
         self.fallback_rows = bad
@@ -377,9 +380,8 @@ class GmlsForm:
         # Each row's neighbours by particle id: the fits' round-off then does not depend on the
         # held order, i.e. on the rank count (rows with few neighbours are ill-conditioned).
         order = np.lexsort((held.gid[nbr], row))
-        row, nbr, dist = row[order], nbr[order], dist[order]
-        ptr = np.zeros(len(rows) + 1, dtype=np.int64)
-        np.cumsum(np.bincount(row, minlength=len(rows)), out=ptr[1:])
+        row = row[order]
+        ptr, nbr, dist = _by_row(len(rows), row, nbr, dist, order)
         x_rows = held.x[rows]
         radius = fit_radius(ptr, dist, self.nearest, self.reach)
         coef, _, bad, _ = row_fits(ptr, held.x[nbr] - x_rows[row], dist, radius, self.expo)

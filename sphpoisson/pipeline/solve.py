@@ -63,8 +63,9 @@ def solve_sph(comm, case, timer, scene_rows=None):
                                    nullspace=solver.constant_nullspace(comm) if pure_neumann and dropped is None else None)
     del A, b, P
     u, info = problem.solve(case["solver"], prefix="sph_", amg_defaults=amg_table(case, s.symmetric, owned.x.shape[1]))
-    info["pc_drop"] = 0.0 if pc_from_companion(case) else drop
-    info["pc_matrix"] = "mcg" if pc_from_companion(case) else "matrix"
+    companion_pc = _companion_pc(case)
+    info["pc_drop"] = 0.0 if companion_pc else drop
+    info["pc_matrix"] = "mcg" if companion_pc else "matrix"
     timer.seconds["ksp_setup"] = info.pop("setup_seconds")
     timer.seconds["ksp_solve"] = info.pop("solve_seconds")
     problem.destroy()
@@ -79,7 +80,7 @@ def solve_sph(comm, case, timer, scene_rows=None):
     return fields, out
 
 
-def pc_from_companion(case):
+def _companion_pc(case):
     """Whether the preconditioner is built from the MCG companion (``solver.pc_matrix``)."""
     return case["method"] == "sph" and case["solver"]["pc_matrix"] == "mcg"
 
@@ -257,7 +258,7 @@ def _summary(comm, case, disc, local_nnz, info, errors, neumann, diag_summary):
     }
 
 
-def _gmls_hint(case, dim):
+def _gmls_hint(case):
     """What a gmls run whose rows fall back should change: its support."""
     from ..case.resolve import default_h_over_dx
     sph = case["sph"]
@@ -297,7 +298,7 @@ def sph_warnings(comm, case, particles, row_neighbours, result):
     if n_rows and fallback > FALLBACK_WARN * n_rows:
         warnings.append(f"sph.laplacian = {case['sph']['laplacian']!r} fell back to MCG on {fallback} of "
                         f"{n_rows} rows ({100 * fallback / n_rows:.0f} %): the solve is mostly MCG's"
-                        + (_gmls_hint(case, dim) if case["sph"]["laplacian"] == "gmls" else ""))
+                        + (_gmls_hint(case) if case["sph"]["laplacian"] == "gmls" else ""))
     need = dim + dim * (dim + 1) // 2
     few = comm.allreduce(int(np.sum(np.asarray(row_neighbours) < need)))
     if few:
