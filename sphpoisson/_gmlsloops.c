@@ -152,6 +152,7 @@ static void normal_solve(const double *a, Py_ssize_t n, Py_ssize_t M, const doub
 static int solve_row(double *a, Py_ssize_t n, Py_ssize_t M, const double *t, double *c, double *cond,
                      double *work, const double *g, double *e)
 {
+    *cond = INFINITY;                                 /* until the factorisation succeeds */
     double frob2 = 0.0;
     for (Py_ssize_t k = 0; k < n * M; k++)
         frob2 += a[k] * a[k];

@@ -284,6 +284,18 @@ def test_the_solution_is_the_same_on_any_rank_count(comm):
 
 
 @pytest.mark.mpi
+def test_rows_that_all_fall_back_report_no_condition_and_a_warning(comm):
+    # On the lattice, h = 1.3 dx holds 20 neighbours, fewer than the 42 of an order-4 fit: every
+    # row is MCG's.
+    c = case(12, eta=0.0, h_over_dx=1.3)
+    _, summary = solve_sph(comm, c, StageTimer())
+    lap = summary["laplacian"]
+    collective_assert(comm, lap["fallback_rows"] == 144 and lap["condition"] is None, f"summary.laplacian: {lap}")
+    collective_assert(comm, any("fell back to MCG on 144 of 144 rows" in w for w in summary["warnings"]),
+                      f"warnings: {summary['warnings']}")
+
+
+@pytest.mark.mpi
 def test_a_companion_preconditioner_gives_the_same_solution(comm):
     c = case(20, problem=WAVY, conditions=MIXED)
     own_fields, own = solve_sph(comm, c, StageTimer())

@@ -270,12 +270,15 @@ def _gmls_hint(case):
 
 def _laplacian_summary(comm, case, disc):
     """The form, its fallback rows and, for a form of an order (``gmls``), the order and the
-    rows' conditioning figures (finite ones: a fallback row has none).  Collective."""
+    rows' conditioning figures (finite ones: a fallback row has none; None when every row fell
+    back).  Collective."""
     out = {"form": case["sph"]["laplacian"], "fallback_rows": comm.allreduce(int(disc.fallback_rows.sum()))}
     if disc.row_condition is not None:
         cond = np.asarray(disc.row_condition)
         out["order"] = case["sph"]["order"]
-        out["condition"] = min_mean_max(comm, cond[np.isfinite(cond)])
+        finite = cond[np.isfinite(cond)]
+        fitted = comm.allreduce(len(finite))
+        out["condition"] = min_mean_max(comm, finite) if fitted else None
     return out
 
 
