@@ -8,7 +8,7 @@ The command line is ``sphpoisson run CASE.toml``; the same solves are a Python A
 Layers, lowest first: a module imports only from its own layer or a lower one, and no import
 cycle (``tests/test_layers.py`` checks both; the plan is docs/layout-plan.md):
 
-1. base: errors console signals timing kernels particles consistency diagnostics expressions
+1. base: errors registry console signals timing kernels particles consistency diagnostics expressions
       batched resources compiled atomic ghost particle_set
 2. geometry: geometry
 3. parallel: partition halo neighbours

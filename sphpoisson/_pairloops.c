@@ -91,9 +91,8 @@ static PyObject *visit(PyObject *self, PyObject *args)
     const double r2_max = radius * radius * (1.0 + 1e-12);
     /* On a flat grid (1D, 2D) a third of the candidates is a pair, in no order a branch
      * predictor follows: they are emitted without a branch on the outcome.  In 3D the ball fills
-     * a sixth of the 27 cells, and skipping the rest before the square root costs less
-     * (1024^2 perturbed: 28 -> 17 ns a pair; 80^3: 42 -> 32 ns with the skip, 36 without; cells
-     * half a radius wide, 5^d of them, cost more than the candidates they spare). */
+     * a sixth of the 27 cells, and skipping the rest before the square root costs less; smaller
+     * cells cost more than the candidates they spare (docs/dev/performance.md). */
     const int branchless = emit && nz == 1;
     Py_ssize_t front = 0, back = cap;
     int overflow = 0;

@@ -25,7 +25,7 @@ import sys
 import time
 
 from . import signals
-from .errors import CaseError, SolverDiverged, SphPoissonError
+from .errors import CaseError, SolverDiverged, SphPoissonError, agree, agreed
 from .outdir import OutputLock, check_out_dir
 
 OUR_OPTIONS = {"--out", "--set", "--help", "-h", "--quiet", "--field", "--png", "--version", "--progress",
@@ -136,15 +136,6 @@ def _say(comm, *lines, stream=None):
         print(*lines, sep="\n", file=stream or sys.stdout, flush=True)
 
 
-def _agree(comm, exc):
-    """Make an error seen by some ranks an error on all ranks.  Collective."""
-    msgs = comm.allgather(None if exc is None else (type(exc).__name__, str(exc)))
-    for m in msgs:
-        if m is not None:
-            cls = CaseError if m[0] == "CaseError" else SphPoissonError
-            raise cls(m[1])
-
-
 def _info():
     from . import boundary, kernels, laplacians, operators
     from . import solver
@@ -167,13 +158,9 @@ def _info():
 def _study(comm, args, argv):
     """``sphpoisson study``: validate on every rank (one message on failure), then sweep."""
     from .studies.study import Study, run_study
-    err, study = None, None
-    try:
+    with agreed(comm, catch=CaseError):
         study = Study(args.study, out_dir=args.out)
         study.out_dir = check_out_dir(study.out_dir, "study", "--out" if args.out else "output.dir")
-    except CaseError as exc:
-        err = exc
-    _agree(comm, err)
     with _locked(comm, study.out_dir, "--out" if args.out else "output.dir"):
         run_study(comm, study, say=lambda line: _say(comm, line), argv=["sphpoisson"] + argv)
     return 0
@@ -194,7 +181,7 @@ def _locked(comm, final, key):
             err = exc
         except OSError as exc:
             err = CaseError(f"{key}: cannot lock {final!r}: {exc.strerror}")
-    _agree(comm, err)
+    agree(comm, err)
     try:
         with signals.on_interrupt(lock.release if lock is not None else lambda: None):
             yield
@@ -206,13 +193,10 @@ def _locked(comm, final, key):
 def _on_rank_0(comm, work):
     """Run ``work()`` (a serial command returning the lines to print) on rank 0; an error there
     is reported once by every rank.  Collective."""
-    err, lines = None, []
-    if comm.Get_rank() == 0:
-        try:
+    lines = []
+    with agreed(comm, catch=CaseError):
+        if comm.Get_rank() == 0:
             lines = work()
-        except CaseError as exc:
-            err = exc
-    _agree(comm, err)
     _say(comm, *lines)
     return 0
 
@@ -231,11 +215,8 @@ def _no_huge_page_advice():
     """Stop numpy from asking the kernel for transparent huge pages (``madvise``).
 
     With Debian's default ``defrag = madvise`` a fault in such an array may wait for the kernel
-    to compact memory into a 2 MB page.  On the project's 2-core machine, 1024^2 MCG on 2 ranks
-    (diagnostics and VTU off) took 4.8-8.8 s with the advice and 3.15-3.3 s without, the
-    assembly's first fill of its CSR arrays alone 0.07-1.26 s against 0.05-0.07 s; the finite
-    differences, whose arrays PETSc allocates, barely moved.  Private numpy API: skipped where
-    absent.
+    to compact memory into a 2 MB page, which made whole runs slower and their timings erratic
+    (docs/dev/performance.md).  Private numpy API: skipped where absent.
     """
     try:
         import numpy as np
@@ -287,18 +268,14 @@ def _main(argv, t_start):
         from .case import load_case
         from .resources import check_memory, host_memory
         from .solver import check_options
-        err, case, final = None, None, None
         key = "--out" if getattr(args, "out", None) else "output.dir"
         memory = host_memory(comm)
-        try:
+        with agreed(comm, catch=CaseError):
             # Everything that needs no particles, for `check` and `run` alike.
             case = load_case(args.case, args.set)
             final = check_out_dir(getattr(args, "out", None) or case["output"]["dir"], "run", key)
             check_options(case, petsc_args + os.environ.get("PETSC_OPTIONS", "").split())
             check_memory(case, memory, comm.Get_size())
-        except CaseError as exc:
-            err = exc
-        _agree(comm, err)
         if args.command == "check":
             import json
             from .pipeline import check_data

@@ -31,10 +31,9 @@ own (``sphpoisson/_fmloops.c``), its numpy passes staying their reference.
   rows' weights (``sphpoisson/_gmlsloops.c``).
 
 The C loops take particle indices as int32 (offsets as int64): a rank holds fewer than 2**31
-particles.  Why not numba: it was tried first and measured on the 2-core machine; importing
-it and loading its cached loops cost each MPI rank 0.3 s and about 100 MB (LLVM), which is
-0.2 KB per unknown at 1M unknowns on 2 ranks and more than the loops it would compile save on
-the small default case.
+particles.  Why not numba: importing it and loading its cached loops costs each MPI rank more
+start-up time and memory (LLVM) than the loops it would compile save on the small default case
+(docs/dev/performance.md).
 """
 
 import numpy as np
@@ -98,9 +97,8 @@ class CellPairs:
 
     def pairs_per_particle(self):
         """An estimate, before any search, of the pairs ``a < b`` per particle: the mean number
-        of points per cell times the ball of the radius over a cell's volume, halved.  Measured at
-        h = 1.3 dx: 10.6 against 10.0 on a 1024^2 lattice, 38.5 against 40 on a 60^3 one, 8.3
-        against 10 in a disk (cells of the box left empty); it only sizes the chunks."""
+        of points per cell times the ball of the radius over a cell's volume, halved: within
+        about 20 % of the true count on lattices and in a disk; it only sizes the chunks."""
         ball = {1: 2.0, 2: np.pi, 3: 4.0 * np.pi / 3.0}[self._dim] * self.radius ** self._dim
         points_per_cell = len(self.order) / max(len(self.cell_start) - 1, 1)
         return 0.5 * points_per_cell * ball * self.inv ** self._dim

@@ -2,8 +2,8 @@
 
 ``get(name, dim)`` returns a :class:`Kernel` with ``support`` (the support radius in units of
 h) and numpy-vectorised ``W(r, h)``, ``dW(r, h)`` (= dW/dr) and ``d2W(r, h)``.  Every kernel is
-written as ``W = sigma_d h^-d f(q)`` with ``q = r/h``; a new kernel is one entry in
-:data:`REGISTRY` giving ``f``, ``f'``, ``f''`` (closed forms), the support and ``sigma_d`` per
+written as ``W = sigma_d h^-d f(q)`` with ``q = r/h``; a new kernel is one
+``REGISTRY.register`` line giving ``f``, ``f'``, ``f''`` (closed forms), the support and ``sigma_d`` per
 dimension, plus ``shapes_by_dim`` where a dimension needs another shape function (the Wendland
 kernels in 1D).  All shape functions return exactly 0 for ``q >= support``.
 
@@ -21,6 +21,8 @@ from dataclasses import dataclass, field
 from typing import Callable, Dict, Mapping, Tuple
 
 import numpy as np
+
+from .registry import Registry
 
 ShapeFns = Tuple[Callable, Callable, Callable]
 
@@ -142,8 +144,8 @@ def _bspline(pieces):
 
 # Cubic B-spline M4 (Monaghan & Lattanzio 1985): (1/6)(2-q)_+^3 - (4/6)(1-q)_+^3, support 2h.
 # Its truncated powers written out with in-place numpy operations, because it is the default
-# kernel, evaluated once per pair in the assembly: 2.3x faster than a two-branch np.where form
-# (value and derivative of 170,000 pairs: 2.2 ms against 5.1 ms).  Near q = 0 the derivative
+# kernel, evaluated once per pair in the assembly: faster than a two-branch np.where form
+# (docs/dev/performance.md).  Near q = 0 the derivative
 # 2 (1-q)^2 - (2-q)^2 / 2 cancels to an absolute rounding of about 4e-16 (relative 1e-16 / q).
 def _cubic_powers(q):
     """``(2 - q)_+`` and ``(1 - q)_+``, as new arrays (0-d for a scalar ``q``)."""
@@ -270,107 +272,118 @@ def _modified_dome_shape(dim):
 _modified_dome = {d: _modified_dome_shape(d) for d in (1, 2, 3)}
 
 
-REGISTRY = {
-    "gaussian": KernelSpec(
-        *_gauss, support=3.0,
-        sigma={1: 1.0 / (math.sqrt(_PI) * _ERF3), 2: 1.0 / (_PI * (1.0 - _E9)),
-               3: 1.0 / (_PI**1.5 * _ERF3 - 6.0 * _PI * _E9)},
-        doc="Gaussian exp(-q^2) truncated at q=3 (support 3h), not shifted; sigma_d renormalised "
-            "exactly for the truncated mass: 1/(sqrt(pi) erf 3), 1/(pi (1 - e^-9)), "
-            "1/(pi^1.5 erf 3 - 6 pi e^-9) (the untruncated pi^(-d/2) would lose 2.2e-5 / 1.2e-4 / "
-            "4.4e-4 of the mass); second moments 0.49979 / 0.99889 / 1.49624 instead of d/2.",
-        defects="truncation: W jumps from e^-9 sigma_d h^-d (1.2e-4 of W(0)) to 0 at r = 3h and "
-                "dW from -6 e^-9 sigma_d h^(-d-1) to 0, which puts a floor (about 1e-4 to 1e-3) "
-                "under the lattice consistency errors."),
-    "cubic_spline": KernelSpec(
-        *_cubic, support=2.0, sigma={1: 1.0, 2: 15.0 / (7.0 * _PI), 3: 3.0 / (2.0 * _PI)}, fdf=_cubic_fdf,
-        doc="Cubic B-spline M4 (Monaghan & Lattanzio 1985), 2/3 - q^2 + q^3/2 (q < 1), "
-            "(2-q)^3/6 (1 <= q < 2), C2, support 2h; sigma 1, 15/(7 pi), 3/(2 pi)."),
-    "quartic_spline": KernelSpec(
-        *_bspline([(2.5, 1.0, 4), (1.5, -5.0, 4), (0.5, 10.0, 4)]), support=2.5,
-        sigma={1: 1.0 / 24.0, 2: 96.0 / (1199.0 * _PI), 3: 1.0 / (20.0 * _PI)},
-        doc="Quartic B-spline M5, (5/2-q)_+^4 - 5 (3/2-q)_+^4 + 10 (1/2-q)_+^4, C3, support 2.5h; "
-            "sigma 1/24, 96/(1199 pi), 1/(20 pi)."),
-    "quintic_spline": KernelSpec(
-        *_bspline([(3.0, 1.0, 5), (2.0, -6.0, 5), (1.0, 15.0, 5)]), support=3.0,
-        sigma={1: 1.0 / 120.0, 2: 7.0 / (478.0 * _PI), 3: 1.0 / (120.0 * _PI)},
-        doc="Quintic B-spline M6 (Morris 1996), (3-q)_+^5 - 6 (2-q)_+^5 + 15 (1-q)_+^5, C4, "
-            "support 3h; sigma 1/120, 7/(478 pi), 1/(120 pi) (exact; the 3D 3/(359 pi) of Liu & "
-            "Liu's book is 0.28% off)."),
-    "lucy_quartic": KernelSpec(
-        *_truncate(1.0,
-                   lambda q: (1.0 + 3.0 * q) * (1.0 - q) ** 3,
-                   lambda q: -12.0 * q * (1.0 - q) ** 2,
-                   lambda q: -12.0 * (1.0 - q) * (1.0 - 3.0 * q)),
-        support=1.0, sigma={1: 5.0 / 4.0, 2: 5.0 / _PI, 3: 105.0 / (16.0 * _PI)},
-        doc="Lucy (1977) quartic ('bell-shaped'), (1+3q)(1-q)^3, C2, support 1h (not 2h: the "
-            "same neighbour count needs twice the h/dx of a 2h kernel); sigma 5/4, 5/pi, "
-            "105/(16 pi)."),
-    "new_quartic": KernelSpec(
-        *_truncate(2.0,
-                   lambda q: 2.0 / 3.0 + q * q * (-9.0 / 8.0 + q * (19.0 / 24.0 - 5.0 / 32.0 * q)),
-                   lambda q: -0.125 * q * (q - 2.0) * (5.0 * q - 9.0),
-                   lambda q: -0.125 * (q * (15.0 * q - 38.0) + 18.0)),
-        support=2.0, sigma={1: 1.0, 2: 15.0 / (7.0 * _PI), 3: 315.0 / (208.0 * _PI)},
-        doc="Liu, Liu & Lam (2003) 'new quartic', 2/3 - 9/8 q^2 + 19/24 q^3 - 5/32 q^4 as "
-            "published, support 2h; sigma 1, 15/(7 pi), 315/(208 pi).",
-        defects="negative for 1.6957 < q < 2 (minimum -19/12000 sigma_d h^-d at q = 9/5, -0.24% "
-                "of W(0)) and increasing for 9/5 < q < 2 (dW > 0 there, so the MCG/MEA Laplacian "
-                "weights -2 V dW/r of such pairs have the opposite sign); f''(2-) = -1/4, so d2W "
-                "jumps at r = 2h (C1 only). Kept as published, not corrected."),
-    "double_cosine": KernelSpec(
-        *_truncate(2.0,
-                   lambda q: 4.0 * np.cos(0.5 * _PI * q) + np.cos(_PI * q) + 3.0,
-                   lambda q: -_PI * (2.0 * np.sin(0.5 * _PI * q) + np.sin(_PI * q)),
-                   lambda q: -_PI**2 * (np.cos(0.5 * _PI * q) + np.cos(_PI * q))),
-        support=2.0,
-        sigma={1: 1.0 / 12.0, 2: _PI / (4.0 * (3.0 * _PI**2 - 16.0)),
-               3: _PI / (16.0 * (2.0 * _PI**2 - 15.0))},
-        doc="Yang, Peng & Liu (2014) double cosine, 4 cos(pi q/2) + cos(pi q) + 3, support 2h "
-            "(h-form; whether the paper prints support h or 2h is unconfirmed), C3; sigma 1/12, "
-            "pi/(4 (3 pi^2 - 16)), pi/(16 (2 pi^2 - 15))."),
-    "wendland_c2": KernelSpec(
-        *_wc2, support=2.0, sigma={1: 5.0 / 8.0, 2: 7.0 / (4.0 * _PI), 3: 21.0 / (16.0 * _PI)},
-        shapes_by_dim={1: _wc2_1d},
-        doc="Wendland C2, (1-q/2)^4 (1+2q) in 2D/3D, sigma 7/(4 pi), 21/(16 pi); in 1D the 1D "
-            "function (1-q/2)^3 (1+3q/2), sigma 5/8; support 2h; no pairing instability "
-            "(Dehnen & Aly 2012)."),
-    "wendland_c4": KernelSpec(
-        *_wc4, support=2.0, sigma={1: 3.0 / 4.0, 2: 9.0 / (4.0 * _PI), 3: 495.0 / (256.0 * _PI)},
-        shapes_by_dim={1: _wc4_1d},
-        doc="Wendland C4, (1-q/2)^6 (1+3q+35/12 q^2) in 2D/3D, sigma 9/(4 pi), 495/(256 pi); in "
-            "1D the 1D function (1-q/2)^5 (1+5q/2+2q^2), sigma 3/4; support 2h."),
-    "wendland_c6": KernelSpec(
-        *_wc6, support=2.0,
-        sigma={1: 55.0 / 64.0, 2: 39.0 / (14.0 * _PI), 3: 1365.0 / (512.0 * _PI)},
-        shapes_by_dim={1: _wc6_1d},
-        doc="Wendland C6, (1-q/2)^8 (1+4q+25/4 q^2+4q^3) in 2D/3D, sigma 39/(14 pi), "
-            "1365/(512 pi); in 1D the 1D function (1-q/2)^7 (1+7q/2+19/4 q^2+21/8 q^3), "
-            "sigma 55/64; support 2h."),
-    "dome": KernelSpec(
-        *_truncate(1.0,
-                   lambda q: 1.0 - q * q,
-                   lambda q: -2.0 * q,
-                   lambda q: -2.0 + 0.0 * q),
-        support=1.0, sigma={1: 3.0 / 4.0, 2: 2.0 / _PI, 3: 15.0 / (8.0 * _PI)},
-        doc="Dome-shaped quadratic 1 - q^2, support 1h (h is the support radius); sigma 3/4, "
-            "2/pi, 15/(8 pi).",
-        defects="only C0: f'(1-) = -2, so dW jumps from -2 sigma_d h^(-d-1) to 0 at r = h (a "
-                "pair's gradient and Laplacian weights switch on and off as it crosses the "
-                "support edge), and (dW/dr)/r is constant inside, so MCG/MEA weights do not decay "
-                "with distance."),
-    "modified_dome": KernelSpec(
-        *_modified_dome[2], support=1.0,
-        sigma={1: 105.0 / 32.0, 2: 12.0 / _PI, 3: 945.0 / (64.0 * _PI)},
-        shapes_by_dim={d: _modified_dome[d] for d in (1, 3)},
-        doc="Modified dome-shaped kernel of the inverse SPH (our reconstruction): (a_d - q^2)(1 - q^2) "
-            "with a_d = (d+2)/(d+6) (3/7, 1/2, 5/9), the continuum inverse filter of the dome, "
-            "support 1h; unit integral and zero second moment, so its smoothing error is fourth "
-            "order; sigma 105/32, 12/pi, 945/(64 pi).  The published polynomial was not found (only "
-            "the abstract of da Silva & Meneguette is public): see docs/reference_study.md.",
-        defects="negative for q > sqrt(a_d) (by design: a zero second moment needs a negative lobe); "
-                "only C0 at q = 1 like the dome (f'(1-) = 2 - 2 a_d)."),
-}
+REGISTRY = Registry("kernel", key="sph.kernel")
+
+REGISTRY.register("gaussian", KernelSpec(
+    *_gauss, support=3.0,
+    sigma={1: 1.0 / (math.sqrt(_PI) * _ERF3), 2: 1.0 / (_PI * (1.0 - _E9)),
+           3: 1.0 / (_PI**1.5 * _ERF3 - 6.0 * _PI * _E9)},
+    doc="Gaussian exp(-q^2) truncated at q=3 (support 3h), not shifted; sigma_d renormalised "
+        "exactly for the truncated mass: 1/(sqrt(pi) erf 3), 1/(pi (1 - e^-9)), "
+        "1/(pi^1.5 erf 3 - 6 pi e^-9) (the untruncated pi^(-d/2) would lose 2.2e-5 / 1.2e-4 / "
+        "4.4e-4 of the mass); second moments 0.49979 / 0.99889 / 1.49624 instead of d/2.",
+    defects="truncation: W jumps from e^-9 sigma_d h^-d (1.2e-4 of W(0)) to 0 at r = 3h and "
+            "dW from -6 e^-9 sigma_d h^(-d-1) to 0, which puts a floor (about 1e-4 to 1e-3) "
+            "under the lattice consistency errors."))
+
+REGISTRY.register("cubic_spline", KernelSpec(
+    *_cubic, support=2.0, sigma={1: 1.0, 2: 15.0 / (7.0 * _PI), 3: 3.0 / (2.0 * _PI)}, fdf=_cubic_fdf,
+    doc="Cubic B-spline M4 (Monaghan & Lattanzio 1985), 2/3 - q^2 + q^3/2 (q < 1), "
+        "(2-q)^3/6 (1 <= q < 2), C2, support 2h; sigma 1, 15/(7 pi), 3/(2 pi)."))
+
+REGISTRY.register("quartic_spline", KernelSpec(
+    *_bspline([(2.5, 1.0, 4), (1.5, -5.0, 4), (0.5, 10.0, 4)]), support=2.5,
+    sigma={1: 1.0 / 24.0, 2: 96.0 / (1199.0 * _PI), 3: 1.0 / (20.0 * _PI)},
+    doc="Quartic B-spline M5, (5/2-q)_+^4 - 5 (3/2-q)_+^4 + 10 (1/2-q)_+^4, C3, support 2.5h; "
+        "sigma 1/24, 96/(1199 pi), 1/(20 pi)."))
+
+REGISTRY.register("quintic_spline", KernelSpec(
+    *_bspline([(3.0, 1.0, 5), (2.0, -6.0, 5), (1.0, 15.0, 5)]), support=3.0,
+    sigma={1: 1.0 / 120.0, 2: 7.0 / (478.0 * _PI), 3: 1.0 / (120.0 * _PI)},
+    doc="Quintic B-spline M6 (Morris 1996), (3-q)_+^5 - 6 (2-q)_+^5 + 15 (1-q)_+^5, C4, "
+        "support 3h; sigma 1/120, 7/(478 pi), 1/(120 pi) (exact; the 3D 3/(359 pi) of Liu & "
+        "Liu's book is 0.28% off)."))
+
+REGISTRY.register("lucy_quartic", KernelSpec(
+    *_truncate(1.0,
+               lambda q: (1.0 + 3.0 * q) * (1.0 - q) ** 3,
+               lambda q: -12.0 * q * (1.0 - q) ** 2,
+               lambda q: -12.0 * (1.0 - q) * (1.0 - 3.0 * q)),
+    support=1.0, sigma={1: 5.0 / 4.0, 2: 5.0 / _PI, 3: 105.0 / (16.0 * _PI)},
+    doc="Lucy (1977) quartic ('bell-shaped'), (1+3q)(1-q)^3, C2, support 1h (not 2h: the "
+        "same neighbour count needs twice the h/dx of a 2h kernel); sigma 5/4, 5/pi, "
+        "105/(16 pi)."))
+
+REGISTRY.register("new_quartic", KernelSpec(
+    *_truncate(2.0,
+               lambda q: 2.0 / 3.0 + q * q * (-9.0 / 8.0 + q * (19.0 / 24.0 - 5.0 / 32.0 * q)),
+               lambda q: -0.125 * q * (q - 2.0) * (5.0 * q - 9.0),
+               lambda q: -0.125 * (q * (15.0 * q - 38.0) + 18.0)),
+    support=2.0, sigma={1: 1.0, 2: 15.0 / (7.0 * _PI), 3: 315.0 / (208.0 * _PI)},
+    doc="Liu, Liu & Lam (2003) 'new quartic', 2/3 - 9/8 q^2 + 19/24 q^3 - 5/32 q^4 as "
+        "published, support 2h; sigma 1, 15/(7 pi), 315/(208 pi).",
+    defects="negative for 1.6957 < q < 2 (minimum -19/12000 sigma_d h^-d at q = 9/5, -0.24% "
+            "of W(0)) and increasing for 9/5 < q < 2 (dW > 0 there, so the MCG/MEA Laplacian "
+            "weights -2 V dW/r of such pairs have the opposite sign); f''(2-) = -1/4, so d2W "
+            "jumps at r = 2h (C1 only). Kept as published, not corrected."))
+
+REGISTRY.register("double_cosine", KernelSpec(
+    *_truncate(2.0,
+               lambda q: 4.0 * np.cos(0.5 * _PI * q) + np.cos(_PI * q) + 3.0,
+               lambda q: -_PI * (2.0 * np.sin(0.5 * _PI * q) + np.sin(_PI * q)),
+               lambda q: -_PI**2 * (np.cos(0.5 * _PI * q) + np.cos(_PI * q))),
+    support=2.0,
+    sigma={1: 1.0 / 12.0, 2: _PI / (4.0 * (3.0 * _PI**2 - 16.0)),
+           3: _PI / (16.0 * (2.0 * _PI**2 - 15.0))},
+    doc="Yang, Peng & Liu (2014) double cosine, 4 cos(pi q/2) + cos(pi q) + 3, support 2h "
+        "(h-form; whether the paper prints support h or 2h is unconfirmed), C3; sigma 1/12, "
+        "pi/(4 (3 pi^2 - 16)), pi/(16 (2 pi^2 - 15))."))
+
+REGISTRY.register("wendland_c2", KernelSpec(
+    *_wc2, support=2.0, sigma={1: 5.0 / 8.0, 2: 7.0 / (4.0 * _PI), 3: 21.0 / (16.0 * _PI)},
+    shapes_by_dim={1: _wc2_1d},
+    doc="Wendland C2, (1-q/2)^4 (1+2q) in 2D/3D, sigma 7/(4 pi), 21/(16 pi); in 1D the 1D "
+        "function (1-q/2)^3 (1+3q/2), sigma 5/8; support 2h; no pairing instability "
+        "(Dehnen & Aly 2012)."))
+
+REGISTRY.register("wendland_c4", KernelSpec(
+    *_wc4, support=2.0, sigma={1: 3.0 / 4.0, 2: 9.0 / (4.0 * _PI), 3: 495.0 / (256.0 * _PI)},
+    shapes_by_dim={1: _wc4_1d},
+    doc="Wendland C4, (1-q/2)^6 (1+3q+35/12 q^2) in 2D/3D, sigma 9/(4 pi), 495/(256 pi); in "
+        "1D the 1D function (1-q/2)^5 (1+5q/2+2q^2), sigma 3/4; support 2h."))
+
+REGISTRY.register("wendland_c6", KernelSpec(
+    *_wc6, support=2.0,
+    sigma={1: 55.0 / 64.0, 2: 39.0 / (14.0 * _PI), 3: 1365.0 / (512.0 * _PI)},
+    shapes_by_dim={1: _wc6_1d},
+    doc="Wendland C6, (1-q/2)^8 (1+4q+25/4 q^2+4q^3) in 2D/3D, sigma 39/(14 pi), "
+        "1365/(512 pi); in 1D the 1D function (1-q/2)^7 (1+7q/2+19/4 q^2+21/8 q^3), "
+        "sigma 55/64; support 2h."))
+
+REGISTRY.register("dome", KernelSpec(
+    *_truncate(1.0,
+               lambda q: 1.0 - q * q,
+               lambda q: -2.0 * q,
+               lambda q: -2.0 + 0.0 * q),
+    support=1.0, sigma={1: 3.0 / 4.0, 2: 2.0 / _PI, 3: 15.0 / (8.0 * _PI)},
+    doc="Dome-shaped quadratic 1 - q^2, support 1h (h is the support radius); sigma 3/4, "
+        "2/pi, 15/(8 pi).",
+    defects="only C0: f'(1-) = -2, so dW jumps from -2 sigma_d h^(-d-1) to 0 at r = h (a "
+            "pair's gradient and Laplacian weights switch on and off as it crosses the "
+            "support edge), and (dW/dr)/r is constant inside, so MCG/MEA weights do not decay "
+            "with distance."))
+
+REGISTRY.register("modified_dome", KernelSpec(
+    *_modified_dome[2], support=1.0,
+    sigma={1: 105.0 / 32.0, 2: 12.0 / _PI, 3: 945.0 / (64.0 * _PI)},
+    shapes_by_dim={d: _modified_dome[d] for d in (1, 3)},
+    doc="Modified dome-shaped kernel of the inverse SPH (our reconstruction): (a_d - q^2)(1 - q^2) "
+        "with a_d = (d+2)/(d+6) (3/7, 1/2, 5/9), the continuum inverse filter of the dome, "
+        "support 1h; unit integral and zero second moment, so its smoothing error is fourth "
+        "order; sigma 105/32, 12/pi, 945/(64 pi).  The published polynomial was not found (only "
+        "the abstract of da Silva & Meneguette is public): see docs/reference_study.md.",
+    defects="negative for q > sqrt(a_d) (by design: a zero second moment needs a negative lobe); "
+            "only C0 at q = 1 like the dome (f'(1-) = 2 - 2 a_d)."))
 
 
 def names():
@@ -380,10 +393,7 @@ def names():
 
 def get(name, dim):
     """Return the kernel ``name`` in dimension ``dim`` (1, 2 or 3)."""
-    try:
-        spec = REGISTRY[name]
-    except KeyError:
-        raise ValueError(f"unknown kernel {name!r}; available: {', '.join(names())}") from None
+    spec = REGISTRY.get(name)
     if dim not in spec.sigma:
         raise ValueError(f"kernel {name!r} is not defined in {dim}D")
     return Kernel(name, dim, spec)

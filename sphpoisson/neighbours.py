@@ -41,6 +41,7 @@ import numpy as np
 from scipy.spatial import cKDTree
 
 from .particles import bounding_box
+from .registry import Registry
 
 #: The recruitment method of the current run (see :func:`searching`).
 _SEARCH = contextvars.ContextVar("neighbour_search", default="kdtree")
@@ -57,8 +58,7 @@ class CoincidentParticles(Exception):
 @contextlib.contextmanager
 def searching(method):
     """Make ``method`` (a name of :data:`SEARCHES`) the pair search inside the ``with`` block."""
-    if method not in SEARCHES:
-        raise ValueError(f"sph.neighbour_search: unknown method {method!r}; choose one of {', '.join(SEARCHES)}")
+    SEARCHES.get(method)            # an unknown name fails here, before the block runs
     token = _SEARCH.set(method)
     try:
         yield
@@ -156,12 +156,15 @@ class BruteSearch:
 
 
 #: ``sph.neighbour_search`` names and their searches.
-SEARCHES = {"kdtree": KDTreeSearch, "cells": CellSearch, "brute": BruteSearch}
+SEARCHES = Registry("neighbour search", key="sph.neighbour_search")
+SEARCHES.register("kdtree", KDTreeSearch)
+SEARCHES.register("cells", CellSearch)
+SEARCHES.register("brute", BruteSearch)
 
 
 def names():
     """The neighbour search methods, for ``sph.neighbour_search``."""
-    return list(SEARCHES)
+    return SEARCHES.names()
 
 
 def _pair_distances(row_x, all_x, i, j):
@@ -184,7 +187,7 @@ def pair_chunks(row_x, all_x, radius, chunk=DEFAULT_CHUNK, search=None):
     """
     row_x = np.asarray(row_x, dtype=np.float64)
     all_x = np.asarray(all_x, dtype=np.float64)
-    finder = SEARCHES[search or current_search()](all_x, radius)
+    finder = SEARCHES.get(search or current_search())(all_x, radius)
     for start in range(0, len(row_x), chunk):
         stop = min(start + chunk, len(row_x))
         rows = row_x[start:stop]
@@ -242,7 +245,7 @@ def unique_pair_chunks(x, radius, chunk=DEFAULT_CHUNK, stop=None, search=None):
         return
     method = search or current_search()
     if method != "kdtree":
-        yield from _unique_pairs_by_rows(SEARCHES[method](x, radius), x, radius, starts, chunk, stop, itype)
+        yield from _unique_pairs_by_rows(SEARCHES.get(method)(x, radius), x, radius, starts, chunk, stop, itype)
         return
     # Small trees, built fast (the blocks are already spatially compact).
     trees = [cKDTree(x[s:s + chunk], balanced_tree=False, compact_nodes=False) for s in starts]

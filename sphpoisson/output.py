@@ -19,20 +19,13 @@ from xml.sax.saxutils import quoteattr
 import numpy as np
 
 from . import signals
+from .errors import agree
 from .atomic import atomic_write, atomic_write_json, atomic_write_text  # noqa: F401 (re-exported)
 
 # numpy dtype name -> VTK XML type name, as VTK's writer spells it in the pieces.
 VTK_TYPES = {"float64": "Float64", "float32": "Float32", "int8": "Int8", "uint8": "UInt8",
              "int32": "Int32", "int64": "Int64"}
 _NUMPY_TYPES = {v: k for k, v in VTK_TYPES.items()}
-
-
-def _check_all(comm, error, what, exc_type=RuntimeError):
-    """Collective: raise ``exc_type`` on every rank if any rank passes a non-None ``error``."""
-    messages = comm.allgather(None if error is None else f"{type(error).__name__}: {error}")
-    failed = [f"rank {r}: {m}" for r, m in enumerate(messages) if m is not None]
-    if failed:
-        raise exc_type(f"{what} failed on " + "; ".join(failed)) from error
 
 
 def prepare_piece(name, points, point_data):
@@ -108,9 +101,9 @@ def write_piece(path, pts, arrays, compression):
     raw (not base64) in the file's appended section, through VTK's compressor if asked, 64-bit
     block headers.
 
-    VTK reads the numpy buffers in place (no copy); ParaView and meshio read the file.  Measured
-    at 530,000 points with 14 arrays: 0.13 s to write 77 MB, where meshio's inline base64 took
-    1.28 s for 108 MB.
+    VTK reads the numpy buffers in place (no copy); ParaView and meshio read the file.  Raw
+    appended arrays are smaller and several times faster to write than meshio's inline base64
+    (docs/dev/performance.md).
     """
     from vtkmodules.util.numpy_support import numpy_to_vtk
     from vtkmodules.vtkCommonCore import vtkPoints
@@ -217,7 +210,7 @@ def write_pvtu(comm, directory, name, points, point_data, compression="lz4"):
         pts, arrays, specs = prepare_piece(name, points, point_data)
     except ValueError as exc:
         error = exc
-    _check_all(comm, error, "write_pvtu input validation", ValueError)
+    agree(comm, error, "write_pvtu input validation", ValueError)
     all_specs = comm.allgather(sorted(specs))  # order-insensitive: pieces are matched by name
     if any(s != all_specs[0] for s in all_specs):
         raise ValueError("ranks disagree on point_data (name, type, components): "
@@ -233,7 +226,7 @@ def write_pvtu(comm, directory, name, points, point_data, compression="lz4"):
     except Exception as exc:  # reported collectively so the other ranks do not hang
         error = exc
     # The allgather is also the barrier: every piece exists before the index names it.
-    _check_all(comm, error, f"writing the pieces of {name!r}")
+    agree(comm, error, f"writing the pieces of {name!r}", RuntimeError)
 
     pvtu, error = directory / f"{name}.pvtu", None
     if comm.rank == 0:
@@ -242,7 +235,7 @@ def write_pvtu(comm, directory, name, points, point_data, compression="lz4"):
             atomic_write_text(directory / f"{name}.pvd", _pvd_xml(pvtu.name))
         except Exception as exc:
             error = exc
-    _check_all(comm, error, f"writing {pvtu}")
+    agree(comm, error, f"writing {pvtu}", RuntimeError)
     return pvtu
 
 
@@ -274,7 +267,7 @@ def read_piece(path):
     Not collective.  The arrays keep the piece's types (``vtk_to_numpy``), copied out of VTK's
     memory.  A file VTK cannot read raises ValueError with VTK's message (VTK's own printing is
     kept off).  meshio reads these files too, but VTK reads the raw appended arrays
-    :func:`write_pvtu` writes some 20x faster (0.12 s against 2.8 s at 530,000 points).
+    :func:`write_pvtu` writes many times faster (docs/dev/performance.md).
     """
     from vtkmodules.util.numpy_support import vtk_to_numpy
     from vtkmodules.vtkIOXML import vtkXMLUnstructuredGridReader
@@ -493,7 +486,7 @@ def staged_output(comm, final_dir, kind="run"):
             write_marker(staging, kind)
         except OSError as exc:
             error = exc
-    _check_all(comm, error, f"creating {staging}")
+    agree(comm, error, f"creating {staging}", RuntimeError)
     old = final.with_name(f"{final.name}.old-{token}")
 
     def remove():
@@ -516,4 +509,4 @@ def staged_output(comm, final_dir, kind="run"):
             except OSError as exc:
                 error = exc
                 remove()
-    _check_all(comm, error, f"publishing {final}")
+    agree(comm, error, f"publishing {final}", RuntimeError)

@@ -29,7 +29,7 @@ def bounding_box(x):
     axis (``n > 0``).
 
     One column at a time: numpy's ``x.min(axis=0)`` walks an (n, 2) or (n, 3) array with a
-    stride, measured 8-13x slower (560,000 points in 2D: 10.6 ms against 0.8 ms).
+    stride, several times slower.
     """
     x = np.asarray(x)
     columns = [x[:, k] for k in range(x.shape[1])]

@@ -3,15 +3,9 @@
 The peak of a run is set by the pairs of neighbours (search, assembly, the matrix and the AMG
 hierarchy all scale with them), so the estimate is ``N * (BASE + PER_NEIGHBOUR * m)`` with ``m``
 the lattice sites inside one support radius (``2R``, ``pi R^2``, ``4/3 pi R^3`` for
-``R = support * h/dx``) and ``N`` the unknowns.  The constants are a lower bound of what was
-measured (peak resident memory summed over 2 ranks, since the rows stream into hypre's matrix
-on several ranks: one copy of the matrix at a time): 2D, cubic spline, h = 1.3 dx (m = 21) at
-1024^2, 0.87 KB per unknown for MCG bare (0.92 KB with the consistency diagnostics and VTU
-output) and 1.15 KB for Fatehi-Manzari at eta = 0.4999; 3D, h = 1.3 dx (m = 74) at 100^3,
-1.40 KB per unknown bare and 1.45 KB with the diagnostics, and at 160^3 1.24 KB bare (the upper
-triangle assembled and kept, BoomerAMG built from a filtered copy: ``solver.pc_drop``; 1.88 KB
-with hypre's copy of the whole matrix).  The finite-difference reference has a stencil of ``2 dim + 1``.  A case is
-refused only when even this lower bound exceeds the physical memory of the hosts the ranks run
+``R = support * h/dx``) and ``N`` the unknowns.  The constants are a lower bound of the peak
+resident memory per unknown of 2D and 3D runs on 2 ranks (docs/dev/performance.md).  The
+finite-difference reference has a stencil of ``2 dim + 1``.  A case is refused only when even this lower bound exceeds the physical memory of the hosts the ranks run
 on: it could never run, and would otherwise die after minutes with a MemoryError naming no key.
 """
 
@@ -33,12 +27,11 @@ def release_freed_memory():
 
     Not collective.  Once PETSc is loaded, glibc neither maps large blocks apart nor trims the
     heap by itself: Debian's PETSc links ``libsuperlu_dist``, whose CombBLAS static initialiser
-    sets ``M_MMAP_MAX = 0`` and ``M_TRIM_THRESHOLD = -1`` for the whole process (measured: a
-    freed 400 MB array stays resident until this call).  Every array then comes from the heap,
-    so the pages that the particles, halo and search of a run free would be counted again under
-    the matrix; ``malloc_trim`` returns every free page, not only the top's.  The chunk-sized
-    temporaries of the assembly gain from it: reused heap blocks take no page faults, where a
-    1 MiB mmap threshold made a cubic-spline ``dW`` of 170,000 pairs 2.6x slower.
+    sets ``M_MMAP_MAX = 0`` and ``M_TRIM_THRESHOLD = -1`` for the whole process, so a freed
+    array stays resident until this call.  Every array then comes from the heap, so the pages
+    that the particles, halo and search of a run free would be counted again under the matrix;
+    ``malloc_trim`` returns every free page, not only the top's.  The chunk-sized temporaries of
+    the assembly gain from it: reused heap blocks take no page faults (docs/dev/performance.md).
     """
     global _TRIM
     if _TRIM is None:
@@ -60,10 +53,9 @@ def outside_heap(a):
 
     For arrays that must outlive the KSP setup but are made after the matrix: in the heap they
     split the blocks the stages before freed, and BoomerAMG's setup, which frees and takes blocks
-    as it goes (and is never trimmed meanwhile), then grows the heap past them.  Measured at
-    2048^2 on 2 ranks: the four residual fields of the consistency diagnostics (17 MB each a rank)
-    raised the KSP's peak by 200 MB a rank in the heap, and by their own size mapped apart.  The
-    mapping is unmapped when the last array on it goes.
+    as it goes (and is never trimmed meanwhile), then grows the heap past them; mapped apart
+    they cost only their own size (docs/dev/performance.md).  The mapping is unmapped when the
+    last array on it goes.
     """
     a = np.asarray(a)
     if a.nbytes == 0:

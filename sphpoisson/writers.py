@@ -16,6 +16,8 @@ import os
 from dataclasses import dataclass
 from typing import Callable
 
+from .registry import Registry
+
 
 @dataclass(frozen=True)
 class Writer:
@@ -46,15 +48,12 @@ class Writer:
     doc: str
 
 
-WRITERS = {}
+WRITERS = Registry("output format")
 
 
 def register_writer(name, write, read, doc, default=True):
     """Add the output format ``name`` (see :class:`Writer`) and return its entry."""
-    if name in WRITERS:
-        raise ValueError(f"output format {name!r} is registered twice")
-    writer = WRITERS[name] = Writer(name, write, read, default, doc)
-    return writer
+    return WRITERS.register(name, Writer(name, write, read, default, doc))
 
 
 def enabled(case):

@@ -223,7 +223,7 @@ def test_upper_rows_are_the_upper_triangle_of_the_whole_rows(comm, name):
     form = laplacians.PairForm(*args[6:9])
     upper = assembly.assemble_rows(*args, form=form, engine="compiled", upper=True)
     row0 = args[4]
-    ip, ix, dv = solver.upper_triangle(whole.indptr, whole.indices.astype(np.int64), whole.data, row0)    # a copy
+    ip, ix, dv = assembly.upper_triangle(whole.indptr, whole.indices.astype(np.int64), whole.data, row0)    # a copy
     assert upper.upper and np.array_equal(upper.indptr, ip) and np.array_equal(upper.indices, ix)
     assert np.array_equal(upper.data, dv) and np.array_equal(upper.rhs, whole.rhs)
     assert comm.allreduce(upper.nnz) == comm.allreduce(whole.nnz)          # the whole matrix's, summed
@@ -279,17 +279,6 @@ def test_no_rows_gives_an_empty_matrix(engine):
     assert r.nnz == 0 and len(r.indptr) == 1 and len(r.rhs) == 0
 
 
-def test_sorted_csr_is_the_canonical_csr():
-    rng = np.random.default_rng(4)
-    m, n = 40, 70
-    dense = (rng.random((m, n)) < 0.2) * rng.random((m, n))
-    rows, cols = np.nonzero(dense)
-    order = rng.permutation(len(rows))
-    ptr, idx, val = assembly.sorted_csr(m, rows[order], cols[order], dense[rows, cols][order], n)
-    ref = sp.csr_matrix(dense)
-    assert np.array_equal(ptr, ref.indptr) and np.array_equal(idx, ref.indices) and np.array_equal(val, ref.data)
-
-
 def test_an_unknown_engine_is_named():
     from sphpoisson import kernels
     held, unknown = _tiny([[0.0, 0.0], [0.05, 0.0]])
@@ -325,21 +314,21 @@ def _uneven_set(sph):
 @pytest.mark.parametrize("engine", assembly.ENGINES)
 @pytest.mark.parametrize("symmetric", [True, False])
 @pytest.mark.parametrize("chunk", [None, 16, 90])
-def test_uneven_volumes_and_a_form_that_is_not_pair_symmetric(monkeypatch, symmetric, chunk, engine):
+def test_uneven_volumes_and_a_form_that_is_not_pair_symmetric(symmetric, chunk, engine):
     """Rows get ``V_i w(r, V_j)``: with uneven volumes and ``w`` not linear in ``V_j`` the two
     rows of a pair differ, so a non-symmetric form must evaluate both (a symmetric one shares)."""
 
     def weird(kernel, r, h, vol_j, params):
         return -vol_j ** (1.0 if symmetric else 2.0) * kernel.dW(r, h) / r
 
-    monkeypatch.setitem(laplacians.REGISTRY, "test_form", laplacians.LaplacianSpec("test_form", weird, symmetric, ""))
-    args = _uneven_set({"laplacian": "test_form", "regularization": 0.01})
-    n = args[5]
-    fast = assembly.assemble_rows(*args, chunk=chunk, form=laplacians.PairForm(*args[6:9]), engine=engine)
-    assert fast.symmetric == symmetric
-    assert _compare(args, fast)
-    A = sp.csr_matrix((fast.data, fast.indices, fast.indptr), shape=(n, n))
-    assert (abs(A - A.T).max() <= 1e-12 * abs(A).max()) == symmetric
+    with laplacians.REGISTRY.temporary("test_form", laplacians.LaplacianSpec("test_form", weird, symmetric, "")):
+        args = _uneven_set({"laplacian": "test_form", "regularization": 0.01})
+        n = args[5]
+        fast = assembly.assemble_rows(*args, chunk=chunk, form=laplacians.PairForm(*args[6:9]), engine=engine)
+        assert fast.symmetric == symmetric
+        assert _compare(args, fast)
+        A = sp.csr_matrix((fast.data, fast.indices, fast.indptr), shape=(n, n))
+        assert (abs(A - A.T).max() <= 1e-12 * abs(A).max()) == symmetric
 
 
 @pytest.mark.parametrize("engine", assembly.ENGINES)

@@ -8,7 +8,7 @@ from mpi4py import MPI
 import sph_helpers  # noqa: F401  (initialises petsc4py)
 from petsc4py import PETSc
 from sph_helpers import collective_assert, discretise
-from sphpoisson import solver
+from sphpoisson import assembly, solver
 
 
 def _global_matrix(n, seed=5):
@@ -274,12 +274,12 @@ def test_rows_sorted_check_against_brute_force(index_type):
         A.sort_indices()
         ip, ix = A.indptr, A.indices.astype(index_type)
         block = int(rng.integers(1, 8))
-        assert solver._rows_sorted(ip, ix, block=block)
+        assert assembly.rows_are_sorted(ip, ix, block=block)
         if A.nnz > 1:
             k = int(rng.integers(0, A.nnz - 1))
             ix[k], ix[k + 1] = ix[k + 1], ix[k]
             want = all(np.all(np.diff(ix[ip[r]:ip[r + 1]]) > 0) for r in range(m))
-            assert solver._rows_sorted(ip, ix, block=block) == want
+            assert assembly.rows_are_sorted(ip, ix, block=block) == want
 
 
 def test_boomeramg_defaults_switch_with_the_solve_and_never_override_the_user():
@@ -351,7 +351,7 @@ def test_drop_small_entries_drops_exactly_the_small_ones_and_keeps_row_sums(tol)
     m = B.shape[0]
     out = {}
     for engine in ("compiled", "numpy"):
-        ip, ix, dv = solver.drop_small_entries(B.indptr.astype(np.int64), B.indices.astype(np.int32), B.data,
+        ip, ix, dv = assembly.drop_small_entries(B.indptr.astype(np.int64), B.indices.astype(np.int32), B.data,
                                                row0, tol, engine=engine, block=16)
         out[engine] = sp.csr_matrix((dv, ix, ip), shape=B.shape)
         assert all(np.all(np.diff(ix[ip[i]:ip[i + 1]]) > 0) for i in range(m))      # rows stay sorted
@@ -401,14 +401,14 @@ def test_the_symmetric_drop_keeps_a_symmetric_matrix_symmetric(comm, tol):
     n = B.shape[0]
     diag = B.diagonal()
     rows = (mine.indptr.astype(np.int64), mine.indices.astype(np.int32), mine.data)
-    diagonal = solver.row_diagonal(*rows, lo)
-    np.testing.assert_array_equal(solver.row_diagonal(*rows, lo, engine="numpy", block=5), diagonal)
+    diagonal = assembly.row_diagonal(*rows, lo)
+    np.testing.assert_array_equal(assembly.row_diagonal(*rows, lo, engine="numpy", block=5), diagonal)
     scales = solver.column_scales(comm, hi - lo, n, mine.indices.astype(np.int32), diagonal)
     np.testing.assert_array_equal(scales[0], np.abs(diag[lo:hi]))
     np.testing.assert_array_equal(scales[2], np.abs(diag[scales[1]]))
     out = {}
     for engine in ("compiled", "numpy"):
-        ip, ix, dv = solver.drop_small_entries(mine.indptr.astype(np.int64), mine.indices.astype(np.int32),
+        ip, ix, dv = assembly.drop_small_entries(mine.indptr.astype(np.int64), mine.indices.astype(np.int32),
                                                mine.data, lo, tol, engine=engine, block=7, scales=scales)
         out[engine] = sp.csr_matrix((dv, ix, ip), shape=(hi - lo, n))
     C, R = out["compiled"], out["numpy"]
@@ -433,9 +433,9 @@ def test_the_upper_triangle_matrix_is_the_symmetric_matrix_and_consumes_the_rows
     without a copy; the in-place and the copying cuts give the same rows."""
     B, lo, hi, mine = _symmetric_rows(comm, seed=4)
     n = B.shape[0]
-    ref = [solver.upper_triangle(mine.indptr.copy(), mine.indices.astype(np.int64), mine.data.copy(), lo)]
+    ref = [assembly.upper_triangle(mine.indptr.copy(), mine.indices.astype(np.int64), mine.data.copy(), lo)]
     indptr, indices, data = mine.indptr.astype(np.int64), mine.indices.astype(np.int32), mine.data.copy()
-    got = solver.upper_triangle(indptr.copy(), indices.copy(), data.copy(), lo)
+    got = assembly.upper_triangle(indptr.copy(), indices.copy(), data.copy(), lo)
     for a, b in zip(ref[0], got):
         np.testing.assert_array_equal(a, b)
     up = sp.csr_matrix((got[2], got[1], got[0]), shape=(hi - lo, n))
@@ -475,10 +475,10 @@ def test_the_filtered_copy_from_the_upper_triangle_is_the_one_from_the_whole_row
     B, lo, hi, mine = _symmetric_rows(comm, seed=8)
     n = B.shape[0]
     whole_rows = (mine.indptr.astype(np.int64), mine.indices.astype(np.int32), mine.data)
-    ref = solver.drop_small_entries(*whole_rows, lo, tol, scales=solver.column_scales(
-        comm, hi - lo, n, whole_rows[1], solver.row_diagonal(*whole_rows, lo)))
-    up = solver.upper_triangle(whole_rows[0].copy(), whole_rows[1].copy(), whole_rows[2].copy(), lo)
-    scales = solver.column_scales(comm, hi - lo, n, up[1], solver.row_diagonal(*up, lo, engine=engine))
+    ref = assembly.drop_small_entries(*whole_rows, lo, tol, scales=solver.column_scales(
+        comm, hi - lo, n, whole_rows[1], assembly.row_diagonal(*whole_rows, lo)))
+    up = assembly.upper_triangle(whole_rows[0].copy(), whole_rows[1].copy(), whole_rows[2].copy(), lo)
+    scales = solver.column_scales(comm, hi - lo, n, up[1], assembly.row_diagonal(*up, lo, engine=engine))
     got = solver.filtered_from_upper(comm, hi - lo, n, *up, tol, scales, engine=engine)
     R = sp.csr_matrix((ref[2], ref[1], ref[0]), shape=(hi - lo, n))
     G = sp.csr_matrix((got[2], got[1], got[0]), shape=(hi - lo, n))

@@ -402,4 +402,4 @@ def test_a_treatment_added_by_one_class_and_its_register_line():
             e.append(s["error"]["l2"])
         assert np.allclose(e, [3.54e-02, 1.16e-02], rtol=0.01), e
     finally:
-        del boundary.REGISTRY["dummy1"]
+        boundary.REGISTRY.remove("dummy1")

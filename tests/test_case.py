@@ -491,7 +491,7 @@ def test_case_errors_are_exit_status_2():
     assert issubclass(case_mod.CaseError, Exception)
 
 
-def test_the_boundary_parts_a_condition_names_are_the_shapes_own(monkeypatch):
+def test_the_boundary_parts_a_condition_names_are_the_shapes_own():
     """``boundary.conditions`` accepts the part names a shape class declares (``part_names``),
     and only those: a new shape with two walls needs no line outside its class."""
     from sphpoisson.geometry import shapes
@@ -503,11 +503,11 @@ def test_the_boundary_parts_a_condition_names_are_the_shapes_own(monkeypatch):
         def part_names(cls, dim):
             return ("inner", "outer")
 
-    monkeypatch.setitem(shapes.SHAPES, "two_walls", TwoWalls)
-    case = load_case(DEFAULT_CASE, ['domain.shape="two_walls"',
-                                    'boundary.conditions={inner={type="neumann"}}'])
-    assert case["boundary"]["conditions"]["inner"]["type"] == "neumann"
-    assert case["boundary"]["conditions"]["outer"]["type"] == "dirichlet"
-    with pytest.raises(CaseError, match=r"boundary\.conditions\.wall: unknown boundary part; the parts of a "
-                                        r"two_walls in 2D are: inner, outer"):
-        load_case(DEFAULT_CASE, ['domain.shape="two_walls"', 'boundary.conditions={wall={type="neumann"}}'])
+    with shapes.SHAPES.temporary("two_walls", TwoWalls):
+        case = load_case(DEFAULT_CASE, ['domain.shape="two_walls"',
+                                        'boundary.conditions={inner={type="neumann"}}'])
+        assert case["boundary"]["conditions"]["inner"]["type"] == "neumann"
+        assert case["boundary"]["conditions"]["outer"]["type"] == "dirichlet"
+        with pytest.raises(CaseError, match=r"boundary\.conditions\.wall: unknown boundary part; the parts of a "
+                                            r"two_walls in 2D are: inner, outer"):
+            load_case(DEFAULT_CASE, ['domain.shape="two_walls"', 'boundary.conditions={wall={type="neumann"}}'])

@@ -10,6 +10,7 @@ import pytest
 from scipy.spatial import cKDTree
 
 from sphpoisson.geometry.domain import extended_count, layers
+from sphpoisson.errors import CaseError
 from sphpoisson.geometry.shapes import SHAPES, make_domain
 from sphpoisson.particles import unravel
 
@@ -161,7 +162,7 @@ def test_measure(key):
 
 
 def test_make_domain_rejects_bad_input():
-    with pytest.raises(ValueError, match="unknown domain.shape"):
+    with pytest.raises(CaseError, match="domain.shape: unknown shape 'torus'; choose one of box, lshape, "):
         make_domain("torus", [[0, 1], [0, 1]])
     with pytest.raises(ValueError, match="dim"):
         make_domain("lshape", [[0, 1]] * 3)

@@ -13,6 +13,7 @@ from scipy import integrate
 from scipy.special import erf
 
 from sphpoisson import kernels
+from sphpoisson.errors import CaseError
 from sphpoisson.kernels import _bspline
 
 PI = math.pi
@@ -320,7 +321,8 @@ def test_cubic_closed_form_equals_truncated_powers():
 
 
 def test_unknown_kernel_and_dimension():
-    with pytest.raises(ValueError, match="unknown kernel 'nope'"):
+    # A case key's value: the registry's CaseError names the key and the choices.
+    with pytest.raises(CaseError, match="sph.kernel: unknown kernel 'nope'; choose one of gaussian, cubic_spline, "):
         kernels.get("nope", 2)
     with pytest.raises(ValueError, match="not defined in 4D"):
         kernels.get("cubic_spline", 4)

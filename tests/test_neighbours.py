@@ -4,6 +4,7 @@ import numpy as np
 import pytest
 from scipy.spatial import cKDTree
 
+from sphpoisson.errors import CaseError
 from sphpoisson.neighbours import (SEARCHES, CoincidentParticles, distances, index_type, pair_chunks,
                                    searching, unique_pair_chunks)
 from sphpoisson.particles import uniform01
@@ -145,7 +146,8 @@ def test_the_run_search_is_scoped():
             assert current_search() == "cells"
         assert current_search() == "brute"
     assert current_search() == "kdtree"
-    with pytest.raises(ValueError, match="sph.neighbour_search: unknown method 'octree'"):
+    with pytest.raises(CaseError, match="sph.neighbour_search: unknown neighbour search 'octree'; "
+                                        "choose one of kdtree, cells, brute"):
         with searching("octree"):
             pass
     assert len(list(unique_pair_chunks(x, 0.1))) == 1

@@ -21,23 +21,25 @@ How (one pass over unordered pairs):
    of increasing ``a``.  The pair weight is evaluated once per pair (``s = V_a w_ab``; for a
    form that is not symmetric also ``t = V_b w_ba``) and serves both rows ``a`` and ``b``: half
    the kernel work of a row-by-row assembly.
-3. After the chunk of ``a``-indices ``[start, end)`` every pair that touches a row in it has
-   been seen (its other end is either above it, in this chunk, or below it, in an earlier one),
-   so these rows are complete: their entries (the lower couplings kept from earlier chunks,
-   the diagonal, the upper couplings) are sorted by (row, column) with two linear counting
-   sorts and appended.  Only the couplings that reach into later chunks wait in memory.
+3. The compiled engine counts each row's partners first, so every row gets its exact slots in
+   the final arrays; the chunks are scattered straight into them and each row is sorted once at
+   the end.  The numpy engine, the reference, collects every pair's entries as COO triplets and
+   lets scipy sum them into sorted CSR.
 
 The modules: :mod:`~sphpoisson.assembly.numbering` (the numbering and the pairs of the rows),
 :mod:`~sphpoisson.assembly.csr` (the CSR of the rows), :mod:`~sphpoisson.assembly.moments` (the
 moment sums of the consistency diagnostics), :mod:`~sphpoisson.assembly.engine` (the numpy and
-compiled engines).  The engine knows no Laplacian form: its caller gives one
+compiled engines), :mod:`~sphpoisson.assembly.small_entries` (the preconditioner's filtered copy
+of the rows).  The engine knows no Laplacian form: its caller gives one
 (:func:`sphpoisson.laplacians.assembly_form`).
 """
 
-from .csr import Rows, sorted_csr
+from .csr import Rows, rows_are_sorted, upper_triangle
 from .engine import DEFAULT_CHUNK, ENGINES, assemble_rows
 from .moments import RowMoments
 from .numbering import Numbering, Sides, number_held, pair_sides, row_pairs
+from .small_entries import drop_small_entries, row_diagonal
 
 __all__ = ["DEFAULT_CHUNK", "ENGINES", "Numbering", "RowMoments", "Rows", "Sides", "assemble_rows",
-           "number_held", "pair_sides", "row_pairs", "sorted_csr"]
+           "drop_small_entries", "number_held", "pair_sides", "row_diagonal", "row_pairs", "rows_are_sorted",
+           "upper_triangle"]

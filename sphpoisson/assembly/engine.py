@@ -6,7 +6,7 @@ import time
 import numpy as np
 
 from ..neighbours import index_type
-from .csr import CsrOutput, Rows, bincount_into, sorted_csr, upper_triangle
+from .csr import Rows, upper_triangle
 from .moments import RowMoments
 from .numbering import number_held, row_pairs
 
@@ -66,8 +66,6 @@ def assemble_rows(held, unknown, boundary_value, rows, row0, n_global, kernel, h
     if form is None:
         raise TypeError("assemble_rows needs a form (sphpoisson.laplacians.PairForm for a pair-weight "
                         "Laplacian)")
-    symmetric = form.symmetric
-    m = len(rows)
     num = number_held(held, unknown, boundary_value, rows, row0, n_global)
     num.engine = engine
     if engine == "compiled":
@@ -81,119 +79,48 @@ def assemble_rows(held, unknown, boundary_value, rows, row0, n_global, kernel, h
         return whole
     if engine != "numpy":
         raise ValueError(f"assemble_rows: unknown engine {engine!r}; choose one of {', '.join(ENGINES)}")
-    n_int, g_lo, g_hi, column, bvalue = num.n_int, num.g_lo, num.g_hi, num.column, num.bvalue
-    col_type = column.dtype
-    n_held = len(num.x)
+    return _assemble_numpy(num, held, rows, n_global, kernel, h, source, chunk, form, moments)
+
+
+def _assemble_numpy(num, held, rows, n_global, kernel, h, source, chunk, form, moments):
+    """:func:`assemble_rows` in numpy, the reference: each pair's entries as COO triplets, summed
+    into sorted CSR by scipy.
+
+    A pair ``(a, b)`` with weights ``s = V_a w_ab`` and ``t = V_b w_ba`` gives row ``a`` the
+    coupling ``-s`` at column ``b`` (``b`` interior) or ``s u_b`` on its right-hand side (``b`` a
+    boundary particle), and ``s`` on its diagonal; row ``b`` likewise with ``t``.
+    """
+    import scipy.sparse as sp
+    g_lo, g_hi, n_int, column = num.g_lo, num.g_hi, num.n_int, num.column
+    m = g_hi - g_lo
     search = [0.0]
     chunks = form.prepare(num, row_pairs(num, kernel.support * h, chunk, search), chunk)
-
-    rhs = _source_rhs(held, rows, source, form)
-    boundary_diag = np.zeros(m)            # sum of V_i w_ij over the boundary partners j of row i
+    rhs = _source_rhs(held, rows, source, form)        # after prepare: it may scale the source
+    local = np.arange(m)
+    coo_row, coo_col, coo_val = [local], [column[g_lo:g_hi]], [np.zeros(m)]   # every row has a diagonal
     neighbours = np.zeros(m, dtype=np.int32)
-    out = CsrOutput(m, col_type)
     sums = RowMoments(num, kernel, h) if moments else None
-    pending = []           # lower couplings (row, column index, value) of rows in later chunks
-    for start, a, b, r, n_in in chunks:
-        block_end = start + chunk
+    for _, a, b, r, _ in chunks:
         dw = sums.add(a, b, r) if sums is not None else None
-        s, t_ba = form.weights(num, a, b, r, dW=dw)
-        del dw
-        del r
-        np.negative(s, out=s)                          # the off-diagonal entry -V_a w_ab
-        if t_ba is not s:
-            np.negative(t_ba, out=t_ba)
-
-        # Rows [c0, c1) complete in this chunk; c0 - 0 is the local row of index c0 + g_lo.
-        c0, c1 = max(start, g_lo) - g_lo, min(block_end, g_hi) - g_lo
-        base = c0 + g_lo
-        a_row = a >= g_lo if start < g_lo else None   # None: all a are rows
-        # Pairs whose b is no row of this block (later blocks, higher halo copies, boundary)
-        # are few: they are handled by index lists.  In a block below g_hi these are exactly
-        # the pairs that leave the block (the last ones).
-        if block_end <= g_hi:
-            far = np.arange(n_in, len(b))
-            near = slice(0, n_in)
-        else:
-            far = np.flatnonzero(b >= g_hi)
-            near = np.delete(np.arange(len(b)), far) if len(far) else slice(None)
-        far_b = b[far]
-        bnd = far[far_b >= n_int]                     # boundary partners (a is then a row)
-        if len(bnd):
-            ia = a[bnd] - base
-            bs = s[bnd]
-            bincount_into(boundary_diag[c0:c1], ia, -bs)
-            bincount_into(rhs[c0:c1], ia, -bs * bvalue[b[bnd] - n_int])
-            bincount_into(neighbours[c0:c1], ia)
-            del ia, bs
-        # Lower couplings (row b, column a) of rows in later blocks wait.
-        later = far[far_b < g_hi]
-        if len(later):
-            pending.append(((b[later] - g_lo).astype(np.int32), a[later], t_ba[later]))
-        del far_b, later, far
-        # Upper couplings (row a, column b): the pairs with a row a and an interior b.
-        up = np.delete(np.arange(len(b)), bnd) if len(bnd) else slice(None)
-        if a_row is not None:
-            up = np.flatnonzero(a_row) if len(bnd) == 0 else up[a_row[up]]
-        u_row, u_col, u_val = a[up] - base, b[up], s[up]
-        # Lower couplings (row b, column a) with b a row of this block.
-        l_row, l_col, l_val = b[near] - base, a[near], t_ba[near]
-        del a, b, s, t_ba, up, near, bnd, a_row
-        if c1 <= c0:
-            continue
-        now_row, now_col, now_val, keep_pending = [], [], [], []
-        for pr, pc, pv in pending:
-            sel = pr < c1
-            if sel.all():
-                now_row.append(pr - c0), now_col.append(pc), now_val.append(pv)
-            elif sel.any():
-                now_row.append(pr[sel] - c0), now_col.append(pc[sel]), now_val.append(pv[sel])
-                rest = ~sel
-                keep_pending.append((pr[rest], pc[rest], pv[rest]))
-            else:
-                keep_pending.append((pr, pc, pv))
-        pending = keep_pending
-        nrow = c1 - c0
-        pieces = [(u_row, u_col, u_val), (l_row, l_col, l_val)] + list(zip(now_row, now_col, now_val))
-        # Column range of the entries: upper couplings reach up to max(b); the lower ones of
-        # this chunk have a >= start, those kept from earlier chunks go lower.
-        c_lo = min([start] + [int(pc.min()) for _, pc, _ in pieces[2:] if len(pc)])
-        c_hi = max([c1 + g_lo] + [int(u_col.max()) + 1 if len(u_col) else 0])
-        n_off = sum(len(p[0]) for p in pieces)
-        e_row = np.empty(n_off + nrow, dtype=np.int32)
-        e_col = np.empty(n_off + nrow, dtype=np.int32 if n_held < 2**31 - 1 else np.int64)
-        e_val = np.empty(n_off + nrow)
-        pos = 0
-        for pr, pc, pv in pieces:
-            k = len(pr)
-            e_row[pos:pos + k] = pr
-            np.subtract(pc, c_lo, out=e_col[pos:pos + k], casting="unsafe")
-            e_val[pos:pos + k] = pv
-            pos += k
-        del pieces, now_row, now_col, now_val, u_row, u_col, u_val, l_row, l_col, l_val
-        # Diagonal: minus the sum of the row's couplings, plus its boundary partners.
-        diag = np.zeros(nrow)
-        bincount_into(diag, e_row[:n_off], e_val[:n_off])
-        np.subtract(boundary_diag[c0:c1], diag, out=diag)
-        local = np.arange(nrow, dtype=np.int32)
-        e_row[n_off:] = local
-        e_col[n_off:] = local + (base - c_lo)
-        e_val[n_off:] = diag
-        idx, val = out.reserve(c0, nrow, len(e_val))
-        ptr, idx, val = sorted_csr(nrow, e_row, e_col, e_val, c_hi - c_lo, idx, val)
-        del e_row, e_col, e_val, diag
-        np.take(column[c_lo:], idx, out=idx)            # interior index -> global column
-        neighbours[c0:c1] += (np.diff(ptr) - 1).astype(np.int32)
-        out.commit(c0, ptr)
-        del ptr, idx, val
-    if any(len(p[0]) for p in pending):                  # pragma: no cover - internal invariant
-        raise RuntimeError("assemble_rows: couplings left for rows that were never completed")
-    del pending, num, bvalue, column
-
-    indptr, indices, data = out.finish()
-    del out
+        s, t = form.weights(num, a, b, r, dW=dw)
+        for i, j, w in ((a, b, s), (b, a, t)):
+            is_row = (i >= g_lo) & (i < g_hi)
+            i, j, w = i[is_row] - g_lo, j[is_row], w[is_row]
+            inner = j < n_int
+            coo_row += [i, i[inner]]
+            coo_col += [column[i + g_lo], column[j[inner]]]
+            coo_val += [w, -w[inner]]
+            np.add.at(rhs, i[~inner], w[~inner] * num.bvalue[j[~inner] - n_int])
+            neighbours += np.bincount(i, minlength=m).astype(np.int32)
+    A = sp.csr_matrix((np.concatenate(coo_val), (np.concatenate(coo_row), np.concatenate(coo_col))),
+                      shape=(m, max(n_global, 1)))
+    A.sum_duplicates()                                 # one entry per column ...
+    A.sort_indices()                                   # ... sorted within each row
+    indptr = A.indptr.astype(index_type(A.nnz + 1))
+    indices = A.indices.astype(column.dtype, copy=False)
     if sums is None:
-        return Rows(indptr, indices, data, rhs, neighbours, symmetric, search[0])
-    return Rows(indptr, indices, data, rhs, neighbours, symmetric, search[0], sums.sums(), sums.seconds)
+        return Rows(indptr, indices, A.data, rhs, neighbours, form.symmetric, search[0])
+    return Rows(indptr, indices, A.data, rhs, neighbours, form.symmetric, search[0], sums.sums(), sums.seconds)
 
 
 def _assemble_compiled(num, held, rows, kernel, h, source, chunk, form, moments, upper=False):
@@ -285,8 +212,8 @@ def _consumed(items):
 
 def _touched(n, dtype):
     """An array of ``n`` zeros whose pages are already mapped.  The scatter writes each row's
-    slots as its pairs come, all over the arrays: taking the page faults in that order was
-    measured to cost 4-5x a sequential fill first (0.37 s against 0.07 s at 11M entries)."""
+    slots as its pairs come, all over the arrays: page faults taken in that order cost several
+    times a sequential fill first (docs/dev/performance.md)."""
     out = np.empty(n, dtype=dtype)
     out.fill(0)
     return out

@@ -11,6 +11,7 @@ a class followed by its :func:`register` call.
 import numpy as np
 
 from ..particles import Particles
+from ..registry import Registry
 
 
 class Treatment:
@@ -78,15 +79,12 @@ def has_neumann(cond):
 
 
 #: The treatments by name, filled by :func:`register`.
-REGISTRY = {}
+REGISTRY = Registry("boundary treatment", key="boundary.method")
 
 
 def register(treatment):
     """Make ``treatment`` (a :class:`Treatment`) the one of ``boundary.method = treatment.name``."""
-    if treatment.name in REGISTRY:
-        raise ValueError(f"boundary treatment {treatment.name!r} registered twice")
-    REGISTRY[treatment.name] = treatment
-    return treatment
+    return REGISTRY.register(treatment.name, treatment)
 
 
 def names():
@@ -96,12 +94,12 @@ def names():
 
 def get(name):
     """The treatment registered as ``name``."""
-    return REGISTRY[name]
+    return REGISTRY.get(name)
 
 
 def treatment(case):
     """The treatment of a case (``boundary.method``)."""
-    return REGISTRY[case["boundary"]["method"]]
+    return REGISTRY.get(case["boundary"]["method"])
 
 
 def layers(case, lattice, support_radius):

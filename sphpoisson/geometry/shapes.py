@@ -46,6 +46,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from ..registry import Registry
 from .axis_facets import AxisFacets
 from .domain import _CHUNK, REL_TOL, Domain, _norm, _per_axis
 
@@ -389,9 +390,13 @@ class LazyShape:
 
 
 #: ``domain.shape`` name -> class taking ``(lo, hi)`` (``(lo, hi, file)`` where ``reads_file``),
-#: or a :class:`LazyShape` naming it.  Adding a shape is its class and one entry here.
-SHAPES = {"box": Box, "lshape": LShape, "disk": Disk, "ball": Ball,
-          "mesh": LazyShape("mesh_shape:MeshShape", (2, 3))}
+#: or a :class:`LazyShape` naming it.  Adding a shape is its class and one ``register`` line here.
+SHAPES = Registry("shape", key="domain.shape")
+SHAPES.register("box", Box)
+SHAPES.register("lshape", LShape)
+SHAPES.register("disk", Disk)
+SHAPES.register("ball", Ball)
+SHAPES.register("mesh", LazyShape("mesh_shape:MeshShape", (2, 3)))
 
 
 def names():
@@ -401,12 +406,12 @@ def names():
 
 def dims(shape):
     """The dimensions ``domain.shape = shape`` exists in, without importing a lazy shape."""
-    return tuple(SHAPES[shape].dims)
+    return tuple(SHAPES.get(shape).dims)
 
 
 def shape_class(shape):
     """The class of ``domain.shape = shape`` (importing it if its entry is a :class:`LazyShape`)."""
-    entry = SHAPES[shape]
+    entry = SHAPES.get(shape)
     if not isinstance(entry, LazyShape):
         return entry
     module, _, name = entry.target.partition(":")
@@ -430,12 +435,14 @@ def make_domain(shape, box, file=None):
 
     Raises
     ------
+    CaseError
+        Unknown shape (:data:`SHAPES`).
     ValueError
-        Unknown shape, malformed box, a dimension the shape does not exist in, a missing or
+        Malformed box, a dimension the shape does not exist in, a missing or
         unexpected file, or a file the shape cannot use.
     """
     if shape not in SHAPES:
-        raise ValueError(f"unknown domain.shape {shape!r}; choose one of {', '.join(names())}")
+        raise SHAPES.unknown(shape)
     b = np.asarray(box, dtype=float)
     if b.ndim != 2 or b.shape[1] != 2 or not 1 <= b.shape[0] <= 3:
         raise ValueError(f"domain.box must be [[lo, hi], ...] for 1 to 3 axes, got {box!r}")

@@ -327,10 +327,9 @@ class FatehiManzariForm:
 
     def _compiled_moments(self, num, pairs):
         """The first pass in C: every chunk kept for the replay with its ``dW/dr`` (the weights
-        need it again: evaluating it twice cost 0.07 s a pass at 1024^2 on 2 ranks; keeping it
-        costs 8 B a pair, +11 MB on rank 0 there, where the assembly's peak, 570 MB, is now the
-        run's, hypre's being 559 MB), its moments summed into both rows of each pair (row by
-        row: ``S``, ``U``, ``R`` of :class:`Moments`)."""
+        need it again: keeping it, 8 B a pair, costs less than evaluating it twice and stays
+        below the run's peak; docs/dev/performance.md), its moments summed into both rows of
+        each pair (row by row: ``S``, ``U``, ``R`` of :class:`Moments`)."""
         d, m = num.x.shape[1], num.g_hi - num.g_lo
         odd, even = _monomials(d, 3), _monomials(d, 4)
         total = np.zeros((m, 2 * len(odd) + len(even)))

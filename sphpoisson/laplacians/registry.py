@@ -8,6 +8,8 @@ rows ask the spec (its assembly form, its symmetry, its family), never a form's 
 from dataclasses import dataclass
 from typing import Callable, Optional
 
+from ..registry import Registry
+
 #: The families of forms: weights from pair data alone, MCG rescaled per row, per-row tensors.
 KINDS = ("pair", "renormalized", "corrected")
 
@@ -59,31 +61,28 @@ class LaplacianSpec:
             raise ValueError(f"Laplacian form {self.name!r}: a {self.kind} form needs its assembler")
 
 
-REGISTRY = {}
+REGISTRY = Registry("Laplacian form", key="sph.laplacian")
 
 
 def register(name, weights, symmetric, doc, kind="pair", assembler=None, amg=None, pc_drop=None):
     """Add the form ``name`` and return its :class:`LaplacianSpec` (see there for the fields)."""
-    if name in REGISTRY:
-        raise ValueError(f"Laplacian form {name!r} is registered twice")
-    spec = REGISTRY[name] = LaplacianSpec(name, weights, symmetric, doc, kind, assembler, amg, pc_drop)
-    return spec
+    return REGISTRY.register(name, LaplacianSpec(name, weights, symmetric, doc, kind, assembler, amg, pc_drop))
 
 
 def get(name):
     """The :class:`LaplacianSpec` of ``name``."""
-    return REGISTRY[name]
+    return REGISTRY.get(name)
 
 
 def row_form(name):
     """The assembly form class (``prepare``/``weights``, :mod:`sphpoisson.assembly`) of a
     row-dependent Laplacian ``name``."""
-    return REGISTRY[name].assembler
+    return get(name).assembler
 
 
 def kind(name):
     """``"pair"`` (weights from pair data alone), ``"renormalized"`` or ``"corrected"``."""
-    return REGISTRY[name].kind
+    return get(name).kind
 
 
 def names():
@@ -93,9 +92,9 @@ def names():
 
 def weights(name, kernel, r, h, vol_j, params):
     """Pair weights ``w_ij`` of the Laplacian ``name`` (vectorised over pairs)."""
-    return REGISTRY[name].weights(kernel, r, h, vol_j, params)
+    return get(name).weights(kernel, r, h, vol_j, params)
 
 
 def is_symmetric(name):
     """True if ``-V_i L`` is symmetric positive definite for this form (CG applies)."""
-    return REGISTRY[name].symmetric
+    return get(name).symmetric

@@ -5,7 +5,7 @@ x_ij / r``.  Every operator is a row sum over the pairs of the evaluated particl
 rank's owned interior particles) and their neighbours j (everything the rank holds: owned,
 halo copies and boundary particles), so it runs on the solver's partition and halo and gives
 the same numbers on any number of ranks.  Each row sum is one pair function in
-:data:`REGISTRY`; adding an operator is adding one entry.
+:data:`REGISTRY`; adding an operator is one ``REGISTRY.register`` line.
 
 =========================  ==========================================================  ============
 name                       formula at particle i                                      exact result
@@ -35,6 +35,7 @@ import numpy as np
 from .. import console, laplacians
 from ..batched import SINGULAR_CONDITION, singular_rows  # noqa: F401 (re-exported)
 from ..neighbours import DEFAULT_CHUNK, pair_chunks
+from ..registry import Registry
 
 
 
@@ -88,21 +89,21 @@ def _laplacian(form):
     return pair
 
 
-REGISTRY = {
-    "interpolation": Operator(lambda p: p.vol_j * p.f_j * p.W, "value",
-                              "sum_j V_j f_j W_ij"),
-    "g0": Operator(lambda p: _scaled(p.vol_j * p.f_j, p.grad_W), "gradient",
-                   "sum_j V_j f_j grad_i W_ij"),
-    "gplus": Operator(lambda p: _scaled(p.vol_j * (p.f_j + p.f_i), p.grad_W), "gradient",
-                      "sum_j V_j (f_j + f_i) grad_i W_ij"),
-    "gminus": Operator(lambda p: _scaled(p.vol_j * (p.f_j - p.f_i), p.grad_W), "gradient",
-                       "sum_j V_j (f_j - f_i) grad_i W_ij"),
-    # Same pair terms as gminus; the row sum is multiplied by M_i^-1 afterwards.
-    "grad_renormalized": Operator(lambda p: _scaled(p.vol_j * (p.f_j - p.f_i), p.grad_W), "gradient",
-                                  "M_i^-1 sum_j V_j (f_j - f_i) grad_i W_ij (kernel gradient correction)"),
-    "divergence": Operator(lambda p: p.vol_j * np.einsum("na,na->n", p.v_j - p.v_i, p.grad_W),
-                           "laplacian", "sum_j V_j (v_j - v_i) . grad_i W_ij with v = grad f"),
-}
+REGISTRY = Registry("operator", key="operators.apply")
+REGISTRY.register("interpolation", Operator(lambda p: p.vol_j * p.f_j * p.W, "value", "sum_j V_j f_j W_ij"))
+REGISTRY.register("g0", Operator(lambda p: _scaled(p.vol_j * p.f_j, p.grad_W), "gradient",
+                                 "sum_j V_j f_j grad_i W_ij"))
+REGISTRY.register("gplus", Operator(lambda p: _scaled(p.vol_j * (p.f_j + p.f_i), p.grad_W), "gradient",
+                                    "sum_j V_j (f_j + f_i) grad_i W_ij"))
+REGISTRY.register("gminus", Operator(lambda p: _scaled(p.vol_j * (p.f_j - p.f_i), p.grad_W), "gradient",
+                                     "sum_j V_j (f_j - f_i) grad_i W_ij"))
+# Same pair terms as gminus; the row sum is multiplied by M_i^-1 afterwards.
+REGISTRY.register("grad_renormalized", Operator(lambda p: _scaled(p.vol_j * (p.f_j - p.f_i), p.grad_W), "gradient",
+                                                "M_i^-1 sum_j V_j (f_j - f_i) grad_i W_ij (kernel gradient correction)"))
+REGISTRY.register("divergence", Operator(lambda p: p.vol_j * np.einsum("na,na->n", p.v_j - p.v_i, p.grad_W),
+                                         "laplacian", "sum_j V_j (v_j - v_i) . grad_i W_ij with v = grad f"))
+
+
 def _renormalized(held, rows, kernel, h, params, field):
     from ..laplacians.renormalized import renormalisation
     s, bad = renormalisation(held, rows, kernel, h, params)
@@ -143,15 +144,15 @@ _CORRECTION_DOCS = {
     "inverse_kernel_gradient": "inverse-kernel gradient (our reconstruction)",
     "inverse_kernel_laplacian": "inverse-kernel Laplacian (our reconstruction)",
 }
-REGISTRY.update({f"laplacian_{form}": Operator(_laplacian(form), "laplacian", laplacians.get(form).doc,
-                                               _whole(form))
-                 for form in laplacians.names()})
+for _form in laplacians.names():
+    REGISTRY.register(f"laplacian_{_form}", Operator(_laplacian(_form), "laplacian", laplacians.get(_form).doc,
+                                                     _whole(_form)))
 
 
 def _register_corrections():
     from . import corrections
-    REGISTRY.update({n: Operator(None, corrections.EXACT[n], _CORRECTION_DOCS.get(n, n), _correction(n))
-                     for n in corrections.NAMES})
+    for n in corrections.NAMES:
+        REGISTRY.register(n, Operator(None, corrections.EXACT[n], _CORRECTION_DOCS.get(n, n), _correction(n)))
 
 
 _register_corrections()
@@ -159,7 +160,7 @@ _register_corrections()
 
 def names():
     """Names of the available operators."""
-    return list(REGISTRY)
+    return REGISTRY.names()
 
 
 def pair_stream(held, rows, kernel, h, params, field=None, gradient=None, chunk=DEFAULT_CHUNK):

@@ -22,9 +22,9 @@ from .discretise import Discretisation, Problem, check_data, compile_problem, di
 from .driver import FD_STAGES, OPERATOR_STAGES, SPH_STAGES, peak_memory, run, run_case, solve_fd_case, versions
 from .operators_task import evaluate_operators
 from .particles import build_particles, smoothing_length
-from .solve import FALLBACK_WARN, amg_table, solve_sph, sph_warnings
+from .solve import FALLBACK_WARN, solve_sph, sph_warnings
 
-__all__ = ["Discretisation", "FALLBACK_WARN", "FD_STAGES", "OPERATOR_STAGES", "Problem", "SPH_STAGES", "amg_table",
+__all__ = ["Discretisation", "FALLBACK_WARN", "FD_STAGES", "OPERATOR_STAGES", "Problem", "SPH_STAGES",
            "build_particles", "check_data", "compile_problem", "consistency_diagnostics", "discretise_sph",
            "evaluate_operators", "peak_memory", "run", "run_case", "smoothing_length", "solve_fd_case", "solve_sph",
            "sph_warnings", "versions"]

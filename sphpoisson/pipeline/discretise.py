@@ -11,7 +11,8 @@ import functools
 import numpy as np
 
 from .. import boundary, solver
-from ..errors import CaseError
+from ..assembly import upper_triangle
+from ..errors import CaseError, tally
 from ..expressions import compile_expression
 from ..particles import INTERIOR
 from ..timing import StageTimer
@@ -151,10 +152,10 @@ def discretise_sph(comm, case, timer, scene_rows=None, upper_if_symmetric=False)
             sys_rows.indptr, sys_rows.indices, sys_rows.data, part.n_global, held, links, rows, kernel,
             h, case["sph"], weights=couplings)
         if upper:             # couplings go into both triangles: the upper one's are the matrix's
-            sys_rows.indptr, sys_rows.indices, sys_rows.data = solver.upper_triangle(
+            sys_rows.indptr, sys_rows.indices, sys_rows.data = upper_triangle(
                 sys_rows.indptr, sys_rows.indices, sys_rows.data, part.row0)
         companion = None
-        if case["solver"]["pc_matrix"] == "mcg":
+        if solver.pc_from_companion(case):
             companion = _companion_rows(case, particles, column, rows, f)
     # Report the neighbour search on its own: the benchmark compares search + assembly with KSP;
     # the moment sums of the consistency diagnostics, taken in the same pass, count as theirs.
@@ -237,8 +238,6 @@ def _require_finite(comm, key, x, values):
     """
     bad = ~np.isfinite(values)
     first = tuple(np.round(x[np.argmax(bad)], 6).tolist()) if bad.any() else None
-    counts = comm.allgather((int(bad.sum()), first))
-    total = sum(c for c, _ in counts)
+    total, where = tally(comm, int(bad.sum()), first)
     if total:
-        where = next(p for c, p in counts if c)
         raise CaseError(f"{key}: not a finite number at {total} particle(s), e.g. at {where}")

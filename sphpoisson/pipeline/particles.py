@@ -66,9 +66,9 @@ def build_particles(comm, case, timer, exact=None, scene_rows=None):
                                               (boundary.COMPACT6_SITES + 1.0) * lattice.spacing))
         else:
             layer = None
-        links = _guard(comm, lambda: boundary.boundary_links(case, cond, walls, held, unknown, layer, lattice.spacing))
+        links = guarded(comm, lambda: boundary.boundary_links(case, cond, walls, held, unknown, layer, lattice.spacing))
         if need_layer:
-            images, image_links = _guard(comm, lambda: boundary.build_images(case, cond, walls, domain, layer, radius,
+            images, image_links = guarded(comm, lambda: boundary.build_images(case, cond, walls, domain, layer, radius,
                                                                               lattice.spacing))
             keep = _near_rows(part, images.x, radius * (1 + 1e-9))
             images = images.take(keep)
@@ -88,11 +88,6 @@ def searching(fn):
         with neighbours.searching(case["sph"]["neighbour_search"]):
             return fn(comm, case, *args, **kwargs)
     return run_with_search
-
-
-def _guard(comm, fn):
-    """Run ``fn``; a ValueError on any rank becomes one CaseError on every rank.  Collective."""
-    return guarded(comm, fn)
 
 
 def _near_rows(part, x, radius):

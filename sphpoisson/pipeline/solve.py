@@ -8,7 +8,8 @@ destroyed, then the errors, the output arrays and the summary.
 
 import numpy as np
 
-from .. import resources, solver
+from .. import laplacians, resources, solver
+from ..assembly import drop_small_entries, row_diagonal
 from ..diagnostics import relative_errors
 from . import singular
 from .diagnose import consistency_diagnostics
@@ -29,7 +30,8 @@ def solve_sph(comm, case, timer, scene_rows=None):
     """
     # A symmetric matrix whose preconditioner is built from a filtered copy is assembled as its
     # upper triangle (the operator is then multiplied as U + U^T - D): the memory peak of 3D runs.
-    drop_if_symmetric = pc_drop(case, True, case["domain"]["dim"])
+    form = laplacians.get(case["sph"]["laplacian"])
+    drop_if_symmetric = solver.pc_drop(case, form, True, case["domain"]["dim"])
     disc = discretise_sph(comm, case, timer, scene_rows=scene_rows, upper_if_symmetric=drop_if_symmetric > 0)
     particles, part, s = disc.particles, disc.particles.part, disc.system
     owned = part.particles
@@ -50,7 +52,7 @@ def solve_sph(comm, case, timer, scene_rows=None):
     particles.release_held()
     resources.release_freed_memory()      # their pages, inside the heap, would stay resident
     local_nnz = s.nnz
-    drop = drop_if_symmetric if s.symmetric else pc_drop(case, False, case["domain"]["dim"])
+    drop = drop_if_symmetric if s.symmetric else solver.pc_drop(case, form, False, case["domain"]["dim"])
     companion, disc.companion = disc.companion, None
     with timer.stage("assembly"):
         A, b, P, pc_nnz = _petsc_system(comm, case, part, s, 0.0 if companion is not None else drop, companion)
@@ -62,8 +64,8 @@ def solve_sph(comm, case, timer, scene_rows=None):
     problem = solver.LinearProblem(comm, A, b, s.symmetric, preconditioner=P,
                                    nullspace=solver.constant_nullspace(comm) if pure_neumann and dropped is None else None)
     del A, b, P
-    u, info = problem.solve(case["solver"], prefix="sph_", amg_defaults=amg_table(case, s.symmetric, owned.x.shape[1]))
-    companion_pc = _companion_pc(case)
+    u, info = problem.solve(case["solver"], prefix="sph_", amg_defaults=solver.amg_table(case, form, s.symmetric, owned.x.shape[1]))
+    companion_pc = solver.pc_from_companion(case)
     info["pc_drop"] = 0.0 if companion_pc else drop
     info["pc_matrix"] = "mcg" if companion_pc else "matrix"
     timer.seconds["ksp_setup"] = info.pop("setup_seconds")
@@ -80,16 +82,11 @@ def solve_sph(comm, case, timer, scene_rows=None):
     return fields, out
 
 
-def _companion_pc(case):
-    """Whether the preconditioner is built from the MCG companion (``solver.pc_matrix``)."""
-    return case["method"] == "sph" and case["solver"]["pc_matrix"] == "mcg"
-
-
 def _petsc_system(comm, case, part, s, drop=0.0, companion=None):
     """PETSc's matrix, right-hand side and preconditioner matrix of the rows ``s``, whose CSR
     arrays are then let go (PETSc holds its own copy: ours are freed before hypre builds its
     hierarchy).  Returns ``(A, b, P, pc_nnz)``: ``P`` is None unless ``drop > 0``, when it is
-    the copy of the rows without their small entries (:func:`~sphpoisson.solver.drop_small_entries`)
+    the copy of the rows without their small entries (:func:`~sphpoisson.assembly.small_entries.drop_small_entries`)
     that the preconditioner is built from, and ``pc_nnz`` the global entries of the matrix the
     preconditioner is built from.  Rows that are the upper triangle of a symmetric matrix
     (``s.upper``) give that copy through :func:`~sphpoisson.solver.filtered_from_upper` and an
@@ -112,7 +109,7 @@ def _petsc_system(comm, case, part, s, drop=0.0, companion=None):
         if s.upper:
             # The filtered copy's whole rows from the triangle, then the operator on the
             # triangle's own arrays, then hypre's copy: never two copies of the triangle.
-            diagonal = solver.row_diagonal(s.indptr, s.indices, s.data, part.row0, engine=engine)
+            diagonal = row_diagonal(s.indptr, s.indices, s.data, part.row0, engine=engine)
             scales = solver.column_scales(comm, part.n_local, part.n_global, s.indices, diagonal)
             rows = solver.filtered_from_upper(comm, part.n_local, part.n_global, s.indptr, s.indices, s.data,
                                               drop, scales, engine=engine)
@@ -120,14 +117,12 @@ def _petsc_system(comm, case, part, s, drop=0.0, companion=None):
             A = solver.create_upper_matrix(comm, part.n_local, part.n_global, s.indptr, s.indices, s.data)
             s.indptr = s.indices = s.data = None
         else:                     # not symmetric (a symmetric matrix with a drop is assembled upper)
-            rows = solver.drop_small_entries(s.indptr, s.indices, s.data, part.row0, drop, engine=engine)
+            rows = drop_small_entries(s.indptr, s.indices, s.data, part.row0, drop, engine=engine)
         resources.release_freed_memory()
         pc_nnz = comm.allreduce(int(rows[0][-1]))
-        # The copy streams into hypre where its memory matters: the upper triangle's, the peak of
-        # a 3D run.  A form that is not symmetric peaks in its assembly, over its kept pairs, and
-        # its copy goes through an AIJ matrix on our arrays, which the solve converts (PETSc
-        # copies the blocks into hypre's arrays whole): 1024^2 Fatehi-Manzari on 2 ranks, this
-        # stage 0.03-0.17 s shorter in four interleaved pairs, the peak unchanged.
+        # The copy streams into hypre where its memory matters (the upper triangle's, the peak
+        # of a 3D run); otherwise an AIJ matrix on our arrays is as small and no slower
+        # (docs/dev/performance.md).
         P = (solver.create_hypre_matrix(comm, part.n_local, part.n_global, *rows, norms=False) if to_hypre and s.upper
              else solver.create_matrix(comm, part.n_local, part.n_global, *rows, consume=True))
         del rows
@@ -141,60 +136,6 @@ def _petsc_system(comm, case, part, s, drop=0.0, companion=None):
     b = solver.vector(comm, s.rhs, part.n_global)
     s.indptr = s.indices = s.data = None
     return A, b, P, pc_nnz
-
-
-# solver.pc_drop = "auto": the tolerance for the GMRES solves of the corrected Laplacians with
-# BoomerAMG.  Measured at 1024^2, eta = 0.4999, 2 ranks (Fatehi-Manzari, KSP setup + solve,
-# GMRES iterations, two rounds): the matrix itself 3.12-3.28 s (21), drop 0.01 2.65-2.88 s (22),
-# 0.02 2.57-2.93 s (24), 0.03 2.65-2.76 s (26), 0.05 3.29-3.54 s (35).
-# The same tolerance for the CG solves of 3D sets with BoomerAMG (MCG, 80^3, h = 1.3 dx, 2 ranks,
-# KSP setup + solve, CG iterations; 77 entries per row): the matrix itself 3.3-3.7 s (12), drop
-# 0.01 2.0 s (11, 26 entries per row kept), 0.02 1.7-1.8 s (12, 19 kept), 0.04 2.0 s (19, 7 kept).
-# In 2D the lattice's 21 entries per row become 9, and the measured gain was within the noise.
-AUTO_PC_DROP = 0.02
-
-
-def pc_drop(case, symmetric, dim):
-    """The ``solver.pc_drop`` of a solve: the case's number, or for ``"auto"`` the form's own
-    where its spec gives one (``gmls``: 0), else :data:`AUTO_PC_DROP` where the preconditioner is BoomerAMG and either the matrix is not symmetric and its
-    Laplacian a corrected one, or the matrix is symmetric and the set 3D; 0 otherwise.  Every
-    rank decides alike.  A symmetric matrix is filtered with a symmetric test (see
-    :func:`~sphpoisson.solver.drop_small_entries`), so that CG's preconditioner stays symmetric."""
-    from .. import laplacians
-    given = case["solver"]["pc_drop"]
-    if given == "auto":
-        if solver.effective_pc_type(case["solver"]) != "hypre":
-            return 0.0
-        spec = laplacians.get(case["sph"]["laplacian"])
-        if spec.pc_drop is not None:
-            return spec.pc_drop
-        corrected = laplacians.kind(case["sph"]["laplacian"]) == "corrected"
-        return AUTO_PC_DROP if (corrected and not symmetric) or (symmetric and dim == 3) else 0.0
-    return float(given)
-
-
-def amg_table(case, symmetric, dim):
-    """The BoomerAMG defaults of an SPH solve (tables of :mod:`sphpoisson.solver.options`).
-
-    The form's own table where its spec names one (``gmls``), the PMIS table for the other
-    corrected forms and for CG on a 2D disordered set, the 3D table for
-    CG in 3D, the lattice table for CG on a 2D lattice (None: the default of a symmetric
-    matrix), hypre's own for the other GMRES solves (None).
-    """
-    from .. import laplacians
-    p = case["particles"]
-    disordered = (bool(p["file"]) or p["distribution"] == "chaotic"
-                  or (p["distribution"] == "perturbed" and p["eta"] > 0))
-    spec = laplacians.get(case["sph"]["laplacian"])
-    if spec.amg is not None:
-        return spec.amg
-    if laplacians.kind(case["sph"]["laplacian"]) == "corrected":
-        return solver.BOOMERAMG_PMIS_DEFAULTS
-    if symmetric and dim == 3:
-        return solver.BOOMERAMG_3D_DEFAULTS
-    if symmetric and disordered:
-        return solver.BOOMERAMG_PMIS_DEFAULTS
-    return None
 
 
 def _errors(comm, disc, u, dropped, neumann):

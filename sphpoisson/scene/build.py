@@ -13,7 +13,7 @@ from mpi4py import MPI
 
 from .. import kernels
 from ..boundary import Links, gmls_neumann_links, mls_coefficients
-from ..errors import CaseError
+from ..errors import CaseError, tally
 from ..halo import gather_halo
 from ..neighbours import pair_chunks
 from ..partition import Partition, partition
@@ -81,12 +81,11 @@ def _coincident(comm, scene, owned):
     pairs = cKDTree(owned.x).query_pairs(0.0, output_type="ndarray") if len(owned) > 1 else np.zeros((0, 2), int)
     ids = owned.gid[pairs]
     first = tuple(int(v) for v in ids[np.argmin(ids.min(axis=1))]) if len(ids) else None
-    mine = (len(np.unique(ids)), first)
-    found = [m for m in comm.allgather(mine) if m[0]]
-    if found:
-        a, b = sorted(found[0][1])
+    total, example = tally(comm, len(np.unique(ids)), first)
+    if total:
+        a, b = sorted(example)
         raise CaseError(f"particles.file {scene.path}: points: coincident particles (the same position) at "
-                        f"{sum(m[0] for m in found)} particle(s), e.g. rows {a} and {b}")
+                        f"{total} particle(s), e.g. rows {a} and {b}")
 
 
 def _as_rows_partition(part):

@@ -11,7 +11,7 @@ from dataclasses import dataclass
 import numpy as np
 from mpi4py import MPI
 
-from ..errors import CaseError, guarded
+from ..errors import CaseError, guarded, tally
 from ..particles import DUMMY, INTERIOR, WALL, Particles
 from .formats import AXES, read_rows
 
@@ -27,12 +27,11 @@ def _require(comm, rows, what, bad, detail=None):
     """
     bad = np.asarray(bad, dtype=bool)
     k = int(np.argmax(bad)) if bad.any() else -1
-    mine = (int(bad.sum()), rows.start + k if k >= 0 else None, detail(k) if k >= 0 and detail else "")
-    found = [m for m in comm.allgather(mine) if m[0]]
-    if found:
-        total = sum(m[0] for m in found)
-        raise CaseError(f"particles.file {rows.label}: {what} at {total} particle(s), e.g. row {found[0][1]}"
-                        f"{found[0][2]}")
+    example = (rows.start + k, detail(k) if detail else "") if k >= 0 else None
+    total, first = tally(comm, int(bad.sum()), example)
+    if total:
+        raise CaseError(f"particles.file {rows.label}: {what} at {total} particle(s), e.g. row {first[0]}"
+                        f"{first[1]}")
 
 
 def _fail(rows, what):

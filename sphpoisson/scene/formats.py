@@ -31,6 +31,7 @@ import numpy as np
 
 from ..errors import CaseError, guarded
 from ..particles import id_slice
+from ..registry import Registry
 
 #: The axis names, in the order of the coordinates (``.csv`` columns, vector components).
 AXES = "xyz"
@@ -214,7 +215,12 @@ def _read_pvtu(comm, path, wanted):
     return guarded(comm, read)
 
 
-READERS = {".npz": _read_npz, ".csv": _read_csv, ".pvtu": _read_pvtu, ".vtu": _read_vtu}
+#: File suffix -> reader of a scene file (``particles.file``); any other suffix goes to meshio.
+READERS = Registry("scene file format", key="particles.file")
+READERS.register(".npz", _read_npz)
+READERS.register(".csv", _read_csv)
+READERS.register(".pvtu", _read_pvtu)
+READERS.register(".vtu", _read_vtu)
 
 
 def read_rows(comm, path, wanted):
@@ -226,5 +232,6 @@ def read_rows(comm, path, wanted):
         if not os.path.isfile(path):
             raise CaseError(f"particles.file {path}: no such file")
     guarded(comm, exists)
-    reader = READERS.get(os.path.splitext(path)[1].lower(), _read_meshio)
+    suffix = os.path.splitext(path)[1].lower()
+    reader = READERS.get(suffix) if suffix in READERS else _read_meshio
     return reader(comm, path, set(wanted))

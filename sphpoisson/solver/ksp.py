@@ -10,7 +10,7 @@ from petsc4py import PETSc
 
 from .. import console
 from .matrix import _norm_bound
-from .options import BOOMERAMG_DEFAULTS, _clear_ours, _push_case_options, _push_defaults
+from .options import _clear_ours, _push_case_options, _push_defaults, default_amg, ksp_type
 
 
 def reason_name(reason):
@@ -89,12 +89,11 @@ def _configured_ksp(comm, A, solver_case, symmetric, prefix, amg_defaults=None):
     """
     _clear_ours(prefix)
     _push_case_options(prefix, solver_case)
-    _push_defaults(prefix, (BOOMERAMG_DEFAULTS if symmetric else ()) if amg_defaults is None else amg_defaults)
+    _push_defaults(prefix, default_amg(symmetric, amg_defaults))
     ksp = PETSc.KSP().create(comm)
     ksp.setOptionsPrefix(prefix)
     ksp.setOperators(A)
-    ksp_type = solver_case.get("ksp_type", "auto")
-    ksp.setType(("cg" if symmetric else "gmres") if ksp_type == "auto" else ksp_type)
+    ksp.setType(ksp_type(solver_case, symmetric))
     pc = ksp.getPC()
     pc.setType(solver_case.get("pc_type", "hypre"))
     if pc.getType() == "hypre":

@@ -2,52 +2,21 @@
 
 :func:`create_matrix` makes an MPIAIJ matrix that keeps our arrays; :func:`create_hypre_matrix`
 streams the rows into a MATHYPRE matrix, one copy of the matrix at a time (the memory peak of a
-3D run on several ranks); :func:`hypre_matrix_wanted` says which of the two a solve gets.
+3D run on several ranks); :func:`~sphpoisson.solver.options.hypre_matrix_wanted` says which of
+the two a solve gets.
 :func:`create_upper_matrix` keeps a symmetric matrix as its upper triangle, on our arrays (the
-operator of a solve whose preconditioner has a matrix of its own, from :func:`drop_small_entries`).
+operator of a solve whose preconditioner has a matrix of its own, from
+:func:`~sphpoisson.assembly.small_entries.drop_small_entries`).
 """
 
 import numpy as np
 from mpi4py import MPI
 from petsc4py import PETSc
 
-from ..assembly.csr import upper_triangle
+from ..assembly.csr import rows_are_sorted, sorted_copy, upper_triangle
+from ..assembly.small_entries import drop_small_entries
 from ..resources import release_freed_memory
 from .library import _libpetsc
-
-
-def _rows_sorted(indptr, indices, block=1 << 20):
-    """True if the column indices increase strictly within every row (CSR).
-
-    One C pass for int32 columns in contiguous arrays; otherwise numpy, by blocks of entries,
-    so that the temporaries stay small.
-    """
-    indices = np.asarray(indices)
-    if indices.dtype == np.int32 and indices.flags.c_contiguous:
-        from ..compiled import rows_sorted
-        return rows_sorted(indptr, indices)
-    n = len(indices)
-    if n < 2:
-        return True
-    starts = np.asarray(indptr[1:-1])
-    starts = starts[(starts > 0) & (starts < n)]          # a row may start below the last one
-    for lo in range(1, n, block):
-        hi = min(lo + block, n)
-        up = indices[lo:hi] > indices[lo - 1:hi - 1]
-        first, last = np.searchsorted(starts, [lo, hi])
-        up[starts[first:last] - lo] = True
-        if not up.all():
-            return False
-    return True
-
-
-def _sorted_rows(indptr, indices, data):
-    """A copy of the CSR with columns sorted within rows (scipy's canonical format)."""
-    import scipy.sparse as sp
-    n_cols = int(np.max(indices, initial=0)) + 1
-    c = sp.csr_matrix((data, indices, indptr), shape=(len(indptr) - 1, n_cols))
-    c.sort_indices()
-    return c.indptr, c.indices, c.data
 
 
 def split_rows(row0, n_local, indptr, indices, data):
@@ -86,109 +55,6 @@ def split_rows(row0, n_local, indptr, indices, data):
     if row0:
         dj -= it(row0)
     return (di, dj, da), (oi, oj, oa)
-
-
-def drop_small_entries(indptr, indices, data, row0, tol, engine="compiled", block=1 << 18, scales=None, lumps=None):
-    """A copy of CSR rows without their off-diagonal entries ``|a_ij| < tol |a_ii|``.
-
-    The rows are this rank's (global columns, row ``i``'s diagonal in column ``row0 + i``).  The
-    entries dropped from a row are added to its diagonal, so every row sum stays (and with it a
-    constant null space); a row without a diagonal entry is copied whole.  This is the matrix a
-    preconditioner may be built from in place of the operator itself (``solver.pc_drop``): fewer
-    entries make the AMG setup and every V-cycle cheaper, at a few more Krylov iterations.
-
-    The test uses each row's own diagonal, so the copy of a symmetric matrix is not symmetric in
-    general; given ``scales`` (:func:`column_scales`), it is ``|a_ij| < tol sqrt(|a_ii| |a_jj|)``
-    instead, the same for ``a_ij`` and ``a_ji``: the copy of a symmetric matrix is symmetric, and
-    of a diagonally dominant one diagonally dominant (lumping keeps it so), which CG needs of its
-    preconditioner.  ``lumps`` (with ``scales``): ``(col_lump, off_lump)``, float64 arrays of the
-    lengths of ``scales``' first two, to which each dropped ``a_ij`` is also added at its column
-    ``j`` (rows of an upper triangle, whose mirrored entries go too: :func:`filtered_from_upper`).
-    ``engine``: ``"compiled"`` (one C pass, int32 columns) or ``"numpy"`` (the reference, by
-    blocks of ``block`` rows).  Returns ``(indptr, indices, data)``.
-    """
-    indices = np.asarray(indices)
-    scale, off_cols, off_scale = scales if scales is not None else (None, None, None)
-    if engine == "compiled" and indices.dtype == np.int32:
-        from ..compiled import drop_small
-        return drop_small(indptr, indices, data, row0, tol, scale, off_cols, off_scale, lumps=lumps)
-    indptr = np.asarray(indptr, dtype=np.int64)
-    data = np.asarray(data, dtype=np.float64)
-    m = len(indptr) - 1
-    counts = np.empty(m, dtype=np.int64)
-    parts_j, parts_v = [], []
-    for lo in range(0, m, block):
-        hi = min(lo + block, m)
-        p0, p1 = int(indptr[lo]), int(indptr[hi])
-        row = np.repeat(np.arange(lo, hi), np.diff(indptr[lo:hi + 1]))
-        cols, vals = indices[p0:p1], data[p0:p1]
-        on_diag = cols == row + row0
-        diag = np.zeros(hi - lo)
-        has_diag = np.zeros(hi - lo, dtype=bool)
-        diag[row[on_diag] - lo] = vals[on_diag]
-        has_diag[row[on_diag] - lo] = True
-        limit = tol * np.abs(diag[row - lo])
-        if scale is not None:
-            limit = tol * np.sqrt(np.abs(diag[row - lo]) * _column_values(cols, row0, scale, off_cols, off_scale))
-        drop = ~on_diag & has_diag[row - lo] & (np.abs(vals) < limit)
-        if lumps is not None:
-            _add_at_columns(lumps, cols[drop], vals[drop], row0, off_cols)
-        lumped = np.bincount(row[drop] - lo, weights=vals[drop], minlength=hi - lo)
-        keep = ~drop
-        kept_vals = vals[keep]
-        kept_vals[on_diag[keep]] += lumped[row[keep & on_diag] - lo]
-        parts_j.append(cols[keep])
-        parts_v.append(kept_vals)
-        counts[lo:hi] = np.bincount(row[keep] - lo, minlength=hi - lo)
-    out_ptr = np.zeros(m + 1, dtype=np.int64)
-    np.cumsum(counts, out=out_ptr[1:])
-    cat = (lambda parts, dtype: np.concatenate(parts) if parts else np.zeros(0, dtype=dtype))
-    return out_ptr, cat(parts_j, indices.dtype), cat(parts_v, np.float64)
-
-
-def _add_at_columns(lumps, cols, vals, row0, off_cols):
-    """``lumps[0][j - row0] += v`` for this rank's columns ``j``, ``lumps[1]`` at ``j``'s place in
-    the sorted ``off_cols`` for the others (repeated columns summed)."""
-    cols = np.asarray(cols, dtype=np.int64)
-    local, off_lump = lumps
-    mine = (cols >= row0) & (cols < row0 + len(local))
-    np.add.at(local, cols[mine] - row0, vals[mine])
-    if not mine.all():
-        np.add.at(off_lump, np.searchsorted(off_cols, cols[~mine]), vals[~mine])
-
-
-def _column_values(cols, row0, local, off_cols, off_values):
-    """``local[j - row0]`` for the columns ``j`` of this rank, the value at ``j``'s place in the
-    sorted ``off_cols`` for the others, 0 for a column in neither."""
-    cols = np.asarray(cols, dtype=np.int64)
-    out = np.zeros(len(cols))
-    mine = (cols >= row0) & (cols < row0 + len(local))
-    out[mine] = np.asarray(local)[cols[mine] - row0]
-    if len(off_cols):
-        at = np.minimum(np.searchsorted(off_cols, cols[~mine]), len(off_cols) - 1)
-        found = np.asarray(off_cols)[at] == cols[~mine]
-        out[np.flatnonzero(~mine)[found]] = np.asarray(off_values)[at[found]]
-    return out
-
-
-def row_diagonal(indptr, indices, data, row0, engine="compiled", block=1 << 18):
-    """``|a_ii|`` of this rank's CSR rows (global columns, row ``i``'s diagonal in column
-    ``row0 + i``; 0 for a row without one): the ``diagonal`` of :func:`column_scales`.
-    ``engine`` as in :func:`drop_small_entries`."""
-    indices = np.asarray(indices)
-    if engine == "compiled" and indices.dtype == np.int32:
-        from ..compiled import abs_diagonal
-        return abs_diagonal(indptr, indices, data, row0)
-    indptr = np.asarray(indptr, dtype=np.int64)
-    m = len(indptr) - 1
-    diag = np.zeros(m)
-    for lo in range(0, m, block):
-        hi = min(lo + block, m)
-        p0, p1 = int(indptr[lo]), int(indptr[hi])
-        row = np.repeat(np.arange(lo, hi), np.diff(indptr[lo:hi + 1]))
-        on_diag = indices[p0:p1] == row + row0
-        diag[row[on_diag]] = np.abs(np.asarray(data[p0:p1])[on_diag])
-    return diag
 
 
 def column_scales(comm, n_local, n_global, indices, diagonal):
@@ -307,8 +173,8 @@ def create_upper_matrix(comm, n_local, n_global, indptr, indices, data):
     a second half matrix at the memory peak.  This needs int32 columns and float64 values that
     own their memory; otherwise the triangle is split into new arrays (:func:`create_matrix`).
     """
-    if not _rows_sorted(indptr, indices):
-        indptr, indices, data = _sorted_rows(indptr, indices, data)
+    if not rows_are_sorted(indptr, indices):
+        indptr, indices, data = sorted_copy(indptr, indices, data)
     row0 = comm.exscan(n_local) or 0
     indptr, indices, data = upper_triangle(indptr, indices, data, row0)      # a no-op pass on upper rows
     release_freed_memory()
@@ -421,8 +287,8 @@ def create_matrix(comm, n_local, n_global, indptr, indices, data, symmetric=Fals
     MPIAIJ matrix reduces a vector of every global column over the ranks).
     """
     it = PETSc.IntType
-    if not _rows_sorted(indptr, indices):
-        indptr, indices, data = _sorted_rows(indptr, indices, data)
+    if not rows_are_sorted(indptr, indices):
+        indptr, indices, data = sorted_copy(indptr, indices, data)
     size = ((n_local, n_global), (n_local, n_global))
     in_place = (consume and comm.Get_size() > 1 and np.dtype(it) == np.int32 and isinstance(indices, np.ndarray)
                 and isinstance(data, np.ndarray) and indices.dtype == np.int32 and data.dtype == np.float64
@@ -508,28 +374,6 @@ def _norm_figures(comm, n_global, row_max, nnz, col_abs=None, own_cols=None):
     return float(np.sqrt(norm_1 * norm_inf)), nnz / max(n_global, 1)
 
 
-def hypre_matrix_wanted(comm, solver_case, prefix="sph_"):
-    """Whether :func:`create_hypre_matrix` should build the matrix of a solve.
-
-    Collective.  True on more than one rank when the solve's preconditioner is hypre (the
-    command line, then ``[solver.petsc]``, then ``solver.pc_type``, as :func:`~sphpoisson.solver.ksp.solve` resolves
-    it) and this PETSc offers ``MatHYPRESetPreallocation``.  On one rank PETSc 3.18 gives hypre
-    only row sizes (``HYPRE_IJMatrixSetRowSizes``), so hypre fills an auxiliary copy first and
-    streaming would save nothing: the AIJ matrix of :func:`create_matrix`, which shares our
-    arrays there, is as small.  Every rank decides alike (same options, same size).
-    """
-    return (comm.Get_size() > 1 and effective_pc_type(solver_case, prefix) == "hypre"
-            and _hypre_preallocation() is not None)
-
-
-def effective_pc_type(solver_case, prefix="sph_"):
-    """The preconditioner type a solve will use: the command line, then ``[solver.petsc]``,
-    then ``solver.pc_type``, as :func:`~sphpoisson.solver.ksp.solve` resolves it.  Not collective."""
-    given = PETSc.Options().getAll()        # not getString: that would mark the option used
-    return str(given.get(prefix + "pc_type", solver_case.get("petsc", {}).get("pc_type",
-                                                                         solver_case.get("pc_type", "hypre"))))
-
-
 def _hypre_preallocation():
     """PETSc's ``MatHYPRESetPreallocation`` through ctypes (petsc4py 3.18's ``setPreallocationNNZ``
     leaves a MATHYPRE matrix unallocated), or None where this PETSc has none."""
@@ -579,8 +423,8 @@ def create_hypre_matrix(comm, n_local, n_global, indptr, indices, data, symmetri
     residual); a matrix that only builds the preconditioner needs neither.
     """
     it = PETSc.IntType
-    if not _rows_sorted(indptr, indices):
-        indptr, indices, data = _sorted_rows(indptr, indices, data)
+    if not rows_are_sorted(indptr, indices):
+        indptr, indices, data = sorted_copy(indptr, indices, data)
     indptr = np.asarray(indptr)
     row0 = comm.exscan(n_local) or 0
     block = max(-(-n_local // max(blocks, 1)), 1)

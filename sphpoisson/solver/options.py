@@ -1,4 +1,11 @@
-"""The PETSc options database of a solve: our BoomerAMG default tables and the case's options.
+"""The solver policy of a solve and the PETSc options database it runs with.
+
+The policy is written here and only here: which preconditioner type a solve ends up with
+(:func:`effective_pc_type`) and KSP type (:func:`ksp_type`), which matrix type it is built on (:func:`hypre_matrix_wanted`),
+whether its preconditioner is built from a filtered copy (:func:`pc_drop`) or from the MCG
+companion (:func:`pc_from_companion`), and which BoomerAMG table it gets (:func:`amg_table`,
+one of the ``BOOMERAMG_*`` tables).  The measurements behind each choice are in
+docs/dev/performance.md.
 
 The precedence of the options is in :mod:`sphpoisson.solver`'s docstring; the case's
 ``solver.*`` keys are set on the KSP itself (:func:`sphpoisson.solver.ksp._configured_ksp`).
@@ -8,16 +15,10 @@ same prefix, so that it never leaks into the next solve of a study.
 
 from petsc4py import PETSc
 
+# Every table: a group of options is left out as a whole when any of its options is given.
 
-# BoomerAMG settings that differ from hypre's defaults, for every symmetric positive definite
-# solve, SPH and FD alike (each group is left out as a whole when any of its options is given).
-# Measured on the benchmark
-# (1024^2, 2 ranks; KSP setup + solve: SPH 1.82 s -> 0.96 s, FD 0.89 s -> 0.73 s, same CG
-# iteration counts give or take one) and checked on perturbed/chaotic sets, MEA, h/dx = 2, 3D and
-# the GMRES forms:
-#  * forward hybrid Gauss-Seidel down and backward up, without C/F ordering: one sweep per
-#    smoothing step instead of symmetric-SOR's two, and the V-cycle stays symmetric (CG);
-#  * modified Ruge-Stueben coarsening with direct interpolation: a cheaper setup.
+# SPD solves, SPH and FD alike: one hybrid Gauss-Seidel sweep per smoothing step, the V-cycle kept
+# symmetric for CG, and a cheaper coarsening setup (docs/dev/performance.md).
 BOOMERAMG_DEFAULTS = (
     {"pc_hypre_boomeramg_relax_type_down": "SOR/Jacobi",
      "pc_hypre_boomeramg_relax_type_up": "backward-SOR/Jacobi",
@@ -26,26 +27,8 @@ BOOMERAMG_DEFAULTS = (
     {"pc_hypre_boomeramg_coarsen_type": "modifiedRuge-Stueben"},
     {"pc_hypre_boomeramg_interp_type": "direct"},
 )
-# For the GMRES solves of the corrected Laplacians (``fatehi_manzari`` and the others; the other
-# matrices that are not SPD keep hypre's defaults: the indefinite second-derivative form, for
-# one, stops converging in 10,000 iterations with these).  Measured with `scripts/bench`
-# (Fatehi-Manzari, eta = 0.4999, 1024^2, 2 ranks; KSP setup + solve, GMRES iterations):
-# hypre's defaults 4.84 s (11), HMIS + ext+i (P_max 4) + the hybrid Gauss-Seidel above 2.30 s
-# (9), plus one level of aggressive coarsening 1.91 s (16), PMIS with two paths 1.81 s (15):
-#  * PMIS coarsening with extended+i interpolation truncated to 4 entries per row: sparse
-#    coarse grids for a matrix with ~21 entries per row;
-#  * aggressive coarsening on the finest level (two paths): a much cheaper setup, a few more
-#    iterations.
-# The same table serves the CG solves of disordered particle sets (perturbed with eta > 0,
-# chaotic), where it beats the lattice table (MCG, KSP setup + solve, 2 ranks): eta = 0.4999
-# 1024^2 2.51 s -> 1.62 s, eta = 0.3215 512^2 0.59 -> 0.47 s, chaotic h = 2 dx 512^2 1.14 ->
-# 0.94 s; on the lattice it loses (0.96 s -> 1.45 s), so the lattice keeps BOOMERAMG_DEFAULTS.
-# The smoother stays the symmetric forward/backward pair, so the V-cycle suits CG.
-# Rechecked on today's Fatehi-Manzari matrix (1024^2, eta = 0.4999, 2 ranks, one quiet sitting;
-# KSP setup + solve): this table 0.74 + 2.53 s (21 iterations); without aggressive coarsening
-# 1.56 + 1.77 s (12), the same total, and likewise for MCG's CG; HMIS, strong threshold 0.3-0.5,
-# truncation 0.3, forward-only or l1 smoothers, V(0,1) cycles and AIR restriction all cost
-# more; P_max 3, 6 or 8 took 36-44 iterations.
+# GMRES on the corrected forms and CG on disordered 2D sets: sparse PMIS coarse grids and one
+# level of aggressive coarsening for rows of ~21 entries (docs/dev/performance.md).
 BOOMERAMG_PMIS_DEFAULTS = (
     BOOMERAMG_DEFAULTS[0],
     BOOMERAMG_DEFAULTS[1],
@@ -53,16 +36,8 @@ BOOMERAMG_PMIS_DEFAULTS = (
     {"pc_hypre_boomeramg_interp_type": "ext+i", "pc_hypre_boomeramg_P_max": "4"},
     {"pc_hypre_boomeramg_agg_nl": "1", "pc_hypre_boomeramg_agg_num_paths": "2"},
 )
-# For the CG solves of 3D SPH sets (70-odd neighbours per row at h = 1.3 dx): classical coarsening
-# of such rows is slow and its coarse grids dense (operator complexity 1.55 at 48^3 with
-# BOOMERAMG_DEFAULTS), so the setup dominated the solve (100^3, 2 ranks: setup 7.5 s, solve 3.0 s).
-# Measured at 80^3 on 2 ranks, three rounds interleaved (KSP setup + solve, best; CG iterations):
-# BOOMERAMG_DEFAULTS 6.75 s (5), the PMIS table 5.92 s (17), HMIS + ext+i (P_max 4) + one level of
-# aggressive coarsening 4.63 s (14); then with two paths 3.80 s (12) against 4.63 s in the same
-# rounds, a strong threshold of 0.5 5.2 s (12), P_max 3 4.9 s (15).  Operator complexity 1.02.
-#  * HMIS coarsening (PMIS seeded by a first independent set: fewer iterations than PMIS here);
-#  * extended+i interpolation truncated to 4 entries per row;
-#  * aggressive coarsening on the finest level, two paths.
+# CG in 3D (70-odd entries per row): classical coarsening's setup would dominate the solve, so
+# HMIS with aggressive coarsening (docs/dev/performance.md).
 BOOMERAMG_3D_DEFAULTS = (
     BOOMERAMG_DEFAULTS[0],
     BOOMERAMG_DEFAULTS[1],
@@ -70,18 +45,117 @@ BOOMERAMG_3D_DEFAULTS = (
     {"pc_hypre_boomeramg_interp_type": "ext+i", "pc_hypre_boomeramg_P_max": "4"},
     {"pc_hypre_boomeramg_agg_nl": "1", "pc_hypre_boomeramg_agg_num_paths": "2"},
 )
-# For the GMRES solves of the GMLS Laplacian (42 entries per row in 2D at order 4, about half
-# of the off-diagonal ones positive): the PMIS table without aggressive coarsening and without
-# a filtered copy (solver.pc_drop 0).  Measured at 256^2, 2 ranks, rtol 1e-12 (KSP setup +
-# solve, GMRES iterations; eta = 0.3 / 0.4999): the PMIS table with the 0.02 drop 0.23 s (35) /
-# 0.32 s (40), this table 0.29 s (16) / 0.35 s (21), hypre's defaults 0.76 s (16) / 0.79 s (21).
-# Half the iterations for the same time; the iteration count is what grows with the set.
+# GMRES on the GMLS form (42 entries per row, half the off-diagonal ones positive): the PMIS
+# table without aggressive coarsening halves the iterations (docs/dev/performance.md).
 BOOMERAMG_GMLS_DEFAULTS = (
     BOOMERAMG_DEFAULTS[0],
     BOOMERAMG_DEFAULTS[1],
     {"pc_hypre_boomeramg_coarsen_type": "PMIS"},
     {"pc_hypre_boomeramg_interp_type": "ext+i", "pc_hypre_boomeramg_P_max": "4"},
 )
+
+#: ``solver.pc_drop = "auto"`` where a filtered copy pays: GMRES on the corrected forms and CG in
+#: 3D with BoomerAMG; in 2D SPD solves the gain is within the noise (docs/dev/performance.md).
+AUTO_PC_DROP = 0.02
+
+
+def ksp_type(solver_case, symmetric):
+    """The KSP type of a solve: ``solver.ksp_type``, where ``"auto"`` is CG for a symmetric
+    matrix and GMRES otherwise."""
+    given = solver_case.get("ksp_type", "auto")
+    return ("cg" if symmetric else "gmres") if given == "auto" else given
+
+
+def default_amg(symmetric, table=None):
+    """The BoomerAMG defaults pushed for a solve: ``table`` (:func:`amg_table`), or where it is
+    None :data:`BOOMERAMG_DEFAULTS` for a symmetric matrix and hypre's own otherwise."""
+    return (BOOMERAMG_DEFAULTS if symmetric else ()) if table is None else table
+
+
+def effective_pc_type(solver_case, prefix="sph_"):
+    """The preconditioner type a solve will use: the command line, then ``[solver.petsc]``,
+    then ``solver.pc_type``, as :func:`~sphpoisson.solver.ksp.solve` resolves it.  Not collective."""
+    given = PETSc.Options().getAll()        # not getString: that would mark the option used
+    return str(given.get(prefix + "pc_type", solver_case.get("petsc", {}).get("pc_type",
+                                                                         solver_case.get("pc_type", "hypre"))))
+
+
+def hypre_matrix_wanted(comm, solver_case, prefix="sph_"):
+    """Whether :func:`~sphpoisson.solver.create_hypre_matrix` should build the matrix of a solve.
+
+    Collective.  True on more than one rank when the solve's preconditioner is hypre
+    (:func:`effective_pc_type`) and this PETSc offers ``MatHYPRESetPreallocation``.  On one rank
+    PETSc 3.18 gives hypre only row sizes (``HYPRE_IJMatrixSetRowSizes``), so hypre fills an
+    auxiliary copy first and streaming would save nothing: the AIJ matrix of
+    :func:`~sphpoisson.solver.create_matrix`, which shares our arrays there, is as small.  Every
+    rank decides alike (same options, same size).
+    """
+    from .matrix import _hypre_preallocation
+    return (comm.Get_size() > 1 and effective_pc_type(solver_case, prefix) == "hypre"
+            and _hypre_preallocation() is not None)
+
+
+def pc_from_companion(case):
+    """Whether the preconditioner is built from the MCG companion (``solver.pc_matrix``)."""
+    return case["method"] == "sph" and case["solver"]["pc_matrix"] == "mcg"
+
+
+def pc_drop(case, form, symmetric, dim):
+    """The ``solver.pc_drop`` of an SPH solve.
+
+    The case's number, or for ``"auto"`` the form's own where its spec gives one (``gmls``: 0),
+    else :data:`AUTO_PC_DROP` where the preconditioner is BoomerAMG and either the matrix is not
+    symmetric and its Laplacian a corrected one, or the matrix is symmetric and the set 3D; 0
+    otherwise.  Every rank decides alike.  A symmetric matrix is filtered with a symmetric test
+    (see :func:`~sphpoisson.assembly.small_entries.drop_small_entries`), so that CG's
+    preconditioner stays symmetric.
+
+    Parameters
+    ----------
+    case : dict
+        The resolved case.
+    form : LaplacianSpec
+        The spec of ``sph.laplacian`` (:func:`sphpoisson.laplacians.get`): its ``pc_drop`` and
+        ``kind``.
+    symmetric : bool
+        Whether the matrix is symmetric.
+    dim : int
+        The dimension of the set.
+    """
+    given = case["solver"]["pc_drop"]
+    if given == "auto":
+        if effective_pc_type(case["solver"]) != "hypre":
+            return 0.0
+        if form.pc_drop is not None:
+            return form.pc_drop
+        corrected = form.kind == "corrected"
+        return AUTO_PC_DROP if (corrected and not symmetric) or (symmetric and dim == 3) else 0.0
+    return float(given)
+
+
+def amg_table(case, form, symmetric, dim):
+    """The BoomerAMG defaults of an SPH solve (one of the ``BOOMERAMG_*`` tables, or None).
+
+    The form's own table where its spec names one (``gmls``), the PMIS table for the other
+    corrected forms and for CG on a 2D disordered set, the 3D table for CG in 3D, the lattice
+    table for CG on a 2D lattice (None: the default of a symmetric matrix), hypre's own for the
+    other GMRES solves (None).  ``form``: the spec of ``sph.laplacian`` (its ``amg`` and
+    ``kind``).
+    """
+    p = case["particles"]
+    disordered = (bool(p["file"]) or p["distribution"] == "chaotic"
+                  or (p["distribution"] == "perturbed" and p["eta"] > 0))
+    if form.amg is not None:
+        return form.amg
+    if form.kind == "corrected":
+        return BOOMERAMG_PMIS_DEFAULTS
+    if symmetric and dim == 3:
+        return BOOMERAMG_3D_DEFAULTS
+    if symmetric and disordered:
+        return BOOMERAMG_PMIS_DEFAULTS
+    return None
+
+
 _OURS = set()      # options database keys set by a case or by our defaults (not the command line)
 
 
