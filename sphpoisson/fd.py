@@ -233,53 +233,57 @@ def assemble_fd(comm, case, timer=None):
         raise ValueError("fd: a pure Neumann problem has no unique solution; make one wall Dirichlet")
     source = compile_expression(case["problem"]["source"], "problem.source")
 
-    with timer.stage("grid"):
-        grid = solver.BoxGrid(comm, n)
-        ranges = grid.ranges
-        start = np.array([r[0] for r in ranges], dtype=np.int64)
-        m = np.array([r[1] - r[0] for r in ranges], dtype=np.int64)
-        n_loc = int(np.prod(m))
-        # Owned box in local lexicographic order (x fastest): this is the order of the rank's
-        # block of the DMDA's global (PETSc) numbering.
-        lin = np.arange(n_loc, dtype=np.int64)
-        lstride = np.concatenate(([1], np.cumprod(m)[:-1]))
-        ijk = start + (lin[:, None] // lstride) % m            # (n_loc, dim) global indices
-        gstride = np.concatenate(([1], np.cumprod(n)[:-1])).astype(np.int64)
-        global_id = ijk @ gstride
-        points = lo + (ijk + 0.5) * dx
+    grid = None
+    try:                     # the DMDA goes however the assembly ends
+        with timer.stage("grid"):
+            grid = solver.BoxGrid(comm, n)
+            ranges = grid.ranges
+            start = np.array([r[0] for r in ranges], dtype=np.int64)
+            m = np.array([r[1] - r[0] for r in ranges], dtype=np.int64)
+            n_loc = int(np.prod(m))
+            # Owned box in local lexicographic order (x fastest): this is the order of the rank's
+            # block of the DMDA's global (PETSc) numbering.
+            lin = np.arange(n_loc, dtype=np.int64)
+            lstride = np.concatenate(([1], np.cumprod(m)[:-1]))
+            ijk = start + (lin[:, None] // lstride) % m            # (n_loc, dim) global indices
+            gstride = np.concatenate(([1], np.cumprod(n)[:-1])).astype(np.int64)
+            global_id = ijk @ gstride
+            points = lo + (ijk + 0.5) * dx
 
-    with timer.stage("assembly"):
-        rhs = rhs_values(order, source, points, dx)
-        # Natural -> PETSc numbering (collective: the ordering is built on first use).
-        petsc_id = grid.to_petsc(global_id)
-        row0 = comm.exscan(n_loc) or 0
-        diag_ok = np.array_equal(petsc_id, row0 + lin)
-        del petsc_id
-        # create_matrix owns rows by rank-ordered blocks; the DMDA numbering must match it.
-        if not comm.allreduce(bool(diag_ok), op=MPI.LAND):
-            raise RuntimeError("fd: DMDA ownership differs from the matrix row block")
+        with timer.stage("assembly"):
+            rhs = rhs_values(order, source, points, dx)
+            # Natural -> PETSc numbering (collective: the ordering is built on first use).
+            petsc_id = grid.to_petsc(global_id)
+            row0 = comm.exscan(n_loc) or 0
+            diag_ok = np.array_equal(petsc_id, row0 + lin)
+            del petsc_id
+            # create_matrix owns rows by rank-ordered blocks; the DMDA numbering must match it.
+            if not comm.allreduce(bool(diag_ok), op=MPI.LAND):
+                raise RuntimeError("fd: DMDA ownership differs from the matrix row block")
 
-        def matrix(order, rhs):
-            offsets, weights = stencil(order, dx)
-            rows = np.repeat(lin, len(offsets))
-            idx = (ijk[:, None, :] + offsets[None, :, :]).reshape(-1, dim)
-            w = np.tile(weights, n_loc)
-            rows, idx, w = _close_walls(order, n, lo, hi, dx, rows, idx, w, rhs, cond)
-            cols = grid.to_petsc(idx @ gstride).astype(np.int64)
-            # Sum the terms per (row, column): sorted CSR without duplicates.
-            csr = sp.csr_matrix((-vol * w, (rows, cols)), shape=(n_loc, n_glob))
-            csr.sort_indices()
-            return csr, solver.create_matrix(comm, n_loc, n_glob, csr.indptr.astype(np.int64),
-                                             csr.indices.astype(np.int64), csr.data,
-                                             symmetric=order == 2)
+            def matrix(order, rhs):
+                offsets, weights = stencil(order, dx)
+                rows = np.repeat(lin, len(offsets))
+                idx = (ijk[:, None, :] + offsets[None, :, :]).reshape(-1, dim)
+                w = np.tile(weights, n_loc)
+                rows, idx, w = _close_walls(order, n, lo, hi, dx, rows, idx, w, rhs, cond)
+                cols = grid.to_petsc(idx @ gstride).astype(np.int64)
+                # Sum the terms per (row, column): sorted CSR without duplicates.
+                csr = sp.csr_matrix((-vol * w, (rows, cols)), shape=(n_loc, n_glob))
+                csr.sort_indices()
+                return csr, solver.create_matrix(comm, n_loc, n_glob, csr.indptr.astype(np.int64),
+                                                 csr.indices.astype(np.int64), csr.data,
+                                                 symmetric=order == 2)
 
-        csr, A = matrix(order, rhs)
-        # The second-order matrix (SPD, same walls) preconditions the compact schemes: BoomerAMG
-        # on their own matrices, far from M-matrices at the walls, stalls in 3D.
-        P = matrix(2, np.zeros(n_loc))[1] if order > 2 else None
-        grid.destroy()
-        b = solver.vector(comm, -vol * rhs, n_glob)
-        nnz = comm.allreduce(int(csr.nnz))
+            csr, A = matrix(order, rhs)
+            # The second-order matrix (SPD, same walls) preconditions the compact schemes: BoomerAMG
+            # on their own matrices, far from M-matrices at the walls, stalls in 3D.
+            P = matrix(2, np.zeros(n_loc))[1] if order > 2 else None
+            b = solver.vector(comm, -vol * rhs, n_glob)
+            nnz = comm.allreduce(int(csr.nnz))
+    finally:
+        if grid is not None:
+            grid.destroy()
 
     meta = {"points": points, "global_id": global_id, "volume": np.full(n_loc, vol),
             "u_exact": exact.at(points), "n_unknowns": n_glob, "nnz": nnz,
@@ -310,12 +314,9 @@ def solve_fd(comm, case, timer=None):
     """
     timer = timer or StageTimer()
     A, b, meta = assemble_fd(comm, case, timer)
-    problem = solver.LinearProblem(comm, A, b, meta["symmetric"], preconditioner=meta.pop("preconditioner"))
-    try:
+    with solver.LinearProblem(comm, A, b, meta["symmetric"], preconditioner=meta.pop("preconditioner")) as problem:
         # A preconditioner from the SPD second-order matrix gets the SPD BoomerAMG table.
         u, info = problem.solve(case["solver"], prefix="fd_", amg_defaults=solver.BOOMERAMG_DEFAULTS)
-    finally:
-        problem.destroy()
     # solve() times its own setup and solve; book them as stages.
     for stage, key in (("ksp_setup", "setup_seconds"), ("ksp_solve", "solve_seconds")):
         timer.seconds[stage] = timer.seconds.get(stage, 0.0) + info[key]

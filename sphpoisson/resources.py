@@ -5,8 +5,9 @@ hierarchy all scale with them), so the estimate is ``N * (BASE + PER_NEIGHBOUR *
 the lattice sites inside one support radius (``2R``, ``pi R^2``, ``4/3 pi R^3`` for
 ``R = support * h/dx``) and ``N`` the unknowns.  The constants are a lower bound of the peak
 resident memory per unknown of 2D and 3D runs on 2 ranks (docs/dev/performance.md).  The
-finite-difference reference has a stencil of ``2 dim + 1``.  A case is refused only when even this lower bound exceeds the physical memory of the hosts the ranks run
-on: it could never run, and would otherwise die after minutes with a MemoryError naming no key.
+finite-difference reference has a stencil of ``2 dim + 1``.  A case is refused only when even
+this lower bound exceeds the physical memory of the hosts the ranks run on: it could never
+run, and would otherwise die after minutes with a MemoryError naming no key.
 """
 
 import math

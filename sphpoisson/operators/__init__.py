@@ -98,8 +98,9 @@ REGISTRY.register("gplus", Operator(lambda p: _scaled(p.vol_j * (p.f_j + p.f_i),
 REGISTRY.register("gminus", Operator(lambda p: _scaled(p.vol_j * (p.f_j - p.f_i), p.grad_W), "gradient",
                                      "sum_j V_j (f_j - f_i) grad_i W_ij"))
 # Same pair terms as gminus; the row sum is multiplied by M_i^-1 afterwards.
-REGISTRY.register("grad_renormalized", Operator(lambda p: _scaled(p.vol_j * (p.f_j - p.f_i), p.grad_W), "gradient",
-                                                "M_i^-1 sum_j V_j (f_j - f_i) grad_i W_ij (kernel gradient correction)"))
+REGISTRY.register("grad_renormalized", Operator(
+    lambda p: _scaled(p.vol_j * (p.f_j - p.f_i), p.grad_W), "gradient",
+    "M_i^-1 sum_j V_j (f_j - f_i) grad_i W_ij (kernel gradient correction)"))
 REGISTRY.register("divergence", Operator(lambda p: p.vol_j * np.einsum("na,na->n", p.v_j - p.v_i, p.grad_W),
                                          "laplacian", "sum_j V_j (v_j - v_i) . grad_i W_ij with v = grad f"))
 

@@ -1,10 +1,12 @@
 """The SPH solve: the discretisation's rows into PETSc, the KSP solve, the errors, the fields.
 
-:func:`solve_sph` is a handful of calls, in the order that keeps the memory peak low: the
+:func:`solve_sph` reads as its steps; the helpers below it keep the memory peak low: the
 diagnostics that need the held particles, the singular-system handling, the held particles
 released, the matrix made (our rows freed as PETSc takes them), the solve, PETSc's objects
 destroyed, then the errors, the output arrays and the summary.
 """
+
+from dataclasses import dataclass
 
 import numpy as np
 
@@ -28,58 +30,133 @@ def solve_sph(comm, case, timer, scene_rows=None):
     Without an exact solution (``problem.exact``) there are no error norms (``error`` is None,
     no ``u_exact``/``error`` arrays); the residual and the diagnostics stay.
     """
-    # A symmetric matrix whose preconditioner is built from a filtered copy is assembled as its
-    # upper triangle (the operator is then multiplied as U + U^T - D): the memory peak of 3D runs.
     form = laplacians.get(case["sph"]["laplacian"])
-    drop_if_symmetric = solver.pc_drop(case, form, True, case["domain"]["dim"])
-    disc = discretise_sph(comm, case, timer, scene_rows=scene_rows, upper_if_symmetric=drop_if_symmetric > 0)
-    particles, part, s = disc.particles, disc.particles.part, disc.system
-    owned = part.particles
-    diag_fields, diag_summary = {}, {}
-    # Moments that carry everything (the nearest neighbour too) are turned into residuals once
-    # the matrix is in PETSc and the held particles are gone: their temporaries then never
-    # stand on top of our rows (the memory peak of a 3D run).
-    late = bool(case["diagnostics"]["consistency"]) and s.moments is not None and "nearest" in s.moments
-    if case["diagnostics"]["consistency"] and not late:
-        diag_fields, diag_summary = consistency_diagnostics(comm, case, particles, timer, sums=s.moments)
-        s.moments = None
-    owned_links = particles.held.links.take(np.arange(len(owned)))   # a copy: the held arrays go below
-    pure_neumann = particles.conditions.pure_neumann      # no Dirichlet part: defined up to a constant
-    neumann = singular.compatibility(comm, disc) if pure_neumann else None
-    dropped = singular.pin_unknown_zero(part, s) if pure_neumann and not s.symmetric else None
-    # The held particles and their halo are not needed past this point: free them before the
-    # matrix and the AMG hierarchy are built (the memory peak).
-    particles.release_held()
-    resources.release_freed_memory()      # their pages, inside the heap, would stay resident
-    local_nnz = s.nnz
-    drop = drop_if_symmetric if s.symmetric else solver.pc_drop(case, form, False, case["domain"]["dim"])
-    companion, disc.companion = disc.companion, None
+    # 1. The particles, their partition and halo, the boundary and the rows of the matrix.
+    disc = discretise_sph(comm, case, timer, scene_rows=scene_rows, upper_if_symmetric=_upper_rows(case, form))
+    diagnostics = _Diagnostics(comm, case, disc, timer)
+    diagnostics.now()
+    # 2. A system defined up to a constant (pure Neumann or periodic data).
+    pure = _PureNeumann.of(comm, disc)
+    owned_links = _release_held(disc)
+    # 3. PETSc's system.
     with timer.stage("assembly"):
-        A, b, P, pc_nnz = _petsc_system(comm, case, part, s, 0.0 if companion is not None else drop, companion)
-    del companion
-    if late:
-        diag_fields, diag_summary = consistency_diagnostics(comm, case, particles, timer, sums=s.moments)
-        s.moments = None
+        problem, pc = _linear_problem(comm, case, form, disc, pure)
+    diagnostics.late()
     resources.release_freed_memory()      # what the stages before freed, before hypre's hierarchy
-    problem = solver.LinearProblem(comm, A, b, s.symmetric, preconditioner=P,
-                                   nullspace=solver.constant_nullspace(comm) if pure_neumann and dropped is None else None)
-    del A, b, P
-    u, info = problem.solve(case["solver"], prefix="sph_", amg_defaults=solver.amg_table(case, form, s.symmetric, owned.x.shape[1]))
-    companion_pc = solver.pc_from_companion(case)
-    info["pc_drop"] = 0.0 if companion_pc else drop
-    info["pc_matrix"] = "mcg" if companion_pc else "matrix"
+    # 4. The solve.
+    with problem:
+        u, info = problem.solve(case["solver"], prefix="sph_",
+                                amg_defaults=solver.amg_table(case, form, disc.system.symmetric,
+                                                              disc.particles.part.particles.x.shape[1]))
+    info.update(pc.info)
     timer.seconds["ksp_setup"] = info.pop("setup_seconds")
     timer.seconds["ksp_solve"] = info.pop("solve_seconds")
-    problem.destroy()
     resources.release_freed_memory()      # hypre's matrix and hierarchy, before the output's arrays
+    # 5. The errors and the results.
     with timer.stage("errors"):
-        u, u_exact, errors = _errors(comm, disc, u, dropped, neumann)
-        u_all = owned_values(comm, part, u, owned_links)
-    fields = _fields(comm, case, disc, u_all, u_exact, diag_fields)
-    out = _summary(comm, case, disc, local_nnz, info, errors, neumann, diag_summary)
-    out["ksp"]["pc_nnz"] = out["nnz"] if pc_nnz is None else pc_nnz      # None: built from the matrix itself
-    out["warnings"] = sph_warnings(comm, case, particles, s.neighbours, out)
+        u, u_exact, errors = _errors(comm, disc, u, pure.dropped, pure.compatibility)
+        u_all = owned_values(comm, disc.particles.part, u, owned_links)
+    fields = _fields(comm, case, disc, u_all, u_exact, diagnostics.fields)
+    out = _summary(comm, case, disc, pc.local_nnz, info, errors, pure.compatibility, diagnostics.summary)
+    out["ksp"]["pc_nnz"] = out["nnz"] if pc.nnz is None else pc.nnz      # None: built from the matrix itself
+    out["warnings"] = sph_warnings(comm, case, disc.particles, disc.system.neighbours, out)
     return fields, out
+
+
+def _upper_rows(case, form):
+    """Whether a symmetric matrix is assembled as its upper triangle: where its preconditioner is
+    built from a filtered copy (the operator is then multiplied as U + U^T - D; the memory peak of
+    3D runs)."""
+    return solver.pc_drop(case, form, True, case["domain"]["dim"]) > 0
+
+
+class _Diagnostics:
+    """The consistency diagnostics of the rows' moment sums, taken before the held particles go
+    or, for moments that carry everything (the nearest neighbour too), once the matrix is in
+    PETSc and the held particles are gone: their temporaries then never stand on top of our rows
+    (the memory peak of a 3D run).  Collective."""
+
+    def __init__(self, comm, case, disc, timer):
+        self.comm, self.case, self.disc, self.timer = comm, case, disc, timer
+        moments = disc.system.moments
+        self.wanted = bool(case["diagnostics"]["consistency"])
+        self.wait = self.wanted and moments is not None and "nearest" in moments
+        self.fields, self.summary = {}, {}
+
+    def now(self):
+        """Take them now unless they wait."""
+        if self.wanted and not self.wait:
+            self._take()
+
+    def late(self):
+        """Take them now if they waited."""
+        if self.wait:
+            self._take()
+
+    def _take(self):
+        s = self.disc.system
+        self.fields, self.summary = consistency_diagnostics(self.comm, self.case, self.disc.particles, self.timer,
+                                                            sums=s.moments)
+        s.moments = None
+
+
+@dataclass
+class _PureNeumann:
+    """A system without a Dirichlet part, defined up to a constant: its data's compatibility
+    (None for a system that is not) and, for a matrix that is not symmetric, the equation of
+    unknown 0 dropped for ``u_0 = 0`` (None: the constants are the null space instead)."""
+
+    compatibility: dict = None
+    dropped: tuple = None
+
+    @property
+    def nullspace_wanted(self):
+        return self.compatibility is not None and self.dropped is None
+
+    @classmethod
+    def of(cls, comm, disc):
+        """Collective."""
+        if not disc.particles.conditions.pure_neumann:
+            return cls()
+        s = disc.system
+        neumann = singular.compatibility(comm, disc)
+        return cls(neumann, singular.pin_unknown_zero(disc.particles.part, s) if not s.symmetric else None)
+
+
+def _release_held(disc):
+    """Free the held particles and their halo before the matrix and the AMG hierarchy are built
+    (the memory peak); returns the owned particles' links, a copy."""
+    particles = disc.particles
+    owned_links = particles.held.links.take(np.arange(len(particles.part.particles)))
+    particles.release_held()
+    resources.release_freed_memory()      # their pages, inside the heap, would stay resident
+    return owned_links
+
+
+@dataclass
+class _Preconditioner:
+    """What the summary records of the matrix the preconditioner is built from."""
+
+    info: dict
+    nnz: int
+    local_nnz: int
+
+
+def _linear_problem(comm, case, form, disc, pure):
+    """The :class:`~sphpoisson.solver.LinearProblem` of the rows, and what the summary records
+    of its preconditioner (:class:`_Preconditioner`).  Collective.  The rows' arrays are let go
+    as PETSc takes them."""
+    s, part = disc.system, disc.particles.part
+    local_nnz = s.nnz
+    companion_pc = solver.pc_from_companion(case)
+    drop = solver.pc_drop(case, form, s.symmetric, case["domain"]["dim"])
+    companion, disc.companion = disc.companion, None
+    A, b, P, pc_nnz = _petsc_system(comm, case, part, s, 0.0 if companion is not None else drop, companion)
+    del companion
+    nullspace = solver.constant_nullspace(comm) if pure.nullspace_wanted else None
+    problem = solver.LinearProblem(comm, A, b, s.symmetric, preconditioner=P, nullspace=nullspace)
+    info = {"pc_drop": 0.0 if companion_pc else drop, "pc_matrix": "mcg" if companion_pc else "matrix"}
+    return problem, _Preconditioner(info, pc_nnz, local_nnz)
 
 
 def _petsc_system(comm, case, part, s, drop=0.0, companion=None):
@@ -100,42 +177,44 @@ def _petsc_system(comm, case, part, s, drop=0.0, companion=None):
     to_hypre = solver.hypre_matrix_wanted(comm, case["solver"])
     engine = case["sph"]["engine"]
     A, P, pc_nnz = None, None, None
-    if companion is not None:
-        pc_nnz = comm.allreduce(int(companion.indptr[-1]))
-        P = solver.create_matrix(comm, part.n_local, part.n_global, companion.indptr, companion.indices,
-                                 companion.data, consume=True)
-        companion.indptr = companion.indices = companion.data = None
-    elif drop > 0:
-        if s.upper:
-            # The filtered copy's whole rows from the triangle, then the operator on the
-            # triangle's own arrays, then hypre's copy: never two copies of the triangle.
-            diagonal = row_diagonal(s.indptr, s.indices, s.data, part.row0, engine=engine)
-            scales = solver.column_scales(comm, part.n_local, part.n_global, s.indices, diagonal)
-            rows = solver.filtered_from_upper(comm, part.n_local, part.n_global, s.indptr, s.indices, s.data,
-                                              drop, scales, engine=engine)
-            del scales, diagonal
-            A = solver.create_upper_matrix(comm, part.n_local, part.n_global, s.indptr, s.indices, s.data)
-            s.indptr = s.indices = s.data = None
-        else:                     # not symmetric (a symmetric matrix with a drop is assembled upper)
-            rows = drop_small_entries(s.indptr, s.indices, s.data, part.row0, drop, engine=engine)
-        resources.release_freed_memory()
-        pc_nnz = comm.allreduce(int(rows[0][-1]))
-        # The copy streams into hypre where its memory matters (the upper triangle's, the peak
-        # of a 3D run); otherwise an AIJ matrix on our arrays is as small and no slower
-        # (docs/dev/performance.md).
-        P = (solver.create_hypre_matrix(comm, part.n_local, part.n_global, *rows, norms=False) if to_hypre and s.upper
-             else solver.create_matrix(comm, part.n_local, part.n_global, *rows, consume=True))
-        del rows
-        resources.release_freed_memory()
-    if A is None and to_hypre and P is None:
-        A = solver.create_hypre_matrix(comm, part.n_local, part.n_global, s.indptr, s.indices, s.data,
-                                       symmetric=s.symmetric)
-    elif A is None:
-        A = solver.create_matrix(comm, part.n_local, part.n_global, s.indptr, s.indices, s.data, symmetric=s.symmetric,
-                                 consume=True, norms=True)
-    b = solver.vector(comm, s.rhs, part.n_global)
-    s.indptr = s.indices = s.data = None
-    return A, b, P, pc_nnz
+    with solver.Owned() as own:          # on an error, what was made goes
+        if companion is not None:
+            pc_nnz = comm.allreduce(int(companion.indptr[-1]))
+            P = own(solver.create_matrix(comm, part.n_local, part.n_global, companion.indptr, companion.indices,
+                                         companion.data, consume=True))
+            companion.indptr = companion.indices = companion.data = None
+        elif drop > 0:
+            if s.upper:
+                # The filtered copy's whole rows from the triangle, then the operator on the
+                # triangle's own arrays, then hypre's copy: never two copies of the triangle.
+                diagonal = row_diagonal(s.indptr, s.indices, s.data, part.row0, engine=engine)
+                scales = solver.column_scales(comm, part.n_local, part.n_global, s.indices, diagonal)
+                rows = solver.filtered_from_upper(comm, part.n_local, part.n_global, s.indptr, s.indices, s.data,
+                                                  drop, scales, engine=engine)
+                del scales, diagonal
+                A = own(solver.create_upper_matrix(comm, part.n_local, part.n_global, s.indptr, s.indices, s.data))
+                s.indptr = s.indices = s.data = None
+            else:                     # not symmetric (a symmetric matrix with a drop is assembled upper)
+                rows = drop_small_entries(s.indptr, s.indices, s.data, part.row0, drop, engine=engine)
+            resources.release_freed_memory()
+            pc_nnz = comm.allreduce(int(rows[0][-1]))
+            # The copy streams into hypre where its memory matters (the upper triangle's, the peak
+            # of a 3D run); otherwise an AIJ matrix on our arrays is as small and no slower
+            # (docs/dev/performance.md).
+            P = own(solver.create_hypre_matrix(comm, part.n_local, part.n_global, *rows, norms=False)
+                    if to_hypre and s.upper
+                    else solver.create_matrix(comm, part.n_local, part.n_global, *rows, consume=True))
+            del rows
+            resources.release_freed_memory()
+        if A is None and to_hypre and P is None:
+            A = own(solver.create_hypre_matrix(comm, part.n_local, part.n_global, s.indptr, s.indices, s.data,
+                                               symmetric=s.symmetric))
+        elif A is None:
+            A = own(solver.create_matrix(comm, part.n_local, part.n_global, s.indptr, s.indices, s.data,
+                                         symmetric=s.symmetric, consume=True, norms=True))
+        b = own(solver.vector(comm, s.rhs, part.n_global))
+        s.indptr = s.indices = s.data = None
+        return own.release(A), own.release(b), own.release(P), pc_nnz
 
 
 def _errors(comm, disc, u, dropped, neumann):

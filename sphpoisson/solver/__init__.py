@@ -14,6 +14,7 @@ Modules, one concept each:
   filtered copy) and the options database of a solve;
 * :mod:`.ksp`: the configured KSP and :func:`solve`;
 * :mod:`.problem`: :class:`LinearProblem`, which owns a system's PETSc objects and destroys them;
+* :mod:`.lifetimes`: :class:`Owned`, the PETSc objects of a block destroyed however it ends;
 * :mod:`.grid`: the PETSc DMDA of the finite-difference reference's box;
 * :mod:`.check`: the validation of the PETSc options before any work;
 * :mod:`.library`: versions of PETSc and hypre, what petsc4py does not expose, ``-log_view``.
@@ -23,6 +24,7 @@ from .check import check_options
 from .grid import BoxGrid
 from .ksp import reason_name, solve, true_residual_failure
 from .library import hypre_version, log_view, petsc_configuration, versions
+from .lifetimes import Owned
 from .matrix import (column_scales, constant_nullspace, create_hypre_matrix, create_matrix, create_upper_matrix,
                      filtered_from_upper, split_rows, vector)
 from .options import (AUTO_PC_DROP, BOOMERAMG_3D_DEFAULTS, BOOMERAMG_DEFAULTS, BOOMERAMG_GMLS_DEFAULTS,
@@ -34,7 +36,8 @@ from .matrix import _norm_bound  # noqa: F401
 from .options import _OURS, _clear_ours, _push_case_options, _push_defaults  # noqa: F401
 
 __all__ = ["AUTO_PC_DROP", "BOOMERAMG_3D_DEFAULTS", "BOOMERAMG_DEFAULTS", "BOOMERAMG_GMLS_DEFAULTS",
-           "BOOMERAMG_PMIS_DEFAULTS", "BoxGrid", "LinearProblem", "amg_table", "check_options", "column_scales",
+           "BOOMERAMG_PMIS_DEFAULTS", "BoxGrid", "LinearProblem", "Owned", "amg_table", "check_options",
+           "column_scales",
            "constant_nullspace", "create_hypre_matrix", "create_matrix", "create_upper_matrix", "effective_pc_type",
            "filtered_from_upper", "hypre_matrix_wanted", "hypre_version", "ksp_type", "log_view", "options_used",
            "pc_drop", "pc_from_companion", "petsc_configuration", "reason_name", "solve", "split_rows",

@@ -9,6 +9,7 @@ import numpy as np
 from petsc4py import PETSc
 
 from .. import console
+from .lifetimes import Owned
 from .matrix import _norm_bound
 from .options import _clear_ours, _push_case_options, _push_defaults, default_amg, ksp_type
 
@@ -139,8 +140,16 @@ def solve(comm, A, b, solver_case, symmetric, prefix="sph_", nullspace=None, kee
     solve, while ``A`` stays an AIJ matrix that the Krylov method multiplies with (and that the
     caller destroys).
     """
+    with Owned() as own:          # the KSP, the vectors and our copies of the matrices, however it ends
+        ksp = own(_configured_ksp(comm, A, solver_case, symmetric, prefix, amg_defaults))
+        out, info = _solve(comm, own, ksp, A, b, solver_case, symmetric, nullspace, keep_matrix, preconditioner)
+    _collect_garbage(comm)
+    return out, info
+
+
+def _solve(comm, own, ksp, A, b, solver_case, symmetric, nullspace, keep_matrix, preconditioner):
+    """The body of :func:`solve`; the PETSc objects it makes are registered with ``own``."""
     import time
-    ksp = _configured_ksp(comm, A, solver_case, symmetric, prefix, amg_defaults)
     pc = ksp.getPC()
     b_norm = b.norm()          # of the data as given (the projection below may remove most of it)
     if nullspace is not None:
@@ -148,19 +157,19 @@ def solve(comm, A, b, solver_case, symmetric, prefix="sph_", nullspace=None, kee
         # for incompatible data; the caller reports the compatibility it measured).
         A.setNullSpace(nullspace)
         nullspace.remove(b)
-    x = b.duplicate()
+    x = own(b.duplicate())
     a_norm = _norm_bound(A)
     t0 = time.perf_counter()
     console.started("ksp_setup")
     op = A
     if preconditioner is not None:
-        pmat = preconditioner
+        pmat = own(preconditioner)
         if _hypre_operator(preconditioner, pc):
-            pmat = preconditioner.convert("hypre", PETSc.Mat())
+            pmat = own(preconditioner.convert("hypre", PETSc.Mat()))
             preconditioner.destroy()
         ksp.setOperators(A, pmat)
     elif _hypre_operator(A, pc):
-        op = A.convert("hypre", PETSc.Mat())
+        op = own(A.convert("hypre", PETSc.Mat()))
         if symmetric:
             op.setOption(PETSc.Mat.Option.SYMMETRIC, True)
         if nullspace is not None:
@@ -182,7 +191,7 @@ def solve(comm, A, b, solver_case, symmetric, prefix="sph_", nullspace=None, kee
     # The true residual, measured whatever the Krylov method tested: a preconditioned residual
     # (left-preconditioned GMRES with a broken BoomerAMG), no residual at all (preonly, a fixed
     # number of Richardson steps) or a loose atol can all end "converged" with a wrong solution.
-    res = b.duplicate()
+    res = own(b.duplicate())
     op.mult(x, res)
     res.aypx(-1.0, b)                        # b - A x
     true_rel = res.norm() / b_norm if b_norm > 0 else res.norm()
@@ -218,14 +227,7 @@ def solve(comm, A, b, solver_case, symmetric, prefix="sph_", nullspace=None, kee
     if info["pc_type"] == "hypre":
         info["hypre_type"] = ksp.getPC().getHYPREType()
     out = x.getArray().copy()
-    x.destroy()
-    ksp.destroy()
-    if op is not A:
-        op.destroy()
-    if preconditioner is not None:
-        pmat.destroy()
     del pc
-    _collect_garbage(comm)
     return out, info
 
 

@@ -17,6 +17,7 @@ from ..assembly.csr import rows_are_sorted, sorted_copy, upper_triangle
 from ..assembly.small_entries import drop_small_entries
 from ..resources import release_freed_memory
 from .library import _libpetsc
+from .lifetimes import Owned
 
 
 def split_rows(row0, n_local, indptr, indices, data):
@@ -72,15 +73,14 @@ def column_scales(comm, n_local, n_global, indices, diagonal):
         parts.append(np.unique(cols[(cols < row0) | (cols >= row0 + n_local)]))
     off_cols = np.unique(np.concatenate(parts)).astype(np.int32) if parts else np.zeros(0, dtype=np.int32)
     del parts
-    d = PETSc.Vec().createMPI((n_local, n_global), comm=comm)
-    d.setArray(np.ascontiguousarray(diagonal, dtype=PETSc.ScalarType))
-    got = PETSc.Vec().createSeq(len(off_cols), comm=PETSc.COMM_SELF)
-    where = PETSc.IS().createGeneral(off_cols.astype(PETSc.IntType), comm=PETSc.COMM_SELF)
-    scatter = PETSc.Scatter().create(d, where, got, None)
-    scatter.scatter(d, got, addv=PETSc.InsertMode.INSERT_VALUES)
-    off_diagonal = got.getArray().copy()
-    for obj in (scatter, where, got, d):
-        obj.destroy()
+    with Owned() as own:
+        d = own(PETSc.Vec().createMPI((n_local, n_global), comm=comm))
+        d.setArray(np.ascontiguousarray(diagonal, dtype=PETSc.ScalarType))
+        got = own(PETSc.Vec().createSeq(len(off_cols), comm=PETSc.COMM_SELF))
+        where = own(PETSc.IS().createGeneral(off_cols.astype(PETSc.IntType), comm=PETSc.COMM_SELF))
+        scatter = own(PETSc.Scatter().create(d, where, got, None))
+        scatter.scatter(d, got, addv=PETSc.InsertMode.INSERT_VALUES)
+        off_diagonal = got.getArray().copy()
     return np.asarray(diagonal), off_cols, off_diagonal
 
 
@@ -102,14 +102,14 @@ def filtered_from_upper(comm, n_local, n_global, indptr, indices, data, tol, sca
     kp, kj, kv = drop_small_entries(indptr, indices, data, row0, tol, engine=engine, scales=scales,
                                     lumps=(col_lump, off_lump))
     # The dropped entries of other ranks' rows in this rank's columns.
-    lumps = PETSc.Vec().createMPI((n_local, n_global), comm=comm)
-    lumps.set(0.0)
-    if len(off_cols):
-        lumps.setValues(off_cols.astype(it), off_lump, addv=PETSc.InsertMode.ADD_VALUES)
-    lumps.assemblyBegin()
-    lumps.assemblyEnd()
-    col_lump += lumps.getArray()
-    lumps.destroy()
+    with Owned() as own:
+        lumps = own(PETSc.Vec().createMPI((n_local, n_global), comm=comm))
+        lumps.set(0.0)
+        if len(off_cols):
+            lumps.setValues(off_cols.astype(it), off_lump, addv=PETSc.InsertMode.ADD_VALUES)
+        lumps.assemblyBegin()
+        lumps.assemblyEnd()
+        col_lump += lumps.getArray()
     first = kp[:-1][np.diff(kp) > 0]
     own = np.flatnonzero(np.diff(kp) > 0)
     on_diag = kj[first] == row0 + own
@@ -182,12 +182,13 @@ def create_upper_matrix(comm, n_local, n_global, indptr, indices, data):
     # row of the whole matrix (each strict upper entry twice).
     norm_inf = _symmetric_norm_inf(comm, row0, n_local, n_global, indptr, indices, data)
     nnz = 2 * comm.allreduce(int(indptr[-1])) - n_global
-    U = create_matrix(comm, n_local, n_global, indptr, indices, data, consume=True)
-    del indptr, indices, data
-    diagonal = U.createVecLeft()
-    U.getDiagonal(diagonal)
-    A = PETSc.Mat().createPython(((n_local, n_global), (n_local, n_global)), _UpperTriangleOperator(U, diagonal),
-                                 comm=comm)
+    with Owned() as own:          # on an error, the triangle and its diagonal go
+        U = own(create_matrix(comm, n_local, n_global, indptr, indices, data, consume=True))
+        del indptr, indices, data
+        diagonal = own(U.createVecLeft())
+        U.getDiagonal(diagonal)
+        context = _UpperTriangleOperator(own.release(U), own.release(diagonal))      # the matrix owns them
+        A = PETSc.Mat().createPython(((n_local, n_global), (n_local, n_global)), context, comm=comm)
     A.setUp()
     A.setOption(PETSc.Mat.Option.SYMMETRIC, True)
     A.setAttr(_NORM_BOUND, (norm_inf, nnz / max(n_global, 1)))
@@ -214,14 +215,14 @@ def _symmetric_norm_inf(comm, row0, n_local, n_global, indptr, indices, data, bl
         away_cols.append(cols[away])
         away_vals.append(vals[away])
     away_cols, away_vals = np.concatenate(away_cols), np.concatenate(away_vals)
-    sums = PETSc.Vec().createMPI((n_local, n_global), comm=comm)
-    sums.set(0.0)
-    if len(away_cols):
-        sums.setValues(away_cols.astype(PETSc.IntType), away_vals, addv=PETSc.InsertMode.ADD_VALUES)
-    sums.assemblyBegin()
-    sums.assemblyEnd()
-    col_abs += sums.getArray()
-    sums.destroy()
+    with Owned() as own:
+        sums = own(PETSc.Vec().createMPI((n_local, n_global), comm=comm))
+        sums.set(0.0)
+        if len(away_cols):
+            sums.setValues(away_cols.astype(PETSc.IntType), away_vals, addv=PETSc.InsertMode.ADD_VALUES)
+        sums.assemblyBegin()
+        sums.assemblyEnd()
+        col_abs += sums.getArray()
     norm = float(np.max(row_abs + col_abs, initial=0.0))
     return comm.allreduce(norm, op=MPI.MAX)
 
@@ -364,12 +365,13 @@ def _norm_figures(comm, n_global, row_max, nnz, col_abs=None, own_cols=None):
     norm_inf = comm.allreduce(row_max, op=MPI.MAX)
     norm_1 = norm_inf
     if col_abs is not None:
-        col_abs.assemblyBegin()
-        col_abs.assemblyEnd()
-        with col_abs as values:
-            values += own_cols
-        norm_1 = col_abs.max()[1] if n_global else 0.0
-        col_abs.destroy()
+        with Owned() as own:
+            own(col_abs)
+            col_abs.assemblyBegin()
+            col_abs.assemblyEnd()
+            with col_abs as values:
+                values += own_cols
+            norm_1 = col_abs.max()[1] if n_global else 0.0
     nnz = comm.allreduce(nnz)
     return float(np.sqrt(norm_1 * norm_inf)), nnz / max(n_global, 1)
 
@@ -437,63 +439,64 @@ def create_hypre_matrix(comm, n_local, n_global, indptr, indices, data, symmetri
     else:
         dnnz = _diagonal_counts(row0, n_local, indptr, indices, block)
     onnz = (np.diff(indptr) - dnnz).astype(it)
-    A = PETSc.Mat().create(comm=comm)
-    A.setSizes(((n_local, n_global), (n_local, n_global)))
-    A.setType("hypre")
-    # Set before the preallocation: it decides whether hypre keeps an auxiliary copy.
-    A.setOption(PETSc.Mat.Option.SORTED_FULL, True)
-    A.setOption(PETSc.Mat.Option.NO_OFF_PROC_ENTRIES, True)
-    if _hypre_preallocation()(A.handle, 0, dnnz.ctypes.data, 0, onnz.ctypes.data) != 0:
-        A.destroy()
-        raise RuntimeError("MatHYPRESetPreallocation failed")
-    del dnnz, onnz
-    shrink = all(isinstance(a, np.ndarray) and a.flags.owndata and a.flags.c_contiguous for a in (indices, data))
-    # ||A||_1 and ||A||_inf for the rounding bound of solve (MATHYPRE has no MatNorm), summed
-    # as the blocks go: |a| by row, and by column unless the matrix is symmetric (then the two
-    # norms agree); the columns of other ranks through a vector.
-    col_abs = None if symmetric or not norms else PETSc.Vec().createMPI((n_local, n_global), comm=comm)
-    own_cols = None
-    if col_abs is not None:
-        col_abs.set(0.0)
-        own_cols = np.zeros(n_local)
-    sum_rows = row_max is None and norms
-    row_max = row_max or 0.0
-    for hi in range(n_local, 0, -block):
-        lo = max(hi - block, 0)
-        p0, p1 = int(indptr[lo]), int(indptr[hi])
-        ptr = (indptr[lo:hi + 1] - p0).astype(it)
-        cols = np.asarray(indices[p0:p1], dtype=it)
-        vals = np.asarray(data[p0:p1], dtype=PETSc.ScalarType)
-        A.setValuesIJV(ptr, cols, vals, rowmap=np.arange(row0 + lo, row0 + hi, dtype=it))
-        if sum_rows or col_abs is not None:
-            mag = np.abs(vals)
-        if sum_rows:
-            run = np.empty(len(mag) + 1)
-            run[0] = 0.0
-            np.cumsum(mag, out=run[1:])
-            row_max = max(row_max, float(np.max(np.diff(run[ptr]), initial=0.0)))
-            del run
+    with Owned() as own:          # on an error, the matrix and the vector go
+        A = own(PETSc.Mat().create(comm=comm))
+        A.setSizes(((n_local, n_global), (n_local, n_global)))
+        A.setType("hypre")
+        # Set before the preallocation: it decides whether hypre keeps an auxiliary copy.
+        A.setOption(PETSc.Mat.Option.SORTED_FULL, True)
+        A.setOption(PETSc.Mat.Option.NO_OFF_PROC_ENTRIES, True)
+        if _hypre_preallocation()(A.handle, 0, dnnz.ctypes.data, 0, onnz.ctypes.data) != 0:
+            raise RuntimeError("MatHYPRESetPreallocation failed")
+        del dnnz, onnz
+        shrink = all(isinstance(a, np.ndarray) and a.flags.owndata and a.flags.c_contiguous for a in (indices, data))
+        # ||A||_1 and ||A||_inf for the rounding bound of solve (MATHYPRE has no MatNorm), summed
+        # as the blocks go: |a| by row, and by column unless the matrix is symmetric (then the two
+        # norms agree); the columns of other ranks through a vector.
+        col_abs = own(None if symmetric or not norms else PETSc.Vec().createMPI((n_local, n_global), comm=comm))
+        own_cols = None
         if col_abs is not None:
-            mine = (cols >= row0) & (cols < row0 + n_local)
-            _add_bins(own_cols, cols[mine] - row0, mag[mine])
-            if not mine.all():
-                away = ~mine
-                col_abs.setValues(cols[away], mag[away], addv=PETSc.InsertMode.ADD_VALUES)
-            del mine
-        del cols, vals
-        if shrink:
-            try:
-                indices.resize(p0, refcheck=False)
-                data.resize(p0, refcheck=False)
-            except ValueError:        # pragma: no cover - a view of the arrays exists
-                shrink = False
-            release_freed_memory()    # arrays inside the heap: their tail is freed, not unmapped
-    A.assemble()
-    if norms:
-        A.setAttr(_NORM_BOUND, _norm_figures(comm, n_global, row_max, int(indptr[-1]), col_abs, own_cols))
-    if symmetric:
-        A.setOption(PETSc.Mat.Option.SYMMETRIC, True)
-    return A
+            col_abs.set(0.0)
+            own_cols = np.zeros(n_local)
+        sum_rows = row_max is None and norms
+        row_max = row_max or 0.0
+        for hi in range(n_local, 0, -block):
+            lo = max(hi - block, 0)
+            p0, p1 = int(indptr[lo]), int(indptr[hi])
+            ptr = (indptr[lo:hi + 1] - p0).astype(it)
+            cols = np.asarray(indices[p0:p1], dtype=it)
+            vals = np.asarray(data[p0:p1], dtype=PETSc.ScalarType)
+            A.setValuesIJV(ptr, cols, vals, rowmap=np.arange(row0 + lo, row0 + hi, dtype=it))
+            if sum_rows or col_abs is not None:
+                mag = np.abs(vals)
+            if sum_rows:
+                run = np.empty(len(mag) + 1)
+                run[0] = 0.0
+                np.cumsum(mag, out=run[1:])
+                row_max = max(row_max, float(np.max(np.diff(run[ptr]), initial=0.0)))
+                del run
+            if col_abs is not None:
+                mine = (cols >= row0) & (cols < row0 + n_local)
+                _add_bins(own_cols, cols[mine] - row0, mag[mine])
+                if not mine.all():
+                    away = ~mine
+                    col_abs.setValues(cols[away], mag[away], addv=PETSc.InsertMode.ADD_VALUES)
+                del mine
+            del cols, vals
+            if shrink:
+                try:
+                    indices.resize(p0, refcheck=False)
+                    data.resize(p0, refcheck=False)
+                except ValueError:        # pragma: no cover - a view of the arrays exists
+                    shrink = False
+                release_freed_memory()    # arrays inside the heap: their tail is freed, not unmapped
+        A.assemble()
+        if norms:
+            A.setAttr(_NORM_BOUND, _norm_figures(comm, n_global, row_max, int(indptr[-1]), own.release(col_abs),
+                                                 own_cols))
+        if symmetric:
+            A.setOption(PETSc.Mat.Option.SYMMETRIC, True)
+        return own.release(A)
 
 
 _NORM_BOUND = "sph_norm_bound"     # the attribute that carries _norm_bound's figures

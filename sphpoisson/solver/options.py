@@ -1,8 +1,8 @@
 """The solver policy of a solve and the PETSc options database it runs with.
 
 The policy is written here and only here: which preconditioner type a solve ends up with
-(:func:`effective_pc_type`) and KSP type (:func:`ksp_type`), which matrix type it is built on (:func:`hypre_matrix_wanted`),
-whether its preconditioner is built from a filtered copy (:func:`pc_drop`) or from the MCG
+(:func:`effective_pc_type`) and KSP type (:func:`ksp_type`), which matrix type it is built on
+(:func:`hypre_matrix_wanted`), whether its preconditioner is built from a filtered copy (:func:`pc_drop`) or from the MCG
 companion (:func:`pc_from_companion`), and which BoomerAMG table it gets (:func:`amg_table`,
 one of the ``BOOMERAMG_*`` tables).  The measurements behind each choice are in
 docs/dev/performance.md.

@@ -9,7 +9,8 @@ class LinearProblem:
     Collective: every method is called on every rank of ``comm`` at the same point.  The KSP and
     the solution vector live inside :meth:`solve` and are destroyed before it returns, with
     petsc4py's deferred destruction collected (so the AMG hierarchy never outlives the solve);
-    :meth:`destroy` frees the rest, at a point every rank reaches alike.
+    :meth:`destroy` frees the rest.  Used as a context manager (``with LinearProblem(...) as
+    problem:``) it is destroyed when the block ends, by an error too.
 
     Parameters
     ----------
@@ -47,6 +48,13 @@ class LinearProblem:
         preconditioner, self.preconditioner = self.preconditioner, None      # the solve consumes it
         return solve(self.comm, self.A, self.b, solver_case, symmetric=self.symmetric, prefix=prefix,
                      nullspace=self.nullspace, amg_defaults=amg_defaults, preconditioner=preconditioner)
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        self.destroy()
+        return False
 
     def destroy(self):
         """Destroy the matrix, the right-hand side, the null space and an unused preconditioner
