@@ -9,7 +9,7 @@ Layers, lowest first: a module imports only from its own layer or a lower one, a
 cycle (``tests/test_layers.py`` checks both; the plan is docs/layout-plan.md):
 
 1. base: errors registry console signals timing kernels particles consistency diagnostics expressions
-      batched resources compiled atomic ghost particle_set
+      batched resources compiled atomic wall_extrapolation particle_set
 2. geometry: geometry
 3. parallel: partition halo neighbours
 4. engine: assembly solver

@@ -52,13 +52,13 @@ from . import solver
 from .diagnostics import relative_errors
 from .geometry.shapes import box_parts
 from .expressions import compile_expression
-from .ghost import ghost_weights
+from .wall_extrapolation import extrapolation_weights
 from .timing import StageTimer
 
 #: The orders ``fd.order`` accepts.
 ORDERS = (2, 4, 6)
-#: Interior cells in a wall ghost's polynomial, per order.
-GHOST_CELLS = {2: 1, 4: 5, 6: 6}
+#: Interior cells in the polynomial of a wall's ghost cell, per order.
+EXTRAPOLATION_CELLS = {2: 1, 4: 5, 6: 6}
 
 
 def min_cells(order):
@@ -66,7 +66,7 @@ def min_cells(order):
 
     (Overlapping closures were measured to give a singular matrix, order 6 with 8 cells.)
     """
-    return 1 if order == 2 else 2 * (GHOST_CELLS[order] + 1)
+    return 1 if order == 2 else 2 * (EXTRAPOLATION_CELLS[order] + 1)
 
 
 def _grid(case):
@@ -146,30 +146,30 @@ def _box_conditions(case):
 
 
 def _close_walls(order, n, lo, hi, dx, rows, idx, w, rhs, cond):
-    """Replace ghost terms (indices -1 or n_a) by interior terms and wall data.
+    """Replace ghost-cell terms (indices -1 or n_a) by interior terms and wall data.
 
     ``rows``, ``idx`` (terms x d) and ``w`` are the stencil terms; wall data enter ``rhs``.
     Returns the terms with every index inside the grid.
     """
     dim = len(n)
-    q = GHOST_CELLS[order]
+    q = EXTRAPOLATION_CELLS[order]
     for a in range(dim):
         for side in (0, 1):
-            ghost = idx[:, a] == (-1 if side == 0 else n[a])
-            if not ghost.any():
+            ghost_cell = idx[:, a] == (-1 if side == 0 else n[a])
+            if not ghost_cell.any():
                 continue
             later = np.zeros(len(idx), dtype=bool)
             for b in range(a + 1, dim):
                 later |= (idx[:, b] < 0) | (idx[:, b] >= n[b])
             part = 2 * a + side
-            keep = ~ghost
+            keep = ~ghost_cell
             new_rows, new_idx, new_w = [rows[keep]], [idx[keep]], [w[keep]]
             for pure in (False, True):
-                sel = np.flatnonzero(ghost & (later == pure))
+                sel = np.flatnonzero(ghost_cell & (later == pure))
                 if not len(sel):
                     continue
                 datum = None if pure else ("neumann" if cond.neumann[part] else "dirichlet")
-                cells, wall = ghost_weights(q + 1 if pure else q, datum)
+                cells, wall = extrapolation_weights(q + 1 if pure else q, datum)
                 for m, c in enumerate(cells):
                     t = idx[sel].copy()
                     t[:, a] = m if side == 0 else n[a] - 1 - m

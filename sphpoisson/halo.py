@@ -13,7 +13,7 @@ from .particles import INTERIOR, bounding_box
 
 
 def gather_halo(comm, part, radius):
-    """Return ``(ghosts, ghost_unknown)`` for this rank's rows.
+    """Return ``(halo, halo_unknown)`` for this rank's rows: the copies and their unknown numbers.
 
     Collective.
     """
@@ -37,5 +37,5 @@ def gather_halo(comm, part, radius):
     dest = np.concatenate(dest) if dest else np.empty(0, np.int64)
     buf = _pack(p.take(src), extra=(part.unknown[src],))
     recv = exchange(comm, buf.reshape(len(src), -1) if len(src) else np.empty((0, dim + 4)), dest)
-    ghosts, (unknown,) = _unpack(recv, dim, n_extra=1)
-    return ghosts, np.ascontiguousarray(unknown).view(np.int64).copy()
+    halo, (unknown,) = _unpack(recv, dim, n_extra=1)
+    return halo, np.ascontiguousarray(unknown).view(np.int64).copy()

@@ -52,7 +52,7 @@ class ParticleSet:
         The owned particles, their unknown numbers and this rank's block of rows.
     held : HeldParticles or None
         What the pair searches need beyond ``part``; None once :meth:`release_held` let it go.
-    n_ghosts : int
+    n_halo : int
         Halo copies held on this rank.
     n_images : int
         Image particles held on this rank.
@@ -75,7 +75,7 @@ class ParticleSet:
     layers: tuple
     part: object
     held: HeldParticles
-    n_ghosts: int
+    n_halo: int
     n_images: int
     fields: dict = field(default_factory=dict)
     scene: object = None

@@ -79,13 +79,13 @@ PERIODIC_X = ('problem.exact="sin(2*pi*x)*sin(pi*y)"', 'problem.source="-5*pi^2*
 
 
 @pytest.mark.parametrize("shape", ["box", "lshape"])
-def test_mirror_ghosts_on_planar_walls_converge_at_second_order(shape):
+def test_mirror_images_on_planar_walls_converge_at_second_order(shape):
     e = errors([16, 32, 64], f"domain.shape={shape}", "boundary.method=ghost2", *SIN)
     p = orders(e - mea_floor())
     assert np.all(p > 1.9), f"{shape}: orders {p}, errors {e}"
 
 
-def test_mirror_ghosts_on_a_curved_wall_lose_order():
+def test_mirror_images_on_a_curved_wall_lose_order():
     # Images mirrored along the normal of a circle do not have the interior's density: the
     # measured order drops below 2 (1.69 then 1.38), and the tool shows it.
     e = errors([16, 32, 64], "domain.shape=disk", "boundary.method=ghost2", *SIN)
@@ -102,7 +102,7 @@ def test_mixed_dirichlet_neumann(method, lo, hi):
 
 
 @pytest.mark.parametrize("conditions", [(), MIXED_CONDITIONS], ids=["dirichlet", "mixed"])
-def test_ghost_types_combined_overfill_the_wall_and_converge_at_first_order(conditions):
+def test_wall_and_mirror_particles_combined_overfill_the_wall_and_converge_at_first_order(conditions):
     # Wall particles plus images of the interior: the layer on the wall is extra volume that the
     # mirror images already account for, so the rows next to the wall lose consistency (measured
     # orders 0.77-0.95 at N = 16, 32, 64), and the combination is worse than the images alone.
@@ -112,7 +112,7 @@ def test_ghost_types_combined_overfill_the_wall_and_converge_at_first_order(cond
     assert e[-1] > 5 * errors([64], "boundary.method=ghost2", *MIXED, *conditions)[0]
 
 
-def test_pure_neumann_with_mirror_ghosts():
+def test_pure_neumann_with_mirror_images():
     e, reports = [], []
     for n in (16, 32, 64):
         _, s = solve(MPI.COMM_SELF, f"particles.n=[{n},{n}]", "sph.laplacian=mea", "solver.rtol=1e-12",

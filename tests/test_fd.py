@@ -236,10 +236,10 @@ def test_cg_boomeramg_iterations(comm, record_property):
 @pytest.mark.parametrize("datum, q, degree", [("dirichlet", 5, 5), ("neumann", 6, 6), (None, 6, 5)])
 @pytest.mark.parametrize("at", [-0.5, -1.5, 0.0, -2.25])
 def test_ghost_polynomial_reproduces_its_degree(datum, q, degree, at):
-    from sphpoisson.ghost import ghost_weights
+    from sphpoisson.wall_extrapolation import extrapolation_weights
     rng = np.random.default_rng(7)
     c = rng.normal(size=degree + 1)
     p = np.polynomial.Polynomial(c)
-    cells, wall = ghost_weights(q, datum, at=at)
+    cells, wall = extrapolation_weights(q, datum, at=at)
     data = {"dirichlet": p(0.0), "neumann": p.deriv()(0.0), None: 0.0}[datum]
     assert abs(cells @ p(np.arange(q) + 0.5) + wall * data - p(at)) < 1e-9 * np.abs(c).sum()

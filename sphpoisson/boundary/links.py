@@ -352,15 +352,15 @@ def compact6_links(cond, domain, x, part, layer_x, layer_unknown, dx):
     Along the wall normal through a boundary particle at depth ``delta`` beyond the wall (0 for a
     particle on it), the polynomial of degree 6 through the interior lattice values at depths
     ``-(m + 1/2) dx`` (m = 0..5) and the wall's normal derivative ``q`` gives its value (the
-    ghost polynomial of :func:`sphpoisson.ghost.ghost_weights`, evaluated at the particle).  Our
-    reading of the study's compact sixth-order Neumann closure: sixth order along each
-    lattice line, with the flux as the closure datum.  Particles whose normal line does not run
+    polynomial of :func:`sphpoisson.wall_extrapolation.extrapolation_weights`, evaluated at the
+    particle).  Our reading of the study's compact sixth-order Neumann closure: sixth order along
+    each lattice line, with the flux as the closure datum.  Particles whose normal line does not run
     through interior lattice sites (beyond a corner) keep the MLS links.  Not collective.
 
     Returns ``(found, links)``: the mask of the particles closed this way and their links.
     """
     from scipy.spatial import cKDTree
-    from ..ghost import ghost_weights
+    from ..wall_extrapolation import extrapolation_weights
     foot, normal, _ = domain.closest(x)
     q = cond.flux(part, foot, normal)
     inner = layer_unknown >= 0
@@ -376,7 +376,7 @@ def compact6_links(cond, domain, x, part, layer_x, layer_unknown, dx):
     # One polynomial per distinct depth (a lattice has a handful: the dummy layers, the wall).
     for s in np.unique(np.round(depth[found], 9)):
         rows = found & (np.abs(depth - s) < 1e-9)
-        cells, wall = ghost_weights(COMPACT6_SITES, "neumann", at=-s)
+        cells, wall = extrapolation_weights(COMPACT6_SITES, "neumann", at=-s)
         scale[rows] = cells
         offset[rows] = wall * (-dx * q[rows])                         # du/ds, s inward in cells
     return found, Links.padded(us[np.where(found[:, None], idx, 0)][found], scale[found], offset[found])

@@ -4,7 +4,7 @@ A shape (:mod:`sphpoisson.geometry.shapes`, :mod:`sphpoisson.geometry.mesh_shape
 subclass of :class:`Domain` that sets its ``parts``, ``measure`` and ``boundary_measure`` and
 implements ``sdf``, ``closest`` and ``wall_points``.  From ``sdf`` and ``closest`` this class
 derives, for every shape alike, the inside test and the lattice mask, the mirror images
-(ghost particles of type II, :meth:`Domain.mirror_images`) and the dummy-particle sites
+(Liu & Liu's type II particles, :meth:`Domain.mirror_images`) and the dummy-particle sites
 (:meth:`Domain.dummy_sites`); :meth:`Domain.wall_points` are the boundary (type I) points.
 
 Everything here is pure geometry for the boundary treatments: numpy arrays in, numpy arrays
@@ -185,7 +185,7 @@ class Domain:
         """
         return self.inside(points)
 
-    # ---- mirror images (ghost particles of type II) ---------------------------------------
+    # ---- mirror images (Liu & Liu's type II particles) -----------------------------------
     def mirror_images(self, x, radius):
         """Mirror images of the sources ``x`` across the walls within ``radius``.
 

@@ -54,9 +54,9 @@ def build_particles(comm, case, timer, exact=None, scene_rows=None):
         part = partition(comm, local, lattice.lo - pad, lattice.hi + pad)
     with timer.stage("halo"):
         # A relative margin so that pairs exactly at the support radius are never lost.
-        ghosts, ghost_unknown = gather_halo(comm, part, radius * (1 + 1e-9))
-        held = Particles.concat([part.particles, ghosts], dim)
-        unknown = np.concatenate([part.unknown, ghost_unknown])
+        halo, halo_unknown = gather_halo(comm, part, radius * (1 + 1e-9))
+        held = Particles.concat([part.particles, halo], dim)
+        unknown = np.concatenate([part.unknown, halo_unknown])
     with timer.stage("boundary"):
         need_layer = boundary.treatment(case).needs_layer(cond)
         n_images = 0
@@ -78,7 +78,7 @@ def build_particles(comm, case, timer, exact=None, scene_rows=None):
             n_images = len(images)
     return ParticleSet(lattice=lattice, domain=domain, walls=walls, conditions=cond, kernel=kernel, h=h,
                        layers=nlayers, part=part, held=HeldParticles(held, unknown, links),
-                       n_ghosts=len(ghosts), n_images=n_images)
+                       n_halo=len(halo), n_images=n_images)
 
 
 def searching(fn):

@@ -269,7 +269,7 @@ def _summary(comm, case, disc, local_nnz, info, errors, neumann, diag_summary):
         "laplacian": _laplacian_summary(comm, case, disc),
         "partition": {"unknowns_per_rank": loads,
                       "imbalance": max(loads) / (sum(loads) / len(loads)) if sum(loads) else 1.0,
-                      "halo_copies": comm.allreduce(particles.n_ghosts)},
+                      "halo_copies": comm.allreduce(particles.n_halo)},
         "boundary": {"method": case["boundary"]["method"],
                      "shape": "file" if case["particles"]["file"] else case["domain"]["shape"],
                      "images": comm.allreduce(particles.n_images), "symmetric": s.symmetric,

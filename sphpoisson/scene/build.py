@@ -97,9 +97,9 @@ def _as_rows_partition(part):
 
 def _shepard_volumes(comm, part, kernel, h):
     """``V_i = 1 / sum_j W(r_ij, h)`` of every owned particle, over every particle.  Collective."""
-    ghosts, _ = gather_halo(comm, _as_rows_partition(part), kernel.support * h * (1 + 1e-9))
+    halo, _ = gather_halo(comm, _as_rows_partition(part), kernel.support * h * (1 + 1e-9))
     own = part.particles.x
-    all_x = np.concatenate([own, ghosts.x])
+    all_x = np.concatenate([own, halo.x])
     total = np.zeros(len(own))
     chunk = 1 << 15
     for start, i, j, r in pair_chunks(own, all_x, kernel.support * h, chunk=chunk):
@@ -213,14 +213,14 @@ def build_particles(comm, case, timer, exact=None, rows=None):
         h = sph["h"] or sph["h_over_dx"] * dx
     radius = kernel.support * h
     with timer.stage("halo"):
-        ghosts, ghost_unknown = gather_halo(comm, part, radius * (1 + 1e-9))
-        held = Particles.concat([part.particles, ghosts], dim)
-        unknown = np.concatenate([part.unknown, ghost_unknown])
+        halo, halo_unknown = gather_halo(comm, part, radius * (1 + 1e-9))
+        held = Particles.concat([part.particles, halo], dim)
+        unknown = np.concatenate([part.unknown, halo_unknown])
     with timer.stage("boundary"):
         fields = {role: PointField(part.particles.x, scene.fetch(comm, part.particles.gid, role), f"problem.{role}")
                   for role in field_names(case)}
         links, flux_points = given_links(comm, scene, part, held, unknown, dx, fields.get("exact", exact), sph)
     return ParticleSet(lattice=Spacing(dim, dx), domain=None, walls=None, conditions=GivenConditions(scene),
                        kernel=kernel, h=h, layers=(0,) * dim, part=part, held=HeldParticles(held, unknown, links),
-                       n_ghosts=len(ghosts), n_images=0, fields=fields, scene=scene, flux_points=flux_points)
+                       n_halo=len(halo), n_images=0, fields=fields, scene=scene, flux_points=flux_points)
 

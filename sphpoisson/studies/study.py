@@ -185,7 +185,7 @@ def run_study(comm, study, say=print, argv=None):
                 check_memory(case, memory, comm.Get_size())
                 summary = pipeline.run(comm, case, out_dir=os.path.join(out, "runs", str(run["index"])),
                                        argv=argv, t_start=t0)
-            except CaseError as exc:          # raised on every rank alike (pipeline._guard)
+            except CaseError as exc:          # raised on every rank alike (errors.agreed)
                 rec = _record(study, run, "invalid", case=case, message=str(exc))
             except SphPoissonError as exc:
                 rec = _record(study, run, "failed", case=case, message=str(exc))

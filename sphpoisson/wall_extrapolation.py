@@ -1,14 +1,14 @@
-"""Ghost polynomials: a value beyond a wall from the interior cells along its normal.
+"""Wall extrapolation: a value beyond a wall as a polynomial of the interior cells along its normal.
 
-Used by the mesh finite-difference reference (:mod:`sphpoisson.fd`, its ghost cells) and by the
-SPH ``compact6`` Neumann closure (:mod:`sphpoisson.boundary`).
+Used by the mesh finite-difference reference (:mod:`sphpoisson.fd`, for its ghost cells) and by
+the SPH ``compact6`` Neumann closure (:mod:`sphpoisson.boundary`, at each boundary particle).
 """
 
 import numpy as np
 
 
-def ghost_weights(q, datum, at=-0.5):
-    """Weights of a ghost at ``s = at`` (cell units, wall at ``s = 0``) on its polynomial.
+def extrapolation_weights(q, datum, at=-0.5):
+    """Weights of the value at ``s = at`` (cell units, wall at ``s = 0``) on its polynomial.
 
     Parameters
     ----------
