@@ -56,25 +56,25 @@ def _norm_settings(ksp_type, side):
     key = (ksp_type, int(side))
     if key not in _NORM_CACHE:
         _NORM_CACHE[key] = None
-        A = PETSc.Mat().createAIJ((1, 1), nnz=1, comm=PETSc.COMM_SELF)
-        A.setValue(0, 0, 1.0)
-        A.assemble()
-        for try_side in dict.fromkeys((int(side), int(PETSc.PC.Side.RIGHT))):
-            probe = PETSc.KSP().create(PETSc.COMM_SELF)
-            try:
-                probe.setType(ksp_type)
-                probe.getPC().setType("none")
-                probe.setOperators(A)
-                probe.setPCSide(try_side)
-                probe.setNormType(PETSc.KSP.NormType.UNPRECONDITIONED)
-                probe.setUp()
-                _NORM_CACHE[key] = (PETSc.KSP.NormType.UNPRECONDITIONED, try_side)
-                break
-            except PETSc.Error:
-                continue
-            finally:
-                probe.destroy()
-        A.destroy()
+        with Owned() as own:
+            A = own(PETSc.Mat().createAIJ((1, 1), nnz=1, comm=PETSc.COMM_SELF))
+            A.setValue(0, 0, 1.0)
+            A.assemble()
+            for try_side in dict.fromkeys((int(side), int(PETSc.PC.Side.RIGHT))):
+                probe = PETSc.KSP().create(PETSc.COMM_SELF)
+                try:
+                    probe.setType(ksp_type)
+                    probe.getPC().setType("none")
+                    probe.setOperators(A)
+                    probe.setPCSide(try_side)
+                    probe.setNormType(PETSc.KSP.NormType.UNPRECONDITIONED)
+                    probe.setUp()
+                    _NORM_CACHE[key] = (PETSc.KSP.NormType.UNPRECONDITIONED, try_side)
+                    break
+                except PETSc.Error:
+                    continue
+                finally:
+                    probe.destroy()
     return _NORM_CACHE[key]
 
 

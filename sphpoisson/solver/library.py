@@ -5,6 +5,8 @@ import os
 
 from petsc4py import PETSc
 
+from .lifetimes import Owned
+
 
 def hypre_version():
     """The version of the hypre library PETSc loaded ("2.26.0"), or None if it cannot be told.
@@ -54,9 +56,8 @@ def log_view(comm, directory):
     if not PETSc.Options().hasName("log_view"):
         return None
     path = os.path.join(str(directory), ".log_view.txt")
-    viewer = PETSc.Viewer().createASCII(path, comm=comm)
-    PETSc.Log.view(viewer)
-    viewer.destroy()
+    with Owned() as own:
+        PETSc.Log.view(own(PETSc.Viewer().createASCII(path, comm=comm)))
     comm.Barrier()
     text = None
     if comm.Get_rank() == 0:
