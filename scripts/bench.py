@@ -29,6 +29,17 @@ against a refill: on a VM that hands freed memory back to its host, the first ru
 for every page it touches, the runs after it (memory freed seconds before) mostly do not, at any
 size, so the growth compares the best with the best, and the first runs are printed beside it.
 
+``--startup`` instead times the default case (``cases/poisson2d.toml``, 14,400 particles, as a
+user runs it: diagnostics and VTU output on) end to end under ``mpirun`` against the bare stack's
+start-up (``mpirun`` of a Python that imports numpy, scipy.sparse, mpi4py and petsc4py and
+initialises PETSc), the two alternated ``--startup-repeat`` times, and prints the medians, their
+ratio (target <= 1.3) and the CPU seconds of each.
+
+``--vtu-stage`` instead times the VTU stage of a ``--n``^2 run on ``--ranks`` ranks (the summary's
+``timings.output``, diagnostics on so all arrays are written) against the same ranks writing the
+same number of points times the run's arrays (float64) raw with numpy and fsync, alternated
+``--repeat`` times, and prints the medians and their ratio (target <= 1.5).
+
 Figures are measured here, in this run; nothing is compared with stored numbers.
 """
 
@@ -204,6 +215,86 @@ def trade(args, tmp):
                  (1e-4, 1e-5, 1e-6))
 
 
+BARE_STACK = ("import numpy, scipy.sparse; from mpi4py import MPI; import petsc4py; petsc4py.init(); "
+              "from petsc4py import PETSc")
+
+
+def _timed(cmd):
+    """Wall seconds and CPU seconds (user + system of the command and its children) of ``cmd``."""
+    before = resource.getrusage(resource.RUSAGE_CHILDREN)
+    t = time.perf_counter()
+    proc = subprocess.run(cmd, capture_output=True, text=True)
+    wall = time.perf_counter() - t
+    after = resource.getrusage(resource.RUSAGE_CHILDREN)
+    if proc.returncode != 0:
+        sys.exit(f"bench: {' '.join(cmd)} failed ({proc.returncode}):\n{proc.stderr}")
+    return wall, (after.ru_utime - before.ru_utime) + (after.ru_stime - before.ru_stime)
+
+
+def startup(args, tmp):
+    mpirun = [shutil.which("mpirun"), "-n", str(args.ranks)]
+    bare = mpirun + [sys.executable, "-c", BARE_STACK]
+    case = mpirun + [shutil.which("sphpoisson"), "run", CASE, "--out", os.path.join(tmp, "default"), "--quiet"]
+    _timed(bare), _timed(case)                         # warm the file cache
+    times = {"bare": [], "case": []}
+    for _ in range(args.startup_repeat):
+        for label, cmd in (("bare", bare), ("case", case)):
+            times[label].append(_timed(cmd))
+    med = {k: (statistics.median(w for w, _ in v), statistics.median(c for _, c in v)) for k, v in times.items()}
+    print(f"# sphpoisson --startup, {args.ranks} ranks, median of {args.startup_repeat} alternated runs")
+    print(f"bare stack (mpirun + python: {BARE_STACK}): {med['bare'][0]:.3f} s wall, {med['bare'][1]:.3f} s CPU")
+    print(f"default case (sphpoisson run cases/poisson2d.toml, as run): {med['case'][0]:.3f} s wall, "
+          f"{med['case'][1]:.3f} s CPU")
+    _check("default case / bare stack start-up, wall", med["case"][0] / med["bare"][0], 1.3,
+           f"CPU {med['case'][1] / med['bare'][1]:.2f}x")
+
+
+_RAW_WRITER = """
+import os, sys, time
+import numpy as np
+from mpi4py import MPI
+comm = MPI.COMM_WORLD
+n, arrays, directory = int(sys.argv[1]), int(sys.argv[2]), sys.argv[3]
+mine = n // comm.size + (comm.rank < n % comm.size)
+data = [np.random.default_rng(comm.rank).random(mine) for _ in range(arrays)]
+points = np.random.default_rng(comm.rank).random((mine, 3))
+comm.Barrier()
+t = time.perf_counter()
+with open(os.path.join(directory, f"raw_{comm.rank:04d}.bin"), "wb") as f:
+    f.write(points.tobytes())
+    for a in data:
+        f.write(a.tobytes())
+    f.flush()
+    os.fsync(f.fileno())
+comm.Barrier()
+if comm.rank == 0:
+    print(time.perf_counter() - t)
+"""
+
+
+def vtu_stage(args, tmp):
+    n = args.n
+    sets = (f"particles.n=[{n},{n}]",)
+    summary, _ = run(args.ranks, os.path.join(tmp, "vtu"), *sets, vtu=True)
+    piece = os.path.join(tmp, "vtu", "solution", "piece_0000.vtu")
+    from sphpoisson.output import piece_header
+    arrays = len(piece_header(piece).findall("UnstructuredGrid/Piece/PointData/DataArray"))
+    raw = [shutil.which("mpirun"), "-n", str(args.ranks), sys.executable, "-c", _RAW_WRITER,
+           str(summary["n_particles"]), str(arrays), tmp]
+    stage, baseline = [], []
+    for _ in range(args.repeat):
+        s, _ = run(args.ranks, os.path.join(tmp, "vtu"), *sets, vtu=True)
+        stage.append(s["timings"]["output"])
+        proc = subprocess.run(raw, capture_output=True, text=True, check=True)
+        baseline.append(float(proc.stdout.split()[-1]))
+    a, b = statistics.median(stage), statistics.median(baseline)
+    print(f"# sphpoisson --vtu-stage, {args.ranks} ranks, {n}^2 = {summary['n_particles']} particles, "
+          f"{arrays} arrays + points, median of {args.repeat} alternated runs")
+    print(f"VTU stage (summary timings.output): {a:.3f} s; raw numpy write + fsync of the same "
+          f"points x arrays (float64): {b:.3f} s")
+    _check("VTU stage / raw write", a / b, 1.5)
+
+
 def _check(what, value, limit, extra=""):
     """One line: a measured figure, its target and whether it is met."""
     print(f"{what}: {value:.3g} (target <= {limit:g}: {'yes' if value <= limit else 'no'})"
@@ -236,11 +327,23 @@ def main():
     ap.add_argument("--trade-fd2", type=int, nargs="*", default=[128, 256, 512, 1024, 2048, 4096], metavar="N")
     ap.add_argument("--trade-fd4", type=int, nargs="*", default=[64, 128, 256, 512, 1024], metavar="N")
     ap.add_argument("--trade-fm", type=int, nargs="*", default=[64, 128, 256, 512, 1024], metavar="N")
+    ap.add_argument("--startup", action="store_true",
+                    help="the default case end to end against the bare stack's start-up (see above)")
+    ap.add_argument("--startup-repeat", type=int, default=15, metavar="K",
+                    help="alternated runs of each in --startup (median kept; default 15)")
+    ap.add_argument("--vtu-stage", action="store_true",
+                    help="the VTU stage of a --n^2 run against a raw numpy write of the same data (see above)")
     args = ap.parse_args()
-    for name in ("repeat", "scale_repeat", "trade_repeat"):
+    for name in ("repeat", "scale_repeat", "trade_repeat", "startup_repeat"):
         if getattr(args, name) < 1:
             ap.error(f"--{name.replace('_', '-')}: at least 1 run")
     tmp = tempfile.mkdtemp(prefix="sphpoisson-bench-")
+    for flag, mode in (("startup", startup), ("vtu_stage", vtu_stage)):
+        if getattr(args, flag):
+            try:
+                return mode(args, tmp)
+            finally:
+                shutil.rmtree(tmp, ignore_errors=True)
     if args.trade:
         try:
             return trade(args, tmp)

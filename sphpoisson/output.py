@@ -14,7 +14,6 @@ import secrets
 import shutil
 import xml.etree.ElementTree as ET
 from pathlib import Path
-from xml.sax.saxutils import quoteattr
 
 import numpy as np
 
@@ -25,6 +24,19 @@ from .atomic import atomic_write, atomic_write_json, atomic_write_text  # noqa: 
 VTK_TYPES = {"float64": "Float64", "float32": "Float32", "int8": "Int8", "uint8": "UInt8",
              "int32": "Int32", "int64": "Int64"}
 _NUMPY_TYPES = {v: k for k, v in VTK_TYPES.items()}
+
+
+def quoteattr(text):
+    """``text`` as a quoted XML attribute value, exactly as ``xml.sax.saxutils.quoteattr`` writes
+    it (whose module loads urllib, email and ssl on import)."""
+    for char, entity in (("&", "&amp;"), (">", "&gt;"), ("<", "&lt;"), ("\n", "&#10;"), ("\r", "&#13;"),
+                         ("\t", "&#9;")):
+        text = text.replace(char, entity)
+    if '"' not in text:
+        return f'"{text}"'
+    if "'" not in text:
+        return f"'{text}'"
+    return '"' + text.replace('"', "&quot;") + '"'
 
 
 def _check_all(comm, error, what, exc_type=RuntimeError):
@@ -98,54 +110,153 @@ def _pvd_xml(file):
         '  </Collection>', '</VTKFile>', ''])
 
 
-# output.compression -> the method of VTK's XML writer that chooses its compressor
-COMPRESSION = {"none": "SetCompressorTypeToNone", "lz4": "SetCompressorTypeToLZ4",
-               "zlib": "SetCompressorTypeToZLib", "lzma": "SetCompressorTypeToLZMA"}
+# output.compression -> (the compressor's name in the file, its function in VTK's bundled library)
+COMPRESSION = {"none": None, "lz4": ("vtkLZ4DataCompressor", "lz4"), "zlib": ("vtkZLibDataCompressor", "zlib"),
+               "lzma": ("vtkLZMADataCompressor", "lzma")}
+# VTK's XML writer: compressed arrays in blocks of 32 KiB, its default compression level 5.
+BLOCK_BYTES = 1 << 15
+LEVEL = 5
+LZMA_CHECK = 1                               # LZMA_CHECK_CRC32, as VTK's LZMA compressor
 
 
 def write_piece(path, pts, arrays, compression):
-    """Write one non-empty piece with VTK's XML writer: one vertex cell per point, every array
-    raw (not base64) in the file's appended section, through VTK's compressor if asked, 64-bit
-    block headers.
+    """Write one non-empty piece as VTK's XML writer does, byte for byte: one vertex cell per
+    point, every array raw (not base64) in the file's appended section, in 32 KiB blocks through
+    the compressor of VTK's own bundled library if asked, 64-bit block headers.
 
-    VTK reads the numpy buffers in place (no copy); ParaView and meshio read the file.  Measured
-    at 530,000 points with 14 arrays: 0.13 s to write 77 MB, where meshio's inline base64 took
-    1.28 s for 108 MB.
+    Not collective.  The file is what ``vtkXMLUnstructuredGridWriter`` writes for the same grid
+    (tests/test_output.py compares the two): ParaView, VTK and meshio read it.  Only the
+    compressor's small library is loaded (ctypes), not VTK's modules, whose loading cost more
+    than the write (docs/dev/performance.md).
     """
-    from vtkmodules.util.numpy_support import numpy_to_vtk
-    from vtkmodules.vtkCommonCore import vtkPoints
-    from vtkmodules.vtkCommonDataModel import VTK_VERTEX, vtkCellArray, vtkUnstructuredGrid
-    from vtkmodules.vtkIOXML import vtkXMLUnstructuredGridWriter
     n = len(pts)
-    shared = []                                 # the buffers VTK points into outlive the write
+    blocks = list(arrays.items())
+    blocks += [("Points", pts), ("connectivity", np.arange(n, dtype=np.int64)),
+               ("offsets", np.arange(1, n + 1, dtype=np.int64)), ("types", np.ones(n, dtype=np.uint8))]
+    compressor = _compressor(compression)
+    encoded, offset, offsets = [], 0, []
+    for _, a in blocks:
+        data = _encode(np.ascontiguousarray(a).reshape(-1).view(np.uint8), compressor)
+        offsets.append(offset)
+        encoded.append(data)
+        offset += sum(len(part) for part in data)
+    ranged = len(arrays) + 1                 # point arrays and Points carry their ranges
+    lines = ['<VTKFile type="UnstructuredGrid" version="1.0" byte_order="LittleEndian" header_type="UInt64"'
+             + (f' compressor="{COMPRESSION[compression][0]}"' if compressor else "") + ">",
+             "  <UnstructuredGrid>",
+             f"    <Piece {_reserved('NumberOfPoints', n)} {_reserved('NumberOfCells', n)}>",
+             "      <PointData>"]
+    for k, (name, a) in enumerate(blocks):
+        if k == len(arrays):
+            lines += ["      </PointData>", "      <CellData>", "      </CellData>", "      <Points>"]
+        elif k == ranged:
+            lines += ["      </Points>", "      <Cells>"]
+        lo, hi = _range(a) if k < ranged else ("", "")
+        components = f' NumberOfComponents="{a.shape[1]}"' if a.ndim == 2 else ""
+        lines.append(f'        <DataArray type="{VTK_TYPES[a.dtype.name]}" Name={quoteattr(name)}{components} '
+                     f'format="appended" {_reserved("RangeMin", lo)} {_reserved("RangeMax", hi)} '
+                     f'{_reserved("offset", offsets[k])}/>')
+    lines += ["      </Cells>", "    </Piece>", "  </UnstructuredGrid>", '  <AppendedData encoding="raw">', "   _"]
+    try:
+        with open(path, "wb") as f:
+            f.write("\n".join(lines).encode())
+            for data in encoded:
+                f.writelines(data)
+            f.write(b"\n  </AppendedData>\n</VTKFile>\n")
+    except OSError as exc:
+        raise OSError(f"could not write {path}: {exc.strerror or exc}") from exc
 
-    def wrap(a, name=None):
-        shared.append(a)
-        out = numpy_to_vtk(a, deep=False)
-        if name is not None:
-            out.SetName(name)
-        return out
 
-    grid = vtkUnstructuredGrid()
-    points = vtkPoints()
-    points.SetData(wrap(pts))
-    grid.SetPoints(points)
-    cells = vtkCellArray()
-    cells.SetData(wrap(np.arange(n + 1, dtype=np.int64)), wrap(np.arange(n, dtype=np.int64)))
-    grid.SetCells(VTK_VERTEX, cells)
-    for key, a in arrays.items():
-        grid.GetPointData().AddArray(wrap(a, key))
-    writer = vtkXMLUnstructuredGridWriter()
-    writer.SetFileName(os.fspath(path))
-    writer.SetInputData(grid)
-    writer.SetDataModeToAppended()
-    writer.EncodeAppendedDataOff()
-    writer.SetHeaderTypeToUInt64()
-    getattr(writer, COMPRESSION[compression])()
-    with _vtk_quiet() as errors:
-        ok = writer.Write() == 1
-    if not ok or errors or writer.GetErrorCode():
-        raise OSError(f"VTK's writer could not write {path}" + (f": {errors[0]}" if errors else ""))
+def _reserved(name, value):
+    # VTK reserves 20 characters for these values (so that it can rewrite them in place).
+    return f'{name}="' + f'{value}"'.ljust(21)
+
+
+def _range(a):
+    """RangeMin and RangeMax as VTK writes them: the range of the values (of the vectors' norms for
+    3 components: the square root of the squared norms' range), NaN skipped, floats to 11
+    significant digits; VTK starts a float range at (1e299, -1e299), which bounds it."""
+    if a.ndim == 2:
+        a = a.astype(np.float64, copy=False)
+    values = np.einsum("ij,ij->i", a, a) if a.ndim == 2 else a
+    if values.dtype.kind == "f":
+        numbers = values[~np.isnan(values)]
+        lo = min(1e299, float(numbers.min())) if len(numbers) else 1e299
+        hi = max(-1e299, float(numbers.max())) if len(numbers) else -1e299
+        if a.ndim == 2:                                        # C's sqrt(-1e299) prints -nan
+            return f"{np.sqrt(lo):.11g}", f"{np.sqrt(hi):.11g}" if hi >= 0 else "-nan"
+        return f"{lo:.11g}", f"{hi:.11g}"
+    return f"{values.min()}", f"{values.max()}"
+
+
+def _encode(data, compressor):
+    """An array's bytes in the appended section: a UInt64 byte count then the bytes, or, through a
+    compressor, the block count, block size, last block's size and each block's compressed size
+    (UInt64) then the compressed blocks."""
+    if compressor is None:
+        return [np.uint64(len(data)).tobytes(), data]
+    size = len(data)
+    starts = range(0, size, BLOCK_BYTES)
+    parts = [compressor(data[i:i + BLOCK_BYTES]) for i in starts]
+    header = np.array([len(parts), BLOCK_BYTES, size % BLOCK_BYTES, *map(len, parts)], dtype=np.uint64)
+    return [header.tobytes(), *parts]
+
+
+_COMPRESSORS = {}
+
+
+def _compressor(compression):
+    """A function compressing a uint8 array's bytes as VTK's compressor ``compression`` does
+    (ctypes into the library VTK's wheel bundles), or None for "none"."""
+    if COMPRESSION[compression] is None:
+        return None
+    if compression not in _COMPRESSORS:
+        _COMPRESSORS[compression] = _load_compressor(COMPRESSION[compression][1])
+    return _COMPRESSORS[compression]
+
+
+def _load_compressor(kind):
+    import ctypes
+    import importlib.util
+    # vtkmodules' directory without running its __init__ (which loads VTK's core).
+    folder = importlib.util.find_spec("vtkmodules").submodule_search_locations[0]
+    lib = ctypes.CDLL(os.path.join(folder, f"libvtk{kind}.so"))
+    size_t, ptr = ctypes.c_size_t, ctypes.c_void_p
+    if kind == "lz4":
+        bound, fn = lib.vtklz4_LZ4_compressBound, lib.vtklz4_LZ4_compress_fast
+        bound.restype, bound.argtypes = ctypes.c_int, [ctypes.c_int]
+        fn.restype, fn.argtypes = ctypes.c_int, [ptr, ptr, ctypes.c_int, ctypes.c_int, ctypes.c_int]
+
+        def compress(data):
+            out = np.empty(bound(len(data)), np.uint8)
+            used = fn(data.ctypes.data, out.ctypes.data, len(data), len(out), LEVEL)
+            if used <= 0:
+                raise OSError("LZ4 could not compress an array")
+            return out[:used]
+    elif kind == "zlib":
+        bound, fn = lib.vtkzlib_compressBound, lib.vtkzlib_compress2
+        bound.restype, bound.argtypes = ctypes.c_ulong, [ctypes.c_ulong]
+        fn.restype, fn.argtypes = ctypes.c_int, [ptr, ctypes.POINTER(ctypes.c_ulong), ptr, ctypes.c_ulong, ctypes.c_int]
+
+        def compress(data):
+            used = ctypes.c_ulong(bound(len(data)))
+            out = np.empty(used.value, np.uint8)
+            if fn(out.ctypes.data, ctypes.byref(used), data.ctypes.data, len(data), LEVEL) != 0:
+                raise OSError("zlib could not compress an array")
+            return out[:used.value]
+    else:
+        fn = lib.vtklzma_lzma_easy_buffer_encode
+        fn.restype = ctypes.c_int
+        fn.argtypes = [ctypes.c_uint32, ctypes.c_int, ptr, ptr, size_t, ptr, ctypes.POINTER(size_t), size_t]
+
+        def compress(data):
+            out = np.empty(len(data) + len(data) // 2 + 1024, np.uint8)
+            used = size_t(0)
+            if fn(LEVEL, LZMA_CHECK, None, data.ctypes.data, len(data), out.ctypes.data, ctypes.byref(used),
+                  len(out)) != 0:
+                raise OSError("LZMA could not compress an array")
+            return out[:used.value]
+    return compress
 
 
 @contextlib.contextmanager

@@ -149,10 +149,10 @@ def test_piece_write_failure_raises_on_every_rank(comm, mpi_tmp_path, monkeypatc
     assert not list(mpi_tmp_path.rglob("*.tmp"))
 
 
-def test_a_piece_vtk_cannot_write_is_an_error_with_vtks_message(tmp_path, capfd):
-    with pytest.raises(OSError, match="VTK's writer could not write .*missing/piece.vtu: .*"):
+def test_a_piece_that_cannot_be_written_is_an_error_naming_it(tmp_path, capfd):
+    with pytest.raises(OSError, match="could not write .*missing/piece.vtu: No such file or directory"):
         output.write_piece(tmp_path / "missing" / "piece.vtu", np.ones((2, 3)), {"a": np.ones(2)}, "none")
-    assert capfd.readouterr().err == ""                   # VTK printed nothing of its own
+    assert capfd.readouterr().err == ""
 
 
 def test_a_piece_vtk_cannot_read_is_an_error_with_vtks_message(tmp_path, capfd):
