@@ -125,7 +125,7 @@ def write_piece(path, pts, arrays, compression):
     the compressor of VTK's own bundled library if asked, 64-bit block headers.
 
     Not collective.  The file is what ``vtkXMLUnstructuredGridWriter`` writes for the same grid
-    (tests/test_output.py compares the two): ParaView, VTK and meshio read it.  Only the
+    (tests/test_output_bytes.py compares the two): ParaView, VTK and meshio read it.  Only the
     compressor's small library is loaded (ctypes), not VTK's modules, whose loading cost more
     than the write (docs/dev/performance.md).
     """
@@ -134,37 +134,46 @@ def write_piece(path, pts, arrays, compression):
     blocks += [("Points", pts), ("connectivity", np.arange(n, dtype=np.int64)),
                ("offsets", np.arange(1, n + 1, dtype=np.int64)), ("types", np.ones(n, dtype=np.uint8))]
     compressor = _compressor(compression)
-    encoded, offset, offsets = [], 0, []
-    for _, a in blocks:
-        data = _encode(np.ascontiguousarray(a).reshape(-1).view(np.uint8), compressor)
-        offsets.append(offset)
-        encoded.append(data)
-        offset += sum(len(part) for part in data)
-    ranged = len(arrays) + 1                 # point arrays and Points carry their ranges
+    # Point arrays and points carry their ranges; the cells' arrays have none.
+    ranges = [_range(a) if k <= len(arrays) else ("", "") for k, (_, a) in enumerate(blocks)]
+    try:
+        with open(path, "wb") as f:
+            # The header's offset fields have a fixed width: written first with zeros, then again
+            # once the arrays (streamed one at a time, as VTK does) have told their offsets.
+            f.write(_piece_header(blocks, len(arrays), compression, ranges, [0] * len(blocks)))
+            offsets, start = [], f.tell()
+            for _, a in blocks:
+                offsets.append(f.tell() - start)
+                f.writelines(_encode(np.ascontiguousarray(a).reshape(-1).view(np.uint8), compressor))
+            f.write(b"\n  </AppendedData>\n</VTKFile>\n")
+            f.seek(0)
+            f.write(_piece_header(blocks, len(arrays), compression, ranges, offsets))
+    except OSError as exc:
+        raise OSError(f"could not write {path}: {exc.strerror or exc}") from exc
+
+
+def _piece_header(blocks, point_arrays, compression, ranges, offsets):
+    """The XML of a piece up to its appended data: ``blocks`` the (name, array) of the point data
+    (the first ``point_arrays``), the points and the cells' three arrays, with their ``ranges``
+    (RangeMin, RangeMax texts) at ``offsets``."""
+    n = len(blocks[point_arrays][1])
     lines = ['<VTKFile type="UnstructuredGrid" version="1.0" byte_order="LittleEndian" header_type="UInt64"'
-             + (f' compressor="{COMPRESSION[compression][0]}"' if compressor else "") + ">",
+             + (f' compressor="{COMPRESSION[compression][0]}"' if COMPRESSION[compression] else "") + ">",
              "  <UnstructuredGrid>",
              f"    <Piece {_reserved('NumberOfPoints', n)} {_reserved('NumberOfCells', n)}>",
              "      <PointData>"]
     for k, (name, a) in enumerate(blocks):
-        if k == len(arrays):
+        if k == point_arrays:
             lines += ["      </PointData>", "      <CellData>", "      </CellData>", "      <Points>"]
-        elif k == ranged:
+        elif k == point_arrays + 1:
             lines += ["      </Points>", "      <Cells>"]
-        lo, hi = _range(a) if k < ranged else ("", "")
+        lo, hi = ranges[k]
         components = f' NumberOfComponents="{a.shape[1]}"' if a.ndim == 2 else ""
         lines.append(f'        <DataArray type="{VTK_TYPES[a.dtype.name]}" Name={quoteattr(name)}{components} '
                      f'format="appended" {_reserved("RangeMin", lo)} {_reserved("RangeMax", hi)} '
                      f'{_reserved("offset", offsets[k])}/>')
     lines += ["      </Cells>", "    </Piece>", "  </UnstructuredGrid>", '  <AppendedData encoding="raw">', "   _"]
-    try:
-        with open(path, "wb") as f:
-            f.write("\n".join(lines).encode())
-            for data in encoded:
-                f.writelines(data)
-            f.write(b"\n  </AppendedData>\n</VTKFile>\n")
-    except OSError as exc:
-        raise OSError(f"could not write {path}: {exc.strerror or exc}") from exc
+    return "\n".join(lines).encode()
 
 
 def _reserved(name, value):
