@@ -1,12 +1,12 @@
 """sphpoisson: the SPH Poisson equation on particles, MPI-parallel (PETSc + hypre).
 
 The command line is ``sphpoisson run CASE.toml``; the same solves are a Python API
-(:mod:`sphpoisson.api`, docs/scenes.md): :func:`run` (a case file or dict) and :func:`solve`
+(:mod:`sphpoisson.api`, docs/guide/api.md): :func:`run` (a case file or dict) and :func:`solve`
 (particles held in arrays), both returning a :class:`Result`.  The kernels are
 :mod:`sphpoisson.kernels`.
 
 Layers, lowest first: a module imports only from its own layer or a lower one, and no import
-cycle (``tests/test_layers.py`` checks both; the plan is docs/layout-plan.md):
+cycle (``tests/test_layers.py`` checks both; docs/dev/layout.md lists the modules):
 
 1. base: errors console signals timing kernels particles consistency diagnostics expressions
       batched resources compiled atomic ghost particle_set

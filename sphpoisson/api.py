@@ -105,7 +105,7 @@ def solve(points, volume, source, *, kind=None, value=None, flux=None, normal=No
           options=None, comm=None, out_dir=None):
     """Solve ``lap(u) = source`` on particles held in arrays (each rank passes its own).  Collective.
 
-    The arrays follow the scene conventions of :mod:`sphpoisson.scene` (docs/scenes.md): every
+    The arrays follow the scene conventions of :mod:`sphpoisson.scene` (docs/guide/scenes.md): every
     rank passes any number of particles (its slice of the set), all arrays one entry per particle.
 
     Parameters

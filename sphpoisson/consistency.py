@@ -1,4 +1,4 @@
-"""Consistency residuals and disorder of a particle set (docs/methods.md, "Consistency diagnostics").
+"""Consistency residuals and disorder of a particle set (docs/guide/methods.md, "Consistency diagnostics").
 
 Per evaluated particle i, from the kernel moments of :func:`sphpoisson.operators.moments`, the
 reference study's conditions ``C_i^j`` (``i`` the degree of the field reproduced, ``j`` the
@@ -22,12 +22,12 @@ Disorder of the set, two measures that need no lattice and one that does:
 * ``nn_cv`` - coefficient of variation (std / mean) of the nearest-neighbour distance: 0 on a
   lattice, about 0.52 for a Poisson (chaotic) set in 2D;
 * ``C_0^1_rms`` - RMS of ``C_0^1 = h |sum_j V_j grad_i W_ij|``, the kernel-based stand-in of
-  the notes (§3.3 b);
+  docs/guide/theory.md §3.3;
 * ``displacement_mean`` - mean ``|x_i - x_i^lattice| / dx`` for lattice-based sets (uniform:
   0, perturbed: ``0.765 eta`` in 2D, the mean length of a vector uniform in the square
   ``[-eta, eta]^2``), ``None``
   for chaotic sets.  The Antuono et al. 2014 measure is not implemented: its formula is
-  unconfirmed in the notes.
+  not confirmed here.
 """
 
 import numpy as np

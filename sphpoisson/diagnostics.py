@@ -10,7 +10,7 @@ def relative_errors(comm, u, u_exact, volume):
     Collective.
 
     ``l2 = sqrt(sum V_i (u_i - ue_i)^2 / sum V_i ue_i^2)`` and
-    ``linf = max |u_i - ue_i| / max |ue_i|`` (docs/output.md).  When the exact solution vanishes on
+    ``linf = max |u_i - ue_i| / max |ue_i|`` (docs/guide/output.md).  When the exact solution vanishes on
     every unknown the relative norms are undefined; the absolute norms are returned instead and
     ``relative`` is False.  For vector fields (``(n, d)`` arrays) ``|.|`` is the Euclidean norm
     of each particle's vector.

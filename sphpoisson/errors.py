@@ -1,4 +1,4 @@
-"""Exceptions that map onto the exit statuses of the command line (docs/robustness.md).
+"""Exceptions that map onto the exit statuses of the command line (docs/guide/robustness.md).
 
 ``CaseError``       -> exit 2: bad case file, bad ``--set`` value or bad argument.
 ``SolverDiverged``  -> exit 3: KSP did not converge (the summary is still written).

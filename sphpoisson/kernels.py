@@ -219,7 +219,7 @@ def _truncate(support, f, df, d2f):
 # 2D 2 pi int_0^3 q e^-q^2 = pi (1 - e^-9), 3D 4 pi int_0^3 q^2 e^-q^2 = pi^1.5 erf 3 - 6 pi e^-9.
 # Not shifted by f(3): a shift would make W continuous but leave the jump of dW (-6 e^-9), which is
 # what gradients and Laplacians use, and it would no longer be the truncated Gaussian of the
-# literature (PySPH, TrixiParticles) and of the sph-math §4.3 measurements.
+# literature (PySPH, TrixiParticles; docs/guide/theory.md §2.4).
 _E9 = math.exp(-9.0)
 _ERF3 = math.erf(3.0)
 _gauss = _truncate(3.0,
@@ -238,7 +238,7 @@ def _wendland(t_power, poly, dpoly_coef, dpoly, d2poly_coef, d2poly):
         lambda q: d2poly_coef * (1.0 - 0.5 * q) ** (n - 2) * d2poly(q))
 
 
-# Wendland functions with support 2h (Dehnen & Aly 2012 with H = 2h); f', f'' of sph-math §1.3.
+# Wendland functions with support 2h (Dehnen & Aly 2012 with H = 2h); f', f'' of docs/guide/theory.md §2.2.
 _wc2 = _wendland(4, lambda q: 1.0 + 2.0 * q, -5.0, lambda q: 1.0,
                  5.0, lambda q: 2.0 * q - 1.0)
 _wc4 = _wendland(6, lambda q: 1.0 + q * (3.0 + 35.0 / 12.0 * q), -7.0 / 3.0,
@@ -367,7 +367,7 @@ REGISTRY = {
             "with a_d = (d+2)/(d+6) (3/7, 1/2, 5/9), the continuum inverse filter of the dome, "
             "support 1h; unit integral and zero second moment, so its smoothing error is fourth "
             "order; sigma 105/32, 12/pi, 945/(64 pi).  The published polynomial was not found (only "
-            "the abstract of da Silva & Meneguette is public): see docs/reference_study.md.",
+            "the abstract of da Silva & Meneguette is public): see docs/results/reference_study.md.",
         defects="negative for q > sqrt(a_d) (by design: a zero second moment needs a negative lobe); "
                 "only C0 at q = 1 like the dome (f'(1-) = 2 - 2 a_d)."),
 }

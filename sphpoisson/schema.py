@@ -28,7 +28,7 @@ KEY_DOCS = {
     "domain.file": 'the surface mesh of domain.shape = "mesh": a closed triangle/quad surface (3D) or closed line '
                    "polyline in z = 0 (2D) in any format meshio reads (STL, OBJ, PLY, VTK, Gmsh, ...), relative to the "
                    "case file; boundary parts from its cell array gmsh:physical or part, else one part wall "
-                   "(docs/mesh-geometry.md)",
+                   "(docs/guide/mesh-geometry.md)",
     "particles.n": "lattice cells per axis (one integer: the same on every axis; default 64); dx = side / n",
     "particles.distribution": '"uniform" lattice, "perturbed" (each particle moved by up to eta*dx per axis) '
                               'or "chaotic" (uniformly random)',
@@ -36,7 +36,7 @@ KEY_DOCS = {
     "particles.seed": "random seed; a particle's position depends only on (seed, its id), on any rank count",
     "particles.file": "a scene file of particles (relative to the case file): .vtu, .vtk, .xdmf and every point "
                       "set meshio reads, .pvtu (a run's output), .csv (header row), .npz; needs boundary.method "
-                      '= "given" (docs/scenes.md)',
+                      '= "given" (docs/guide/scenes.md)',
     "particles.volume": "name of the scene file's array of particle volumes (missing: the Shepard estimate 1/sum W)",
     "particles.kind": "name of the scene file's array of kinds: 0 unknown, 1 Dirichlet, 2 Neumann (missing: all 0)",
     "particles.value": "name of the scene file's array of Dirichlet values of kind 1 particles (missing: "
@@ -94,7 +94,7 @@ KEY_DOCS = {
                          'solver.pc_drop), "mcg" the MCG Laplacian of the same particles, neighbours and boundary '
                          'links (a low-order companion of a corrected or gmls matrix, solver.pc_drop then 0); '
                          '"auto": "matrix" (the companion took more iterations wherever it was measured, '
-                         'docs/gmls.md)'),
+                         'docs/guide/gmls.md)'),
     "solver.petsc": "any PETSc option without its leading '-', under the prefix sph_ (fd_ for method = \"fd\")",
     "operators.field": 'the field the operators are applied to (task = "operators")',
     "operators.apply": "the operators to evaluate (default: all; sphpoisson info lists them)",
@@ -103,7 +103,7 @@ KEY_DOCS = {
     "output.dir": "output directory (default: out/<name>; --out overrides it)",
     **{f"output.{name}": writer.doc for name, writer in WRITERS.items()},
     "output.compression": "compression of the VTU pieces' binary arrays, by VTK's compressors (ParaView reads "
-                          "all four; docs/output.md): lz4 (as fast to write as none here, 2.7x smaller), none, "
+                          "all four; docs/guide/output.md): lz4 (as fast to write as none here, 2.7x smaller), none, "
                           "zlib (4x slower than lz4, 1.6x smaller), lzma (smallest, 12x slower than zlib)",
 }
 

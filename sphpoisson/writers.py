@@ -6,7 +6,7 @@ it into place once every file is complete, :func:`sphpoisson.output.staged_outpu
 files it wrote for the summary; its reader gives the fields back, which is the round trip
 ``tests/test_writers.py`` runs for every registered format.  A new format is one write function,
 one read function and one :func:`register_writer` line here: the case key, its default and its
-description in the schema (docs/case-keys.md, ``bash scripts/schemas``) come from the entry.
+description in the schema (docs/guide/case-keys.md, ``bash scripts/schemas``) come from the entry.
 
 This module imports no writer's library: the functions import theirs when they run, so that
 validating a case stays light.

@@ -1,6 +1,6 @@
 """Boundary treatments and conditions against manufactured solutions.
 
-Theory (sph-corrections-bc-poisson.md §4, §6): with the support covered by boundary particles
+Theory (docs/guide/theory.md §6, §7): with the support covered by boundary particles
 that carry exact data (dummy) or an exact mirror (ghost2 on planar walls), the MEA solution
 converges at second order to its lattice floor, as in the interior; with the support truncated
 at the wall (none, ghost1) the rows next to the wall lose consistency and the solution converges
@@ -377,7 +377,7 @@ def test_compact6_needs_a_lattice():
 
 
 def test_a_treatment_added_by_one_class_and_its_register_line():
-    """docs/boundary.md's worked example: the class and its register() line are all a new
+    """docs/results/boundary.md's worked example: the class and its register() line are all a new
     boundary.method needs; the case validates, the pipeline asks the object, info lists it."""
     from sphpoisson import boundary
     from sphpoisson.boundary.treatments import Dummy, dummy_layers

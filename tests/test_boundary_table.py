@@ -1,4 +1,4 @@
-"""The boundary-comparison script (docs/boundary.md) runs and writes every cell: an example that is a test."""
+"""The boundary-comparison script (docs/results/boundary.md) runs and writes every cell: an example that is a test."""
 
 import os
 import subprocess

@@ -1,6 +1,6 @@
 """Exit statuses and error messages of the command line, run as ``mpirun -n 2 sphpoisson ...``.
 
-The contract (PRODUCT.md, "The interface"): exit 0 on success; 2 for a bad case file or bad
+The contract (docs/guide/robustness.md): exit 0 on success; 2 for a bad case file or bad
 arguments, with one clear message naming the key and the problem, on every rank count, with no
 traceback and nothing half-written; 3 when the solver did not converge (the summary still says
 why); 1 for anything else.

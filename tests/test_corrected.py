@@ -1,7 +1,7 @@
 """Corrected Laplacians: exactness theory guarantees, and second-order Poisson solutions
 on disordered and random particles where MCG and MEA stall.
 
-Theory (sph-math.md §2.6, sph-corrections-bc-poisson.md §3.6, §6.2): the Fatehi-Manzari operator
+Theory (docs/guide/theory.md §5.1, §7.2): the Fatehi-Manzari operator
 is exact for every quadratic on any particle set, boundary particles included, so its truncation
 error is O(h) pointwise and the Poisson solution converges at second order; the renormalised MCG
 is exact for |x - x_i|^2 only, which fixes the lattice floor but not the 1/h inconsistency under

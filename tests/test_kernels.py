@@ -1,7 +1,7 @@
 """Kernel API and the properties theory requires (normalisation, derivatives, shape).
 
-Reference values are those of shared/research/sph-math.md: §0.2 (f and sigma_d), §1.3 (f', f''),
-§1.4 (second moments); exact second moments were re-derived by computer algebra.
+Reference values are those of docs/guide/theory.md: §2.1 (f and sigma_d), §2.2 (f', f''),
+§2.3 (second moments); exact second moments were re-derived by computer algebra.
 """
 
 import dataclasses
@@ -27,7 +27,7 @@ KINKS = {
     "wendland_c2": (), "wendland_c4": (), "wendland_c6": (), "dome": (), "modified_dome": (),
 }
 
-# §0.2 transcribed independently of the implementation (Wendland: 1D forms in 1D).
+# §2.1 transcribed independently of the implementation (Wendland: 1D forms in 1D).
 _t = lambda q: 1.0 - 0.5 * q  # noqa: E731
 REFERENCE_F = {
     "gaussian": lambda q, d: np.exp(-q**2),
@@ -94,7 +94,7 @@ M2_EXACT = {
     "modified_dome": {1: 0.0, 2: 0.0, 3: 0.0},      # the inverse filter's defining property
 }
 
-# sph-math §1.4 as printed (4 decimals; no 1D Wendland values; the Gaussian row is the
+# docs/guide/theory.md §2.3 as printed (4 decimals; no 1D Wendland values; the Gaussian row is the
 # untruncated d/2).
 M2_TABLE = {
     "gaussian": {1: 0.5, 2: 1.0, 3: 1.5},

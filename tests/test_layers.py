@@ -16,7 +16,7 @@ import pytest
 ROOT = pathlib.Path(__file__).resolve().parent.parent / "sphpoisson"
 PACKAGE = "sphpoisson"
 
-# Known cycles and violations that a named step of docs/layout-plan.md removes, as
+# Known cycles and violations still to remove, as
 # (importer, imported) edges without the "sphpoisson." prefix.  The tests fail on any cycle or
 # violation not listed here, and on an entry that no longer occurs.  Both are empty now: the three
 # cycles measured before the moves are gone.

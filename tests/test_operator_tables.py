@@ -1,4 +1,4 @@
-"""The operator-table script (docs/operators.md) runs and writes what it says: an example that is a test."""
+"""The operator-table script (docs/results/operators.md) runs and writes what it says: an example that is a test."""
 
 import os
 import subprocess

@@ -1,4 +1,4 @@
-"""SPH operators and consistency residuals against theory (sph-math.md §0.3, §0.4, §2).
+"""SPH operators and consistency residuals against theory (docs/guide/theory.md §3, §4).
 
 Exactness is asserted where theory guarantees it (G- on constants, the renormalised gradient on
 linear fields, on every particle set and with truncated supports at the walls), identities
@@ -63,7 +63,7 @@ def test_gminus_exact_on_constants_and_renormalised_gradient_exact_on_linears(co
 @pytest.mark.mpi
 @pytest.mark.parametrize("distribution,eta", SETS[:3], ids=SET_IDS[:3])
 def test_operator_errors_are_the_consistency_residuals(comm, distribution, eta):
-    """Per particle: interp(c) - c = c C00, G0(c) = c C10, G+(c) = 2 c C10 (sph-math §2.1)."""
+    """Per particle: interp(c) - c = c C00, G0(c) = c C10, G+(c) = 2 c C10 (docs/guide/theory.md §3.1)."""
     c = 2.5
     fields, s = run_ops(comm, "constant", *set_overrides(distribution, eta), "boundary.method=none",
                         "particles.n=[20,20]")

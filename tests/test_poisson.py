@@ -1,6 +1,6 @@
 """The SPH Poisson solve against theory, and its independence of the rank count.
 
-Theory used (shared/research/sph-math.md §4, sph-corrections-bc-poisson.md §6): on a uniform
+Theory used (docs/guide/theory.md §7): on a uniform
 lattice a pair-weight Laplacian reproduces ``kappa * lap(u)`` with the lattice constant
 ``kappa = sum_j w_ij r_ij^2 / (2 d)`` (1 in the continuum).  With dummy particles carrying the exact
 solution, refining at fixed h/dx therefore converges to ``u / kappa`` for the eigenfunction

@@ -1,6 +1,6 @@
 """The moment-system Laplacians (FPM / MSPH, CSPM, inverse kernel) inside the Poisson matrix.
 
-Theory (sphpoisson/laplacians/moment_systems.py; sph-corrections-bc-poisson.md §3.2, §3.4, §3.7): the
+Theory (sphpoisson/laplacians/moment_systems.py; docs/guide/theory.md §5.2, §5.3, §5.4): the
 second-order FPM row is exact for every quadratic on any set; the CSPM second derivative keeps
 only the diagonal moments, so it is exact for linear fields on a lattice only (zeroth-order
 consistent); the inverse-kernel Laplacian is exact for span{1, x, |x|^2}.  Consistency is not

@@ -7,7 +7,7 @@ Dirichlet-only ``dummy``/``ghost1``, with ``ghost2`` on planar walls (reflection
 and across periodic faces; Neumann extrapolation, curved mirrors and the re-entrant-corner filter
 make it non-symmetric (GMRES).
 
-A new treatment is a class here, ending with its ``register(...)`` line (docs/boundary.md).
+A new treatment is a class here, ending with its ``register(...)`` line (docs/dev/extending.md).
 """
 
 import numpy as np
@@ -102,7 +102,7 @@ class Ghost2(Treatment):
     The images (kind ``IMAGE``) are generated on the fly and never partitioned
     (:func:`sphpoisson.boundary.images.mirror_images`).  Dirichlet (antisymmetric mirror)
     ``u_g = 2 g(x_w) - u_i``, Neumann (symmetric) ``u_g = u_i + 2 d q(x_w)``; corner images apply
-    the rules in succession (sph-corrections-bc-poisson.md §4.3).  Curved walls mirror along the
+    the rules in succession (docs/guide/theory.md §6.2).  Curved walls mirror along the
     normal; at the L-shape's re-entrant corner each outside point gets the image from its nearest
     wall only (see :class:`sphpoisson.geometry.shapes.LShape`).
     """

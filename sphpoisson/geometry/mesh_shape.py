@@ -20,7 +20,7 @@ Decisions written down here:
   ``closest`` (and ``sdf`` in 2D) is an exact facet search in numpy: a k-d tree over the facet
   centres (scipy) bounds the candidates, exact point-facet distances pick the closest.  VTK
   gives closest points only one point per call or in single precision; the measured speeds are
-  in ``docs/mesh-geometry.md``.
+  in ``docs/guide/mesh-geometry.md``.
 * **Normals.**  ``closest`` returns the direction from the foot to the point (outward), which
   is the facet normal when the foot is inside a facet and a direction in the normal cone at an
   edge or vertex: mirroring along it reflects a point through its foot.  On the surface itself

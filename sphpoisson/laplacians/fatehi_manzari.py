@@ -3,11 +3,11 @@
 It is written, like the pair forms of :mod:`sphpoisson.laplacians.pairwise`, as
 ``L u_i = sum_k w_ik (u_k - u_i)``, but ``w_ik`` needs tensors of row ``i`` first: one pass over
 the pairs accumulates the moments, batched small solves give the tensors, a second pass gives
-the weights.  Notation of sph-math.md §0.1: ``x_ij = x_i - x_j``, ``e = x_ij / r``,
+the weights.  Notation of docs/guide/theory.md §1: ``x_ij = x_i - x_j``, ``e = x_ij / r``,
 ``g_ij = grad_i W_ij = (dW/dr) e``.
 
-* ``fatehi_manzari`` (Fatehi & Manzari 2011; sph-math.md §2.6, sph-corrections-bc-poisson.md
-  §3.6): ``lap_i = B_i : sum_j 2 V_j (e ⊗ g_ij) [(f_i - f_j)/r - e . G_i]`` with ``G_i`` the
+* ``fatehi_manzari`` (Fatehi & Manzari 2011; docs/guide/theory.md
+  §5.1): ``lap_i = B_i : sum_j 2 V_j (e ⊗ g_ij) [(f_i - f_j)/r - e . G_i]`` with ``G_i`` the
   renormalised gradient ``L_i sum_k V_k (f_k - f_i) g_ik`` and ``B_i`` the symmetric tensor that
   makes the operator exact for every quadratic on any particle set:
   ``sum_op B_op A_opmn = -delta_mn`` with ``A_opmn = sum_j V_j e_o g_p (r e_m e_n + e_a T_amn)``,

@@ -19,7 +19,7 @@ lattice's symmetry is not counted on).  ``c_i`` comes from a Householder QR fact
 figure is the Frobenius condition ``||A||_F ||A^+||_F`` (``summary.laplacian.condition``).
 
 Two choices make the assembled matrix one that GMRES with BoomerAMG solves (measured on
-perturbed sets, eta = 0 to 0.4999, orders 2 to 6; docs/gmls.md): the difference form, in which
+perturbed sets, eta = 0 to 0.4999, orders 2 to 6; docs/results/gmls.md): the difference form, in which
 a neighbour that nearly coincides with the row gets a weight near zero (where the form with the
 row as one more point of the fit splits the central weight between them, and rows lose their
 diagonal), and fits on each row's nearest neighbours (below).  The weight is a truncated

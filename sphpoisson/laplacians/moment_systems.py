@@ -11,8 +11,8 @@ the Taylor monomials ``m_k`` of ``u_j - u_i``:
     M_i[c, k] = sum_j V_j psi_c(xi) m_k(xi).
 
 Lengths are in units of the support radius ``rho`` (``xi / rho`` at most 1), so the systems
-have O(1) entries at any ``h``.  The forms (``sph.laplacian``; sph-corrections-bc-poisson.md
-§3.2, §3.4, §3.7):
+have O(1) entries at any ``h``.  The forms (``sph.laplacian``; docs/guide/theory.md
+§5.2, §5.3, §5.4):
 
 * ``fpm`` - the second-order Finite Particle Method (MSPH, Zhang & Batra 2004): test functions
   ``d_a W`` and ``d_a d_b W``, monomials ``xi_a`` and ``xi_a xi_b``; ``g_i = M_i^-T t`` with
@@ -22,7 +22,7 @@ have O(1) entries at any ``h``.  The forms (``sph.laplacian``; sph-corrections-b
   direction: ``f_aa = [sum V (f_j - f_i) d_aa W - f_b C_ab] / E_a`` with the CSPM gradient
   ``f_b = sum V (f_j - f_i) d_b W / D_b``, ``D_b = M[d_b W, xi_b]``, ``C_ab = M[d_aa W, xi_b]``,
   ``E_a = M[d_aa W, xi_a^2] / 2``: the off-diagonal moments are neglected, so it is exact on
-  lattice interiors only (zeroth-order consistent; the notes cite Korzilius et al. 2017).
+  lattice interiors only (zeroth-order consistent; Korzilius et al. 2017).
 * ``inverse_kernel`` - the Laplacian of the inverse-kernel fit of :mod:`sphpoisson.operators.corrections`
   (our reconstruction): test functions ``W p`` and monomials ``p = (1, xi, |xi|^2)``, ``M_i`` the
   symmetric moment matrix (self pair included), ``lap f_i = 2d c_2 / rho^2`` with

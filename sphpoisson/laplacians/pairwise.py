@@ -1,7 +1,7 @@
 """SPH Laplacians written as pair weights: ``L u_i = sum_j w_ij (u_j - u_i)``.
 
 A Laplacian is one function in :data:`REGISTRY` mapping pair data to the weights ``w_ij``
-(``>= 0`` for a monotone kernel).  Notation of shared/research/sph-math.md: ``dW/dr <= 0``,
+(``>= 0`` for a monotone kernel).  Notation of docs/guide/theory.md §1: ``dW/dr <= 0``,
 ``grad_i W_ij = (dW/dr) x_ij / r``, so ``x_ij . grad_i W_ij / r^2 = (dW/dr) / r``.
 
 * ``mcg`` - Brookshaw / Monaghan-Cleary-Gingold:
@@ -53,7 +53,8 @@ register("mcg", _mcg, True, "Brookshaw / Monaghan-Cleary-Gingold, sum 2 V_j (u_i
 register("mea", _mea, True, "Morris-Fox-Zhu 1997, denominator r^2 + 0.01 h^2")
 # Symmetric after the V_i scaling, but lap W changes sign inside the support, so the matrix
 # is indefinite (and nearly singular: sum_j V_j lap W_ij ~ 0): marked non-SPD, so that
-# "auto" picks GMRES.  The notes call it the worst form; it is here to be measured.
+# "auto" picks GMRES.  The literature calls it the worst form (docs/guide/theory.md §4.3); it is
+# here to be measured.
 register("second_derivative", _second_derivative, False,
          "kernel second derivative, sum V_j (u_j-u_i) lap W_ij (indefinite)")
 

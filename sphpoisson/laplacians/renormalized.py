@@ -5,7 +5,7 @@
   particle.  The equation ``s_i (L u)_i = f_i`` is assembled as ``(L u)_i = f_i / s_i``: the
   matrix stays MCG's (symmetric positive definite), only the right-hand side is rescaled.
   On a lattice ``s_i = 1/kappa``, which removes the lattice floor; under disorder it does not
-  restore consistency (the notes measured floors of a few %).
+  restore consistency (floors of a few %; docs/guide/theory.md §7.2).
 """
 
 import numpy as np

@@ -1,7 +1,7 @@
 """Consistency-restoring particle approximations of a scalar field: CSPM, FPM, inverse kernels.
 
-Section numbers (§) refer to shared/research/sph-corrections-bc-poisson.md.  Notation of
-shared/research/sph-math.md §0.1: ``x_ij = x_i - x_j``, ``grad_i W_ij = (dW/dr)
+Section numbers (§) refer to docs/guide/theory.md.  Notation of
+§1 there: ``x_ij = x_i - x_j``, ``grad_i W_ij = (dW/dr)
 x_ij / r``.  Write ``xi = x_j - x_i = x_ji`` and ``F_ij = -(dW/dr)/r >= 0`` (monotone kernels),
 so that ``grad_i W_ij = F_ij xi``.  Every method below is, per evaluated particle ``i``, a few
 row sums over the pairs ``(i, j)`` (self pair included: it carries ``W(0)``; it adds nothing to
@@ -14,19 +14,19 @@ dimensionless with O(1) entries and their condition estimate means the same at a
 =============================  ===================================================================
 name                           approximation at particle i (sums over j with volumes ``V_j``)
 =============================  ===================================================================
-``cspm``                       Shepard / CSPM function, ``sum V f_j W / sum V W`` (§3.1, §3.2)
-``cspm_gradient``              CSPM first derivative (Chen, Beraun & Carney 1999, §3.2):
+``cspm``                       Shepard / CSPM function, ``sum V f_j W / sum V W`` (§5.2)
+``cspm_gradient``              CSPM first derivative (Chen, Beraun & Carney 1999, §5.2):
                                ``g_a = sum V (f_j - f_i) d_a W / M_aa`` (no sum on ``a``) with
                                ``M = sum V grad_i W (x) (x_j - x_i)``
-``fpm``, ``fpm_gradient``      FPM (Liu, Xie & Liu 2005; §3.4): ``(f_i, grad f_i)`` from the
+``fpm``, ``fpm_gradient``      FPM (Liu, Xie & Liu 2005; §5.3): ``(f_i, grad f_i)`` from the
                                ``(d+1) x (d+1)`` system of the moments of ``(W, grad W)`` against
                                ``(1, x_j - x_i)``
 ``inverse_kernel``,            inverse kernel with the modified dome-shaped restoring polynomial
-``inverse_kernel_gradient``,   (§3.7, our reconstruction below): value, gradient and Laplacian of
+``inverse_kernel_gradient``,   (§5.4, our reconstruction below): value, gradient and Laplacian of
 ``inverse_kernel_laplacian``   the local fit ``c0 + c1 . xi + c2 |xi|^2`` weighted by ``W``
 =============================  ===================================================================
 
-CSPM gradient and the kernel gradient correction (KGC, §3.3)
+CSPM gradient and the kernel gradient correction (KGC, §3.1)
 ------------------------------------------------------------
 Both start from the first-order Taylor expansion of the difference gradient,
 ``sum_j V_j (f_j - f_i) d_a W_ij = sum_b M_ab d_b f_i + O(h)``, with the d x d moment matrix
@@ -41,7 +41,7 @@ corners).  So on a linear field ``f = g . x`` CSPM's error is exactly
 (and always in 1D, where CSPM is KGC), wrong at lattice edges and corners and everywhere under
 disorder (most at truncated walls, where the one-sided support makes ``M`` far from
 diagonal).  KGC is exact for linear fields on every set; CSPM is cheaper (no solve) and never
-ill-conditioned except for an empty direction.  This is the form of the research notes §3.2 (the "original CSPM"); some texts
+ill-conditioned except for an empty direction.  This is the "original CSPM" of Chen, Beraun & Carney (§5.2); some texts
 call the full-matrix version CSPM too, which is KGC.
 
 FPM
@@ -58,7 +58,7 @@ is exact there.  Its error on smooth fields is the quadratic Taylor term: ``O(h^
 value, ``O(h)`` for the gradient under disorder or at walls (``O(h^2)`` on lattice interiors,
 where odd moments cancel).
 
-Inverse kernels with the modified dome-shaped kernel (§3.7; our reconstruction)
+Inverse kernels with the modified dome-shaped kernel (§5.4; our reconstruction)
 -------------------------------------------------------------------------------
 The paper ("A high-order SPH method by introducing inverse kernels", Chinese J. Aeronautics
 2017) and Silva & Meneguette's adaptation were not available; only the latter's abstract was
