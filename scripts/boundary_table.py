@@ -4,9 +4,9 @@ Solves the shipped cases ``cases/poisson2d.toml`` (Dirichlet), ``cases/boundary_
 (Dirichlet + Neumann) and ``cases/lshape.toml`` / ``cases/disk.toml`` (non-box walls) with every
 ``boundary.method`` at eta = 0, 0.3215 and 0.4999, at two resolutions, and writes the relative L2
 errors, the observed order between them, the Krylov method chosen and its iterations to
-``docs/boundary.md``.  Usage (any number of ranks)::
+``docs/results/boundary.md``.  Usage (any number of ranks)::
 
-    scripts/boundary_table [--n 32 64] [--laplacian mea fatehi_manzari] [--out docs]
+    scripts/boundary_table [--n 32 64] [--laplacian mea fatehi_manzari] [--out docs/results]
 
 Every figure is measured in this run.
 """
@@ -133,7 +133,7 @@ It inherits the dummy particles, their id range and the symmetry rule from `Dumm
 `boundary.method = "dummy1"` validates and solves (`cases/poisson2d.toml` at 16 and 32
 particles per side: relative L2 error 3.54e-02 → 1.16e-02 with CG, where `none` gives 3.35e-02 →
 1.17e-02: one layer does not cover the support; `tests/test_boundary.py` runs this example).
-`bash scripts/schemas` then lists the name among the allowed values in `docs/case-keys.md`
+`bash scripts/schemas` then lists the name among the allowed values in `docs/guide/case-keys.md`
 (`tests/test_schema.py` checks that file is current); the key's one-line meaning in
 `sphpoisson/schema.py` names the treatments in words.
 '''
@@ -144,7 +144,7 @@ def main():
     ap.add_argument("--n", type=int, nargs=2, default=[32, 64], help="two resolutions (particles per side)")
     ap.add_argument("--laplacian", nargs="+", default=["mea", "fatehi_manzari"],
                     help="Laplacian forms, one section each (default: mea fatehi_manzari)")
-    ap.add_argument("--out", default=os.path.join(ROOT, "docs"))
+    ap.add_argument("--out", default=os.path.join(ROOT, "docs", "results"))
     args = ap.parse_args()
     comm = MPI.COMM_WORLD
     t0 = time.perf_counter()

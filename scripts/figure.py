@@ -1,6 +1,6 @@
-"""Draw docs/poisson2d.png from a run's output: u, and the error on the particles.
+"""Draw docs/images/poisson2d.png from a run's output: u, and the error on the particles.
 
-Usage: python scripts/figure.py out/poisson2d docs/poisson2d.png
+Usage: python scripts/figure.py out/poisson2d [docs/images/poisson2d.png]
 """
 
 import os
@@ -33,4 +33,5 @@ def main(out_dir, png):
 
 
 if __name__ == "__main__":
-    main(*sys.argv[1:3])
+    main(sys.argv[1], sys.argv[2] if len(sys.argv) > 2 else
+         os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))), "docs", "images", "poisson2d.png"))

@@ -1,4 +1,4 @@
-"""The convergence table of the GMLS Laplacian (docs/gmls.md): relative L2 errors, observed orders
+"""The convergence table of the GMLS Laplacian (docs/results/gmls.md): relative L2 errors, observed orders
 and GMRES iterations of ``sph.laplacian = "gmls"`` on the shapes and walls it is built for.
 
     python scripts/gmls_table.py [--ranks 2] [--quick]

@@ -3,10 +3,10 @@
 For the fields of ``cases/operators_{constant,linear,sin6x,quadratic}.toml`` and each particle
 set (eta = 0, 0.3215, 0.4999 and chaotic) and h/dx, every operator's relative L2 error
 (absolute where the exact result vanishes, marked ``*``) is measured and written as Markdown
-to ``docs/operators.md``, with a plot of the error against h/dx at eta = 0.4999 in
-``docs/operators.png``.  Usage (any number of ranks; the figures do not depend on it)::
+to ``docs/results/operators.md``, with a plot of the error against h/dx at eta = 0.4999 in
+``docs/results/operators.png``.  Usage (any number of ranks; the figures do not depend on it)::
 
-    scripts/operator_tables [--n 40] [--out docs]
+    scripts/operator_tables [--n 40] [--out docs/results]
 
 Every figure is measured in this run.
 """
@@ -52,7 +52,7 @@ def main():
     ap.add_argument("--n", type=int, default=40, help="particles per axis (default 40)")
     ap.add_argument("--kernel", default="cubic_spline")
     ap.add_argument("--boundary", default="dummy", help="boundary.method (dummy or none)")
-    ap.add_argument("--out", default=os.path.join(ROOT, "docs"))
+    ap.add_argument("--out", default=os.path.join(ROOT, "docs", "results"))
     args = ap.parse_args()
     comm = MPI.COMM_WORLD
     t0 = time.perf_counter()

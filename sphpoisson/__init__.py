@@ -18,7 +18,7 @@ cycle (``tests/test_layers.py`` checks both; docs/dev/layout.md lists the module
 7. case: case schema output writers outdir render compare scene
 8. pipeline: pipeline
 9. drivers: api studies
-10. cli: cli __main__
+10. cli: cli __main__ docgen
 """
 
 __version__ = "0.1.0"

@@ -1,5 +1,6 @@
 """The published schemas: JSON Schemas of the case file and of ``summary.json``, and the case-key
-reference, all generated from the code (``scripts/schemas`` writes them to ``docs/``).
+reference, all generated from the code (``scripts/schemas`` writes them to ``docs/schema/`` and
+``docs/guide/case-keys.md``).
 
 The case file's schema comes from :data:`sphpoisson.case.SCHEMA`: each key's checker carries the
 JSON Schema of the values it accepts, its default is the schema's ``default``, and its meaning is
@@ -218,8 +219,8 @@ def key_reference():
     """The case-key reference as Markdown lines.  Not collective."""
     lines = ["# Case keys", "",
              "Generated from the code by `bash scripts/schemas` (`sphpoisson/schema.py`); the JSON Schema of",
-             "a case file is [`schema/case.schema.json`](schema/case.schema.json), that of `summary.json`",
-             "[`schema/summary.schema.json`](schema/summary.schema.json).", "",
+             "a case file is [`schema/case.schema.json`](../schema/case.schema.json), that of `summary.json`",
+             "[`schema/summary.schema.json`](../schema/summary.schema.json).", "",
              "| key | values | default | meaning |", "|---|---|---|---|"]
     for key, s in case_key_schemas().items():
         lines.append(f"| `{key}` | {_values(s)} | {_default(s)} | {s['description'].replace('|', '/')} |")
@@ -244,13 +245,14 @@ def _default(s):
 
 
 def write(directory):
-    """Write ``schema/case.schema.json``, ``schema/summary.schema.json`` and ``case-keys.md``
-    under ``directory`` (``docs/``); return the paths.  Not collective."""
+    """Write ``schema/case.schema.json``, ``schema/summary.schema.json`` and
+    ``guide/case-keys.md`` under ``directory`` (``docs/``); return the paths.  Not collective."""
     from .output import atomic_write_text
-    os.makedirs(os.path.join(directory, "schema"), exist_ok=True)
+    for folder in ("schema", "guide"):
+        os.makedirs(os.path.join(directory, folder), exist_ok=True)
     files = {os.path.join(directory, "schema", "case.schema.json"): json.dumps(case_schema(), indent=2) + "\n",
              os.path.join(directory, "schema", "summary.schema.json"): json.dumps(summary_schema(), indent=2) + "\n",
-             os.path.join(directory, "case-keys.md"): "\n".join(key_reference()) + "\n"}
+             os.path.join(directory, "guide", "case-keys.md"): "\n".join(key_reference()) + "\n"}
     for path, text in files.items():
         atomic_write_text(path, text)
     return list(files)

@@ -1,5 +1,5 @@
-"""The published schemas (docs/schema/) and the case-key reference are generated from the code and
-agree with it: shipped files equal to a fresh generation, every shipped case file valid, the case
+"""The published schemas (docs/schema/) and the generated pages (docs/guide/case-keys.md,
+docs/guide/cli.md, docs/dev/layout.md) are generated from the code and agree with it: shipped files equal to a fresh generation, every shipped case file valid, the case
 schema refusing what ``sphpoisson check`` refuses, and every summary valid.  (conftest.py also
 validates every ``summary.json`` the test session wrote.)
 """
@@ -27,10 +27,39 @@ def test_shipped_schemas_and_key_reference_are_the_generated_ones():
     from sphpoisson import schema
     assert _shipped("case.schema.json") == schema.case_schema(), "stale: run bash scripts/schemas"
     assert _shipped("summary.schema.json") == schema.summary_schema(), "stale: run bash scripts/schemas"
-    with open(os.path.join(DOCS, "case-keys.md")) as f:
+    with open(os.path.join(DOCS, "guide", "case-keys.md")) as f:
         assert f.read() == "\n".join(schema.key_reference()) + "\n", "stale: run bash scripts/schemas"
     jsonschema.Draft202012Validator.check_schema(schema.case_schema())
     jsonschema.Draft202012Validator.check_schema(schema.summary_schema())
+
+
+@pytest.mark.parametrize("page,generate", [("guide/cli.md", "cli_reference"), ("dev/layout.md", "layout_reference")])
+def test_generated_pages_are_the_generated_ones(page, generate):
+    from sphpoisson import docgen
+    with open(os.path.join(DOCS, page)) as f:
+        assert f.read() == "\n".join(getattr(docgen, generate)()) + "\n", f"stale {page}: run bash scripts/schemas"
+
+
+def test_the_layout_page_lists_every_module():
+    from sphpoisson import docgen
+    page = "\n".join(docgen.layout_reference())
+    package = os.path.join(ROOT, "sphpoisson")
+    for path in glob.glob(os.path.join(package, "**", "*.py"), recursive=True):
+        name = os.path.relpath(path, package)
+        if os.path.basename(name) == "__init__.py":
+            name = os.path.dirname(name) + "/"
+        assert f"`{name}`" in page or name == "/", f"{name} missing from docs/dev/layout.md"
+
+
+def test_the_cli_page_lists_every_command_and_option():
+    from sphpoisson import cli, docgen
+    page = "\n".join(docgen.cli_reference())
+    sub = next(a for a in cli.build_parser()._actions if a.dest == "command")
+    for name, parser in sub.choices.items():
+        assert f"## `{name}`" in page, name
+        for action in parser._actions:
+            for option in action.option_strings:
+                assert option in page or option in ("-h", "--help"), (name, option)
 
 
 def test_every_case_key_is_documented_and_typed():
