@@ -32,22 +32,14 @@ def _docstring(path):
 
 
 def _argument(action):
-    """``(name, meaning, default)`` of one argparse action as Markdown cells."""
-    if action.option_strings:
+    """The name of one argparse argument as the usage line writes it, and its help."""
+    if not action.option_strings:
+        name = (action.metavar or action.dest.upper()) + (" ..." if action.nargs == "+" else "")
+    else:
         name = " / ".join(action.option_strings)
         if action.nargs != 0 and not isinstance(action, argparse.BooleanOptionalAction):
             name += f" {action.metavar or action.dest.upper()}"
-    else:
-        name = action.metavar or action.dest.upper()
-        if action.nargs == "+":
-            name += " ..."
-    default = action.default
-    shown = "" if default in (None, False, [], argparse.SUPPRESS) or not action.option_strings else f"`{default}`"
-    if action.option_strings and isinstance(action, argparse.BooleanOptionalAction):
-        shown = "" if default is None else f"`{default}`"
-    if isinstance(action, argparse._AppendAction):
-        name += " (repeatable)"
-    return f"`{name}`", (action.help or "").replace("|", "/"), shown
+    return name, (action.help or "").replace("|", "/")
 
 
 def cli_reference():
@@ -61,17 +53,19 @@ def cli_reference():
              f"{parser.description}", "", "```"]
     sub = next(a for a in parser._actions if isinstance(a, argparse._SubParsersAction))
     helps = {c.dest: c.help for c in sub._choices_actions}
-    for name, p in sub.choices.items():
-        usage = [name] + [f"[{_argument(a)[0].strip('`')}]" if a.option_strings else _argument(a)[0].strip("`")
-                          for a in p._actions if not isinstance(a, argparse._HelpAction)]
-        lines.append("sphpoisson " + " ".join(usage))
+    arguments = {name: [a for a in p._actions if not isinstance(a, argparse._HelpAction)]
+                 for name, p in sub.choices.items()}
+    for name, actions in arguments.items():
+        usage = [(f"[{_argument(a)[0]}]" + (" ..." if isinstance(a, argparse._AppendAction) else ""))
+                 if a.option_strings else _argument(a)[0] for a in actions]
+        lines.append(" ".join(["sphpoisson", name] + usage))
     lines += ["sphpoisson --version", "```", ""]
-    for name, p in sub.choices.items():
+    for name, actions in arguments.items():
         lines += [f"## `{name}`", "", f"{helps[name][0].upper()}{helps[name][1:]}.", ""]
-        rows = [_argument(a) for a in p._actions if not isinstance(a, argparse._HelpAction)]
-        if rows:
-            lines += ["| argument | meaning | default |", "|---|---|---|"]
-            lines += [f"| {n} | {h} | {d} |" for n, h, d in rows]
+        if actions:
+            lines += ["| argument | meaning |", "|---|---|"]
+            lines += [f"| `{_argument(a)[0]}` | {_argument(a)[1]}"
+                      f"{' (repeatable)' if isinstance(a, argparse._AppendAction) else ''} |" for a in actions]
             lines.append("")
     lines += ["## PETSc options, exit statuses and errors", ""]
     for para in paragraphs[2:]:
@@ -107,7 +101,12 @@ def layout_reference():
              "those of the docstring of `sphpoisson/__init__.py`, each line below is the first paragraph of",
              "a module's or package's docstring.  Adding a kernel, form, operator, treatment, shape or",
              "output format: [extending.md](extending.md); the tests: [testing.md](testing.md).", "",
-             _markdown(doc[0]), "", _markdown(doc[2]).rstrip(":") + "." if len(doc) > 2 else "", ""]
+             "The package is one pipeline whose data flow one way: a case file becomes a particle set, the",
+             "set is partitioned over the ranks, the SPH Laplacian is assembled into PETSc rows with the",
+             "boundary particles substituted, PETSc solves, and the errors, fields and summary are written.",
+             ""]
+    for paragraph in doc[1:3]:
+        lines += [_markdown(paragraph).rstrip(":") + ("." if paragraph.endswith(":") else ""), ""]
     for number, (layer, members) in enumerate(_layers(), 1):
         lines += [f"## {number}. {layer}", "", "| module | holds |", "|---|---|"]
         for member in members:
