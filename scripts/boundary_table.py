@@ -160,7 +160,7 @@ def main():
              "Krylov method the solver chose (CG where the matrix is symmetric, GMRES otherwise) with its "
              f"iterations at n = {n2}, for each Laplacian form. Regenerate with "
              f"`scripts/boundary_table --n {n1} {n2} --laplacian {laps}` "
-             f"({time.perf_counter() - t0:.0f} s on {comm.Get_size()} rank(s) when this was written).", ""]
+             f"({time.perf_counter() - t0:.0f} s on {comm.Get_size()} rank(s) to make).", ""]
     for lap in args.laplacian:
         lines += [f"## `sph.laplacian = \"{lap}\"`", ""]
         for p, title in PROBLEMS:

@@ -67,7 +67,7 @@ def main():
              "operator against the exact derivative of the field over the interior particles "
              "(`*`: absolute error, where the exact result is zero everywhere). Regenerate with "
              f"`scripts/operator_tables --n {args.n} --kernel {args.kernel} --boundary {args.boundary}` "
-             f"({time.perf_counter() - t0:.0f} s on {comm.Get_size()} rank(s) when this was written).",
+             f"({time.perf_counter() - t0:.0f} s on {comm.Get_size()} rank(s) to make).",
              "", "Consistency residuals (RMS over particles) of each set are in the last rows of each table.", ""]
     for f in FIELDS:
         expr = load_case(os.path.join(ROOT, "cases", f"operators_{f}.toml"))["operators"]["field"]
