@@ -3,10 +3,10 @@
 For the fields of ``cases/operators_{constant,linear,sin6x,quadratic}.toml`` and each particle
 set (eta = 0, 0.3215, 0.4999 and chaotic) and h/dx, every operator's relative L2 error
 (absolute where the exact result vanishes, marked ``*``) is measured and written as Markdown
-to ``docs/operators.md``, with a plot of the error against h/dx at eta = 0.4999 in
-``docs/operators.png``.  Usage (any number of ranks; the figures do not depend on it)::
+to ``docs/results/operators.md``, with a plot of the error against h/dx at eta = 0.4999 in
+``docs/results/operators.png``.  Usage (any number of ranks; the figures do not depend on it)::
 
-    scripts/operator_tables [--n 40] [--out docs]
+    scripts/operator_tables [--n 40] [--out docs/results]
 
 Every figure is measured in this run.
 """
@@ -52,7 +52,7 @@ def main():
     ap.add_argument("--n", type=int, default=40, help="particles per axis (default 40)")
     ap.add_argument("--kernel", default="cubic_spline")
     ap.add_argument("--boundary", default="dummy", help="boundary.method (dummy or none)")
-    ap.add_argument("--out", default=os.path.join(ROOT, "docs"))
+    ap.add_argument("--out", default=os.path.join(ROOT, "docs", "results"))
     args = ap.parse_args()
     comm = MPI.COMM_WORLD
     t0 = time.perf_counter()
@@ -67,7 +67,7 @@ def main():
              "operator against the exact derivative of the field over the interior particles "
              "(`*`: absolute error, where the exact result is zero everywhere). Regenerate with "
              f"`scripts/operator_tables --n {args.n} --kernel {args.kernel} --boundary {args.boundary}` "
-             f"({time.perf_counter() - t0:.0f} s on {comm.Get_size()} rank(s) when this was written).",
+             f"({time.perf_counter() - t0:.0f} s on {comm.Get_size()} rank(s) to make).",
              "", "Consistency residuals (RMS over particles) of each set are in the last rows of each table.", ""]
     for f in FIELDS:
         expr = load_case(os.path.join(ROOT, "cases", f"operators_{f}.toml"))["operators"]["field"]

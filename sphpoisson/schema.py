@@ -1,5 +1,6 @@
 """The published schemas: JSON Schemas of the case file and of ``summary.json``, and the case-key
-reference, all generated from the code (``scripts/schemas`` writes them to ``docs/``).
+reference, all generated from the code (``scripts/schemas`` writes them to ``docs/schema/`` and
+``docs/guide/case-keys.md``).
 
 The case file's schema comes from :data:`sphpoisson.case.SCHEMA`: each key's checker carries the
 JSON Schema of the values it accepts, its default is the schema's ``default``, and its meaning is
@@ -28,7 +29,7 @@ KEY_DOCS = {
     "domain.file": 'the surface mesh of domain.shape = "mesh": a closed triangle/quad surface (3D) or closed line '
                    "polyline in z = 0 (2D) in any format meshio reads (STL, OBJ, PLY, VTK, Gmsh, ...), relative to the "
                    "case file; boundary parts from its cell array gmsh:physical or part, else one part wall "
-                   "(docs/mesh-geometry.md)",
+                   "(docs/guide/mesh-geometry.md)",
     "particles.n": "lattice cells per axis (one integer: the same on every axis; default 64); dx = side / n",
     "particles.distribution": '"uniform" lattice, "perturbed" (each particle moved by up to eta*dx per axis) '
                               'or "chaotic" (uniformly random)',
@@ -36,7 +37,7 @@ KEY_DOCS = {
     "particles.seed": "random seed; a particle's position depends only on (seed, its id), on any rank count",
     "particles.file": "a scene file of particles (relative to the case file): .vtu, .vtk, .xdmf and every point "
                       "set meshio reads, .pvtu (a run's output), .csv (header row), .npz; needs boundary.method "
-                      '= "given" (docs/scenes.md)',
+                      '= "given" (docs/guide/scenes.md)',
     "particles.volume": "name of the scene file's array of particle volumes (missing: the Shepard estimate 1/sum W)",
     "particles.kind": "name of the scene file's array of kinds: 0 unknown, 1 Dirichlet, 2 Neumann (missing: all 0)",
     "particles.value": "name of the scene file's array of Dirichlet values of kind 1 particles (missing: "
@@ -94,7 +95,7 @@ KEY_DOCS = {
                          'solver.pc_drop), "mcg" the MCG Laplacian of the same particles, neighbours and boundary '
                          'links (a low-order companion of a corrected or gmls matrix, solver.pc_drop then 0); '
                          '"auto": "matrix" (the companion took more iterations wherever it was measured, '
-                         'docs/gmls.md)'),
+                         'docs/guide/gmls.md)'),
     "solver.petsc": "any PETSc option without its leading '-', under the prefix sph_ (fd_ for method = \"fd\")",
     "operators.field": 'the field the operators are applied to (task = "operators")',
     "operators.apply": "the operators to evaluate (default: all; sphpoisson info lists them)",
@@ -103,7 +104,7 @@ KEY_DOCS = {
     "output.dir": "output directory (default: out/<name>; --out overrides it)",
     **{f"output.{name}": writer.doc for name, writer in WRITERS.items()},
     "output.compression": "compression of the VTU pieces' binary arrays, by VTK's compressors (ParaView reads "
-                          "all four; docs/output.md): lz4 (as fast to write as none here, 2.7x smaller), none, "
+                          "all four; docs/guide/output.md): lz4 (as fast to write as none here, 2.7x smaller), none, "
                           "zlib (4x slower than lz4, 1.6x smaller), lzma (smallest, 12x slower than zlib)",
 }
 
@@ -218,8 +219,8 @@ def key_reference():
     """The case-key reference as Markdown lines.  Not collective."""
     lines = ["# Case keys", "",
              "Generated from the code by `bash scripts/schemas` (`sphpoisson/schema.py`); the JSON Schema of",
-             "a case file is [`schema/case.schema.json`](schema/case.schema.json), that of `summary.json`",
-             "[`schema/summary.schema.json`](schema/summary.schema.json).", "",
+             "a case file is [`schema/case.schema.json`](../schema/case.schema.json), that of `summary.json`",
+             "[`schema/summary.schema.json`](../schema/summary.schema.json).", "",
              "| key | values | default | meaning |", "|---|---|---|---|"]
     for key, s in case_key_schemas().items():
         lines.append(f"| `{key}` | {_values(s)} | {_default(s)} | {s['description'].replace('|', '/')} |")
@@ -244,13 +245,14 @@ def _default(s):
 
 
 def write(directory):
-    """Write ``schema/case.schema.json``, ``schema/summary.schema.json`` and ``case-keys.md``
-    under ``directory`` (``docs/``); return the paths.  Not collective."""
+    """Write ``schema/case.schema.json``, ``schema/summary.schema.json`` and
+    ``guide/case-keys.md`` under ``directory`` (``docs/``); return the paths.  Not collective."""
     from .output import atomic_write_text
-    os.makedirs(os.path.join(directory, "schema"), exist_ok=True)
+    for folder in ("schema", "guide"):
+        os.makedirs(os.path.join(directory, folder), exist_ok=True)
     files = {os.path.join(directory, "schema", "case.schema.json"): json.dumps(case_schema(), indent=2) + "\n",
              os.path.join(directory, "schema", "summary.schema.json"): json.dumps(summary_schema(), indent=2) + "\n",
-             os.path.join(directory, "case-keys.md"): "\n".join(key_reference()) + "\n"}
+             os.path.join(directory, "guide", "case-keys.md"): "\n".join(key_reference()) + "\n"}
     for path, text in files.items():
         atomic_write_text(path, text)
     return list(files)
