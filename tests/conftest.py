@@ -2,6 +2,12 @@
 
 Tests marked ``mpi`` run twice in CI: serially (size 1) and under ``mpirun -n 2`` (see
 scripts/test).  They must pass at any communicator size and only use collective assertions.
+
+The tree mirrors the package: tests of ``sphpoisson/<subpackage>/`` live in
+``tests/<subpackage>/``, tests of top-level modules, the command line and the scripts in
+``tests/``.  There is no ``__init__.py``: pytest's default ("prepend") import mode puts this
+folder on ``sys.path`` when it loads this file, so ``conftest`` and ``sph_helpers`` import from
+every subfolder, and each test file's basename must be unique in the tree.
 """
 
 import gc

@@ -12,11 +12,11 @@ import re
 
 import pytest
 
+from conftest import ROOT
 from sphpoisson import case as case_mod
 from sphpoisson.case import SCHEMA, apply_overrides, load_case, parse_override, resolve
 from sphpoisson.errors import CaseError
 
-ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 DEFAULT_CASE = os.path.join(ROOT, "cases", "poisson2d.toml")
 
 PROBLEM = {"exact": "sin(pi*x)*sin(pi*y)", "source": "-2*pi^2*sin(pi*x)*sin(pi*y)"}

@@ -14,13 +14,14 @@ import pytest
 from mpi4py import MPI
 
 import sph_helpers  # noqa: F401  (initialises petsc4py)
+from conftest import ROOT
 from sph_helpers import collective_assert, gather_by_id
 from sphpoisson import kernels, laplacians
 from sphpoisson.case import load_case
 from sphpoisson.pipeline import evaluate_operators
 from sphpoisson.timing import StageTimer
 
-CASES = os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))), "cases")
+CASES = os.path.join(ROOT, "cases")
 
 SETS = [("uniform", 0.0), ("perturbed", 0.3215), ("perturbed", 0.4999), ("chaotic", 0.0)]
 SET_IDS = ["uniform", "eta0.3215", "eta0.4999", "chaotic"]

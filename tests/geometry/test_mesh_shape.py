@@ -11,6 +11,7 @@ import numpy as np
 import pytest
 from mpi4py import MPI
 
+from conftest import ROOT
 from sph_helpers import same_solution_on_any_ranks
 from sphpoisson.case import load_case
 from sphpoisson.geometry.mesh_file import read_surface
@@ -18,7 +19,6 @@ from sphpoisson.geometry.shapes import make_domain
 from sphpoisson.pipeline import solve_sph
 from sphpoisson.timing import StageTimer
 
-ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 sys.path.insert(0, os.path.join(ROOT, "scripts"))
 import make_mesh  # noqa: E402
 

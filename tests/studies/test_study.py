@@ -208,9 +208,9 @@ def _has_colour(img, rgb, tol=0.12):
 
 @pytest.mark.mpi
 def test_report_orders_agree_with_the_solver_tests_and_plots_are_drawn(comm, mpi_tmp_path):
-    # The shipped corrected-Laplacian study: the orders tests/test_corrected.py and
-    # tests/test_boundary.py assert (FM >= 1.8 on eta = 0.4999, MCG stalls there, MEA about 2 on
-    # the lattice, FD 2).
+    # The shipped corrected-Laplacian study: the orders tests/laplacians/test_corrected.py and
+    # tests/boundary/test_boundary.py assert (FM >= 1.8 on eta = 0.4999, MCG stalls there, MEA
+    # about 2 on the lattice, FD 2).
     out = _run_shipped(comm, mpi_tmp_path, "corrected")
     if comm.rank != 0:
         return
@@ -278,7 +278,7 @@ def test_shipped_studies_are_valid(path):
 @pytest.mark.mpi
 def test_operator_study_reports_the_chosen_operator(comm, mpi_tmp_path):
     # The shipped gradients study (task = "operators", metric = the G- error): G- stalls at a floor
-    # under disorder (tests/test_operators.py asserts |order| < 0.2 there), and every operator's
+    # under disorder (tests/operators/test_operators.py asserts |order| < 0.2 there), and every operator's
     # error is kept in the records.
     out = _run_shipped(comm, mpi_tmp_path, "gradients")
     if comm.rank != 0:

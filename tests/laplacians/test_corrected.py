@@ -14,12 +14,13 @@ import numpy as np
 import pytest
 from mpi4py import MPI
 
+from conftest import ROOT
 from sph_helpers import collective_assert, gather_by_id, operator_errors, solve
 from sphpoisson.case import load_case
 from sphpoisson.pipeline import evaluate_operators
 from sphpoisson.timing import StageTimer
 
-CASES = os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))), "cases")
+CASES = os.path.join(ROOT, "cases")
 SIN = ('problem.exact="sin(pi*x)*sin(pi*y)"', 'problem.source="-2*pi^2*sin(pi*x)*sin(pi*y)"')
 MIXED = ('problem.exact="sin(pi*x)*cos(pi*y)"', 'problem.source="-2*pi^2*sin(pi*x)*cos(pi*y)"',
          'boundary.conditions.ymin={type="neumann"}', 'boundary.conditions.ymax={type="neumann"}')
@@ -208,7 +209,7 @@ def test_the_drop_tolerance_is_only_automatic_for_the_corrected_gmres_solves():
 @pytest.mark.parametrize("particle_set", [ETA, CHAOTIC], ids=["eta0.4999", "chaotic"])
 def test_fpm_and_inverse_kernel_through_the_operators_task(particle_set):
     """FPM value and gradient reproduce linear fields on any set, walls (truncated) included, when
-    run as ``task = "operators"`` (tests/test_corrections.py checks the module itself)."""
+    run as ``task = "operators"`` (tests/operators/test_corrections.py checks the module itself)."""
     case = load_case(os.path.join(CASES, "operators_linear.toml"),
                      ["particles.n=[24,24]", "boundary.method=none", 'operators.field="2 - x + 3*y"', *particle_set,
                       'operators.apply=["fpm", "fpm_gradient", "inverse_kernel", "inverse_kernel_gradient", "cspm"]'])
