@@ -46,6 +46,23 @@ def collective_assert(comm, ok, message=""):
     assert ok, message
 
 
+def collective_check(comm, check, *args):
+    """Run ``check(*args)``, a function that asserts on what rank 0 holds (files it reads, data
+    gathered there), on rank 0; fail on every rank with its traceback if it fails.  Collective.
+
+    An ``assert`` on rank 0 alone would leave the other ranks waiting at their next collective.
+    """
+    import traceback
+    failure = None
+    if comm.Get_rank() == 0:
+        try:
+            check(*args)
+        except Exception:          # an AssertionError, or an error reading what is checked
+            failure = traceback.format_exc()
+    failure = comm.bcast(failure, root=0)
+    assert failure is None, f"on rank 0:\n{failure}"
+
+
 def same_solution_on_any_ranks(comm, *overrides):
     """Solve on ``comm`` and on one rank; assert on every rank that they agree to 1e-8 by id.
 

@@ -234,7 +234,7 @@ def test_every_solve_writes_a_paraview_state(comm, mpi_tmp_path, method):
     import ast
     import shutil
     import subprocess
-    from sph_helpers import case_with
+    from sph_helpers import case_with, collective_check
     from sphpoisson.pipeline import run
     out = mpi_tmp_path / f"view_{method}"
     summary = run(comm, case_with("particles.n=[12,12]", f"method={method}"), out_dir=str(out))
@@ -244,11 +244,14 @@ def test_every_solve_writes_a_paraview_state(comm, mpi_tmp_path, method):
     assert "solution.pvd" in text and '("u", "error")' in text and repr(str(out.resolve())) in text
     comm.Barrier()
     pvpython = shutil.which("pvpython")
-    if pvpython is None or comm.rank != 0:
+    if pvpython is None:
         return                                             # rendered only where ParaView is installed
-    subprocess.run([pvpython, str(out / "view.py"), "--save"], check=True, timeout=300)
-    for array in ("u", "error"):
-        assert (out / f"view_{array}.png").stat().st_size > 1000
+
+    def check():
+        subprocess.run([pvpython, str(out / "view.py"), "--save"], check=True, timeout=300)
+        for array in ("u", "error"):
+            assert (out / f"view_{array}.png").stat().st_size > 1000
+    collective_check(comm, check)
 
 
 def test_staged_output_never_replaces_a_directory_that_appeared_meanwhile(comm, mpi_tmp_path):

@@ -14,6 +14,7 @@ import numpy as np
 import pytest
 
 from conftest import ROOT, subprocess_env
+from sph_helpers import collective_check
 
 pytest.importorskip("pyvista")
 
@@ -82,13 +83,14 @@ def test_render_of_a_2d_run(comm, mpi_tmp_path):
     case = load_case(POISSON, ["particles.n=[24,24]", "particles.distribution=perturbed", "particles.eta=0.3"])
     out = mpi_tmp_path / "r"
     run(comm, case, out_dir=str(out))
-    if comm.rank == 0:
+
+    def check():
         png = render(str(out), field="error")
         assert png == str(out / "error.png")
         _check_picture(png)
         with pytest.raises(CaseError, match="--field: no point array 'nothing'"):
             render(str(out), field="nothing")
-    comm.Barrier()
+    collective_check(comm, check)
 
 
 @pytest.mark.mpi
@@ -98,10 +100,11 @@ def test_render_of_a_3d_run_shows_the_clipped_set(comm, mpi_tmp_path):
     from sphpoisson.render import render
     out = mpi_tmp_path / "ball"
     run(comm, load_case(BALL, ["particles.n=[14,14,14]"]), out_dir=str(out))
-    if comm.rank == 0:
+
+    def check():
         png = render(str(out), field="u", png=str(mpi_tmp_path / "ball.png"))
         _check_picture(png, shaded=True)
-    comm.Barrier()
+    collective_check(comm, check)
 
 
 def test_render_from_the_command_line(tmp_path):

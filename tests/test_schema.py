@@ -11,6 +11,7 @@ import os
 import pytest
 
 from conftest import ROOT
+from sph_helpers import collective_check
 
 jsonschema = pytest.importorskip("jsonschema")
 
@@ -81,7 +82,8 @@ def test_summaries_of_every_kind_validate(comm, mpi_tmp_path, sets):
     out = mpi_tmp_path / "s"
     run(comm, load_case(os.path.join(ROOT, "cases", "poisson2d.toml"), ["particles.n=[12,12]", *sets]),
         out_dir=str(out))
-    if comm.rank == 0:
+
+    def check():
         with open(out / "summary.json") as f:
             summary = json.load(f)
         jsonschema.validate(summary, _shipped("summary.schema.json"))
@@ -89,4 +91,4 @@ def test_summaries_of_every_kind_validate(comm, mpi_tmp_path, sets):
         del broken["timings"]
         with pytest.raises(jsonschema.ValidationError, match="timings"):
             jsonschema.validate(broken, _shipped("summary.schema.json"))
-    comm.Barrier()
+    collective_check(comm, check)

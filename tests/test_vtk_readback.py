@@ -12,6 +12,7 @@ import numpy as np
 import pytest
 
 from conftest import ROOT
+from sph_helpers import collective_check
 
 pv = pytest.importorskip("pyvista")
 
@@ -86,28 +87,31 @@ def test_2d_run_reads_back_through_vtk(comm, mpi_tmp_path):
     out = mpi_tmp_path / "p2"
     summary = _run(comm, POISSON, out, "particles.n=[20,20]", 'particles.distribution="perturbed"',
                    "particles.eta=0.3")
-    if comm.rank == 0:
+
+    def check():
         assert summary["ranks"] == comm.size
         _check_run(out, summary)
-    comm.Barrier()
+    collective_check(comm, check)
 
 
 @pytest.mark.mpi
 def test_3d_run_reads_back_through_vtk(comm, mpi_tmp_path):
     out = mpi_tmp_path / "ball"
     summary = _run(comm, BALL, out, "particles.n=[10,10,10]")
-    if comm.rank == 0:
+
+    def check():
         _check_run(out, summary)
         grid = pv.read(out / "solution.pvtu")
         assert np.ptp(np.asarray(grid.points), axis=0).min() > 0.9       # a 3D set, not a slab
-    comm.Barrier()
+    collective_check(comm, check)
 
 
 @pytest.mark.mpi
 def test_fd_run_reads_back_through_vtk(comm, mpi_tmp_path):
     out = mpi_tmp_path / "fd"
     summary = _run(comm, POISSON, out, 'method="fd"', "particles.n=[24,24]")
-    if comm.rank == 0:
+
+    def check():
         grid = pv.read(out / "solution.pvtu")
         assert grid.n_points == summary["n_particles"] == 24 * 24
         u, exact = np.asarray(grid["u"]), np.asarray(grid["u_exact"])
@@ -115,7 +119,7 @@ def test_fd_run_reads_back_through_vtk(comm, mpi_tmp_path):
         # FD cells all have the same volume: the L2 of the summary is the unweighted one.
         assert np.sqrt(np.sum((u - exact) ** 2) / np.sum(exact ** 2)) == pytest.approx(
             summary["error"]["l2"], rel=1e-10)
-    comm.Barrier()
+    collective_check(comm, check)
 
 
 @pytest.mark.mpi
@@ -123,10 +127,11 @@ def test_fd_run_reads_back_through_vtk(comm, mpi_tmp_path):
 def test_every_compression_reads_back_through_vtk(comm, mpi_tmp_path, compression):
     out = mpi_tmp_path / compression
     summary = _run(comm, POISSON, out, "particles.n=[16,16]", f"output.compression={compression!r}")
-    if comm.rank == 0:
+
+    def check():
         _check_run(out, summary)
         header = (out / "solution" / "piece_0000.vtu").read_bytes()[:400]
         named = {"none": None, "lz4": b"vtkLZ4DataCompressor", "zlib": b"vtkZLibDataCompressor",
                  "lzma": b"vtkLZMADataCompressor"}[compression]
         assert (b"compressor" not in header) if named is None else (named in header)
-    comm.Barrier()
+    collective_check(comm, check)

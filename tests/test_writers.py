@@ -12,6 +12,7 @@ import numpy as np
 import pytest
 
 from conftest import ROOT
+from sph_helpers import collective_check
 from sphpoisson import writers
 
 POISSON = os.path.join(ROOT, "cases", "poisson2d.toml")
@@ -34,7 +35,8 @@ def test_a_format_gives_back_the_fields_of_the_run(comm, mpi_tmp_path, name):
     sets = [f"output.{other}={'true' if other == name else 'false'}" for other in writers.WRITERS]
     result = run(POISSON, comm=comm, out_dir=str(out), overrides=["particles.n=[20,16]", *sets])
     points, arrays = _gathered(comm, result)
-    if comm.Get_rank() == 0:
+
+    def check():
         with open(out / "summary.json") as f:
             summary = json.load(f)
         read_points, read_arrays = writers.WRITERS[name].read(out)
@@ -49,7 +51,7 @@ def test_a_format_gives_back_the_fields_of_the_run(comm, mpi_tmp_path, name):
         # Every file and folder of the run is named in the summary (the marker file aside).
         named = {f.rstrip("/") for f in summary["files"]}
         assert {p for p in os.listdir(out) if not p.startswith(".")} == named
-    comm.Barrier()
+    collective_check(comm, check)
 
 
 @pytest.mark.mpi
@@ -58,9 +60,10 @@ def test_formats_switched_off_write_no_fields(comm, mpi_tmp_path):
     out = mpi_tmp_path / "none"
     run(POISSON, comm=comm, out_dir=str(out),
         overrides=["particles.n=[12,12]", *[f"output.{name}=false" for name in writers.WRITERS]])
-    if comm.Get_rank() == 0:
+
+    def check():
         assert sorted(p for p in os.listdir(out) if not p.startswith(".")) == ["run.log", "summary.json"]
-    comm.Barrier()
+    collective_check(comm, check)
 
 
 def test_a_format_is_registered_once_and_has_its_case_key():

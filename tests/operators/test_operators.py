@@ -214,16 +214,17 @@ def test_operators_do_not_depend_on_the_rank_count(comm, distribution, eta):
     many = run_ops(comm, *args)
     one = run_ops(MPI.COMM_SELF, *args) if comm.Get_rank() == 0 else None
     names = [k for k in many[0]["arrays"] if k not in ("rank",)]
+    differ = []                                   # on rank 0: what differs from the one-rank run
     for name in names:
         got = gather_by_id(comm, many[0]["arrays"]["global_id"], many[0]["arrays"][name])
         if comm.Get_rank() == 0:
             ref = gather_by_id(MPI.COMM_SELF, one[0]["arrays"]["global_id"], one[0]["arrays"][name])
-            np.testing.assert_array_equal(got[0], ref[0])
-            np.testing.assert_allclose(got[1], ref[1], rtol=1e-11, atol=1e-11, err_msg=name)
+            if not (np.array_equal(got[0], ref[0]) and np.allclose(got[1], ref[1], rtol=1e-11, atol=1e-11)):
+                differ.append(name)
     if comm.Get_rank() == 0:
-        for name, e in many[1]["operators"].items():
-            assert abs(e["l2"] - one[1]["operators"][name]["l2"]) <= 1e-12 * max(1.0, e["l2"]), name
-    collective_assert(comm, True)
+        differ += [f"{name} l2" for name, e in many[1]["operators"].items()
+                   if not abs(e["l2"] - one[1]["operators"][name]["l2"]) <= 1e-12 * max(1.0, e["l2"])]
+    collective_assert(comm, not differ, f"{comm.Get_size()} ranks and 1 rank differ in {differ}")
 
 
 @pytest.mark.mpi

@@ -13,6 +13,7 @@ import numpy as np
 import pytest
 
 from conftest import ROOT
+from sph_helpers import collective_assert
 
 pytestmark = pytest.mark.mpi
 
@@ -147,12 +148,11 @@ def test_a_run_without_exact_solution_reports_no_error_norms(comm, mpi_tmp_path)
     assert "consistency" in s and "u_exact" not in r.arrays and "error" not in r.arrays
     with_exact = sphpoisson.run(_scene_case(path), comm=comm)
     assert _same_solution(comm, r, with_exact) == 0.0
+    ok = None
     if comm.rank == 0:
-        with open(out / "summary.json") as f:
-            assert json.load(f)["error"] is None
-        with open(out / "run.log") as f:
-            assert "error: none measured (no problem.exact" in f.read()
-    comm.Barrier()
+        with open(out / "summary.json") as f, open(out / "run.log") as g:
+            ok = json.load(f)["error"] is None and "error: none measured (no problem.exact" in g.read()
+    collective_assert(comm, ok, "summary.json or run.log report an error norm")
 
 
 def test_the_output_of_a_run_is_the_input_of_the_next(comm, mpi_tmp_path):
@@ -184,9 +184,8 @@ def test_results_do_not_depend_on_the_rank_count(comm, mpi_tmp_path):
     diff = None
     if comm.rank == 0:
         xs, us = _unknowns(MPI.COMM_SELF, alone)
-        assert np.array_equal(x, xs)
-        diff = float(np.max(np.abs(u - us)) / np.max(np.abs(u)))
-        assert alone.summary["nnz"] == together.summary["nnz"]
+        same = np.array_equal(x, xs) and alone.summary["nnz"] == together.summary["nnz"]
+        diff = float(np.max(np.abs(u - us)) / np.max(np.abs(u))) if same else np.inf
     diff = comm.bcast(diff)
     print(f"1 rank vs {comm.size} ranks: max |u_1 - u_{comm.size}| / max |u| = {diff:.2e}")
     assert diff < 1e-10

@@ -20,6 +20,7 @@ import numpy as np
 import pytest
 
 from conftest import ROOT, subprocess_env
+from sph_helpers import collective_check
 
 MPIRUN = shutil.which("mpirun") or "mpirun"
 SPH = os.path.join(os.path.dirname(sys.executable), "sphpoisson")
@@ -132,11 +133,13 @@ values = {{ "sph.h_over_dx" = [1.3, -1.0, 1.3, 1.5], "solver.max_it" = [200, 200
     assert status == ["ok", "invalid", "diverged", "ok"]
     assert "sph.h_over_dx" in res["records"][1]["message"]
     assert "DIVERGED" in res["records"][2]["message"]
-    if comm.rank == 0:
+
+    def check():
         rows = _table(mpi_tmp_path / "out" / "results.csv")
         assert [r["status"] for r in rows] == status
         report = (mpi_tmp_path / "out" / "report.md").read_text()
         assert "## Runs that did not succeed" in report and "diverged" in report
+    collective_check(comm, check)
 
 
 BAD_STUDIES = {
@@ -212,28 +215,29 @@ def test_report_orders_agree_with_the_solver_tests_and_plots_are_drawn(comm, mpi
     # tests/boundary/test_boundary.py assert (FM >= 1.8 on eta = 0.4999, MCG stalls there, MEA
     # about 2 on the lattice, FD 2).
     out = _run_shipped(comm, mpi_tmp_path, "corrected")
-    if comm.rank != 0:
-        return
-    orders = _orders((out / "report.md").read_text())
-    assert orders["eta=0.4999, laplacian=fatehi_manzari"][0] >= 1.8
-    assert orders["eta=0.4999, laplacian=mcg"][0] < 1 and orders["eta=0.4999, laplacian=mcg"][2] is not None
-    assert orders["eta=0.4999, laplacian=mea"][0] < 1
-    assert 1.6 <= orders["eta=0, laplacian=mea"][1] <= 2.4
-    assert 1.8 <= orders["eta=0, laplacian=renormalized"][0] <= 2.3
-    assert abs(orders["FD reference"][0] - 2.0) < 0.1
-    analysis = json.loads((out / "analysis.json").read_text())
-    fm = analysis["convergence"]["eta=0.4999, laplacian=fatehi_manzari"]
-    assert abs(fm["order"] - orders["eta=0.4999, laplacian=fatehi_manzari"][0]) < 0.006
-    report = (out / "report.md").read_text()
-    assert "## Findings" in report and "| 1e-02 |" in report
-    assert "Regenerate: `" in report
 
-    ink, img = _ink(out / "error_vs_N.png")
-    assert ink > 0.03                                  # axes, nine curves, legend
-    ink, img = _ink(out / "pareto.png")
-    assert ink > 0.02
-    assert _has_colour(img, (0.839, 0.153, 0.157)) > 50      # FD reference, tab:red
-    assert _has_colour(img, (0.122, 0.467, 0.706)) > 50      # SPH runs, tab:blue
+    def check():
+        orders = _orders((out / "report.md").read_text())
+        assert orders["eta=0.4999, laplacian=fatehi_manzari"][0] >= 1.8
+        assert orders["eta=0.4999, laplacian=mcg"][0] < 1 and orders["eta=0.4999, laplacian=mcg"][2] is not None
+        assert orders["eta=0.4999, laplacian=mea"][0] < 1
+        assert 1.6 <= orders["eta=0, laplacian=mea"][1] <= 2.4
+        assert 1.8 <= orders["eta=0, laplacian=renormalized"][0] <= 2.3
+        assert abs(orders["FD reference"][0] - 2.0) < 0.1
+        analysis = json.loads((out / "analysis.json").read_text())
+        fm = analysis["convergence"]["eta=0.4999, laplacian=fatehi_manzari"]
+        assert abs(fm["order"] - orders["eta=0.4999, laplacian=fatehi_manzari"][0]) < 0.006
+        report = (out / "report.md").read_text()
+        assert "## Findings" in report and "| 1e-02 |" in report
+        assert "Regenerate: `" in report
+
+        ink, img = _ink(out / "error_vs_N.png")
+        assert ink > 0.03                                  # axes, nine curves, legend
+        ink, img = _ink(out / "pareto.png")
+        assert ink > 0.02
+        assert _has_colour(img, (0.839, 0.153, 0.157)) > 50      # FD reference, tab:red
+        assert _has_colour(img, (0.122, 0.467, 0.706)) > 50      # SPH runs, tab:blue
+    collective_check(comm, check)
 
 
 @pytest.mark.mpi
@@ -253,18 +257,19 @@ seeds = [1, 2]
     # eta = 0 is still a perturbed set (of zero amplitude): every combination takes both seeds.
     assert len(study.runs) == 18
     run_study(comm, study, say=lambda *a: None)
-    if comm.rank != 0:
-        return
-    d = mpi_tmp_path / "map"
-    for name in ("stability_map.png", "error_vs_eta.png", "error_vs_h.png", "pareto.png"):
-        ink, _ = _ink(d / name)
-        assert ink > 0.02, name
-    assert not (d / "error_vs_N.png").exists()          # N not swept: no convergence plot
-    _, img = _ink(d / "stability_map.png")
-    # viridis fills both maps: many distinct colours, not a blank or uniform image.
-    assert len(np.unique((img[..., :3] * 255).astype(int).reshape(-1, 3), axis=0)) > 50
-    report = (d / "report.md").read_text()
-    assert "## Stability map over (eta, h/dx)" in report and "iterations" in report
+
+    def check():
+        d = mpi_tmp_path / "map"
+        for name in ("stability_map.png", "error_vs_eta.png", "error_vs_h.png", "pareto.png"):
+            ink, _ = _ink(d / name)
+            assert ink > 0.02, name
+        assert not (d / "error_vs_N.png").exists()          # N not swept: no convergence plot
+        _, img = _ink(d / "stability_map.png")
+        # viridis fills both maps: many distinct colours, not a blank or uniform image.
+        assert len(np.unique((img[..., :3] * 255).astype(int).reshape(-1, 3), axis=0)) > 50
+        report = (d / "report.md").read_text()
+        assert "## Stability map over (eta, h/dx)" in report and "iterations" in report
+    collective_check(comm, check)
 
 
 @pytest.mark.parametrize("path", sorted(glob.glob(os.path.join(STUDIES, "*.toml"))))
@@ -281,15 +286,16 @@ def test_operator_study_reports_the_chosen_operator(comm, mpi_tmp_path):
     # under disorder (tests/operators/test_operators.py asserts |order| < 0.2 there), and every operator's
     # error is kept in the records.
     out = _run_shipped(comm, mpi_tmp_path, "gradients")
-    if comm.rank != 0:
-        return
-    orders = _orders((out / "report.md").read_text())
-    assert abs(orders["eta=0.3215, h/dx=1.3"][0]) < 0.2 and abs(orders["eta=0.4999, h/dx=1.3"][0]) < 0.2
-    records = [json.loads(line) for line in (out / "results.jsonl").read_text().splitlines()]
-    assert all(r["error"] == r["operators"]["gminus"] for r in records)
-    disordered = [r for r in records if r["values"]["particles.eta"] > 0 and r["values"]["sph.h_over_dx"] == 1.3]
-    assert len(disordered) == 6
-    assert all(r["operators"]["fpm_gradient"]["l2"] < 0.5 * r["operators"]["gminus"]["l2"] for r in disordered)
+
+    def check():
+        orders = _orders((out / "report.md").read_text())
+        assert abs(orders["eta=0.3215, h/dx=1.3"][0]) < 0.2 and abs(orders["eta=0.4999, h/dx=1.3"][0]) < 0.2
+        records = [json.loads(line) for line in (out / "results.jsonl").read_text().splitlines()]
+        assert all(r["error"] == r["operators"]["gminus"] for r in records)
+        disordered = [r for r in records if r["values"]["particles.eta"] > 0 and r["values"]["sph.h_over_dx"] == 1.3]
+        assert len(disordered) == 6
+        assert all(r["operators"]["fpm_gradient"]["l2"] < 0.5 * r["operators"]["gminus"]["l2"] for r in disordered)
+    collective_check(comm, check)
 
 
 @pytest.mark.mpi
@@ -298,14 +304,15 @@ def test_moment_system_study_shows_consistency_is_not_stability(comm, mpi_tmp_pa
     converge on the lattice, CSPM does not; under disorder FPM's errors jump about (its matrix is
     unstable although exact for quadratics) while Fatehi-Manzari keeps second order."""
     out = _run_shipped(comm, mpi_tmp_path, "moment_systems")
-    if comm.rank != 0:
-        return
-    orders = _orders((out / "report.md").read_text())
-    assert orders["eta=0, laplacian=fpm"][0] >= 1.8
-    assert orders["eta=0, laplacian=inverse_kernel"][0] >= 1.8
-    assert orders["eta=0, laplacian=cspm"][0] < 0.5 and orders["eta=0, laplacian=cspm"][2] is not None
-    assert orders["eta=0.4999, laplacian=fatehi_manzari"][0] >= 1.8
-    assert orders["eta=0.4999, laplacian=fpm"][2] is not None          # not converging: a floor is reported
+
+    def check():
+        orders = _orders((out / "report.md").read_text())
+        assert orders["eta=0, laplacian=fpm"][0] >= 1.8
+        assert orders["eta=0, laplacian=inverse_kernel"][0] >= 1.8
+        assert orders["eta=0, laplacian=cspm"][0] < 0.5 and orders["eta=0, laplacian=cspm"][2] is not None
+        assert orders["eta=0.4999, laplacian=fatehi_manzari"][0] >= 1.8
+        assert orders["eta=0.4999, laplacian=fpm"][2] is not None          # not converging: a floor is reported
+    collective_check(comm, check)
 
 
 @pytest.mark.mpi
@@ -324,18 +331,19 @@ reference = [2, 4, 6]
     study = Study(path, out_dir=str(mpi_tmp_path / "orders"))
     assert len(study.runs) == 4 + 2 * 3
     run_study(comm, study, say=lambda *a: None)
-    if comm.rank != 0:
-        return
-    out = mpi_tmp_path / "orders"
-    report = (out / "report.md").read_text()
-    orders = _orders(report)
-    assert abs(orders["FD order 2"][0] - 2.0) < 0.15
-    assert orders["FD order 4"][0] > 3.8 and orders["FD order 6"][0] > 5.5, orders
-    assert "cheapest FD" in report and "FD order" in report.split("## Findings")[1]
-    ink, img = _ink(out / "pareto.png")
-    assert _has_colour(img, (0.545, 0.0, 0.0), tol=0.06) > 30         # FD order 4, dark red
-    assert _has_colour(img, (1.0, 0.498, 0.498), tol=0.06) > 30        # FD order 6, light red
-    assert _has_colour(img, (1.0, 0.498, 0.055), tol=0.06) > 30        # the second SPH series, tab:orange
+
+    def check():
+        out = mpi_tmp_path / "orders"
+        report = (out / "report.md").read_text()
+        orders = _orders(report)
+        assert abs(orders["FD order 2"][0] - 2.0) < 0.15
+        assert orders["FD order 4"][0] > 3.8 and orders["FD order 6"][0] > 5.5, orders
+        assert "cheapest FD" in report and "FD order" in report.split("## Findings")[1]
+        ink, img = _ink(out / "pareto.png")
+        assert _has_colour(img, (0.545, 0.0, 0.0), tol=0.06) > 30         # FD order 4, dark red
+        assert _has_colour(img, (1.0, 0.498, 0.498), tol=0.06) > 30        # FD order 6, light red
+        assert _has_colour(img, (1.0, 0.498, 0.055), tol=0.06) > 30        # the second SPH series, tab:orange
+    collective_check(comm, check)
 
 
 def test_a_non_monotone_series_is_flagged_and_left_out_of_the_findings():
