@@ -2,6 +2,8 @@
 
 Tests marked ``mpi`` run twice in CI: serially (size 1) and under ``mpirun -n 2`` (see
 scripts/test).  They must pass at any communicator size and only use collective assertions.
+Tests marked ``parallel`` as well mean something on two ranks or more only (they compare a
+run on every rank with one on rank 0 alone): they are skipped on a communicator of size 1.
 
 The tree mirrors the package: tests of ``sphpoisson/<subpackage>/`` live in
 ``tests/<subpackage>/``, tests of top-level modules, the command line and the scripts in
@@ -61,6 +63,14 @@ def pytest_configure(config):
     # Only rank 0 reports under mpirun; the others stay quiet but still fail the run on error.
     if os.environ.get("OMPI_COMM_WORLD_RANK", "0") != "0":
         sys.stdout = open(os.devnull, "w")
+
+
+def pytest_collection_modifyitems(config, items):
+    parallel = [item for item in items if item.get_closest_marker("parallel")]
+    if parallel and _world().Get_size() == 1:
+        skip = pytest.mark.skip(reason="parallel: compares several ranks with one, run under mpirun")
+        for item in parallel:
+            item.add_marker(skip)
 
 
 def pytest_sessionfinish(session, exitstatus):

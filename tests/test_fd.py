@@ -179,6 +179,7 @@ def test_result_layout(comm):
 
 
 @pytest.mark.mpi
+@pytest.mark.parallel
 @pytest.mark.parametrize("dim, n, order", [(1, [40], 2), (2, [24, 17], 2), (3, [9, 7, 6], 2),
                                            (2, [24, 17], 4), (2, [20, 20], 6), (3, [14, 14, 14], 6)])
 def test_rank_count_independent(comm, dim, n, order):

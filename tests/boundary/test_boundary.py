@@ -217,6 +217,7 @@ _same_on_any_ranks = same_solution_on_any_ranks
 
 
 @pytest.mark.mpi
+@pytest.mark.parallel
 @pytest.mark.parametrize("overrides", [
     ("boundary.method=ghost2", "particles.distribution=perturbed", "particles.eta=0.4999", *MIXED, *MIXED_CONDITIONS),
     ("boundary.method=dummy", "particles.distribution=perturbed", "particles.eta=0.3215", *MIXED, *MIXED_CONDITIONS),

@@ -315,6 +315,7 @@ def test_chaotic_particles_fill_the_mesh():
 
 
 @pytest.mark.mpi
+@pytest.mark.parallel
 @pytest.mark.parametrize("overrides", [
     ("domain.shape=mesh", f'domain.file="{DISK_MESH}"', "boundary.method=dummy", "sph.laplacian=fatehi_manzari",
      "particles.distribution=perturbed", "particles.eta=0.3", 'boundary.conditions.lower={type="neumann"}'),

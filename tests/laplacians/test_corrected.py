@@ -122,6 +122,7 @@ def test_near_singular_rows_fall_back_and_are_counted():
 
 
 @pytest.mark.mpi
+@pytest.mark.parallel
 @pytest.mark.parametrize("overrides", [
     ("sph.laplacian=fatehi_manzari", *ETA, *MIXED, "boundary.method=ghost2"),
     ("sph.laplacian=fatehi_manzari", *CHAOTIC, *SIN),

@@ -270,6 +270,7 @@ def test_a_scene_with_one_layer_of_boundary_particles_converges(comm):
 
 
 @pytest.mark.mpi
+@pytest.mark.parallel
 def test_the_solution_is_the_same_on_any_rank_count(comm):
     c = case(20, problem=WAVY, conditions=MIXED)
     fields, summary = solve_sph(comm, c, StageTimer())

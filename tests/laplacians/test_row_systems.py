@@ -99,6 +99,7 @@ def test_the_true_residual_of_a_good_solve_is_reported_and_small():
 
 
 @pytest.mark.mpi
+@pytest.mark.parallel
 @pytest.mark.parametrize("overrides", [
     ("sph.laplacian=inverse_kernel", *ETA),
     ("sph.laplacian=fpm", "solver.pc_type=lu"),

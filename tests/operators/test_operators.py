@@ -208,6 +208,7 @@ def test_renormalised_gradient_exact_in_1d_and_3d(comm, dim):
 
 
 @pytest.mark.mpi
+@pytest.mark.parallel
 @pytest.mark.parametrize("distribution,eta", [("perturbed", 0.4999), ("chaotic", 0.0)])
 def test_operators_do_not_depend_on_the_rank_count(comm, distribution, eta):
     args = ["sin6x", *set_overrides(distribution, eta), "particles.n=[24,24]"]

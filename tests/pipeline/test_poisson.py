@@ -127,6 +127,7 @@ _local_vs_serial = same_solution_on_any_ranks
 
 
 @pytest.mark.mpi
+@pytest.mark.parallel
 @pytest.mark.parametrize("overrides", [
     ("particles.n=[40,40]",),
     ("particles.n=[40,32]", "particles.distribution=perturbed", "particles.eta=0.4999", "sph.laplacian=mea"),

@@ -171,6 +171,7 @@ def test_the_output_of_a_run_is_the_input_of_the_next(comm, mpi_tmp_path):
     assert second.summary["error"]["l2"] == pytest.approx(first.summary["error"]["l2"], rel=1e-8)
 
 
+@pytest.mark.parallel
 def test_results_do_not_depend_on_the_rank_count(comm, mpi_tmp_path):
     """Rank 0 alone (COMM_SELF) and every rank together solve the same scene."""
     import sphpoisson
