@@ -25,10 +25,19 @@ ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 CLEAN_ENV = dict(os.environ)
 
 
-def subprocess_env(**extra):
-    """Environment for commands (mpirun ...) that tests start."""
+def subprocess_env(abort_grace=False, **extra):
+    """Environment for commands (mpirun ...) that tests start.
+
+    Once a rank exits non-zero, mpirun ends the job and waits ``odls_base_sigkill_timeout``
+    (1 s) between SIGTERM and SIGKILL, even when every rank has already left: of a command that
+    fails on bad input, that wait is most of the time.  The tests skip it unless they are about
+    what ranks do in that grace (``abort_grace=True``: the signal trials); a failing command's
+    ranks settle (``cli._settle``) before any of them exits, so nothing else needs it.
+    """
     env = dict(CLEAN_ENV)
     env.pop("SPHPOISSON_DEBUG", None)
+    if not abort_grace:
+        env["OMPI_MCA_odls_base_sigkill_timeout"] = "0"
     env.update(extra)
     return env
 

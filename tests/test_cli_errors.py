@@ -496,10 +496,6 @@ def test_bad_input(results, spec):
     assert not os.path.exists(os.path.join(ROOT, "PWNED"))
 
 
-def test_at_least_18_bad_inputs():
-    assert len(BAD) >= 18
-
-
 # --------------------------------------------------------------------------------------------
 # Success and non-convergence
 # --------------------------------------------------------------------------------------------

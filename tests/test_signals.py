@@ -22,7 +22,7 @@ def test_signals_at_random_moments(tmp_path):
     report = tmp_path / "trials.json"
     proc = subprocess.run([sys.executable, os.path.join(ROOT, "scripts", "fault_trials.py"), "--trials", "1",
                            "--n", "128", "--seed", "5", "--json", str(report)],
-                          env=subprocess_env(), capture_output=True, text=True, timeout=600)
+                          env=subprocess_env(abort_grace=True), capture_output=True, text=True, timeout=600)
     assert report.exists(), proc.stdout + proc.stderr
     result = json.loads(report.read_text())
     records = result["records"]
