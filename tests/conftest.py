@@ -3,7 +3,9 @@
 Tests marked ``mpi`` run twice in CI: serially (size 1) and under ``mpirun -n 2`` (see
 scripts/test).  They must pass at any communicator size and only use collective assertions.
 Tests marked ``parallel`` as well mean something on two ranks or more only (they compare a
-run on every rank with one on rank 0 alone): they are skipped on a communicator of size 1.
+run on every rank with one on rank 0 alone); tests marked ``mpi_only`` show on one rank nothing
+their run on several does not, at a cost the suite pays once (every shipped case and study, the
+shipped studies' orders).  Both are skipped on a communicator of size 1.
 
 The tree mirrors the package: tests of ``sphpoisson/<subpackage>/`` live in
 ``tests/<subpackage>/``, tests of top-level modules, the command line and the scripts in
@@ -74,12 +76,15 @@ def pytest_configure(config):
         sys.stdout = open(os.devnull, "w")
 
 
+SKIPPED_ON_ONE_RANK = {"parallel": "parallel: compares several ranks with one; the mpi pass runs it",
+                       "mpi_only": "mpi_only: the mpi pass (scripts/test) runs it"}
+
+
 def pytest_collection_modifyitems(config, items):
-    parallel = [item for item in items if item.get_closest_marker("parallel")]
-    if parallel and _world().Get_size() == 1:
-        skip = pytest.mark.skip(reason="parallel: compares several ranks with one, run under mpirun")
-        for item in parallel:
-            item.add_marker(skip)
+    marked = [(item, name) for item in items for name in SKIPPED_ON_ONE_RANK if item.get_closest_marker(name)]
+    if marked and _world().Get_size() == 1:
+        for item, name in marked:
+            item.add_marker(pytest.mark.skip(reason=SKIPPED_ON_ONE_RANK[name]))
 
 
 def pytest_sessionfinish(session, exitstatus):

@@ -5,6 +5,7 @@ the colormap) and when its scalar bar is there: a column inside the bar's strip 
 whole colormap, monotonically, from bottom to top.
 """
 
+import importlib.util
 import os
 import shutil
 import subprocess
@@ -16,7 +17,8 @@ import pytest
 from conftest import ROOT, subprocess_env
 from sph_helpers import collective_check
 
-pytest.importorskip("pyvista")
+# pyvista (VTK) is imported by render() in the tests, not at collection: it takes seconds to load.
+pytestmark = pytest.mark.skipif(importlib.util.find_spec("pyvista") is None, reason="pyvista not installed")
 
 MPIRUN = shutil.which("mpirun") or "mpirun"
 SPH = os.path.join(os.path.dirname(sys.executable), "sphpoisson")
@@ -75,6 +77,7 @@ def _check_picture(png, shaded=False):
 
 
 @pytest.mark.mpi
+@pytest.mark.mpi_only
 def test_render_of_a_2d_run(comm, mpi_tmp_path):
     from sphpoisson.case import load_case
     from sphpoisson.errors import CaseError
@@ -94,6 +97,7 @@ def test_render_of_a_2d_run(comm, mpi_tmp_path):
 
 
 @pytest.mark.mpi
+@pytest.mark.mpi_only
 def test_render_of_a_3d_run_shows_the_clipped_set(comm, mpi_tmp_path):
     from sphpoisson.case import load_case
     from sphpoisson.pipeline import run

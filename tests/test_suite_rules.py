@@ -6,7 +6,7 @@
   ``reduce``) or after a rank-dependent ``return``.  Such an assert fails on one rank while the
   others wait at their next collective: the run hangs instead of failing.  The verdict is computed
   where the data is and handed to ``collective_assert`` (tests/sph_helpers.py) instead.
-* A test marked ``parallel`` (meaningful on two ranks or more only) is also marked ``mpi``, or no
+* A test marked ``parallel`` or ``mpi_only`` (skipped on one rank) is also marked ``mpi``, or no
   pass would run it.
 
 ``python tests/test_suite_rules.py`` prints every violation.
@@ -188,11 +188,11 @@ class _RankWalk:
 
 def violations(source, filename="<test>"):
     """``(line, function, what)`` of every assertion an ``mpi`` test of ``source`` makes on some
-    ranks only, and of every ``parallel`` test not marked ``mpi``."""
+    ranks only, and of every ``parallel`` or ``mpi_only`` test not marked ``mpi``."""
     tree = ast.parse(source, filename)
     functions = _functions(tree)
     asserting = _asserting_functions(functions)
-    module_mpi, module_parallel = _module_marked(tree, "mpi"), _module_marked(tree, "parallel")
+    module_mpi = _module_marked(tree, "mpi")
     tests = [f for f in tree.body if isinstance(f, (ast.FunctionDef, ast.AsyncFunctionDef))
              and f.name.startswith("test")]
     tests += [m for c in tree.body if isinstance(c, ast.ClassDef) for m in c.body
@@ -200,8 +200,9 @@ def violations(source, filename="<test>"):
     found, seen = [], set()
     for test in tests:
         mpi = module_mpi or any(_is_mark(d, "mpi") for d in test.decorator_list)
-        if (module_parallel or any(_is_mark(d, "parallel") for d in test.decorator_list)) and not mpi:
-            found.append((test.lineno, test.name, "marked parallel but not mpi"))
+        for name in ("parallel", "mpi_only"):
+            if (_module_marked(tree, name) or any(_is_mark(d, name) for d in test.decorator_list)) and not mpi:
+                found.append((test.lineno, test.name, f"marked {name} but not mpi"))
         if not mpi:
             continue
         # the test and every helper of the file it calls, directly or through another helper
@@ -330,6 +331,11 @@ def test_x(comm):
 """,
     "parallel_without_mpi": """
 @pytest.mark.parallel
+def test_x(comm):
+    pass
+""",
+    "mpi_only_without_mpi": """
+pytestmark = pytest.mark.mpi_only
 def test_x(comm):
     pass
 """,

@@ -5,6 +5,7 @@ in VTK; point counts, array names and dtypes match what the run wrote, and the v
 the run's summary (the relative L2 error recomputed from the arrays) and with our own reader.
 """
 
+import importlib.util
 import json
 import os
 
@@ -14,7 +15,8 @@ import pytest
 from conftest import ROOT
 from sph_helpers import collective_check
 
-pv = pytest.importorskip("pyvista")
+# pyvista (VTK) is imported by the tests that read, not at collection: it takes seconds to load.
+pytestmark = pytest.mark.skipif(importlib.util.find_spec("pyvista") is None, reason="pyvista not installed")
 
 POISSON = os.path.join(ROOT, "cases", "poisson2d.toml")
 BALL = os.path.join(ROOT, "cases", "ball.toml")
@@ -38,6 +40,7 @@ def _l2(u, exact, volume):
 
 
 def _check_run(out, summary):
+    import pyvista as pv
     from sphpoisson.output import read_pvtu
     ranks = summary["ranks"]
     n_points = summary["n_particles"] + summary["n_boundary_particles"]
@@ -100,6 +103,7 @@ def test_3d_run_reads_back_through_vtk(comm, mpi_tmp_path):
     summary = _run(comm, BALL, out, "particles.n=[10,10,10]")
 
     def check():
+        import pyvista as pv
         _check_run(out, summary)
         grid = pv.read(out / "solution.pvtu")
         assert np.ptp(np.asarray(grid.points), axis=0).min() > 0.9       # a 3D set, not a slab
@@ -112,6 +116,7 @@ def test_fd_run_reads_back_through_vtk(comm, mpi_tmp_path):
     summary = _run(comm, POISSON, out, 'method="fd"', "particles.n=[24,24]")
 
     def check():
+        import pyvista as pv
         grid = pv.read(out / "solution.pvtu")
         assert grid.n_points == summary["n_particles"] == 24 * 24
         u, exact = np.asarray(grid["u"]), np.asarray(grid["u_exact"])

@@ -210,6 +210,7 @@ def _has_colour(img, rgb, tol=0.12):
 
 
 @pytest.mark.mpi
+@pytest.mark.mpi_only
 def test_report_orders_agree_with_the_solver_tests_and_plots_are_drawn(comm, mpi_tmp_path):
     # The shipped corrected-Laplacian study: the orders tests/laplacians/test_corrected.py and
     # tests/boundary/test_boundary.py assert (FM >= 1.8 on eta = 0.4999, MCG stalls there, MEA
@@ -241,6 +242,7 @@ def test_report_orders_agree_with_the_solver_tests_and_plots_are_drawn(comm, mpi
 
 
 @pytest.mark.mpi
+@pytest.mark.mpi_only
 def test_stability_map_and_error_against_eta_and_h(comm, mpi_tmp_path):
     from sphpoisson.studies.study import Study, run_study
     text = f"""
@@ -281,6 +283,7 @@ def test_shipped_studies_are_valid(path):
 
 
 @pytest.mark.mpi
+@pytest.mark.mpi_only
 def test_operator_study_reports_the_chosen_operator(comm, mpi_tmp_path):
     # The shipped gradients study (task = "operators", metric = the G- error): G- stalls at a floor
     # under disorder (tests/operators/test_operators.py asserts |order| < 0.2 there), and every operator's
@@ -299,6 +302,7 @@ def test_operator_study_reports_the_chosen_operator(comm, mpi_tmp_path):
 
 
 @pytest.mark.mpi
+@pytest.mark.mpi_only
 def test_moment_system_study_shows_consistency_is_not_stability(comm, mpi_tmp_path):
     """The shipped study of the moment-system Laplacians (direct LU): FPM and the inverse kernel
     converge on the lattice, CSPM does not; under disorder FPM's errors jump about (its matrix is
@@ -316,6 +320,7 @@ def test_moment_system_study_shows_consistency_is_not_stability(comm, mpi_tmp_pa
 
 
 @pytest.mark.mpi
+@pytest.mark.mpi_only
 def test_fd_orders_as_references_and_the_labelled_pareto_plot(comm, mpi_tmp_path):
     from sphpoisson.studies.study import Study, run_study
     text = f"""
