@@ -5,7 +5,9 @@
   ``comm.rank``, ``Get_rank()``, a name assigned from them, or the result of a rooted ``gather`` /
   ``reduce``) or after a rank-dependent ``return``.  Such an assert fails on one rank while the
   others wait at their next collective: the run hangs instead of failing.  The verdict is computed
-  where the data is and handed to ``collective_assert`` (tests/sph_helpers.py) instead.
+  where the data is and handed to ``collective_assert``, or the checks on rank 0's data run in
+  ``collective_check`` (tests/sph_helpers.py).  The helpers of sph_helpers.py, which mpi tests
+  of every file call, are held to the same rule.
 * A test marked ``parallel`` or ``mpi_only`` (skipped on one rank) is also marked ``mpi``, or no
   pass would run it.
 
@@ -186,15 +188,16 @@ class _RankWalk:
         return ranked
 
 
-def violations(source, filename="<test>"):
+def violations(source, filename="<test>", helpers=False):
     """``(line, function, what)`` of every assertion an ``mpi`` test of ``source`` makes on some
-    ranks only, and of every ``parallel`` or ``mpi_only`` test not marked ``mpi``."""
+    ranks only, and of every ``parallel`` or ``mpi_only`` test not marked ``mpi``.  With
+    ``helpers``, every function of ``source`` is held to the rule of an ``mpi`` test."""
     tree = ast.parse(source, filename)
     functions = _functions(tree)
     asserting = _asserting_functions(functions)
-    module_mpi = _module_marked(tree, "mpi")
+    module_mpi = helpers or _module_marked(tree, "mpi")
     tests = [f for f in tree.body if isinstance(f, (ast.FunctionDef, ast.AsyncFunctionDef))
-             and f.name.startswith("test")]
+             and (helpers or f.name.startswith("test"))]
     tests += [m for c in tree.body if isinstance(c, ast.ClassDef) for m in c.body
               if isinstance(m, ast.FunctionDef) and m.name.startswith("test")]
     found, seen = [], set()
@@ -228,7 +231,7 @@ def _test_files():
 
 @pytest.mark.parametrize("path", _test_files(), ids=lambda p: str(p.relative_to(TESTS)))
 def test_mpi_tests_assert_collectively(path):
-    bad = violations(path.read_text(), str(path))
+    bad = violations(path.read_text(), str(path), helpers=path.name == "sph_helpers.py")
     assert not bad, "\n".join(f"{path.relative_to(TESTS)}:{line}: {name}: {what} on some ranks only "
                               "(use collective_assert)" for line, name, what in bad)
 
@@ -377,6 +380,16 @@ def test_x(comm):
 }
 
 
+def test_the_shared_helpers_are_held_to_the_rule():
+    helper = """
+def gather_and_check(comm, x):
+    world = comm.gather(x, root=0)
+    if comm.Get_rank() == 0:
+        assert sum(world) > 0
+"""
+    assert violations(helper, helpers=True) and not violations(helper)
+
+
 @pytest.mark.parametrize("name", sorted(CAUGHT))
 def test_the_rule_catches(name):
     assert violations(CAUGHT[name]), name
@@ -389,5 +402,5 @@ def test_the_rule_allows(name):
 
 if __name__ == "__main__":
     for p in _test_files():
-        for line, name, what in violations(p.read_text(), str(p)):
+        for line, name, what in violations(p.read_text(), str(p), helpers=p.name == "sph_helpers.py"):
             print(f"{p.relative_to(TESTS)}:{line}: {name}: {what}")
