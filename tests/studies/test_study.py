@@ -38,6 +38,8 @@ mode = "product"
 values = {{ "sph.h_over_dx" = [1.2, 1.5, 2.0], "particles.n" = [16, 20, 24], "sph.laplacian" = ["mcg", "mea"] }}
 seeds = [1, 2, 3]
 reference = true
+[output]
+plots = false          # seconds of matplotlib per pass, and not what this test reads
 """
 N_FIFTY = 57
 TIMING = re.compile(r"^(time\.|memory\.)")
