@@ -229,6 +229,7 @@ def test_neumann_convergence_order(comm, conditions, least):
 
 
 @pytest.mark.mpi
+@pytest.mark.mpi_only
 def test_cube_convergence_order(comm):
     ns = (8, 12, 16)
     errors = [l2_and_iterations(comm, case(n, problem=SIN3, dim=3))[0] for n in ns]

@@ -179,6 +179,7 @@ def test_divergence_of_a_linear_vector_field_is_exact_on_a_lattice(comm):
 
 
 @pytest.mark.mpi
+@pytest.mark.mpi_only
 def test_disorder_measures(comm):
     _, uni = run_ops(comm, "constant", "particles.n=[30,30]")
     assert uni["disorder"]["nn_cv"] < 1e-12 and uni["disorder"]["displacement_mean"] == 0.0

@@ -117,6 +117,7 @@ def test_fifty_run_study_completes_and_resumes_after_a_kill(tmp_path):
 
 
 @pytest.mark.mpi
+@pytest.mark.mpi_only
 def test_invalid_and_diverged_runs_are_recorded_and_the_study_goes_on(comm, mpi_tmp_path):
     from sphpoisson.studies.study import Study, run_study
     text = f"""
