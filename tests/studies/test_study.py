@@ -182,11 +182,14 @@ def test_bad_study_files_exit_2_with_one_message_naming_the_key(tmp_path, key):
     assert not (tmp_path / "o").exists()
 
 
-def _run_shipped(comm, tmp, name):
-    """Run the shipped study ``name`` on ``comm`` into ``tmp/name``; return that directory."""
+def _run_shipped(comm, tmp, name, plots=True):
+    """Run the shipped study ``name`` on ``comm`` into ``tmp/name`` (without its plots, which
+    cost seconds, unless ``plots``); return that directory."""
     from sphpoisson.studies.study import Study, run_study
     out = tmp / name
-    run_study(comm, Study(os.path.join(STUDIES, f"{name}.toml"), out_dir=str(out)), say=lambda *a: None)
+    study = Study(os.path.join(STUDIES, f"{name}.toml"), out_dir=str(out))
+    study.plots = plots
+    run_study(comm, study, say=lambda *a: None)
     return out
 
 
@@ -291,7 +294,7 @@ def test_operator_study_reports_the_chosen_operator(comm, mpi_tmp_path):
     # The shipped gradients study (task = "operators", metric = the G- error): G- stalls at a floor
     # under disorder (tests/operators/test_operators.py asserts |order| < 0.2 there), and every operator's
     # error is kept in the records.
-    out = _run_shipped(comm, mpi_tmp_path, "gradients")
+    out = _run_shipped(comm, mpi_tmp_path, "gradients", plots=False)
 
     def check():
         orders = _orders((out / "report.md").read_text())
@@ -310,7 +313,7 @@ def test_moment_system_study_shows_consistency_is_not_stability(comm, mpi_tmp_pa
     """The shipped study of the moment-system Laplacians (direct LU): FPM and the inverse kernel
     converge on the lattice, CSPM does not; under disorder FPM's errors jump about (its matrix is
     unstable although exact for quadratics) while Fatehi-Manzari keeps second order."""
-    out = _run_shipped(comm, mpi_tmp_path, "moment_systems")
+    out = _run_shipped(comm, mpi_tmp_path, "moment_systems", plots=False)
 
     def check():
         orders = _orders((out / "report.md").read_text())
