@@ -2,6 +2,16 @@
 
 Tests marked ``mpi`` run twice in CI: serially (size 1) and under ``mpirun -n 2`` (see
 scripts/test).  They must pass at any communicator size and only use collective assertions.
+Tests marked ``parallel`` as well mean something on two ranks or more only (they compare a
+run on every rank with one on rank 0 alone); tests marked ``mpi_only`` show on one rank nothing
+their run on several does not, at a cost the suite pays once (every shipped case and study, the
+shipped studies' orders).  Both are skipped on a communicator of size 1.
+
+The tree mirrors the package: tests of ``sphpoisson/<subpackage>/`` live in
+``tests/<subpackage>/``, tests of top-level modules, the command line and the scripts in
+``tests/``.  There is no ``__init__.py``: pytest's default ("prepend") import mode puts this
+folder on ``sys.path`` when it loads this file, so ``conftest`` and ``sph_helpers`` import from
+every subfolder, and each test file's basename must be unique in the tree.
 """
 
 import gc
@@ -17,10 +27,19 @@ ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 CLEAN_ENV = dict(os.environ)
 
 
-def subprocess_env(**extra):
-    """Environment for commands (mpirun ...) that tests start."""
+def subprocess_env(abort_grace=False, **extra):
+    """Environment for commands (mpirun ...) that tests start.
+
+    Once a rank exits non-zero, mpirun ends the job and waits ``odls_base_sigkill_timeout``
+    (1 s) between SIGTERM and SIGKILL, even when every rank has already left: of a command that
+    fails on bad input, that wait is most of the time.  The tests skip it unless they are about
+    what ranks do in that grace (``abort_grace=True``: the signal trials); a failing command's
+    ranks settle (``cli._settle``) before any of them exits, so nothing else needs it.
+    """
     env = dict(CLEAN_ENV)
     env.pop("SPHPOISSON_DEBUG", None)
+    if not abort_grace:
+        env["OMPI_MCA_odls_base_sigkill_timeout"] = "0"
     env.update(extra)
     return env
 
@@ -55,6 +74,17 @@ def pytest_configure(config):
     # Only rank 0 reports under mpirun; the others stay quiet but still fail the run on error.
     if os.environ.get("OMPI_COMM_WORLD_RANK", "0") != "0":
         sys.stdout = open(os.devnull, "w")
+
+
+SKIPPED_ON_ONE_RANK = {"parallel": "parallel: compares several ranks with one; the mpi pass runs it",
+                       "mpi_only": "mpi_only: the mpi pass (scripts/test) runs it"}
+
+
+def pytest_collection_modifyitems(config, items):
+    marked = [(item, name) for item in items for name in SKIPPED_ON_ONE_RANK if item.get_closest_marker(name)]
+    if marked and _world().Get_size() == 1:
+        for item, name in marked:
+            item.add_marker(pytest.mark.skip(reason=SKIPPED_ON_ONE_RANK[name]))
 
 
 def pytest_sessionfinish(session, exitstatus):

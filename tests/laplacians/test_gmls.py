@@ -229,6 +229,7 @@ def test_neumann_convergence_order(comm, conditions, least):
 
 
 @pytest.mark.mpi
+@pytest.mark.mpi_only
 def test_cube_convergence_order(comm):
     ns = (8, 12, 16)
     errors = [l2_and_iterations(comm, case(n, problem=SIN3, dim=3))[0] for n in ns]
@@ -270,6 +271,7 @@ def test_a_scene_with_one_layer_of_boundary_particles_converges(comm):
 
 
 @pytest.mark.mpi
+@pytest.mark.parallel
 def test_the_solution_is_the_same_on_any_rank_count(comm):
     c = case(20, problem=WAVY, conditions=MIXED)
     fields, summary = solve_sph(comm, c, StageTimer())

@@ -14,13 +14,14 @@ import pytest
 from mpi4py import MPI
 
 import sph_helpers  # noqa: F401  (initialises petsc4py)
+from conftest import ROOT
 from sph_helpers import collective_assert, gather_by_id
 from sphpoisson import kernels, laplacians
 from sphpoisson.case import load_case
 from sphpoisson.pipeline import evaluate_operators
 from sphpoisson.timing import StageTimer
 
-CASES = os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))), "cases")
+CASES = os.path.join(ROOT, "cases")
 
 SETS = [("uniform", 0.0), ("perturbed", 0.3215), ("perturbed", 0.4999), ("chaotic", 0.0)]
 SET_IDS = ["uniform", "eta0.3215", "eta0.4999", "chaotic"]
@@ -178,6 +179,7 @@ def test_divergence_of_a_linear_vector_field_is_exact_on_a_lattice(comm):
 
 
 @pytest.mark.mpi
+@pytest.mark.mpi_only
 def test_disorder_measures(comm):
     _, uni = run_ops(comm, "constant", "particles.n=[30,30]")
     assert uni["disorder"]["nn_cv"] < 1e-12 and uni["disorder"]["displacement_mean"] == 0.0
@@ -207,22 +209,24 @@ def test_renormalised_gradient_exact_in_1d_and_3d(comm, dim):
 
 
 @pytest.mark.mpi
+@pytest.mark.parallel
 @pytest.mark.parametrize("distribution,eta", [("perturbed", 0.4999), ("chaotic", 0.0)])
 def test_operators_do_not_depend_on_the_rank_count(comm, distribution, eta):
     args = ["sin6x", *set_overrides(distribution, eta), "particles.n=[24,24]"]
     many = run_ops(comm, *args)
     one = run_ops(MPI.COMM_SELF, *args) if comm.Get_rank() == 0 else None
     names = [k for k in many[0]["arrays"] if k not in ("rank",)]
+    differ = []                                   # on rank 0: what differs from the one-rank run
     for name in names:
         got = gather_by_id(comm, many[0]["arrays"]["global_id"], many[0]["arrays"][name])
         if comm.Get_rank() == 0:
             ref = gather_by_id(MPI.COMM_SELF, one[0]["arrays"]["global_id"], one[0]["arrays"][name])
-            np.testing.assert_array_equal(got[0], ref[0])
-            np.testing.assert_allclose(got[1], ref[1], rtol=1e-11, atol=1e-11, err_msg=name)
+            if not (np.array_equal(got[0], ref[0]) and np.allclose(got[1], ref[1], rtol=1e-11, atol=1e-11)):
+                differ.append(name)
     if comm.Get_rank() == 0:
-        for name, e in many[1]["operators"].items():
-            assert abs(e["l2"] - one[1]["operators"][name]["l2"]) <= 1e-12 * max(1.0, e["l2"]), name
-    collective_assert(comm, True)
+        differ += [f"{name} l2" for name, e in many[1]["operators"].items()
+                   if not abs(e["l2"] - one[1]["operators"][name]["l2"]) <= 1e-12 * max(1.0, e["l2"])]
+    collective_assert(comm, not differ, f"{comm.Get_size()} ranks and 1 rank differ in {differ}")
 
 
 @pytest.mark.mpi
