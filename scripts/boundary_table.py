@@ -52,7 +52,7 @@ def run(comm, name, method, eta, n, lap):
 
 
 #: Written after the generated tables: figures measured once (they need the lattice-only
-#: closure and are asserted by tests/test_boundary.py), not re-measured by this script.
+#: closure and are asserted by tests/boundary/test_boundary.py), not re-measured by this script.
 NEUMANN_CLOSURES = """
 ## Neumann walls on the lattice: the compact sixth-order closure against the MLS links
 
@@ -66,7 +66,7 @@ their mirror rule, and particles beyond a corner, whose normal line runs outside
 the MLS links.  It needs the lattice (`particles.distribution = "uniform"`) on a box.
 
 Measured (u = e^x cos 2y + xy on the unit square, Neumann on y = 0 and x = 1, Dirichlet
-elsewhere, cubic spline, h = 1.3 dx, rtol 1e-12; `tests/test_boundary.py` asserts the first two
+elsewhere, cubic spline, h = 1.3 dx, rtol 1e-12; `tests/boundary/test_boundary.py` asserts the first two
 rows' ratio):
 
 | Laplacian, treatment | closure | N = 16 | N = 32 | N = 64 | orders |
@@ -85,10 +85,10 @@ MLS links at every N, at the same order (the interior Laplacian's second order d
 the wall layer of ghost1 it helps the corrected Laplacian and not MEA, whose truncated support
 does not converge with either closure.  Types I and II combined (`ghost12`, the wall layer plus
 the mirror images) converge at first order only, worse than the images alone: the wall layer is
-volume the images already account for (`tests/test_boundary.py`).
+volume the images already account for (`tests/boundary/test_boundary.py`).
 """
 
-#: Written last: how a treatment is added (the example is run by tests/test_boundary.py).
+#: Written last: how a treatment is added (the example is run by tests/boundary/test_boundary.py).
 ADDING_A_TREATMENT = '''
 ## Adding a boundary treatment
 
@@ -132,7 +132,7 @@ register(OneDummyLayer())
 It inherits the dummy particles, their id range and the symmetry rule from `Dummy`.  Then
 `boundary.method = "dummy1"` validates and solves (`cases/poisson2d.toml` at 16 and 32
 particles per side: relative L2 error 3.54e-02 → 1.16e-02 with CG, where `none` gives 3.35e-02 →
-1.17e-02: one layer does not cover the support; `tests/test_boundary.py` runs this example).
+1.17e-02: one layer does not cover the support; `tests/boundary/test_boundary.py` runs this example).
 `bash scripts/schemas` then lists the name among the allowed values in `docs/guide/case-keys.md`
 (`tests/test_schema.py` checks that file is current); the key's one-line meaning in
 `sphpoisson/schema.py` names the treatments in words.

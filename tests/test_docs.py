@@ -78,6 +78,18 @@ def test_every_relative_link_and_image_resolves(path):
     assert not broken, f"{os.path.relpath(path, ROOT)}: broken links {broken}"
 
 
+REPO_PATH = re.compile(r"(?<![\w./-])((?:sphpoisson|scripts|tests|cases|docs)/[\w./-]*\w)")
+
+
+@pytest.mark.parametrize("path", PAGES, ids=lambda p: os.path.relpath(p, ROOT))
+def test_every_file_of_the_repository_a_page_names_exists(path):
+    # Paths in code spans count (`tests/boundary/test_boundary.py`); fenced examples do not.
+    text = FENCE.sub("", open(path, encoding="utf-8").read())
+    missing = sorted({p for p in REPO_PATH.findall(text) if "*" not in p and "<" not in p
+                      and not os.path.exists(os.path.join(ROOT, p.rstrip(".")))})
+    assert not missing, f"{os.path.relpath(path, ROOT)} names files that do not exist: {missing}"
+
+
 def test_the_readme_is_short_and_names_no_commit():
     with open(os.path.join(ROOT, "README.md"), "rb") as f:
         raw = f.read()
