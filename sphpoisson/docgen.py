@@ -73,8 +73,10 @@ def cli_reference():
     return lines[:-1]
 
 
-def _layers():
-    """``[(name, [members])]`` from the package docstring, lowest first (as tests/test_layers.py reads it)."""
+def declared_layers():
+    """``[(layer name, [module or package names])]``, lowest first, from the package docstring:
+    the lines ``N. name: module module ...`` after the line ``Layers`` (tests/test_layers.py
+    checks the imports against them).  Not collective."""
     doc = _docstring(PACKAGE / "__init__.py")
     layers = []
     for line in doc.split("Layers", 1)[1].splitlines():
@@ -107,7 +109,7 @@ def layout_reference():
              ""]
     for paragraph in doc[1:3]:
         lines += [_markdown(paragraph).rstrip(":") + ("." if paragraph.endswith(":") else ""), ""]
-    for number, (layer, members) in enumerate(_layers(), 1):
+    for number, (layer, members) in enumerate(declared_layers(), 1):
         lines += [f"## {number}. {layer}", "", "| module | holds |", "|---|---|"]
         for member in members:
             folder = PACKAGE / member

@@ -9,9 +9,10 @@ alike: a function-local import is still a dependency, only a later one.
 
 import ast
 import pathlib
-import re
 
 import pytest
+
+from sphpoisson.docgen import declared_layers
 
 ROOT = pathlib.Path(__file__).resolve().parent.parent / "sphpoisson"
 PACKAGE = "sphpoisson"
@@ -108,22 +109,6 @@ def cycles(graph):
         if v not in index:
             visit(v)
     return sorted(out)
-
-
-def declared_layers():
-    """``[(layer name, [module or package names])]``, lowest first, from the package docstring:
-    the lines ``N. name: module module ...`` after the line ``Layers``."""
-    doc = ast.get_docstring(ast.parse((ROOT / "__init__.py").read_text()))
-    layers = []
-    for line in doc.split("Layers", 1)[1].splitlines():
-        m = re.match(r"\s*\d+\.\s+(\w+):\s+(.*)$", line)
-        if m:
-            layers.append((m.group(1), m.group(2).split()))
-        elif layers and line.strip() and re.match(r"\s{6,}\S", line):
-            layers[-1][1].extend(line.split())        # a continuation line
-        elif layers and not line.strip():
-            break
-    return layers
 
 
 def layer_of(name, layers):
