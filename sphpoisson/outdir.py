@@ -27,7 +27,6 @@ import json
 import os
 import re
 import shutil
-import socket
 import threading
 
 from .errors import CaseError
@@ -169,7 +168,7 @@ class OutputLock:
                     break
             os.close(fd)
         os.ftruncate(fd, 0)
-        os.pwrite(fd, f"{os.getpid()} on {socket.gethostname()}\n".encode(), 0)
+        os.pwrite(fd, f"{os.getpid()} on {os.uname().nodename}\n".encode(), 0)
         self._fd = fd
         remove_stale(*os.path.split(self.final))
         return self

@@ -12,7 +12,7 @@ run, and would otherwise die after minutes with a MemoryError naming no key.
 
 import math
 import mmap
-import socket
+import os
 
 import numpy as np
 
@@ -94,7 +94,7 @@ def host_memory(comm):
             total = next(int(ln.split()[1]) * 1024 for ln in fh if ln.startswith("MemTotal:"))
     except (OSError, StopIteration, ValueError):
         total = None
-    hosts = dict(comm.allgather((socket.gethostname(), total)))
+    hosts = dict(comm.allgather((os.uname().nodename, total)))
     return None if None in hosts.values() else sum(hosts.values())
 
 

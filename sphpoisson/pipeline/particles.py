@@ -4,7 +4,7 @@ import functools
 
 import numpy as np
 
-from .. import boundary, kernels, neighbours, scene
+from .. import boundary, kernels, neighbours
 from ..errors import guarded
 from ..halo import gather_halo
 from ..particle_set import HeldParticles, ParticleSet
@@ -27,6 +27,7 @@ def build_particles(comm, case, timer, exact=None, scene_rows=None):
     The stages ``particles``, ``partition``, ``halo`` and ``boundary`` are timed on ``timer``.
     """
     if case["particles"]["file"]:
+        from .. import scene        # only a scene needs its readers and checks
         return scene.build_particles(comm, case, timer, exact=exact, rows=scene_rows)
     from ..geometry.shapes import make_domain
     rank, size = comm.Get_rank(), comm.Get_size()
