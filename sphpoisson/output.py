@@ -139,8 +139,11 @@ def write_piece(path, pts, arrays, compression):
                 offsets.append(f.tell() - start)
                 f.writelines(_encode(np.ascontiguousarray(a).reshape(-1).view(np.uint8), compressor))
             f.write(b"\n  </AppendedData>\n</VTKFile>\n")
+            header = _piece_header(blocks, len(arrays), compression, ranges, offsets)
+            if len(header) != start:                   # an offset wider than its reserved field
+                raise OSError(f"{path}: an array offset does not fit the header's 20 characters")
             f.seek(0)
-            f.write(_piece_header(blocks, len(arrays), compression, ranges, offsets))
+            f.write(header)
     except OSError as exc:
         raise OSError(f"could not write {path}: {exc.strerror or exc}") from exc
 

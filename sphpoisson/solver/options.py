@@ -4,8 +4,8 @@ The policy is written here and only here: which preconditioner type a solve ends
 (:func:`effective_pc_type`) and KSP type (:func:`ksp_type`), which matrix type it is built on
 (:func:`hypre_matrix_wanted`), whether its preconditioner is built from a filtered copy (:func:`pc_drop`) or from the MCG
 companion (:func:`pc_from_companion`), and which BoomerAMG table it gets (:func:`amg_table`,
-one of the ``BOOMERAMG_*`` tables).  The measurements behind each choice are in
-docs/dev/performance.md.
+one of the ``BOOMERAMG_*`` tables).  docs/dev/performance.md says why each choice is made; the
+timings that decided them are in this file's commit history.
 
 The precedence of the options is in :mod:`sphpoisson.solver`'s docstring; the case's
 ``solver.*`` keys are set on the KSP itself (:func:`sphpoisson.solver.ksp._configured_ksp`).
