@@ -22,13 +22,13 @@ cycle (``tests/test_layers.py`` checks both; docs/dev/layout.md lists the module
 """
 
 __version__ = "0.1.0"
-__all__ = ["Result", "run", "solve", "__version__"]
+__all__ = ["Result", "Solver", "run", "solve", "__version__"]
 
 
 def __getattr__(name):
     # Imported on first use: `import sphpoisson` (and the command line's start-up) must not start
     # MPI or PETSc before the command line has split off the PETSc options.
-    if name in ("Result", "run", "solve"):
+    if name in ("Result", "Solver", "run", "solve"):
         from . import api
         return getattr(api, name)
     raise AttributeError(f"module 'sphpoisson' has no attribute {name!r}")

@@ -30,7 +30,7 @@ from . import pipeline
 from .case import apply_overrides, load_case, parse_override, resolve
 from .errors import CaseError, guarded
 
-__all__ = ["Result", "run", "solve"]
+__all__ = ["Result", "Solver", "run", "solve"]
 
 
 @dataclass
@@ -136,17 +136,21 @@ def solve(points, volume, source, *, kind=None, value=None, flux=None, normal=No
     -------
     Result
     """
-    from .scene import Rows
     comm = _comm(comm)
+    case, rows = _array_case(comm, points, {"volume": volume, "kind": kind, "value": value, "flux": flux,
+                                            "normal": normal}, {"source": source, "exact": exact}, options)
+    return _execute(comm, case, out_dir, rows=rows)
+
+
+def _array_case(comm, points, arrays, problem_arrays, options):
+    """The case and the scene rows of particles given in arrays (:func:`solve`, :class:`Solver`)."""
+    from .scene import Rows
     x = np.asarray(points, dtype=np.float64)
     if x.ndim != 2 or not 1 <= x.shape[1] <= 3:
         raise CaseError(f"points: expected an array of shape (n, dim) with dim 1, 2 or 3, got shape {x.shape}")
-    arrays = {}
-    for name, a in (("volume", volume), ("kind", kind), ("value", value), ("flux", flux), ("normal", normal)):
-        if a is not None:
-            arrays[name] = np.asarray(a)
+    arrays = {name: np.asarray(a) for name, a in arrays.items() if a is not None}
     problem = {}
-    for role, a in (("source", source), ("exact", exact)):
+    for role, a in problem_arrays.items():
         if isinstance(a, str):
             problem[role] = a
         elif a is not None:
@@ -162,4 +166,101 @@ def solve(points, volume, source, *, kind=None, value=None, flux=None, normal=No
     case["particles"]["file"] = "(arrays passed to sphpoisson.solve)"
     start = comm.exscan(len(x)) or 0
     rows = Rows(case["particles"]["file"], int(start), int(comm.allreduce(len(x))), x, arrays)
-    return _execute(comm, case, out_dir, rows=rows)
+    return case, rows
+
+
+class Solver:
+    """Repeated solves on one particle set: the partition, the neighbours, the matrix and the AMG
+    hierarchy kept between right-hand sides and particle moves.  Collective.
+
+    ::
+
+        with sphpoisson.Solver(points, volume, kind=kind, options={"sph.laplacian": "gmls"}) as s:
+            r1 = s.solve(f1, value=g1)         # the matrix and the preconditioner are reused ...
+            r2 = s.solve(f2, value=g2)         # ... for any number of data
+            s.update(points + dt * velocity)   # particles moved: same ids and kinds
+            r3 = s.solve(f3, value=g3)
+
+    The arguments are those of :func:`solve` that describe the particles; each rank passes its
+    slice, as there.  :meth:`from_case` makes one of a case (file or dict).  Decisions (the rules
+    are :mod:`sphpoisson.pipeline.repeated`):
+
+    * :meth:`solve` of new data reuses everything: the right-hand side is made from the data
+      and the boundary coupling kept from the assembly, then one Krylov solve on the kept
+      preconditioner.  Its result is the fresh solve's to rounding (the same matrix, the same
+      preconditioner, the zero initial guess).
+    * :meth:`update` keeps the owners and, for a few steps, the AMG hierarchy of an earlier
+      matrix; the halo, the links and the rows are built again.  The solve after it starts from
+      the previous solution and ends at the solver tolerance, so it equals a fresh solve to
+      that tolerance, not to rounding.  ``result.summary["repeated"]`` says what was kept and why.
+    * :meth:`close` (or the ``with`` block's end) destroys the PETSc objects; a Solver is not
+      usable after it.
+    """
+
+    def __init__(self, points, volume=None, *, kind=None, normal=None, options=None, comm=None):
+        from .pipeline.repeated import RepeatedSolve
+        self.comm = _comm(comm)
+        n = len(np.asarray(points))
+        kinds = np.zeros(n, dtype=np.int8) if kind is None else np.asarray(kind)
+        # Placeholder data (zero): the particles' set and matrix do not depend on them.
+        data = {"volume": volume, "kind": kind, "normal": normal,
+                "value": np.zeros(n) if np.any(kinds == 1) or kind is None else None,
+                "flux": np.zeros(n) if np.any(kinds == 2) else None}
+        case, rows = _array_case(self.comm, points, data, {"source": "0"}, options)
+        self._repeated = RepeatedSolve(self.comm, case, scene_rows=rows)
+
+    @classmethod
+    def from_case(cls, case, comm=None, overrides=()):
+        """A Solver of a case (a TOML file or a dict, as :func:`run` takes).  Collective.  Its
+        :meth:`solve` takes expressions for ``source`` and ``exact`` (None: the case's); a case's
+        lattice cannot :meth:`update`."""
+        from .pipeline.repeated import RepeatedSolve
+        comm = _comm(comm)
+        if isinstance(case, dict):
+            raw = apply_overrides(case, [parse_override(o) if isinstance(o, str) else o for o in overrides])
+            resolved = guarded(comm, lambda: resolve(raw, name=str(raw.get("name", "case"))))
+        else:
+            resolved = guarded(comm, lambda: load_case(str(case), overrides))
+        self = cls.__new__(cls)
+        self.comm = comm
+        self._repeated = RepeatedSolve(comm, resolved)
+        return self
+
+    def solve(self, source=None, value=None, flux=None, exact=None, out_dir=None):
+        """Solve ``lap(u) = source`` on the particles as they are now.  Collective.
+
+        ``source``, ``exact``: this rank's values (in the order of the arrays it passed) or an
+        expression in x, y, z; ``value``, ``flux``: the Dirichlet values and Neumann fluxes
+        (default: ``exact`` there).  ``out_dir``: write the output directory of this solve, as
+        ``sphpoisson run`` would.  Returns a :class:`Result`.
+        """
+        self._live()
+        if out_dir is not None:
+            from .outdir import check_out_dir
+            out_dir = guarded(self.comm, lambda: check_out_dir(out_dir, "run", "out_dir"))
+        summary, fields = self._repeated.solve(source=source, value=value, flux=flux, exact=exact, out_dir=out_dir)
+        dim = summary["case"]["domain"]["dim"]
+        return Result(summary, np.asarray(fields["points"])[:, :dim], fields["arrays"])
+
+    def update(self, points, volume=None):
+        """The particles moved: this rank's new positions (and volumes), in the order of the
+        arrays it passed; the same particles, the same kinds.  Collective."""
+        self._live()
+        self._repeated.update(points, volume)
+
+    def close(self):
+        """Destroy the matrices, the preconditioner and the KSP.  Collective."""
+        if getattr(self, "_repeated", None) is not None:
+            self._repeated.close()
+            self._repeated = None
+
+    def _live(self):
+        if getattr(self, "_repeated", None) is None:
+            raise CaseError("sphpoisson.Solver: closed (close() or the end of its with block destroyed it)")
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        self.close()
+        return False

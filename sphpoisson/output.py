@@ -96,10 +96,23 @@ def _pvtu_xml(name, specs, size):
 
 
 def _pvd_xml(file):
+    return pvd_xml([(0, file)])
+
+
+def _shortest(t):
+    """``t`` as the shortest text that reads back as it (``0``, ``0.1``, ``1e-05``)."""
+    text = repr(float(t))
+    return text[:-2] if text.endswith(".0") else text
+
+
+def pvd_xml(entries):
+    """A ``.pvd`` collection of ``(timestep, file)`` entries (files relative to the ``.pvd``):
+    ParaView opens it as one time series."""
     return "\n".join([
         '<?xml version="1.0"?>',
-        '<VTKFile type="Collection" version="0.1" byte_order="LittleEndian">',
-        '  <Collection>', f'    <DataSet timestep="0" group="" part="0" file={quoteattr(file)}/>',
+        '<VTKFile type="Collection" version="0.1" byte_order="LittleEndian">', '  <Collection>',
+        *(f'    <DataSet timestep={quoteattr(_shortest(t))} group="" part="0" file={quoteattr(str(f))}/>'
+          for t, f in entries),
         '  </Collection>', '</VTKFile>', ''])
 
 

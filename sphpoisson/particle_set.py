@@ -80,6 +80,7 @@ class ParticleSet:
     fields: dict = field(default_factory=dict)
     scene: object = None
     flux_points: object = None
+    relink: object = None
 
     def release_held(self):
         """Let go of the held particles, their unknown numbers and their links.  Not collective.

@@ -20,6 +20,7 @@ class Rows:
     moments: dict = None          # the kernel moments of the rows, when asked (RowMoments.sums)
     moment_seconds: float = 0.0   # of which spent summing them
     upper: bool = False           # only the entries at or above the diagonal (a symmetric matrix)
+    boundary_coupling: object = None   # the boundary values' part of rhs as a matrix, when asked
 
     @property
     def nnz(self):

@@ -22,7 +22,7 @@ ENGINES = ("compiled", "numpy")
 
 
 def assemble_rows(held, unknown, boundary_value, rows, row0, n_global, kernel, h, sph, source,
-                  chunk=None, form=None, moments=False, engine="compiled", upper=False):
+                  chunk=None, form=None, moments=False, engine="compiled", upper=False, boundary_coupling=False):
     """Build the CSR rows of the owned interior particles.  Not collective.
 
     Parameters
@@ -62,6 +62,11 @@ def assemble_rows(held, unknown, boundary_value, rows, row0, n_global, kernel, h
         symmetric matrix, half its memory; ``Rows.upper``, and ``Rows.nnz`` still counts the
         whole matrix's entries).  The compiled engine never holds the rest; the numpy engine
         assembles the whole rows and cuts them (the reference).
+    boundary_coupling : bool
+        Also return, in ``Rows.boundary_coupling``, the boundary values' part of the right-hand
+        side as a matrix: ``rhs = -V f + C @ boundary_value`` with ``C`` (rows x held particles,
+        scipy CSR) nonzero at the boundary particles in the rows' supports; a solve of new
+        boundary data then needs no pair search (:class:`BoundaryCoupling`).
     """
     if form is None:
         raise TypeError("assemble_rows needs a form (sphpoisson.laplacians.PairForm for a pair-weight "
@@ -69,20 +74,50 @@ def assemble_rows(held, unknown, boundary_value, rows, row0, n_global, kernel, h
     num = number_held(held, unknown, boundary_value, rows, row0, n_global)
     num.engine = engine
     if engine == "compiled":
-        return _assemble_compiled(num, held, rows, kernel, h, source, chunk, form, moments, upper)
+        return _assemble_compiled(num, held, rows, kernel, h, source, chunk, form, moments, upper,
+                                  BoundaryCoupling(num) if boundary_coupling else None)
     chunk = chunk or DEFAULT_CHUNK
     if upper:
         whole = assemble_rows(held, unknown, boundary_value, rows, row0, n_global, kernel, h, sph, source,
-                              chunk=chunk, form=form, moments=moments, engine=engine)
+                              chunk=chunk, form=form, moments=moments, engine=engine,
+                              boundary_coupling=boundary_coupling)
         whole.indptr, whole.indices, whole.data = upper_triangle(whole.indptr, whole.indices, whole.data, row0)
         whole.upper = True
         return whole
     if engine != "numpy":
         raise ValueError(f"assemble_rows: unknown engine {engine!r}; choose one of {', '.join(ENGINES)}")
-    return _assemble_numpy(num, held, rows, n_global, kernel, h, source, chunk, form, moments)
+    return _assemble_numpy(num, held, rows, n_global, kernel, h, source, chunk, form, moments,
+                           BoundaryCoupling(num) if boundary_coupling else None)
 
 
-def _assemble_numpy(num, held, rows, n_global, kernel, h, source, chunk, form, moments):
+class BoundaryCoupling:
+    """The weights with which the boundary particles' values enter the rows' right-hand sides,
+    gathered from the pairs as they are scattered (``rhs_i += V_i w_ij u_j`` for a boundary
+    partner ``j`` of row ``i``).  Not collective."""
+
+    def __init__(self, num):
+        self.num, self.parts = num, []
+
+    def add(self, a, b, s):
+        """The pairs ``a < b`` of a chunk with weight ``s`` of row ``a``: those whose ``b`` is a
+        boundary particle (``a`` then is a row or a halo copy)."""
+        num = self.num
+        keep = (b >= num.n_int) & (a >= num.g_lo) & (a < num.g_hi)
+        if keep.any():
+            self.parts.append((a[keep] - num.g_lo, b[keep], np.asarray(s)[keep]))
+
+    def matrix(self):
+        """``C``: rows x held particles (scipy CSR, the held particles' own numbering)."""
+        import scipy.sparse as sp
+        num = self.num
+        i, j, w = (np.concatenate([p[k] for p in self.parts]) if self.parts else np.zeros(0, dtype)
+                   for k, dtype in ((0, np.int64), (1, np.int64), (2, np.float64)))
+        C = sp.csr_matrix((w, (i, num.order[j])), shape=(num.g_hi - num.g_lo, len(num.order)))
+        C.sum_duplicates()
+        return C
+
+
+def _assemble_numpy(num, held, rows, n_global, kernel, h, source, chunk, form, moments, coupling=None):
     """:func:`assemble_rows` in numpy, the reference: each pair's entries as COO triplets, summed
     into sorted CSR by scipy.
 
@@ -103,6 +138,8 @@ def _assemble_numpy(num, held, rows, n_global, kernel, h, source, chunk, form, m
     for _, a, b, r, _ in chunks:
         dw = sums.add(a, b, r) if sums is not None else None
         s, t = form.weights(num, a, b, r, dW=dw)
+        if coupling is not None:
+            coupling.add(a, b, s)
         for i, j, w in ((a, b, s), (b, a, t)):
             is_row = (i >= g_lo) & (i < g_hi)
             i, j, w = i[is_row] - g_lo, j[is_row], w[is_row]
@@ -118,12 +155,14 @@ def _assemble_numpy(num, held, rows, n_global, kernel, h, source, chunk, form, m
     A.sort_indices()                                   # ... sorted within each row
     indptr = A.indptr.astype(index_type(A.nnz + 1))
     indices = A.indices.astype(column.dtype, copy=False)
-    if sums is None:
-        return Rows(indptr, indices, A.data, rhs, neighbours, form.symmetric, search[0])
-    return Rows(indptr, indices, A.data, rhs, neighbours, form.symmetric, search[0], sums.sums(), sums.seconds)
+    out = Rows(indptr, indices, A.data, rhs, neighbours, form.symmetric, search[0])
+    if sums is not None:
+        out.moments, out.moment_seconds = sums.sums(), sums.seconds
+    out.boundary_coupling = coupling.matrix() if coupling is not None else None
+    return out
 
 
-def _assemble_compiled(num, held, rows, kernel, h, source, chunk, form, moments, upper=False):
+def _assemble_compiled(num, held, rows, kernel, h, source, chunk, form, moments, upper=False, coupling=None):
     """:func:`assemble_rows` with the loops of :mod:`sphpoisson.compiled`.
 
     The partners of every row are counted first (a pass of the search that stores no pair, or,
@@ -180,6 +219,8 @@ def _assemble_compiled(num, held, rows, kernel, h, source, chunk, form, moments,
         del item
         s, t_ba = form.weights(num, a, b, r, dW=dw)
         del r, dw
+        if coupling is not None:
+            coupling.add(a, b, s)
         compiled.scatter_pairs(a, b, s, t_ba, g_lo, g_hi, n_int, num.column, num.bvalue, fill, indices, data,
                                diag, rhs, upper=upper)
         del a, b, s, t_ba
@@ -187,10 +228,11 @@ def _assemble_compiled(num, held, rows, kernel, h, source, chunk, form, moments,
         raise RuntimeError("assemble_rows: the pairs scattered differ from the pairs counted")
     compiled.finish_rows(indptr, indices, data, diag, num.column[g_lo:g_hi])
     indptr = indptr.astype(index_type(int(indptr[-1]) + 1))
-    if sums is None:
-        return Rows(indptr, indices, data, rhs, n_partners, form.symmetric, search[0], upper=upper)
-    return Rows(indptr, indices, data, rhs, n_partners, form.symmetric, search[0], sums.sums(), sums.seconds,
-                upper=upper)
+    out = Rows(indptr, indices, data, rhs, n_partners, form.symmetric, search[0], upper=upper)
+    if sums is not None:
+        out.moments, out.moment_seconds = sums.sums(), sums.seconds
+    out.boundary_coupling = coupling.matrix() if coupling is not None else None
+    return out
 
 
 def _source_rhs(held, rows, source, form):

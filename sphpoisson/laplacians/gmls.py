@@ -278,7 +278,7 @@ class GmlsForm:
         self.expo = None
         self.row_condition = None
         self.neumann = None
-        self.source_shift = None
+        self.source_shift = self.flux_weight = None
 
     @staticmethod
     def companion_h(h, d):
@@ -329,6 +329,7 @@ class GmlsForm:
             self.radius[g_lo:g_hi] = radius
         del ptr, nbr, dist
         self.source_shift = flux_weight * flux if flux is not None else None
+        self.flux_weight = flux_weight if flux is not None else None
         self.row_condition = cond
         self.fallback_rows = bad
         self.fallback = None

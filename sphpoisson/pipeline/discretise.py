@@ -63,6 +63,8 @@ class Discretisation:
     companion : sphpoisson.assembly.Rows or None
         With ``solver.pc_matrix = "mcg"``, the MCG rows of the same particles, support and
         boundary links, for the preconditioner to be built from; else None.
+    rhs : RightHandSide or None
+        For repeated solves, what the right-hand side is made of; else None.
     """
 
     particles: object
@@ -72,6 +74,7 @@ class Discretisation:
     fallback_rows: np.ndarray
     row_condition: object = None
     companion: object = None
+    rhs: object = None
 
 
 def _assembly_form(case, particles, rows):
@@ -118,20 +121,31 @@ def _flux_constraints(form, particles, x):
 
 
 @searching
-def discretise_sph(comm, case, timer, scene_rows=None, upper_if_symmetric=False):
+def discretise_sph(comm, case, timer, scene_rows=None, upper_if_symmetric=False, repeated=False):
     """Generate, partition and assemble the SPH system of a case.
 
     Collective.  Returns the :class:`Discretisation`; the matrix itself is created by the caller
     (:func:`~sphpoisson.pipeline.solve_sph`), so tests can inspect the rows.  ``scene_rows``: a
     scene's arrays (:func:`~sphpoisson.pipeline.build_particles`).  ``upper_if_symmetric``: where
     the matrix is symmetric, keep only its upper triangle (``system.upper``; half the memory of
-    the rows, for a solve that builds its preconditioner from a filtered copy).
+    the rows, for a solve that builds its preconditioner from a filtered copy).  ``repeated``:
+    for repeated solves, the particle set can be relinked to other data and the rows carry
+    what their right-hand side is made of (``Discretisation.rhs``).
+    """
+    problem = compile_problem(case)
+    particles = build_particles(comm, case, timer, exact=problem.exact, scene_rows=scene_rows, relinkable=repeated)
+    return assemble_system(comm, case, timer, particles, problem.with_fields(particles.fields),
+                           upper_if_symmetric, repeated)
+
+
+def assemble_system(comm, case, timer, particles, problem, upper_if_symmetric=False, repeated=False):
+    """The :class:`Discretisation` of a particle set: this rank's rows assembled.  Collective.
+
+    The arguments are those of :func:`discretise_sph`, the particle set built
+    (:func:`~sphpoisson.pipeline.build_particles`) and the problem with its fields.
     """
     from ..assembly import assemble_rows
     from ..boundary import rows as boundary_rows
-    problem = compile_problem(case)
-    particles = build_particles(comm, case, timer, exact=problem.exact, scene_rows=scene_rows)
-    problem = problem.with_fields(particles.fields)
     part, held, links = particles.part, particles.held.particles, particles.held.links
     kernel, h = particles.kernel, particles.h
     with timer.stage("assembly"):
@@ -146,7 +160,7 @@ def discretise_sph(comm, case, timer, scene_rows=None, upper_if_symmetric=False)
         sys_rows = assemble_rows(held, column, links.offset, rows, part.row0, part.n_global, kernel, h,
                                  case["sph"], f, form=form,
                                  moments=bool(case["diagnostics"]["consistency"]), engine=case["sph"]["engine"],
-                                 upper=upper)
+                                 upper=upper, boundary_coupling=repeated)
         fallback = form.fallback_rows
         sys_rows.indptr, sys_rows.indices, sys_rows.data = boundary_rows.add_couplings(
             sys_rows.indptr, sys_rows.indices, sys_rows.data, part.n_global, held, links, rows, kernel,
@@ -164,8 +178,33 @@ def discretise_sph(comm, case, timer, scene_rows=None, upper_if_symmetric=False)
     if sys_rows.moments is not None:
         timer.seconds["consistency"] = sys_rows.moment_seconds
     sys_rows.symmetric = symmetric
+    rhs = None
+    if repeated:
+        rhs = RightHandSide(held.volume[rows], getattr(form, "source_divisor", None),
+                            getattr(form, "flux_weight", None), sys_rows.boundary_coupling)
+        sys_rows.boundary_coupling = None
     return Discretisation(particles=particles, problem=problem, rows=rows, system=sys_rows, fallback_rows=fallback,
-                          row_condition=getattr(form, "row_condition", None), companion=companion)
+                          row_condition=getattr(form, "row_condition", None), companion=companion, rhs=rhs)
+
+
+@dataclasses.dataclass
+class RightHandSide:
+    """What the rows' right-hand side is made of, for solves of other data on the same rows:
+    ``rhs = -V (f / divisor - flux_weight q) + C @ offset``, with ``f`` the source at the rows,
+    ``q`` the Neumann flux the rows' fits honour (``boundary.neumann = "gmls"``), ``offset`` the
+    held particles' link offsets (their boundary values) and ``C`` the boundary coupling
+    (:class:`~sphpoisson.assembly.engine.BoundaryCoupling`)."""
+
+    volume: np.ndarray
+    divisor: object
+    flux_weight: object
+    coupling: object
+
+    def __call__(self, source, offset, flux=None):
+        f = source if self.divisor is None else source / self.divisor
+        if self.flux_weight is not None and flux is not None:
+            f = f - self.flux_weight * flux
+        return -self.volume * f + self.coupling @ offset
 
 
 def _companion_rows(case, particles, column, rows, source):

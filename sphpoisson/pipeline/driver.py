@@ -121,8 +121,6 @@ def run_case(comm, case, out_dir=None, argv=None, t_start=None, progress=None, w
 
 
 def _run(comm, case, out_dir, argv, t_start, progress, write=True, scene_rows=None):
-    from .. import output, writers
-    from ..console import format_summary, warning_lines
     timer = StageTimer()
     t_start = time.perf_counter() if t_start is None else t_start
     final_dir = out_dir or case["output"]["dir"]
@@ -141,6 +139,16 @@ def _run(comm, case, out_dir, argv, t_start, progress, write=True, scene_rows=No
     if not write:
         _finish_summary(comm, case, summary, timer, stages, t_start, argv, [], None)
         return summary, fields
+    write_output(comm, case, final_dir, summary, fields, timer, stages, t_start, argv, progress)
+    return summary, fields
+
+
+def write_output(comm, case, final_dir, summary, fields, timer, stages, t_start, argv, progress):
+    """Write a run's output directory (the field files, ``run.log``, ``summary.json``), staged:
+    it appears complete or not at all; ``summary`` gets its timings, files and the rest
+    (:func:`_finish_summary`).  Collective."""
+    from .. import output, writers
+    from ..console import format_summary, warning_lines
     with output.staged_output(comm, final_dir) as stage_dir:
         files = []
         t_out = time.perf_counter()
@@ -159,4 +167,3 @@ def _run(comm, case, out_dir, argv, t_start, progress, write=True, scene_rows=No
                 log += ["", "PETSc -log_view:", log_view.rstrip("\n")]
             output.atomic_write_text(os.path.join(str(stage_dir), "run.log"), "\n".join(log) + "\n")
             output.atomic_write_json(os.path.join(str(stage_dir), "summary.json"), summary)
-    return summary, fields

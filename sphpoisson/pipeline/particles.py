@@ -17,7 +17,7 @@ def smoothing_length(case, lattice):
     return case["sph"]["h_over_dx"] * lattice.spacing
 
 
-def build_particles(comm, case, timer, exact=None, scene_rows=None):
+def build_particles(comm, case, timer, exact=None, scene_rows=None, relinkable=False):
     """Generate and partition the particles of an SPH case, gather the halo, build the images.
 
     Collective.  Returns the :class:`~sphpoisson.particle_set.ParticleSet`: its ``held``
@@ -25,10 +25,12 @@ def build_particles(comm, case, timer, exact=None, scene_rows=None):
     numbers and :class:`~sphpoisson.boundary.Links`.  A scene (``particles.file``, or
     ``scene_rows`` given by the Python API) is built by :func:`sphpoisson.scene.build_particles`.
     The stages ``particles``, ``partition``, ``halo`` and ``boundary`` are timed on ``timer``.
+    ``relinkable``: the set's ``relink`` gives the links of other boundary data on the same
+    particles (repeated solves, :mod:`sphpoisson.pipeline.repeated`).
     """
     if case["particles"]["file"]:
         from .. import scene        # only a scene needs its readers and checks
-        return scene.build_particles(comm, case, timer, exact=exact, rows=scene_rows)
+        return scene.build_particles(comm, case, timer, exact=exact, rows=scene_rows, relinkable=relinkable)
     from ..geometry.shapes import make_domain
     rank, size = comm.Get_rank(), comm.Get_size()
     lattice = Lattice.from_case(case)
@@ -60,26 +62,34 @@ def build_particles(comm, case, timer, exact=None, scene_rows=None):
         unknown = np.concatenate([part.unknown, halo_unknown])
     with timer.stage("boundary"):
         need_layer = boundary.treatment(case).needs_layer(cond)
-        n_images = 0
         if need_layer:
             layer = boundary.gather_layer(comm, part, walls, domain, [("x", "y", "z").index(a) for a in periodic],
                                           max(2.0 * radius + 2.0 * lattice.spacing,
                                               (boundary.COMPACT6_SITES + 1.0) * lattice.spacing))
         else:
             layer = None
-        links = guarded(comm, lambda: boundary.boundary_links(case, cond, walls, held, unknown, layer, lattice.spacing))
-        if need_layer:
-            images, image_links = guarded(comm, lambda: boundary.build_images(case, cond, walls, domain, layer, radius,
-                                                                              lattice.spacing))
-            keep = _near_rows(part, images.x, radius * (1 + 1e-9))
-            images = images.take(keep)
-            image_links = image_links.take(keep)
+        base = held
+
+        def link(cond):
+            """The held particles' links under ``cond``, and the images kept (once)."""
+            links = guarded(comm, lambda: boundary.boundary_links(case, cond, walls, base, unknown, layer,
+                                                                  lattice.spacing))
+            if not need_layer:
+                return links, None
+            made, image_links = guarded(comm, lambda: boundary.build_images(case, cond, walls, domain, layer, radius,
+                                                                            lattice.spacing))
+            keep = _near_rows(part, made.x, radius * (1 + 1e-9))
+            return boundary.Links.concat([links, image_links.take(keep)]), made.take(keep)
+
+        links, images = link(cond)
+        n_images = 0
+        if images is not None:
             held = Particles.concat([held, images], dim)
-            links = boundary.Links.concat([links, image_links])
             n_images = len(images)
+    relink = (lambda conditions: link(conditions)[0]) if relinkable else None
     return ParticleSet(lattice=lattice, domain=domain, walls=walls, conditions=cond, kernel=kernel, h=h,
                        layers=nlayers, part=part, held=HeldParticles(held, unknown, links),
-                       n_halo=len(halo), n_images=n_images)
+                       n_halo=len(halo), n_images=n_images, relink=relink)
 
 
 def searching(fn):

@@ -11,7 +11,7 @@ import numpy as np
 from .results import fetch
 
 
-def compatibility(comm, disc):
+def compatibility(comm, disc, f=None):
     """Compatibility of pure Neumann (or periodic) data.  Collective.
 
     The discrete condition for the singular symmetric system is ``sum_i b_i = 0`` (b orthogonal
@@ -20,11 +20,13 @@ def compatibility(comm, disc):
     ``int |f| + oint |q|`` (quadrature of both integrals is accurate to far better than that at any
     resolution the solver accepts, while truly incompatible data miss by order one).  The solve
     goes on either way: the right-hand side is projected on the range and the least-squares
-    solution is returned.  ``disc`` is the :class:`~sphpoisson.pipeline.Discretisation`.
+    solution is returned.  ``disc`` is the :class:`~sphpoisson.pipeline.Discretisation`; ``f``
+    the source at its rows where the caller has it.
     """
     particles, rows = disc.particles, disc.rows
     part = particles.part
-    f = disc.problem.source.at(part.particles.x[rows])
+    if f is None:
+        f = disc.problem.source.at(part.particles.x[rows])
     vol = part.particles.volume[rows]
     rhs = disc.system.rhs
     local = np.array([rhs.sum(), np.abs(rhs).sum(), np.sum(vol * f), np.sum(vol * np.abs(f))])

@@ -217,15 +217,18 @@ def _petsc_system(comm, case, part, s, drop=0.0, companion=None):
         return own.release(A), own.release(b), own.release(P), pc_nnz
 
 
-def _errors(comm, disc, u, dropped, neumann):
+def _errors(comm, disc, u, dropped, neumann, u_exact=None):
     """The solution fixed where it is defined up to a constant, the exact solution at the owned
     particles (None without one) and the error norms (None without one).  Collective.
 
-    A dropped equation's residual and the mean shift go into ``neumann``.
+    A dropped equation's residual and the mean shift go into ``neumann``.  ``u_exact``: the
+    exact solution at the owned particles where the caller has it (else the problem's).
     """
     part, rows, exact = disc.particles.part, disc.rows, disc.problem.exact
     owned = part.particles
-    u_exact = exact.at(owned.x) if exact is not None else None
+    if u_exact is None and exact is not None:
+        u_exact = exact.at(owned.x)
+    exact = u_exact
     vol = owned.volume[rows]
     if dropped is not None:
         neumann["dropped_equation_residual_relative"] = singular.dropped_residual(comm, part, u, dropped, neumann)
@@ -239,16 +242,19 @@ def _errors(comm, disc, u, dropped, neumann):
     return u, u_exact, errors
 
 
-def _fields(comm, case, disc, u_all, u_exact, diag_fields):
-    """The output arrays of the owned particles."""
+def _fields(comm, case, disc, u_all, u_exact, diag_fields, source_rows=None):
+    """The output arrays of the owned particles (``source_rows``: the source at the rows, where
+    the caller has it)."""
     owned, rows, s = disc.particles.part.particles, disc.rows, disc.system
+    if case["particles"]["file"] and source_rows is None:
+        source_rows = disc.problem.source.at(owned.x[rows])
     neigh = np.zeros(len(owned), dtype=np.int32)
     neigh[rows] = s.neighbours
     return {
         "points": owned.x,
         "arrays": {"u": u_all,
                    **({"u_exact": u_exact, "error": u_all - u_exact} if u_exact is not None else {}),
-                   **({"source": on_rows({"f": disc.problem.source.at(owned.x[rows])}, rows, len(owned))["f"]}
+                   **({"source": on_rows({"f": source_rows}, rows, len(owned))["f"]}
                       if case["particles"]["file"] else {}),
                    **particle_arrays(comm, owned.kind.astype(np.int32), owned.gid, owned.volume),
                    "neighbours": neigh,

@@ -185,27 +185,66 @@ def _neumann_layer(comm, part, dx, reach=None):
     return x[order], unknown[order]
 
 
-def build_particles(comm, case, timer, exact=None, rows=None):
+def build_particles(comm, case, timer, exact=None, rows=None, relinkable=False):
     """Read, validate and partition a scene, gather the halo, link the boundary particles.
 
     Collective.  Returns the :class:`~sphpoisson.particle_set.ParticleSet` of
     :func:`sphpoisson.pipeline.build_particles` (``lattice`` a :class:`Spacing`, ``domain`` and
     ``walls`` None, ``conditions`` a :class:`GivenConditions`) with ``fields``: the problem's
     entries given as fields, as :class:`PointField` objects at the owned particles, and
-    ``scene``.  ``rows`` are the API's arrays instead of the file.
+    ``scene``.  ``rows`` are the API's arrays instead of the file.  ``relinkable``: the set's
+    ``relink(scene, exact)`` gives the links and flux points of other boundary data on the same
+    particles (:func:`given_links`; repeated solves, :mod:`sphpoisson.pipeline.repeated`).
     """
     dim = case["domain"]["dim"]
-    kernel = kernels.get(case["sph"]["kernel"], dim)
-    sph = case["sph"]
     with timer.stage("particles"):
         scene = load(comm, case, rows)
     with timer.stage("partition"):
         lo, hi = _bounds(comm, scene.particles.x, dim)
         part = partition(comm, scene.particles, lo, hi)
+    return complete_particles(comm, case, timer, scene, part, exact, relinkable, estimate_volumes=not scene.has_volume)
+
+
+def moved_particles(comm, case, timer, particles, x, volume=None, exact=None):
+    """The particle set of a scene whose particles moved, each rank passing the new positions
+    (and volumes) of its rows of the scene: the same owners, a new halo and new links.
+
+    Collective.  ``particles`` is the set before the move (built ``relinkable``).  Volumes not
+    given are those of the set, or Shepard's estimate again where the scene had none.
+    """
+    scene, part = particles.scene, particles.part
+    scene.particles.x[:] = x
+    if volume is not None:
+        scene.particles.volume[:] = volume
+    owned = part.particles
+    owned.x[:] = _fetch_rows(comm, scene, owned.gid, scene.particles.x)
+    if volume is not None:
+        owned.volume[:] = _fetch_rows(comm, scene, owned.gid, scene.particles.volume)
+    return complete_particles(comm, case, timer, scene, part, exact, True,
+                              estimate_volumes=volume is None and not scene.has_volume)
+
+
+def _fetch_rows(comm, scene, gid, values):
+    """``values`` (this rank's rows of the scene) at the particles with file ids ``gid``.  Collective."""
+    data, scene.data = scene.data, {"_": values}
+    try:
+        return scene.fetch(comm, gid, "_")
+    finally:
+        scene.data = data
+
+
+def complete_particles(comm, case, timer, scene, part, exact=None, relinkable=False, estimate_volumes=False):
+    """The particle set of a partitioned scene: coincident particles refused, Shepard volumes,
+    ``dx`` and ``h``, the halo, the fields and the links.  Collective."""
+    dim = case["domain"]["dim"]
+    kernel = kernels.get(case["sph"]["kernel"], dim)
+    sph = case["sph"]
+    with timer.stage("partition"):
         # Before any pair search (which refuses coincident particles).  Particles at one position
         # have one Morton key, hence one owner: the owned particles alone show every such pair.
         _coincident(comm, scene, part.particles)
-        if not scene.has_volume:
+        if estimate_volumes:
+            lo, hi = _bounds(comm, part.particles.x, dim)
             n_total = comm.allreduce(len(part.particles))
             dx0 = (float(np.prod(np.maximum(hi - lo, 1e-300))) / max(n_total, 1)) ** (1.0 / dim)
             part.particles.volume[:] = _shepard_volumes(comm, part, kernel, sph["h"] or sph["h_over_dx"] * dx0)
@@ -220,7 +259,11 @@ def build_particles(comm, case, timer, exact=None, rows=None):
         fields = {role: PointField(part.particles.x, scene.fetch(comm, part.particles.gid, role), f"problem.{role}")
                   for role in field_names(case)}
         links, flux_points = given_links(comm, scene, part, held, unknown, dx, fields.get("exact", exact), sph)
+    relink = None
+    if relinkable:
+        def relink(scene, exact):
+            return given_links(comm, scene, part, held, unknown, dx, exact, sph)
     return ParticleSet(lattice=Spacing(dim, dx), domain=None, walls=None, conditions=GivenConditions(scene),
                        kernel=kernel, h=h, layers=(0,) * dim, part=part, held=HeldParticles(held, unknown, links),
-                       n_halo=len(halo), n_images=0, fields=fields, scene=scene, flux_points=flux_points)
-
+                       n_halo=len(halo), n_images=0, fields=fields, scene=scene, flux_points=flux_points,
+                       relink=relink)

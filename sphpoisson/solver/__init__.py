@@ -22,7 +22,7 @@ Modules, one concept each:
 
 from .check import check_options
 from .grid import BoxGrid
-from .ksp import reason_name, solve, true_residual_failure
+from .ksp import Krylov, reason_name, solve, true_residual_failure
 from .library import hypre_version, log_view, petsc_configuration, versions
 from .lifetimes import Owned
 from .matrix import (column_scales, constant_nullspace, create_hypre_matrix, create_matrix, create_upper_matrix,
@@ -36,7 +36,7 @@ from .matrix import _norm_bound  # noqa: F401
 from .options import _OURS, _clear_ours, _push_case_options, _push_defaults  # noqa: F401
 
 __all__ = ["AUTO_PC_DROP", "BOOMERAMG_3D_DEFAULTS", "BOOMERAMG_DEFAULTS", "BOOMERAMG_GMLS_DEFAULTS",
-           "BOOMERAMG_PMIS_DEFAULTS", "BoxGrid", "LinearProblem", "Owned", "amg_table", "check_options",
+           "BOOMERAMG_PMIS_DEFAULTS", "BoxGrid", "Krylov", "LinearProblem", "Owned", "amg_table", "check_options",
            "column_scales",
            "constant_nullspace", "create_hypre_matrix", "create_matrix", "create_upper_matrix", "effective_pc_type",
            "filtered_from_upper", "hypre_matrix_wanted", "hypre_version", "ksp_type", "log_view", "options_used",

@@ -93,7 +93,8 @@ def _configured_ksp(comm, A, solver_case, symmetric, prefix, amg_defaults=None):
     _push_defaults(prefix, default_amg(symmetric, amg_defaults))
     ksp = PETSc.KSP().create(comm)
     ksp.setOptionsPrefix(prefix)
-    ksp.setOperators(A)
+    if A is not None:
+        ksp.setOperators(A)
     ksp.setType(ksp_type(solver_case, symmetric))
     pc = ksp.getPC()
     pc.setType(solver_case.get("pc_type", "hypre"))
@@ -140,95 +141,185 @@ def solve(comm, A, b, solver_case, symmetric, prefix="sph_", nullspace=None, kee
     solve, while ``A`` stays an AIJ matrix that the Krylov method multiplies with (and that the
     caller destroys).
     """
-    with Owned() as own:          # the KSP, the vectors and our copies of the matrices, however it ends
-        ksp = own(_configured_ksp(comm, A, solver_case, symmetric, prefix, amg_defaults))
-        out, info = _solve(comm, own, ksp, A, b, solver_case, symmetric, nullspace, keep_matrix, preconditioner)
-    _collect_garbage(comm)
-    return out, info
+    with Krylov(comm, solver_case, symmetric, prefix, amg_defaults, nullspace) as krylov:
+        krylov.set_operator(A, preconditioner, keep_matrix=keep_matrix)
+        return krylov.solve(b)
 
 
-def _solve(comm, own, ksp, A, b, solver_case, symmetric, nullspace, keep_matrix, preconditioner):
-    """The body of :func:`solve`; the PETSc objects it makes are registered with ``own``."""
-    import time
-    pc = ksp.getPC()
-    b_norm = b.norm()          # of the data as given (the projection below may remove most of it)
-    if nullspace is not None:
-        # Singular system: project the right-hand side on the range (the least-squares solution
-        # for incompatible data; the caller reports the compatibility it measured).
-        A.setNullSpace(nullspace)
-        nullspace.remove(b)
-    x = own(b.duplicate())
-    a_norm = _norm_bound(A)
-    t0 = time.perf_counter()
-    console.started("ksp_setup")
-    op = A
-    if preconditioner is not None:
-        pmat = own(preconditioner)
-        if _hypre_operator(preconditioner, pc):
-            pmat = own(preconditioner.convert("hypre", PETSc.Mat()))
-            preconditioner.destroy()
-        ksp.setOperators(A, pmat)
-    elif _hypre_operator(A, pc):
-        op = own(A.convert("hypre", PETSc.Mat()))
-        if symmetric:
-            op.setOption(PETSc.Mat.Option.SYMMETRIC, True)
-        if nullspace is not None:
-            op.setNullSpace(nullspace)
-        ksp.setOperators(op)
-        if not keep_matrix:
-            A.destroy()
-    ksp.setUp()
-    t1 = time.perf_counter()
-    console.done("ksp_setup", t1 - t0)
-    monitor = console.ksp_monitor(solver_case.get("rtol", 1e-8))
-    if monitor is not None:
-        ksp.setMonitor(monitor)
-    console.started("ksp_solve")
-    ksp.solve(b, x)
-    t2 = time.perf_counter()
-    console.done("ksp_solve", t2 - t1)
-    reason = int(ksp.getConvergedReason())
-    # The true residual, measured whatever the Krylov method tested: a preconditioned residual
-    # (left-preconditioned GMRES with a broken BoomerAMG), no residual at all (preonly, a fixed
-    # number of Richardson steps) or a loose atol can all end "converged" with a wrong solution.
-    res = own(b.duplicate())
-    op.mult(x, res)
-    res.aypx(-1.0, b)                        # b - A x
-    true_rel = res.norm() / b_norm if b_norm > 0 else res.norm()
-    res.destroy()
-    rtol_used, atol_used = (float(t) for t in ksp.getTolerances()[:2])
-    # What b - A x can be computed to in floating point (componentwise gamma (|b| + |A||x|)): a
-    # true residual below it cannot be told from zero.
-    rounding = (np.finfo(float).eps * (a_norm[1] + 2) * (b_norm + a_norm[0] * x.norm()) / b_norm
-                if b_norm > 0 else 0.0)
-    converged, failure = reason > 0, None
-    if converged:
-        failure = true_residual_failure(true_rel, rtol_used, atol_used, b_norm, reason_name(reason), rounding)
-        converged = failure is None
-    info = {
-        "iterations": int(ksp.getIterationNumber()),
-        "reason": reason,
-        "reason_name": reason_name(reason) if failure is None else "DIVERGED_TRUE_RESIDUAL",
-        "petsc_reason_name": reason_name(reason),
-        "converged": converged,
-        "true_residual_relative": float(true_rel),
-        "true_residual_rounding": float(rounding),
-        "residual_norm": float(ksp.getResidualNorm()),
-        "ksp_type": ksp.getType(),
-        "pc_type": ksp.getPC().getType(),
-        "rtol": rtol_used,
-        "norm_type": _NORM_NAMES.get(int(ksp.getNormType()), str(int(ksp.getNormType()))),
-        "pc_side": _SIDE_NAMES.get(int(ksp.getPCSide()), str(int(ksp.getPCSide()))),
-        "setup_seconds": t1 - t0,
-        "solve_seconds": t2 - t1,
-    }
-    if failure is not None:
-        info["failure"] = failure
-    if info["pc_type"] == "hypre":
-        info["hypre_type"] = ksp.getPC().getHYPREType()
-    out = x.getArray().copy()
-    del pc
-    return out, info
+class Krylov:
+    """A KSP kept over several solves: configured once, its operator replaced, its preconditioner
+    rebuilt or reused (:meth:`set_operator`), any number of right-hand sides (:meth:`solve`).
+
+    Collective: every method is called on every rank of ``comm`` at the same point.  A context
+    manager; :meth:`destroy` frees the KSP, the operator and the preconditioner's matrix, and
+    collects petsc4py's deferred destructions (the AMG hierarchy goes with them).  :func:`solve`
+    is its one-shot use.
+    """
+
+    def __init__(self, comm, solver_case, symmetric, prefix="sph_", amg_defaults=None, nullspace=None):
+        self.comm, self.solver_case, self.symmetric, self.nullspace = comm, solver_case, bool(symmetric), nullspace
+        self._own = Owned()
+        self.ksp = self._own(_configured_ksp(comm, None, solver_case, symmetric, prefix, amg_defaults))
+        self.op = self.pmat = None           # what the Krylov method multiplies, what the PC was built from
+        self.fresh = None                    # what a preconditioner built now would be built from
+        self._made = []                      # the matrices this object destroys
+        self.a_norm = None
+        self.setup_seconds = 0.0             # of the last set_operator, reported by the next solve
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        self.destroy()
+        return False
+
+    def set_operator(self, A, preconditioner=None, keep_matrix=False, reuse=False, own_matrix=False):
+        """Make ``A`` the operator (``preconditioner``: the matrix the preconditioner is built
+        from instead, consumed).  ``reuse``: keep the preconditioner built from an earlier
+        operator (PETSc's reuse-preconditioner flag): no setup; the Krylov method multiplies the
+        new ``A``, so the solution is that of ``A`` to the tolerance, only the iterations change.
+        ``A`` is converted and destroyed as :func:`solve` says; otherwise the caller destroys it,
+        unless ``own_matrix`` hands it to this object.  Returns the setup's seconds.  Collective."""
+        import time
+        pc = self.ksp.getPC()
+        self.a_norm = _norm_bound(A)
+        t0 = time.perf_counter()
+        console.started("ksp_setup")
+        op, pmat, made = A, None, [A] if own_matrix else []
+        if self.nullspace is not None:
+            A.setNullSpace(self.nullspace)
+        if preconditioner is not None:
+            pmat = preconditioner
+            if _hypre_operator(preconditioner, pc):
+                pmat = preconditioner.convert("hypre", PETSc.Mat())
+                preconditioner.destroy()
+            made.append(pmat)
+        elif _hypre_operator(A, pc):
+            op = A.convert("hypre", PETSc.Mat())
+            made.append(op)
+            if self.symmetric:
+                op.setOption(PETSc.Mat.Option.SYMMETRIC, True)
+            if self.nullspace is not None:
+                op.setNullSpace(self.nullspace)
+            if not keep_matrix:
+                A.destroy()
+        fresh = op if pmat is None else pmat        # what a preconditioner built now is built from
+        if reuse and self.pmat is not None:
+            pmat = self.pmat
+        else:
+            pmat = fresh
+        pc.setReusePreconditioner(bool(reuse))      # KSP's own setter is not in petsc4py 3.18
+        self.ksp.setOperators(op, pmat)
+        self.ksp.setUp()
+        self._keep(made, op, pmat, fresh)
+        self.op, self.pmat, self.fresh = op, pmat, fresh
+        self.setup_seconds = time.perf_counter() - t0
+        console.done("ksp_setup", self.setup_seconds)
+        return self.setup_seconds
+
+    def rebuild(self):
+        """Build the preconditioner again, from the latest operator (or the matrix given for it).
+        Returns the setup's seconds.  Collective."""
+        import time
+        t0 = time.perf_counter()
+        self.ksp.getPC().setReusePreconditioner(False)
+        self.ksp.setOperators(self.op, self.fresh)
+        self.ksp.setUp()
+        self.pmat = self.fresh
+        self._keep([], self.op, self.pmat, self.fresh)
+        self.setup_seconds = time.perf_counter() - t0
+        return self.setup_seconds
+
+    def _keep(self, made, *used):
+        """Destroy what this object made and no longer uses (the KSP holds references of its own)."""
+        keep = []
+        for m in self._made + made:
+            if any(m is u for u in used):
+                if not any(m is k for k in keep):
+                    keep.append(m)
+            else:
+                m.destroy()
+        self._made = keep
+
+    def solve(self, b, guess=None):
+        """Solve ``op x = b``; return ``(x_local, info)`` (see :func:`solve`).  ``guess``: this
+        rank's entries of the initial guess (default zero).  Collective."""
+        import time
+        ksp, solver_case = self.ksp, self.solver_case
+        with Owned() as own:
+            b_norm = b.norm()          # of the data as given (the projection below may remove most of it)
+            if self.nullspace is not None:
+                # Singular system: project the right-hand side on the range (the least-squares solution
+                # for incompatible data; the caller reports the compatibility it measured).
+                self.nullspace.remove(b)
+            x = own(b.duplicate())
+            if guess is not None:
+                x.getArray()[:] = guess
+            ksp.setInitialGuessNonzero(guess is not None)
+            monitor = console.ksp_monitor(solver_case.get("rtol", 1e-8))
+            ksp.cancelMonitor()
+            if monitor is not None:
+                ksp.setMonitor(monitor)
+            t1 = time.perf_counter()
+            console.started("ksp_solve")
+            ksp.solve(b, x)
+            t2 = time.perf_counter()
+            console.done("ksp_solve", t2 - t1)
+            info = self._info(own, b, x, b_norm)
+            info["setup_seconds"], self.setup_seconds = self.setup_seconds, 0.0
+            info["solve_seconds"] = t2 - t1
+            out = x.getArray().copy()
+        return out, info
+
+    def _info(self, own, b, x, b_norm):
+        ksp = self.ksp
+        reason = int(ksp.getConvergedReason())
+        # The true residual, measured whatever the Krylov method tested: a preconditioned residual
+        # (left-preconditioned GMRES with a broken BoomerAMG), no residual at all (preonly, a fixed
+        # number of Richardson steps) or a loose atol can all end "converged" with a wrong solution.
+        res = own(b.duplicate())
+        self.op.mult(x, res)
+        res.aypx(-1.0, b)                        # b - A x
+        true_rel = res.norm() / b_norm if b_norm > 0 else res.norm()
+        rtol_used, atol_used = (float(t) for t in ksp.getTolerances()[:2])
+        # What b - A x can be computed to in floating point (componentwise gamma (|b| + |A||x|)): a
+        # true residual below it cannot be told from zero.
+        a_norm = self.a_norm
+        rounding = (np.finfo(float).eps * (a_norm[1] + 2) * (b_norm + a_norm[0] * x.norm()) / b_norm
+                    if b_norm > 0 else 0.0)
+        converged, failure = reason > 0, None
+        if converged:
+            failure = true_residual_failure(true_rel, rtol_used, atol_used, b_norm, reason_name(reason), rounding)
+            converged = failure is None
+        info = {
+            "iterations": int(ksp.getIterationNumber()),
+            "reason": reason,
+            "reason_name": reason_name(reason) if failure is None else "DIVERGED_TRUE_RESIDUAL",
+            "petsc_reason_name": reason_name(reason),
+            "converged": converged,
+            "true_residual_relative": float(true_rel),
+            "true_residual_rounding": float(rounding),
+            "residual_norm": float(ksp.getResidualNorm()),
+            "ksp_type": ksp.getType(),
+            "pc_type": ksp.getPC().getType(),
+            "rtol": rtol_used,
+            "norm_type": _NORM_NAMES.get(int(ksp.getNormType()), str(int(ksp.getNormType()))),
+            "pc_side": _SIDE_NAMES.get(int(ksp.getPCSide()), str(int(ksp.getPCSide()))),
+        }
+        if failure is not None:
+            info["failure"] = failure
+        if info["pc_type"] == "hypre":
+            info["hypre_type"] = ksp.getPC().getHYPREType()
+        return info
+
+    def destroy(self):
+        """Destroy the KSP and the matrices it holds; collect the deferred destructions.  Collective."""
+        own, self._own = self._own, Owned()
+        with own:
+            for m in self._made:
+                own(m)
+            self._made, self.op, self.pmat, self.fresh = [], None, None, None
+        _collect_garbage(self.comm)
 
 
 def _collect_garbage(comm):
