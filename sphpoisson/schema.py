@@ -190,6 +190,12 @@ def summary_schema():
                      peak_rss_bytes_per_rank={"type": "array", "items": _INT}, peak_rss_bytes_total=_INT,
                      bytes_per_unknown=_NUMBER)
     rms_max = {"type": "object", "additionalProperties": _object(("rms", "max"), rms=_NUMBER, max=_NUMBER)}
+    repeated = _object(("solve", "update", "preconditioner", "why", "partition"),
+                       solve={"type": "integer", "minimum": 1}, update={"type": "integer", "minimum": 0},
+                       preconditioner={"enum": ["built", "kept", "reused", "rebuilt"]}, why=_STR,
+                       partition={"enum": ["new", "kept"]})
+    repeated["description"] = ("a solve of sphpoisson.Solver: its count, the updates before it, and whether the "
+                               "preconditioner and the partition were built for it or kept from earlier")
     common = ("name", "method", "task", "ranks", "n_particles", "timings", "memory", "versions", "petsc_options",
               "command", "host", "files", "log", "output_dir", "case")
     schema = _object(
@@ -204,7 +210,7 @@ def summary_schema():
         consistency=rms_max, timings=timings, memory=memory, versions=versions,
         petsc_options={"type": "object", "additionalProperties": _STR},
         command={"type": "array", "items": _STR}, host=_STR, files={"type": "array", "items": _STR},
-        log=_STR, output_dir=_STR, warnings={"type": "array", "items": _STR},
+        log=_STR, output_dir=_STR, warnings={"type": "array", "items": _STR}, repeated=repeated,
         case={"type": "object", "required": ["name", "method", "task", "domain", "particles", "output"]})
     schema.update({
         "$schema": DRAFT, "$id": "https://sphpoisson.invalid/schema/summary.schema.json",

@@ -196,6 +196,10 @@ class RepeatedSolve:
         owned, rows = particles.part.particles, disc.rows
         scene = particles.scene
         problem = case["problem"]
+        n_rows = len(scene.particles) if scene is not None else 0
+        source, exact, value, flux = guarded(comm, lambda: [
+            _rows_array(name, a, n_rows) if a is not None and not isinstance(a, str) else a
+            for name, a in (("source", source), ("exact", exact), ("value", value), ("flux", flux))])
         arrays = {}
         for role, given in (("source", source), ("exact", exact)):
             if isinstance(given, str):
@@ -205,6 +209,8 @@ class RepeatedSolve:
                     raise CaseError(f"{role}: a lattice case takes an expression in x, y, z, not an array")
                 arrays[role] = given
                 problem[role] = {"field": role}
+        # The case's own fields (a scene file's arrays), where no new data replace them.
+        fielded = {role for role in ("source", "exact") if isinstance(problem[role], dict)}
         expressions = {role: compile_expression(problem[role], f"problem.{role}")
                        for role in ("source", "exact") if isinstance(problem[role], str)}
         if scene is None:
@@ -221,17 +227,17 @@ class RepeatedSolve:
                     data[role] = given
                 elif role in data and role in self._given:
                     del data[role]         # the last solve's: this one's come from exact
-            if "value" not in data and "exact" in arrays:
-                data["value"] = arrays["exact"]
             data.update(arrays)
+            if "value" not in data and "exact" in fielded:
+                data["value"] = data["exact"]
             scene.data = data
             links, flux_points = guarded(comm, lambda: particles.relink(scene, expressions.get("exact")))
             conditions = particles.conditions
         self._given = {r for r, g in (("value", value), ("flux", flux)) if g is not None}
-        f = (scene.fetch(comm, owned.gid[rows], "source") if "source" in arrays
+        f = (scene.fetch(comm, owned.gid[rows], "source") if "source" in fielded
              else expressions["source"].at(owned.x[rows]))
         u_exact = None
-        if "exact" in arrays:
+        if "exact" in fielded:
             u_exact = scene.fetch(comm, owned.gid, "exact")
         elif "exact" in expressions:
             u_exact = expressions["exact"].at(owned.x)
@@ -362,3 +368,15 @@ def _check_moved(x, volume, rows):
         if v.shape != (len(x),) or not (np.isfinite(v) & (v > 0)).all():
             raise CaseError(f"volume: update takes a positive finite volume for each of this rank's {len(x)} "
                             f"particles")
+
+
+def _rows_array(name, a, n):
+    """``a`` as this rank's values at its ``n`` rows of the scene, or a CaseError.  Not collective
+    (``guarded``)."""
+    try:
+        values = np.asarray(a, dtype=np.float64)
+    except (TypeError, ValueError):
+        raise CaseError(f"{name}: expected numbers, one per particle, or an expression in x, y, z") from None
+    if values.shape != (n,):
+        raise CaseError(f"{name}: expected one value for each of this rank's {n} particles, got shape {values.shape}")
+    return values

@@ -135,6 +135,54 @@ def _describe(run):
     return " ".join(parts)
 
 
+def particle_set_key(case):
+    """What a run's particle set and matrix are made of: its case without the expressions of
+    ``problem`` (and the name).  Runs of equal keys differ only in those; None for a run that is
+    not an SPH solve."""
+    if case is None or case["method"] != "sph" or case["task"] != "solve":
+        return None
+    fields = {k: v for k, v in case["problem"].items() if not isinstance(v, str)}
+    return json.dumps({**{k: v for k, v in case.items() if k not in ("problem", "name")}, "fields": fields},
+                      sort_keys=True, default=str)
+
+
+class SameSet:
+    """The runs of a study, with one :class:`~sphpoisson.pipeline.repeated.RepeatedSolve` kept
+    over consecutive runs that differ only in ``problem.*`` (:func:`particle_set_key`): the
+    particles, the matrix and the preconditioner are built once for them.  Collective."""
+
+    def __init__(self, comm, argv):
+        self.comm, self.argv, self.key, self.repeated = comm, argv, None, None
+
+    def run(self, case, following, out_dir, t_start):
+        """Run ``case`` into ``out_dir``; ``following`` (the next run's case, or None) decides
+        whether its particle set is kept.  Returns the summary."""
+        from .. import pipeline
+        from ..pipeline.repeated import RepeatedSolve
+        key = particle_set_key(case)
+        if self.repeated is not None and key != self.key:
+            self.close()
+        if self.repeated is None and (key is None or key != particle_set_key(following)):
+            return pipeline.run(self.comm, case, out_dir=out_dir, argv=self.argv, t_start=t_start)
+        try:
+            if self.repeated is None:
+                self.repeated, self.key = RepeatedSolve(self.comm, case, argv=self.argv), key
+            problem = case["problem"]
+            summary, _ = self.repeated.solve(**{role: problem[role] for role in ("source", "exact")
+                                                if isinstance(problem[role], str)}, out_dir=out_dir)
+        except BaseException:
+            self.close()
+            raise
+        summary["name"] = case["name"]
+        return summary
+
+    def close(self):
+        """Collective."""
+        if self.repeated is not None:
+            self.repeated.close()
+        self.repeated = self.key = None
+
+
 def run_study(comm, study, say=print, argv=None):
     """Run the planned runs not yet in ``results.jsonl``; write the CSV, report and plots.
 
@@ -174,17 +222,19 @@ def run_study(comm, study, say=print, argv=None):
             f"on {comm.Get_size()} rank(s); results in {results_path}")
     records = dict(previous)
     spent, done = 0.0, 0
-    for run in todo:
+    cases = [study._resolved(run["overrides"]) for run in todo]
+    same_set = SameSet(comm, argv)
+    for k, run in enumerate(todo):
         t0 = time.perf_counter()
-        case, message = study._resolved(run["overrides"])
+        case, message = cases[k]
         if case is None:
             rec = _record(study, run, "invalid", message=message)
         else:
+            following = cases[k + 1][0] if k + 1 < len(todo) else None
             try:
                 check_options(case)
                 check_memory(case, memory, comm.Get_size())
-                summary = pipeline.run(comm, case, out_dir=os.path.join(out, "runs", str(run["index"])),
-                                       argv=argv, t_start=t0)
+                summary = same_set.run(case, following, os.path.join(out, "runs", str(run["index"])), t0)
             except CaseError as exc:          # raised on every rank alike (errors.agreed)
                 rec = _record(study, run, "invalid", case=case, message=str(exc))
             except SphPoissonError as exc:
@@ -205,6 +255,7 @@ def run_study(comm, study, say=print, argv=None):
             eta = spent / done * (len(todo) - done)
             err = f"error={rec['error']['l2']:.3e}" if "error" in rec else f"{rec['status'].upper()}: {rec['message']}"
             say(f"[{k}/{total}] {_describe(run)} {err} time={elapsed:.2f}s ETA {eta:.0f}s")
+    same_set.close()
     ordered = [records[r["key"]] for r in study.runs]
     if rank == 0:
         write_csv(os.path.join(out, "results.csv"), study, ordered)
