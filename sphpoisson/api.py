@@ -202,10 +202,13 @@ class Solver:
         self.comm = _comm(comm)
         n = len(np.asarray(points))
         kinds = np.zeros(n, dtype=np.int8) if kind is None else np.asarray(kind)
-        # Placeholder data (zero): the particles' set and matrix do not depend on them.
+        # Placeholder data (zero): the particles' set and matrix do not depend on them.  Every
+        # rank passes the same arrays, whatever kinds its own slice holds.
+        from mpi4py import MPI
+        present = [self.comm.allreduce(bool(has), op=MPI.LOR) for has in (kind is None or np.any(kinds == 1),
+                                                                         np.any(kinds == 2))]
         data = {"volume": volume, "kind": kind, "normal": normal,
-                "value": np.zeros(n) if np.any(kinds == 1) or kind is None else None,
-                "flux": np.zeros(n) if np.any(kinds == 2) else None}
+                "value": np.zeros(n) if present[0] else None, "flux": np.zeros(n) if present[1] else None}
         case, rows = _array_case(self.comm, points, data, {"source": "0"}, options)
         self._repeated = RepeatedSolve(self.comm, case, scene_rows=rows)
 

@@ -196,17 +196,12 @@ class RepeatedSolve:
         owned, rows = particles.part.particles, disc.rows
         scene = particles.scene
         problem = case["problem"]
-        n_rows = len(scene.particles) if scene is not None else 0
-        source, exact, value, flux = guarded(comm, lambda: [
-            _rows_array(name, a, n_rows) if a is not None and not isinstance(a, str) else a
-            for name, a in (("source", source), ("exact", exact), ("value", value), ("flux", flux))])
+        source, exact, value, flux = guarded(comm, lambda: _given_data(scene, source, exact, value, flux))
         arrays = {}
         for role, given in (("source", source), ("exact", exact)):
             if isinstance(given, str):
                 problem[role] = given
             elif given is not None:
-                if scene is None:
-                    raise CaseError(f"{role}: a lattice case takes an expression in x, y, z, not an array")
                 arrays[role] = given
                 problem[role] = {"field": role}
         # The case's own fields (a scene file's arrays), where no new data replace them.
@@ -368,6 +363,20 @@ def _check_moved(x, volume, rows):
         if v.shape != (len(x),) or not (np.isfinite(v) & (v > 0)).all():
             raise CaseError(f"volume: update takes a positive finite volume for each of this rank's {len(x)} "
                             f"particles")
+
+
+def _given_data(scene, source, exact, value, flux):
+    """The data of a solve checked: expressions, or arrays of one value per row of the scene on
+    this rank (``value`` and ``flux`` of a scene only).  Not collective (``guarded``)."""
+    given = {"source": source, "exact": exact, "value": value, "flux": flux}
+    for name, a in given.items():
+        if scene is None and a is not None and (name in ("value", "flux") or not isinstance(a, str)):
+            raise CaseError(f"{name}: a case's lattice takes {'an expression in x, y, z' if name in ('source', 'exact') else 'its boundary.conditions'}, "
+                            "not an array (arrays are those of a Solver of arrays)")
+        if name in ("value", "flux") and isinstance(a, str):
+            raise CaseError(f"{name}: expected an array, one value per particle (an expression goes to exact)")
+    n = len(scene.particles) if scene is not None else 0
+    return [_rows_array(name, a, n) if a is not None and not isinstance(a, str) else a for name, a in given.items()]
 
 
 def _rows_array(name, a, n):
