@@ -40,6 +40,17 @@ ratio (target <= 1.3) and the CPU seconds of each.
 same number of points times the run's arrays (float64) raw with numpy and fsync, alternated
 ``--repeat`` times, and prints the medians and their ratio (target <= 1.5).
 
+``--repeated`` instead times repeated solves (``sphpoisson.Solver``) on ``--ranks`` ranks for each
+``--repeated-n`` (default 512 and 1024): a box scene of arrays (the lattice, three Dirichlet
+layers) solved fresh by ``sphpoisson.solve`` against a Solver's construction and first solve,
+then its second solve of a new source (target <= 0.35x the first); ``--repeated-steps`` (20)
+updates with the particles moved 0.02 dx by a divergence-free field, each solved, against fresh
+solves of the same moved sets (target <= 0.6x, and each step's L2 error the fresh one's to
+1e-8); and 5 sources on one set as the study runs them (one Solver) against 5 runs (target <=
+0.5x; the default case's lattice, ``cases/poisson2d.toml``, at each size, the modes
+``sin(k pi x) sin(pi y)``, k = 1..5).  Everything as a user runs it (consistency diagnostics on,
+nothing written).
+
 Figures are measured here, in this run; nothing is compared with stored numbers.
 """
 
@@ -295,6 +306,121 @@ def vtu_stage(args, tmp):
     _check("VTU stage / raw write", a / b, 1.5)
 
 
+_REPEATED = """
+import sys, time
+import numpy as np
+from mpi4py import MPI
+import sphpoisson
+from sphpoisson.case import load_case
+from sphpoisson import pipeline
+from sphpoisson.studies.study import SameSet
+comm = MPI.COMM_WORLD
+n, steps, case_path = int(sys.argv[1]), int(sys.argv[2]), sys.argv[3]
+dx = 1.0 / n
+c = (np.arange(-3, n + 3) + 0.5) * dx
+x = np.stack(np.meshgrid(c, c, indexing="ij"), axis=-1).reshape(-1, 2)
+kind = ((x < 0) | (x > 1)).any(axis=1).astype(np.int8)
+lo, hi = len(x) * comm.rank // comm.size, len(x) * (comm.rank + 1) // comm.size
+x, kind = x[lo:hi], kind[lo:hi]
+volume = np.full(len(x), dx * dx)
+inner = (kind == 0)[:, None]
+
+def data(p, k):
+    u = np.sin(k * np.pi * p[:, 0]) * np.sin(np.pi * p[:, 1]) + p[:, 0] * p[:, 1]
+    return -(k * k + 1) * np.pi ** 2 * (u - p[:, 0] * p[:, 1]), u
+
+def moved(p):
+    v = np.stack([np.sin(np.pi * p[:, 0]) ** 2 * np.sin(2 * np.pi * p[:, 1]),
+                  -np.sin(2 * np.pi * p[:, 0]) * np.sin(np.pi * p[:, 1]) ** 2], axis=1)
+    return p + 0.02 * dx * v * inner
+
+def timed(fn):
+    comm.Barrier()
+    t = time.perf_counter()
+    out = fn()
+    return out, comm.allreduce(time.perf_counter() - t, op=MPI.MAX)
+
+out = {}
+f1, u1 = data(x, 1)
+f2, u2 = data(x, 2)
+fresh = [timed(lambda: sphpoisson.solve(x, volume, f1, kind=kind, value=u1, exact=u1))[1] for _ in range(2)]
+s, t_build = timed(lambda: sphpoisson.Solver(x, volume, kind=kind))
+r1, t_first = timed(lambda: s.solve(f1, value=u1, exact=u1))
+r2, t_second = timed(lambda: s.solve(f2, value=u2, exact=u2))
+r2f = sphpoisson.solve(x, volume, f2, kind=kind, value=u2, exact=u2)
+out.update(fresh=min(fresh), build=t_build, first=t_first, second=t_second,
+           second_timings=r2.summary["timings"], second_l2_gap=abs(r2.summary["error"]["l2"] - r2f.summary["error"]["l2"]))
+rep = new = 0.0
+gaps, kept, iters = [], [], []
+p = x
+for step in range(steps):
+    p = moved(p)
+    f, u = data(p, 1)
+    def step_solve():
+        s.update(p)
+        return s.solve(f, value=u, exact=u)
+    r, t = timed(step_solve)
+    rf, tf = timed(lambda: sphpoisson.solve(p, volume, f, kind=kind, value=u, exact=u))
+    rep, new = rep + t, new + tf
+    gaps.append(abs(r.summary["error"]["l2"] - rf.summary["error"]["l2"]))
+    kept.append(r.summary["repeated"]["preconditioner"])
+    iters.append((r.summary["ksp"]["iterations"], rf.summary["ksp"]["iterations"]))
+step_timings = r.summary["timings"]
+s.close()
+tight = sphpoisson.solve(p, volume, f, kind=kind, value=u, exact=u, options={"solver.rtol": 1e-12})
+out.update(last_to_tight=abs(r.summary["error"]["l2"] - tight.summary["error"]["l2"]),
+           fresh_to_tight=abs(rf.summary["error"]["l2"] - tight.summary["error"]["l2"]))
+out.update(steps=steps, repeated=rep, fresh_steps=new, l2_gap_max=max(gaps), preconditioner=kept, iterations=iters,
+           step_timings=step_timings)
+modes = [(k, f"sin({k}*pi*x)*sin(pi*y)", f"-{k * k + 1}*pi^2*sin({k}*pi*x)*sin(pi*y)") for k in range(1, 6)]
+cases = [load_case(case_path, [f"particles.n=[{n},{n}]", f'problem.exact="{e}"', f'problem.source="{src}"'])
+         for _, e, src in modes]
+def separate():
+    return [pipeline.run_case(comm, c, write=False)[0]["error"]["l2"] for c in cases]
+def one_set():
+    same = SameSet(comm, None)
+    try:
+        return [same.run(c, cases[i + 1] if i + 1 < len(cases) else None, None, time.perf_counter())["error"]["l2"]
+                for i, c in enumerate(cases)]
+    finally:
+        same.close()
+(e_sep, t_sep), (e_one, t_one) = timed(separate), timed(one_set)
+out.update(study_runs=t_sep, study_one_set=t_one, study_l2_gap=max(abs(a - b) for a, b in zip(e_sep, e_one)))
+if comm.rank == 0:
+    import json
+    print(json.dumps(out))
+"""
+
+
+def repeated_solves(args, tmp):
+    import json
+    for n in args.repeated_n:
+        cmd = [shutil.which("mpirun"), "-n", str(args.ranks), sys.executable, "-c", _REPEATED, str(n),
+               str(args.repeated_steps), CASE]
+        proc = subprocess.run(cmd, capture_output=True, text=True)
+        if proc.returncode != 0:
+            sys.exit(f"bench: the repeated-solve worker failed ({proc.returncode}):\n{proc.stderr}")
+        r = json.loads(proc.stdout.strip().splitlines()[-1])
+        print(f"# sphpoisson --repeated, {args.ranks} ranks, box scene {n}^2 + 3 Dirichlet layers, MCG, as run "
+              f"(diagnostics on)")
+        print(f"fresh sphpoisson.solve {r['fresh']:.3f} s (best of 2); Solver: construction {r['build']:.3f} s + "
+              f"first solve {r['first']:.3f} s, second solve (new source) {r['second']:.3f} s; its stages: " +
+              " ".join(f"{k} {v:.3f}" for k, v in r["second_timings"].items() if v >= 0.0005))
+        _check("second solve / (construction + first solve)", r["second"] / (r["build"] + r["first"]), 0.35,
+               f"/ fresh solve {r['second'] / r['fresh']:.2f}x; its L2 error - the fresh one's {r['second_l2_gap']:.1e}")
+        reused = sum(k == "reused" for k in r["preconditioner"])
+        print(f"{r['steps']} update + solve steps (particles moved 0.02 dx each): {r['repeated']:.3f} s against "
+              f"{r['fresh_steps']:.3f} s fresh; preconditioner reused on {reused} of {r['steps']}; iterations "
+              f"(step, fresh) {r['iterations'][:3]} ...; last step's stages: " +
+              " ".join(f"{k} {v:.3f}" for k, v in r["step_timings"].items() if v >= 0.0005))
+        _check(f"{r['steps']} update + solve / {r['steps']} fresh solves", r["repeated"] / r["fresh_steps"], 0.6)
+        _check("max over steps |L2 error - the fresh solve's|", r["l2_gap_max"], 1e-8,
+               f"last step against a solve at rtol 1e-12: this {r['last_to_tight']:.1e}, the fresh solve "
+               f"{r['fresh_to_tight']:.1e}")
+        _check("5 sources on one set (the study's Solver) / 5 runs", r["study_one_set"] / r["study_runs"], 0.5,
+               f"{r['study_one_set']:.3f} s vs {r['study_runs']:.3f} s; L2 gap {r['study_l2_gap']:.1e}")
+
+
 def _check(what, value, limit, extra=""):
     """One line: a measured figure, its target and whether it is met."""
     print(f"{what}: {value:.3g} (target <= {limit:g}: {'yes' if value <= limit else 'no'})"
@@ -333,12 +459,15 @@ def main():
                     help="alternated runs of each in --startup (median kept; default 15)")
     ap.add_argument("--vtu-stage", action="store_true",
                     help="the VTU stage of a --n^2 run against a raw numpy write of the same data (see above)")
+    ap.add_argument("--repeated", action="store_true", help="repeated solves with sphpoisson.Solver (see above)")
+    ap.add_argument("--repeated-n", type=int, nargs="*", default=[512, 1024], metavar="N")
+    ap.add_argument("--repeated-steps", type=int, default=20, metavar="K")
     args = ap.parse_args()
     for name in ("repeat", "scale_repeat", "trade_repeat", "startup_repeat"):
         if getattr(args, name) < 1:
             ap.error(f"--{name.replace('_', '-')}: at least 1 run")
     tmp = tempfile.mkdtemp(prefix="sphpoisson-bench-")
-    for flag, mode in (("startup", startup), ("vtu_stage", vtu_stage)):
+    for flag, mode in (("startup", startup), ("vtu_stage", vtu_stage), ("repeated", repeated_solves)):
         if getattr(args, flag):
             try:
                 return mode(args, tmp)

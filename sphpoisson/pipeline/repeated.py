@@ -82,10 +82,11 @@ class RepeatedSolve:
         self._given = set()                # the boundary data the last solve was given as arrays
         self.built_iterations = None       # of the first solve after the preconditioner's build
         self.last_iterations = None
-        self._t_start = time.perf_counter()
+        t0 = time.perf_counter()
         self._timer = StageTimer()
         self._reuse = {"preconditioner": "built", "why": "the first matrix", "partition": "new"}
         self._build(self._timer)
+        self._pending = time.perf_counter() - t0       # work since the last solve, counted in the next one
 
     # -- the particle set, the rows, the matrix --------------------------------------------------
 
@@ -131,8 +132,10 @@ class RepeatedSolve:
         (None: ``exact`` there, as for a scene file).
         """
         comm, case, disc = self.comm, copy.deepcopy(self.case), self.disc
-        timer, t_start = self._timer, self._t_start
-        self._timer, self._t_start = StageTimer(), time.perf_counter()
+        # The summary's stages and total: this solve's, and the construction's or the update's
+        # before it.
+        timer, t_start = self._timer, time.perf_counter() - self._pending
+        self._timer, self._pending = StageTimer(), 0.0
         part, rows = disc.particles.part, disc.rows
         owned = part.particles
         with timer.stage("boundary"):
@@ -283,12 +286,19 @@ class RepeatedSolve:
     def update(self, points, volume=None):
         """The scene's particles moved: this rank's new positions (and volumes), in the order of
         its rows of the scene, the same particles and kinds.  Collective."""
-        from ..scene import build as scene_build
-        comm, case = self.comm, self.case
         disc = self.disc
         if disc.particles.scene is None or self.scene_rows is None:
             raise CaseError("sphpoisson.Solver.update: particles that move are those of a Solver of arrays "
                             "(sphpoisson.Solver(points, volume, ...)); a case's lattice is regenerated, not moved")
+        t0 = time.perf_counter()
+        try:
+            self._update(points, volume)
+        finally:
+            self._pending += time.perf_counter() - t0
+
+    def _update(self, points, volume):
+        from ..scene import build as scene_build
+        comm, case, disc = self.comm, self.case, self.disc
         rows = self.scene_rows
         x = np.asarray(points, dtype=np.float64)
         guarded(comm, lambda: _check_moved(x, volume, rows))

@@ -6,7 +6,8 @@ array: a missing array, points of the wrong dimension, positions that are not fi
 particles, kind values outside 0-2, volumes that are not positive, data that are not finite.
 """
 
-from dataclasses import dataclass
+import hashlib
+from dataclasses import dataclass, field
 
 import numpy as np
 from mpi4py import MPI
@@ -112,20 +113,64 @@ class Scene:
     n_unknowns: int
     n_dirichlet: int
     n_neumann: int
+    plans: dict = field(default_factory=dict, repr=False)
 
     def fetch(self, comm, gid, role):
-        """The ``role`` data of the particles with file ids ``gid`` (any rank's).  Collective."""
+        """The ``role`` data of the particles with file ids ``gid`` (any rank's).  Collective.
+
+        The exchange for a set of ids is planned once and kept (a few sets: the repeated solves
+        of :mod:`sphpoisson.pipeline.repeated` fetch new data for the same particles each time).
+        """
         gid = np.asarray(gid, dtype=np.int64)
+        plan = self._plan(comm, gid)
+        local = np.asarray(self.data[role])
+        tail = local.shape[1:]
+        width = int(np.prod(tail, dtype=np.int64))
+        send = np.ascontiguousarray(local[plan.asked].reshape(len(plan.asked), width), dtype=np.float64)
+        recv = np.empty((len(gid), width))
+        comm.Alltoallv([send, plan.reply_counts * width, plan.reply_offsets * width, MPI.DOUBLE],
+                       [recv, plan.counts * width, plan.offsets * width, MPI.DOUBLE])
+        out = np.empty((len(gid), width))
+        out[plan.order] = recv
+        return out.reshape((len(gid),) + tail)
+
+    def _plan(self, comm, gid):
+        """The exchange that brings the data of ``gid`` here (:class:`_FetchPlan`), made once
+        per set of ids.  Collective."""
+        key = (len(gid), hashlib.blake2b(gid.tobytes(), digest_size=16).digest())
+        known = comm.allreduce(key in self.plans, op=MPI.LAND)
+        if known:
+            return self.plans[key]
         size = comm.Get_size()
         owner = np.searchsorted(self.starts, gid, side="right") - 1
         order = np.argsort(owner, kind="stable")
-        asked = comm.alltoall(np.split(gid[order], np.cumsum(np.bincount(owner, minlength=size))[:-1]))
-        start = self.starts[comm.Get_rank()]
-        replies = comm.alltoall([self.data[role][np.asarray(a, dtype=np.int64) - start] for a in asked])
-        tail = self.data[role].shape[1:]
-        out = np.empty((len(gid),) + tail)
-        out[order] = np.concatenate(replies) if replies else np.empty((0,) + tail)
-        return out
+        counts = np.bincount(owner, minlength=size).astype(np.int64)
+        reply_counts = np.empty(size, dtype=np.int64)
+        comm.Alltoall(counts, reply_counts)
+        asked = np.empty(int(reply_counts.sum()), dtype=np.int64)
+        offsets = np.concatenate([[0], np.cumsum(counts)[:-1]]).astype(np.int64)
+        reply_offsets = np.concatenate([[0], np.cumsum(reply_counts)[:-1]]).astype(np.int64)
+        comm.Alltoallv([np.ascontiguousarray(gid[order]), counts, offsets, MPI.INT64_T],
+                       [asked, reply_counts, reply_offsets, MPI.INT64_T])
+        plan = _FetchPlan(order, counts, offsets, asked - self.starts[comm.Get_rank()], reply_counts, reply_offsets)
+        if len(self.plans) >= 8:
+            self.plans.pop(next(iter(self.plans)))
+        self.plans[key] = plan
+        return plan
+
+
+@dataclass
+class _FetchPlan:
+    """An exchange of :meth:`Scene.fetch`: ``order`` sorts the ids by owner, ``counts`` /
+    ``offsets`` the ids asked of each rank, ``asked`` this rank's rows the others asked for and
+    ``reply_counts`` / ``reply_offsets`` their blocks."""
+
+    order: np.ndarray
+    counts: np.ndarray
+    offsets: np.ndarray
+    asked: np.ndarray
+    reply_counts: np.ndarray
+    reply_offsets: np.ndarray
 
 
 def load(comm, case, rows=None):
