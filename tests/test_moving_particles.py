@@ -38,6 +38,12 @@ def test_the_example_writes_a_time_series_of_moving_particles(tmp_path):
         assert sorted(set(data["rank"])) == [0, 1]
         positions.append(points[np.argsort(data["global_id"])])
         assert summary["repeated"]["update"] == int(round(t / times[1] * 2)) if t else summary["repeated"]["update"] == 0
+    # VTK's reader (ParaView's) sees one time series of the same steps.
+    import pyvista
+    reader = pyvista.get_reader(str(out / "moving_particles.pvd"))
+    assert np.allclose(reader.time_values, times)
+    reader.set_active_time_value(times[-1])
+    assert reader.read()[0].n_points == len(positions[-1])
     moved = np.abs(positions[-1] - positions[0]).max()
     assert 0 < moved <= 4 * 0.2 / 24 * (1 + 1e-9)         # no particle moves more than --move dx a step
     assert "resident memory per rank" in proc.stdout
