@@ -41,6 +41,11 @@ from .solve import _Diagnostics, _errors, _fields, _linear_problem, _PureNeumann
 REBUILD_ITERATIONS = 1.5
 #: Updates after which the preconditioner is rebuilt whatever the iterations.
 MAX_REUSE = 10
+#: The solve after an update starts from the previous solution, whose error is smooth: a residual
+#: test stops it where its error is larger than a zero-start solve's, so its rtol is the case's
+#: times this factor (measured at 1024^2: the L2 error 1.1e-8 from a converged solve's at the
+#: case's rtol 1e-8, a fresh solve's 3.6e-10).
+WARM_START_RTOL = 0.1
 #: The halo outgrowing its size at the partition by this factor has the next update partition
 #: the particles again (they moved away from their owners' neighbourhoods).
 HALO_GROWTH = 1.5
@@ -149,16 +154,17 @@ class RepeatedSolve:
             compatibility, dropped = self._singular(f)
             b = solver.vector(comm, rhs, part.n_global)
         guess = self.previous if self.moved else None
+        tighten = WARM_START_RTOL if guess is not None else 1.0
         self.moved = False
         try:
-            u, info = self.krylov.solve(b, guess)
+            u, info = self.krylov.solve(b, guess, tighten)
             if not info["converged"] and self._reuse["preconditioner"] == "reused":
                 self.krylov.rebuild()
                 self._reuse = {**self._reuse, "preconditioner": "rebuilt",
                                "why": f"the solve on the reused preconditioner did not converge "
                                       f"({info['reason_name']} after {info['iterations']} iterations)"}
                 setup = self.krylov.setup_seconds
-                u, info = self.krylov.solve(b, guess)
+                u, info = self.krylov.solve(b, guess, tighten)
                 info["setup_seconds"] = setup
                 self.built_iterations = None
         finally:

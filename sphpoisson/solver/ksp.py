@@ -241,9 +241,20 @@ class Krylov:
                 m.destroy()
         self._made = keep
 
-    def solve(self, b, guess=None):
+    def solve(self, b, guess=None, tighten=1.0):
         """Solve ``op x = b``; return ``(x_local, info)`` (see :func:`solve`).  ``guess``: this
-        rank's entries of the initial guess (default zero).  Collective."""
+        rank's entries of the initial guess (default zero); ``tighten``: this solve's ``rtol``
+        is the case's times this factor.  Collective."""
+        import time
+        ksp, solver_case = self.ksp, self.solver_case
+        rtol, atol, dtol, max_it = ksp.getTolerances()
+        ksp.setTolerances(rtol=rtol * tighten)
+        try:
+            return self._solve(b, guess)
+        finally:
+            ksp.setTolerances(rtol=rtol)
+
+    def _solve(self, b, guess):
         import time
         ksp, solver_case = self.ksp, self.solver_case
         with Owned() as own:
