@@ -23,6 +23,7 @@ import time
 import tomllib
 from dataclasses import dataclass, field
 
+import numpy as np
 import pytest
 
 from conftest import subprocess_env
@@ -154,13 +155,25 @@ def _users_directory(name, study=False):
 def _mesh(name):
     """Setup: write a mesh file ``name`` into the run's directory (scripts/make_mesh.py makes it):
     ``circle.vtk`` a closed 64-segment polyline, ``open.vtk`` the same without one segment,
-    ``sphere.stl`` a closed sphere, ``open.stl`` without one facet, ``garbage.stl`` not a mesh."""
+    ``sphere.stl`` a closed sphere, ``open.stl`` without one facet, ``garbage.stl`` not a mesh,
+    ``tiny.stl`` a sphere of radius 0.01 at the unit cube's centre, ``overlap.stl`` /
+    ``overlap.vtk`` two overlapping spheres / circles in one file."""
     def make(tmp):
         import meshio
         sys.path.insert(0, os.path.join(ROOT, "scripts"))
         import make_mesh
         path = str(tmp / name)
-        if name == "garbage.stl":
+        if name.startswith("overlap"):
+            writer = make_mesh.circle_polyline if name.endswith(".vtk") else make_mesh.sphere_surface
+            m = meshio.read(writer(path, **({"segments": 64} if name.endswith(".vtk") else {"resolution": 12})))
+            shift = np.zeros(m.points.shape[1])
+            shift[0] = 0.4
+            meshio.write(path, meshio.Mesh(np.concatenate([m.points, m.points + shift]),
+                                           [(m.cells[0].type, np.concatenate([m.cells[0].data,
+                                                                              m.cells[0].data + len(m.points)]))]))
+        elif name == "tiny.stl":
+            make_mesh.sphere_surface(path, radius=0.01, resolution=8)
+        elif name == "garbage.stl":
             (tmp / name).write_text("solid this is not\n  facet normal nonsense\n")
         elif name.endswith(".vtk"):
             make_mesh.circle_polyline(path, segments=64)
@@ -355,6 +368,18 @@ BAD = [
                                          "boundary.conditions": {"wal": {"type": "neumann"}}},
          setup=_mesh("circle.vtk"),
          expect=["boundary.conditions.wal: unknown boundary part (did you mean 'wall'?); the parts of a mesh in 2D are: wall"]),
+]
+
+BAD += [
+    Spec("mesh-holds-no-cell", {**MESH3, "domain.file": "tiny.stl", "domain.box": [[0.0, 1.0]] * 3},
+         setup=_mesh("tiny.stl"), expect=["particles.n = [8, 8, 8]: no lattice cell centre lies inside the mesh of "]),
+    Spec("mesh-holds-no-cell-check", {**MESH3, "domain.file": "tiny.stl", "domain.box": [[0.0, 1.0]] * 3},
+         command="check", out=None, setup=_mesh("tiny.stl"),
+         expect=["particles.n = [8, 8, 8]: no lattice cell centre lies inside the mesh of "]),
+    Spec("mesh-overlapping-spheres", {**MESH3, "domain.file": "overlap.stl"}, setup=_mesh("overlap.stl"),
+         expect=["overlap.stl: has 2 closed parts that cross each other"]),
+    Spec("mesh-overlapping-circles", {**MESH2, "domain.file": "overlap.vtk"}, setup=_mesh("overlap.vtk"),
+         expect=["overlap.vtk: is not a simple closed polyline", "segments cross or touch"]),
 ]
 
 GOOD = Spec("good-run", status=0)

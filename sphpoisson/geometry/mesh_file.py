@@ -197,8 +197,10 @@ def _check(path, mesh, dim):
     parts, part = _parts(mesh, tag_name, tags, dim)
     if dim == 2:
         cells, loops = _closed_loops(path, pts, cells)
+        _no_crossing_segments(path, pts, cells)
         return Surface(path, pts, cells, part, parts, loops)
     cells, part = _closed_surface(path, pts, cells, part)
+    _no_crossing_components(path, pts, cells)
     return Surface(path, pts, cells, part, parts, ())
 
 
@@ -273,6 +275,86 @@ def _in_polygon(poly, x):
     with np.errstate(divide="ignore", invalid="ignore"):
         xc = a[None, :, 0] + (yy - a[None, :, 1]) * (b[None, :, 0] - a[None, :, 0]) / (b[None, :, 1] - a[None, :, 1])
     return np.sum(crosses & (yx < xc), axis=1) % 2 == 1
+
+
+def _no_crossing_segments(path, pts, seg):
+    """Refuse polylines that cross or touch themselves or each other (the region they enclose
+    would be ambiguous: the inside test counts crossings, so an overlap of two loops is a hole).
+    Pairs of segments near enough to meet are found with a k-d tree over their midpoints."""
+    from scipy.spatial import cKDTree
+    a, b = pts[seg[:, 0]], pts[seg[:, 1]]
+    length = _norm(b - a)
+    pairs = cKDTree(0.5 * (a + b)).query_pairs(float(length.max()) * (1 + 1e-9), output_type="ndarray")
+    if not len(pairs):
+        return
+    i, j = pairs[:, 0], pairs[:, 1]
+    adjacent = (seg[i][:, :, None] == seg[j][:, None, :]).any(axis=(1, 2))
+    i, j = i[~adjacent], j[~adjacent]
+
+    def orient(p, q, r):
+        return (q[:, 0] - p[:, 0]) * (r[:, 1] - p[:, 1]) - (q[:, 1] - p[:, 1]) * (r[:, 0] - p[:, 0])
+
+    tol = 1e-12 * float(length.max()) ** 2
+    o1, o2 = orient(a[i], b[i], a[j]), orient(a[i], b[i], b[j])
+    o3, o4 = orient(a[j], b[j], a[i]), orient(a[j], b[j], b[i])
+    sign = [np.where(np.abs(o) <= tol, 0, np.sign(o)) for o in (o1, o2, o3, o4)]
+    meet = (sign[0] * sign[1] <= 0) & (sign[2] * sign[3] <= 0)
+    # Collinear segments meet only where their extents overlap.
+    collinear = (sign[0] == 0) & (sign[1] == 0)
+    lo_i, hi_i = np.minimum(a[i], b[i]), np.maximum(a[i], b[i])
+    lo_j, hi_j = np.minimum(a[j], b[j]), np.maximum(a[j], b[j])
+    overlap = np.all((lo_i <= hi_j) & (lo_j <= hi_i), axis=1)
+    meet &= ~collinear | overlap
+    if meet.any():
+        k = np.flatnonzero(meet)[0]
+        where = tuple(np.round(0.5 * (a[i[k]] + b[i[k]]), 6).tolist())
+        _fail(path, f"is not a simple closed polyline: {int(meet.sum())} pair(s) of its segments cross or touch, "
+                    f"e.g. near {where} (overlapping loops are not a union: merge them into one loop)")
+
+
+def _no_crossing_components(path, pts, tri):
+    """Refuse closed surfaces whose connected parts cross each other (two overlapping spheres
+    merged into one file): a part with some vertices inside another and some outside crosses it.
+    A part wholly inside another is a cavity, and allowed.  Inside is the generalised winding
+    number of the other part's facets (solid angles, Van Oosterom & Strackee 1983).  A part
+    that crosses itself is not detected."""
+    from scipy.sparse import coo_matrix
+    from scipy.sparse.csgraph import connected_components
+    _, _, edge_of, _ = triangle_edges(tri)
+    n_tri, n_edge = len(tri), int(edge_of.max()) + 1
+    incidence = coo_matrix((np.ones(3 * n_tri), (np.repeat(np.arange(n_tri), 3), edge_of.ravel())),
+                           shape=(n_tri, n_edge)).tocsr()
+    n_parts, label = connected_components(incidence @ incidence.T, directed=False)
+    if n_parts < 2:
+        return
+    for pa in range(n_parts):
+        facets = tri[label == pa]
+        for pb in range(n_parts):
+            if pb == pa:
+                continue
+            verts = np.unique(tri[label == pb])
+            inside = np.abs(_winding_numbers(pts[verts], pts, facets)) > 0.5
+            if inside.any() and not inside.all():
+                where = tuple(np.round(pts[verts[np.argmax(inside)]], 6).tolist())
+                _fail(path, f"has {n_parts} closed parts that cross each other: {int(inside.sum())} of the "
+                            f"{len(verts)} vertices of one lie inside another, e.g. at {where} (overlapping "
+                            f"parts are not a union: merge them into one closed surface)")
+
+
+def _winding_numbers(x, pts, tri, pairs=1 << 20):
+    """The winding numbers of the closed triangle surface ``tri`` at the points ``x``."""
+    out = np.zeros(len(x))
+    step = max(1, pairs // max(len(tri), 1))
+    va, vb, vc = pts[tri[:, 0]], pts[tri[:, 1]], pts[tri[:, 2]]
+    for start in range(0, len(x), step):
+        p = x[start:start + step, None, :]
+        a, b, c = va[None] - p, vb[None] - p, vc[None] - p
+        la, lb, lc = (np.sqrt(np.einsum("pta,pta->pt", v, v)) for v in (a, b, c))
+        det = np.einsum("pta,pta->pt", a, np.cross(b, c))
+        den = (la * lb * lc + np.einsum("pta,pta->pt", a, b) * lc + np.einsum("pta,pta->pt", a, c) * lb
+               + np.einsum("pta,pta->pt", b, c) * la)
+        out[start:start + step] = np.sum(2.0 * np.arctan2(det, den), axis=1) / (4.0 * np.pi)
+    return out
 
 
 def triangle_edges(tri):

@@ -5,7 +5,7 @@ import functools
 import numpy as np
 
 from .. import boundary, kernels, neighbours
-from ..errors import guarded
+from ..errors import CaseError, guarded
 from ..halo import gather_halo
 from ..particle_set import HeldParticles, ParticleSet
 from ..partition import partition
@@ -55,6 +55,11 @@ def build_particles(comm, case, timer, exact=None, scene_rows=None, relinkable=F
     with timer.stage("partition"):
         pad = np.asarray(nlayers) * lattice.dx
         part = partition(comm, local, lattice.lo - pad, lattice.hi + pad)
+    if part.n_global == 0:
+        where = f" of {case['domain']['file']}" if case["domain"]["shape"] == "mesh" else ""
+        raise CaseError(f"particles.n = {case['particles']['n']}: no lattice cell centre lies inside the "
+                        f"{case['domain']['shape']}{where}, so there is no unknown to solve for; a finer "
+                        f"particles.n (or a larger shape) puts cells inside it")
     with timer.stage("halo"):
         # A relative margin so that pairs exactly at the support radius are never lost.
         halo, halo_unknown = gather_halo(comm, part, radius * (1 + 1e-9))
