@@ -64,6 +64,12 @@ def _comm(comm):
 
 
 def _execute(comm, case, out_dir, rows=None):
+    guarded(comm, lambda: _check_solver_options(case))
+    with _isolated():
+        return _execute_isolated(comm, case, out_dir, rows)
+
+
+def _execute_isolated(comm, case, out_dir, rows=None):
     if out_dir is not None:
         from .outdir import check_out_dir
         out_dir = guarded(comm, lambda: check_out_dir(out_dir, "run", "out_dir"))
@@ -143,30 +149,96 @@ def solve(points, volume, source, *, kind=None, value=None, flux=None, normal=No
 
 
 def _array_case(comm, points, arrays, problem_arrays, options):
-    """The case and the scene rows of particles given in arrays (:func:`solve`, :class:`Solver`)."""
+    """The case and the scene rows of particles given in arrays (:func:`solve`, :class:`Solver`).
+
+    Collective: every check is agreed, so a bad argument on one rank raises the same
+    ``CaseError`` on every rank, and so do arguments that differ between the ranks where they
+    must not (the dimension, which arrays are given, the options)."""
     from .scene import Rows
-    x = np.asarray(points, dtype=np.float64)
-    if x.ndim != 2 or not 1 <= x.shape[1] <= 3:
-        raise CaseError(f"points: expected an array of shape (n, dim) with dim 1, 2 or 3, got shape {x.shape}")
-    arrays = {name: np.asarray(a) for name, a in arrays.items() if a is not None}
-    problem = {}
-    for role, a in problem_arrays.items():
-        if isinstance(a, str):
-            problem[role] = a
-        elif a is not None:
-            arrays[role] = np.asarray(a, dtype=np.float64)
-            problem[role] = {"field": role}
-    for name, a in arrays.items():
-        if len(a) != len(x):
-            raise CaseError(f"{name}: {len(a)} entries for {len(x)} points")
+    x, arrays, problem = guarded(comm, lambda: _checked_arrays(points, arrays, problem_arrays))
+    _same_on_every_rank(comm, "points", f"{x.shape[1]} coordinates per point")
+    _same_on_every_rank(comm, "the arguments", "arrays " + ", ".join(sorted(arrays)) + "; "
+                        + ", ".join(f"{k} {'an expression' if isinstance(v, str) else 'an array'}"
+                                    for k, v in sorted(problem.items())))
+    for role, v in problem.items():
+        if isinstance(v, str):
+            _same_on_every_rank(comm, role, repr(v))
+    _same_on_every_rank(comm, "options", _canonical(options or {}))
     raw = {"name": "arrays", "domain": {"dim": x.shape[1]}, "particles": {"file": "(arrays)"},
            "boundary": {"method": "given"}, "problem": problem}
-    raw = apply_overrides(raw, list((options or {}).items()))
+    raw = guarded(comm, lambda: apply_overrides(raw, list((options or {}).items())))
     case = guarded(comm, lambda: resolve(raw, name="arrays"))
     case["particles"]["file"] = "(arrays passed to sphpoisson.solve)"
     start = comm.exscan(len(x)) or 0
     rows = Rows(case["particles"]["file"], int(start), int(comm.allreduce(len(x))), x, arrays)
     return case, rows
+
+
+def _checked_arrays(points, arrays, problem_arrays):
+    """This rank's arguments as arrays, or a ``CaseError`` naming the argument.  Not collective
+    (``guarded``)."""
+    x = _numbers("points", points)
+    if x.ndim != 2 or not 1 <= x.shape[1] <= 3:
+        raise CaseError(f"points: expected an array of shape (n, dim) with dim 1, 2 or 3, got shape {x.shape}")
+    out = {}
+    for name, a in arrays.items():
+        if a is not None:
+            out[name] = _numbers(name, a, integer=name == "kind")
+    problem = {}
+    for role, a in problem_arrays.items():
+        if isinstance(a, str):
+            problem[role] = a
+        elif a is not None:
+            out[role] = _numbers(role, a)
+            problem[role] = {"field": role}
+    for name, a in out.items():
+        if a.ndim == 0:
+            raise CaseError(f"{name}: expected one value per point, got a scalar ({a.item()!r}); pass an array of "
+                            f"{len(x)} entries")
+        if len(a) != len(x):
+            raise CaseError(f"{name}: {len(a)} entries for {len(x)} points")
+    return x, out, problem
+
+
+def _numbers(name, a, integer=False):
+    """``a`` as a plain numeric array (no structured or object dtype), or a ``CaseError``."""
+    values = None
+    try:
+        values = np.asarray(a)
+        if values.dtype.names is not None or values.dtype.kind not in "biuf":
+            raise TypeError
+        return values if integer else values.astype(np.float64, copy=False)
+    except (TypeError, ValueError):
+        raise CaseError(f"{name}: expected an array of numbers, got {type(a).__name__}"
+                        + (f" of dtype {values.dtype}" if isinstance(a, np.ndarray) else "")) from None
+
+
+def _canonical(value):
+    """A text that is equal for equal option values (for comparing the ranks' options)."""
+    import json
+    return json.dumps(value, sort_keys=True, default=repr)
+
+
+def _same_on_every_rank(comm, name, text):
+    """Raise the same ``CaseError`` on every rank unless ``text`` is the same on all.  Collective."""
+    texts = comm.allgather(text)
+    differ = [r for r, t in enumerate(texts) if t != texts[0]]
+    if differ:
+        r = differ[0]
+        raise CaseError(f"{name}: every rank must pass the same; rank 0 passes {texts[0]}, rank {r} passes {texts[r]}")
+
+
+def _check_solver_options(case):
+    """The case's PETSc options probed as the command line probes them (``CaseError`` where
+    PETSc rejects one).  Not collective."""
+    from .solver import check_options
+    with _isolated():
+        check_options(case)
+
+
+def _isolated():
+    from .solver import isolated
+    return isolated()
 
 
 class Solver:
@@ -200,8 +272,8 @@ class Solver:
     def __init__(self, points, volume=None, *, kind=None, normal=None, options=None, comm=None):
         from .pipeline.repeated import RepeatedSolve
         self.comm = _comm(comm)
-        n = len(np.asarray(points))
-        kinds = np.zeros(n, dtype=np.int8) if kind is None else np.asarray(kind)
+        n = guarded(self.comm, lambda: len(_numbers("points", points)))
+        kinds = np.zeros(n, dtype=np.int8) if kind is None else guarded(self.comm, lambda: _numbers("kind", kind, True))
         # Placeholder data (zero): the particles' set and matrix do not depend on them.  Every
         # rank passes the same arrays, whatever kinds its own slice holds.
         from mpi4py import MPI
@@ -210,7 +282,9 @@ class Solver:
         data = {"volume": volume, "kind": kind, "normal": normal,
                 "value": np.zeros(n) if present[0] else None, "flux": np.zeros(n) if present[1] else None}
         case, rows = _array_case(self.comm, points, data, {"source": "0"}, options)
-        self._repeated = RepeatedSolve(self.comm, case, scene_rows=rows)
+        guarded(self.comm, lambda: _check_solver_options(case))
+        with _isolated():
+            self._repeated = RepeatedSolve(self.comm, case, scene_rows=rows)
 
     @classmethod
     def from_case(cls, case, comm=None, overrides=()):
@@ -224,9 +298,11 @@ class Solver:
             resolved = guarded(comm, lambda: resolve(raw, name=str(raw.get("name", "case"))))
         else:
             resolved = guarded(comm, lambda: load_case(str(case), overrides))
+        guarded(comm, lambda: _check_solver_options(resolved))
         self = cls.__new__(cls)
         self.comm = comm
-        self._repeated = RepeatedSolve(comm, resolved)
+        with _isolated():
+            self._repeated = RepeatedSolve(comm, resolved)
         return self
 
     def solve(self, source=None, value=None, flux=None, exact=None, out_dir=None):
@@ -241,7 +317,8 @@ class Solver:
         if out_dir is not None:
             from .outdir import check_out_dir
             out_dir = guarded(self.comm, lambda: check_out_dir(out_dir, "run", "out_dir"))
-        summary, fields = self._repeated.solve(source=source, value=value, flux=flux, exact=exact, out_dir=out_dir)
+        with _isolated():
+            summary, fields = self._repeated.solve(source=source, value=value, flux=flux, exact=exact, out_dir=out_dir)
         dim = summary["case"]["domain"]["dim"]
         return Result(summary, np.asarray(fields["points"])[:, :dim], fields["arrays"])
 
@@ -249,7 +326,8 @@ class Solver:
         """The particles moved: this rank's new positions (and volumes), in the order of the
         arrays it passed; the same particles, the same kinds.  Collective."""
         self._live()
-        self._repeated.update(points, volume)
+        with _isolated():
+            self._repeated.update(points, volume)
 
     def close(self):
         """Destroy the matrices, the preconditioner and the KSP.  Collective."""

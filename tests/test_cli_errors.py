@@ -401,6 +401,9 @@ WARNED = [
     Spec("warn-fallback-everywhere", args=["--set", 'sph.kernel="dome"', "--set", 'sph.laplacian="fatehi_manzari"'],
          status=0, expect=["fell back to MCG on 256 of 256 rows (100 %)",
                            "256 of 256 rows have fewer than 5 neighbours"]),
+    Spec("warn-cells-not-square", args=["--set", "particles.n=[24,12]"], status=0,
+         expect=["particles.n = [24, 12] over domain.box gives cells of 0.0417 x 0.0833, not square: the kernel "
+                 "is isotropic, so the error is the coarser spacing's; particles.n = [24, 24] gives square cells"]),
 ]
 ALL = BAD + WRONG_SOLVES + WARNED + [GOOD, CHECK, CHECK_MPI, DIVERGED]
 assert len({s.id for s in ALL}) == len(ALL)

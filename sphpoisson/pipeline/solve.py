@@ -316,7 +316,9 @@ def sph_warnings(comm, case, particles, row_neighbours, result):
       (``dim + dim (dim + 1) / 2``: 2 in 1D, 5 in 2D, 9 in 3D), below which no Laplacian can be
       consistent there;
     * a lattice too small for any particle's support to lie inside the domain
-      (``n < 2 support h/dx + 1`` on some axis): every row is a boundary row.
+      (``n < 2 support h/dx + 1`` on some axis): every row is a boundary row;
+    * a lattice whose cells are not square (sides differing by more than 1 %: ``particles.n`` not
+      in proportion to the box, e.g. a mesh's bounding box).
 
     ``particles`` is the :class:`~sphpoisson.particle_set.ParticleSet` of the solve.
     """
@@ -336,6 +338,14 @@ def sph_warnings(comm, case, particles, row_neighbours, result):
         warnings.append(f"{few} of {n_rows} rows have fewer than {need} neighbours ({setting}): their "
                         f"Laplacian cannot be consistent")
     reach = particles.kernel.support * case["sph"]["h_over_dx"]
+    if not case["particles"]["file"]:
+        dx = np.asarray(particles.lattice.dx, dtype=float)
+        if dx.max() > 1.01 * dx.min():
+            sides = np.asarray(case["domain"]["box"], dtype=float) @ np.array([-1.0, 1.0])
+            square = np.maximum(1, np.round(sides / dx.min())).astype(int).tolist()
+            warnings.append(f"particles.n = {case['particles']['n']} over domain.box gives cells of "
+                            f"{' x '.join(format(d, '.3g') for d in dx)}, not square: the kernel is isotropic, so "
+                            f"the error is the coarser spacing's; particles.n = {square} gives square cells")
     if not case["particles"]["file"] and min(case["particles"]["n"]) < 2 * reach + 1:
         warnings.append(f"particles.n = {case['particles']['n']} is too small for the error to mean much: no "
                         f"particle's support ({reach:.2g} dx) lies inside the domain")

@@ -13,6 +13,8 @@ What a case or a table put into the database is taken out again before the next 
 same prefix, so that it never leaks into the next solve of a study.
 """
 
+import contextlib
+
 from petsc4py import PETSc
 
 # Every table: a group of options is left out as a whole when any of its options is given.
@@ -198,3 +200,19 @@ def _push_case_options(prefix, solver_case):
 def options_used():
     """All options in the PETSc database (recorded in the summary).  Not collective."""
     return {k: str(v) for k, v in PETSc.Options().getAll().items()}
+
+
+@contextlib.contextmanager
+def isolated(prefixes=("sph_", "fd_")):
+    """The options database without the entries of ``prefixes`` that sphpoisson did not set, for
+    the block (a Python API solve: options a script set for its own PETSc work, or a command
+    line's, never reach it); they are put back after.  Not collective."""
+    opts = PETSc.Options()
+    saved = {k: v for k, v in opts.getAll().items() if k.startswith(tuple(prefixes)) and k not in _OURS}
+    for key in saved:
+        opts.delValue(key)
+    try:
+        yield
+    finally:
+        for key, value in saved.items():
+            opts.setValue(key, value)
