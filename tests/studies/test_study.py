@@ -20,7 +20,7 @@ import numpy as np
 import pytest
 
 from conftest import ROOT, subprocess_env
-from sph_helpers import collective_check
+from sph_helpers import collective_assert, collective_check
 
 MPIRUN = shutil.which("mpirun") or "mpirun"
 SPH = os.path.join(os.path.dirname(sys.executable), "sphpoisson")
@@ -143,6 +143,44 @@ values = {{ "sph.h_over_dx" = [1.3, -1.0, 1.3, 1.5], "solver.max_it" = [200, 200
         report = (mpi_tmp_path / "out" / "report.md").read_text()
         assert "## Runs that did not succeed" in report and "diverged" in report
     collective_check(comm, check)
+
+
+@pytest.mark.mpi
+def test_runs_that_differ_only_in_the_problem_solve_on_one_particle_set(comm, mpi_tmp_path):
+    """Consecutive runs of one set (problem.* swept) share one Solver: the first builds, the
+    others keep its matrix; each run's error is that of a run on its own; a run of another set
+    in between builds again."""
+    import json
+    import sphpoisson
+    from sphpoisson.studies.study import Study, run_study
+    modes = ['sin(pi*x)*sin(pi*y)', 'sin(2*pi*x)*sin(pi*y)', 'x*y + sin(3*pi*x)*sin(pi*y)', 'sin(pi*x)*sin(pi*y)']
+    sources = ['-2*pi^2*sin(pi*x)*sin(pi*y)', '-5*pi^2*sin(2*pi*x)*sin(pi*y)', '-10*pi^2*sin(3*pi*x)*sin(pi*y)',
+               '-2*pi^2*sin(pi*x)*sin(pi*y)']
+    text = f"""
+[base]
+case = "{POISSON}"
+set = {{ "particles.n" = [20, 20], "particles.distribution" = "perturbed", "particles.eta" = 0.3, "solver.rtol" = 1e-12 }}
+[sweep]
+mode = "zip"
+values = {{ "problem.exact" = {json.dumps(modes)}, "problem.source" = {json.dumps(sources)}, "particles.seed" = [1, 1, 1, 2] }}
+"""
+    path = comm.bcast(_study(mpi_tmp_path, text) if comm.rank == 0 else None)
+    comm.Barrier()
+    study = Study(path, out_dir=str(mpi_tmp_path / "out"))
+    res = run_study(comm, study, say=lambda *a: None)
+    collective_assert(comm, [r["status"] for r in res["records"]] == ["ok"] * 4, res["records"])
+
+    def kept(k):
+        with open(mpi_tmp_path / "out" / "runs" / str(k) / "summary.json") as f:
+            return json.load(f).get("repeated", {}).get("preconditioner")
+    collective_assert(comm, [kept(k) for k in range(4)] == ["built", "kept", "kept", None],
+                      [kept(k) for k in range(4)])
+    for k, rec in enumerate(res["records"]):
+        alone = sphpoisson.run(POISSON, comm=comm, overrides=[
+            "particles.n=[20,20]", 'particles.distribution="perturbed"', "particles.eta=0.3", "solver.rtol=1e-12",
+            f'problem.exact="{modes[k]}"', f'problem.source="{sources[k]}"', f"particles.seed={[1, 1, 1, 2][k]}"])
+        collective_assert(comm, rec["error"]["l2"] == pytest.approx(alone.summary["error"]["l2"], rel=1e-9),
+                          (k, rec["error"], alone.summary["error"]))
 
 
 BAD_STUDIES = {
