@@ -196,6 +196,10 @@ def summary_schema():
                        partition={"enum": ["new", "kept"]})
     repeated["description"] = ("a solve of sphpoisson.Solver: its count, the updates before it, and whether the "
                                "preconditioner and the partition were built for it or kept from earlier")
+    scene = _object(("file", "size", "mtime_ns", "blake2b"), file=_STR, size=_INT, mtime_ns=_INT,
+                    blake2b={"type": "string", "pattern": "^[0-9a-f]{64}$"})
+    scene["description"] = ("the scene file read (particles.file): its size and modification time, and the "
+                            "BLAKE2b-256 digest of its bytes (a .pvtu: of the digests of the file and its pieces)")
     common = ("name", "method", "task", "ranks", "n_particles", "timings", "memory", "versions", "petsc_options",
               "command", "host", "files", "log", "output_dir", "case")
     schema = _object(
@@ -211,7 +215,7 @@ def summary_schema():
         petsc_options={"type": "object", "additionalProperties": _STR},
         command={"type": "array", "items": _STR}, host=_STR, files={"type": "array", "items": _STR},
         log=_STR, output_dir=_STR, warnings={"type": "array", "items": _STR}, repeated=repeated,
-        case={"type": "object", "required": ["name", "method", "task", "domain", "particles", "output"]})
+        scene=scene, case={"type": "object", "required": ["name", "method", "task", "domain", "particles", "output"]})
     schema.update({
         "$schema": DRAFT, "$id": "https://sphpoisson.invalid/schema/summary.schema.json",
         "title": "sphpoisson summary.json",

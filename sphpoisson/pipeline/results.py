@@ -47,13 +47,15 @@ def min_mean_max(comm, values):
 
 
 def particle_set_summary(comm, particles):
-    """The summary entries of an SPH particle set: sizes, ``h``, ``dx``, layers, kernel.
-    Collective."""
+    """The summary entries of an SPH particle set: sizes, ``h``, ``dx``, layers, kernel, and for
+    a scene file the version read (``scene``: file, size, mtime_ns, blake2b).  Collective."""
     part, owned = particles.part, particles.part.particles
+    scene = particles.scene.identity if particles.scene is not None else None
     return {"n_particles": part.n_global,
             "n_boundary_particles": comm.allreduce(int(np.sum(owned.kind != INTERIOR))),
             "h": particles.h, "dx": particles.lattice.spacing, "boundary_layers": list(particles.layers),
-            "kernel": {"name": particles.kernel.name, "support": particles.kernel.support}}
+            "kernel": {"name": particles.kernel.name, "support": particles.kernel.support},
+            **({"scene": dict(scene)} if scene else {})}
 
 
 def fetch(comm, part, u, index):

@@ -102,7 +102,8 @@ class Scene:
 
     ``data`` maps the roles ``value``, ``flux``, ``normal``, ``source``, ``exact`` to this rank's
     rows of their arrays (only the roles the file provides); ``starts`` the first row of every
-    rank, for :meth:`fetch`.
+    rank, for :meth:`fetch`; ``identity`` the version of the file read (:class:`.formats.Rows`;
+    None for arrays given in memory).
     """
 
     path: str
@@ -113,6 +114,7 @@ class Scene:
     n_unknowns: int
     n_dirichlet: int
     n_neumann: int
+    identity: dict = None
     plans: dict = field(default_factory=dict, repr=False)
 
     def fetch(self, comm, gid, role):
@@ -239,4 +241,5 @@ def load(comm, case, rows=None):
         data[role] = a
     gid = rows.start + np.arange(len(rows), dtype=np.int64)
     starts = np.array(comm.allgather(rows.start), dtype=np.int64)
-    return Scene(rows.label, Particles(x, volume, kind, gid), data, starts, has_volume, *n_kind)
+    return Scene(rows.label, Particles(x, volume, kind, gid), data, starts, has_volume, *n_kind,
+                 identity=rows.identity)
