@@ -193,9 +193,14 @@ def load(comm, case, rows=None):
     if not n_kind[0]:
         guarded(comm, lambda: _fail(rows, f"no unknowns: no particle of kind 0 (array {names['kind']!r})"))
     if not n_kind[1]:
+        # A built-in ghost1 run writes every wall particle as kind 2 (a wall), Dirichlet walls too.
+        walls = (f"; its {n_kind[2]} kind 2 particles are Neumann walls, and a run's output marks every "
+                 "ghost1 wall particle kind 2, Dirichlet walls too: give the Dirichlet wall particles kind 1 "
+                 "(an array of your own, particles.kind) and their values (particles.value, e.g. the run's "
+                 "'u')") if n_kind[2] else ""
         guarded(comm, lambda: _fail(rows, f"no Dirichlet particle (kind 1, array {names['kind']!r}): the "
                                           "solution would be defined up to a constant only (pure Neumann "
-                                          "scenes are not supported)"))
+                                          f"scenes are not supported){walls}"))
     has_volume = _present(comm, rows, names["volume"])
     volume = np.full(len(rows), np.nan)
     if has_volume:

@@ -268,3 +268,38 @@ def test_a_file_replaced_while_runs_read_it_is_solved_whole_or_refused(tmp_path)
             key = ("atomic" if atomic else "copy", outcome)
             outcomes[key] = outcomes.get(key, 0) + 1
     print("replaced-file trial:", outcomes)
+
+
+@pytest.mark.mpi
+def test_a_ghost1_output_is_a_scene_once_its_dirichlet_walls_are_kind_1(comm, mpi_tmp_path):
+    """A ghost1 run's output marks its wall particles kind 2 (walls), Dirichlet walls too: read
+    back as it is, the message says what to change; changed so, it gives the run's solution
+    (a Dirichlet wall particle carries the wall value: a kind 1 particle)."""
+    import sphpoisson
+    from sphpoisson.errors import CaseError
+    from sphpoisson.output import read_pvtu
+    exact, source = "sin(pi*x)*sin(pi*y)", "-2*pi^2*sin(pi*x)*sin(pi*y)"
+    first = sphpoisson.run({"domain": {"dim": 2}, "particles": {"n": [16, 16]}, "boundary": {"method": "ghost1"},
+                            "solver": {"rtol": 1e-12}, "problem": {"exact": exact, "source": source}},
+                           comm=comm, out_dir=str(mpi_tmp_path / "first"))
+    output = str(mpi_tmp_path / "first" / "solution.pvtu")
+    again = {"domain": {"dim": 2}, "particles": {"file": output, "value": "u"}, "boundary": {"method": "given"},
+             "sph": {"h_over_dx": 1.3}, "solver": {"rtol": 1e-12}, "problem": {"source": source, "exact": exact}}
+    with pytest.raises(CaseError) as info:
+        sphpoisson.run(again, comm=comm)
+    message = str(info.value)
+    assert message.startswith(f"particles.file {output}: no Dirichlet particle (kind 1, array 'kind'): ")
+    assert "its 64 kind 2 particles are Neumann walls" in message
+    assert "give the Dirichlet wall particles kind 1" in message
+    scene = str(mpi_tmp_path / "walls_dirichlet.npz")
+
+    def write():
+        x, data = read_pvtu(output)
+        kind = np.where(data["kind"] == 2, 1, data["kind"])
+        np.savez(scene, points=x[:, :2], kind=kind, u=data["u"], volume=data["volume"])
+    _on_rank0(comm, write)
+    second = sphpoisson.run({**again, "particles": {"file": scene, "value": "u"}}, comm=comm)
+    assert second.summary["n_particles"] == first.summary["n_particles"]
+    assert second.summary["nnz"] == first.summary["nnz"]
+    for norm in ("l2", "linf"):
+        assert second.summary["error"][norm] == pytest.approx(first.summary["error"][norm], rel=1e-8)
