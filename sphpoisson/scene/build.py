@@ -88,6 +88,31 @@ def _coincident(comm, scene, owned):
                         f"{total} particle(s), e.g. rows {a} and {b}")
 
 
+def _isolated(comm, scene, owned, held, radius):
+    """Stop every rank if an unknown has no other particle within the kernel support ``radius``:
+    its row would be empty (a zero diagonal) and the solver would not converge.  Collective.
+
+    ``held`` holds every particle within ``radius`` of an owned one (the halo), so the nearest
+    other held particle of an owned unknown is its nearest particle of the whole set.
+    """
+    from scipy.spatial import cKDTree
+    mine = np.flatnonzero(owned.kind == UNKNOWN)
+    nearest = np.full(len(mine), np.inf)
+    if len(mine) and len(held) > 1:
+        nearest = cKDTree(held.x).query(owned.x[mine], k=2)[0][:, 1]     # [:, 0] is the particle itself
+    lonely = mine[nearest >= radius]
+    first = None
+    if len(lonely):
+        k = lonely[np.argmin(owned.gid[lonely])]
+        first = (int(owned.gid[k]), ", ".join(f"{v:.6g}" for v in owned.x[k]))
+    total, example = tally(comm, len(lonely), first)
+    if total:
+        raise CaseError(f"particles.file {scene.path}: points: an unknown (kind 0) with no other particle within "
+                        f"the kernel support (radius {radius:.6g}) at {total} particle(s), e.g. row {example[0]} "
+                        f"at ({example[1]}): its row would be empty; increase sph.h or sph.h_over_dx, or remove "
+                        "the particle")
+
+
 def _as_rows_partition(part):
     """``part`` with every owned particle as a row, so that the halo covers every one's support."""
     p = part.particles
@@ -255,6 +280,7 @@ def complete_particles(comm, case, timer, scene, part, exact=None, relinkable=Fa
         halo, halo_unknown = gather_halo(comm, part, radius * (1 + 1e-9))
         held = Particles.concat([part.particles, halo], dim)
         unknown = np.concatenate([part.unknown, halo_unknown])
+        _isolated(comm, scene, part.particles, held, radius)
     with timer.stage("boundary"):
         fields = {role: PointField(part.particles.x, scene.fetch(comm, part.particles.gid, role), f"problem.{role}")
                   for role in field_names(case)}

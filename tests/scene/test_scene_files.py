@@ -303,3 +303,26 @@ def test_a_ghost1_output_is_a_scene_once_its_dirichlet_walls_are_kind_1(comm, mp
     assert second.summary["nnz"] == first.summary["nnz"]
     for norm in ("l2", "linf"):
         assert second.summary["error"][norm] == pytest.approx(first.summary["error"][norm], rel=1e-8)
+
+
+@pytest.mark.mpi
+def test_an_unknown_without_neighbours_is_refused_naming_its_row(comm, mpi_tmp_path):
+    """An unknown far from every other particle would make an empty row (the solver then does
+    not converge): refused before the solve, naming the file row and the position."""
+    import sphpoisson
+    from sphpoisson.errors import CaseError
+    points, arrays = sd.disk_scene(8)
+    arrays = dict(arrays)
+    row = len(points)
+    points = np.vstack([points, [[3.0, 2.5]]])
+    for name, a in arrays.items():
+        arrays[name] = np.concatenate([a, [0 if name == "kind" else (a[0] if name == "volume" else 0.0)]])
+    path = str(mpi_tmp_path / "lonely.npz")
+    _on_rank0(comm, lambda: np.savez(path, points=points, **arrays))
+    with pytest.raises(CaseError) as info:
+        sphpoisson.run(_case(path), comm=comm)
+    message = str(info.value)
+    assert message.startswith(f"particles.file {path}: points: an unknown (kind 0) with no other particle within "
+                              "the kernel support (radius ")
+    assert message.endswith(f") at 1 particle(s), e.g. row {row} at (3, 2.5): its row would be empty; increase "
+                            "sph.h or sph.h_over_dx, or remove the particle")
