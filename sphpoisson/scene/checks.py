@@ -102,7 +102,8 @@ class Scene:
 
     ``data`` maps the roles ``value``, ``flux``, ``normal``, ``source``, ``exact`` to this rank's
     rows of their arrays (only the roles the file provides); ``starts`` the first row of every
-    rank, for :meth:`fetch`.
+    rank, for :meth:`fetch`; ``identity`` the version of the file read (:class:`.formats.Rows`;
+    None for arrays given in memory).
     """
 
     path: str
@@ -113,6 +114,7 @@ class Scene:
     n_unknowns: int
     n_dirichlet: int
     n_neumann: int
+    identity: dict = None
     plans: dict = field(default_factory=dict, repr=False)
 
     def fetch(self, comm, gid, role):
@@ -191,9 +193,14 @@ def load(comm, case, rows=None):
     if not n_kind[0]:
         guarded(comm, lambda: _fail(rows, f"no unknowns: no particle of kind 0 (array {names['kind']!r})"))
     if not n_kind[1]:
+        # A built-in ghost1 run writes every wall particle as kind 2 (a wall), Dirichlet walls too.
+        walls = (f"; its {n_kind[2]} kind 2 particles are Neumann walls, and a run's output marks every "
+                 "ghost1 wall particle kind 2, Dirichlet walls too: give the Dirichlet wall particles kind 1 "
+                 "(an array of your own, particles.kind) and their values (particles.value, e.g. the run's "
+                 "'u')") if n_kind[2] else ""
         guarded(comm, lambda: _fail(rows, f"no Dirichlet particle (kind 1, array {names['kind']!r}): the "
                                           "solution would be defined up to a constant only (pure Neumann "
-                                          "scenes are not supported)"))
+                                          f"scenes are not supported){walls}"))
     has_volume = _present(comm, rows, names["volume"])
     volume = np.full(len(rows), np.nan)
     if has_volume:
@@ -239,4 +246,5 @@ def load(comm, case, rows=None):
         data[role] = a
     gid = rows.start + np.arange(len(rows), dtype=np.int64)
     starts = np.array(comm.allgather(rows.start), dtype=np.int64)
-    return Scene(rows.label, Particles(x, volume, kind, gid), data, starts, has_volume, *n_kind)
+    return Scene(rows.label, Particles(x, volume, kind, gid), data, starts, has_volume, *n_kind,
+                 identity=rows.identity)
