@@ -320,8 +320,9 @@ def _identity(comm, path, files):
     its stamps differ between the ranks or from those after the read, or the bytes hashed are
     not those stamped.  Collective; the files are hashed by the ranks in turn.
     """
-    same = all(_stamp(p) == s and s is not None for p, s in files)
-    same = comm.allreduce(same and comm.bcast(files) == files, op=MPI.LAND)
+    unchanged = all(_stamp(p) == s and s is not None for p, s in files)
+    as_rank0 = comm.bcast(files) == files       # on every rank: a collective is never skipped
+    same = comm.allreduce(unchanged and as_rank0, op=MPI.LAND)
     if not same:
         return None
     rank, size = comm.Get_rank(), comm.Get_size()
