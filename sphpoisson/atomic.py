@@ -6,6 +6,7 @@ A reader never sees a truncated file.  Every file sphpoisson writes goes through
 
 import contextlib
 import json
+import math
 import os
 import tempfile
 from pathlib import Path
@@ -55,10 +56,30 @@ def _json_default(obj):
     raise TypeError(f"{type(obj).__name__} is not JSON serialisable")
 
 
+def _finite_or_null(obj):
+    """``obj`` with every NaN and infinity (float or numpy) replaced by None, containers copied.
+
+    ``json.dumps`` writes non-finite floats as the bare words ``NaN`` and ``Infinity``, which
+    are not JSON: strict readers (``jq``, JavaScript, ``json.loads`` with ``parse_constant``)
+    refuse the whole file.
+    """
+    if isinstance(obj, dict):
+        return {k: _finite_or_null(v) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return [_finite_or_null(v) for v in obj]
+    if isinstance(obj, np.ndarray):
+        return _finite_or_null(obj.tolist())
+    if isinstance(obj, (float, np.floating)):
+        return float(obj) if math.isfinite(obj) else None
+    return obj
+
+
 def atomic_write_json(path, obj):
     """Write ``obj`` as indented JSON to ``path`` atomically; numpy scalars and arrays are allowed.
 
-    Not collective.  ``obj`` is serialised before any file is touched, so a ``TypeError``
-    leaves an existing ``path`` unchanged.
+    Not collective.  Non-finite floats (a NaN residual, an infinite error) are written as
+    ``null``, so that the file is strict JSON.  ``obj`` is serialised before any file is
+    touched, so a ``TypeError`` leaves an existing ``path`` unchanged.
     """
-    atomic_write_text(path, json.dumps(obj, indent=2, default=_json_default) + "\n")
+    text = json.dumps(_finite_or_null(obj), indent=2, default=_json_default, allow_nan=False)
+    atomic_write_text(path, text + "\n")

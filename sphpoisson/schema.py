@@ -167,7 +167,9 @@ def _object(required=(), **props):
 _NUMBER = {"type": "number"}
 _INT = {"type": "integer"}
 _STR = {"type": "string"}
-_NORMS = _object(("l2", "linf", "relative"), l2=_NUMBER, linf=_NUMBER, relative={"type": "boolean"})
+# A measured number: summary.json writes NaN and infinity as null (strict JSON has neither).
+_MEASURED = {"type": ["number", "null"], "description": "null when not finite (NaN or infinite)"}
+_NORMS = _object(("l2", "linf", "relative"), l2=_MEASURED, linf=_MEASURED, relative={"type": "boolean"})
 
 
 def summary_schema():
@@ -179,7 +181,8 @@ def summary_schema():
     """
     ksp = _object(("iterations", "reason", "reason_name", "converged", "ksp_type", "pc_type"),
                   iterations=_INT, reason=_INT, reason_name=_STR, converged={"type": "boolean"},
-                  ksp_type=_STR, pc_type=_STR, true_residual_relative={"type": ["number", "null"]},
+                  ksp_type=_STR, pc_type=_STR, true_residual_relative=_MEASURED,
+                  true_residual_rounding=_MEASURED, residual_norm=_MEASURED,
                   rtol=_NUMBER, petsc_reason_name=_STR, failure={"type": ["string", "null"]},
                   pc_drop={"type": "number", "minimum": 0, "exclusiveMaximum": 1}, pc_nnz=_INT)
     versions = _object(("sphpoisson", "python", "numpy", "scipy", "petsc", "petsc4py", "hypre", "mpi4py", "mpi"),
@@ -189,7 +192,7 @@ def summary_schema():
     memory = _object(("peak_rss_bytes_per_rank", "peak_rss_bytes_total", "bytes_per_unknown"),
                      peak_rss_bytes_per_rank={"type": "array", "items": _INT}, peak_rss_bytes_total=_INT,
                      bytes_per_unknown=_NUMBER)
-    rms_max = {"type": "object", "additionalProperties": _object(("rms", "max"), rms=_NUMBER, max=_NUMBER)}
+    rms_max = {"type": "object", "additionalProperties": _object(("rms", "max"), rms=_MEASURED, max=_MEASURED)}
     repeated = _object(("solve", "update", "preconditioner", "why", "partition"),
                        solve={"type": "integer", "minimum": 1}, update={"type": "integer", "minimum": 0},
                        preconditioner={"enum": ["built", "kept", "reused", "rebuilt"]}, why=_STR,

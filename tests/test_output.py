@@ -228,6 +228,24 @@ def test_atomic_write_json_numpy_round_trip(comm, mpi_tmp_path):
     assert not list(mpi_tmp_path.glob(f".summary_{comm.rank}.json.*"))
 
 
+def _strict_json(text):
+    def refuse(word):
+        raise ValueError(f"not JSON: {word}")
+    return json.loads(text, parse_constant=refuse)
+
+
+def test_atomic_write_json_writes_non_finite_numbers_as_null(tmp_path):
+    path = tmp_path / "summary.json"
+    obj = {"ksp": {"residual_norm": float("nan"), "true_residual_relative": np.float64(np.inf)},
+           "error": {"l2": -np.inf, "linf": np.float32(np.nan), "relative": True},
+           "rms": np.array([1.0, np.nan]), "pair": (np.inf, 2.5), "n": 3}
+    atomic_write_json(path, obj)
+    assert _strict_json(path.read_text()) == {
+        "ksp": {"residual_norm": None, "true_residual_relative": None},
+        "error": {"l2": None, "linf": None, "relative": True},
+        "rms": [1.0, None], "pair": [None, 2.5], "n": 3}
+
+
 @pytest.mark.mpi
 @pytest.mark.parametrize("method", ["sph", "fd"])
 def test_every_solve_writes_a_paraview_state(comm, mpi_tmp_path, method):
