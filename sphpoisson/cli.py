@@ -92,7 +92,7 @@ def build_parser():
     s.add_argument("--out", metavar="DIR", help="study directory (default: output.dir of the study)")
     s = sub.add_parser("render", help="a PNG of a field of a run's solution.pvtu (off screen, VTK)", allow_abbrev=False)
     s.add_argument("run_dir", metavar="OUTDIR", help="a run's output directory (holding solution.pvtu)")
-    s.add_argument("--field", default="error", help="point array to colour by (default: error)")
+    s.add_argument("--field", help="point array to colour by (default: error, or u for a run without problem.exact)")
     s.add_argument("--png", metavar="PATH", help="image to write, or a directory for <field>.png (default: OUTDIR/<field>.png)")
     s = sub.add_parser("compare", help="runs side by side: case differences, errors, iterations, times, "
                        "memory, ratios to the first; --field: the difference of two solutions", allow_abbrev=False)
@@ -202,8 +202,8 @@ def _on_rank_0(comm, work):
 
 
 def _render(args):
-    from .render import render
-    return [f"wrote {render(args.run_dir, field=args.field, png=args.png)}"]
+    from .render import command_lines
+    return command_lines(args.run_dir, field=args.field, png=args.png)
 
 
 def _compare(args):

@@ -469,10 +469,11 @@ def read_pvd(path):
             for d in root.iterfind("Collection/DataSet")]
 
 
-PARAVIEW_STATE = '''"""ParaView view of this run: colour by u and by error, side by side.
+PARAVIEW_STATE = '''"""ParaView view of this run: {what}.
 
 Open it with ``paraview --script=view.py``, or render it without a display with
-``pvpython view.py --save`` (writes view_u.png and view_error.png next to this file).
+``pvbatch view.py --save`` (or ``pvpython``; writes {pngs} next to this file).  A ParaView
+built for X alone (Debian's) needs an X server for that: ``xvfb-run -a pvbatch view.py --save``.
 Written by sphpoisson; the run's directory is found from this file, or from the path it was
 written to.
 """
@@ -486,10 +487,14 @@ WRITTEN_TO = {directory!r}
 here = os.path.dirname(os.path.abspath(__file__)) if "__file__" in globals() else WRITTEN_TO
 if not os.path.exists(os.path.join(here, "solution.pvd")):
     here = WRITTEN_TO
+if "--save" in sys.argv and not os.environ.get("DISPLAY"):
+    # ParaView aborts in C, past any Python handler, when its build needs X and finds none.
+    print("view.py: no DISPLAY; if ParaView aborts with 'bad X server connection', "
+          "run xvfb-run -a pvbatch view.py --save", file=sys.stderr, flush=True)
 reader = PVDReader(registrationName="solution", FileName=os.path.join(here, "solution.pvd"))
 layout = CreateLayout("sphpoisson")
 views = {{}}
-for array in ("u", "error"):
+for array in {arrays}:
     view = CreateView("RenderView")
     AssignViewToLayout(view=view, layout=layout)
     SetActiveView(view)
@@ -510,14 +515,21 @@ if "--save" in sys.argv:
 '''
 
 
-def write_paraview_state(path, final_dir, dim):
+def write_paraview_state(path, final_dir, dim, arrays=("u", "error")):
     """Write ``view.py``, the ParaView Python state of a run (see :data:`PARAVIEW_STATE`).
 
     Not collective (rank 0 writes it).  ``final_dir`` is where the run's directory ends up (the
     script looks there when it cannot locate itself); 1D and 2D runs open in the 2D interaction
-    mode.
+    mode.  ``arrays``: the point arrays to show, one view each (``("u",)`` for a run without an
+    exact solution, which has no ``error`` array).
     """
-    text = PARAVIEW_STATE.format(directory=os.path.abspath(final_dir), mode="2D" if dim < 3 else "3D")
+    arrays = tuple(arrays)
+    what = "colour by " + " and by ".join(arrays) + (", side by side" if len(arrays) > 1 else "")
+    if "error" not in arrays:
+        what += " (no error panel: the run has no exact solution, problem.exact)"
+    text = PARAVIEW_STATE.format(directory=os.path.abspath(final_dir), mode="2D" if dim < 3 else "3D", what=what,
+                                 pngs=" and ".join(f"view_{a}.png" for a in arrays),
+                                 arrays=repr(arrays).replace("'", '"'))
     atomic_write_text(path, text)
 
 

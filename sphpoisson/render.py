@@ -1,5 +1,9 @@
 """``sphpoisson render OUTDIR [--field error] [--png PATH]``: a PNG of a point field, off screen.
 
+The field is ``error`` by default, or ``u`` for a run without an exact solution (no
+``problem.exact``: no ``u_exact`` nor ``error`` array); the title and the command's output then
+say that there is no error field.
+
 The run's ``solution.pvtu`` is read through VTK's own reader (pyvista), the one ParaView uses.
 2D runs are drawn as the Delaunay triangulation of the particles (triangles no longer than a few
 particle spacings, so holes and re-entrant corners stay open) with the field interpolated across
@@ -25,6 +29,7 @@ from .output import atomic_write
 SCALAR_BAR = {"vertical": True, "position_x": 0.84, "position_y": 0.12, "width": 0.09, "height": 0.76}
 WINDOW = (1000, 800)
 COLORMAP = "viridis"
+NO_ERROR = "no error field: the run has no exact solution (problem.exact)"
 
 
 def _png_path(run_dir, field, png):
@@ -36,12 +41,13 @@ def _png_path(run_dir, field, png):
     return png
 
 
-def _title(run_dir, field, n_points):
+def _title(run_dir, field, n_points, has_error=True):
+    note = "" if has_error else f"\n{NO_ERROR}"       # a line of its own: the title is long already
     try:
         with open(os.path.join(run_dir, "summary.json")) as f:
             s = json.load(f)
     except (OSError, ValueError):
-        return f"{field}: {n_points} points"
+        return f"{field}: {n_points} points{note}"
     case = s.get("case", {})
     sph = case.get("sph", {})
     parts = [f"{field}: {s.get('name', os.path.basename(run_dir))}",
@@ -52,16 +58,17 @@ def _title(run_dir, field, n_points):
         if kind == "perturbed":
             kind += f" eta {p.get('eta')}"
         parts.append(f"{kind}, {sph.get('kernel')}, h/dx {sph.get('h_over_dx')}, {sph.get('laplacian')}")
-    l2 = s.get("error", {}).get("l2")
+    l2 = (s.get("error") or {}).get("l2")      # error: null for a run without problem.exact
     if l2 is not None:
         parts.append(f"L2 {l2:.3g}")
-    return "   ".join(parts)
+    return "   ".join(parts) + note
 
 
 def _field(grid, field, path):
     if field not in grid.point_data:
         names = ", ".join(sorted(grid.point_data.keys()))
-        raise CaseError(f"--field: no point array {field!r} in {path} (arrays: {names})")
+        why = " (the run has no exact solution, problem.exact)" if field in ("error", "u_exact") else ""
+        raise CaseError(f"--field: no point array {field!r} in {path}{why} (arrays: {names})")
     values = np.asarray(grid.point_data[field], dtype=float)
     return np.linalg.norm(values, axis=1) if values.ndim == 2 else values
 
@@ -135,7 +142,7 @@ def _render_vtk(grid, values, field, title, png, dim):
     atomic_write(png, lambda tmp: Image.fromarray(image).save(tmp, format="PNG"))
 
 
-def render(run_dir, field="error", png=None):
+def render(run_dir, field=None, png=None):
     """Draw ``field`` of the run in ``run_dir``; return the path of the PNG written.
 
     Not collective (rank 0 draws).
@@ -144,8 +151,9 @@ def render(run_dir, field="error", png=None):
     ----------
     run_dir : str
         A run's output directory (it holds ``solution.pvtu``).
-    field : str
-        A point array of the output (``u``, ``u_exact``, ``error``, ``volume``, ...).
+    field : str, optional
+        A point array of the output (``u``, ``u_exact``, ``error``, ``volume``, ...); default
+        ``error``, or ``u`` where the run has no ``error`` array (no exact solution).
     png : str, optional
         The PNG to write, or a directory to write ``<field>.png`` in; default
         ``<run_dir>/<field>.png``.
@@ -155,19 +163,36 @@ def render(run_dir, field="error", png=None):
     CaseError
         No ``solution.pvtu`` (e.g. the run had ``output.vtu = false``) or no such field.
     """
+    return _draw(run_dir, field, png)[0]
+
+
+def command_lines(run_dir, field=None, png=None):
+    """What ``sphpoisson render`` prints: the PNG written, and whether the run has no error field.
+
+    Not collective (rank 0 draws); see :func:`render`.
+    """
+    png, has_error = _draw(run_dir, field, png)
+    return [f"wrote {png}"] + ([] if has_error else [f"  {NO_ERROR}"])
+
+
+def _draw(run_dir, field, png):
+    """:func:`render`, returning ``(png, whether the run has an error array)``."""
     path = os.path.join(run_dir, "solution.pvtu")
     if not os.path.isfile(path):
         raise CaseError(f"OUTDIR: {run_dir!r} holds no solution.pvtu (was the run made with output.vtu = false?)")
     import pyvista as pv
     grid = pv.read(path)
+    has_error = "error" in grid.point_data
+    if field is None:
+        field = "error" if has_error or "u" not in grid.point_data else "u"
     values = _field(grid, field, path)
     points = np.asarray(grid.points, dtype=float)
     dim = int(np.sum(np.ptp(points, axis=0) > 0)) if len(points) else 1
     png = _png_path(run_dir, field, png)
     os.makedirs(os.path.dirname(os.path.abspath(png)), exist_ok=True)
-    title = _title(run_dir, field, len(points))
+    title = _title(run_dir, field, len(points), has_error or "u" not in grid.point_data)
     if dim <= 1:
         _render_line(points, values, field, title, png)
     else:
         _render_vtk(grid, values, field, title, png, dim)
-    return png
+    return png, has_error

@@ -67,9 +67,10 @@ def _write_vtu(comm, directory, final_dir, case, points, arrays):
     from . import output
     output.write_pvtu(comm, str(directory), "solution", points, arrays, compression=case["output"]["compression"])
     files = ["solution.pvtu", "solution.pvd", "solution/"]
-    if {"u", "error"} <= set(arrays):
+    if "u" in arrays:      # every solve; the error panel only where there is an error array
         if comm.Get_rank() == 0:
-            output.write_paraview_state(os.path.join(str(directory), "view.py"), final_dir, case["domain"]["dim"])
+            output.write_paraview_state(os.path.join(str(directory), "view.py"), final_dir, case["domain"]["dim"],
+                                        [a for a in ("u", "error") if a in arrays])
         files.append("view.py")
     return files
 

@@ -88,3 +88,21 @@ def operator_errors(*overrides, case="operators_quadratic.toml"):
     from sphpoisson.pipeline import evaluate_operators
     c = load_case(os.path.join(os.path.dirname(DEFAULT_CASE), case), list(overrides))
     return evaluate_operators(MPI.COMM_SELF, c, StageTimer())[1]["operators"]
+
+
+def paraview_batch():
+    """``(command, None)`` that runs a ParaView Python script off screen, or ``(None, why not)``.
+
+    Debian's ParaView renders through X only (it aborts with "bad X server connection" without
+    a display), so without ``DISPLAY`` its ``pvbatch`` runs under ``xvfb-run -a``.
+    """
+    import shutil
+    pvbatch = shutil.which("pvbatch")
+    if pvbatch is None:
+        return None, "ParaView not installed (no pvbatch)"
+    if os.environ.get("DISPLAY"):
+        return [pvbatch], None
+    xvfb = shutil.which("xvfb-run")
+    if xvfb is None:
+        return None, "no DISPLAY and no xvfb-run (Debian package xvfb) to give ParaView an X server"
+    return [xvfb, "-a", pvbatch], None

@@ -250,9 +250,9 @@ def test_atomic_write_json_writes_non_finite_numbers_as_null(tmp_path):
 @pytest.mark.parametrize("method", ["sph", "fd"])
 def test_every_solve_writes_a_paraview_state(comm, mpi_tmp_path, method):
     import ast
-    import shutil
     import subprocess
-    from sph_helpers import case_with, collective_check
+    from conftest import subprocess_env
+    from sph_helpers import case_with, collective_check, paraview_batch
     from sphpoisson.pipeline import run
     out = mpi_tmp_path / f"view_{method}"
     summary = run(comm, case_with("particles.n=[12,12]", f"method={method}"), out_dir=str(out))
@@ -261,12 +261,12 @@ def test_every_solve_writes_a_paraview_state(comm, mpi_tmp_path, method):
     ast.parse(text)                                        # valid Python
     assert "solution.pvd" in text and '("u", "error")' in text and repr(str(out.resolve())) in text
     comm.Barrier()
-    pvpython = shutil.which("pvpython")
-    if pvpython is None:
-        return                                             # rendered only where ParaView is installed
+    command, _ = paraview_batch()
+    if command is None:
+        return                                             # rendered only where ParaView can render
 
     def check():
-        subprocess.run([pvpython, str(out / "view.py"), "--save"], check=True, timeout=300)
+        subprocess.run([*command, str(out / "view.py"), "--save"], check=True, timeout=300, env=subprocess_env())
         for array in ("u", "error"):
             assert (out / f"view_{array}.png").stat().st_size > 1000
     collective_check(comm, check)

@@ -131,3 +131,61 @@ def test_render_from_the_command_line(tmp_path):
     proc = subprocess.run([SPH, "render", str(tmp_path)], capture_output=True, text=True, timeout=60,
                           env=subprocess_env())
     assert proc.returncode == 2 and "solution.pvtu" in proc.stderr
+
+
+NO_EXACT = """name = "noexact"
+[particles]
+n = [16, 16]
+[boundary]
+periodic = ["x", "y"]
+[problem]
+source = "sin(2*pi*x)*sin(2*pi*y)"
+"""
+
+
+@pytest.fixture(scope="module")
+def run_without_exact(tmp_path_factory):
+    """A solve without problem.exact: no u_exact nor error array, summary error null."""
+    tmp = tmp_path_factory.mktemp("noexact")
+    (tmp / "noexact.toml").write_text(NO_EXACT)
+    out = tmp / "out"
+    subprocess.run([SPH, "run", str(tmp / "noexact.toml"), "--out", str(out), "--quiet"], check=True, timeout=60,
+                   env=subprocess_env())
+    return out
+
+
+def test_render_of_a_run_without_exact_solution_draws_u_and_says_there_is_no_error(run_without_exact):
+    import json
+    out = run_without_exact
+    assert json.loads((out / "summary.json").read_text())["error"] is None
+    proc = subprocess.run([SPH, "render", str(out)], capture_output=True, text=True, timeout=60, env=subprocess_env())
+    assert proc.returncode == 0, proc.stderr
+    assert proc.stdout.splitlines() == [f"wrote {out / 'u.png'}",
+                                        "  no error field: the run has no exact solution (problem.exact)"]
+    _check_picture(out / "u.png")
+    asked = subprocess.run([SPH, "render", str(out), "--field", "error"], capture_output=True, text=True,
+                           timeout=60, env=subprocess_env())
+    assert asked.returncode == 2
+    assert "--field: no point array 'error'" in asked.stderr and "no exact solution" in asked.stderr
+
+
+def test_view_py_of_a_run_without_exact_solution_shows_u_alone(run_without_exact):
+    import ast
+    import json
+    from sph_helpers import paraview_batch
+    out = run_without_exact
+    assert "view.py" in json.loads((out / "summary.json").read_text())["files"]
+    text = (out / "view.py").read_text()
+    ast.parse(text)
+    assert 'for array in ("u",):' in text and "no error panel" in text
+    command, why = paraview_batch()
+    if command is None:
+        pytest.skip(why)
+    proc = subprocess.run([*command, str(out / "view.py"), "--save"], capture_output=True, text=True, timeout=300,
+                          env=subprocess_env())
+    assert proc.returncode == 0, proc.stdout + proc.stderr
+    # Not blank: left of the scalar bar (bottom right), 256 particles of 3x3 pixels in many colours.
+    u = _image(out / "view_u.png")[:, :int(0.6 * 800)]
+    painted = np.abs(u - u[5, 5]).max(axis=-1) > 0.05
+    assert painted.mean() > 0.003 and len(np.unique(np.round(u[painted] * 32), axis=0)) > 20
+    assert not (out / "view_error.png").exists()
