@@ -282,7 +282,7 @@ def _main(argv, t_start):
             check_data(comm, case)
             _say(comm, json.dumps(case, indent=2))
             return 0
-        from .console import Progress, console_is_terminal, format_summary, warning_lines
+        from .console import Progress, console_is_terminal, divergence, format_summary, warning_lines
         from .pipeline import run
         show = not args.quiet and (console_is_terminal() if args.progress is None else args.progress)
         with _locked(comm, final, key):
@@ -292,12 +292,8 @@ def _main(argv, t_start):
             _say(comm, *format_summary(summary))
         if summary.get("warnings"):
             _say(comm, *warning_lines(summary), stream=sys.stderr)
-        if "ksp" in summary and not summary["ksp"]["converged"]:
-            why = f" ({summary['ksp']['failure']})" if summary["ksp"].get("failure") else ""
-            raise SolverDiverged(f"solver did not converge: {summary['ksp']['reason_name']} "
-                                 f"(reason {summary['ksp']['reason']}) after "
-                                 f"{summary['ksp']['iterations']} iterations{why}; summary written to "
-                                 f"{summary['output_dir']}")
+        if divergence(summary) is not None:
+            raise SolverDiverged(divergence(summary))
         return 0
     except SphPoissonError as exc:
         signals.leave_quietly()

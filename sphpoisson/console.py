@@ -182,6 +182,22 @@ def _boundary_lines(s):
             f"mismatch {c['mismatch_relative']:.2e} of int|f| + int|q| ({verdict})"]
 
 
+def divergence(s):
+    """Why the solve of a run's summary did not converge (the message of exit status 3), or None."""
+    ksp = s.get("ksp")
+    if ksp is None or ksp["converged"]:
+        return None
+    why = f" ({ksp['failure']})" if ksp.get("failure") else ""
+    return (f"solver did not converge: {ksp['reason_name']} (reason {ksp['reason']}) after "
+            f"{ksp['iterations']} iterations{why}; summary written to {s['output_dir']}")
+
+
+def divergence_lines(s):
+    """The error line the console shows (on stderr) for a solve that did not converge, if any."""
+    why = divergence(s)
+    return [] if why is None else [f"sphpoisson: error: {why}"]
+
+
 def warning_lines(s):
     """The warnings of a run's summary, as the console shows them (on stderr)."""
     return [f"sphpoisson: warning: {w}" for w in s.get("warnings", [])]

@@ -564,6 +564,10 @@ def test_not_converged_exits_3(results):
     assert s["ksp"]["iterations"] <= 1
     assert s["case"]["solver"]["rtol"] == 1e-12
     assert r.after - r.before == {"out"}, sorted(r.after)
+    # run.log ends with the lines the console ended with: the summary, any warnings, the error.
+    log = (r.tmp / "out" / "run.log").read_text().splitlines()
+    shown = r.stdout.splitlines() + [line for line in r.stderr.splitlines() if line.startswith("sphpoisson: ")]
+    assert log[-len(shown):] == shown, (log, shown)
 
 
 

@@ -148,7 +148,7 @@ def write_output(comm, case, final_dir, summary, fields, timer, stages, t_start,
     it appears complete or not at all; ``summary`` gets its timings, files and the rest
     (:func:`_finish_summary`).  Collective."""
     from .. import output, writers
-    from ..console import format_summary, warning_lines
+    from ..console import divergence_lines, format_summary, warning_lines
     with output.staged_output(comm, final_dir) as stage_dir:
         files = []
         t_out = time.perf_counter()
@@ -162,7 +162,8 @@ def write_output(comm, case, final_dir, summary, fields, timer, stages, t_start,
                         os.path.abspath(final_dir))
         log_view = solver.log_view(comm, stage_dir)
         if comm.Get_rank() == 0:
-            log = progress.lines + format_summary(summary) + warning_lines(summary)
+            # The lines the console ends with, in its order: the summary, warnings, the error.
+            log = progress.lines + format_summary(summary) + warning_lines(summary) + divergence_lines(summary)
             if log_view:
                 log += ["", "PETSc -log_view:", log_view.rstrip("\n")]
             output.atomic_write_text(os.path.join(str(stage_dir), "run.log"), "\n".join(log) + "\n")
