@@ -284,10 +284,13 @@ def _main(argv, t_start):
             return 0
         from .console import Progress, console_is_terminal, divergence, format_summary, warning_lines
         from .pipeline import run
-        show = not args.quiet and (console_is_terminal() if args.progress is None else args.progress)
+        terminal = console_is_terminal()
+        show = not args.quiet and (terminal if args.progress is None else args.progress)
         with _locked(comm, final, key):
+            # The live line (fraction done, time left) wherever a person watches, through mpirun
+            # too, where rank 0's own stderr is a pipe.
             summary = run(comm, case, out_dir=final, argv=["sphpoisson"] + argv, t_start=t_start,
-                          progress=Progress(comm, show=show, t0=t_start))
+                          progress=Progress(comm, show=show, live=show and terminal, t0=t_start))
         if not args.quiet:
             _say(comm, *format_summary(summary))
         if summary.get("warnings"):

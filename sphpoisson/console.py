@@ -48,10 +48,13 @@ def console_is_terminal():
     """Whether the person's console is a terminal.  Not collective.
 
     Under an MPI launcher a rank's stderr is a pipe to the launcher; then the launcher's own
-    stderr (the parent process's, on Linux) tells whether a person is watching.
+    stderr (the parent process's, on Linux) tells whether a person is watching.  Without one the
+    parent is the shell, whose terminal says nothing of a redirected stderr.
     """
     if sys.stderr.isatty():
         return True
+    if not any(v in os.environ for v in ("OMPI_COMM_WORLD_SIZE", "PMI_SIZE", "PMIX_RANK", "MV2_COMM_WORLD_SIZE")):
+        return False
     try:
         target = os.path.realpath(f"/proc/{os.getppid()}/fd/2")
     except OSError:

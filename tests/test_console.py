@@ -160,3 +160,60 @@ def test_live_progress_redraws_one_line_and_other_ranks_stay_silent(monkeypatch)
         console.advance(0.5)
         console.done("assembly", 1.0)
     assert other.getvalue() == "" and p1.lines == []
+
+
+def _on_a_terminal(argv, timeout=120):
+    """Run ``argv`` with a pseudo-terminal as its stdin, stdout and stderr; return what it printed."""
+    import pty
+    import select
+    import time
+    pid, fd = pty.fork()
+    if pid == 0:                                   # the child: exec at once, whatever happens
+        try:
+            os.execvpe(argv[0], argv, subprocess_env())
+        finally:
+            os._exit(127)
+    out, deadline = b"", time.monotonic() + timeout
+    try:
+        while time.monotonic() < deadline:
+            if not select.select([fd], [], [], 1.0)[0]:
+                continue
+            try:
+                data = os.read(fd, 65536)
+            except OSError:                        # EIO: the child closed the terminal
+                break
+            if not data:
+                break
+            out += data
+    finally:
+        os.close(fd)
+        _, status = os.waitpid(pid, 0)
+    return os.waitstatus_to_exitcode(status), out.decode(errors="replace")
+
+
+_IS_TERMINAL = "from sphpoisson.console import console_is_terminal; print(console_is_terminal())"
+
+
+def test_a_terminal_is_seen_through_mpirun_and_a_redirected_stderr_is_not_one():
+    # Under mpirun rank 0's stderr is a pipe: the launcher's terminal counts.
+    status, out = _on_a_terminal([MPIRUN, "-n", "1", sys.executable, "-c", _IS_TERMINAL])
+    assert status == 0 and out.split()[-1] == "True", out
+    # Without a launcher the parent is the shell: its terminal says nothing of stderr to a file
+    # (here the parent is a Python on the terminal that starts one with stderr to /dev/null).
+    shell = f"import subprocess, sys; subprocess.run([sys.executable, '-c', {_IS_TERMINAL!r}], stderr=subprocess.DEVNULL)"
+    status, out = _on_a_terminal([sys.executable, "-c", shell])
+    assert status == 0 and out.split()[-1] == "False", out
+
+
+def test_progress_on_a_terminal_through_mpirun_shows_the_fraction_and_the_time_left(tmp_path):
+    # Thousands of Jacobi-Richardson iterations: a solve of a second or so, time for several
+    # live lines (at most one per 0.2 s), each with the fraction of log(rtol) covered.
+    status, out = _on_a_terminal([MPIRUN, "-n", "2", SPH, "run", POISSON, "--out", str(tmp_path / "t"), "--progress",
+                                  "--set", "particles.n=[40,40]", "--set", "solver.rtol=1e-12",
+                                  "-sph_ksp_type", "richardson", "-sph_pc_type", "jacobi", "-sph_ksp_max_it", "100000"])
+    assert status == 0, out
+    live = re.findall(r"\r\x1b\[K\[\s*[0-9.]+ s\] \[#* *\] ksp_solve +(\d+)% iteration \d+, residual \S+ "
+                      r"\([0-9.]+ s, about [0-9.]+ s left\)", out)
+    assert live, out
+    assert [int(p) for p in live] == sorted(int(p) for p in live)
+    assert "ksp_solve done in" in out
