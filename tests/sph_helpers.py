@@ -90,19 +90,24 @@ def operator_errors(*overrides, case="operators_quadratic.toml"):
     return evaluate_operators(MPI.COMM_SELF, c, StageTimer())[1]["operators"]
 
 
-def paraview_batch():
-    """``(command, None)`` that runs a ParaView Python script off screen, or ``(None, why not)``.
+def paraview_batch(env):
+    """``(command, environment, None)`` that runs a ParaView Python script off screen, or
+    ``(None, None, why not)``.
 
     Debian's ParaView renders through X only (it aborts with "bad X server connection" without
-    a display), so without ``DISPLAY`` its ``pvbatch`` runs under ``xvfb-run -a``.
+    a display), so without ``DISPLAY`` its ``pvbatch`` runs under ``xvfb-run -a``.  ``pvbatch``
+    initialises MPI: the environment is ``env`` without the variables of an enclosing MPI job,
+    which would make it try to join the test's.
     """
     import shutil
     pvbatch = shutil.which("pvbatch")
     if pvbatch is None:
-        return None, "ParaView not installed (no pvbatch)"
+        return None, None, "ParaView not installed (no pvbatch)"
+    env = {k: v for k, v in env.items()
+           if not k.startswith(("OMPI_", "PMIX_", "PRTE_", "ORTE_")) or k.startswith("OMPI_ALLOW_RUN_AS_ROOT")}
     if os.environ.get("DISPLAY"):
-        return [pvbatch], None
+        return [pvbatch], env, None
     xvfb = shutil.which("xvfb-run")
     if xvfb is None:
-        return None, "no DISPLAY and no xvfb-run (Debian package xvfb) to give ParaView an X server"
-    return [xvfb, "-a", pvbatch], None
+        return None, None, "no DISPLAY and no xvfb-run (Debian package xvfb) to give ParaView an X server"
+    return [xvfb, "-a", pvbatch], env, None

@@ -261,12 +261,14 @@ def test_every_solve_writes_a_paraview_state(comm, mpi_tmp_path, method):
     ast.parse(text)                                        # valid Python
     assert "solution.pvd" in text and '("u", "error")' in text and repr(str(out.resolve())) in text
     comm.Barrier()
-    command, _ = paraview_batch()
+    command, env, _ = paraview_batch(subprocess_env())
     if command is None:
         return                                             # rendered only where ParaView can render
 
     def check():
-        subprocess.run([*command, str(out / "view.py"), "--save"], check=True, timeout=300, env=subprocess_env())
+        proc = subprocess.run([*command, str(out / "view.py"), "--save"], capture_output=True, text=True,
+                              timeout=300, env=env)
+        assert proc.returncode == 0, proc.stdout + proc.stderr
         for array in ("u", "error"):
             assert (out / f"view_{array}.png").stat().st_size > 1000
     collective_check(comm, check)

@@ -178,11 +178,11 @@ def test_view_py_of_a_run_without_exact_solution_shows_u_alone(run_without_exact
     text = (out / "view.py").read_text()
     ast.parse(text)
     assert 'for array in ("u",):' in text and "no error panel" in text
-    command, why = paraview_batch()
+    command, env, why = paraview_batch(subprocess_env())
     if command is None:
         pytest.skip(why)
     proc = subprocess.run([*command, str(out / "view.py"), "--save"], capture_output=True, text=True, timeout=300,
-                          env=subprocess_env())
+                          env=env)
     assert proc.returncode == 0, proc.stdout + proc.stderr
     # Not blank: left of the scalar bar (bottom right), 256 particles of 3x3 pixels in many colours.
     u = _image(out / "view_u.png")[:, :int(0.6 * 800)]
