@@ -92,7 +92,7 @@ def build_parser():
     s.add_argument("--out", metavar="DIR", help="study directory (default: output.dir of the study)")
     s = sub.add_parser("render", help="a PNG of a field of a run's solution.pvtu (off screen, VTK)", allow_abbrev=False)
     s.add_argument("run_dir", metavar="OUTDIR", help="a run's output directory (holding solution.pvtu)")
-    s.add_argument("--field", default="error", help="point array to colour by (default: error)")
+    s.add_argument("--field", help="point array to colour by (default: error, or u for a run without problem.exact)")
     s.add_argument("--png", metavar="PATH", help="image to write, or a directory for <field>.png (default: OUTDIR/<field>.png)")
     s = sub.add_parser("compare", help="runs side by side: case differences, errors, iterations, times, "
                        "memory, ratios to the first; --field: the difference of two solutions", allow_abbrev=False)
@@ -202,8 +202,8 @@ def _on_rank_0(comm, work):
 
 
 def _render(args):
-    from .render import render
-    return [f"wrote {render(args.run_dir, field=args.field, png=args.png)}"]
+    from .render import command_lines
+    return command_lines(args.run_dir, field=args.field, png=args.png)
 
 
 def _compare(args):
@@ -282,22 +282,21 @@ def _main(argv, t_start):
             check_data(comm, case)
             _say(comm, json.dumps(case, indent=2))
             return 0
-        from .console import Progress, console_is_terminal, format_summary, warning_lines
+        from .console import Progress, console_is_terminal, divergence, format_summary, warning_lines
         from .pipeline import run
-        show = not args.quiet and (console_is_terminal() if args.progress is None else args.progress)
+        terminal = console_is_terminal()
+        show = not args.quiet and (terminal if args.progress is None else args.progress)
         with _locked(comm, final, key):
+            # The live line (fraction done, time left) wherever a person watches, through mpirun
+            # too, where rank 0's own stderr is a pipe.
             summary = run(comm, case, out_dir=final, argv=["sphpoisson"] + argv, t_start=t_start,
-                          progress=Progress(comm, show=show, t0=t_start))
+                          progress=Progress(comm, show=show, live=show and terminal, t0=t_start))
         if not args.quiet:
             _say(comm, *format_summary(summary))
         if summary.get("warnings"):
             _say(comm, *warning_lines(summary), stream=sys.stderr)
-        if "ksp" in summary and not summary["ksp"]["converged"]:
-            why = f" ({summary['ksp']['failure']})" if summary["ksp"].get("failure") else ""
-            raise SolverDiverged(f"solver did not converge: {summary['ksp']['reason_name']} "
-                                 f"(reason {summary['ksp']['reason']}) after "
-                                 f"{summary['ksp']['iterations']} iterations{why}; summary written to "
-                                 f"{summary['output_dir']}")
+        if divergence(summary) is not None:
+            raise SolverDiverged(divergence(summary))
         return 0
     except SphPoissonError as exc:
         signals.leave_quietly()

@@ -48,10 +48,13 @@ def console_is_terminal():
     """Whether the person's console is a terminal.  Not collective.
 
     Under an MPI launcher a rank's stderr is a pipe to the launcher; then the launcher's own
-    stderr (the parent process's, on Linux) tells whether a person is watching.
+    stderr (the parent process's, on Linux) tells whether a person is watching.  Without one the
+    parent is the shell, whose terminal says nothing of a redirected stderr.
     """
     if sys.stderr.isatty():
         return True
+    if not any(v in os.environ for v in ("OMPI_COMM_WORLD_SIZE", "PMI_SIZE", "PMIX_RANK", "MV2_COMM_WORLD_SIZE")):
+        return False
     try:
         target = os.path.realpath(f"/proc/{os.getppid()}/fd/2")
     except OSError:
@@ -180,6 +183,22 @@ def _boundary_lines(s):
     verdict = "compatible" if c["compatible"] else "INCOMPATIBLE: the solution is the least-squares one"
     return [f"  pure Neumann: int f = {c['source_integral']:.4e}, flux = {c['boundary_flux']:.4e}, "
             f"mismatch {c['mismatch_relative']:.2e} of int|f| + int|q| ({verdict})"]
+
+
+def divergence(s):
+    """Why the solve of a run's summary did not converge (the message of exit status 3), or None."""
+    ksp = s.get("ksp")
+    if ksp is None or ksp["converged"]:
+        return None
+    why = f" ({ksp['failure']})" if ksp.get("failure") else ""
+    return (f"solver did not converge: {ksp['reason_name']} (reason {ksp['reason']}) after "
+            f"{ksp['iterations']} iterations{why}; summary written to {s['output_dir']}")
+
+
+def divergence_lines(s):
+    """The error line the console shows (on stderr) for a solve that did not converge, if any."""
+    why = divergence(s)
+    return [] if why is None else [f"sphpoisson: error: {why}"]
 
 
 def warning_lines(s):

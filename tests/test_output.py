@@ -228,13 +228,31 @@ def test_atomic_write_json_numpy_round_trip(comm, mpi_tmp_path):
     assert not list(mpi_tmp_path.glob(f".summary_{comm.rank}.json.*"))
 
 
+def _strict_json(text):
+    def refuse(word):
+        raise ValueError(f"not JSON: {word}")
+    return json.loads(text, parse_constant=refuse)
+
+
+def test_atomic_write_json_writes_non_finite_numbers_as_null(tmp_path):
+    path = tmp_path / "summary.json"
+    obj = {"ksp": {"residual_norm": float("nan"), "true_residual_relative": np.float64(np.inf)},
+           "error": {"l2": -np.inf, "linf": np.float32(np.nan), "relative": True},
+           "rms": np.array([1.0, np.nan]), "pair": (np.inf, 2.5), "n": 3}
+    atomic_write_json(path, obj)
+    assert _strict_json(path.read_text()) == {
+        "ksp": {"residual_norm": None, "true_residual_relative": None},
+        "error": {"l2": None, "linf": None, "relative": True},
+        "rms": [1.0, None], "pair": [None, 2.5], "n": 3}
+
+
 @pytest.mark.mpi
 @pytest.mark.parametrize("method", ["sph", "fd"])
 def test_every_solve_writes_a_paraview_state(comm, mpi_tmp_path, method):
     import ast
-    import shutil
     import subprocess
-    from sph_helpers import case_with, collective_check
+    from conftest import subprocess_env
+    from sph_helpers import case_with, collective_check, paraview_batch
     from sphpoisson.pipeline import run
     out = mpi_tmp_path / f"view_{method}"
     summary = run(comm, case_with("particles.n=[12,12]", f"method={method}"), out_dir=str(out))
@@ -243,12 +261,14 @@ def test_every_solve_writes_a_paraview_state(comm, mpi_tmp_path, method):
     ast.parse(text)                                        # valid Python
     assert "solution.pvd" in text and '("u", "error")' in text and repr(str(out.resolve())) in text
     comm.Barrier()
-    pvpython = shutil.which("pvpython")
-    if pvpython is None:
-        return                                             # rendered only where ParaView is installed
+    command, env, _ = paraview_batch(subprocess_env())
+    if command is None:
+        return                                             # rendered only where ParaView can render
 
     def check():
-        subprocess.run([pvpython, str(out / "view.py"), "--save"], check=True, timeout=300)
+        proc = subprocess.run([*command, str(out / "view.py"), "--save"], capture_output=True, text=True,
+                              timeout=300, env=env)
+        assert proc.returncode == 0, proc.stdout + proc.stderr
         for array in ("u", "error"):
             assert (out / f"view_{array}.png").stat().st_size > 1000
     collective_check(comm, check)
