@@ -377,7 +377,7 @@ BAD += [
          command="check", out=None, setup=_mesh("tiny.stl"),
          expect=["particles.n = [8, 8, 8]: no lattice cell centre lies inside the mesh of "]),
     Spec("mesh-overlapping-spheres", {**MESH3, "domain.file": "overlap.stl"}, setup=_mesh("overlap.stl"),
-         expect=["overlap.stl: has 2 closed parts that cross each other"]),
+         expect=["overlap.stl: is not a simple closed surface", "facets cross each other"]),
     Spec("mesh-overlapping-circles", {**MESH2, "domain.file": "overlap.vtk"}, setup=_mesh("overlap.vtk"),
          expect=["overlap.vtk: is not a simple closed polyline", "segments cross or touch"]),
 ]

@@ -200,7 +200,7 @@ def _check(path, mesh, dim):
         _no_crossing_segments(path, pts, cells)
         return Surface(path, pts, cells, part, parts, loops)
     cells, part = _closed_surface(path, pts, cells, part)
-    _no_crossing_components(path, pts, cells)
+    _no_crossing_facets(path, pts, cells)
     return Surface(path, pts, cells, part, parts, ())
 
 
@@ -312,49 +312,49 @@ def _no_crossing_segments(path, pts, seg):
                     f"e.g. near {where} (overlapping loops are not a union: merge them into one loop)")
 
 
-def _no_crossing_components(path, pts, tri):
-    """Refuse closed surfaces whose connected parts cross each other (two overlapping spheres
-    merged into one file): a part with some vertices inside another and some outside crosses it.
-    A part wholly inside another is a cavity, and allowed.  Inside is the generalised winding
-    number of the other part's facets (solid angles, Van Oosterom & Strackee 1983).  A part
-    that crosses itself is not detected."""
-    from scipy.sparse import coo_matrix
-    from scipy.sparse.csgraph import connected_components
-    _, _, edge_of, _ = triangle_edges(tri)
-    n_tri, n_edge = len(tri), int(edge_of.max()) + 1
-    incidence = coo_matrix((np.ones(3 * n_tri), (np.repeat(np.arange(n_tri), 3), edge_of.ravel())),
-                           shape=(n_tri, n_edge)).tocsr()
-    n_parts, label = connected_components(incidence @ incidence.T, directed=False)
-    if n_parts < 2:
+def _no_crossing_facets(path, pts, tri):
+    """Refuse a closed surface whose facets cross each other: a surface that passes through
+    itself, or parts that overlap (two overlapping spheres in one file), whose inside the
+    distance signs cannot tell (it is not the union).  Facets near enough to meet are found with
+    a k-d tree over their centres; each pair that shares no vertex is tested edge against facet
+    both ways (Moller & Trumbore 1997).  Facets that only touch within rounding are not flagged."""
+    from scipy.spatial import cKDTree
+    corner = pts[tri]                                             # (facets, 3, 3)
+    centre = corner.mean(axis=1)
+    reach = float(np.max(_norm((corner - centre[:, None, :]).reshape(-1, 3))))
+    pairs = cKDTree(centre).query_pairs(2.0 * reach * (1 + 1e-9), output_type="ndarray")
+    if not len(pairs):
         return
-    for pa in range(n_parts):
-        facets = tri[label == pa]
-        for pb in range(n_parts):
-            if pb == pa:
-                continue
-            verts = np.unique(tri[label == pb])
-            inside = np.abs(_winding_numbers(pts[verts], pts, facets)) > 0.5
-            if inside.any() and not inside.all():
-                where = tuple(np.round(pts[verts[np.argmax(inside)]], 6).tolist())
-                _fail(path, f"has {n_parts} closed parts that cross each other: {int(inside.sum())} of the "
-                            f"{len(verts)} vertices of one lie inside another, e.g. at {where} (overlapping "
-                            f"parts are not a union: merge them into one closed surface)")
+    i, j = pairs[:, 0], pairs[:, 1]
+    keep = ~(tri[i][:, :, None] == tri[j][:, None, :]).any(axis=(1, 2))
+    i, j = i[keep], j[keep]
+    hit = np.zeros(len(i), dtype=bool)
+    for first, second in ((i, j), (j, i)):
+        for e in range(3):
+            hit |= _segment_crosses_facet(corner[first, e], corner[first, (e + 1) % 3], corner[second])
+    if hit.any():
+        k = np.flatnonzero(hit)[0]
+        where = tuple(np.round(centre[i[k]], 6).tolist())
+        _fail(path, f"is not a simple closed surface: {int(hit.sum())} pair(s) of its facets cross each other, e.g. "
+                    f"near {where} (overlapping parts are not a union: merge them into one closed surface)")
 
 
-def _winding_numbers(x, pts, tri, pairs=1 << 20):
-    """The winding numbers of the closed triangle surface ``tri`` at the points ``x``."""
-    out = np.zeros(len(x))
-    step = max(1, pairs // max(len(tri), 1))
-    va, vb, vc = pts[tri[:, 0]], pts[tri[:, 1]], pts[tri[:, 2]]
-    for start in range(0, len(x), step):
-        p = x[start:start + step, None, :]
-        a, b, c = va[None] - p, vb[None] - p, vc[None] - p
-        la, lb, lc = (np.sqrt(np.einsum("pta,pta->pt", v, v)) for v in (a, b, c))
-        det = np.einsum("pta,pta->pt", a, np.cross(b, c))
-        den = (la * lb * lc + np.einsum("pta,pta->pt", a, b) * lc + np.einsum("pta,pta->pt", a, c) * lb
-               + np.einsum("pta,pta->pt", b, c) * la)
-        out[start:start + step] = np.sum(2.0 * np.arctan2(det, den), axis=1) / (4.0 * np.pi)
-    return out
+def _segment_crosses_facet(p, q, facet, tol=1e-10):
+    """Whether the segments ``p q`` cross the triangles ``facet`` (n x 3 x 3) strictly inside
+    both (Moller-Trumbore; segments parallel to their triangle's plane never count)."""
+    v0, e1, e2 = facet[:, 0], facet[:, 1] - facet[:, 0], facet[:, 2] - facet[:, 0]
+    d = q - p
+    h = np.cross(d, e2)
+    det = np.einsum("na,na->n", e1, h)
+    scale = _norm(d) * _norm(e1) * _norm(e2)
+    ok = np.abs(det) > 1e-12 * np.maximum(scale, 1e-300)
+    inv = np.where(ok, 1.0 / np.where(ok, det, 1.0), 0.0)
+    s = p - v0
+    u = inv * np.einsum("na,na->n", s, h)
+    w = np.cross(s, e1)
+    v = inv * np.einsum("na,na->n", d, w)
+    t = inv * np.einsum("na,na->n", e2, w)
+    return ok & (u > tol) & (v > tol) & (u + v < 1 - tol) & (t > tol) & (t < 1 - tol)
 
 
 def triangle_edges(tri):

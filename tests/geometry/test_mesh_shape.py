@@ -238,6 +238,40 @@ def test_bad_surfaces_name_the_file_and_the_problem(tmp_path):
         make_domain("mesh", [[0, 1], [0, 1]])
 
 
+def test_surfaces_that_cross_themselves_are_refused_and_cavities_are_not(tmp_path):
+    """Overlapping parts (two spheres, two circles in one file) and a surface pushed through
+    itself are refused naming the file and where; a part wholly inside another (a cavity, an
+    annulus) is a domain."""
+    import meshio
+    sphere = meshio.read(make_mesh.sphere_surface(str(tmp_path / "s.stl"), resolution=12))
+    circle = meshio.read(make_mesh.circle_polyline(str(tmp_path / "c.vtk"), segments=32))
+
+    def two(mesh, other, name, flip=False):
+        cells = mesh.cells[0].data
+        second = cells[:, ::-1] if flip else cells
+        path = str(tmp_path / name)
+        meshio.write(path, meshio.Mesh(np.concatenate([mesh.points, other]),
+                                       [(mesh.cells[0].type, np.concatenate([cells, second + len(mesh.points)]))]))
+        return path
+
+    shrunk = sphere.points.copy()
+    shrunk = (shrunk - 0.5) * 0.3 + 0.5
+    ring = circle.points.copy()
+    ring[:, :2] = (ring[:, :2] - 0.5) * 0.3 + 0.5
+    poked = sphere.points.copy()
+    poked[np.argmax(poked[:, 0])] = [-0.2, 0.5, 0.5]                   # a vertex through the far side
+    meshio.write(str(tmp_path / "poked.stl"), meshio.Mesh(poked, [("triangle", sphere.cells[0].data)]))
+    for path, dim in ((two(sphere, sphere.points + [0.4, 0, 0], "overlap.stl"), 3), (str(tmp_path / "poked.stl"), 3)):
+        with pytest.raises(ValueError, match=r"is not a simple closed surface: \d+ pair\(s\) of its facets cross"):
+            read_surface(path, dim)
+    with pytest.raises(ValueError, match=r"overlap.vtk: is not a simple closed polyline: \d+ pair\(s\) of its "
+                                         r"segments cross or touch"):
+        read_surface(two(circle, circle.points + [0.4, 0, 0], "overlap.vtk"), 2)
+    cavity = read_surface(two(sphere, shrunk, "cavity.stl", flip=True), 3)
+    annulus = read_surface(two(circle, ring, "annulus.vtk"), 2)
+    assert len(cavity.cells) == 2 * len(sphere.cells[0].data) and len(annulus.loops) == 2
+
+
 # --------------------------------------------------------------------------------------------
 # The Poisson solve on mesh domains
 # --------------------------------------------------------------------------------------------

@@ -145,7 +145,6 @@ values = {{ "sph.h_over_dx" = [1.3, -1.0, 1.3, 1.5], "solver.max_it" = [200, 200
     collective_check(comm, check)
 
 
-@pytest.mark.mpi
 def test_runs_that_differ_only_in_the_problem_solve_on_one_particle_set(comm, mpi_tmp_path):
     """Consecutive runs of one set (problem.* swept) share one Solver: the first builds, the
     others keep its matrix; each run's error is that of a run on its own; a run of another set
