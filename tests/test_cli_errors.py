@@ -156,19 +156,16 @@ def _mesh(name):
     """Setup: write a mesh file ``name`` into the run's directory (scripts/make_mesh.py makes it):
     ``circle.vtk`` a closed 64-segment polyline, ``open.vtk`` the same without one segment,
     ``sphere.stl`` a closed sphere, ``open.stl`` without one facet, ``garbage.stl`` not a mesh,
-    ``tiny.stl`` a sphere of radius 0.01 at the unit cube's centre, ``overlap.stl`` /
-    ``overlap.vtk`` two overlapping spheres / circles in one file."""
+    ``tiny.stl`` a sphere of radius 0.01 at the unit cube's centre, ``overlap.stl`` two
+    overlapping spheres in one file."""
     def make(tmp):
         import meshio
         sys.path.insert(0, os.path.join(ROOT, "scripts"))
         import make_mesh
         path = str(tmp / name)
-        if name.startswith("overlap"):
-            writer = make_mesh.circle_polyline if name.endswith(".vtk") else make_mesh.sphere_surface
-            m = meshio.read(writer(path, **({"segments": 64} if name.endswith(".vtk") else {"resolution": 12})))
-            shift = np.zeros(m.points.shape[1])
-            shift[0] = 0.4
-            meshio.write(path, meshio.Mesh(np.concatenate([m.points, m.points + shift]),
+        if name == "overlap.stl":
+            m = meshio.read(make_mesh.sphere_surface(path, resolution=12))
+            meshio.write(path, meshio.Mesh(np.concatenate([m.points, m.points + [0.4, 0.0, 0.0]]),
                                            [(m.cells[0].type, np.concatenate([m.cells[0].data,
                                                                               m.cells[0].data + len(m.points)]))]))
         elif name == "tiny.stl":
@@ -371,15 +368,13 @@ BAD = [
 ]
 
 BAD += [
-    Spec("mesh-holds-no-cell", {**MESH3, "domain.file": "tiny.stl", "domain.box": [[0.0, 1.0]] * 3},
-         setup=_mesh("tiny.stl"), expect=["particles.n = [8, 8, 8]: no lattice cell centre lies inside the mesh of "]),
+    # Through `check` (one process): `run` builds the particles through the same code
+    # (tests/geometry/test_mesh_shape.py runs it in process).
     Spec("mesh-holds-no-cell-check", {**MESH3, "domain.file": "tiny.stl", "domain.box": [[0.0, 1.0]] * 3},
-         command="check", out=None, setup=_mesh("tiny.stl"),
+         command="check", out=None, mpirun=False, setup=_mesh("tiny.stl"),
          expect=["particles.n = [8, 8, 8]: no lattice cell centre lies inside the mesh of "]),
     Spec("mesh-overlapping-spheres", {**MESH3, "domain.file": "overlap.stl"}, setup=_mesh("overlap.stl"),
          expect=["overlap.stl: is not a simple closed surface", "facets cross each other"]),
-    Spec("mesh-overlapping-circles", {**MESH2, "domain.file": "overlap.vtk"}, setup=_mesh("overlap.vtk"),
-         expect=["overlap.vtk: is not a simple closed polyline", "segments cross or touch"]),
 ]
 
 GOOD = Spec("good-run", status=0)
@@ -401,9 +396,6 @@ WARNED = [
     Spec("warn-fallback-everywhere", args=["--set", 'sph.kernel="dome"', "--set", 'sph.laplacian="fatehi_manzari"'],
          status=0, expect=["fell back to MCG on 256 of 256 rows (100 %)",
                            "256 of 256 rows have fewer than 5 neighbours"]),
-    Spec("warn-cells-not-square", args=["--set", "particles.n=[24,12]"], status=0,
-         expect=["particles.n = [24, 12] over domain.box gives cells of 0.0417 x 0.0833, not square: the kernel "
-                 "is isotropic, so the error is the coarser spacing's; particles.n = [24, 24] gives square cells"]),
 ]
 ALL = BAD + WRONG_SOLVES + WARNED + [GOOD, CHECK, CHECK_MPI, DIVERGED]
 assert len({s.id for s in ALL}) == len(ALL)

@@ -238,6 +238,21 @@ def test_bad_surfaces_name_the_file_and_the_problem(tmp_path):
         make_domain("mesh", [[0, 1], [0, 1]])
 
 
+def test_a_mesh_that_holds_no_lattice_cell_is_refused_and_cells_not_square_are_warned_about(tmp_path):
+    import sphpoisson
+    from sphpoisson.errors import CaseError
+    tiny = make_mesh.sphere_surface(str(tmp_path / "tiny.stl"), radius=0.01, resolution=8)
+    case = {"domain": {"dim": 3, "shape": "mesh", "file": tiny, "box": [[0.0, 1.0]] * 3},
+            "particles": {"n": [8, 8, 8]}, "problem": {"exact": "x", "source": "0"}}
+    with pytest.raises(CaseError, match=r"particles.n = \[8, 8, 8\]: no lattice cell centre lies inside the mesh "
+                                        r"of .*tiny.stl, so there is no unknown to solve for"):
+        sphpoisson.run(case, comm=MPI.COMM_SELF)
+    r = sphpoisson.run({"particles": {"n": [24, 12]}, "problem": {"exact": "x*y", "source": "0"}}, comm=MPI.COMM_SELF)
+    assert r.summary["warnings"] == [
+        "particles.n = [24, 12] over domain.box gives cells of 0.0417 x 0.0833, not square: the kernel is isotropic, "
+        "so the error is the coarser spacing's; particles.n = [24, 24] gives square cells"]
+
+
 def test_surfaces_that_cross_themselves_are_refused_and_cavities_are_not(tmp_path):
     """Overlapping parts (two spheres, two circles in one file) and a surface pushed through
     itself are refused naming the file and where; a part wholly inside another (a cavity, an
