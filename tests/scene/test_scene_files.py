@@ -18,6 +18,8 @@ import numpy as np
 import pytest
 
 from conftest import ROOT, subprocess_env
+from mpi4py import MPI
+from sph_helpers import collective_assert
 
 spec = importlib.util.spec_from_file_location("scene_disk", os.path.join(ROOT, "cases", "scene_disk.py"))
 sd = importlib.util.module_from_spec(spec)
@@ -39,6 +41,8 @@ def _versions(n=8):
 
 
 def _on_rank0(comm, write):
+    """``write()`` on rank 0 once every rank is done with what was there before.  Collective."""
+    comm.Barrier()
     if comm.rank == 0:
         write()
     comm.Barrier()
@@ -86,9 +90,10 @@ def test_the_summary_names_the_version_of_the_file_solved(comm, mpi_tmp_path):
         with open(path, "rb") as fh:
             digest = hashlib.blake2b(fh.read(), digest_size=32).hexdigest()
         st = os.stat(path)
-        assert scene == {"file": path, "size": st.st_size, "mtime_ns": st.st_mtime_ns, "blake2b": digest}
+        expected = {"file": path, "size": st.st_size, "mtime_ns": st.st_mtime_ns, "blake2b": digest}
+        collective_assert(comm, comm.allreduce(scene == expected, op=MPI.LAND), (scene, expected))
         seen.append(digest)
-    assert seen[0] != seen[1]
+    collective_assert(comm, seen[0] != seen[1])
 
 
 def _structured_volume(p, a):
@@ -172,7 +177,8 @@ def test_csv_with_a_byte_order_mark_quoted_names_or_comments_is_the_plain_file(c
         path = str(mpi_tmp_path / f"{name}.csv")
         _on_rank0(comm, lambda: open(path, "w", encoding="utf-8").write(change(text)))
         result = sphpoisson.run(_case(path), comm=comm)
-        assert np.array_equal(result["u"], reference["u"]), name
+        same = comm.allreduce(bool(np.array_equal(result["u"], reference["u"])), op=MPI.LAND)
+        collective_assert(comm, same, name)
     duplicate = str(mpi_tmp_path / "duplicate.csv")
     header, rest = _csv_lines(text)
     _on_rank0(comm, lambda: open(duplicate, "w", encoding="utf-8").write(header.replace("volume", "f") + "\n" + rest))
