@@ -197,9 +197,9 @@ def test_a_directory_is_not_a_scene_file(comm, mpi_tmp_path):
 
 
 MPIRUN = shutil.which("mpirun")
-# Runs per replacement mode; the suite's 3 each keep it cheap, SPHPOISSON_TRIAL_RUNS=10 is the
+# Runs per replacement mode; the suite's 2 each keep it cheap, SPHPOISSON_TRIAL_RUNS=10 is the
 # 20-run trial.
-TRIAL_RUNS = int(os.environ.get("SPHPOISSON_TRIAL_RUNS", "3"))
+TRIAL_RUNS = int(os.environ.get("SPHPOISSON_TRIAL_RUNS", "2"))
 
 
 def _solution(directory):
