@@ -99,12 +99,17 @@ def run(case, comm=None, out_dir=None, overrides=()):
     Result
     """
     comm = _comm(comm)
+    return _execute(comm, _resolved(comm, case, overrides), out_dir)
+
+
+def _resolved(comm, case, overrides):
+    """The resolved case of a case file or dict and its overrides (:func:`run`, :meth:`Solver.from_case`).  Collective."""
     if isinstance(case, dict):
         raw = apply_overrides(case, [parse_override(o) if isinstance(o, str) else o for o in overrides])
         resolved = guarded(comm, lambda: resolve(raw, name=str(raw.get("name", "case"))))
     else:
         resolved = guarded(comm, lambda: load_case(str(case), overrides))
-    return _execute(comm, resolved, out_dir)
+    return resolved
 
 
 def solve(points, volume, source, *, kind=None, value=None, flux=None, normal=None, exact=None,
@@ -293,11 +298,7 @@ class Solver:
         lattice cannot :meth:`update`."""
         from .pipeline.repeated import RepeatedSolve
         comm = _comm(comm)
-        if isinstance(case, dict):
-            raw = apply_overrides(case, [parse_override(o) if isinstance(o, str) else o for o in overrides])
-            resolved = guarded(comm, lambda: resolve(raw, name=str(raw.get("name", "case"))))
-        else:
-            resolved = guarded(comm, lambda: load_case(str(case), overrides))
+        resolved = _resolved(comm, case, overrides)
         guarded(comm, lambda: _check_solver_options(resolved))
         self = cls.__new__(cls)
         self.comm = comm

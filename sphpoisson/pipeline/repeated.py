@@ -52,11 +52,8 @@ HALO_GROWTH = 1.5
 
 
 class _Known:
-    """Data known as values at the owned particles (an array the caller passed): stands where
-    the problem's expression stands for the summary (``exact is not None``)."""
-
-    def __init__(self, values):
-        self.values = values
+    """Data the caller passed as arrays: stands where the problem's expression stands (the
+    summary asks only whether there is an exact solution; the solve has the values)."""
 
 
 class RepeatedSolve:
@@ -225,12 +222,11 @@ class RepeatedSolve:
             particles.conditions = cond
         else:
             data = dict(scene.data)
-            for role in ("value", "flux"):
-                given = {"value": value, "flux": flux}[role]
+            for role, given in (("value", value), ("flux", flux)):
                 if given is not None:
                     data[role] = given
-                elif role in data and role in self._given:
-                    del data[role]         # the last solve's: this one's come from exact
+                elif role in self._given:
+                    data.pop(role, None)   # the last solve's: this one's come from exact
             data.update(arrays)
             if "value" not in data and "exact" in fielded:
                 data["value"] = data["exact"]
@@ -245,9 +241,8 @@ class RepeatedSolve:
             u_exact = scene.fetch(comm, owned.gid, "exact")
         elif "exact" in expressions:
             u_exact = expressions["exact"].at(owned.x)
-        known = _Known(u_exact) if u_exact is not None else None
-        disc.problem = Problem(source=expressions["source"] if "source" in expressions else _Known(f),
-                               exact=expressions["exact"] if "exact" in expressions else known)
+        disc.problem = Problem(source=expressions.get("source", _Known()),
+                               exact=expressions.get("exact", _Known() if u_exact is not None else None))
         held = particles.held
         if not (np.array_equal(links.link, held.links.link) and np.array_equal(links.scale, held.links.scale)):
             raise RuntimeError("sphpoisson.Solver: the boundary links of the new data differ from the matrix's")

@@ -5,6 +5,8 @@ against the tolerance asked for, the KSP and PC types used); it destroys its KSP
 vector and any hypre copy of the operator before returning, and collects what petsc4py deferred.
 """
 
+import time
+
 import numpy as np
 from petsc4py import PETSc
 
@@ -180,7 +182,6 @@ class Krylov:
         new ``A``, so the solution is that of ``A`` to the tolerance, only the iterations change.
         ``A`` is converted and destroyed as :func:`solve` says; otherwise the caller destroys it,
         unless ``own_matrix`` hands it to this object.  Returns the setup's seconds.  Collective."""
-        import time
         pc = self.ksp.getPC()
         self.a_norm = _norm_bound(A)
         t0 = time.perf_counter()
@@ -220,7 +221,6 @@ class Krylov:
     def rebuild(self):
         """Build the preconditioner again, from the latest operator (or the matrix given for it).
         Returns the setup's seconds.  Collective."""
-        import time
         t0 = time.perf_counter()
         self.ksp.getPC().setReusePreconditioner(False)
         self.ksp.setOperators(self.op, self.fresh)
@@ -245,9 +245,8 @@ class Krylov:
         """Solve ``op x = b``; return ``(x_local, info)`` (see :func:`solve`).  ``guess``: this
         rank's entries of the initial guess (default zero); ``tighten``: this solve's ``rtol``
         is the case's times this factor.  Collective."""
-        import time
-        ksp, solver_case = self.ksp, self.solver_case
-        rtol, atol, dtol, max_it = ksp.getTolerances()
+        ksp = self.ksp
+        rtol = ksp.getTolerances()[0]
         ksp.setTolerances(rtol=rtol * tighten)
         try:
             return self._solve(b, guess)
@@ -255,7 +254,6 @@ class Krylov:
             ksp.setTolerances(rtol=rtol)
 
     def _solve(self, b, guess):
-        import time
         ksp, solver_case = self.ksp, self.solver_case
         with Owned() as own:
             b_norm = b.norm()          # of the data as given (the projection below may remove most of it)
