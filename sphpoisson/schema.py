@@ -82,7 +82,8 @@ KEY_DOCS = {
     "solver.atol": "absolute tolerance of the Krylov solve (0: none)",
     "solver.max_it": "most Krylov iterations",
     "solver.ksp_type": 'Krylov method; "auto": CG for a symmetric matrix, GMRES otherwise',
-    "solver.pc_type": 'preconditioner; "hypre" is BoomerAMG',
+    "solver.pc_type": ('preconditioner; "hypre" is BoomerAMG; "auto": BoomerAMG, or for an SPH matrix with rows '
+                       'of weak or non-positive diagonal a sparse direct solve (docs/guide/robustness.md)'),
     "solver.pc_drop": ('build the preconditioner from a copy of the matrix without the off-diagonal entries '
                        'smaller than this fraction of their row\'s diagonal (for a symmetric matrix, of the square '
                        'root of the product of the two diagonals, so that the copy stays symmetric for CG; each '
@@ -184,7 +185,27 @@ def summary_schema():
                   ksp_type=_STR, pc_type=_STR, true_residual_relative=_MEASURED,
                   true_residual_rounding=_MEASURED, residual_norm=_MEASURED,
                   rtol=_NUMBER, petsc_reason_name=_STR, failure={"type": ["string", "null"]},
-                  pc_drop={"type": "number", "minimum": 0, "exclusiveMaximum": 1}, pc_nnz=_INT)
+                  pc_drop={"type": "number", "minimum": 0, "exclusiveMaximum": 1}, pc_nnz=_INT,
+                  choice={"type": ["string", "null"],
+                          "description": "why solver.pc_type = \"auto\" chose other than BoomerAMG's defaults"},
+                  refinements={"type": "integer", "minimum": 0,
+                               "description": "solves restarted from their result because its true residual "
+                                              "missed the tolerance PETSc reported met"},
+                  spectrum={"oneOf": [{"type": "null"}, _object(
+                      ("singular_min", "singular_max", "condition", "ritz_real_min", "ritz_real_max"),
+                      singular_min=_MEASURED, singular_max=_MEASURED, condition=_MEASURED,
+                      ritz_real_min=_MEASURED, ritz_real_max=_MEASURED)],
+                      "description": "the Krylov method's estimates of the preconditioned operator's spectrum "
+                                     "(null for a method that makes none)"})
+    worst = {"type": ["number", "null"], "description": "null where no row has an off-diagonal entry"}
+    stability = _object(
+        ("rows", "sign_pattern", "dominance", "diagonal"), rows=_INT,
+        sign_pattern=_object(("rows", "worst"), rows=_INT, worst=worst),
+        dominance=_object(("rows_lost", "worst"), rows_lost=_INT, worst=worst),
+        diagonal=_object(("nonpositive", "tiny"), nonpositive=_INT, tiny=_INT))
+    stability["description"] = ("the matrix's distance from an M-matrix: rows with positive off-diagonal entries, "
+                                "rows not diagonally dominant, non-positive and tiny diagonals "
+                                "(sphpoisson/assembly/stability.py)")
     versions = _object(("sphpoisson", "python", "numpy", "scipy", "petsc", "petsc4py", "hypre", "mpi4py", "mpi"),
                        **{k: _STR for k in ("sphpoisson", "python", "numpy", "scipy", "petsc", "petsc4py",
                                             "mpi4py", "mpi")}, hypre={"type": ["string", "null"]})
@@ -218,6 +239,7 @@ def summary_schema():
         petsc_options={"type": "object", "additionalProperties": _STR},
         command={"type": "array", "items": _STR}, host=_STR, files={"type": "array", "items": _STR},
         log=_STR, output_dir=_STR, warnings={"type": "array", "items": _STR}, repeated=repeated,
+        stability=stability,
         scene=scene, case={"type": "object", "required": ["name", "method", "task", "domain", "particles", "output"]})
     schema.update({
         "$schema": DRAFT, "$id": "https://sphpoisson.invalid/schema/summary.schema.json",

@@ -52,7 +52,7 @@ SCHEMA = {
     "solver.atol": (0.0, _number(0.0)),
     "solver.max_it": (10000, _integer(1, 10**7)),
     "solver.ksp_type": ("auto", _petsc_type("ksp")),
-    "solver.pc_type": ("hypre", _petsc_type("pc")),
+    "solver.pc_type": ("auto", _petsc_type("pc")),
     "solver.pc_drop": ("auto", _number_or("auto", 0, 1, hi_open=True)),
     "solver.pc_matrix": ("auto", _string({"auto", "matrix", "mcg"})),
     "solver.petsc": ({}, _petsc_table),

@@ -90,7 +90,7 @@ def _petsc_types(kind):
         from petsc4py import PETSc
         cls = PETSc.KSP.Type if kind == "ksp" else PETSc.PC.Type
         found = {v for k, v in vars(cls).items() if not k.startswith("_") and isinstance(v, str)}
-        return found | ({"auto"} if kind == "ksp" else set())
+        return found | {"auto"}
     return names
 
 
@@ -98,7 +98,7 @@ def _petsc_type(kind):
     """Checker of a KSP or PC type name; its JSON Schema names no list (it is PETSc's)."""
     check = _string(_petsc_types(kind))
     check.json = {"type": "string", "description": f"a {kind.upper()} type of this PETSc"
-                  + (", or \"auto\"" if kind == "ksp" else "")}
+                  + ", or \"auto\""}
     return check
 
 

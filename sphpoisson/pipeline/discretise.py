@@ -12,6 +12,7 @@ import numpy as np
 
 from .. import boundary, solver
 from ..assembly import upper_triangle
+from ..assembly.stability import row_stability
 from ..errors import CaseError, tally
 from ..expressions import compile_expression
 from ..particles import INTERIOR
@@ -65,6 +66,8 @@ class Discretisation:
         boundary links, for the preconditioner to be built from; else None.
     rhs : RightHandSide or None
         For repeated solves, what the right-hand side is made of; else None.
+    stability : dict
+        The rows' distance from an M-matrix (:func:`~sphpoisson.assembly.stability.row_stability`).
     """
 
     particles: object
@@ -75,6 +78,7 @@ class Discretisation:
     row_condition: object = None
     companion: object = None
     rhs: object = None
+    stability: dict = None
 
 
 def _assembly_form(case, particles, rows):
@@ -168,6 +172,7 @@ def assemble_system(comm, case, timer, particles, problem, upper_if_symmetric=Fa
         if upper:             # couplings go into both triangles: the upper one's are the matrix's
             sys_rows.indptr, sys_rows.indices, sys_rows.data = upper_triangle(
                 sys_rows.indptr, sys_rows.indices, sys_rows.data, part.row0)
+        stability = row_stability(comm, sys_rows.indptr, sys_rows.indices, sys_rows.data, part.row0, upper=upper)
         companion = None
         if solver.pc_from_companion(case):
             companion = _companion_rows(case, particles, column, rows, f)
@@ -184,7 +189,8 @@ def assemble_system(comm, case, timer, particles, problem, upper_if_symmetric=Fa
                             getattr(form, "flux_weight", None), sys_rows.boundary_coupling)
         sys_rows.boundary_coupling = None
     return Discretisation(particles=particles, problem=problem, rows=rows, system=sys_rows, fallback_rows=fallback,
-                          row_condition=getattr(form, "row_condition", None), companion=companion, rhs=rhs)
+                          row_condition=getattr(form, "row_condition", None), companion=companion, rhs=rhs,
+                          stability=stability)
 
 
 @dataclasses.dataclass

@@ -34,7 +34,8 @@ from . import singular
 from .discretise import Problem, _flux_constraints, _require_finite, assemble_system, discretise_sph
 from .driver import SPH_STAGES, _finish_summary, write_output
 from .results import owned_values
-from .solve import _Diagnostics, _errors, _fields, _linear_problem, _PureNeumann, _summary, _upper_rows, sph_warnings
+from .solve import (_Diagnostics, _errors, _fields, _linear_problem, _PureNeumann, _summary, _upper_rows, solver_choice,
+                    sph_warnings)
 
 #: A solve on a reused preconditioner taking more than this times the iterations of the first
 #: solve after its build (plus 2) has the next update rebuild it.
@@ -101,7 +102,10 @@ class RepeatedSolve:
     def _matrix(self, disc, timer, reuse):
         """PETSc's matrix of ``disc`` for the Krylov method (the preconditioner rebuilt unless
         ``reuse``), the diagnostics, the pure-Neumann handling.  Collective."""
-        comm, case = self.comm, self.case
+        comm = self.comm
+        if self.krylov is None:          # the solver is chosen once, from the first matrix
+            self.solve_case, self.choice = solver_choice(self.case, disc)
+        case = self.solve_case
         diagnostics = _Diagnostics(comm, case, disc, timer)
         diagnostics.now()
         pure = _PureNeumann.of(comm, disc)
@@ -166,7 +170,7 @@ class RepeatedSolve:
                 self.built_iterations = None
         finally:
             b.destroy()
-        info.update(self.pc.info)
+        info.update(self.pc.info, choice=self.choice)
         timer.seconds["ksp_setup"] = timer.seconds.get("ksp_setup", 0.0) + info.pop("setup_seconds")
         timer.seconds["ksp_solve"] = info.pop("solve_seconds")
         self.previous = u.copy()

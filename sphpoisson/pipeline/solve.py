@@ -21,6 +21,13 @@ from .results import error_keys, min_mean_max, on_rows, owned_values, particle_a
 
 #: Fraction of rows above which the MCG fallback of a corrected Laplacian is reported.
 FALLBACK_WARN = 0.01
+#: Fraction of rows with a non-positive or tiny diagonal above which a solve is not trusted.
+#: Measured over 288 direct solves (docs/guide/robustness.md): Fatehi-Manzari and gmls stayed
+#: at or below 2.7 % on every set, where the forms that lose the operator's sign reached 5.5 % and
+#: more, their error then spanning orders of magnitude from seed to seed.
+UNSTABLE_ROWS_WARN = 0.05
+#: A relative error above this, against the exact solution, is always reported.
+ERROR_WARN = 0.5
 
 
 @searching
@@ -35,6 +42,7 @@ def solve_sph(comm, case, timer, scene_rows=None):
     disc = discretise_sph(comm, case, timer, scene_rows=scene_rows, upper_if_symmetric=_upper_rows(case, form))
     diagnostics = _Diagnostics(comm, case, disc, timer)
     diagnostics.now()
+    case, choice = solver_choice(case, disc)
     # 2. A system defined up to a constant (pure Neumann or periodic data).
     pure = _PureNeumann.of(comm, disc)
     owned_links = _release_held(disc)
@@ -48,7 +56,7 @@ def solve_sph(comm, case, timer, scene_rows=None):
         u, info = problem.solve(case["solver"], prefix="sph_",
                                 amg_defaults=solver.amg_table(case, form, disc.system.symmetric,
                                                               disc.particles.part.particles.x.shape[1]))
-    info.update(pc.info)
+    info.update(pc.info, choice=choice)
     timer.seconds["ksp_setup"] = info.pop("setup_seconds")
     timer.seconds["ksp_solve"] = info.pop("solve_seconds")
     resources.release_freed_memory()      # hypre's matrix and hierarchy, before the output's arrays
@@ -61,6 +69,18 @@ def solve_sph(comm, case, timer, scene_rows=None):
     out["ksp"]["pc_nnz"] = out["nnz"] if pc.nnz is None else pc.nnz      # None: built from the matrix itself
     out["warnings"] = sph_warnings(comm, case, disc.particles, disc.system.neighbours, out)
     return fields, out
+
+
+def solver_choice(case, disc):
+    """The case with ``solver.pc_type = "auto"`` resolved from the rows' stability measures
+    (:func:`~sphpoisson.solver.choose_pc`), and the reason for a choice other than BoomerAMG's
+    defaults (None).  Rows kept as an upper triangle (a symmetric matrix, whose rows are never
+    weak) keep BoomerAMG.  Not collective."""
+    if disc.system.upper:
+        return case, None
+    part = disc.particles.part
+    chosen, why = solver.choose_pc(case["solver"], disc.stability, part.n_global, part.particles.x.shape[1])
+    return {**case, "solver": chosen}, why
 
 
 def _upper_rows(case, form):
@@ -273,6 +293,7 @@ def _summary(comm, case, disc, local_nnz, info, errors, neumann, diag_summary):
         "error": error_keys(errors) if errors else None,
         "exact_solution": disc.problem.exact is not None,
         "laplacian": _laplacian_summary(comm, case, disc),
+        "stability": disc.stability,
         "partition": {"unknowns_per_rank": loads,
                       "imbalance": max(loads) / (sum(loads) / len(loads)) if sum(loads) else 1.0,
                       "halo_copies": comm.allreduce(particles.n_halo)},
@@ -349,4 +370,38 @@ def sph_warnings(comm, case, particles, row_neighbours, result):
     if not case["particles"]["file"] and min(case["particles"]["n"]) < 2 * reach + 1:
         warnings.append(f"particles.n = {case['particles']['n']} is too small for the error to mean much: no "
                         f"particle's support ({reach:.2g} dx) lies inside the domain")
-    return warnings
+    return warnings + stability_warnings(case, result)
+
+
+def stability_warnings(case, result):
+    """Why a converged solve's result cannot be trusted, from the summary part ``result`` of an
+    SPH solve (its ``stability``, ``ksp`` and ``error``), with or without an exact solution.
+    Not collective (the measures are reduced already).
+
+    * more than :data:`UNSTABLE_ROWS_WARN` of the rows with a non-positive or tiny diagonal: the
+      matrix has lost the sign of the operator there;
+    * Ritz values of negative real part in the Krylov solve: the preconditioned operator is
+      indefinite;
+    * a relative error above :data:`ERROR_WARN`.
+    """
+    out = []
+    remedy = ('sph.laplacian = "fatehi_manzari" or "gmls", a larger sph.h_over_dx or a less disordered set')
+    st = result.get("stability")
+    if st and st["rows"]:
+        bad = st["diagonal"]["nonpositive"] + st["diagonal"]["tiny"]
+        if bad > UNSTABLE_ROWS_WARN * st["rows"]:
+            out.append(f"{bad} of {st['rows']} rows ({100 * bad / st['rows']:.0f} %) of the "
+                       f"sph.laplacian = {case['sph']['laplacian']!r} matrix have a non-positive or tiny diagonal "
+                       f"(stability.diagonal): the matrix has lost the sign of the Laplacian there and its solution "
+                       f"can be dominated by spurious modes, whatever the solver; use {remedy}")
+    spectrum = (result.get("ksp") or {}).get("spectrum")
+    if spectrum and spectrum["ritz_real_min"] is not None and spectrum["ritz_real_min"] < 0:
+        out.append(f"the {result['ksp']['ksp_type']} solve found eigenvalues of negative real part "
+                   f"(ksp.spectrum.ritz_real_min = {spectrum['ritz_real_min']:.2g}): the preconditioned matrix is "
+                   f"indefinite, so {result['ksp']['pc_type']} does not fit it; use solver.pc_type = \"lu\" "
+                   f"(a direct solve) or {remedy}")
+    error = result.get("error")
+    if error and error.get("relative") and error["l2"] is not None and error["l2"] > ERROR_WARN:
+        out.append(f"the relative L2 error is {error['l2']:.3g} (above {ERROR_WARN:g}): the result does not "
+                   f"represent the exact solution")
+    return out

@@ -28,7 +28,7 @@ from .lifetimes import Owned
 from .matrix import (column_scales, constant_nullspace, create_hypre_matrix, create_matrix, create_upper_matrix,
                      filtered_from_upper, split_rows, vector)
 from .options import (AUTO_PC_DROP, BOOMERAMG_3D_DEFAULTS, BOOMERAMG_DEFAULTS, BOOMERAMG_GMLS_DEFAULTS,
-                      BOOMERAMG_PMIS_DEFAULTS, amg_table, effective_pc_type, hypre_matrix_wanted, isolated, ksp_type,
+                      BOOMERAMG_PMIS_DEFAULTS, amg_table, choose_pc, effective_pc_type, hypre_matrix_wanted, isolated, ksp_type,
                       options_used, pc_drop, pc_from_companion)
 from .problem import LinearProblem
 # Internals that the tests of the matrices and of the options database check directly.
@@ -36,7 +36,7 @@ from .matrix import _norm_bound  # noqa: F401
 from .options import _OURS, _clear_ours, _push_case_options, _push_defaults  # noqa: F401
 
 __all__ = ["AUTO_PC_DROP", "BOOMERAMG_3D_DEFAULTS", "BOOMERAMG_DEFAULTS", "BOOMERAMG_GMLS_DEFAULTS",
-           "BOOMERAMG_PMIS_DEFAULTS", "BoxGrid", "Krylov", "LinearProblem", "Owned", "amg_table", "check_options",
+           "BOOMERAMG_PMIS_DEFAULTS", "BoxGrid", "Krylov", "LinearProblem", "Owned", "amg_table", "check_options", "choose_pc",
            "column_scales",
            "constant_nullspace", "create_hypre_matrix", "create_matrix", "create_upper_matrix", "effective_pc_type",
            "filtered_from_upper", "hypre_matrix_wanted", "hypre_version", "isolated", "ksp_type", "log_view", "options_used",

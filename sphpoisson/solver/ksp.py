@@ -13,7 +13,11 @@ from petsc4py import PETSc
 from .. import console
 from .lifetimes import Owned
 from .matrix import _norm_bound
-from .options import _clear_ours, _push_case_options, _push_defaults, default_amg, ksp_type
+from .options import _clear_ours, _push_case_options, _push_defaults, default_amg, ksp_type, pc_type
+
+
+#: Solves again from a result whose true residual missed the tolerance PETSc reported met.
+MAX_REFINEMENTS = 2
 
 
 def reason_name(reason):
@@ -46,6 +50,31 @@ def true_residual_failure(true_rel, rtol, atol, b_norm, petsc_reason, rounding=0
 
 _NORM_NAMES = {int(v): k for k, v in vars(PETSc.KSP.NormType).items() if k.isupper() and isinstance(v, int)}
 _SIDE_NAMES = {int(v): k for k, v in vars(PETSc.PC.Side).items() if k.isupper() and isinstance(v, int)}
+
+
+def spectrum_estimates(ksp):
+    """The solve's estimates of the preconditioned operator's spectrum, or None where the Krylov
+    method makes none (preonly, Richardson) or took no iteration.  Not collective: every rank
+    holds the same small Hessenberg or Lanczos matrix.
+
+    ``singular_min``/``singular_max`` and their ratio ``condition`` (KSPComputeExtremeSingularValues),
+    and the extreme real parts of the Ritz values relative to the largest modulus
+    (``ritz_real_min``, ``ritz_real_max``; KSPComputeEigenvalues): a Ritz value with a negative
+    real part means the preconditioned operator is indefinite, which a consistent discretisation of
+    ``-lap`` with a preconditioner built from it is not.
+    """
+    if ksp.getIterationNumber() < 1:
+        return None
+    try:
+        smax, smin = (float(v) for v in ksp.computeExtremeSingularValues())
+        ritz = np.asarray(ksp.computeEigenvalues())
+    except PETSc.Error:
+        return None
+    if not len(ritz) or not np.all(np.isfinite(ritz)) or not (np.isfinite(smax) and np.isfinite(smin)):
+        return None
+    scale = float(np.max(np.abs(ritz))) or 1.0
+    return {"singular_min": smin, "singular_max": smax, "condition": smax / smin if smin > 0 else None,
+            "ritz_real_min": float(ritz.real.min()) / scale, "ritz_real_max": float(ritz.real.max()) / scale}
 
 
 def _norm_settings(ksp_type, side):
@@ -99,7 +128,7 @@ def _configured_ksp(comm, A, solver_case, symmetric, prefix, amg_defaults=None):
         ksp.setOperators(A)
     ksp.setType(ksp_type(solver_case, symmetric))
     pc = ksp.getPC()
-    pc.setType(solver_case.get("pc_type", "hypre"))
+    pc.setType(pc_type(solver_case))
     if pc.getType() == "hypre":
         pc.setHYPREType("boomeramg")
     atol = solver_case.get("atol", 0.0) or PETSc.DEFAULT
@@ -162,6 +191,10 @@ class Krylov:
         self.comm, self.solver_case, self.symmetric, self.nullspace = comm, solver_case, bool(symmetric), nullspace
         self._own = Owned()
         self.ksp = self._own(_configured_ksp(comm, None, solver_case, symmetric, prefix, amg_defaults))
+        # The Krylov method's own estimates of the preconditioned operator's spectrum, from the
+        # Hessenberg (GMRES) or Lanczos (CG) matrix it builds anyway: a few dense small solves.
+        self.ksp.setComputeSingularValues(True)
+        self.ksp.setComputeEigenvalues(True)
         self.op = self.pmat = None           # what the Krylov method multiplies, what the PC was built from
         self.fresh = None                    # what a preconditioner built now would be built from
         self._made = []                      # the matrices this object destroys
@@ -272,9 +305,20 @@ class Krylov:
             t1 = time.perf_counter()
             console.started("ksp_solve")
             ksp.solve(b, x)
+            info = self._info(own, b, x, b_norm)
+            iterations, refinements = info["iterations"], 0
+            # A residual the method updates by recursion (GMRES's), or a factorisation's rounding,
+            # can end "converged" short of the tolerance: solve again from the result, as
+            # iterative refinement does, and judge that one.
+            while "failure" in info and info["reason"] > 0 and refinements < MAX_REFINEMENTS:
+                refinements += 1
+                ksp.setInitialGuessNonzero(True)
+                ksp.solve(b, x)
+                info = self._info(own, b, x, b_norm)
+                iterations += info["iterations"]
+            info["iterations"], info["refinements"] = iterations, refinements
             t2 = time.perf_counter()
             console.done("ksp_solve", t2 - t1)
-            info = self._info(own, b, x, b_norm)
             info["setup_seconds"], self.setup_seconds = self.setup_seconds, 0.0
             info["solve_seconds"] = t2 - t1
             out = x.getArray().copy()
@@ -319,6 +363,7 @@ class Krylov:
             info["failure"] = failure
         if info["pc_type"] == "hypre":
             info["hypre_type"] = ksp.getPC().getHYPREType()
+        info["spectrum"] = spectrum_estimates(ksp)
         return info
 
     def destroy(self):

@@ -74,12 +74,78 @@ def default_amg(symmetric, table=None):
     return (BOOMERAMG_DEFAULTS if symmetric else ()) if table is None else table
 
 
+def pc_type(solver_case):
+    """``solver.pc_type``, where ``"auto"`` not yet resolved by :func:`choose_pc` is BoomerAMG."""
+    given = solver_case.get("pc_type", "auto")
+    return "hypre" if given == "auto" else given
+
+
 def effective_pc_type(solver_case, prefix="sph_"):
     """The preconditioner type a solve will use: the command line, then ``[solver.petsc]``,
-    then ``solver.pc_type``, as :func:`~sphpoisson.solver.ksp.solve` resolves it.  Not collective."""
+    then ``solver.pc_type`` (:func:`pc_type`), as :func:`~sphpoisson.solver.ksp.solve` resolves
+    it.  Not collective."""
     given = PETSc.Options().getAll()        # not getString: that would mark the option used
-    return str(given.get(prefix + "pc_type", solver_case.get("petsc", {}).get("pc_type",
-                                                                         solver_case.get("pc_type", "hypre"))))
+    return str(given.get(prefix + "pc_type", solver_case.get("petsc", {}).get("pc_type", pc_type(solver_case))))
+
+
+#: A row whose diagonal is below this fraction of its off-diagonal magnitude (or not positive)
+#: defeats BoomerAMG's smoother.  Measured on 2D sets of every corrected form (docs/guide/robustness.md):
+#: GMRES + BoomerAMG converged wherever the worst row kept at least 0.22 and failed (stall or
+#: breakdown) on every set whose worst row fell below 0.015.
+WEAK_DIAGONAL = 0.1
+#: The largest system that ``solver.pc_type = "auto"`` solves directly, by dimension: a sparse LU
+#: of a 2D set of this size factors in seconds; 3D fill grows much faster.
+DIRECT_MAX = {1: 10**6, 2: 400_000, 3: 60_000}
+
+
+def choose_pc(solver_case, stability, n_global, dim, prefix="sph_"):
+    """The solver settings of an SPH solve whose ``solver.pc_type`` is ``"auto"``, chosen from
+    its matrix, and why.  Not collective: every rank holds the same reduced ``stability``.
+
+    BoomerAMG where every row keeps a diagonal of at least :data:`WEAK_DIAGONAL` of its
+    off-diagonal magnitude (every M-matrix, and the corrected forms on moderate disorder); a
+    sparse direct solve (LU, with MUMPS where this PETSc has it: it pivots, PETSc's own LU does
+    not) where a row does not and the system has at most :data:`DIRECT_MAX` unknowns; BoomerAMG
+    with a 100-vector GMRES restart above that size.
+
+    Parameters
+    ----------
+    solver_case : dict
+        The case's ``solver`` table.
+    stability : dict
+        The rows' measures (:func:`~sphpoisson.assembly.stability.row_stability`).
+    n_global : int
+        The unknowns.
+    dim : int
+        The dimension of the set.
+
+    Returns
+    -------
+    (dict, str or None)
+        The ``solver`` table to solve with (``pc_type`` resolved) and the reason for a choice
+        other than BoomerAMG's defaults (None).
+    """
+    given = PETSc.Options().getAll()
+    if solver_case.get("pc_type", "auto") != "auto" or prefix + "pc_type" in given \
+            or "pc_type" in solver_case.get("petsc", {}):
+        return solver_case, None
+    worst = stability["dominance"]["worst"]
+    if worst is None or worst >= WEAK_DIAGONAL:
+        return {**solver_case, "pc_type": "hypre"}, None
+    weak = (f"a row's diagonal is {worst:.2g} of its off-diagonal magnitude (below {WEAK_DIAGONAL:g}; "
+            f"{stability['diagonal']['nonpositive']} rows not positive), which BoomerAMG's smoother does not converge on")
+    if n_global <= DIRECT_MAX[dim]:
+        petsc = dict(solver_case.get("petsc", {}))
+        if PETSc.Sys.hasExternalPackage("mumps") and prefix + "pc_factor_mat_solver_type" not in given:
+            petsc.setdefault("pc_factor_mat_solver_type", "mumps")
+        return ({**solver_case, "pc_type": "lu", "petsc": petsc},
+                f"{weak}: a sparse direct solve ({petsc.get('pc_factor_mat_solver_type', 'petsc')} LU)")
+    petsc = dict(solver_case.get("petsc", {}))
+    if prefix + "ksp_gmres_restart" not in given:
+        petsc.setdefault("ksp_gmres_restart", "100")
+    return ({**solver_case, "pc_type": "hypre", "petsc": petsc},
+            f"{weak}; {n_global} unknowns are more than a direct solve takes in {dim}D ({DIRECT_MAX[dim]}): "
+            f"BoomerAMG with GMRES restarted every {petsc.get('ksp_gmres_restart')} iterations")
 
 
 def hypre_matrix_wanted(comm, solver_case, prefix="sph_"):
