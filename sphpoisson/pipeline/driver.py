@@ -34,8 +34,10 @@ def solve_fd_case(comm, case, timer):
     fields = {"points": r["points"],
               "arrays": {"u": r["u"], "u_exact": r["u_exact"], "error": r["u"] - r["u_exact"],
                          **particle_arrays(comm, np.zeros(n, dtype=np.int32), r["global_id"], r["volume"])}}
-    return fields, {"n_particles": r["n_unknowns"], "nnz": r["nnz"], "ksp": r["ksp"],
-                    "error": error_keys(r["errors"])}
+    from .trust import fd_warnings
+    out = {"n_particles": r["n_unknowns"], "nnz": r["nnz"], "ksp": r["ksp"], "error": error_keys(r["errors"])}
+    out["warnings"] = fd_warnings(case, out)
+    return fields, out
 
 
 def peak_memory(comm, n_unknowns):

@@ -17,17 +17,13 @@ from . import singular
 from .diagnose import consistency_diagnostics
 from .discretise import discretise_sph
 from .particles import searching
+from .trust import stability_warnings
 from .results import error_keys, min_mean_max, on_rows, owned_values, particle_arrays, particle_set_summary
 
 #: Fraction of rows above which the MCG fallback of a corrected Laplacian is reported.
 FALLBACK_WARN = 0.01
-#: Fraction of rows with a non-positive or tiny diagonal above which a solve is not trusted.
-#: Measured over 288 direct solves (docs/guide/robustness.md): Fatehi-Manzari and gmls stayed
-#: at or below 2.7 % on every set, where the forms that lose the operator's sign reached 5.5 % and
-#: more, their error then spanning orders of magnitude from seed to seed.
-UNSTABLE_ROWS_WARN = 0.05
-#: A relative error above this, against the exact solution, is always reported.
-ERROR_WARN = 0.5
+#: The treatments whose Neumann walls are a layer of wall particles (docs/results/boundary.md).
+WALL_LAYER_METHODS = ("ghost1", "ghost12")
 
 
 @searching
@@ -339,7 +335,9 @@ def sph_warnings(comm, case, particles, row_neighbours, result):
     * a lattice too small for any particle's support to lie inside the domain
       (``n < 2 support h/dx + 1`` on some axis): every row is a boundary row;
     * a lattice whose cells are not square (sides differing by more than 1 %: ``particles.n`` not
-      in proportion to the box, e.g. a mesh's bounding box).
+      in proportion to the box, e.g. a mesh's bounding box);
+    * a wall-layer treatment (:data:`WALL_LAYER_METHODS`) with a pair form on Neumann walls;
+    * and those of :func:`~sphpoisson.pipeline.trust.stability_warnings`.
 
     ``particles`` is the :class:`~sphpoisson.particle_set.ParticleSet` of the solve.
     """
@@ -367,41 +365,15 @@ def sph_warnings(comm, case, particles, row_neighbours, result):
             warnings.append(f"particles.n = {case['particles']['n']} over domain.box gives cells of "
                             f"{' x '.join(format(d, '.3g') for d in dx)}, not square: the kernel is isotropic, so "
                             f"the error is the coarser spacing's; particles.n = {square} gives square cells")
+    cond = particles.conditions
+    neumann_walls = bool(np.any(cond.present & cond.neumann))
+    if case["boundary"]["method"] in WALL_LAYER_METHODS and neumann_walls and laplacians.kind(case["sph"]["laplacian"]) == "pair":
+        warnings.append(f"boundary.method = {case['boundary']['method']!r} with the pair form sph.laplacian = "
+                        f"{case['sph']['laplacian']!r} does not converge on Neumann walls whose flux is not zero (its "
+                        f"wall layer carries no flux into the pair sums; measured: relative L2 0.38 at 16^2 to 0.44 "
+                        f"at 128^2): use boundary.method = \"ghost2\" or \"dummy\", or a corrected form "
+                        f"(\"fatehi_manzari\", \"gmls\")")
     if not case["particles"]["file"] and min(case["particles"]["n"]) < 2 * reach + 1:
         warnings.append(f"particles.n = {case['particles']['n']} is too small for the error to mean much: no "
                         f"particle's support ({reach:.2g} dx) lies inside the domain")
     return warnings + stability_warnings(case, result)
-
-
-def stability_warnings(case, result):
-    """Why a converged solve's result cannot be trusted, from the summary part ``result`` of an
-    SPH solve (its ``stability``, ``ksp`` and ``error``), with or without an exact solution.
-    Not collective (the measures are reduced already).
-
-    * more than :data:`UNSTABLE_ROWS_WARN` of the rows with a non-positive or tiny diagonal: the
-      matrix has lost the sign of the operator there;
-    * Ritz values of negative real part in the Krylov solve: the preconditioned operator is
-      indefinite;
-    * a relative error above :data:`ERROR_WARN`.
-    """
-    out = []
-    remedy = ('sph.laplacian = "fatehi_manzari" or "gmls", a larger sph.h_over_dx or a less disordered set')
-    st = result.get("stability")
-    if st and st["rows"]:
-        bad = st["diagonal"]["nonpositive"] + st["diagonal"]["tiny"]
-        if bad > UNSTABLE_ROWS_WARN * st["rows"]:
-            out.append(f"{bad} of {st['rows']} rows ({100 * bad / st['rows']:.0f} %) of the "
-                       f"sph.laplacian = {case['sph']['laplacian']!r} matrix have a non-positive or tiny diagonal "
-                       f"(stability.diagonal): the matrix has lost the sign of the Laplacian there and its solution "
-                       f"can be dominated by spurious modes, whatever the solver; use {remedy}")
-    spectrum = (result.get("ksp") or {}).get("spectrum")
-    if spectrum and spectrum["ritz_real_min"] is not None and spectrum["ritz_real_min"] < 0:
-        out.append(f"the {result['ksp']['ksp_type']} solve found eigenvalues of negative real part "
-                   f"(ksp.spectrum.ritz_real_min = {spectrum['ritz_real_min']:.2g}): the preconditioned matrix is "
-                   f"indefinite, so {result['ksp']['pc_type']} does not fit it; use solver.pc_type = \"lu\" "
-                   f"(a direct solve) or {remedy}")
-    error = result.get("error")
-    if error and error.get("relative") and error["l2"] is not None and error["l2"] > ERROR_WARN:
-        out.append(f"the relative L2 error is {error['l2']:.3g} (above {ERROR_WARN:g}): the result does not "
-                   f"represent the exact solution")
-    return out

@@ -84,7 +84,8 @@ def test_a_broken_preconditioner_is_reported_not_hidden():
     """BoomerAMG on FPM's disordered matrix: PETSc reports CONVERGED_RTOL (or runs out of
     iterations) on the preconditioned residual while the solution is garbage; the true residual
     check marks the solve as not converged (exit status 3 from the CLI)."""
-    _, s = solve(MPI.COMM_SELF, "particles.n=[32,32]", "sph.laplacian=fpm", "solver.max_it=300", *SIN, *ETA)
+    _, s = solve(MPI.COMM_SELF, "particles.n=[32,32]", "sph.laplacian=fpm", "solver.pc_type=hypre", "solver.max_it=300", *SIN,
+                 *ETA)
     assert not s["ksp"]["converged"], s["ksp"]
     assert s["ksp"]["true_residual_relative"] > 1e-4
     if s["ksp"]["petsc_reason_name"] == "CONVERGED_RTOL":
