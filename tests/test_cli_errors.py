@@ -392,7 +392,8 @@ WRONG_SOLVES = [
 # runs that succeed but whose error means little: a warning on stderr (once) and in the summary
 WARNED = [
     Spec("warn-tiny-lattice", args=["--set", "particles.n=[2,2]"], status=0,
-         expect=["particles.n = [2, 2] is too small for the error to mean much"]),
+         expect=["particles.n = [2, 2] is too small for the error to mean much",
+                 "(above 0.5): the result does not represent the exact solution"]),
     Spec("warn-fallback-everywhere", args=["--set", 'sph.kernel="dome"', "--set", 'sph.laplacian="fatehi_manzari"'],
          status=0, expect=["fell back to MCG on 256 of 256 rows (100 %)",
                            "256 of 256 rows have fewer than 5 neighbours"]),

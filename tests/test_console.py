@@ -83,8 +83,9 @@ def test_run_log_holds_the_warnings_the_console_shows(tmp_path):
     proc = _sph("run", POISSON, "--out", str(tmp_path / "w"), "--set", "particles.n=[2,2]", ranks=2)
     assert proc.returncode == 0, proc.stderr
     shown = [line for line in proc.stderr.splitlines() if line.startswith("sphpoisson: warning:")]
-    assert len(shown) == 1 and "too small" in shown[0]
-    assert shown[0] in (tmp_path / "w" / "run.log").read_text().splitlines()
+    assert len(shown) == 2 and "too small" in shown[0] and "relative L2 error" in shown[1]
+    logged = (tmp_path / "w" / "run.log").read_text().splitlines()
+    assert all(line in logged for line in shown)
 
 
 def test_run_log_holds_petscs_log_view_when_asked(tmp_path):

@@ -16,8 +16,11 @@ from .matrix import _norm_bound
 from .options import _clear_ours, _push_case_options, _push_defaults, default_amg, ksp_type, pc_type
 
 
-#: Solves again from a result whose true residual missed the tolerance PETSc reported met.
+#: Solves again from a result whose true residual missed the tolerance PETSc reported met, by at
+#: most a factor of REFINE_WITHIN (drift of a recursive residual, a factorisation's rounding; a
+#: result further off is not converged, and is reported so).
 MAX_REFINEMENTS = 2
+REFINE_WITHIN = 100.0
 
 
 def reason_name(reason):
@@ -308,12 +311,20 @@ class Krylov:
             info = self._info(own, b, x, b_norm)
             iterations, refinements = info["iterations"], 0
             # A residual the method updates by recursion (GMRES's), or a factorisation's rounding,
-            # can end "converged" short of the tolerance: solve again from the result, as
-            # iterative refinement does, and judge that one.
-            while "failure" in info and info["reason"] > 0 and refinements < MAX_REFINEMENTS:
+            # can end "converged" just short of the tolerance: iterative refinement, x += A^-1 (b - A x)
+            # by the same solve (any KSP type: preonly takes no initial guess), judged again.
+            while "failure" in info and info["reason"] > 0 and refinements < MAX_REFINEMENTS and \
+                    info["true_residual_relative"] <= REFINE_WITHIN * (info["rtol"] + info["true_residual_rounding"]):
                 refinements += 1
-                ksp.setInitialGuessNonzero(True)
-                ksp.solve(b, x)
+                r, d = own(b.duplicate()), own(b.duplicate())
+                self.op.mult(x, r)
+                r.aypx(-1.0, b)
+                if self.nullspace is not None:
+                    self.nullspace.remove(r)
+                d.set(0.0)
+                ksp.setInitialGuessNonzero(False)
+                ksp.solve(r, d)
+                x.axpy(1.0, d)
                 info = self._info(own, b, x, b_norm)
                 iterations += info["iterations"]
             info["iterations"], info["refinements"] = iterations, refinements

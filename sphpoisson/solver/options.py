@@ -89,9 +89,9 @@ def effective_pc_type(solver_case, prefix="sph_"):
 
 
 #: A row whose diagonal is below this fraction of its off-diagonal magnitude (or not positive)
-#: defeats BoomerAMG's smoother.  Measured on 2D sets of every corrected form (docs/guide/robustness.md):
-#: GMRES + BoomerAMG converged wherever the worst row kept at least 0.22 and failed (stall or
-#: breakdown) on every set whose worst row fell below 0.015.
+#: defeats BoomerAMG's smoother.  Measured on 2D sets of the corrected forms (docs/guide/robustness.md,
+#: scripts/stability_table.py): GMRES + BoomerAMG converged wherever the worst row kept at least
+#: 0.165 and failed (stall or breakdown) on every set whose worst row was below -0.12.
 WEAK_DIAGONAL = 0.1
 #: The largest system that ``solver.pc_type = "auto"`` solves directly, by dimension: a sparse LU
 #: of a 2D set of this size factors in seconds; 3D fill grows much faster.
