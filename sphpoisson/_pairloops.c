@@ -631,6 +631,61 @@ static PyObject *abs_diagonal(PyObject *self, PyObject *args)
     Py_RETURN_NONE;
 }
 
+/* sign_sums(indptr int64, indices int32, data, row0, mirror, d, q, p): of every row i (its
+ * diagonal in column row0 + i) the diagonal d[i], the off-diagonal magnitude sum q[i] and the
+ * wrong-signed sum p[i] (of the positive entries).  With mirror set (the rows are an upper
+ * triangle), every off-diagonal entry also counts in the row of its column where that row is one
+ * of these (row0 <= j < row0 + m); the caller sends the others to their owners. */
+static PyObject *sign_sums(PyObject *self, PyObject *args)
+{
+    PyObject *o[6];
+    Py_ssize_t row0;
+    int mirror;
+    if (!PyArg_ParseTuple(args, "OOOnpOOO", &o[0], &o[1], &o[2], &row0, &mirror, &o[3], &o[4], &o[5]))
+        return NULL;
+    Buf b[6];
+    const char *names[6] = {"indptr", "indices", "data", "d", "q", "p"};
+    const Py_ssize_t sizes[6] = {8, 4, 8, 8, 8, 8};
+    if (get_buffers(o, b, 6, names, sizes, FROM_ARG(3, 6)) < 0)
+        return NULL;
+    const Py_ssize_t m = COUNT(b[0]) - 1;
+    const int64_t *indptr = DATA(b[0], int64_t);
+    if (m < 0 || COUNT(b[1]) < indptr[m] || COUNT(b[2]) < indptr[m] || COUNT(b[3]) < m || COUNT(b[4]) < m
+            || COUNT(b[5]) < m) {
+        release(b, 6);
+        PyErr_SetString(PyExc_ValueError, "sign_sums: array lengths disagree");
+        return NULL;
+    }
+    const int32_t *indices = DATA(b[1], int32_t);
+    const double *data = DATA(b[2], double);
+    double *d = DATA(b[3], double), *q = DATA(b[4], double), *p = DATA(b[5], double);
+    Py_BEGIN_ALLOW_THREADS
+    for (Py_ssize_t i = 0; i < m; i++)
+        d[i] = q[i] = p[i] = 0.0;
+    for (Py_ssize_t i = 0; i < m; i++) {
+        for (int64_t k = indptr[i]; k < indptr[i + 1]; k++) {
+            const double a = data[k];
+            if (indices[k] == row0 + i) {
+                d[i] = a;
+                continue;
+            }
+            const double wrong = a > 0.0 ? a : 0.0;
+            q[i] += fabs(a);
+            p[i] += wrong;
+            if (mirror) {
+                const Py_ssize_t j = (Py_ssize_t)indices[k] - row0;
+                if (j >= 0 && j < m) {
+                    q[j] += fabs(a);
+                    p[j] += wrong;
+                }
+            }
+        }
+    }
+    Py_END_ALLOW_THREADS
+    release(b, 6);
+    Py_RETURN_NONE;
+}
+
 /* abs_sums(indptr int32, indices int32, data, row_sums, col_sums): row_sums[i] += |a_ik| over the
  * entries of row i and col_sums[j] += |a_ij| at their columns j (below len(col_sums)), one pass:
  * the row and column sums of the 1- and infinity-norms. */
@@ -936,6 +991,7 @@ static PyMethodDef methods[] = {
     {"keep_upper", keep_upper, METH_VARARGS, "The upper triangle of the rows, in place."},
     {"abs_diagonal", abs_diagonal, METH_VARARGS, "|a_ii| of every row."},
     {"abs_sums", abs_sums, METH_VARARGS, "Absolute row and column sums of CSR rows."},
+    {"sign_sums", sign_sums, METH_VARARGS, "Diagonal, off-diagonal magnitude and positive sums of every row."},
     {"rows_sorted", rows_sorted, METH_VARARGS, "Whether the columns increase within every row."},
     {"count_outside", count_outside, METH_VARARGS, "The entries outside a range of columns."},
     {"row_stats", row_stats, METH_VARARGS, "Diagonal-block entries per row and the largest absolute row sum."},

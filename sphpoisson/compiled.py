@@ -282,6 +282,19 @@ def abs_diagonal(indptr, indices, data, row0):
     return diag
 
 
+def sign_sums(indptr, indices, data, row0, mirror=False):
+    """``(d, q, p)`` of CSR rows with global int32 columns: each row's diagonal, off-diagonal
+    magnitude sum and positive off-diagonal sum, one pass; ``mirror``: the rows are an upper
+    triangle, and each off-diagonal entry also counts in its column's row where that row is one
+    of these (:func:`sphpoisson.assembly.stability.row_stability`)."""
+    indptr = np.ascontiguousarray(indptr, dtype=np.int64)
+    m = len(indptr) - 1
+    d, q, p = np.empty(m), np.empty(m), np.empty(m)
+    _pairloops.sign_sums(indptr, np.ascontiguousarray(indices, dtype=_INDEX),
+                         np.ascontiguousarray(data, dtype=np.float64), row0, bool(mirror), d, q, p)
+    return d, q, p
+
+
 def abs_sums(indptr, indices, data, row_sums, col_sums):
     """``row_sums[i] += sum_k |a_ik|`` and ``col_sums[j] += |a_ij|`` over CSR rows (int32 row
     pointers and columns, every column below ``len(col_sums)``), one pass."""

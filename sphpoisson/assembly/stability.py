@@ -31,35 +31,51 @@ DOMINANCE_ROUNDING = 1e-10
 
 
 def _row_sums(indptr, indices, data, row0, mirror=False, block=1 << 18):
-    """``(d, q, p, lower)`` of CSR rows with global columns: the diagonal, the off-diagonal
-    magnitude and wrong-signed sums, and (``mirror``) the off-diagonal entries as
-    ``(column, |a|, max(a, 0))`` (float64 columns) for the mirrored contributions of an upper
-    triangle.  Blocked over rows:
-    the per-entry temporaries stay a block's size."""
+    """``(d, q, p)`` of CSR rows with global columns: the diagonal and the off-diagonal magnitude
+    and wrong-signed sums.  ``mirror``: the rows are an upper triangle, and each off-diagonal
+    entry also counts in its column's row where that row is one of these.  One C pass for int32
+    columns; else numpy blocked over rows (the per-entry temporaries stay a block's size)."""
     indptr = np.asarray(indptr, dtype=np.int64)
     indices, data = np.asarray(indices), np.asarray(data)
+    if indices.dtype == np.int32:
+        from ..compiled import sign_sums
+        return sign_sums(indptr, indices, data, row0, mirror)
     m = len(indptr) - 1
     d, q, p = np.zeros(m), np.zeros(m), np.zeros(m)
-    mirrored = []
     for lo in range(0, m, block):
         hi = min(lo + block, m)
         p0, p1 = int(indptr[lo]), int(indptr[hi])
-        row = np.repeat(np.arange(hi - lo), np.diff(indptr[lo:hi + 1]))
-        col, a = indices[p0:p1].astype(np.int64), data[p0:p1]
-        on_diag = col == row + lo + row0
-        d[lo + row[on_diag]] = a[on_diag]
+        row = np.repeat(np.arange(lo, hi), np.diff(indptr[lo:hi + 1]))
+        col, a = indices[p0:p1].astype(np.int64) - row0, data[p0:p1]
+        on_diag = col == row
+        d[row[on_diag]] = a[on_diag]
         off = ~on_diag
-        q[lo:hi] = np.bincount(row[off], np.abs(a[off]), minlength=hi - lo)
-        p[lo:hi] = np.bincount(row[off], np.maximum(a[off], 0.0), minlength=hi - lo)
+        parts = [(row[off], off)]
         if mirror:
-            mirrored.append(np.column_stack([col[off].astype(np.float64), np.abs(a[off]), np.maximum(a[off], 0.0)]))
-    return d, q, p, (np.concatenate(mirrored) if mirrored else np.empty((0, 3)))
+            local = off & (col >= 0) & (col < m)
+            parts.append((col[local], local))
+        for target, keep in parts:
+            q += np.bincount(target, np.abs(a[keep]), minlength=m)
+            p += np.bincount(target, np.maximum(a[keep], 0.0), minlength=m)
+    return d, q, p
+
+
+def _remote_entries(indptr, indices, data, row0, block=1 << 22):
+    """The entries of an upper triangle's rows whose columns lie beyond this rank's rows, as
+    ``(column, |a|, max(a, 0))`` rows (float64): the lower-triangle halves of other ranks' rows."""
+    indices, data = np.asarray(indices), np.asarray(data)
+    end = row0 + len(indptr) - 1
+    out = []
+    for lo in range(0, len(indices), block):
+        col, a = indices[lo:lo + block], data[lo:lo + block]
+        far = col >= end
+        out.append(np.column_stack([col[far].astype(np.float64), np.abs(a[far]), np.maximum(a[far], 0.0)]))
+    return np.concatenate(out) if out else np.empty((0, 3))
 
 
 def _add_mirrored(comm, entries, row0, m, q, p):
-    """Add an upper triangle's entries ``(column, |a|, max(a, 0))`` to the rows of their columns
-    (the lower triangle's half of those rows), each sent to the rank that owns the column.
-    Collective."""
+    """Add other ranks' upper-triangle entries ``(column, |a|, max(a, 0))`` to the rows of their
+    columns, each sent to the rank that owns the column.  Collective."""
     from ..partition import exchange
     starts = np.array(comm.allgather(row0), dtype=np.int64)
     col = entries[:, 0].astype(np.int64)
@@ -85,10 +101,9 @@ def row_stability(comm, indptr, indices, data, row0, upper=False):
     """
     from mpi4py import MPI
     m = len(indptr) - 1
-    d, q, p, mirrored = _row_sums(indptr, indices, data, row0, mirror=upper)
+    d, q, p = _row_sums(indptr, indices, data, row0, mirror=upper)
     if upper:
-        _add_mirrored(comm, mirrored, row0, m, q, p)
-    del mirrored
+        _add_mirrored(comm, _remote_entries(indptr, indices, data, row0), row0, m, q, p)
     has_off = q > 0
     wrong = np.max(p[has_off] / q[has_off]) if has_off.any() else -np.inf
     dominant = np.min(d[has_off] / q[has_off]) if has_off.any() else np.inf

@@ -67,3 +67,17 @@ def test_an_upper_triangle_measures_as_its_whole_rows(comm):
     serial = row_stability(MPI.COMM_SELF, *_rows(S, 0, n), 0)
     collective_assert(comm, _same(whole, upper) and _same(whole, serial) and whole["sign_pattern"]["rows"] > 0
                       and whole["diagonal"]["nonpositive"] > 0, f"{whole} {upper} {serial}")
+
+
+@pytest.mark.parametrize("upper", [False, True])
+def test_the_compiled_sums_equal_numpys(upper):
+    """The C pass (int32 columns) against the numpy reference (int64 columns), an offset block of
+    rows of a random symmetric matrix, whole or as its upper triangle."""
+    from sphpoisson.assembly.stability import _row_sums
+    rng = np.random.default_rng(5)
+    M = sp.random(60, 60, density=0.15, random_state=rng, data_rvs=lambda k: rng.uniform(-1, 0.4, k))
+    S = sp.csr_matrix(M + M.T + sp.diags(rng.uniform(-0.5, 3, 60)))
+    indptr, indices, data = _rows(sp.triu(S) if upper else S, 20, 45)
+    compiled = _row_sums(indptr, indices, data, 20, mirror=upper)
+    reference = _row_sums(indptr, indices.astype(np.int64), data, 20, mirror=upper)
+    assert all(np.allclose(c, r, rtol=1e-14, atol=0) for c, r in zip(compiled, reference))
