@@ -71,8 +71,9 @@ def solver_choice(case, disc):
     """The case with ``solver.pc_type = "auto"`` resolved from the rows' stability measures
     (:func:`~sphpoisson.solver.choose_pc`), and the reason for a choice other than BoomerAMG's
     defaults (None).  Rows kept as an upper triangle (a symmetric matrix, whose rows are never
-    weak) keep BoomerAMG.  Not collective."""
-    if disc.system.upper:
+    weak) and a preconditioner asked of the MCG companion (``solver.pc_matrix = "mcg"``) keep
+    BoomerAMG.  Not collective."""
+    if disc.system.upper or solver.pc_from_companion(case):
         return case, None
     part = disc.particles.part
     chosen, why = solver.choose_pc(case["solver"], disc.stability, part.n_global, part.particles.x.shape[1])
