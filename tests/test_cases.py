@@ -111,7 +111,7 @@ def _toml(value):
 def _tiny(path, tmp):
     """The study at ``path`` cut to a tiny sweep, written into ``tmp``; its path.  The first value
     of each swept key (the first two pairs of a zip), N = 12 and 16 where N is swept, 16 where the
-    base case sets it, the first seed and reference order; no plots."""
+    base case sets it, the first seed and reference order, at most two repeats; no plots."""
     import tomllib
     with open(path, "rb") as f:
         study = tomllib.load(f)
@@ -126,6 +126,8 @@ def _tiny(path, tmp):
     for key in ("seeds", "reference"):
         if isinstance(sweep.get(key), list):
             sweep[key] = sweep[key][:1]
+    if "repeats" in sweep:
+        sweep["repeats"] = min(sweep["repeats"], 2)     # the repeats still pass, twice over
     study["output"] = {"plots": False}                # the plots cost seconds; tests/studies/ reads them
     lines = [f"{k} = {_toml(v)}" for k, v in study.items() if not isinstance(v, dict)]
     for table in ("base", "sweep", "output"):

@@ -13,6 +13,9 @@
     mode = "product"                   # or "zip" (lists of equal length, taken together)
     values = { "sph.h_over_dx" = [1.2, 1.5, 2.0], "particles.n" = [[16, 16], [32, 32]] }
     seeds = [1, 2, 3]                  # optional: particles.seed, repeated for random sets only
+                                       # (chaotic, or perturbed with eta > 0: eta = 0 is the lattice)
+    repeats = 3                        # optional (default 1): every run this many times, the whole
+                                       # sweep once per repeat; the report takes each run's median time
     reference = true                   # optional: one method = "fd" solve per distinct particles.n
                                        # (true: the base case's fd.order; [2, 4, 6]: one per order)
     [output]
@@ -20,6 +23,9 @@
 
 :class:`Study` reads and checks such a file (every key, and the base case by itself) and lists
 the runs in sweep order (:attr:`Study.runs`); running them is :func:`sphpoisson.studies.study.run_study`.
+With ``repeats = R`` the runs are the sweep R times over, one repeat after the other (so that a
+busy spell of a shared machine slows one repeat of many runs, not every repeat of one run); each
+run records its ``repeat`` (0 to R - 1).
 """
 
 import hashlib
@@ -31,7 +37,9 @@ from ..errors import CaseError
 
 TOP_KEYS = {"name", "description", "metric", "base", "sweep", "output", "report"}
 BASE_KEYS = {"case", "set"}
-SWEEP_KEYS = {"mode", "values", "seeds", "reference"}
+SWEEP_KEYS = {"mode", "values", "seeds", "reference", "repeats"}
+#: The most repeats a sweep takes (a bound against a mistyped count, each repeat being the whole sweep).
+MAX_REPEATS = 20
 OUTPUT_KEYS = {"dir", "plots", "report"}
 
 
@@ -69,6 +77,13 @@ def _unknown_keys(where, table, allowed):
         if k not in allowed:
             raise CaseError(f"{where + '.' if where else ''}{k}: unknown study key "
                             f"(expected one of {', '.join(sorted(allowed))})")
+
+
+def is_random(particles):
+    """Whether a resolved ``particles`` table's set depends on its seed: a chaotic set, or a
+    perturbed one of positive amplitude (``eta = 0`` moves no particle off the lattice)."""
+    return particles["distribution"] == "chaotic" or (particles["distribution"] == "perturbed"
+                                                      and particles["eta"] > 0)
 
 
 class Study:
@@ -158,6 +173,9 @@ class Study:
                 raise CaseError(f"sweep.seeds: repeated seed in {self.seeds!r}")
             if "particles.seed" in self.values:
                 raise CaseError("sweep.seeds: particles.seed is also in sweep.values; give one of them")
+        self.repeats = sweep.get("repeats", 1)
+        if isinstance(self.repeats, bool) or not isinstance(self.repeats, int) or not 1 <= self.repeats <= MAX_REPEATS:
+            raise CaseError(f"sweep.repeats: expected an integer from 1 to {MAX_REPEATS}, got {self.repeats!r}")
         self.reference = sweep.get("reference", False)
         if isinstance(self.reference, list):
             from ..fd import ORDERS
@@ -220,7 +238,8 @@ class Study:
             return None, str(exc)
 
     def _plan(self):
-        """The runs in sweep order: dicts with ``index``, ``key``, ``values``, ``seed``, ``overrides``."""
+        """The runs in sweep order: dicts with ``index``, ``key``, ``values``, ``seed``, ``repeat``,
+        ``overrides``; the sweep once per repeat."""
         runs, seen = [], set()
         ns = []
 
@@ -229,11 +248,12 @@ class Study:
             if key in seen:
                 raise CaseError(f"sweep.values: the run {canonical(values)} (seed {seed}) appears twice")
             seen.add(key)
-            runs.append({"index": len(runs), "key": key, "values": values, "seed": seed, "overrides": overrides})
+            runs.append({"index": len(runs), "key": key, "values": values, "seed": seed, "repeat": 0,
+                         "overrides": overrides})
 
         for values in self._combinations():
             case, _ = self._resolved(values)
-            random = case is not None and case["particles"]["distribution"] != "uniform"
+            random = case is not None and is_random(case["particles"])
             seeds = self.seeds if (self.seeds and random) else [None]
             for seed in seeds:
                 over = dict(values) if seed is None else {**values, "particles.seed": seed}
@@ -251,6 +271,12 @@ class Study:
                 for order in self.reference:
                     values = {"method": "fd", "fd.order": order, "particles.n": n}
                     add(values, None, {**fd, **values})
+        first = list(runs)
+        for repeat in range(1, self.repeats):
+            # Repeat 0 keeps the key of a study without repeats: its results stay reusable.
+            runs += [{**run, "index": len(first) * repeat + run["index"], "repeat": repeat,
+                      "key": canonical({"values": run["values"], "seed": run["seed"], "repeat": repeat})}
+                     for run in first]
         return runs
 
     @property

@@ -12,7 +12,7 @@ import os
 
 import numpy as np
 
-from .report import convergence, fd_label, fmt_value, label, points, series_of
+from .report import convergence, describe_values, fmt_value, label, points, series_of
 
 #: Colours of the SPH series (tab10 without its red, kept for FD; then tab20's lighter shades).
 SERIES_COLOURS = ("tab:blue", "tab:orange", "tab:green", "tab:purple", "tab:brown", "tab:pink", "tab:gray",
@@ -166,13 +166,6 @@ def pareto(study, pts, path):
     ax.legend(fontsize=7, loc="center left", bbox_to_anchor=(1.01, 0.5), borderaxespad=0.0)
     ax.set_title(f"{study.name}: error against time")
     return _save(fig, path)
-
-
-def describe_values(p):
-    """A one-line label of a point's varied values (FD points by order)."""
-    if p["method"] == "fd":
-        return fd_label(p)
-    return ", ".join(f"{label(k)}={fmt_value(k, v)}" for k, v in p["values"].items() if k != "method")
 
 
 def write_plots(study, records):

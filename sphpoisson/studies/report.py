@@ -1,9 +1,12 @@
-"""The Markdown report of a study: error tables, convergence orders, error floors, findings.
+"""The Markdown report of a study: error tables, convergence orders, error floors, the spread over
+seeds, the cost of each series at each target error and the findings drawn from it.
 
-The analysis functions (:func:`points`, :func:`convergence`, :func:`findings`) are shared with
-:mod:`sphpoisson.studies.plots`.  Errors are the relative L2 norms of the runs; runs that differ only in
-their seed are one *configuration*: its error is the mean over seeds (the worst for the findings)
-and its time the mean total wall time.
+The analysis functions (:func:`points`, :func:`convergence`, :func:`cost_at`, :func:`findings`) are
+shared with :mod:`sphpoisson.studies.plots`.  Errors are the relative L2 norms of the runs; runs that
+differ only in their seed (and repeat) are one *configuration*: its error is the mean over seeds (the
+worst for the costs and findings) and its time the mean over seeds of each run's median total wall
+time over its repeats.  A *series* is the configurations that differ only in N; its cost at a target
+is interpolated between the runs that bracket the target (:func:`cost_at`), never extrapolated.
 """
 
 import json
@@ -42,15 +45,28 @@ def _sortable(v):
     return (2, str(v))
 
 
+def _median(values):
+    return float(np.median(np.asarray(values, dtype=float)))
+
+
 def points(study, records):
-    """One point per configuration (seeds merged), in sweep order.
+    """One point per configuration (seeds and repeats merged), in sweep order.
+
+    A run repeated (``sweep.repeats``) is the median of its repeats: of its total wall time and of
+    its errors (which agree across repeats up to the solver's round-off).  The seeds of a
+    configuration are then merged: ``error`` their mean, ``best`` and ``worst`` their extremes,
+    ``time`` the mean of their median times.
 
     Returns
     -------
     list of dict
         ``values`` (varied key -> value, ``method`` included), ``method``, ``status``, ``message``,
-        ``N`` (particles per side), ``dx``, ``error`` (mean L2 over seeds), ``worst`` (max),
-        ``linf``, ``iterations`` (mean), ``time`` (mean total seconds), ``seeds``.
+        ``N`` (particles per side), ``shape`` (``domain.shape``), ``order`` (the formal order: the
+        FD order, ``sph.order`` of a gmls Laplacian, else 2), ``dx``, ``error`` (mean L2 over
+        seeds), ``best`` (min), ``worst`` (max), ``linf`` (mean), ``iterations`` (mean),
+        ``time`` (mean over seeds of the median total seconds), ``repeats`` (the fewest finished
+        repeats of a seed), ``time_spread`` (the largest max/min of one seed's repeated times),
+        ``seeds``.
     """
     groups = {}
     for rec in records:
@@ -62,20 +78,37 @@ def points(study, records):
     for values, recs in groups.values():
         ok = [r for r in recs if r["status"] == "ok"]
         bad = [r for r in recs if r["status"] != "ok"]
-        n = (recs[0].get("case") or {}).get("particles.n") or values.get("particles.n")
-        p = {"values": values, "method": values["method"], "seeds": [r["seed"] for r in recs],
+        case = next((r["case"] for r in recs if r.get("case")), {})
+        n = case.get("particles.n") or values.get("particles.n")
+        p = {"values": values, "method": values["method"], "seeds": list(dict.fromkeys(r["seed"] for r in recs)),
              "status": "ok" if ok and not bad else (bad[0]["status"] if not ok else "partial"),
              "message": bad[0].get("message", "") if bad else "",
-             "N": (n[0] if isinstance(n, list) else n)}
+             "N": (n[0] if isinstance(n, list) else n), "shape": case.get("domain.shape", "box"),
+             "order": _formal_order(values, case)}
         if ok:
-            e = np.array([r["error"]["l2"] for r in ok])
-            p.update({"dx": ok[0]["dx"], "error": float(e.mean()), "worst": float(e.max()),
-                      "linf": float(np.mean([r["error"]["linf"] for r in ok])),
+            by_seed = {}
+            for r in ok:
+                by_seed.setdefault(r["seed"], []).append(r)
+            e = np.array([_median([r["error"]["l2"] for r in rs]) for rs in by_seed.values()])
+            times = [[r["timings"]["total"] for r in rs] for rs in by_seed.values()]
+            p.update({"dx": ok[0]["dx"], "error": float(e.mean()), "best": float(e.min()), "worst": float(e.max()),
+                      "linf": float(np.mean([_median([r["error"]["linf"] for r in rs]) for rs in by_seed.values()])),
                       "iterations": float(np.mean([r["ksp"].get("iterations") or 0 for r in ok])),
-                      "time": float(np.mean([r["timings"]["total"] for r in ok])),
+                      "time": float(np.mean([_median(t) for t in times])),
+                      "repeats": min(len(t) for t in times),
+                      "time_spread": max(max(t) / min(t) if min(t) > 0 else 1.0 for t in times),
                       "nnz": ok[0].get("nnz"), "n_particles": ok[0].get("n_particles")})
         out.append(p)
     return out
+
+
+def _formal_order(values, case):
+    """The order a configuration is built to: its FD order, its gmls order, else 2."""
+    if values.get("method", case.get("method")) == "fd":
+        return values.get("fd.order", case.get("fd.order", 2))
+    if values.get("sph.laplacian", case.get("sph.laplacian")) == "gmls":
+        return values.get("sph.order", case.get("sph.order", 4))
+    return 2
 
 
 def series_of(pts, keys, along):
@@ -161,35 +194,124 @@ def flagged_series(study, pts):
     return sorted(name for name, c in convergence(study, pts).items() if non_monotone(c))
 
 
-def findings(pts, skip=()):
-    """For each error target, the cheapest configuration (smallest mean wall time) that reaches it.
+def cost_at(errors, times, target, sizes=None):
+    """The cost of reaching ``target`` along one series, interpolated log-log between its runs.
 
-    A configuration reaches a target when its worst error over seeds is at or below it.  Points
-    in ``skip`` (indices into ``pts``: the members of non-monotone series) are left out.
-    Returns a list of ``(target, point or None, cheapest FD point or None)``: the point is the
-    cheapest SPH configuration when the study has SPH runs (the FD reference is what it is
-    compared with, not a candidate), and the FD point the cheapest reference run (any order)
-    that reaches the target.
+    ``errors``, ``times`` (and ``sizes``, N per side) are the series' runs in order of increasing
+    resolution.  The target counts as reached where the error is at or below it at that run and
+    at every finer one (a series that dips below and rises again has not reached it by
+    refining).  The cost is then interpolated between the last run above the target and the
+    first run of that tail, linearly in log(time) against log(error): exact for a series whose
+    time is a power of its error.  Nothing is extrapolated.
+
+    Returns
+    -------
+    dict or None
+        None where the target is not reached (the finest run is above it, or the series is
+        empty).  Otherwise ``time`` and ``N`` (interpolated the same way, None without
+        ``sizes``) and ``kind``: ``"interpolated"``, or ``"at_most"`` where the coarsest run
+        already reaches the target (``time`` is then that run's, an upper bound; also where the
+        run reaching it has a zero error, which no logarithm interpolates).
     """
-    ok = [p for i, p in enumerate(pts) if p["status"] == "ok" and i not in skip]
-    candidates = [p for p in ok if p["method"] != "fd"] or ok
-    out = []
-    for t in TARGETS:
-        hits = [p for p in candidates if p["worst"] <= t]
-        fd = [p for p in ok if p["method"] == "fd" and p["worst"] <= t]
-        out.append((t, min(hits, key=lambda p: p["time"]) if hits else None,
-                    min(fd, key=lambda p: p["time"]) if fd else None))
+    e = np.asarray(errors, dtype=float)
+    t = np.asarray(times, dtype=float)
+    n = None if sizes is None else np.asarray(sizes, dtype=float)
+    if not len(e) or not e[-1] <= target:
+        return None
+    above = np.nonzero(~(e <= target))[0]            # NaN counts as above
+    j = int(above[-1]) + 1 if len(above) else 0
+    if j == 0 or e[j] <= 0 or t[j - 1] <= 0 or t[j] <= 0:
+        return {"time": float(t[j]), "N": None if n is None else float(n[j]), "kind": "at_most"}
+    s = (np.log(target) - np.log(e[j - 1])) / (np.log(e[j]) - np.log(e[j - 1]))
+
+    def along(v):
+        return float(np.exp(np.log(v[j - 1]) + s * (np.log(v[j]) - np.log(v[j - 1]))))
+    return {"time": along(t), "N": None if n is None else along(n), "kind": "interpolated"}
+
+
+def cost_series(study, pts):
+    """The series of a study's finished configurations: ``{label: {"points", "method", "order",
+    "shape", "costs"}}``, ``points`` in order of increasing N (each configuration its own
+    series when N is not swept) and ``costs`` ``{target: cost_at(...)}`` for every target of
+    :data:`TARGETS`, from the worst error over seeds (a target is reached for every seed) and the
+    median times."""
+    ok = [p for p in pts if p["status"] == "ok"]
+    if "particles.n" in study.varied:
+        groups = series_of(ok, study.varied, "particles.n")
+    else:
+        groups = {describe_values(p): [p] for p in ok}
+    out = {}
+    for name, ps in groups.items():
+        ps = sorted(ps, key=lambda p: (p["N"] or 0))
+        errors, times, sizes = [p["worst"] for p in ps], [p["time"] for p in ps], [p["N"] or 0 for p in ps]
+        out[name] = {"points": ps, "method": ps[0]["method"], "order": ps[0]["order"], "shape": ps[0]["shape"],
+                     "costs": {t: cost_at(errors, times, t, sizes) for t in TARGETS}}
     return out
 
 
-def skipped_points(study, pts):
-    """Indices of the points in non-monotone series (left out of the findings)."""
-    flagged = set(flagged_series(study, pts))
-    if not flagged:
-        return set()
-    series = series_of(pts, study.varied, "particles.n")
-    members = {id(p) for name in flagged for p in series.get(name, [])}
-    return {i for i, p in enumerate(pts) if id(p) in members}
+def describe_values(p):
+    """A one-line label of a point's varied values (FD points by order)."""
+    if p["method"] == "fd":
+        return fd_label(p)
+    return ", ".join(f"{label(k)}={fmt_value(k, v)}" for k, v in p["values"].items() if k != "method")
+
+
+def _cheapest(series, target):
+    """The ``(label, cost)`` of the cheapest series reaching ``target``, or None."""
+    reached = [(name, c["costs"][target]) for name, c in series.items() if c["costs"][target] is not None]
+    return min(reached, key=lambda nc: nc[1]["time"]) if reached else None
+
+
+def findings(study, pts):
+    """For each domain shape and error target: the cheapest SPH series at the target
+    (interpolated, :func:`cost_at`), the FD series of the same formal order and the cheapest FD
+    series of any order, on the same shape.
+
+    Returns
+    -------
+    list of dict
+        ``shape``, ``target``, ``sph`` (``(label, cost)`` or None: not reached), ``order`` (the
+        formal order the FD column matches: the cheapest series', else the one order all SPH
+        series share, else None), ``fd_same`` and ``fd_best`` (``(label, cost)`` or None), and
+        ``fd`` (whether the study has FD runs on this shape).  A study of FD runs alone lists
+        them as ``sph`` (nothing else to compare).
+    """
+    series = cost_series(study, pts)
+    sph = {k: c for k, c in series.items() if c["method"] != "fd"}
+    fd = {k: c for k, c in series.items() if c["method"] == "fd"}
+    if not sph:
+        sph, fd = fd, {}
+    out = []
+    for shape in dict.fromkeys(c["shape"] for c in sph.values()):
+        mine = {k: c for k, c in sph.items() if c["shape"] == shape}
+        here = {k: c for k, c in fd.items() if c["shape"] == shape}
+        orders = {c["order"] for c in mine.values()}
+        shared = next(iter(orders)) if len(orders) == 1 else None
+        for t in TARGETS:
+            best = _cheapest(mine, t)
+            order = mine[best[0]]["order"] if best else shared
+            out.append({"shape": shape, "target": t, "sph": best, "order": order, "fd": bool(here),
+                        "fd_same": _cheapest({k: c for k, c in here.items() if c["order"] == order}, t),
+                        "fd_best": _cheapest(here, t)})
+    return out
+
+
+def _cost_text(cost, n=True):
+    if cost is None:
+        return "not reached"
+    size = "" if not n or cost["N"] is None else (
+        f" (N ≈ {cost['N']:.0f})" if cost["kind"] == "interpolated" else f" (N = {cost['N']:.0f})")
+    return ("≤ " if cost["kind"] == "at_most" else "") + f"{cost['time']:.3g} s{size}"
+
+
+def _ratio_text(a, b):
+    """``a``'s time over ``b``'s, with the direction a bound gives it ("–" where both are bounds)."""
+    if a is None or b is None or b["time"] <= 0:
+        return ""
+    bounds = (a["kind"] == "at_most", b["kind"] == "at_most")
+    if all(bounds):
+        return "–"
+    return {(False, False): "", (True, False): "≤ ", (False, True): "≥ "}[bounds] + f"{a['time'] / b['time']:.3g}"
 
 
 def describe(p):
@@ -213,16 +335,22 @@ def _table(header, rows):
     return lines
 
 
+def _linf_cell(p):
+    return _cell(p) if p is None or "linf" not in p else f"{p['linf']:.2e}" + ("*" if p["status"] == "partial" else "")
+
+
 def error_tables(study, pts):
-    """Markdown tables of error against each varied key (rows: the other keys' combinations).
+    """Markdown tables of error against each varied key (rows: the other keys' combinations), and
+    of the max error against N beside the L2 one.
 
     Columns are matched by the printed value, so ``particles.n = 16`` and the FD reference's
-    resolved ``[16, 16]`` share the column N = 16.
+    resolved ``[16, 16]`` share the column N = 16; the FD reference has a row per order.
     """
     keys = [k for k in study.varied if k != "method"]
     sph = [p for p in pts if p["method"] != "fd"]
     lines = []
-    for along in keys:
+    for along, norm, cell in [(k, "Error", _cell) for k in keys] + (
+            [("particles.n", "Max (L∞) error", _linf_cell)] if "particles.n" in keys else []):
         xs = sorted({json.dumps(p["values"][along]) for p in sph}, key=lambda s: _sortable(json.loads(s)))
         cols = list(dict.fromkeys(fmt_value(along, json.loads(x)) for x in xs))
         others = [k for k in keys if k != along]
@@ -231,12 +359,13 @@ def error_tables(study, pts):
             name = tuple(fmt_value(k, p["values"][k]) for k in others)
             rows.setdefault(name, {})[fmt_value(along, p["values"][along])] = p
         if along == "particles.n":
-            fd = {fmt_value(along, p["values"]["particles.n"]): p for p in pts if p["method"] == "fd"}
-            if fd:
-                rows[("FD reference",) + ("",) * max(len(others) - 1, 0)] = fd
-        lines += ["", f"### Error against {label(along)}", ""]
+            for p in pts:
+                if p["method"] == "fd":
+                    rows.setdefault((fd_label(p),) + ("",) * max(len(others) - 1, 0), {})[
+                        fmt_value(along, p["values"]["particles.n"])] = p
+        lines += ["", f"### {norm} against {label(along)}", ""]
         header = [label(k) for k in others] or ["series"]
-        body = [list(name or ("all",)) + [_cell(cells.get(c)) for c in cols] for name, cells in rows.items()]
+        body = [list(name or ("all",)) + [cell(cells.get(c)) for c in cols] for name, cells in rows.items()]
         lines += _table(header + [f"{label(along)} = {c}" for c in cols], body)
     return lines
 
@@ -288,6 +417,7 @@ def report_text(study, records, command=None):
               + ".",
               "", "Errors are relative L2 norms against the exact solution (mean over seeds).  "
               "Peak memory is the process high-water mark, so within one study it only grows.", ""]
+    lines += timing_note(study, pts)
     lines += ["## Errors"] + error_tables(study, pts)
     if conv:
         lines += ["", "## Observed convergence orders", "",
@@ -306,26 +436,8 @@ def report_text(study, records, command=None):
                       f"{RISE_FACTOR:g} times the best it had reached at a coarser N, so its orders are "
                       "not convergence): " + "; ".join(f"**{name}**" for name in rising) + "."]
     lines += stability_tables(study, pts)
-    flagged = flagged_series(study, pts) if conv else []
-    skip = skipped_points(study, pts) if conv else set()
-    lines += ["", "## Findings", "",
-              "The cheapest measured configuration (smallest mean total wall time on "
-              f"{_ranks(records)} rank(s)) whose error is at or below each target for every seed, and the "
-              "cheapest finite-difference reference run (any order) that reaches it on the same ranks; "
-              "the last column is how many times longer the configuration takes than that FD solve:", ""]
-    rows = []
-    for t, p, fd in findings(pts, skip):
-        ratio = "" if p is None or fd is None or fd["time"] <= 0 else f"{p['time'] / fd['time']:.2f}"
-        rows.append([f"{t:.0e}", "not reached" if p is None else describe(p),
-                     "" if p is None else f"{p['worst']:.2e}", "" if p is None else f"{p['time']:.3f}",
-                     "not reached" if fd is None else f"{fd_label(fd)}, N = {fd['N']} ({fd['time']:.3f} s)",
-                     ratio])
-    lines += _table(["target", "configuration", "error", "time [s]", "cheapest FD", "time / FD time"], rows)
-    if flagged:
-        lines += ["", "Left out of the findings: series whose error is not monotone in N (it rises above "
-                  f"{RISE_FACTOR:g} times the best error it had reached at a coarser N; on the lattice typically "
-                  "an error cancellation at one resolution, not convergence): "
-                  + "; ".join(f"**{name}**" for name in flagged) + "."]
+    lines += seed_spread(pts)
+    lines += cost_tables(study, pts, records)
     if bad:
         lines += ["", "## Runs that did not succeed", ""]
         lines += _table(["index", "values", "status", "message"],
@@ -337,24 +449,97 @@ def report_text(study, records, command=None):
     return "\n".join(lines) + "\n"
 
 
+def timing_note(study, pts):
+    """The sentence saying what a time is: one run's, or the median of its repeats and their spread."""
+    spread = [p["time_spread"] for p in pts if p["status"] == "ok" and p.get("repeats", 1) > 1]
+    if study.repeats == 1 or not spread:
+        return ["Times are the total wall time of one run (mean over seeds).", ""]
+    return [f"Times are the median total wall time of each run's {study.repeats} repeats (the whole sweep run "
+            f"{study.repeats} times over, one repeat after the other), then the mean over seeds.  The repeats of "
+            f"a run differ by a factor (max/min) of {np.median(spread):.2f} in the median over configurations, "
+            f"{max(spread):.2f} at most: the noise the medians are there for.", ""]
+
+
+def seed_spread(pts):
+    """The table of the configurations run with several seeds: the spread of their errors."""
+    many = [p for p in pts if p["status"] == "ok" and len(p["seeds"]) > 1]
+    if not many:
+        return []
+    lines = ["", "## Spread over seeds", "",
+             "Configurations run on several random sets: the relative L2 error of each seed (median of its "
+             "repeats), its mean, min and max over the seeds, and max/min:", ""]
+    rows = [[describe_values(p), ", ".join(map(str, p["seeds"])), f"{p['error']:.2e}", f"{p['best']:.2e}",
+             f"{p['worst']:.2e}", f"{p['worst'] / p['best']:.2f}" if p["best"] > 0 else "–"] for p in many]
+    return lines + _table(["configuration", "seeds", "mean", "min", "max", "max/min"], rows)
+
+
+def cost_tables(study, pts, records):
+    """The cost of every series at each target (interpolated) and the findings drawn from it."""
+    series = cost_series(study, pts)
+    if not series:
+        return []
+    swept = "particles.n" in study.varied
+    lines = ["", "## Cost at each target", "",
+             ("The wall time a series takes to reach each target error, interpolated linearly in log(time) "
+              "against log(error) between the two runs that bracket it (N likewise); a target counts as "
+              "reached where the error stays at or below it for every finer N, for every seed (the worst "
+              "seed's error).  ≤: reached already at the coarsest N, whose time is an upper bound; "
+              "not reached: above the target at the finest N (nothing is extrapolated)."
+              if swept else
+              "The wall time of each configuration that reaches a target (for every seed): N is not swept, "
+              "so no cost is interpolated and each is an upper bound (≤)."), ""]
+    lines += _table(["series"] + [f"{t:.0e}" for t in TARGETS],
+                    [[name] + [_cost_text(c["costs"][t]) for t in TARGETS] for name, c in series.items()])
+    rows, shapes = [], {f["shape"] for f in findings(study, pts)}
+    for f in findings(study, pts):
+        sph, same, best = f["sph"], f["fd_same"], f["fd_best"]
+        fd_text = (lambda c: "not reached" if c is None else f"{c[0]}: {_cost_text(c[1])}") if f["fd"] else \
+            (lambda c: "no FD run on this shape")
+        rows.append(([f["shape"]] if len(shapes) > 1 else []) + [
+            f"{f['target']:.0e}", "not reached" if sph is None else sph[0],
+            "" if sph is None else _cost_text(sph[1]),
+            fd_text(same) if f["order"] is not None or not f["fd"] else "–",
+            "" if sph is None or same is None else _ratio_text(sph[1], same[1]),
+            fd_text(best), "" if sph is None or best is None else _ratio_text(sph[1], best[1])])
+    lines += ["", "## Findings", "",
+              f"For each target, the cheapest SPH series at the target (interpolated, as above; on "
+              f"{_ranks(records)} rank(s)), the finite-difference reference of the same formal order (that "
+              "series' order: 2 for the SPH forms, sph.order for gmls) and the cheapest FD of any order, at the "
+              "target on the same ranks, and how many times longer the SPH solve takes than each "
+              "(≤ / ≥: one of the two times is an upper bound; –: both are).  The FD reference solves "
+              "boxes only.", ""]
+    lines += _table((["domain"] if len(shapes) > 1 else []) + [
+        "target", "cheapest SPH", "SPH time", "FD of the same order", "SPH / same-order FD", "best FD",
+        "SPH / best FD"], rows)
+    flagged = flagged_series(study, pts) if swept else []
+    if flagged:
+        lines += ["", "Not monotone in N (the error rises above "
+                  f"{RISE_FACTOR:g} times the best it had reached at a coarser N; on the lattice typically an "
+                  "error cancellation at one resolution): " + "; ".join(f"**{name}**" for name in flagged)
+                  + ".  A target such a series passes only on its way down is not reached."]
+    return lines
+
+
 def _ranks(records):
     ranks = {r["ranks"] for r in records if "ranks" in r}
     return "/".join(map(str, sorted(ranks))) or "?"
 
 
 def write_report(study, records, argv=None, command=None):
-    """Write ``report.md`` and ``analysis.json`` (the orders and findings) in the study directory."""
+    """Write ``report.md`` and ``analysis.json`` (the orders, the costs at the targets and the
+    findings) in the study directory."""
     from ..output import atomic_write_json, atomic_write_text
     if command is None and argv:
         command = " ".join(argv)
     atomic_write_text(os.path.join(study.out_dir, "report.md"), report_text(study, records, command))
     pts = points(study, records)
-    atomic_write_json(os.path.join(study.out_dir, "analysis.json"),
-                      {"convergence": convergence(study, pts),
-                       "non_monotone": flagged_series(study, pts),
-                      "findings": [{"target": t, "values": None if p is None else p["values"],
-                                    "error": None if p is None else p["worst"],
-                                    "time": None if p is None else p["time"],
-                                    "fd": None if fd is None else {"values": fd["values"], "time": fd["time"],
-                                                                   "error": fd["worst"]}}
-                                   for t, p, fd in findings(pts, skipped_points(study, pts))]})
+
+    def named(nc):
+        return None if nc is None else {"series": nc[0], **nc[1]}
+    atomic_write_json(os.path.join(study.out_dir, "analysis.json"), {
+        "convergence": convergence(study, pts),
+        "non_monotone": flagged_series(study, pts),
+        "costs": {name: {f"{t:.0e}": c["costs"][t] for t in TARGETS} for name, c in cost_series(study, pts).items()},
+        "findings": [{"shape": f["shape"], "target": f["target"], "order": f["order"], "sph": named(f["sph"]),
+                      "fd_same_order": named(f["fd_same"]), "fd_best": named(f["fd_best"])}
+                     for f in findings(study, pts)]})

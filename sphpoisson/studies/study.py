@@ -30,8 +30,8 @@ __all__ = ["Study", "append_result", "csv_columns", "read_results", "row_of", "r
 STAGE_COLUMNS = ("grid", "particles", "partition", "halo", "boundary", "neighbours", "assembly", "ksp_setup",
                  "ksp_solve", "errors", "consistency", "output", "total")
 #: Resolved case keys recorded with every run (the report groups by them even when not varied).
-CASE_COLUMNS = ("method", "domain.dim", "particles.n", "particles.distribution", "particles.eta", "particles.seed",
-                "sph.kernel", "sph.h_over_dx", "sph.laplacian", "sph.neighbour_search", "boundary.method", "fd.order")
+CASE_COLUMNS = ("method", "domain.dim", "domain.shape", "particles.n", "particles.distribution", "particles.eta", "particles.seed",
+                "sph.kernel", "sph.h_over_dx", "sph.laplacian", "sph.order", "sph.neighbour_search", "boundary.method", "fd.order")
 
 
 # --------------------------------------------------------------------------------------------
@@ -91,7 +91,7 @@ def _case_columns(case):
 
 def _record(study, run, status, case=None, summary=None, message=""):
     rec = {"key": run["key"], "study": study.fingerprint, "index": run["index"], "values": run["values"],
-           "seed": run["seed"], "status": status, "message": message}
+           "seed": run["seed"], "repeat": run["repeat"], "status": status, "message": message}
     if case is not None:
         rec["case"] = _case_columns(case)
     if summary is not None:
@@ -132,6 +132,8 @@ def _describe(run):
     parts = [f"{k}={json.dumps(v)}" for k, v in run["values"].items()]
     if run["seed"] is not None:
         parts.append(f"seed={run['seed']}")
+    if run["repeat"]:
+        parts.append(f"repeat={run['repeat']}")
     return " ".join(parts)
 
 
@@ -225,12 +227,14 @@ def run_study(comm, study, say=print, argv=None):
     cases = [study._resolved(run["overrides"]) for run in todo]
     same_set = SameSet(comm, argv)
     for k, run in enumerate(todo):
+        if k and run["repeat"] != todo[k - 1]["repeat"]:
+            same_set.close()                  # a repeat builds its particle sets again: it is timed whole
         t0 = time.perf_counter()
         case, message = cases[k]
         if case is None:
             rec = _record(study, run, "invalid", message=message)
         else:
-            following = cases[k + 1][0] if k + 1 < len(todo) else None
+            following = cases[k + 1][0] if k + 1 < len(todo) and todo[k + 1]["repeat"] == run["repeat"] else None
             try:
                 check_options(case)
                 check_memory(case, memory, comm.Get_size())
@@ -280,8 +284,9 @@ def run_study(comm, study, say=print, argv=None):
 
 
 def csv_columns(study):
-    """Column names of ``results.csv``: varied keys, status, errors, iterations, nnz, timings, memory."""
-    return (["index"] + study.varied + ["seed", "status", "message", "n_particles", "dx", "error.l2", "error.linf",
+    """Column names of ``results.csv``: varied keys, seed (and repeat, with repeats), status, errors,
+    iterations, nnz, timings, memory."""
+    return (["index"] + study.varied + ["seed"] + (["repeat"] if study.repeats > 1 else []) + ["status", "message", "n_particles", "dx", "error.l2", "error.linf",
                                         "ksp.iterations", "nnz"]
             + [f"time.{s}" for s in STAGE_COLUMNS] + ["memory.bytes_per_unknown"])
 
@@ -304,6 +309,8 @@ def row_of(study, rec):
     for k in study.varied:
         row[k] = values.get(k, case.get(k, "sph" if k == "method" else None))
     timings = rec.get("timings", {})
+    if study.repeats > 1:
+        row["repeat"] = rec.get("repeat", 0)
     row.update({"seed": rec["seed"], "status": rec["status"], "message": rec.get("message", ""),
                 "n_particles": rec.get("n_particles"), "dx": rec.get("dx"),
                 "error.l2": rec.get("error", {}).get("l2"), "error.linf": rec.get("error", {}).get("linf"),

@@ -299,8 +299,8 @@ seeds = [1, 2]
     path = comm.bcast(_study(mpi_tmp_path, text) if comm.rank == 0 else None)
     comm.Barrier()
     study = Study(path, out_dir=str(mpi_tmp_path / "map"))
-    # eta = 0 is still a perturbed set (of zero amplitude): every combination takes both seeds.
-    assert len(study.runs) == 18
+    # eta = 0 is the lattice whatever the seed: it runs once, the other combinations take both seeds.
+    assert len(study.runs) == 3 + 6 * 2
     run_study(comm, study, say=lambda *a: None)
 
     def check():
@@ -321,7 +321,8 @@ seeds = [1, 2]
 def test_shipped_studies_are_valid(path):
     from sphpoisson.studies.study import Study
     study = Study(path)
-    assert 10 <= len(study.runs) <= 120
+    # The bound is on one pass of the sweep; its repeats run it again on purpose.
+    assert len(study.runs) % study.repeats == 0 and 10 <= len(study.runs) // study.repeats <= 120
     assert study.out_dir.startswith("out/studies/")
 
 
@@ -386,7 +387,8 @@ reference = [2, 4, 6]
         orders = _orders(report)
         assert abs(orders["FD order 2"][0] - 2.0) < 0.15
         assert orders["FD order 4"][0] > 3.8 and orders["FD order 6"][0] > 5.5, orders
-        assert "cheapest FD" in report and "FD order" in report.split("## Findings")[1]
+        findings = report.split("## Findings")[1]
+        assert "best FD" in findings and "FD of the same order" in findings and "FD order" in findings
         ink, img = _ink(out / "pareto.png")
         assert _has_colour(img, (0.545, 0.0, 0.0), tol=0.06) > 30         # FD order 4, dark red
         assert _has_colour(img, (1.0, 0.498, 0.498), tol=0.06) > 30        # FD order 6, light red
@@ -394,22 +396,45 @@ reference = [2, 4, 6]
     collective_check(comm, check)
 
 
-def test_a_non_monotone_series_is_flagged_and_left_out_of_the_findings():
+def test_a_non_monotone_series_is_flagged_and_reaches_no_target_it_passes_on_the_way_down():
     from types import SimpleNamespace
-    from sphpoisson.studies.report import findings, flagged_series, skipped_points
+    from sphpoisson.studies.report import findings, flagged_series
 
     def point(lap, n, err, t, method="sph"):
         values = {"sph.laplacian": lap, "particles.n": n, "method": method}
         return {"values": values, "method": method, "status": "ok", "N": n, "dx": 1.0 / n, "error": err,
-                "worst": err, "time": t, "seeds": [None]}
+                "worst": err, "time": t, "seeds": [None], "shape": "box", "order": 2}
     # "dip": a lattice cancellation at N = 32 (error falls, then rises again); "steady" converges.
     pts = [point("dip", 16, 2e-2, 0.1), point("dip", 32, 5e-4, 0.2), point("dip", 64, 4e-3, 0.8),
            point("steady", 16, 3e-2, 0.1), point("steady", 32, 8e-3, 0.3), point("steady", 64, 2e-3, 1.0)]
     study = SimpleNamespace(varied=["sph.laplacian", "particles.n"])
     assert flagged_series(study, pts) == ["laplacian=dip"]
-    skip = skipped_points(study, pts)
-    assert skip == {0, 1, 2}
-    by_target = {t: p for t, p, _ in findings(pts, skip)}
-    assert by_target[1e-2]["values"]["sph.laplacian"] == "steady"
-    assert by_target[1e-3] is None                       # only the cancellation reached it
-    assert {t: p for t, p, _ in findings(pts)}[1e-3]["values"]["sph.laplacian"] == "dip"
+    by_target = {f["target"]: f["sph"] for f in findings(study, pts)}
+    assert by_target[1e-2][0] == "laplacian=dip"          # below 1e-2 from N = 32 on: cheaper there
+    assert by_target[1e-3] is None                        # only the cancellation passed it
+
+
+def test_repeats_run_the_whole_sweep_again_and_keep_the_keys_of_a_single_pass(tmp_path):
+    from sphpoisson.errors import CaseError
+    from sphpoisson.studies.study import Study
+    text = f"""
+[base]
+case = "{POISSON}"
+set = {{ "particles.distribution" = "perturbed" }}
+[sweep]
+values = {{ "particles.eta" = [0.0, 0.3], "particles.n" = [16, 20] }}
+seeds = [1, 2]
+reference = true
+"""
+    once = Study(_study(tmp_path, text, "once.toml"))
+    thrice = Study(_study(tmp_path, text + "repeats = 3\n", "thrice.toml"))
+    assert len(once.runs) == 2 + 2 * 2 + 2                  # eta = 0 once, eta = 0.3 per seed, FD per N
+    assert len(thrice.runs) == 3 * len(once.runs)
+    assert [r["index"] for r in thrice.runs] == list(range(len(thrice.runs)))
+    assert [r["repeat"] for r in thrice.runs] == [k // len(once.runs) for k in range(len(thrice.runs))]
+    first = thrice.runs[:len(once.runs)]
+    assert [r["key"] for r in first] == [r["key"] for r in once.runs]
+    assert len({r["key"] for r in thrice.runs}) == len(thrice.runs)
+    for bad in ("0", "2.5", "true", "100"):
+        with pytest.raises(CaseError, match="sweep.repeats: expected an integer from 1 to"):
+            Study(_study(tmp_path, text + f"repeats = {bad}\n", "bad.toml"))
