@@ -162,5 +162,7 @@ def test_every_run_of_every_shipped_study_is_a_valid_case():
     from sphpoisson.studies.study import Study
     for path in STUDIES:
         study = Study(path)
-        bad = {str(r["values"]): m for r in study.runs for m in [study._resolved(r["overrides"])[1]] if m}
+        # A repeat runs the overrides of its first pass: that pass is the whole sweep.
+        bad = {str(r["values"]): m for r in study.runs if r["repeat"] == 0
+               for m in [study._resolved(r["overrides"])[1]] if m}
         assert bad == {}, f"{_name(path)}: {bad}"

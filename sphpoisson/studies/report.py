@@ -17,7 +17,7 @@ import numpy as np
 #: Short names of the keys the reference study tabulated against.
 LABELS = {"particles.n": "N", "sph.h_over_dx": "h/dx", "particles.eta": "eta", "sph.kernel": "kernel",
           "sph.laplacian": "laplacian", "boundary.method": "boundary", "particles.distribution": "distribution",
-          "method": "method", "fd.order": "FD order", "sph.neighbour_search": "search"}
+          "method": "method", "fd.order": "FD order", "sph.neighbour_search": "search", "domain.shape": "domain"}
 TARGETS = (1e-1, 1e-2, 1e-3, 1e-4, 1e-5)
 #: A series whose last observed order is below this has reached its error floor.
 FLOOR_ORDER = 0.3
@@ -490,27 +490,33 @@ def cost_tables(study, pts, records):
               "so no cost is interpolated and each is an upper bound (≤)."), ""]
     lines += _table(["series"] + [f"{t:.0e}" for t in TARGETS],
                     [[name] + [_cost_text(c["costs"][t]) for t in TARGETS] for name, c in series.items()])
-    rows, shapes = [], {f["shape"] for f in findings(study, pts)}
-    for f in findings(study, pts):
+    found = findings(study, pts)
+    rows, shapes, with_fd = [], {f["shape"] for f in found}, any(f["fd"] for f in found)
+    for f in found:
         sph, same, best = f["sph"], f["fd_same"], f["fd_best"]
-        fd_text = (lambda c: "not reached" if c is None else f"{c[0]}: {_cost_text(c[1])}") if f["fd"] else \
-            (lambda c: "no FD run on this shape")
+
+        def fd_text(c):
+            if not f["fd"]:
+                return "no FD run on this shape"
+            return "not reached" if c is None else f"{c[0]}: {_cost_text(c[1])}"
+        fd_cells = [fd_text(same) if f["order"] is not None or not f["fd"] else "–",
+                    "" if sph is None or same is None else _ratio_text(sph[1], same[1]),
+                    fd_text(best), "" if sph is None or best is None else _ratio_text(sph[1], best[1])]
         rows.append(([f["shape"]] if len(shapes) > 1 else []) + [
             f"{f['target']:.0e}", "not reached" if sph is None else sph[0],
-            "" if sph is None else _cost_text(sph[1]),
-            fd_text(same) if f["order"] is not None or not f["fd"] else "–",
-            "" if sph is None or same is None else _ratio_text(sph[1], same[1]),
-            fd_text(best), "" if sph is None or best is None else _ratio_text(sph[1], best[1])])
-    lines += ["", "## Findings", "",
-              f"For each target, the cheapest SPH series at the target (interpolated, as above; on "
-              f"{_ranks(records)} rank(s)), the finite-difference reference of the same formal order (that "
-              "series' order: 2 for the SPH forms, sph.order for gmls) and the cheapest FD of any order, at the "
-              "target on the same ranks, and how many times longer the SPH solve takes than each "
-              "(≤ / ≥: one of the two times is an upper bound; –: both are).  The FD reference solves "
-              "boxes only.", ""]
-    lines += _table((["domain"] if len(shapes) > 1 else []) + [
-        "target", "cheapest SPH", "SPH time", "FD of the same order", "SPH / same-order FD", "best FD",
-        "SPH / best FD"], rows)
+            "" if sph is None else _cost_text(sph[1])] + (fd_cells if with_fd else []))
+    lines += ["", "## Findings", ""]
+    lines += ([f"For each target, the cheapest SPH series at the target (interpolated, as above; on "
+               f"{_ranks(records)} rank(s)), the finite-difference reference of the same formal order (that "
+               "series' order: 2 for the SPH forms, sph.order for gmls) and the cheapest FD of any order, at the "
+               "target on the same ranks, and how many times longer the SPH solve takes than each "
+               "(≤ / ≥: one of the two times is an upper bound; –: both are).  The FD reference solves "
+               "boxes only.", ""] if with_fd else
+              [f"For each target, the cheapest series at the target (interpolated, as above; on {_ranks(records)} "
+               "rank(s)); the study has no finite-difference reference to compare with.", ""])
+    lines += _table((["domain"] if len(shapes) > 1 else []) + (
+        ["target", "cheapest SPH", "SPH time"] if with_fd else ["target", "cheapest", "time"]) + (
+        ["FD of the same order", "SPH / same-order FD", "best FD", "SPH / best FD"] if with_fd else []), rows)
     flagged = flagged_series(study, pts) if swept else []
     if flagged:
         lines += ["", "Not monotone in N (the error rises above "
