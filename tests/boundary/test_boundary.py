@@ -357,9 +357,10 @@ NEUMANN_EXP = ('problem.exact="exp(x)*cos(2*y) + x*y"', 'problem.source="-3*exp(
 
 @pytest.mark.parametrize("laplacian", ["fatehi_manzari", "mea"])
 def test_compact6_neumann_closure_beats_the_mls_links_on_the_lattice(laplacian):
-    # Dummy walls, two Neumann sides: the sixth-order one-sided closure along the lattice lines
-    # was measured 1.4-1.5x more accurate than the quadratic MLS links at every N (same order:
-    # the interior's second order dominates).
+    # Dummy walls, Neumann on y = 0 and x = 1: on this box the sixth-order one-sided closure
+    # along the lattice lines is more accurate than the quadratic MLS links at every N (same
+    # order: the interior's second order dominates).  Its gain depends on the box and the form
+    # (0.73-6.2x measured, docs/results/boundary.md).
     ns = [16, 32, 64]
     mls = errors(ns, "boundary.method=dummy", f"sph.laplacian={laplacian}", *NEUMANN_EXP)
     c6 = errors(ns, "boundary.method=dummy", f"sph.laplacian={laplacian}", "boundary.neumann=compact6", *NEUMANN_EXP)
