@@ -30,8 +30,9 @@ __all__ = ["Study", "append_result", "csv_columns", "read_results", "row_of", "r
 STAGE_COLUMNS = ("grid", "particles", "partition", "halo", "boundary", "neighbours", "assembly", "ksp_setup",
                  "ksp_solve", "errors", "consistency", "output", "total")
 #: Resolved case keys recorded with every run (the report groups by them even when not varied).
-CASE_COLUMNS = ("method", "domain.dim", "domain.shape", "particles.n", "particles.distribution", "particles.eta", "particles.seed",
-                "sph.kernel", "sph.h_over_dx", "sph.laplacian", "sph.order", "sph.neighbour_search", "boundary.method", "fd.order")
+CASE_COLUMNS = ("method", "domain.dim", "domain.shape", "particles.n", "particles.distribution", "particles.eta",
+                "particles.seed", "sph.kernel", "sph.h_over_dx", "sph.laplacian", "sph.order", "sph.neighbour_search",
+                "boundary.method", "fd.order")
 
 
 # --------------------------------------------------------------------------------------------
@@ -286,8 +287,8 @@ def run_study(comm, study, say=print, argv=None):
 def csv_columns(study):
     """Column names of ``results.csv``: varied keys, seed (and repeat, with repeats), status, errors,
     iterations, nnz, timings, memory."""
-    return (["index"] + study.varied + ["seed"] + (["repeat"] if study.repeats > 1 else []) + ["status", "message", "n_particles", "dx", "error.l2", "error.linf",
-                                        "ksp.iterations", "nnz"]
+    return (["index"] + study.varied + ["seed"] + (["repeat"] if study.repeats > 1 else [])
+            + ["status", "message", "n_particles", "dx", "error.l2", "error.linf", "ksp.iterations", "nnz"]
             + [f"time.{s}" for s in STAGE_COLUMNS] + ["memory.bytes_per_unknown"])
 
 
