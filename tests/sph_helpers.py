@@ -8,6 +8,7 @@ from sphpoisson.case import load_case  # noqa: E402
 from sphpoisson.pipeline import discretise_sph, solve_sph  # noqa: E402
 from sphpoisson.timing import StageTimer  # noqa: E402
 
+import contextlib  # noqa: E402
 import os  # noqa: E402
 
 DEFAULT_CASE = os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))),
@@ -111,3 +112,86 @@ def paraview_batch(env):
     if xvfb is None:
         return None, None, "no DISPLAY and no xvfb-run (Debian package xvfb) to give ParaView an X server"
     return [xvfb, "-a", pvbatch], env, None
+
+
+def cli_in_process(args, cwd, env=None):
+    """``(exit status, stdout, stderr)`` of ``sphpoisson *args`` run in this process, in ``cwd``
+    with ``env`` added to the environment.  Not collective: on this process's communicator
+    alone; not thread-safe (the working directory, the environment and file descriptors 1 and 2
+    are the process's).
+
+    ``cli._main`` is what the ``sphpoisson`` command runs once it has taken the process's signals;
+    what it writes is captured at file descriptors 1 and 2, Python's and the C libraries' alike.
+    A PETSc option on the command line enters PETSc's options database when PETSc starts, once a
+    process, so such a command cannot run here (``ValueError``): start it with mpirun.
+    """
+    import gc
+    import sys
+    import time
+    import traceback
+    from petsc4py import PETSc
+    from sphpoisson import cli
+    if cli.split_petsc_args(args)[1]:
+        raise ValueError(f"PETSc options on the command line need a process of their own: {args}")
+    args = [os.fsdecode(a) for a in args]           # bytes as the interpreter decodes sys.argv
+    env = dict(env or {})
+    saved_env = {k: os.environ.get(k) for k in [*env, "SPHPOISSON_DEBUG"]}
+    os.environ.pop("SPHPOISSON_DEBUG", None)
+    os.environ.update(env)
+    saved_cwd = os.getcwd()
+    os.chdir(cwd)
+    try:
+        with _output() as output:
+            try:
+                status = cli._main(args, time.perf_counter())
+            except SystemExit as exc:
+                status = exc.code if isinstance(exc.code, int) else 1
+            except Exception:           # as the interpreter would end: a traceback and exit 1
+                traceback.print_exc(file=sys.stderr)
+                status = 1
+    finally:
+        os.chdir(saved_cwd)
+        for k, v in saved_env.items():
+            if v is None:
+                os.environ.pop(k, None)
+            else:
+                os.environ[k] = v
+        gc.collect()
+        PETSc.garbage_cleanup()
+    return status, output["stdout"], output["stderr"]
+
+
+@contextlib.contextmanager
+def _output():
+    """What this process writes to stdout and stderr in the block, by Python and by the C
+    libraries alike, in the order written (file descriptors 1 and 2 point to files meanwhile):
+    ``{"stdout": ..., "stderr": ...}`` once the block ends."""
+    import ctypes
+    import sys
+    import tempfile
+    got = {}
+    sys.stdout.flush()
+    sys.stderr.flush()
+    files = [tempfile.TemporaryFile(), tempfile.TemporaryFile()]
+    saved_fds = [os.dup(1), os.dup(2)]
+    saved_streams = sys.stdout, sys.stderr
+    # the encodings and error handlers of a process's own streams
+    streams = [open(1, "w", encoding="utf-8", closefd=False, buffering=1),
+               open(2, "w", encoding="utf-8", errors="backslashreplace", closefd=False, buffering=1)]
+    os.dup2(files[0].fileno(), 1)
+    os.dup2(files[1].fileno(), 2)
+    sys.stdout, sys.stderr = streams
+    try:
+        yield got
+    finally:
+        sys.stdout, sys.stderr = saved_streams
+        for stream in streams:
+            stream.close()
+        ctypes.CDLL(None).fflush(None)
+        for fd, saved in zip((1, 2), saved_fds):
+            os.dup2(saved, fd)
+            os.close(saved)
+        for name, f in zip(("stdout", "stderr"), files):
+            f.seek(0)
+            got[name] = f.read().decode(errors="replace")
+            f.close()

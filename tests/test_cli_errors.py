@@ -1,14 +1,25 @@
-"""Exit statuses and error messages of the command line, run as ``mpirun -n 2 sphpoisson ...``.
+"""Exit statuses and error messages of the command line.
 
 The contract (docs/guide/robustness.md): exit 0 on success; 2 for a bad case file or bad
 arguments, with one clear message naming the key and the problem, on every rank count, with no
 traceback and nothing half-written; 3 when the solver did not converge (the summary still says
 why); 1 for anything else.
 
+Most commands run in this process (``sph_helpers.cli_in_process``: ``cli._main``, what the
+``sphpoisson`` command runs once it has taken the process's signals, with the same arguments, in
+the command's directory, its output captured at file descriptors 1 and 2): a bad key costs its
+validation, not a Python start-up.  A spec with ``ranks`` runs as ``mpirun -n RANKS sphpoisson
+...`` where the point needs processes of its own: one message, from rank 0, on 1, 2 and 3 ranks
+(for an error found before MPI starts, in the case, in data that some ranks hold only, in the
+memory of the ranks' host, in an output directory of the user's); what the interpreter decodes
+from the command line and PETSc reads from it; the runs whose summary and output come from 2
+ranks (success, divergence, a wrong solution, warnings).  Both kinds go through the same tests.
+
 These tests start their own ``mpirun`` from the serial pytest run, so they are not marked
 ``mpi``.  Every mpirun costs about half a second, so a module-scoped fixture runs all of them
-at once on a thread pool and caches the results; each test only inspects its own.  Every run
-has a 60 s timeout, so a hang fails its test instead of the whole suite.
+at once on a thread pool (the in-process commands meanwhile, one after another) and caches the
+results; each test only inspects its own.  Every mpirun has a 60 s timeout, so a hang fails its
+test instead of the whole suite.
 """
 
 import concurrent.futures
@@ -27,6 +38,7 @@ import numpy as np
 import pytest
 
 from conftest import subprocess_env
+from sph_helpers import cli_in_process
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 DEFAULT_CASE = os.path.join(ROOT, "cases", "poisson2d.toml")
@@ -118,10 +130,9 @@ class Spec:
     raw: str = None                               # case file text instead of `changes`
     case: str = "{tmp}/case.toml"                 # None: no case argument at all
     out: str = "{tmp}/out"                        # None: no --out
-    ranks: int = 2
+    ranks: int = None                             # None: in this process; N: mpirun -n N
     status: int = 2
     command: str = "run"
-    mpirun: bool = True
     setup: object = None                          # callable(tmp) run before the command
     env: dict = field(default_factory=dict)
 
@@ -198,7 +209,7 @@ BAD = [
     Spec("unknown-table", {"solvr.rtol": 1e-8}, expect=["solvr: unknown key"]),
     Spec("wrong-type-string-for-number", {"sph.h_over_dx": "1.3"},
          expect=["sph.h_over_dx: expected a number, got string '1.3'"]),
-    Spec("h_over_dx-too-large", {"sph.h_over_dx": 5.0}, expect=["sph.h_over_dx: must be <= 4"]),
+    Spec("h_over_dx-too-large", {"sph.h_over_dx": 5.0}, ranks=2, expect=["sph.h_over_dx: must be <= 4"]),
     Spec("h_over_dx-too-small", {"sph.h_over_dx": 0.25}, expect=["sph.h_over_dx: must be >= 0.5"]),
     Spec("eta-0.5", {"particles.distribution": "perturbed", "particles.eta": 0.5},
          expect=["particles.eta: must be < 0.5"]),
@@ -219,7 +230,7 @@ BAD = [
     Spec("exact-missing", {"problem.exact": DELETE}, expect=["problem.exact: is required"]),
     Spec("expression-unknown-name", {"problem.exact": "sin(pi*q)*y"},
          expect=["problem.exact: unknown name 'q'"]),
-    Spec("malicious-import-system", {"problem.exact": PWNED},
+    Spec("malicious-import-system", {"problem.exact": PWNED}, ranks=2,
          expect=["problem.exact: function", "is not allowed"]),
     Spec("malicious-attribute", {"problem.source": "x.__class__"},
          expect=["problem.source: Attribute is not allowed"]),
@@ -237,14 +248,14 @@ BAD = [
          expect=["--set particles.n: '[16,' is not a TOML value"]),
     Spec("set-wrong-type", args=["--set", "solver.rtol=abc"],
          expect=["solver.rtol: expected a number, got string 'abc'"]),
-    Spec("unknown-option", args=["--outt", "x"], expect=["--outt"]),
+    Spec("unknown-option", ranks=2, args=["--outt", "x"], expect=["--outt"]),
     Spec("missing-case-argument", case=None, expect=["case"]),
     Spec("out-under-regular-file", out="{tmp}/afile/out", setup=_regular_file,
          expect=["--out: cannot create '{tmp}/afile/out'"]),
     Spec("out-is-regular-file", out="{tmp}/afile", setup=_regular_file,
          expect=["--out: '{tmp}/afile' exists and is not a directory"]),
     # output directories that are not sphpoisson's: refused before any work, left as they were
-    Spec("out-users-directory", setup=_users_directory("out"),
+    Spec("out-users-directory", ranks=2, setup=_users_directory("out"),
          expect=["--out: '{tmp}/out' is a directory that sphpoisson did not create"]),
     Spec("output-dir-users-directory", {"output.dir": "results"}, out=None, setup=_users_directory("results"),
          expect=["output.dir: 'results' is a directory that sphpoisson did not create"]),
@@ -267,8 +278,9 @@ BAD = [
          expect=["solver.petsc.pc_hypre_boomeramg_strong_threshold: PETSc rejects the options"]),
     Spec("petsc-option-unknown", {"solver.petsc": {"bogus_xyz": 1}},
          expect=["solver.petsc.bogus_xyz: unknown PETSc option"]),
-    Spec("petsc-command-line-option-unknown", args=["-sph_ksp_monitr"], expect=["-sph_ksp_monitr: unknown PETSc option"]),
-    Spec("petsc-command-line-type-unknown", args=["-sph_pc_type", "nonsense"],
+    Spec("petsc-command-line-option-unknown", ranks=2, args=["-sph_ksp_monitr"],
+         expect=["-sph_ksp_monitr: unknown PETSc option"]),
+    Spec("petsc-command-line-type-unknown", ranks=2, args=["-sph_pc_type", "nonsense"],
          expect=["-sph_pc_type: PETSc rejects the options"]),
     Spec("check-petsc-option-unknown", {"solver.petsc": {"bogus_xyz": 1}}, command="check", out=None,
          expect=["solver.petsc.bogus_xyz: unknown PETSc option"]),
@@ -293,18 +305,19 @@ BAD = [
     Spec("expression-many-unary-minus", {"problem.exact": "-" * 1500 + "x"}, expect=["problem.exact:"]),
     Spec("expression-huge-integer", {"problem.exact": "1" + "0" * 400}, expect=["problem.exact:"]),
     Spec("expression-nul-byte", {"problem.source": "x\x00"}, expect=["problem.source:"]),
-    Spec("set-non-utf8-byte", args=["--set", b'problem.exact="x\xff"'], expect=["problem.exact"]),
+    Spec("set-non-utf8-byte", ranks=2, args=["--set", b'problem.exact="x\xff"'], expect=["problem.exact"]),
     Spec("output-dir-empty", {"output.dir": ""}, out=None, expect=["output.dir:"]),
     Spec("ksp-type-unknown", {"solver.ksp_type": "nonsense"}, expect=["solver.ksp_type:"]),
     Spec("pc-type-unknown", {"solver.pc_type": "nonsense"}, expect=["solver.pc_type:"]),
     # data that are not finite at some particle: found by `check` as by `run`, before any solve
-    Spec("exact-not-finite", {"problem.exact": "log(x)"}, expect=["problem.exact: not a finite number at"]),
+    Spec("exact-not-finite", {"problem.exact": "log(x)"}, ranks=2, expect=["problem.exact: not a finite number at"]),
     Spec("check-exact-not-finite", {"problem.exact": "log(x)"}, command="check", out=None,
          expect=["problem.exact: not a finite number at"]),
-    Spec("check-source-not-finite", {"problem.source": "1/(x - 0.53125)"}, command="check", out=None,
+    Spec("check-source-not-finite", {"problem.source": "1/(x - 0.53125)"}, ranks=2, command="check", out=None,
          expect=["problem.source: not a finite number at"]),
     # a lattice far beyond the memory of any host: refused before any particle is made
-    Spec("n-beyond-memory", {"particles.n": 2097152}, expect=["particles.n: [2097152, 2097152] gives", "of memory"]),
+    Spec("n-beyond-memory", {"particles.n": 2097152}, ranks=2,
+         expect=["particles.n: [2097152, 2097152] gives", "of memory"]),
     Spec("check-n-beyond-memory", {"particles.n": 2097152}, command="check", out=None,
          expect=["particles.n: [2097152, 2097152] gives"]),
     # the operator-evaluation task
@@ -338,7 +351,7 @@ BAD = [
     Spec("check-bad-case", {"sph.h_over_dx": 5.0}, command="check", out=None,
          expect=["sph.h_over_dx: must be <= 4"]),
     # surface meshes (domain.shape = "mesh"): the file and the problem named, before any particle
-    Spec("mesh-polyline-not-closed", MESH2, setup=_mesh("open.vtk"),
+    Spec("mesh-polyline-not-closed", MESH2, ranks=2, setup=_mesh("open.vtk"),
          expect=["domain.file: {tmp}/open.vtk: is not closed: 2 open end(s) of the polyline"]),
     Spec("mesh-polyline-not-closed-1-rank", MESH2, setup=_mesh("open.vtk"), ranks=1,
          expect=["domain.file: {tmp}/open.vtk: is not closed"]),
@@ -371,29 +384,30 @@ BAD += [
     # Through `check` (one process): `run` builds the particles through the same code
     # (tests/geometry/test_mesh_shape.py runs it in process).
     Spec("mesh-holds-no-cell-check", {**MESH3, "domain.file": "tiny.stl", "domain.box": [[0.0, 1.0]] * 3},
-         command="check", out=None, mpirun=False, setup=_mesh("tiny.stl"),
+         command="check", out=None, setup=_mesh("tiny.stl"),
          expect=["particles.n = [8, 8, 8]: no lattice cell centre lies inside the mesh of "]),
     Spec("mesh-overlapping-spheres", {**MESH3, "domain.file": "overlap.stl"}, setup=_mesh("overlap.stl"),
          expect=["overlap.stl: is not a simple closed surface", "facets cross each other"]),
 ]
 
-GOOD = Spec("good-run", status=0)
-CHECK = Spec("check-default", case=DEFAULT_CASE, command="check", out=None, mpirun=False, status=0)
-CHECK_MPI = Spec("check-default-2-ranks", case=DEFAULT_CASE, command="check", out=None, status=0)
-DIVERGED = Spec("diverged", args=["--set", "solver.rtol=1e-12", "-sph_ksp_max_it", "1",
+GOOD = Spec("good-run", ranks=2, status=0)
+CHECK = Spec("check-default", case=DEFAULT_CASE, command="check", out=None, status=0)
+CHECK_MPI = Spec("check-default-2-ranks", ranks=2, case=DEFAULT_CASE, command="check", out=None, status=0)
+DIVERGED = Spec("diverged", ranks=2, args=["--set", "solver.rtol=1e-12", "-sph_ksp_max_it", "1",
                                   "-sph_ksp_type", "cg", "-sph_pc_type", "none"], status=3)
 # PETSc says converged, the solution is wrong: the true residual decides (exit 3, the summary says why)
 WRONG_SOLVES = [
     Spec("preonly-amg", args=["--set", 'solver.ksp_type="preonly"'], status=3),
     Spec("atol-accepts-zero", args=["--set", "solver.atol=1e6"], status=3),
-    Spec("richardson-3-steps", args=["--set", 'solver.ksp_type="richardson"', "--set", 'solver.pc_type="none"',
+    Spec("richardson-3-steps", ranks=2, args=["--set", 'solver.ksp_type="richardson"', "--set", 'solver.pc_type="none"',
                                      "--set", "solver.max_it=3", "-sph_ksp_norm_type", "none"], status=3),
 ]
 # runs that succeed but whose error means little: a warning on stderr (once) and in the summary
 WARNED = [
-    Spec("warn-tiny-lattice", args=["--set", "particles.n=[2,2]"], status=0,
+    Spec("warn-tiny-lattice", ranks=2, args=["--set", "particles.n=[2,2]"], status=0,
          expect=["particles.n = [2, 2] is too small for the error to mean much"]),
-    Spec("warn-fallback-everywhere", args=["--set", 'sph.kernel="dome"', "--set", 'sph.laplacian="fatehi_manzari"'],
+    Spec("warn-fallback-everywhere", ranks=2,
+         args=["--set", 'sph.kernel="dome"', "--set", 'sph.laplacian="fatehi_manzari"'],
          status=0, expect=["fell back to MCG on 256 of 256 rows (100 %)",
                            "256 of 256 rows have fewer than 5 neighbours"]),
 ]
@@ -444,26 +458,42 @@ def _sub(text, tmp):
     return text.replace("{tmp}", str(tmp))
 
 
-def _run(spec, tmp):
+def _arguments(spec, tmp):
+    """Write the spec's files into ``tmp``; return the command line after ``sphpoisson``."""
     if spec.setup is not None:
         spec.setup(tmp)
     if spec.raw is not None:
         (tmp / "case.toml").write_text(spec.raw)
     elif spec.case in (Spec.case, "{tmp}/study.toml"):
         (tmp / "case.toml").write_text(make_case(spec.changes))
-    cmd = [MPIRUN, "-n", str(spec.ranks)] if spec.mpirun else []
-    cmd += _sphpoisson() + [spec.command]
+    args = [spec.command]
     if spec.case is not None:
-        cmd.append(_sub(spec.case, tmp))
-    cmd += [_sub(a, tmp) for a in spec.args]
+        args.append(_sub(spec.case, tmp))
+    args += [_sub(a, tmp) for a in spec.args]
     if spec.out is not None:
-        cmd += ["--out", _sub(spec.out, tmp)]
-    env = subprocess_env(**{k: _sub(v, tmp) for k, v in spec.env.items()})
+        args += ["--out", _sub(spec.out, tmp)]
+    return args
+
+
+def _run(spec, tmp, args):
+    env = {k: _sub(v, tmp) for k, v in spec.env.items()}
     before = set(os.listdir(tmp))
     tree_before = _tree(tmp)
     t0 = time.perf_counter()
-    proc = subprocess.Popen(cmd, cwd=tmp, env=env, stdin=subprocess.DEVNULL, stdout=subprocess.PIPE,
-                            stderr=subprocess.PIPE, start_new_session=True)
+    if spec.ranks is None:
+        cmd = ["sphpoisson (in this process)"] + args
+        returncode, out, err = cli_in_process(args, tmp, env)
+        timed_out = False
+    else:
+        cmd = [MPIRUN, "-n", str(spec.ranks)] + _sphpoisson() + args
+        returncode, out, err, timed_out = _mpirun(cmd, tmp, env)
+    return Result(spec, tmp, cmd, returncode, out, err, time.perf_counter() - t0, before,
+                  set(os.listdir(tmp)), timed_out, tree_before, _tree(tmp))
+
+
+def _mpirun(cmd, tmp, env):
+    proc = subprocess.Popen(cmd, cwd=tmp, env=subprocess_env(**env), stdin=subprocess.DEVNULL,
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, start_new_session=True)
     timed_out = False
     try:
         out, err = proc.communicate(timeout=TIMEOUT)
@@ -474,18 +504,20 @@ def _run(spec, tmp):
         except ProcessLookupError:
             pass
         out, err = proc.communicate()
-    return Result(spec, tmp, cmd, proc.returncode, out.decode(errors="replace"),
-                  err.decode(errors="replace"), time.perf_counter() - t0, before,
-                  set(os.listdir(tmp)), timed_out, tree_before, _tree(tmp))
+    return proc.returncode, out.decode(errors="replace"), err.decode(errors="replace"), timed_out
 
 
 @pytest.fixture(scope="module")
 def results(tmp_path_factory):
-    """Run every command of this module at once; {id: Result}."""
+    """Run every command of this module; {id: Result}.  The files are written first; then the
+    mpirun commands run at once on a thread pool, the in-process ones meanwhile in this thread,
+    one after another (what another thread printed would count as theirs)."""
     dirs = {s.id: tmp_path_factory.mktemp(s.id) for s in ALL}
+    args = {s.id: _arguments(s, dirs[s.id]) for s in ALL}
     with concurrent.futures.ThreadPoolExecutor(max_workers=WORKERS) as pool:
-        futures = {s.id: pool.submit(_run, s, dirs[s.id]) for s in ALL}
-        return {k: f.result() for k, f in futures.items()}
+        futures = {s.id: pool.submit(_run, s, dirs[s.id], args[s.id]) for s in ALL if s.ranks is not None}
+        done = {s.id: _run(s, dirs[s.id], args[s.id]) for s in ALL if s.ranks is None}
+        return {**done, **{k: f.result() for k, f in futures.items()}}
 
 
 # --------------------------------------------------------------------------------------------

@@ -1,8 +1,9 @@
 """Studies: resumable sweeps, recorded failures, reports whose orders match the solver
 tests, plots read back as images.
 
-The command-line tests start ``mpirun -n 2 sphpoisson study`` themselves (serial pytest only);
-the in-process tests are marked ``mpi`` and run on whatever communicator pytest runs on.
+The command-line tests start ``mpirun -n 2 sphpoisson study`` themselves, or run the command
+line's code in this process (serial pytest only); the in-process tests are marked ``mpi`` and run
+on whatever communicator pytest runs on.
 """
 
 import csv
@@ -20,28 +21,29 @@ import numpy as np
 import pytest
 
 from conftest import ROOT, subprocess_env
-from sph_helpers import collective_assert, collective_check
+from sph_helpers import cli_in_process, collective_assert, collective_check
 
 MPIRUN = shutil.which("mpirun") or "mpirun"
 SPH = os.path.join(os.path.dirname(sys.executable), "sphpoisson")
 POISSON = os.path.join(ROOT, "cases", "poisson2d.toml")
 STUDIES = os.path.join(ROOT, "cases", "studies")
 
-# 3 h/dx x 3 N x 2 Laplacians x 3 seeds = 54 SPH runs, plus 3 FD references: 57 runs.
-FIFTY = f"""
-name = "fifty"
+# A product of three keys with seeds and FD references, 2 h/dx x 2 N x 2 Laplacians x 2 seeds = 16
+# SPH runs, plus 2 FD references: 18 runs, enough to be killed part-way through.
+SWEEP = f"""
+name = "sweep"
 [base]
 case = "{POISSON}"
 set = {{ "particles.distribution" = "perturbed", "particles.eta" = 0.3 }}
 [sweep]
 mode = "product"
-values = {{ "sph.h_over_dx" = [1.2, 1.5, 2.0], "particles.n" = [16, 20, 24], "sph.laplacian" = ["mcg", "mea"] }}
-seeds = [1, 2, 3]
+values = {{ "sph.h_over_dx" = [1.2, 2.0], "particles.n" = [16, 20], "sph.laplacian" = ["mcg", "mea"] }}
+seeds = [1, 2]
 reference = true
 [output]
 plots = false          # seconds of matplotlib per pass, and not what this test reads
 """
-N_FIFTY = 57
+N_RUNS = 18
 TIMING = re.compile(r"^(time\.|memory\.)")
 
 
@@ -71,32 +73,32 @@ def _ran(stdout):
     return tuple(map(int, m.groups()))
 
 
-def test_fifty_run_study_completes_and_resumes_after_a_kill(tmp_path):
-    study = _study(tmp_path, FIFTY)
+def test_a_study_completes_and_resumes_after_a_kill(tmp_path):
+    study = _study(tmp_path, SWEEP)
     full, killed = tmp_path / "full", tmp_path / "killed"
     proc = subprocess.run([MPIRUN, "-n", "2", SPH, "study", study, "--out", str(full)], capture_output=True,
                           text=True, timeout=120, env=subprocess_env())
     assert proc.returncode == 0, proc.stderr
-    assert _ran(proc.stdout) == (N_FIFTY, 0, N_FIFTY)
-    assert proc.stdout.count(f"/{N_FIFTY}] ") == N_FIFTY            # one progress line per run, rank 0 only
-    assert re.search(r"\[1/57\] sph\.h_over_dx=1\.2 particles\.n=16 sph\.laplacian=\"mcg\" seed=1 "
+    assert _ran(proc.stdout) == (N_RUNS, 0, N_RUNS)
+    assert proc.stdout.count(f"/{N_RUNS}] ") == N_RUNS              # one progress line per run, rank 0 only
+    assert re.search(rf"\[1/{N_RUNS}\] sph\.h_over_dx=1\.2 particles\.n=16 sph\.laplacian=\"mcg\" seed=1 "
                      r"error=\S+ time=\S+s ETA \d+s", proc.stdout)
     reference = _table(full / "results.csv")
-    assert len(reference) == N_FIFTY and all(r["status"] == "ok" for r in reference)
-    assert [r["index"] for r in reference] == [str(i) for i in range(N_FIFTY)]
-    assert sum(r["method"] == "fd" for r in reference) == 3
+    assert len(reference) == N_RUNS and all(r["status"] == "ok" for r in reference)
+    assert [r["index"] for r in reference] == [str(i) for i in range(N_RUNS)]
+    assert sum(r["method"] == "fd" for r in reference) == 2                # one FD reference per N
     header = list(_table(full / "results.csv", drop_timings=False)[0])
     for col in ("sph.h_over_dx", "particles.n", "sph.laplacian", "seed", "status", "error.l2", "error.linf",
                 "ksp.iterations", "nnz", "time.assembly", "time.ksp_solve", "time.total",
                 "memory.bytes_per_unknown"):
         assert col in header
 
-    # Killed once at least 10 results are on disk, then rerun: only the rest is done.
+    # Killed once a third of the results are on disk, then rerun: only the rest is done.
     p = subprocess.Popen([MPIRUN, "-n", "2", SPH, "study", study, "--out", str(killed)], stdout=subprocess.DEVNULL,
                          stderr=subprocess.DEVNULL, env=subprocess_env(), start_new_session=True)
     jsonl = killed / "results.jsonl"
     deadline = time.time() + 60
-    while _lines(jsonl) < 10 and p.poll() is None and time.time() < deadline:
+    while _lines(jsonl) < N_RUNS // 3 and p.poll() is None and time.time() < deadline:
         time.sleep(0.002)
     os.killpg(p.pid, signal.SIGKILL)
     p.wait(timeout=30)
@@ -106,12 +108,12 @@ def test_fifty_run_study_completes_and_resumes_after_a_kill(tmp_path):
         time.sleep(0.1)
         if _lines(jsonl) != finished:
             finished, since = _lines(jsonl), time.time()
-    assert 10 <= finished < N_FIFTY, "the study ended before it could be killed"
+    assert N_RUNS // 3 <= finished < N_RUNS, "the study ended before it could be killed"
     proc = subprocess.run([MPIRUN, "-n", "2", SPH, "study", study, "--out", str(killed)], capture_output=True,
                           text=True, timeout=120, env=subprocess_env())
     assert proc.returncode == 0, proc.stderr
-    assert _ran(proc.stdout) == (N_FIFTY - finished, finished, N_FIFTY)
-    assert _lines(jsonl) == N_FIFTY                                  # nothing redone, nothing lost
+    assert _ran(proc.stdout) == (N_RUNS - finished, finished, N_RUNS)
+    assert _lines(jsonl) == N_RUNS                                    # nothing redone, nothing lost
     assert _table(killed / "results.csv") == reference
     assert not glob.glob(str(killed / "runs" / "*.partial-*"))
 
@@ -205,16 +207,26 @@ BAD_STUDIES = {
 }
 
 
+# One bad study file runs on 2 ranks through mpirun (the message printed once, by rank 0); the
+# others in this process, through the command line's own code (cli._main).
+ON_2_RANKS = "sweep.values.sph.kernal"
+
+
 @pytest.mark.parametrize("key", sorted(BAD_STUDIES))
 def test_bad_study_files_exit_2_with_one_message_naming_the_key(tmp_path, key):
     text, words = BAD_STUDIES[key]
     path = _study(tmp_path, text.format(c=POISSON))
-    proc = subprocess.run([MPIRUN, "-n", "2", SPH, "study", path, "--out", str(tmp_path / "o")],
-                          capture_output=True, text=True, timeout=60, env=subprocess_env())
-    assert proc.returncode == 2, proc.stderr
+    args = ["study", path, "--out", str(tmp_path / "o")]
+    if key == ON_2_RANKS:
+        proc = subprocess.run([MPIRUN, "-n", "2", SPH] + args, capture_output=True, text=True, timeout=60,
+                              env=subprocess_env())
+        status, stderr = proc.returncode, proc.stderr
+    else:
+        status, _, stderr = cli_in_process(args, tmp_path)
+    assert status == 2, stderr
     # mpirun adds its own banner about the non-zero status; ours is one line, from rank 0.
-    lines = [ln for ln in proc.stderr.splitlines() if ln.startswith("sphpoisson:")]
-    assert len(lines) == 1, proc.stderr
+    lines = [ln for ln in stderr.splitlines() if ln.startswith("sphpoisson:")]
+    assert len(lines) == 1, stderr
     assert lines[0].startswith(f"sphpoisson: error: {key.rstrip(':')}") and words in lines[0], lines[0]
     assert not (tmp_path / "o").exists()
 
