@@ -36,15 +36,24 @@ def _stage_lines(text):
     return re.findall(r"^\[\s*([0-9.]+) s\] (\w+) (\.\.\.|done in .*)$", text, flags=re.M)
 
 
-def test_progress_shows_every_stage_and_leaves_the_summary_unchanged(tmp_path):
-    plain = _sph("run", POISSON, "--out", str(tmp_path / "a"), *SMALL, ranks=2)
-    shown = _sph("run", POISSON, "--out", str(tmp_path / "b"), "--progress", *SMALL, ranks=2)
+@pytest.fixture(scope="module")
+def runs(tmp_path_factory):
+    """The runs of SMALL on 2 ranks that several tests read: {name: (process, output directory)}
+    for a plain run, one with ``--progress`` and one with ``--quiet --progress``."""
+    tmp = tmp_path_factory.mktemp("runs")
+    flags = {"plain": [], "progress": ["--progress"], "quiet": ["--quiet", "--progress"]}
+    return {name: (_sph("run", POISSON, "--out", str(tmp / name), *f, *SMALL, ranks=2), tmp / name)
+            for name, f in flags.items()}
+
+
+def test_progress_shows_every_stage_and_leaves_the_summary_unchanged(runs):
+    (plain, _), (shown, out) = runs["plain"], runs["progress"]
     assert plain.returncode == 0 and shown.returncode == 0, shown.stderr
     assert plain.stderr == ""                  # not a terminal: no progress unless asked
     lines = shown.stderr.splitlines()
     assert lines[0].startswith("sphpoisson ") and "'poisson2d' on 2 rank(s)" in lines[0]
     stages = _stage_lines(shown.stderr)
-    with open(tmp_path / "b" / "summary.json") as f:
+    with open(out / "summary.json") as f:
         summary = json.load(f)
     # Each timed stage is announced when it starts and when it ends, in order, with rising times
     # (the neighbour search runs inside the assembly's pair passes).
@@ -63,18 +72,18 @@ def test_progress_shows_every_stage_and_leaves_the_summary_unchanged(tmp_path):
         [strip.sub(r"\1", x) for x in shown.stdout.splitlines()]
 
 
-def test_quiet_prints_nothing_and_run_log_keeps_what_the_console_would_show(tmp_path):
-    proc = _sph("run", POISSON, "--out", str(tmp_path / "q"), "--quiet", "--progress", *SMALL, ranks=2)
+def test_quiet_prints_nothing_and_run_log_keeps_what_the_console_would_show(runs):
+    proc, out = runs["quiet"]
     assert proc.returncode == 0, proc.stderr
     assert proc.stdout == "" and proc.stderr == ""
-    with open(tmp_path / "q" / "summary.json") as f:
+    with open(out / "summary.json") as f:
         summary = json.load(f)
     assert summary["log"] == "run.log" and "run.log" in summary["files"]
-    log = (tmp_path / "q" / "run.log").read_text()
+    log = (out / "run.log").read_text()
     assert log.splitlines()[0].startswith("sphpoisson ")
     assert ("ksp_solve", "...") in [(s, w) for _, s, w in _stage_lines(log)]
     # The summary lines as a non-quiet run prints them.
-    loud = _sph("run", POISSON, "--out", str(tmp_path / "l"), *SMALL, ranks=2)
+    loud, _ = runs["plain"]
     first = loud.stdout.splitlines()[:3]          # unknowns and nnz, the solve, the errors
     assert first and all(line in log.splitlines() for line in first)
 
@@ -97,10 +106,10 @@ def test_run_log_holds_petscs_log_view_when_asked(tmp_path):
     assert not (tmp_path / "v" / ".log_view.txt").exists()
 
 
-def test_summary_names_the_versions_and_ranks(tmp_path):
-    proc = _sph("run", POISSON, "--out", str(tmp_path / "s"), "--quiet", *SMALL, ranks=2)
+def test_summary_names_the_versions_and_ranks(runs):
+    proc, out = runs["quiet"]
     assert proc.returncode == 0, proc.stderr
-    with open(tmp_path / "s" / "summary.json") as f:
+    with open(out / "summary.json") as f:
         s = json.load(f)
     from sphpoisson import __version__
     assert s["ranks"] == 2 and s["versions"]["sphpoisson"] == __version__

@@ -15,7 +15,7 @@ import numpy as np
 import pytest
 
 from conftest import ROOT, subprocess_env
-from sph_helpers import collective_check
+from sph_helpers import cli_in_process, collective_check
 
 # pyvista (VTK) is imported by render() in the tests, not at collection: it takes seconds to load.
 pytestmark = pytest.mark.skipif(importlib.util.find_spec("pyvista") is None, reason="pyvista not installed")
@@ -111,10 +111,18 @@ def test_render_of_a_3d_run_shows_the_clipped_set(comm, mpi_tmp_path):
     collective_check(comm, check)
 
 
+def _ok(args, cwd):
+    """stdout of ``sphpoisson *args`` run in this process (sph_helpers.cli_in_process), which must
+    exit 0."""
+    status, out, err = cli_in_process(args, cwd)
+    assert status == 0, err
+    return out
+
+
 def test_render_from_the_command_line(tmp_path):
+    # Through mpirun on 2 ranks (rank 0 renders and prints); the other commands in this process.
     out = tmp_path / "r"
-    subprocess.run([SPH, "run", POISSON, "--out", str(out), "--quiet", "--set", "particles.n=[16,16]"], check=True,
-                   timeout=60, env=subprocess_env())
+    _ok(["run", POISSON, "--out", str(out), "--quiet", "--set", "particles.n=[16,16]"], tmp_path)
     proc = subprocess.run([MPIRUN, "-n", "2", SPH, "render", str(out), "--field", "u", "--png",
                            str(tmp_path / "u.png")], capture_output=True, text=True, timeout=60, env=subprocess_env())
     assert proc.returncode == 0, proc.stderr
@@ -123,14 +131,10 @@ def test_render_from_the_command_line(tmp_path):
     # A directory given to --png gets <field>.png, and the message names the file written.
     pictures = tmp_path / "pictures"
     pictures.mkdir()
-    proc = subprocess.run([SPH, "render", str(out), "--png", str(pictures)], capture_output=True, text=True,
-                          timeout=60, env=subprocess_env())
-    assert proc.returncode == 0, proc.stderr
-    assert proc.stdout.strip() == f"wrote {pictures / 'error.png'}"
+    assert _ok(["render", str(out), "--png", str(pictures)], tmp_path).strip() == f"wrote {pictures / 'error.png'}"
     assert sorted(os.listdir(pictures)) == ["error.png"]
-    proc = subprocess.run([SPH, "render", str(tmp_path)], capture_output=True, text=True, timeout=60,
-                          env=subprocess_env())
-    assert proc.returncode == 2 and "solution.pvtu" in proc.stderr
+    status, _, err = cli_in_process(["render", str(tmp_path)], tmp_path)
+    assert status == 2 and "solution.pvtu" in err
 
 
 NO_EXACT = """name = "noexact"
@@ -149,8 +153,7 @@ def run_without_exact(tmp_path_factory):
     tmp = tmp_path_factory.mktemp("noexact")
     (tmp / "noexact.toml").write_text(NO_EXACT)
     out = tmp / "out"
-    subprocess.run([SPH, "run", str(tmp / "noexact.toml"), "--out", str(out), "--quiet"], check=True, timeout=60,
-                   env=subprocess_env())
+    _ok(["run", str(tmp / "noexact.toml"), "--out", str(out), "--quiet"], tmp)
     return out
 
 
@@ -158,15 +161,12 @@ def test_render_of_a_run_without_exact_solution_draws_u_and_says_there_is_no_err
     import json
     out = run_without_exact
     assert json.loads((out / "summary.json").read_text())["error"] is None
-    proc = subprocess.run([SPH, "render", str(out)], capture_output=True, text=True, timeout=60, env=subprocess_env())
-    assert proc.returncode == 0, proc.stderr
-    assert proc.stdout.splitlines() == [f"wrote {out / 'u.png'}",
-                                        "  no error field: the run has no exact solution (problem.exact)"]
+    assert _ok(["render", str(out)], out.parent).splitlines() == [
+        f"wrote {out / 'u.png'}", "  no error field: the run has no exact solution (problem.exact)"]
     _check_picture(out / "u.png")
-    asked = subprocess.run([SPH, "render", str(out), "--field", "error"], capture_output=True, text=True,
-                           timeout=60, env=subprocess_env())
-    assert asked.returncode == 2
-    assert "--field: no point array 'error'" in asked.stderr and "no exact solution" in asked.stderr
+    status, _, err = cli_in_process(["render", str(out), "--field", "error"], out.parent)
+    assert status == 2
+    assert "--field: no point array 'error'" in err and "no exact solution" in err
 
 
 def test_view_py_of_a_run_without_exact_solution_shows_u_alone(run_without_exact):
