@@ -145,7 +145,7 @@ def cli_in_process(args, cwd, env=None):
             try:
                 status = cli._main(args, time.perf_counter())
             except SystemExit as exc:
-                status = exc.code if isinstance(exc.code, int) else 1
+                status = 0 if exc.code is None else exc.code if isinstance(exc.code, int) else 1
             except Exception:           # as the interpreter would end: a traceback and exit 1
                 traceback.print_exc(file=sys.stderr)
                 status = 1
