@@ -9,11 +9,12 @@ import dataclasses
 import functools
 
 import numpy as np
+from mpi4py import MPI
 
 from .. import boundary, solver
 from ..assembly import upper_triangle
 from ..assembly.stability import row_stability
-from ..errors import CaseError, tally
+from ..errors import CaseError
 from ..expressions import compile_expression
 from ..particles import INTERIOR
 from ..timing import StageTimer
@@ -239,11 +240,12 @@ def _finite_problem_data(comm, case, problem, particles):
     """The source at the rows; stops every rank with one message if it or the boundary data
     (``problem.exact``, condition values) is not finite at some particle.  Collective."""
     part, held, links = particles.part, particles.held.particles, particles.held.links
-    x_rows = part.particles.x[part.unknown >= 0]
+    rows = part.unknown >= 0
+    x_rows = part.particles.x[rows]
     f = problem.source.at(x_rows)
-    _require_finite(comm, "problem.source", x_rows, f)
+    _require_finite(comm, "problem.source", part.particles.take(np.flatnonzero(rows)), f)
     given = any(c["value"] for c in case["boundary"]["conditions"].values())
-    _require_finite(comm, "problem.exact" + (" or boundary.conditions" if given else ""), held.x, links.offset)
+    _require_finite(comm, "problem.exact" + (" or boundary.conditions" if given else ""), held, links.offset)
     return f
 
 
@@ -252,7 +254,7 @@ def finite_field(comm, field, held):
     rank with one message where one is not finite.  Collective."""
     value, gradient, lap = field.derivatives(held.x)
     for what, a in (("value", value), ("gradient", gradient), ("Laplacian", lap)):
-        _require_finite(comm, "operators.field" + ("" if what == "value" else f" ({what})"), held.x,
+        _require_finite(comm, "operators.field" + ("" if what == "value" else f" ({what})"), held,
                         a if a.ndim == 1 else a.sum(axis=1))
     return value, gradient, lap
 
@@ -276,13 +278,25 @@ def check_data(comm, case):
         _finite_problem_data(comm, case, problem.with_fields(particles.fields), particles)
 
 
-def _require_finite(comm, key, x, values):
-    """Stop every rank with one message if an expression is not finite somewhere.  Collective.
+def _require_finite(comm, key, particles, values):
+    """Stop every rank with one message if an expression is not finite at some of ``particles``
+    (a :class:`~sphpoisson.particles.Particles`; ``values`` one per particle).  Collective.
 
-    The bad points may all sit on one rank; the count and a first example are agreed on by all.
+    A particle held on several ranks (a halo copy, an image near two ranks' rows) counts once:
+    the bad particles' ids are counted at the rank ``id mod size``.  The count and the example,
+    the bad particle of the smallest id, do not depend on the rank count.
     """
-    bad = ~np.isfinite(values)
-    first = tuple(np.round(x[np.argmax(bad)], 6).tolist()) if bad.any() else None
-    total, where = tally(comm, int(bad.sum()), first)
+    from ..partition import exchange
+    bad = np.flatnonzero(~np.isfinite(values))
+    size = comm.Get_size()
+    gid = particles.gid[bad]
+    got = exchange(comm, gid.view(np.float64)[:, None], (gid % size).astype(np.int64)) if size > 1 \
+        else gid.view(np.float64)[:, None]
+    total = comm.allreduce(len(np.unique(got[:, 0].view(np.int64))))
     if total:
+        first = int(gid.min()) if len(gid) else np.iinfo(np.int64).max
+        smallest = comm.allreduce(first, op=MPI.MIN)
+        mine = bad[gid == smallest]
+        where = tuple(np.round(particles.x[mine[0]], 6).tolist()) if len(mine) else None
+        where = next(w for w in comm.allgather(where) if w is not None)
         raise CaseError(f"{key}: not a finite number at {total} particle(s), e.g. at {where}")

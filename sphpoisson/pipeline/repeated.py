@@ -147,9 +147,9 @@ class RepeatedSolve:
         with timer.stage("boundary"):
             links, f, u_exact, flux_rows = self._data(case, source, value, flux, exact)
         with timer.stage("assembly"):
-            _require_finite(comm, "problem.source", owned.x[rows], f)
+            _require_finite(comm, "problem.source", owned.take(rows), f)
             held = disc.particles.held
-            _require_finite(comm, "problem.exact or the boundary values", held.particles.x, links.offset)
+            _require_finite(comm, "problem.exact or the boundary values", held.particles, links.offset)
             rhs = disc.rhs(f, links.offset, flux_rows)
             disc.system.rhs = rhs
             compatibility, dropped = self._singular(f)

@@ -134,3 +134,22 @@ def test_a_process_grid_is_found_where_one_exists():
     assert _process_grid_exists(4, [2, 2]) and _process_grid_exists(6, [2, 3]) and _process_grid_exists(1, [1])
     assert not _process_grid_exists(3, [2, 2]) and not _process_grid_exists(5, [4, 4])
     assert _process_grid_exists(8, [2, 2, 2]) and not _process_grid_exists(9, [2, 2, 2])
+
+
+@pytest.mark.mpi
+@pytest.mark.parallel
+@pytest.mark.parametrize("key,expression", [("exact", "log(x)"), ("source", "log(x - 0.5)")])
+def test_non_finite_data_is_counted_alike_on_any_rank_count(comm, key, expression):
+    """Halo copies and dummies near two ranks' rows are one particle each: the message, its count
+    and its example do not depend on the ranks."""
+    case = _case("mcg", {"n": [16, 16]}, boundary={"method": "dummy"})
+    case["problem"][key] = expression
+
+    def message(c):
+        with pytest.raises(CaseError) as caught:
+            sphpoisson.run(case, comm=c)
+        return str(caught.value)
+
+    mine = message(comm)
+    serial = message(MPI.COMM_SELF) if comm.Get_rank() == 0 else None
+    collective_assert(comm, serial == mine and "not a finite number at" in mine, f"{mine} against one rank's {serial}")
