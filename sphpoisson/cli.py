@@ -305,15 +305,36 @@ def _main(argv, t_start):
         return exc.exit_status
     except Exception as exc:  # noqa: BLE001 - last resort: one message, then end every rank
         signals.leave_quietly()
+        rank = comm.Get_rank() if comm is not None else 0
+        if rank and _staging_removed(exc):
+            # Rank 0 was interrupted and removed the staging directory this rank still wrote
+            # into: its one line is the job's; wait for mpirun to end this rank with it.
+            time.sleep(STAGING_GONE_WAIT)
+            os._exit(1)
         if os.environ.get("SPHPOISSON_DEBUG"):
             import traceback
             traceback.print_exc()
-        rank = comm.Get_rank() if comm is not None else 0
         print(f"sphpoisson: internal error on rank {rank}: {type(exc).__name__}: {exc}",
               file=sys.stderr, flush=True)
         if comm is not None and comm.Get_size() > 1:
             comm.Abort(1)
         return 1
+
+
+#: Seconds a rank whose output vanished under it waits for the job to end (mpirun ends the other
+#: ranks once rank 0 exits).
+STAGING_GONE_WAIT = 10.0
+
+
+def _staging_removed(exc):
+    """Whether ``exc`` is a file error inside an output's staging directory
+    (``<name>.partial-<token>``, :mod:`sphpoisson.outdir`) that no longer exists."""
+    name = getattr(exc, "filename", None)
+    if not isinstance(exc, OSError) or not isinstance(name, str) or ".partial-" not in name:
+        return False
+    parts = name.split(os.sep)
+    staging = next(i for i, p in enumerate(parts) if ".partial-" in p)
+    return not os.path.isdir(os.sep.join(parts[:staging + 1]) or os.sep)
 
 
 def entry():

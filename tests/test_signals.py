@@ -53,3 +53,17 @@ def test_ctrl_c_without_mpirun(tmp_path):
     assert proc.returncode == 130, err
     assert err.decode().count("sphpoisson:") == 1 and "interrupted by SIGINT" in err.decode(), err
     assert sorted(os.listdir(tmp_path)) == [], os.listdir(tmp_path)
+
+
+def test_a_rank_whose_staging_directory_vanished_knows_it(tmp_path):
+    """Rank 0, interrupted, removes the staging directory while another rank still writes a piece:
+    that rank's file error is the interrupt's, not an internal error of its own."""
+    from sphpoisson.cli import _staging_removed
+    staging = tmp_path / "out.partial-abc123"
+    piece = str(staging / "solution" / ".piece_0001.vtu.tmp")
+    gone = FileNotFoundError(2, "No such file or directory", piece)
+    assert _staging_removed(gone)
+    (staging / "solution").mkdir(parents=True)
+    assert not _staging_removed(gone)
+    assert not _staging_removed(FileNotFoundError(2, "No such file", str(tmp_path / "elsewhere" / "x")))
+    assert not _staging_removed(ValueError("not a file error"))
