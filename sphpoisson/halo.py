@@ -1,15 +1,123 @@
 """Halo exchange: copies of other ranks' particles within the support radius of my rows.
 
-Each rank publishes the bounding box of its owned interior particles (the rows it assembles);
-every rank then sends each other rank its particles that lie within ``radius`` of that box.
-Boxes of space-filling-curve segments can be loose, so a few surplus copies travel; they simply
-find no pairs.  Copies carry their global id and unknown number, so rows can address them.
+A rank's rows are a segment of the Morton curve; the segment splits into the maximal aligned
+blocks of the curve (each a box of the key grid), and the rows of each block have a tight box
+(:func:`row_boxes`).  The union of these boxes follows the segment's outline however ragged it
+is, so the particles within ``radius`` (per axis) of one of them are the rows' halo plus the
+corners of a box's padding only.  Every rank publishes two boxes (its rows' bounding box and
+its owned particles' bounding box, one ``allgather``); from them each pair of ranks knows
+whether one may hold the other's halo (:func:`partners`).  A rank sends its row boxes to those
+partners only, each partner tests its particles against them (:func:`select_halo`, a k-d tree
+query per box) and sends back the copies: point-to-point with partners, no loop over all ranks
+per particle.  Copies carry their global id and unknown number, so rows can address them; they
+arrive in source-rank order, each source's in its curve order.
+
+The rules are local functions of published boxes, so ``scripts/scale_sim.py`` drives them on
+one process for a simulated job.
 """
 
 import numpy as np
 
-from .partition import _pack, _unpack, exchange
+from .partition import _pack, _unpack, exchange_with
 from .particles import INTERIOR, bounding_box
+
+#: Point-to-point tags of the two exchanges of :func:`gather_halo`.
+BOX_TAG, HALO_TAG = 2901, 2902
+
+
+def aligned_blocks(start, stop):
+    """The maximal aligned blocks ``[a, a + 2**k)`` (``a`` a multiple of ``2**k``) that tile the
+    keys ``[start, stop)``, as ``(starts, stops)`` Python-int lists.  At most two per key bit."""
+    starts, stops = [], []
+    a = int(start)
+    stop = int(stop)
+    while a < stop:
+        k = (a & -a).bit_length() - 1 if a else stop.bit_length()
+        while a + (1 << k) > stop:
+            k -= 1
+        starts.append(a)
+        stops.append(a + (1 << k))
+        a += 1 << k
+    return starts, stops
+
+
+def row_boxes(x, key):
+    """Tight boxes ``(k, 2 * dim)`` (lo then hi) of the points ``x`` grouped by the maximal aligned
+    curve blocks of their key range; ``key`` (uint64) nondecreasing, one per point.  ``key``
+    None: one box.  Any grouping gives every point a box, so the halo is complete whatever the
+    keys (particles that moved since their keys were taken); aligned blocks make it tight.
+    Not collective.
+    """
+    dim = x.shape[1]
+    if not len(x):
+        return np.empty((0, 2 * dim))
+    if key is None:
+        return np.concatenate(bounding_box(x))[None, :]
+    starts, _ = aligned_blocks(int(key[0]), int(key[-1]) + 1)
+    first = np.unique(np.searchsorted(key, np.array(starts, dtype=np.uint64), side="left"))
+    first = first[first < len(x)]
+    return np.hstack([np.minimum.reduceat(x, first, axis=0), np.maximum.reduceat(x, first, axis=0)])
+
+
+def rank_extent(boxes, x):
+    """What a rank publishes: the bounding box of its row boxes, then that of its owned points
+    ``x`` (NaN where it has none), as one vector of ``4 * dim``.  Not collective."""
+    dim = x.shape[1]
+    out = np.full(4 * dim, np.nan)
+    if len(boxes):
+        out[:dim], out[dim:2 * dim] = boxes[:, :dim].min(axis=0), boxes[:, dim:].max(axis=0)
+    if len(x):
+        out[2 * dim:3 * dim], out[3 * dim:] = bounding_box(x)
+    return out
+
+
+def _meets(lo, hi, other_lo, other_hi, radius):
+    """Whether boxes ``[lo, hi]`` padded by ``radius`` meet boxes ``[other_lo, other_hi]``
+    (broadcast; NaN never meets)."""
+    return np.all((lo - radius <= other_hi) & (other_lo <= hi + radius), axis=-1)
+
+
+def partners(extents, rank, radius):
+    """``(owners, requesters)`` of ``rank`` from every rank's :func:`rank_extent` (``(R, 4 dim)``,
+    the same array on every rank): the ranks whose owned particles may lie within ``radius`` of
+    its rows, and those whose rows may lie within ``radius`` of its owned particles.  The same
+    test on both sides, so every rank agrees on who sends to whom.  Vectorised over the ranks;
+    not collective.
+    """
+    dim = extents.shape[1] // 4
+    rows_lo, rows_hi = extents[:, :dim], extents[:, dim:2 * dim]
+    own_lo, own_hi = extents[:, 2 * dim:3 * dim], extents[:, 3 * dim:]
+    owners = _meets(rows_lo[rank], rows_hi[rank], own_lo, own_hi, radius)
+    requesters = _meets(rows_lo, rows_hi, own_lo[rank], own_hi[rank], radius)
+    owners[rank] = requesters[rank] = False
+    return np.flatnonzero(owners), np.flatnonzero(requesters)
+
+
+def boxes_for(boxes, extent, radius):
+    """The row boxes that may reach, within ``radius``, an owner whose extent (its
+    :func:`rank_extent`) is ``extent``: those a requester sends it.  Not collective."""
+    dim = boxes.shape[1] // 2
+    return boxes[_meets(boxes[:, :dim], boxes[:, dim:], extent[2 * dim:3 * dim], extent[3 * dim:], radius)]
+
+
+def select_halo(x, boxes, radius, tree=None):
+    """Indices (increasing) of the points ``x`` within ``radius``, axis by axis, of one of the
+    ``boxes`` (``(k, 2 dim)``).  ``tree``: a ``cKDTree`` of ``x``, to reuse over requesters.
+    Not collective."""
+    if not len(boxes) or not len(x):
+        return np.zeros(0, dtype=np.int64)
+    from scipy.spatial import cKDTree
+    dim = x.shape[1]
+    tree = cKDTree(x) if tree is None else tree
+    lo, hi = boxes[:, :dim] - radius, boxes[:, dim:] + radius
+    centre, half = 0.5 * (lo + hi), 0.5 * (hi - lo)
+    # Chebyshev balls around the boxes hold them; the exact per-axis test keeps those inside.
+    found = tree.query_ball_point(centre, half.max(axis=1) * (1 + 1e-12), p=np.inf)
+    counts = np.array([len(f) for f in found], dtype=np.int64)          # a loop over boxes
+    idx = np.concatenate([np.asarray(f, dtype=np.int64) for f in found])
+    box = np.repeat(np.arange(len(boxes)), counts)
+    inside = np.all((x[idx] >= lo[box]) & (x[idx] <= hi[box]), axis=1)
+    return np.unique(idx[inside])
 
 
 def gather_halo(comm, part, radius):
@@ -18,24 +126,23 @@ def gather_halo(comm, part, radius):
     Collective.
     """
     p = part.particles
-    size, rank, dim = comm.Get_size(), comm.Get_rank(), p.x.shape[1]
-    rows = p.x[p.kind == INTERIOR]
-    box = np.full(2 * dim, np.nan)
-    if len(rows):
-        lo, hi = bounding_box(rows)
-        box = np.concatenate([lo - radius, hi + radius])
-    boxes = np.array(comm.allgather(box))
-    dest, src = [], []
-    for r in range(size):      # loop over ranks, not particles
-        if r == rank or np.isnan(boxes[r, 0]):
-            continue
-        inside = np.all((p.x >= boxes[r, :dim]) & (p.x <= boxes[r, dim:]), axis=1)
-        idx = np.flatnonzero(inside)
-        src.append(idx)
-        dest.append(np.full(len(idx), r, dtype=np.int64))
-    src = np.concatenate(src) if src else np.empty(0, np.int64)
-    dest = np.concatenate(dest) if dest else np.empty(0, np.int64)
-    buf = _pack(p.take(src), extra=(part.unknown[src],))
-    recv = exchange(comm, buf.reshape(len(src), -1) if len(src) else np.empty((0, dim + 4)), dest)
-    halo, (unknown,) = _unpack(recv, dim, n_extra=1)
+    rank, dim = comm.Get_rank(), p.x.shape[1]
+    rows = p.kind == INTERIOR
+    key = part.key[rows] if part.key is not None else None
+    boxes = row_boxes(p.x[rows], key)
+    extents = np.array(comm.allgather(rank_extent(boxes, p.x)))
+    owners, requesters = partners(extents, rank, radius)
+    # My boxes to the ranks that may hold my halo; theirs from the ranks whose halo I may hold.
+    theirs = exchange_with(comm, [(o, boxes_for(boxes, extents[o], radius)) for o in owners], requesters,
+                           2 * dim, BOX_TAG)
+    tree = None
+    if len(p) and any(len(b) for b in theirs):
+        from scipy.spatial import cKDTree
+        tree = cKDTree(p.x)
+    sends = []
+    for r, b in zip(requesters, theirs):      # loop over partner ranks, not particles
+        idx = select_halo(p.x, b, radius, tree)
+        sends.append((r, _pack(p.take(idx), extra=(part.unknown[idx],))))
+    recv = exchange_with(comm, sends, owners, dim + 4, HALO_TAG)
+    halo, (unknown,) = _unpack(np.concatenate(recv) if recv else np.empty((0, dim + 4)), dim, n_extra=1)
     return halo, np.ascontiguousarray(unknown).view(np.int64).copy()
