@@ -56,6 +56,9 @@ class ParticleSet:
         Halo copies held on this rank.
     n_images : int
         Image particles held on this rank.
+    n_layer : int
+        Copies of near-wall particles held on this rank for the boundary links and images (the
+        layer of :func:`sphpoisson.boundary.gather_layer`, a scene's Neumann layer).
     fields : dict
         A scene's problem entries given as fields (``"source"``, ``"exact"``:
         :class:`sphpoisson.scene.PointField` at the owned particles); empty otherwise.
@@ -77,6 +80,7 @@ class ParticleSet:
     held: HeldParticles
     n_halo: int
     n_images: int
+    n_layer: int = 0
     fields: dict = field(default_factory=dict)
     scene: object = None
     flux_points: object = None

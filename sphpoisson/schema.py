@@ -199,6 +199,15 @@ def summary_schema():
                        partition={"enum": ["new", "kept"]})
     repeated["description"] = ("a solve of sphpoisson.Solver: its count, the updates before it, and whether the "
                                "preconditioner and the partition were built for it or kept from earlier")
+    per_rank = {"type": "array", "items": {"type": "integer", "minimum": 0}}
+    partition = _object(("unknowns_per_rank", "imbalance", "halo_copies", "owned_per_rank", "halo_per_rank",
+                         "layer_per_rank"),
+                        unknowns_per_rank=per_rank, imbalance={"type": "number", "minimum": 1},
+                        halo_copies={"type": "integer", "minimum": 0}, owned_per_rank=per_rank,
+                        halo_per_rank=per_rank, layer_per_rank=per_rank)
+    partition["description"] = ("what each rank owns and holds for others (an SPH solve): its unknowns (rows) "
+                                 "and owned particles, the halo copies it received, the wall-layer and image "
+                                 "particles it holds (docs/scaling.md), and the rows' imbalance (max over mean)")
     scene = _object(("file", "size", "mtime_ns", "blake2b"), file=_STR, size=_INT, mtime_ns=_INT,
                     blake2b={"type": "string", "pattern": "^[0-9a-f]{64}$"})
     scene["description"] = ("the scene file read (particles.file): its size and modification time, and the "
@@ -218,7 +227,7 @@ def summary_schema():
         petsc_options={"type": "object", "additionalProperties": _STR},
         command={"type": "array", "items": _STR}, host=_STR, files={"type": "array", "items": _STR},
         log=_STR, output_dir=_STR, warnings={"type": "array", "items": _STR}, repeated=repeated,
-        scene=scene, case={"type": "object", "required": ["name", "method", "task", "domain", "particles", "output"]})
+        scene=scene, partition=partition, case={"type": "object", "required": ["name", "method", "task", "domain", "particles", "output"]})
     schema.update({
         "$schema": DRAFT, "$id": "https://sphpoisson.invalid/schema/summary.schema.json",
         "title": "sphpoisson summary.json",

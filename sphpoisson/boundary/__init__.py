@@ -18,7 +18,7 @@ The names callers use are re-exported here: ``from sphpoisson import boundary`` 
 """
 
 from .conditions import Conditions
-from .images import build_images, gather_layer, wall_geometry
+from .images import build_images, gather_layer, near_layer, wall_geometry
 from .links import (COMPACT6_SITES, MLS_RADIUS, Links, boundary_links, compact6_links, gmls_neumann_links,
                     mls_coefficients)
 from .registry import (REGISTRY, Treatment, get, has_neumann, is_symmetric, layers, names, pin, register, static_count,
@@ -26,6 +26,6 @@ from .registry import (REGISTRY, Treatment, get, has_neumann, is_symmetric, laye
 from . import treatments  # noqa: F401  (registers the treatments)
 
 __all__ = ["COMPACT6_SITES", "MLS_RADIUS", "REGISTRY", "Conditions", "Links", "Treatment", "boundary_links",
-           "build_images", "compact6_links", "gather_layer", "get", "has_neumann", "is_symmetric", "layers",
+           "build_images", "compact6_links", "gather_layer", "get", "near_layer", "has_neumann", "is_symmetric", "layers",
            "gmls_neumann_links", "mls_coefficients", "names", "pin", "register", "static_count", "static_particles", "treatment",
            "wall_geometry"]

@@ -13,6 +13,15 @@ from .links import Links, boundary_links
 from .registry import treatment
 
 
+def near_layer(x, kind, walls, domain, periodic_axes, width):
+    """Which of the particles at ``x`` belong to the layer: within ``width`` of a wall or a
+    periodic face, and no image.  Not collective."""
+    near = walls.sdf(x) > -width
+    for a in periodic_axes:
+        near |= (x[:, a] - domain.lo[a] < width) | (domain.hi[a] - x[:, a] < width)
+    return near & (kind != IMAGE)
+
+
 def gather_layer(comm, part, walls, domain, periodic_axes, width):
     """Owned particles within ``width`` of a wall or a periodic face, from every rank.
 
@@ -21,11 +30,7 @@ def gather_layer(comm, part, walls, domain, periodic_axes, width):
     therefore the same whatever the number of ranks.
     """
     p = part.particles
-    near = walls.sdf(p.x) > -width
-    for a in periodic_axes:
-        near |= (p.x[:, a] - domain.lo[a] < width) | (domain.hi[a] - p.x[:, a] < width)
-    near &= p.kind != IMAGE
-    mine = np.flatnonzero(near)
+    mine = np.flatnonzero(near_layer(p.x, p.kind, walls, domain, periodic_axes, width))
     chunks = comm.allgather((p.x[mine], p.volume[mine], p.kind[mine], p.gid[mine], part.unknown[mine]))
     out = {k: np.concatenate([c[i] for c in chunks]) for i, k in enumerate(("x", "volume", "kind", "gid", "unknown"))}
     order = np.argsort(out["gid"], kind="stable")

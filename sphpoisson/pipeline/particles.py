@@ -31,30 +31,14 @@ def build_particles(comm, case, timer, exact=None, scene_rows=None, relinkable=F
     if case["particles"]["file"]:
         from .. import scene        # only a scene needs its readers and checks
         return scene.build_particles(comm, case, timer, exact=exact, rows=scene_rows, relinkable=relinkable)
-    from ..geometry.shapes import make_domain
     rank, size = comm.Get_rank(), comm.Get_size()
-    lattice = Lattice.from_case(case)
+    lattice, kernel, h, radius, domain, walls, cond = lattice_geometry(case, exact)
     dim = lattice.dim
-    kernel = kernels.get(case["sph"]["kernel"], dim)
-    h = smoothing_length(case, lattice)
-    radius = kernel.support * h
     periodic = case["boundary"]["periodic"]
-    domain = make_domain(case["domain"]["shape"], case["domain"]["box"], case["domain"]["file"])
-    walls = boundary.wall_geometry(domain, periodic)
-    cond = boundary.Conditions(case, walls, exact)
     with timer.stage("particles"):
-        nlayers = boundary.layers(case, lattice, radius)
-        interior = generate_interior(case, lattice, *id_slice(lattice.count, rank, size), domain=domain)
-        if case["particles"]["distribution"] == "chaotic" and domain.shape != "box":
-            interior.volume[:] = domain.measure / max(comm.allreduce(len(interior)), 1)
-        interior = boundary.pin(case, cond, walls, lattice, interior)
-        n_static = boundary.static_count(case, walls if domain.shape == "box" else domain, lattice, nlayers)
-        static = boundary.static_particles(case, domain if boundary.treatment(case).on_wall else walls,
-                                           lattice, nlayers, radius, *id_slice(n_static, rank, size))
-        local = Particles.concat([interior, static], dim)
+        local, nlayers, key_box = lattice_particles(comm, case, lattice, domain, walls, cond, radius, rank, size)
     with timer.stage("partition"):
-        pad = np.asarray(nlayers) * lattice.dx
-        part = partition(comm, local, lattice.lo - pad, lattice.hi + pad)
+        part = partition(comm, local, *key_box)
     if part.n_global == 0:
         where = f" of {case['domain']['file']}" if case["domain"]["shape"] == "mesh" else ""
         raise CaseError(f"particles.n = {case['particles']['n']}: no lattice cell centre lies inside the "
@@ -69,8 +53,7 @@ def build_particles(comm, case, timer, exact=None, scene_rows=None, relinkable=F
         need_layer = boundary.treatment(case).needs_layer(cond)
         if need_layer:
             layer = boundary.gather_layer(comm, part, walls, domain, [("x", "y", "z").index(a) for a in periodic],
-                                          max(2.0 * radius + 2.0 * lattice.spacing,
-                                              (boundary.COMPACT6_SITES + 1.0) * lattice.spacing))
+                                          layer_width(radius, lattice))
         else:
             layer = None
         base = held
@@ -94,7 +77,47 @@ def build_particles(comm, case, timer, exact=None, scene_rows=None, relinkable=F
     relink = (lambda conditions: link(conditions)[0]) if relinkable else None
     return ParticleSet(lattice=lattice, domain=domain, walls=walls, conditions=cond, kernel=kernel, h=h,
                        layers=nlayers, part=part, held=HeldParticles(held, unknown, links),
-                       n_halo=len(halo), n_images=n_images, relink=relink)
+                       n_halo=len(halo), n_images=n_images, n_layer=0 if layer is None else len(layer["gid"]),
+                       relink=relink)
+
+
+def lattice_geometry(case, exact=None):
+    """``(lattice, kernel, h, radius, domain, walls, conditions)`` of a lattice case: what its
+    particles are generated, partitioned and linked from.  Not collective."""
+    from ..geometry.shapes import make_domain
+    lattice = Lattice.from_case(case)
+    kernel = kernels.get(case["sph"]["kernel"], lattice.dim)
+    h = smoothing_length(case, lattice)
+    domain = make_domain(case["domain"]["shape"], case["domain"]["box"], case["domain"]["file"])
+    walls = boundary.wall_geometry(domain, case["boundary"]["periodic"])
+    return lattice, kernel, h, kernel.support * h, domain, walls, boundary.Conditions(case, walls, exact)
+
+
+def layer_width(radius, lattice):
+    """How far from a wall or periodic face the layer of :func:`sphpoisson.boundary.gather_layer`
+    reaches: the images' and the Neumann links' reach (two supports and two spacings, or the
+    ``compact6`` closure's sites)."""
+    return max(2.0 * radius + 2.0 * lattice.spacing, (boundary.COMPACT6_SITES + 1.0) * lattice.spacing)
+
+
+def lattice_particles(comm, case, lattice, domain, walls, cond, radius, rank, size):
+    """Rank ``rank`` of ``size``'s share of a lattice case's particles before the partition: its
+    id slice of the interior and of the static boundary particles.  Returns ``(particles,
+    nlayers, (lo, hi))``, ``lo``/``hi`` the box the Morton keys are taken over.  Collective on
+    ``comm`` (a chaotic set on a shape counts its particles; ``scripts/scale_sim.py`` passes
+    ``MPI.COMM_SELF`` and ``rank, size = 0, 1`` for the whole set).
+    """
+    dim = lattice.dim
+    nlayers = boundary.layers(case, lattice, radius)
+    interior = generate_interior(case, lattice, *id_slice(lattice.count, rank, size), domain=domain)
+    if case["particles"]["distribution"] == "chaotic" and domain.shape != "box":
+        interior.volume[:] = domain.measure / max(comm.allreduce(len(interior)), 1)
+    interior = boundary.pin(case, cond, walls, lattice, interior)
+    n_static = boundary.static_count(case, walls if domain.shape == "box" else domain, lattice, nlayers)
+    static = boundary.static_particles(case, domain if boundary.treatment(case).on_wall else walls,
+                                       lattice, nlayers, radius, *id_slice(n_static, rank, size))
+    pad = np.asarray(nlayers) * lattice.dx
+    return Particles.concat([interior, static], dim), nlayers, (lattice.lo - pad, lattice.hi + pad)
 
 
 def searching(fn):

@@ -263,19 +263,29 @@ def _fields(comm, case, disc, u_all, u_exact, diag_fields, source_rows=None):
     }
 
 
+def partition_summary(comm, particles):
+    """The summary's ``partition``: per rank the unknowns (rows) and particles it owns, the halo
+    copies it received and the wall-layer and image particles it holds, and the rows'
+    imbalance (max over mean).  Collective."""
+    p = particles.part
+    per_rank = np.array(comm.allgather((p.n_local, len(p.particles), particles.n_halo,
+                                        particles.n_layer + particles.n_images)), dtype=np.int64).T
+    loads, owned, halo, layer = (v.tolist() for v in per_rank)
+    return {"unknowns_per_rank": loads,
+            "imbalance": max(loads) / (sum(loads) / len(loads)) if sum(loads) else 1.0,
+            "halo_copies": int(sum(halo)), "owned_per_rank": owned, "halo_per_rank": halo, "layer_per_rank": layer}
+
+
 def _summary(comm, case, disc, local_nnz, info, errors, neumann, diag_summary):
     """The SPH solve's part of the summary.  Collective."""
     particles, s = disc.particles, disc.system
-    loads = comm.allgather(particles.part.n_local)
     return {
         **particle_set_summary(comm, particles),
         "nnz": comm.allreduce(local_nnz), "neighbours": min_mean_max(comm, s.neighbours), "ksp": info,
         "error": error_keys(errors) if errors else None,
         "exact_solution": disc.problem.exact is not None,
         "laplacian": _laplacian_summary(comm, case, disc),
-        "partition": {"unknowns_per_rank": loads,
-                      "imbalance": max(loads) / (sum(loads) / len(loads)) if sum(loads) else 1.0,
-                      "halo_copies": comm.allreduce(particles.n_halo)},
+        "partition": partition_summary(comm, particles),
         "boundary": {"method": case["boundary"]["method"],
                      "shape": "file" if case["particles"]["file"] else case["domain"]["shape"],
                      "images": comm.allreduce(particles.n_images), "symmetric": s.symmetric,

@@ -117,7 +117,7 @@ def _as_rows_partition(part):
     """``part`` with every owned particle as a row, so that the halo covers every one's support."""
     p = part.particles
     everyone = Particles(p.x, p.volume, np.full(len(p), INTERIOR, np.int8), p.gid)
-    return Partition(everyone, part.unknown, part.n_local, part.n_global, part.row0)
+    return Partition(everyone, part.unknown, part.n_local, part.n_global, part.row0, key=part.key)
 
 
 def _shepard_volumes(comm, part, kernel, h):
@@ -142,6 +142,14 @@ def given_links(comm, scene, part, held, unknown, dx, exact, sph=None):
     """Links of every held particle of a scene (its boundary particles' data) and its held kind 2
     particles as ``(x, normal, flux)`` (None without any).  Collective.
 
+    The rules of :func:`_given_links`, without the size of the layer it gathered.
+    """
+    return _given_links(comm, scene, part, held, unknown, dx, exact, sph)[:2]
+
+
+def _given_links(comm, scene, part, held, unknown, dx, exact, sph=None):
+    """:func:`given_links` and the unknowns of the Neumann layer held for them.  Collective.
+
     Kind 1: the known value (array, else ``problem.exact``); kind 2: the one-sided Neumann rule
     of :mod:`sphpoisson.scene` (for ``sph.laplacian = "gmls"`` the flux-honouring fit of
     :func:`sphpoisson.boundary.gmls_neumann_links`, of the rows' order), with the unknowns near every kind 2 particle gathered on every rank
@@ -156,7 +164,7 @@ def given_links(comm, scene, part, held, unknown, dx, exact, sph=None):
             scene.fetch(comm, held.gid[dirichlet], "exact")
     links = links.replaced(dirichlet, Links(np.full(len(dirichlet), -1), np.zeros(len(dirichlet)), g))
     if not scene.n_neumann:
-        return links, None
+        return links, None, 0
     neu = np.flatnonzero(held.kind == NEUMANN)
     normal = scene.fetch(comm, held.gid[neu], "normal")
     if "flux" in scene.data:
@@ -172,12 +180,12 @@ def given_links(comm, scene, part, held, unknown, dx, exact, sph=None):
         # On the wall a fit of the GMLS order that honours the flux (as on built-in walls).
         found, fit = gmls_neumann_links(xs, us, x, x, normal, q, sph["order"])
         if found.all():
-            return links.replaced(neu, fit), (x, normal, q)
+            return links.replaced(neu, fit), (x, normal, q), len(xs)
     i1, c1 = mls_coefficients(xs, x - dx * normal, dx)
     i2, c2 = mls_coefficients(xs, x - 2.0 * dx * normal, dx)
     ext = Links.padded(np.hstack([us[i1], us[i2]]), np.hstack([4.0 / 3.0 * c1, -1.0 / 3.0 * c2]),
                        2.0 * dx * q / 3.0)
-    return links.replaced(neu, ext), (x, normal, q)
+    return links.replaced(neu, ext), (x, normal, q), len(xs)
 
 
 #: Spacings from a kind 2 particle within which the ``gmls`` Neumann fits find their points.
@@ -284,12 +292,13 @@ def complete_particles(comm, case, timer, scene, part, exact=None, relinkable=Fa
     with timer.stage("boundary"):
         fields = {role: PointField(part.particles.x, scene.fetch(comm, part.particles.gid, role), f"problem.{role}")
                   for role in field_names(case)}
-        links, flux_points = given_links(comm, scene, part, held, unknown, dx, fields.get("exact", exact), sph)
+        links, flux_points, n_layer = _given_links(comm, scene, part, held, unknown, dx, fields.get("exact", exact),
+                                                   sph)
     relink = None
     if relinkable:
         def relink(scene, exact):
             return given_links(comm, scene, part, held, unknown, dx, exact, sph)
     return ParticleSet(lattice=Spacing(dim, dx), domain=None, walls=None, conditions=GivenConditions(scene),
                        kernel=kernel, h=h, layers=(0,) * dim, part=part, held=HeldParticles(held, unknown, links),
-                       n_halo=len(halo), n_images=0, fields=fields, scene=scene, flux_points=flux_points,
-                       relink=relink)
+                       n_halo=len(halo), n_images=0, n_layer=n_layer, fields=fields, scene=scene,
+                       flux_points=flux_points, relink=relink)
