@@ -23,9 +23,11 @@ from mpi4py import MPI
 from .particles import INTERIOR, Particles
 
 HIST_BITS = 16
-#: Loads of the cut, in integers (exact sums on any rank count).  A boundary particle costs a
-#: quarter of a row: it is held, linked (a Neumann dummy's MLS link has 10-30 terms) and searched
-#: as a neighbour, but it has no matrix row, no entries of the AMG hierarchy and no vector entry.
+#: Loads of the cut, in integers (exact sums on any rank count).  A boundary particle costs an
+#: eighth of a row: a row holds 0.8-1.4 kB at its peak (2D and 3D, docs/dev/performance.md:
+#: its matrix entries, PETSc's copy, the AMG hierarchy), a boundary particle 65 B (its position,
+#: volume, ids and a Dirichlet value) to 500 B (a Neumann link of 10-30 MLS terms); it is
+#: searched as a neighbour but has no row.
 ROW_WEIGHT, BOUNDARY_WEIGHT = 8, 1
 #: Boundary keys evaluated per level of :func:`refine_cuts` (over all cuts together).
 CUT_BUDGET = 1 << 16

@@ -47,3 +47,31 @@ def test_halo_of_eight_ranks_within_a_compact_blocks_and_as_simulated(tmp_path):
     sim = scale_sim.simulate(load_case(CASE, SETS), RANKS, per_rank=True)
     for key in ("unknowns_per_rank", "owned_per_rank", "halo_per_rank", "layer_per_rank"):
         assert sim[key] == part[key], key
+
+
+def test_aligned_blocks_tile_the_range():
+    from sphpoisson.halo import aligned_blocks
+    rng = np.random.default_rng(0)
+    for start, stop in [(0, 1), (0, 2**62), (5, 6), (3, 2**40 + 17)] + \
+            [tuple(sorted(rng.integers(0, 2**62, 2).tolist())) for _ in range(20)]:
+        starts, stops = aligned_blocks(start, stop)
+        assert starts[0] == start and stops[-1] == stop and starts[1:] == stops[:-1]
+        for a, b in zip(starts, stops):
+            size = b - a
+            assert size & (size - 1) == 0 and a % size == 0        # a power of two, aligned
+        assert len(starts) <= 2 * stop.bit_length()
+
+
+def test_the_halo_selection_is_the_points_near_a_box():
+    # select_halo (a k-d tree query per box, then the exact test) against the per-axis test of
+    # every point against every box.
+    from sphpoisson.halo import select_halo
+    rng = np.random.default_rng(1)
+    for dim in (1, 2, 3):
+        x = rng.random((3000, dim))
+        lo = rng.random((12, dim))
+        boxes = np.hstack([lo, lo + 0.3 * rng.random((12, dim))])
+        radius = 0.05
+        near = np.any(np.all((x[:, None, :] >= boxes[None, :, :dim] - radius)
+                             & (x[:, None, :] <= boxes[None, :, dim:] + radius), axis=2), axis=1)
+        np.testing.assert_array_equal(select_halo(x, boxes, radius), np.flatnonzero(near))

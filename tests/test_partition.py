@@ -110,3 +110,24 @@ def test_bounding_box_is_numpys_column_extremes(dim):
         lo, hi = bounding_box(pts)
         assert np.array_equal(lo, pts.min(axis=0)) and np.array_equal(hi, pts.max(axis=0))
         assert lo.shape == hi.shape == (dim,)
+
+
+@pytest.mark.parametrize("dim", [1, 2, 3])
+def test_the_cut_is_the_smallest_key_whose_load_reaches_each_target(dim):
+    # The histogram and the k-ary search must find, for every target r * total / size, the
+    # smallest key whose load below reaches it: checked against the sorted loads themselves,
+    # with keys spread over the whole range and keys crowded into a few bins (ties).
+    from sphpoisson.partition import curve_cuts, cut_targets, key_end
+    rng = np.random.default_rng(dim)
+    for size in (2, 7, 1000):
+        for crowded in (False, True):
+            key = (rng.integers(0, 300, 5000).astype(np.uint64) << np.uint64(20)) if crowded else \
+                rng.integers(0, key_end(dim), 5000, dtype=np.uint64)
+            weight = rng.integers(1, 9, len(key)).astype(np.int64)
+            cuts, _, _ = curve_cuts(key, weight, dim, size)
+            order = np.argsort(key)
+            sk, below = key[order], np.concatenate([[0], np.cumsum(weight[order])])
+            cand = np.unique(np.concatenate([np.zeros(1, np.uint64), sk, sk + np.uint64(1)]))
+            load = below[np.searchsorted(sk, cand, side="left")]
+            expected = cand[np.searchsorted(load, cut_targets(weight.sum(), size), side="left")]
+            np.testing.assert_array_equal(cuts, expected)
