@@ -16,7 +16,8 @@ each owner's selection for each requester) and the layer rule of
   the support in lattice layers (``floor(radius / dx)``);
 * ``rows_imbalance``, ``load_imbalance``, ``owned_imbalance``: max over mean of the rows, of the
   cut's load (rows and weighed boundary particles) and of the owned particles;
-* ``layer_max``: the most wall-layer and image particles one rank holds;
+* ``layer_max``: the most wall-layer and image particles one rank holds (the summary's
+  ``layer_per_rank``: the gathered layer and the images kept near its rows);
 * the per-rank maxima and the seconds each rule took.
 """
 
@@ -49,11 +50,12 @@ def simulate(case, ranks, per_rank=False):
     from mpi4py import MPI
     from scipy.spatial import cKDTree
     from sphpoisson import boundary, halo, partition as pt
-    from sphpoisson.particles import IMAGE, INTERIOR
-    from sphpoisson.pipeline.particles import lattice_geometry, lattice_particles, layer_width
+    from sphpoisson.particles import INTERIOR
+    from sphpoisson.pipeline.discretise import compile_problem
+    from sphpoisson.pipeline.particles import lattice_geometry, lattice_particles, layer_width, near_rows
     seconds = {}
     t = time.perf_counter()
-    lattice, kernel, h, radius, domain, walls, cond = lattice_geometry(case)
+    lattice, kernel, h, radius, domain, walls, cond = lattice_geometry(case, compile_problem(case).exact)
     dim = lattice.dim
     every, nlayers, (lo, hi) = lattice_particles(MPI.COMM_SELF, case, lattice, domain, walls, cond, radius, 0, 1)
     seconds["particles"] = time.perf_counter() - t
@@ -97,14 +99,23 @@ def simulate(case, ranks, per_rank=False):
             received[r] += n
             sent[o] += n
     seconds["halo"] = time.perf_counter() - t
-    # The wall layer: what each rank holds under gather_layer's rule (every rank the whole layer).
+    # The wall layer: what each rank holds under gather_layer's rule (every rank the whole
+    # layer) and the images built from it that it keeps (those near its rows).
     t = time.perf_counter()
     layer = np.zeros(ranks, dtype=np.int64)
     if boundary.treatment(case).needs_layer(cond):
         axes = [("x", "y", "z").index(a) for a in case["boundary"]["periodic"]]
-        near = boundary.near_layer(every.x, every.kind, walls, domain, axes, layer_width(radius, lattice))
-        near &= every.kind != IMAGE
-        layer[:] = int(np.count_nonzero(near))
+        near = np.flatnonzero(boundary.near_layer(every.x, every.kind, walls, domain, axes,
+                                                  layer_width(radius, lattice)))
+        near = near[np.argsort(every.gid[near], kind="stable")]
+        unknown = np.full(len(every), -1, dtype=np.int64)
+        unknown[rows_mask] = np.arange(int(rows_mask.sum()))       # curve order: the unknowns' numbers
+        gathered = {"x": every.x[near], "volume": every.volume[near], "kind": every.kind[near],
+                    "gid": every.gid[near], "unknown": unknown[near]}
+        made, _ = boundary.build_images(case, cond, walls, domain, gathered, radius, lattice.spacing)
+        for r in range(ranks):
+            x, m = every.x[seg[r]], rows_mask[seg[r]]
+            layer[r] = len(near) + len(near_rows(x[m], made.x, radius_halo))
     seconds["layer"] = time.perf_counter() - t
     spacing = lattice.spacing
     L = int(np.floor(radius_halo / spacing))

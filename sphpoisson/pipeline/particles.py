@@ -66,7 +66,7 @@ def build_particles(comm, case, timer, exact=None, scene_rows=None, relinkable=F
                 return links, None
             made, image_links = guarded(comm, lambda: boundary.build_images(case, cond, walls, domain, layer, radius,
                                                                             lattice.spacing))
-            keep = _near_rows(part, made.x, radius * (1 + 1e-9))
+            keep = near_rows(part.particles.x[part.unknown >= 0], made.x, radius * (1 + 1e-9))
             return boundary.Links.concat([links, image_links.take(keep)]), made.take(keep)
 
         links, images = link(cond)
@@ -129,9 +129,9 @@ def searching(fn):
     return run_with_search
 
 
-def _near_rows(part, x, radius):
-    """Indices of the points ``x`` within ``radius`` of this rank's rows' bounding box."""
-    rows = part.particles.x[part.unknown >= 0]
+def near_rows(rows, x, radius):
+    """Indices of the points ``x`` within ``radius`` of the bounding box of the rows at ``rows``
+    (the images a rank keeps).  Not collective."""
     if not len(rows) or not len(x):
         return np.zeros(0, dtype=np.int64)
     lo, hi = bounding_box(rows)
