@@ -48,7 +48,6 @@ def simulate(case, ranks, per_rank=False):
     (``per_rank``: with the summary's per-rank lists, ``unknowns_per_rank``, ``owned_per_rank``,
     ``halo_per_rank``, ``layer_per_rank``, for a comparison with a real job's)."""
     from mpi4py import MPI
-    from scipy.spatial import cKDTree
     from sphpoisson import boundary, halo, partition as pt
     from sphpoisson.particles import INTERIOR
     from sphpoisson.pipeline.discretise import compile_problem
@@ -90,14 +89,12 @@ def simulate(case, ranks, per_rank=False):
     sent = np.zeros(ranks, dtype=np.int64)
     partners = np.zeros(ranks, dtype=np.int64)
     for o in range(ranks):                     # each owner, as in gather_halo
-        x = every.x[seg[o]]
         _, requesters = halo.partners(extents, o, radius_halo)
         partners[o] = len(requesters)
-        tree = cKDTree(x) if len(x) and len(requesters) else None
-        for r in requesters:
-            n = len(halo.select_halo(x, halo.boxes_for(boxes[r], extents[o], radius_halo), radius_halo, tree))
-            received[r] += n
-            sent[o] += n
+        theirs = [halo.boxes_for(boxes[r], extents[o], radius_halo) for r in requesters]
+        for r, idx in zip(requesters, halo.halo_replies(every.x[seg[o]], theirs, radius_halo)):
+            received[r] += len(idx)
+            sent[o] += len(idx)
     seconds["halo"] = time.perf_counter() - t
     # The wall layer: what each rank holds under gather_layer's rule (every rank the whole
     # layer) and the images built from it that it keeps (those near its rows).

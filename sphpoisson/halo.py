@@ -120,6 +120,28 @@ def select_halo(x, boxes, radius, tree=None):
     return np.unique(idx[inside])
 
 
+def halo_replies(x, theirs, radius):
+    """What an owner sends each requester: for each of ``theirs`` (a requester's boxes), the
+    indices (increasing) of the points ``x`` within ``radius`` of one of them.  Not collective.
+
+    The k-d tree holds only the points near some requester's box (a strip along the owner's
+    outline), found by one vectorised test against the boxes' common extent.
+    """
+    dim = x.shape[1]
+    received = [b for b in theirs if len(b)]
+    if not len(x) or not received:
+        return [np.zeros(0, dtype=np.int64) for _ in theirs]
+    every = np.concatenate(received)
+    near = np.flatnonzero(np.all((x >= every[:, :dim].min(axis=0) - radius)
+                                 & (x <= every[:, dim:].max(axis=0) + radius), axis=1))
+    if not len(near):
+        return [near for _ in theirs]
+    from scipy.spatial import cKDTree
+    xn = x[near]
+    tree = cKDTree(xn)
+    return [near[select_halo(xn, b, radius, tree)] for b in theirs]      # a loop over requesters
+
+
 def gather_halo(comm, part, radius):
     """Return ``(halo, halo_unknown)`` for this rank's rows: the copies and their unknown numbers.
 
@@ -135,14 +157,8 @@ def gather_halo(comm, part, radius):
     # My boxes to the ranks that may hold my halo; theirs from the ranks whose halo I may hold.
     theirs = exchange_with(comm, [(o, boxes_for(boxes, extents[o], radius)) for o in owners], requesters,
                            2 * dim, BOX_TAG)
-    tree = None
-    if len(p) and any(len(b) for b in theirs):
-        from scipy.spatial import cKDTree
-        tree = cKDTree(p.x)
-    sends = []
-    for r, b in zip(requesters, theirs):      # loop over partner ranks, not particles
-        idx = select_halo(p.x, b, radius, tree)
-        sends.append((r, _pack(p.take(idx), extra=(part.unknown[idx],))))
+    sends = [(r, _pack(p.take(idx), extra=(part.unknown[idx],)))
+             for r, idx in zip(requesters, halo_replies(p.x, theirs, radius))]
     recv = exchange_with(comm, sends, owners, dim + 4, HALO_TAG)
     halo, (unknown,) = _unpack(np.concatenate(recv) if recv else np.empty((0, dim + 4)), dim, n_extra=1)
     return halo, np.ascontiguousarray(unknown).view(np.int64).copy()
