@@ -21,8 +21,8 @@ import numpy as np
 from .partition import _pack, _unpack, exchange_with
 from .particles import INTERIOR, bounding_box
 
-#: Point-to-point tags of the two exchanges of :func:`gather_halo`.
-BOX_TAG, HALO_TAG = 2901, 2902
+#: Point-to-point tags of the two exchanges of :func:`gather_halo`, then of :func:`gather_near`.
+BOX_TAG, HALO_TAG, NEAR_BOX_TAG, NEAR_TAG = 2901, 2902, 2903, 2904
 
 
 def aligned_blocks(start, stop):
@@ -77,27 +77,36 @@ def _meets(lo, hi, other_lo, other_hi, radius):
     return np.all((lo - radius <= other_hi) & (other_lo <= hi + radius), axis=-1)
 
 
-def partners(extents, rank, radius):
+def partners(extents, rank, radius, shifts=None):
     """``(owners, requesters)`` of ``rank`` from every rank's :func:`rank_extent` (``(R, 4 dim)``,
     the same array on every rank): the ranks whose owned particles may lie within ``radius`` of
     its rows, and those whose rows may lie within ``radius`` of its owned particles.  The same
-    test on both sides, so every rank agrees on who sends to whom.  Vectorised over the ranks;
-    not collective.
+    test on both sides, so every rank agrees on who sends to whom.  ``shifts`` (``(k, dim)``,
+    the zero shift among them; default only it): the rows' boxes also count moved by each
+    (periodic copies, :func:`gather_near`).  Vectorised over the ranks; not collective.
     """
     dim = extents.shape[1] // 4
     rows_lo, rows_hi = extents[:, :dim], extents[:, dim:2 * dim]
     own_lo, own_hi = extents[:, 2 * dim:3 * dim], extents[:, 3 * dim:]
-    owners = _meets(rows_lo[rank], rows_hi[rank], own_lo, own_hi, radius)
-    requesters = _meets(rows_lo, rows_hi, own_lo[rank], own_hi[rank], radius)
+    owners = np.zeros(len(extents), dtype=bool)
+    requesters = np.zeros(len(extents), dtype=bool)
+    for s in np.zeros((1, dim)) if shifts is None else shifts:      # a loop over the shifts (at most 27)
+        owners |= _meets(rows_lo[rank] + s, rows_hi[rank] + s, own_lo, own_hi, radius)
+        requesters |= _meets(rows_lo + s, rows_hi + s, own_lo[rank], own_hi[rank], radius)
     owners[rank] = requesters[rank] = False
     return np.flatnonzero(owners), np.flatnonzero(requesters)
 
 
-def boxes_for(boxes, extent, radius):
-    """The row boxes that may reach, within ``radius``, an owner whose extent (its
-    :func:`rank_extent`) is ``extent``: those a requester sends it.  Not collective."""
+def boxes_for(boxes, extent, radius, shifts=None):
+    """The row boxes (moved by each of ``shifts``, as :func:`partners`) that may reach, within
+    ``radius``, an owner whose extent (its :func:`rank_extent`) is ``extent``: those a requester
+    sends it.  Not collective."""
     dim = boxes.shape[1] // 2
-    return boxes[_meets(boxes[:, :dim], boxes[:, dim:], extent[2 * dim:3 * dim], extent[3 * dim:], radius)]
+    out = []
+    for s in np.zeros((1, dim)) if shifts is None else shifts:
+        moved = boxes + np.concatenate([s, s])
+        out.append(moved[_meets(moved[:, :dim], moved[:, dim:], extent[2 * dim:3 * dim], extent[3 * dim:], radius)])
+    return np.concatenate(out) if len(out) > 1 else out[0]
 
 
 def select_halo(x, boxes, radius, tree=None):
@@ -162,3 +171,31 @@ def gather_halo(comm, part, radius):
     recv = exchange_with(comm, sends, owners, dim + 4, HALO_TAG)
     halo, (unknown,) = _unpack(np.concatenate(recv) if recv else np.empty((0, dim + 4)), dim, n_extra=1)
     return halo, np.ascontiguousarray(unknown).view(np.int64).copy()
+
+
+def gather_near(comm, part, select, boxes, radius, shifts=None):
+    """The owned particles ``select`` (a mask) of every rank within ``radius`` (per axis) of one
+    of this rank's ``boxes`` (``(k, 2 dim)``; moved by each of ``shifts``, as :func:`partners`),
+    this rank's own selected particles all included: the exchange of :func:`gather_halo`, for
+    another selection and reach.
+
+    Collective.  Returns a dict of arrays (``x``, ``volume``, ``kind``, ``gid``, ``unknown``) in
+    global-id order: a particle's data are its owner's, so whatever it is computed from them is
+    the same on every rank that holds it.
+    """
+    p = part.particles
+    rank, dim = comm.Get_rank(), p.x.shape[1]
+    mine = np.flatnonzero(select)
+    extents = np.array(comm.allgather(rank_extent(boxes, p.x[mine])))
+    owners, requesters = partners(extents, rank, radius, shifts)
+    theirs = exchange_with(comm, [(o, boxes_for(boxes, extents[o], radius, shifts)) for o in owners], requesters,
+                           2 * dim, NEAR_BOX_TAG)
+    sends = [(r, _pack(p.take(mine[idx]), extra=(part.unknown[mine[idx]],)))
+             for r, idx in zip(requesters, halo_replies(p.x[mine], theirs, radius))]
+    recv = exchange_with(comm, sends, owners, dim + 4, NEAR_TAG)
+    got, (unknown,) = _unpack(np.concatenate(recv) if recv else np.empty((0, dim + 4)), dim, n_extra=1)
+    out = {"x": np.concatenate([p.x[mine], got.x]), "volume": np.concatenate([p.volume[mine], got.volume]),
+           "kind": np.concatenate([p.kind[mine], got.kind]), "gid": np.concatenate([p.gid[mine], got.gid]),
+           "unknown": np.concatenate([part.unknown[mine], np.ascontiguousarray(unknown).view(np.int64)])}
+    order = np.argsort(out["gid"], kind="stable")
+    return {k: v[order] for k, v in out.items()}

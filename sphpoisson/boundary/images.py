@@ -1,13 +1,16 @@
-"""The layer near the walls, gathered on every rank, and the image particles built from it.
+"""The layer near the walls a rank's particles reach, and the image particles built from it.
 
 Type II mirror images of the interior particles across the walls (for a treatment that declares
 ``mirrors``: ``ghost2``, ``ghost12``) and shifted images across periodic faces (kind ``IMAGE``,
-``scale = 1``) are generated on the fly on every rank from the same gathered layer, never
-partitioned: the same set whatever the number of ranks.
+``scale = 1``) are generated on the fly from the layer, never partitioned.  A rank holds the
+layer particles within a reach of its own particles, periodic copies included
+(:func:`gather_layer`): every image it keeps and every link it builds reads only particles of
+that part, each with its owner's data, so they are the same whatever the number of ranks.
 """
 
 import numpy as np
 
+from ..halo import gather_near, row_boxes
 from ..particles import IMAGE, INTERIOR, Particles
 from .links import Links, boundary_links
 from .registry import treatment
@@ -22,19 +25,54 @@ def near_layer(x, kind, walls, domain, periodic_axes, width):
     return near & (kind != IMAGE)
 
 
-def gather_layer(comm, part, walls, domain, periodic_axes, width):
-    """Owned particles within ``width`` of a wall or a periodic face, from every rank.
+#: The arrays of a gathered layer.
+LAYER_KEYS = ("x", "volume", "kind", "gid", "unknown")
+
+
+def periodic_shifts(domain, axes):
+    """The shifts of the periodic copies: every combination of ``-L``, 0 and ``+L`` along the
+    periodic ``axes`` (``L`` the box's side), the zero shift first, as ``(3^k, dim)``."""
+    shifts = np.zeros((1, domain.dim))
+    length = domain.hi - domain.lo
+    for a in axes:
+        moved = [shifts.copy() for _ in range(3)]
+        moved[1][:, a] -= length[a]
+        moved[2][:, a] += length[a]
+        shifts = np.concatenate(moved)
+    return shifts
+
+
+def layer_boxes(part):
+    """The boxes the layer of a rank is taken around: those of its owned particles' curve
+    blocks (:func:`sphpoisson.halo.row_boxes`), which hold its rows and every particle it
+    builds links for."""
+    return row_boxes(part.particles.x, part.key)
+
+
+def gather_layer(comm, part, walls, domain, periodic_axes, width, reach, whole=False):
+    """The particles within ``width`` of a wall or a periodic face (:func:`near_layer`) that lie
+    within ``reach`` of this rank's owned particles (:func:`layer_boxes`, with their periodic
+    copies), from every rank, through the halo's point-to-point exchange.
 
     Collective.  Returns a dict of arrays (``x``, ``volume``, ``kind``, ``gid``, ``unknown``) in
-    global-id order, identical on every rank: the images and Neumann links built from it are
-    therefore the same whatever the number of ranks.
+    global-id order.  ``reach`` covers everything the rank builds from the layer: the links of
+    the particles it holds (the MLS and ``compact6`` probes, the ``gmls`` fits) and the sources
+    of the images it keeps (:func:`sphpoisson.pipeline.particles.layer_reach`).
+
+    ``whole``: the whole layer on every rank instead (one ``allgather``), for the ``gmls``
+    Neumann walls.  Their fits take the nearest layer points of a wall point, and on a lattice
+    many lie at exactly the same distance: which of those a k-d tree returns depends on the
+    whole set it holds, so only the same set on every rank gives the same fit.
     """
     p = part.particles
-    mine = np.flatnonzero(near_layer(p.x, p.kind, walls, domain, periodic_axes, width))
-    chunks = comm.allgather((p.x[mine], p.volume[mine], p.kind[mine], p.gid[mine], part.unknown[mine]))
-    out = {k: np.concatenate([c[i] for c in chunks]) for i, k in enumerate(("x", "volume", "kind", "gid", "unknown"))}
-    order = np.argsort(out["gid"], kind="stable")
-    return {k: v[order] for k, v in out.items()}
+    near = near_layer(p.x, p.kind, walls, domain, periodic_axes, width)
+    if whole:
+        mine = np.flatnonzero(near)
+        chunks = comm.allgather((p.x[mine], p.volume[mine], p.kind[mine], p.gid[mine], part.unknown[mine]))
+        out = {k: np.concatenate([c[i] for c in chunks]) for i, k in enumerate(LAYER_KEYS)}
+        order = np.argsort(out["gid"], kind="stable")
+        return {k: v[order] for k, v in out.items()}
+    return gather_near(comm, part, near, layer_boxes(part), reach, periodic_shifts(domain, periodic_axes))
 
 
 def mirror_images(cond, domain, layer, radius):

@@ -6,10 +6,10 @@ import numpy as np
 
 from .. import boundary, kernels, neighbours
 from ..errors import CaseError, guarded
-from ..halo import gather_halo
+from ..halo import gather_halo, row_boxes, select_halo
 from ..particle_set import HeldParticles, ParticleSet
 from ..partition import partition
-from ..particles import Lattice, Particles, bounding_box, generate_interior, id_slice
+from ..particles import INTERIOR, Lattice, Particles, generate_interior, id_slice
 
 
 def smoothing_length(case, lattice):
@@ -53,10 +53,13 @@ def build_particles(comm, case, timer, exact=None, scene_rows=None, relinkable=F
         need_layer = boundary.treatment(case).needs_layer(cond)
         if need_layer:
             layer = boundary.gather_layer(comm, part, walls, domain, [("x", "y", "z").index(a) for a in periodic],
-                                          layer_width(radius, lattice))
+                                          layer_width(radius, lattice), layer_reach(radius, lattice),
+                                          whole=whole_layer(case, cond))
         else:
             layer = None
         base = held
+        rows = part.particles.kind == INTERIOR
+        boxes = row_boxes(part.particles.x[rows], None if part.key is None else part.key[rows])
 
         def link(cond):
             """The held particles' links under ``cond``, and the images kept (once)."""
@@ -66,7 +69,7 @@ def build_particles(comm, case, timer, exact=None, scene_rows=None, relinkable=F
                 return links, None
             made, image_links = guarded(comm, lambda: boundary.build_images(case, cond, walls, domain, layer, radius,
                                                                             lattice.spacing))
-            keep = near_rows(part.particles.x[part.unknown >= 0], made.x, radius * (1 + 1e-9))
+            keep = near_rows(boxes, made.x, radius * (1 + 1e-9))
             return boundary.Links.concat([links, image_links.take(keep)]), made.take(keep)
 
         links, images = link(cond)
@@ -100,6 +103,24 @@ def layer_width(radius, lattice):
     return max(2.0 * radius + 2.0 * lattice.spacing, (boundary.COMPACT6_SITES + 1.0) * lattice.spacing)
 
 
+def whole_layer(case, cond):
+    """Whether every rank holds the whole layer (:func:`sphpoisson.boundary.gather_layer`'s
+    ``whole``): the ``gmls`` Neumann walls, whose fits need the same layer on every rank."""
+    return case["boundary"]["neumann"] == "gmls" and boundary.has_neumann(cond)
+
+
+def layer_reach(radius, lattice):
+    """How far from a rank's owned particles the layer it holds reaches
+    (:func:`sphpoisson.boundary.gather_layer`): the halo's ``radius``, then twice the
+    :func:`layer_width`.  A link reads particles no farther from the particle it is built for
+    than the width: the MLS fit of a dummy at depth ``d`` lies around its mirror point ``2 d``
+    inside (within ``2 d + 2.6 dx``), the ``compact6`` sites ``6.5 dx`` along the normal, a
+    ``gmls`` fit its nearest layer points; an image's source lies within two supports of the
+    image, and the image within the support of a row.  Twice the width covers these with room
+    for the corners (a corner dummy's mirror point is ``2 sqrt(dim) d`` away)."""
+    return radius + 2.0 * layer_width(radius, lattice)
+
+
 def lattice_particles(comm, case, lattice, domain, walls, cond, radius, rank, size):
     """Rank ``rank`` of ``size``'s share of a lattice case's particles before the partition: its
     id slice of the interior and of the static boundary particles.  Returns ``(particles,
@@ -129,11 +150,8 @@ def searching(fn):
     return run_with_search
 
 
-def near_rows(rows, x, radius):
-    """Indices of the points ``x`` within ``radius`` of the bounding box of the rows at ``rows``
-    (the images a rank keeps).  Not collective."""
-    if not len(rows) or not len(x):
-        return np.zeros(0, dtype=np.int64)
-    lo, hi = bounding_box(rows)
-    lo, hi = lo - radius, hi + radius
-    return np.flatnonzero(np.all((x >= lo) & (x <= hi), axis=1))
+def near_rows(boxes, x, radius):
+    """Indices (increasing) of the points ``x`` within ``radius``, axis by axis, of one of the
+    rows' ``boxes`` (:func:`sphpoisson.halo.row_boxes`, as the halo's): the images a rank keeps.
+    Not collective."""
+    return select_halo(x, boxes, radius)
