@@ -57,16 +57,17 @@ class NoTreatment(Treatment):
 register(NoTreatment())
 
 
-def _wall_particles(case, domain, lattice, start, stop, with_part=False, points=None):
-    x, normal, part, weight = domain.wall_points(lattice.dx) if points is None else points
+def _wall_particles(case, domain, lattice, start, stop, with_part=False):
+    """The wall particles of the wall points with ids ``[start, stop)``
+    (:meth:`~sphpoisson.geometry.domain.Domain.wall_points_range`), their ids ``2 N + k``."""
+    x, normal, part, weight = domain.wall_points_range(lattice.dx, start, stop)
     # Zero-weight points (box corners and edges, already covered by the faces) carry no volume.
     keep = ~np.isin(part, [k for k, p in enumerate(domain.parts) if p[0] in case["boundary"]["periodic"]])
     keep &= weight > 0
     ids = np.flatnonzero(keep)
-    ids = ids[(ids >= start) & (ids < stop)]
     # Half of a wall particle's cell lies outside: volume = (boundary measure) * dx / 2.
     walls = Particles(x[ids], weight[ids] * 0.5 * lattice.spacing, np.full(len(ids), WALL, np.int8),
-                      2 * lattice.count + ids)
+                      2 * lattice.count + start + ids)
     return (walls, part[ids]) if with_part else walls
 
 
@@ -84,7 +85,7 @@ class Ghost1(Treatment):
     on_wall = True
 
     def count(self, case, domain, lattice, layers):
-        return len(domain.wall_points(lattice.dx)[0])
+        return domain.wall_point_count(lattice.dx)
 
     def static_particles(self, case, domain, lattice, layers, support_radius, start, stop):
         return _wall_particles(case, domain, lattice, start, stop)
@@ -187,10 +188,9 @@ def _gmls_neumann_walls(case, domain, lattice, dummies, total, start, stop):
     if len(dummies):
         _, _, part = domain.closest(dummies.x)
         dummies = dummies.take(np.flatnonzero(~neumann[part]))
-    points = domain.wall_points(lattice.dx)
-    n_wall = len(points[0])
+    n_wall = domain.wall_point_count(lattice.dx)
     walls, part = _wall_particles(case, domain, lattice, start * n_wall // max(total, 1),
-                                  stop * n_wall // max(total, 1), with_part=True, points=points)
+                                  stop * n_wall // max(total, 1), with_part=True)
     return Particles.concat([dummies, walls.take(np.flatnonzero(neumann[part]))], lattice.dim)
 
 

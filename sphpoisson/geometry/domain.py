@@ -352,3 +352,13 @@ class Domain:
             to :attr:`boundary_measure` up to round-off.
         """
         raise NotImplementedError
+
+    def wall_point_count(self, dx):
+        """How many points :meth:`wall_points` returns at ``dx``."""
+        return len(self.wall_points(dx)[0])
+
+    def wall_points_range(self, dx, start, stop):
+        """The points ``start <= k < stop`` of :meth:`wall_points` (their ids ``k``: the
+        positions in its order, so a rank's share is an id slice).  This default generates
+        every point and keeps the range; the box generates the range alone."""
+        return tuple(a[start:stop] for a in self.wall_points(dx))

@@ -123,34 +123,54 @@ class Box(AxisFacets):
         (lexicographic, first axis fastest, lo before hi).  Normals and parts are those of
         :meth:`closest` (corner and edge points: the lowest-index face through them).
         """
+        return self.wall_points_range(dx, 0, self.wall_point_count(dx))
+
+    def _wall_blocks(self, dx):
+        """The blocks of :meth:`wall_points` in order: ``(fixed axes, their sides, weight,
+        count)``, and the cells ``m`` per axis with their spacing ``h``."""
         d = self.dim
         dx = _per_axis(dx, d, "dx")
         side = self.hi - self.lo
         m = np.maximum(1, np.rint(side / dx)).astype(np.int64)
         h = side / m
-        centres = [self.lo[a] + (np.arange(m[a]) + 0.5) * h[a] for a in range(d)]
-        ends = [(self.lo[a], self.hi[a]) for a in range(d)]
-        xs, ws = [], []
-
-        def block(fixed, sides, weight):
-            free = [a for a in range(d) if a not in fixed]
-            grids = np.meshgrid(*[centres[a] for a in free], indexing="ij") if free else []
-            count = int(np.prod([m[a] for a in free])) if free else 1
-            pts = np.empty((count, d))
-            for a, g in zip(free, grids):
-                pts[:, a] = g.ravel(order="F")            # first free axis fastest
-            for a, s in zip(fixed, sides):
-                pts[:, a] = ends[a][s]
-            xs.append(pts)
-            ws.append(np.full(count, weight))
-
+        blocks = []
         for a in range(d):
             for s in (0, 1):
-                block([a], [s], float(np.prod(np.delete(h, a))))
+                blocks.append(([a], [s], float(np.prod(np.delete(h, a)))))
         for k in range(2, d + 1):
             for fixed in itertools.combinations(range(d), k):
                 for sides in itertools.product((0, 1), repeat=k):
-                    block(list(fixed), list(reversed(sides)), 0.0)
+                    blocks.append((list(fixed), list(reversed(sides)), 0.0))
+        counts = [int(np.prod([m[a] for a in range(d) if a not in fixed])) for fixed, _, _ in blocks]
+        return [(f, sd, w, c) for (f, sd, w), c in zip(blocks, counts)], m, h
+
+    def wall_point_count(self, dx):
+        return sum(c for _, _, _, c in self._wall_blocks(dx)[0])
+
+    def wall_points_range(self, dx, start, stop):
+        """The points ``start <= k < stop`` of :meth:`wall_points`, generated block by block
+        from their ids (the same bits as the whole set's)."""
+        d = self.dim
+        blocks, m, h = self._wall_blocks(dx)
+        centres = [self.lo[a] + (np.arange(m[a]) + 0.5) * h[a] for a in range(d)]
+        ends = [(self.lo[a], self.hi[a]) for a in range(d)]
+        xs, ws = [np.empty((0, d))], [np.empty(0)]
+        first = 0
+        for fixed, sides, weight, count in blocks:       # a loop over the 2 d + (edges, corners) blocks
+            lo, hi = max(start - first, 0), min(stop - first, count)
+            first += count
+            if lo >= hi:
+                continue
+            free = [a for a in range(d) if a not in fixed]
+            local = np.arange(lo, hi, dtype=np.int64)
+            pts = np.empty((hi - lo, d))
+            for a in free:                                # first free axis fastest
+                pts[:, a] = centres[a][local % m[a]]
+                local = local // m[a]
+            for a, s in zip(fixed, sides):
+                pts[:, a] = ends[a][s]
+            xs.append(pts)
+            ws.append(np.full(hi - lo, weight))
         x = np.concatenate(xs)
         _, normal, part = self.closest(x)
         return x, normal, part, np.concatenate(ws)

@@ -8,6 +8,7 @@ residual is reported).  Either way the solution is fixed by zero mean after the 
 
 import numpy as np
 
+from ..particles import id_slice
 from .results import fetch
 
 
@@ -29,16 +30,20 @@ def compatibility(comm, disc, f=None):
         f = disc.problem.source.at(part.particles.x[rows])
     vol = part.particles.volume[rows]
     rhs = disc.system.rhs
-    local = np.array([rhs.sum(), np.abs(rhs).sum(), np.sum(vol * f), np.sum(vol * np.abs(f))])
-    tot = comm.allreduce(local)
     flux = flux_abs = 0.0
     cond, walls, domain = particles.conditions, particles.walls, particles.domain
     if cond.present.any():
-        x, normal, _, weight = domain.wall_points(particles.lattice.dx)
+        # Each rank its id slice of the wall points: every point counted once, none generated twice.
+        dx = particles.lattice.dx
+        x, normal, _, weight = domain.wall_points_range(dx, *id_slice(domain.wall_point_count(dx), comm.Get_rank(),
+                                                                         comm.Get_size()))
         _, _, wpart = walls.closest(x)
         keep = cond.present[wpart] & (weight > 0)
         q = cond.flux(wpart[keep], x[keep], normal[keep])
-        flux, flux_abs = float(np.sum(weight[keep] * q)), float(np.sum(weight[keep] * np.abs(q)))
+        flux, flux_abs = np.sum(weight[keep] * q), np.sum(weight[keep] * np.abs(q))
+    local = np.array([rhs.sum(), np.abs(rhs).sum(), np.sum(vol * f), np.sum(vol * np.abs(f)), flux, flux_abs])
+    tot = comm.allreduce(local)
+    flux, flux_abs = float(tot[4]), float(tot[5])
     scale = tot[3] + flux_abs
     mismatch = abs(tot[2] - flux) / scale if scale > 0 else 0.0
     return {"rhs_sum_relative": float(abs(tot[0]) / tot[1]) if tot[1] > 0 else 0.0,
