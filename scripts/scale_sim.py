@@ -9,7 +9,8 @@ job of ``--ranks`` ranks: the cut of :mod:`sphpoisson.partition` (``curve_cuts``
 process holding every particle, so its sum over the ranks is none), the curve order, the halo
 rules of :mod:`sphpoisson.halo` (each rank's row boxes, the published extents, the partners,
 each owner's selection for each requester) and the layer rule of
-:mod:`sphpoisson.boundary.images`.  No MPI job is started.  It prints JSON:
+:mod:`sphpoisson.boundary.images` (the same exchange, at the layer's reach).  No MPI job is
+started.  It prints JSON:
 
 * ``halo_max_over_ideal``, ``halo_total_over_ideal``: the worst rank's halo copies, and their
   mean, over a compact block's, ``(s + 2L)^d - s^d`` with ``s = (rows / R)^(1/d)`` and ``L``
@@ -17,7 +18,8 @@ each owner's selection for each requester) and the layer rule of
 * ``rows_imbalance``, ``load_imbalance``, ``owned_imbalance``: max over mean of the rows, of the
   cut's load (rows and weighed boundary particles) and of the owned particles;
 * ``layer_max``: the most wall-layer and image particles one rank holds (the summary's
-  ``layer_per_rank``: the gathered layer and the images kept near its rows);
+  ``layer_per_rank``: the layer particles within reach of its own, or the whole layer for the
+  ``gmls`` Neumann walls, and the images kept near its rows);
 * the per-rank maxima and the seconds each rule took.
 """
 
@@ -51,7 +53,8 @@ def simulate(case, ranks, per_rank=False):
     from sphpoisson import boundary, halo, partition as pt
     from sphpoisson.particles import INTERIOR
     from sphpoisson.pipeline.discretise import compile_problem
-    from sphpoisson.pipeline.particles import lattice_geometry, lattice_particles, layer_width, near_rows
+    from sphpoisson.pipeline.particles import (lattice_geometry, lattice_particles, layer_reach, layer_width,
+                                              near_rows, whole_layer)
     seconds = {}
     t = time.perf_counter()
     lattice, kernel, h, radius, domain, walls, cond = lattice_geometry(case, compile_problem(case).exact)
@@ -96,23 +99,38 @@ def simulate(case, ranks, per_rank=False):
             received[r] += len(idx)
             sent[o] += len(idx)
     seconds["halo"] = time.perf_counter() - t
-    # The wall layer: what each rank holds under gather_layer's rule (every rank the whole
-    # layer) and the images built from it that it keeps (those near its rows).
+    # The wall layer: what each rank holds under gather_layer's rule (the layer particles within
+    # the reach of its owned particles' boxes and their periodic copies, each owner's selection
+    # for each requester; or the whole layer) and the images built from it that it keeps.
     t = time.perf_counter()
     layer = np.zeros(ranks, dtype=np.int64)
     if boundary.treatment(case).needs_layer(cond):
+        from sphpoisson.boundary.images import layer_boxes, periodic_shifts
         axes = [("x", "y", "z").index(a) for a in case["boundary"]["periodic"]]
-        near = np.flatnonzero(boundary.near_layer(every.x, every.kind, walls, domain, axes,
-                                                  layer_width(radius, lattice)))
-        near = near[np.argsort(every.gid[near], kind="stable")]
+        near = boundary.near_layer(every.x, every.kind, walls, domain, axes, layer_width(radius, lattice))
+        reach, shifts = layer_reach(radius, lattice), periodic_shifts(domain, axes)
+        selected = [bounds[r] + np.flatnonzero(near[seg[r]]) for r in range(ranks)]
+        if whole_layer(case, cond):
+            every_near = np.concatenate(selected)
+            held = [[every_near] for _ in range(ranks)]
+        else:
+            held = [[selected[r]] for r in range(ranks)]
+            lboxes = [layer_boxes(every.x[seg[r]], key[seg[r]]) for r in range(ranks)]
+            lext = np.array([halo.rank_extent(lboxes[r], every.x[selected[r]]) for r in range(ranks)])
+            for o in range(ranks):                 # each owner, as in gather_near
+                _, requesters = halo.partners(lext, o, reach, shifts)
+                theirs = [halo.boxes_for(lboxes[r], lext[o], reach, shifts) for r in requesters]
+                for r, idx in zip(requesters, halo.halo_replies(every.x[selected[o]], theirs, reach)):
+                    held[r].append(selected[o][idx])
         unknown = np.full(len(every), -1, dtype=np.int64)
         unknown[rows_mask] = np.arange(int(rows_mask.sum()))       # curve order: the unknowns' numbers
-        gathered = {"x": every.x[near], "volume": every.volume[near], "kind": every.kind[near],
-                    "gid": every.gid[near], "unknown": unknown[near]}
-        made, _ = boundary.build_images(case, cond, walls, domain, gathered, radius, lattice.spacing)
         for r in range(ranks):
-            x, m = every.x[seg[r]], rows_mask[seg[r]]
-            layer[r] = len(near) + len(near_rows(x[m], made.x, radius_halo))
+            idx = np.concatenate(held[r])
+            idx = idx[np.argsort(every.gid[idx], kind="stable")]
+            gathered = {"x": every.x[idx], "volume": every.volume[idx], "kind": every.kind[idx],
+                        "gid": every.gid[idx], "unknown": unknown[idx]}
+            made, _ = boundary.build_images(case, cond, walls, domain, gathered, radius, lattice.spacing)
+            layer[r] = len(idx) + len(near_rows(boxes[r], made.x, radius_halo))
     seconds["layer"] = time.perf_counter() - t
     spacing = lattice.spacing
     L = int(np.floor(radius_halo / spacing))

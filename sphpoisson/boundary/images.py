@@ -42,11 +42,11 @@ def periodic_shifts(domain, axes):
     return shifts
 
 
-def layer_boxes(part):
-    """The boxes the layer of a rank is taken around: those of its owned particles' curve
-    blocks (:func:`sphpoisson.halo.row_boxes`), which hold its rows and every particle it
-    builds links for."""
-    return row_boxes(part.particles.x, part.key)
+def layer_boxes(x, key):
+    """The boxes the layer of a rank is taken around: those of the curve blocks of its owned
+    particles at ``x`` (keys ``key``; :func:`sphpoisson.halo.row_boxes`), which hold its rows
+    and every particle it builds links for.  Not collective."""
+    return row_boxes(x, key)
 
 
 def gather_layer(comm, part, walls, domain, periodic_axes, width, reach, whole=False):
@@ -72,7 +72,7 @@ def gather_layer(comm, part, walls, domain, periodic_axes, width, reach, whole=F
         out = {k: np.concatenate([c[i] for c in chunks]) for i, k in enumerate(LAYER_KEYS)}
         order = np.argsort(out["gid"], kind="stable")
         return {k: v[order] for k, v in out.items()}
-    return gather_near(comm, part, near, layer_boxes(part), reach, periodic_shifts(domain, periodic_axes))
+    return gather_near(comm, part, near, layer_boxes(p.x, part.key), reach, periodic_shifts(domain, periodic_axes))
 
 
 def mirror_images(cond, domain, layer, radius):
