@@ -1,5 +1,6 @@
 """The halo at 8 ranks (an oversubscribed job of the command line): the copies each rank receives
-stay within a compact block's, and ``scripts/scale_sim.py`` predicts the job rank by rank."""
+stay within a compact block's, the wall layer each holds is its part of the layer, not all of it,
+and ``scripts/scale_sim.py`` predicts the job rank by rank."""
 
 import json
 import math
@@ -17,10 +18,11 @@ CASE = os.path.join(ROOT, "cases", "poisson2d.toml")
 MPIRUN = shutil.which("mpirun")
 SPH = shutil.which("sphpoisson") or os.path.join(os.path.dirname(sys.executable), "sphpoisson")
 RANKS = 8
-SETS = ["particles.n=[64,64]", "output.vtu=false"]
+# A Neumann wall: the links need the near-wall layer (boundary/images.py gather_layer).
+SETS = ["particles.n=[64,64]", "output.vtu=false", 'boundary.conditions.ymin={type="neumann"}']
 
 
-def test_halo_of_eight_ranks_within_a_compact_blocks_and_as_simulated(tmp_path):
+def test_halo_and_layer_of_eight_ranks_within_their_share_and_as_simulated(tmp_path):
     cmd = [MPIRUN, "-n", str(RANKS), SPH, "run", CASE, "--out", str(tmp_path), "--quiet"]
     for s in SETS:
         cmd += ["--set", s]
@@ -47,6 +49,10 @@ def test_halo_of_eight_ranks_within_a_compact_blocks_and_as_simulated(tmp_path):
     sim = scale_sim.simulate(load_case(CASE, SETS), RANKS, per_rank=True)
     for key in ("unknowns_per_rank", "owned_per_rank", "halo_per_rank", "layer_per_rank"):
         assert sim[key] == part[key], key
+    # Each rank holds the layer within reach of its own particles: gathered whole, every rank
+    # would hold at least the one-rank layer.
+    whole = scale_sim.simulate(load_case(CASE, SETS), 1)["layer_max"]
+    assert whole > 0 and max(part["layer_per_rank"]) < 0.5 * whole, (part["layer_per_rank"], whole)
 
 
 def test_aligned_blocks_tile_the_range():
