@@ -9,8 +9,8 @@ One module per concept:
 * :mod:`.conditions` - :class:`Conditions`, the compiled ``boundary.conditions.<part>``.
 * :mod:`.links` - :class:`Links` (every held particle's value as an affine function of the
   unknowns), the Dirichlet and Neumann links (quadratic MLS, the ``compact6`` closure).
-* :mod:`.images` - the layer near the walls gathered on every rank, the type II mirror images and
-  the periodic images built from it, and the walls without the periodic faces.
+* :mod:`.images` - the layer near the walls a rank's particles reach, the type II mirror images
+  and the periodic images built from it, and the walls without the periodic faces.
 * :mod:`.rows` - the substitution of the links into the assembled rows.
 
 The names callers use are re-exported here: ``from sphpoisson import boundary`` then

@@ -65,7 +65,7 @@ class Treatment:
         return False
 
     def needs_layer(self, cond):
-        """Whether the links need the particles near the walls gathered on every rank.
+        """Whether the links need the layer of particles near the walls.
 
         The mirror images, the periodic images and the Neumann links are built from that layer
         (:func:`sphpoisson.boundary.images.gather_layer`).
