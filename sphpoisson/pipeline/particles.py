@@ -6,10 +6,10 @@ import numpy as np
 
 from .. import boundary, kernels, neighbours
 from ..errors import CaseError, guarded
-from ..halo import gather_halo
+from ..halo import gather_halo, row_boxes, select_halo
 from ..particle_set import HeldParticles, ParticleSet
 from ..partition import partition
-from ..particles import Lattice, Particles, bounding_box, generate_interior, id_slice
+from ..particles import INTERIOR, Lattice, Particles, generate_interior, id_slice
 
 
 def smoothing_length(case, lattice):
@@ -31,30 +31,14 @@ def build_particles(comm, case, timer, exact=None, scene_rows=None, relinkable=F
     if case["particles"]["file"]:
         from .. import scene        # only a scene needs its readers and checks
         return scene.build_particles(comm, case, timer, exact=exact, rows=scene_rows, relinkable=relinkable)
-    from ..geometry.shapes import make_domain
     rank, size = comm.Get_rank(), comm.Get_size()
-    lattice = Lattice.from_case(case)
+    lattice, kernel, h, radius, domain, walls, cond = lattice_geometry(case, exact)
     dim = lattice.dim
-    kernel = kernels.get(case["sph"]["kernel"], dim)
-    h = smoothing_length(case, lattice)
-    radius = kernel.support * h
     periodic = case["boundary"]["periodic"]
-    domain = make_domain(case["domain"]["shape"], case["domain"]["box"], case["domain"]["file"])
-    walls = boundary.wall_geometry(domain, periodic)
-    cond = boundary.Conditions(case, walls, exact)
     with timer.stage("particles"):
-        nlayers = boundary.layers(case, lattice, radius)
-        interior = generate_interior(case, lattice, *id_slice(lattice.count, rank, size), domain=domain)
-        if case["particles"]["distribution"] == "chaotic" and domain.shape != "box":
-            interior.volume[:] = domain.measure / max(comm.allreduce(len(interior)), 1)
-        interior = boundary.pin(case, cond, walls, lattice, interior)
-        n_static = boundary.static_count(case, walls if domain.shape == "box" else domain, lattice, nlayers)
-        static = boundary.static_particles(case, domain if boundary.treatment(case).on_wall else walls,
-                                           lattice, nlayers, radius, *id_slice(n_static, rank, size))
-        local = Particles.concat([interior, static], dim)
+        local, nlayers, key_box = lattice_particles(comm, case, lattice, domain, walls, cond, radius, rank, size)
     with timer.stage("partition"):
-        pad = np.asarray(nlayers) * lattice.dx
-        part = partition(comm, local, lattice.lo - pad, lattice.hi + pad)
+        part = partition(comm, local, *key_box)
     if part.n_global == 0:
         where = f" of {case['domain']['file']}" if case["domain"]["shape"] == "mesh" else ""
         raise CaseError(f"particles.n = {case['particles']['n']}: no lattice cell centre lies inside the "
@@ -69,11 +53,13 @@ def build_particles(comm, case, timer, exact=None, scene_rows=None, relinkable=F
         need_layer = boundary.treatment(case).needs_layer(cond)
         if need_layer:
             layer = boundary.gather_layer(comm, part, walls, domain, [("x", "y", "z").index(a) for a in periodic],
-                                          max(2.0 * radius + 2.0 * lattice.spacing,
-                                              (boundary.COMPACT6_SITES + 1.0) * lattice.spacing))
+                                          layer_width(radius, lattice), layer_reach(radius, lattice),
+                                          whole=whole_layer(case, cond))
         else:
             layer = None
         base = held
+        rows = part.particles.kind == INTERIOR
+        boxes = row_boxes(part.particles.x[rows], None if part.key is None else part.key[rows])
 
         def link(cond):
             """The held particles' links under ``cond``, and the images kept (once)."""
@@ -83,7 +69,7 @@ def build_particles(comm, case, timer, exact=None, scene_rows=None, relinkable=F
                 return links, None
             made, image_links = guarded(comm, lambda: boundary.build_images(case, cond, walls, domain, layer, radius,
                                                                             lattice.spacing))
-            keep = _near_rows(part, made.x, radius * (1 + 1e-9))
+            keep = near_rows(boxes, made.x, radius * (1 + 1e-9))
             return boundary.Links.concat([links, image_links.take(keep)]), made.take(keep)
 
         links, images = link(cond)
@@ -94,7 +80,65 @@ def build_particles(comm, case, timer, exact=None, scene_rows=None, relinkable=F
     relink = (lambda conditions: link(conditions)[0]) if relinkable else None
     return ParticleSet(lattice=lattice, domain=domain, walls=walls, conditions=cond, kernel=kernel, h=h,
                        layers=nlayers, part=part, held=HeldParticles(held, unknown, links),
-                       n_halo=len(halo), n_images=n_images, relink=relink)
+                       n_halo=len(halo), n_images=n_images, n_layer=0 if layer is None else len(layer["gid"]),
+                       relink=relink)
+
+
+def lattice_geometry(case, exact=None):
+    """``(lattice, kernel, h, radius, domain, walls, conditions)`` of a lattice case: what its
+    particles are generated, partitioned and linked from.  Not collective."""
+    from ..geometry.shapes import make_domain
+    lattice = Lattice.from_case(case)
+    kernel = kernels.get(case["sph"]["kernel"], lattice.dim)
+    h = smoothing_length(case, lattice)
+    domain = make_domain(case["domain"]["shape"], case["domain"]["box"], case["domain"]["file"])
+    walls = boundary.wall_geometry(domain, case["boundary"]["periodic"])
+    return lattice, kernel, h, kernel.support * h, domain, walls, boundary.Conditions(case, walls, exact)
+
+
+def layer_width(radius, lattice):
+    """How far from a wall or periodic face the layer of :func:`sphpoisson.boundary.gather_layer`
+    reaches: the images' and the Neumann links' reach (two supports and two spacings, or the
+    ``compact6`` closure's sites)."""
+    return max(2.0 * radius + 2.0 * lattice.spacing, (boundary.COMPACT6_SITES + 1.0) * lattice.spacing)
+
+
+def whole_layer(case, cond):
+    """Whether every rank holds the whole layer (:func:`sphpoisson.boundary.gather_layer`'s
+    ``whole``): the ``gmls`` Neumann walls, whose fits need the same layer on every rank."""
+    return case["boundary"]["neumann"] == "gmls" and boundary.has_neumann(cond)
+
+
+def layer_reach(radius, lattice):
+    """How far from a rank's owned particles the layer it holds reaches
+    (:func:`sphpoisson.boundary.gather_layer`): the halo's ``radius``, then twice the
+    :func:`layer_width`.  A link reads particles no farther from the particle it is built for
+    than the width: the MLS fit of a dummy at depth ``d`` lies around its mirror point ``2 d``
+    inside (within ``2 d + 2.6 dx``), the ``compact6`` sites ``6.5 dx`` along the normal, a
+    ``gmls`` fit its nearest layer points; an image's source lies within two supports of the
+    image, and the image within the support of a row.  Twice the width covers these with room
+    for the corners (a corner dummy's mirror point is ``2 sqrt(dim) d`` away)."""
+    return radius + 2.0 * layer_width(radius, lattice)
+
+
+def lattice_particles(comm, case, lattice, domain, walls, cond, radius, rank, size):
+    """Rank ``rank`` of ``size``'s share of a lattice case's particles before the partition: its
+    id slice of the interior and of the static boundary particles.  Returns ``(particles,
+    nlayers, (lo, hi))``, ``lo``/``hi`` the box the Morton keys are taken over.  Collective on
+    ``comm`` (a chaotic set on a shape counts its particles; ``scripts/scale_sim.py`` passes
+    ``MPI.COMM_SELF`` and ``rank, size = 0, 1`` for the whole set).
+    """
+    dim = lattice.dim
+    nlayers = boundary.layers(case, lattice, radius)
+    interior = generate_interior(case, lattice, *id_slice(lattice.count, rank, size), domain=domain)
+    if case["particles"]["distribution"] == "chaotic" and domain.shape != "box":
+        interior.volume[:] = domain.measure / max(comm.allreduce(len(interior)), 1)
+    interior = boundary.pin(case, cond, walls, lattice, interior)
+    n_static = boundary.static_count(case, walls if domain.shape == "box" else domain, lattice, nlayers)
+    static = boundary.static_particles(case, domain if boundary.treatment(case).on_wall else walls,
+                                       lattice, nlayers, radius, *id_slice(n_static, rank, size))
+    pad = np.asarray(nlayers) * lattice.dx
+    return Particles.concat([interior, static], dim), nlayers, (lattice.lo - pad, lattice.hi + pad)
 
 
 def searching(fn):
@@ -106,11 +150,8 @@ def searching(fn):
     return run_with_search
 
 
-def _near_rows(part, x, radius):
-    """Indices of the points ``x`` within ``radius`` of this rank's rows' bounding box."""
-    rows = part.particles.x[part.unknown >= 0]
-    if not len(rows) or not len(x):
-        return np.zeros(0, dtype=np.int64)
-    lo, hi = bounding_box(rows)
-    lo, hi = lo - radius, hi + radius
-    return np.flatnonzero(np.all((x >= lo) & (x <= hi), axis=1))
+def near_rows(boxes, x, radius):
+    """Indices (increasing) of the points ``x`` within ``radius``, axis by axis, of one of the
+    rows' ``boxes`` (:func:`sphpoisson.halo.row_boxes`, as the halo's): the images a rank keeps.
+    Not collective."""
+    return select_halo(x, boxes, radius)
