@@ -248,8 +248,8 @@ def summary_schema():
         petsc_options={"type": "object", "additionalProperties": _STR},
         command={"type": "array", "items": _STR}, host=_STR, files={"type": "array", "items": _STR},
         log=_STR, output_dir=_STR, warnings={"type": "array", "items": _STR}, repeated=repeated,
-        stability=stability,
-        scene=scene, partition=partition, case={"type": "object", "required": ["name", "method", "task", "domain", "particles", "output"]})
+        stability=stability, scene=scene, partition=partition,
+        case={"type": "object", "required": ["name", "method", "task", "domain", "particles", "output"]})
     schema.update({
         "$schema": DRAFT, "$id": "https://sphpoisson.invalid/schema/summary.schema.json",
         "title": "sphpoisson summary.json",
