@@ -14,7 +14,7 @@ from mpi4py import MPI
 from .. import kernels
 from ..boundary import Links, gmls_neumann_links, mls_coefficients
 from ..errors import CaseError, tally
-from ..halo import gather_halo
+from ..halo import gather_halo, gather_near
 from ..neighbours import pair_chunks
 from ..partition import Partition, partition
 from ..particle_set import HeldParticles, ParticleSet
@@ -172,7 +172,7 @@ def _given_links(comm, scene, part, held, unknown, dx, exact, sph=None):
     else:
         q = np.einsum("na,na->n", exact.derivatives(held.x[neu])[1], normal)
     gmls = sph is not None and sph["laplacian"] == "gmls"
-    xs, us = _neumann_layer(comm, part, dx, reach=GMLS_REACH if gmls else None)
+    xs, us = _neumann_layer(comm, part, dx, held.x[neu], reach=GMLS_REACH if gmls else None)
     if not len(xs):
         raise CaseError(f"particles.file {scene.path}: no unknown near the Neumann (kind 2) particles")
     x = held.x[neu]
@@ -192,30 +192,55 @@ def _given_links(comm, scene, part, held, unknown, dx, exact, sph=None):
 GMLS_REACH = 8.0
 
 
-def _neumann_layer(comm, part, dx, reach=None):
-    """Unknowns within reach of the MLS probes of any kind 2 particle, on every rank, by file id.
+def _neumann_layer(comm, part, dx, near, reach=None):
+    """The unknowns within reach of the MLS probes of the kind 2 particles ``near`` (those this
+    rank holds), in file-id order: the owners' data, so every rank that holds one computes the
+    same links from it.  Collective.
 
-    Collective.  The probes lie ``dx`` and ``2 dx`` inside a particle; the MLS fits use points
-    within ``MLS_RADIUS * dx`` of them.  ``reach``: the distance in spacings instead (the
-    ``gmls`` fits).
+    The probes lie ``dx`` and ``2 dx`` inside a particle; the MLS fits use the points within
+    ``MLS_RADIUS * dx`` of them, all of which are held, through the halo's point-to-point
+    exchange (:func:`sphpoisson.halo.gather_near`).  ``reach``: the distance in spacings instead,
+    for the ``gmls`` fits, which take the nearest points of the whole layer (with ties on a
+    lattice, a part of it could give other fits): the unknowns near every kind 2 particle,
+    gathered on every rank.
     """
     from scipy.spatial import cKDTree
     from ..boundary import MLS_RADIUS
     p = part.particles
-    walls = np.concatenate(comm.allgather(p.x[p.kind == NEUMANN]))
     rows = np.flatnonzero(p.kind == INTERIOR)
-    near = np.zeros(len(rows), dtype=bool)
+    if reach is None:
+        within = (2.0 + MLS_RADIUS) * dx * (1 + 1e-9)
+        got = gather_near(comm, part, p.kind == INTERIOR, _cell_boxes(near, 4.0 * within), within)
+        keep = np.zeros(len(got["x"]), dtype=bool)
+        if len(near) and len(keep):
+            keep = np.isfinite(cKDTree(near).query(got["x"], distance_upper_bound=within)[0])
+        return got["x"][keep], got["unknown"][keep]
+    walls = np.concatenate(comm.allgather(p.x[p.kind == NEUMANN]))
+    close = np.zeros(len(rows), dtype=bool)
     if len(walls) and len(rows):
-        within = (2.0 + MLS_RADIUS) if reach is None else reach
-        dist, _ = cKDTree(walls).query(p.x[rows], distance_upper_bound=within * dx * (1 + 1e-9))
-        near = np.isfinite(dist)
-    mine = rows[near]
+        dist, _ = cKDTree(walls).query(p.x[rows], distance_upper_bound=reach * dx * (1 + 1e-9))
+        close = np.isfinite(dist)
+    mine = rows[close]
     chunks = comm.allgather((p.x[mine], p.gid[mine], part.unknown[mine]))
     x = np.concatenate([c[0] for c in chunks])
     gid = np.concatenate([c[1] for c in chunks])
     unknown = np.concatenate([c[2] for c in chunks])
     order = np.argsort(gid, kind="stable")
     return x[order], unknown[order]
+
+
+def _cell_boxes(x, side):
+    """Tight boxes ``(k, 2 dim)`` of the points ``x`` grouped by the cells of side ``side`` they
+    fall in: boxes that follow a curved wall, where one bounding box would hold its inside too.
+    Not collective."""
+    dim = x.shape[1]
+    if not len(x):
+        return np.empty((0, 2 * dim))
+    cell = np.floor(x / side).astype(np.int64)
+    order = np.lexsort(cell.T[::-1])
+    cell, xs = cell[order], x[order]
+    first = np.flatnonzero(np.r_[True, np.any(cell[1:] != cell[:-1], axis=1)])
+    return np.hstack([np.minimum.reduceat(xs, first, axis=0), np.maximum.reduceat(xs, first, axis=0)])
 
 
 def build_particles(comm, case, timer, exact=None, rows=None, relinkable=False):
