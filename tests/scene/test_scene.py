@@ -11,9 +11,10 @@ import os
 
 import numpy as np
 import pytest
+from mpi4py import MPI
 
 from conftest import ROOT
-from sph_helpers import collective_assert
+from sph_helpers import collective_assert, gather_by_id
 
 pytestmark = pytest.mark.mpi
 
@@ -114,6 +115,28 @@ def test_box_scene_with_neumann_particles_gives_the_builtin_ghost1_solution(comm
     b = sphpoisson.run(_scene_case(path, laplacian, h_over_dx=1.3), comm=comm)
     assert not b.summary["boundary"]["symmetric"]       # the Neumann rule is not symmetric, as ghost1's
     assert _same_solution(comm, a, b) < 1e-10
+
+
+@pytest.mark.mpi
+@pytest.mark.parallel
+def test_a_scenes_neumann_layer_is_held_where_its_rows_are(comm, mpi_tmp_path):
+    """The unknowns near the kind 2 particles come to the ranks whose particles need them, not
+    to every rank: on several ranks the largest share is below the one-rank layer, and the
+    solution is the one-rank solution."""
+    import sphpoisson
+    points, arrays = _box_wall_scene(24, sd.EXACT)
+    path = _write_on_rank0(comm, mpi_tmp_path / "box.vtu", points, arrays)
+    case = _scene_case(path, "mcg", h_over_dx=1.3)
+    many = sphpoisson.run(case, comm=comm)
+    one = sphpoisson.run(case, comm=MPI.COMM_SELF) if comm.Get_rank() == 0 else None
+    layer = many.summary["partition"]["layer_per_rank"]
+    whole = comm.bcast(one.summary["partition"]["layer_per_rank"][0] if one else None)
+    collective_assert(comm, max(layer) < whole, f"layer per rank {layer}, whole {whole}")
+    if comm.Get_rank() == 0:
+        ids = np.argsort(one.arrays["global_id"])
+        u_one = one.arrays["u"][ids]
+    gathered = gather_by_id(comm, many.arrays["global_id"], many.arrays["u"])
+    collective_assert(comm, comm.Get_rank() != 0 or np.max(np.abs(gathered[1] - u_one)) < 1e-10)
 
 
 def observed_orders(dx, err):
