@@ -18,8 +18,8 @@ started.  It prints JSON:
 * ``rows_imbalance``, ``load_imbalance``, ``owned_imbalance``: max over mean of the rows, of the
   cut's load (rows and weighed boundary particles) and of the owned particles;
 * ``layer_max``: the most wall-layer and image particles one rank holds (the summary's
-  ``layer_per_rank``: the layer particles within reach of its own, or the whole layer for the
-  ``gmls`` Neumann walls, and the images kept near its rows);
+  ``layer_per_rank``: the layer particles within reach of its own and the images kept near its
+  rows);
 * the per-rank maxima and the seconds each rule took.
 """
 
@@ -53,8 +53,7 @@ def simulate(case, ranks, per_rank=False):
     from sphpoisson import boundary, halo, partition as pt
     from sphpoisson.particles import INTERIOR
     from sphpoisson.pipeline.discretise import compile_problem
-    from sphpoisson.pipeline.particles import (lattice_geometry, lattice_particles, layer_reach, layer_width,
-                                              near_rows, whole_layer)
+    from sphpoisson.pipeline.particles import lattice_geometry, lattice_particles, layer_reach, layer_width, near_rows
     seconds = {}
     t = time.perf_counter()
     lattice, kernel, h, radius, domain, walls, cond = lattice_geometry(case, compile_problem(case).exact)
@@ -101,7 +100,7 @@ def simulate(case, ranks, per_rank=False):
     seconds["halo"] = time.perf_counter() - t
     # The wall layer: what each rank holds under gather_layer's rule (the layer particles within
     # the reach of its owned particles' boxes and their periodic copies, each owner's selection
-    # for each requester; or the whole layer) and the images built from it that it keeps.
+    # for each requester) and the images built from it that it keeps.
     t = time.perf_counter()
     layer = np.zeros(ranks, dtype=np.int64)
     if boundary.treatment(case).needs_layer(cond):
@@ -110,18 +109,14 @@ def simulate(case, ranks, per_rank=False):
         near = boundary.near_layer(every.x, every.kind, walls, domain, axes, layer_width(radius, lattice))
         reach, shifts = layer_reach(radius, lattice), periodic_shifts(domain, axes)
         selected = [bounds[r] + np.flatnonzero(near[seg[r]]) for r in range(ranks)]
-        if whole_layer(case, cond):
-            every_near = np.concatenate(selected)
-            held = [[every_near] for _ in range(ranks)]
-        else:
-            held = [[selected[r]] for r in range(ranks)]
-            lboxes = [layer_boxes(every.x[seg[r]], key[seg[r]]) for r in range(ranks)]
-            lext = np.array([halo.rank_extent(lboxes[r], every.x[selected[r]]) for r in range(ranks)])
-            for o in range(ranks):                 # each owner, as in gather_near
-                _, requesters = halo.partners(lext, o, reach, shifts)
-                theirs = [halo.boxes_for(lboxes[r], lext[o], reach, shifts) for r in requesters]
-                for r, idx in zip(requesters, halo.halo_replies(every.x[selected[o]], theirs, reach)):
-                    held[r].append(selected[o][idx])
+        held = [[selected[r]] for r in range(ranks)]
+        lboxes = [layer_boxes(every.x[seg[r]], key[seg[r]]) for r in range(ranks)]
+        lext = np.array([halo.rank_extent(lboxes[r], every.x[selected[r]]) for r in range(ranks)])
+        for o in range(ranks):                 # each owner, as in gather_near
+            _, requesters = halo.partners(lext, o, reach, shifts)
+            theirs = [halo.boxes_for(lboxes[r], lext[o], reach, shifts) for r in requesters]
+            for r, idx in zip(requesters, halo.halo_replies(every.x[selected[o]], theirs, reach)):
+                held[r].append(selected[o][idx])
         unknown = np.full(len(every), -1, dtype=np.int64)
         unknown[rows_mask] = np.arange(int(rows_mask.sum()))       # curve order: the unknowns' numbers
         for r in range(ranks):

@@ -25,8 +25,6 @@ def near_layer(x, kind, walls, domain, periodic_axes, width):
     return near & (kind != IMAGE)
 
 
-#: The arrays of a gathered layer.
-LAYER_KEYS = ("x", "volume", "kind", "gid", "unknown")
 
 
 def periodic_shifts(domain, axes):
@@ -49,7 +47,7 @@ def layer_boxes(x, key):
     return row_boxes(x, key)
 
 
-def gather_layer(comm, part, walls, domain, periodic_axes, width, reach, whole=False):
+def gather_layer(comm, part, walls, domain, periodic_axes, width, reach):
     """The particles within ``width`` of a wall or a periodic face (:func:`near_layer`) that lie
     within ``reach`` of this rank's owned particles (:func:`layer_boxes`, with their periodic
     copies), from every rank, through the halo's point-to-point exchange.
@@ -57,21 +55,13 @@ def gather_layer(comm, part, walls, domain, periodic_axes, width, reach, whole=F
     Collective.  Returns a dict of arrays (``x``, ``volume``, ``kind``, ``gid``, ``unknown``) in
     global-id order.  ``reach`` covers everything the rank builds from the layer: the links of
     the particles it holds (the MLS and ``compact6`` probes, the ``gmls`` fits) and the sources
-    of the images it keeps (:func:`sphpoisson.pipeline.particles.layer_reach`).
-
-    ``whole``: the whole layer on every rank instead (one ``allgather``), for the ``gmls``
-    Neumann walls.  Their fits take the nearest layer points of a wall point, and on a lattice
-    many lie at exactly the same distance: which of those a k-d tree returns depends on the
-    whole set it holds, so only the same set on every rank gives the same fit.
+    of the images it keeps (:func:`sphpoisson.pipeline.particles.layer_reach`).  The ``gmls``
+    Neumann fits take the nearest layer points of a wall point, ties (a lattice's shells) by global
+    id (:func:`~sphpoisson.boundary.links.gmls_neumann_links`), so a part of the layer gives the fit
+    of the whole.
     """
     p = part.particles
     near = near_layer(p.x, p.kind, walls, domain, periodic_axes, width)
-    if whole:
-        mine = np.flatnonzero(near)
-        chunks = comm.allgather((p.x[mine], p.volume[mine], p.kind[mine], p.gid[mine], part.unknown[mine]))
-        out = {k: np.concatenate([c[i] for c in chunks]) for i, k in enumerate(LAYER_KEYS)}
-        order = np.argsort(out["gid"], kind="stable")
-        return {k: v[order] for k, v in out.items()}
     return gather_near(comm, part, near, layer_boxes(p.x, part.key), reach, periodic_shifts(domain, periodic_axes))
 
 

@@ -240,6 +240,10 @@ def _frame(normal):
     return frame
 
 
+#: Points beyond the k nearest that a ``gmls`` Neumann fit considers for ties at the k-th distance.
+TIE_CANDIDATES = 32
+
+
 def gmls_neumann_links(xs, us, targets, foot, normal, q, order, known=None):
     """Neumann links at ``order``: ``u(target)`` from a polynomial fit that honours the flux.
 
@@ -278,11 +282,17 @@ def gmls_neumann_links(xs, us, targets, foot, normal, q, order, known=None):
     if k < len(free):
         return found, Links.padded(link[:0], scale[:0], offset[:0])
     tree = cKDTree(px)
-    block = max(1, (1 << 22) // max(k * len(expo), 1))       # bounds the (block, k, monomials) arrays
+    # Candidates beyond the k nearest, so that points as far as the k-th (a lattice's shells) are
+    # taken by their order in px (global-id order, known values last), not by the tree's: the
+    # same fit from any superset of the points, whichever part of the layer a rank holds.
+    k_query = int(min(len(px), k + TIE_CANDIDATES))
+    block = max(1, (1 << 22) // max(k_query * len(expo), 1))       # bounds the (block, k, monomials) arrays
     for s in range(0, n, block):
         t = slice(s, s + block)
-        dist, idx = tree.query(foot[t], k=k)
-        dist, idx = dist.reshape(-1, k), idx.reshape(-1, k)
+        dist, idx = tree.query(foot[t], k=k_query)
+        dist, idx = dist.reshape(-1, k_query), idx.reshape(-1, k_query)
+        first = np.lexsort((idx, dist), axis=-1)[:, :k]
+        dist, idx = np.take_along_axis(dist, first, axis=1), np.take_along_axis(idx, first, axis=1)
         rho = dist[:, -1] * (1.0 + 1e-9)
         sw = np.sqrt(gmls.omega(dist / rho[:, None]))
         eta = np.einsum("nka,nab->nkb", px[idx] - foot[t, None, :], frames[t]) / rho[:, None, None]

@@ -53,8 +53,7 @@ def build_particles(comm, case, timer, exact=None, scene_rows=None, relinkable=F
         need_layer = boundary.treatment(case).needs_layer(cond)
         if need_layer:
             layer = boundary.gather_layer(comm, part, walls, domain, [("x", "y", "z").index(a) for a in periodic],
-                                          layer_width(radius, lattice), layer_reach(radius, lattice),
-                                          whole=whole_layer(case, cond))
+                                          layer_width(radius, lattice), layer_reach(radius, lattice))
         else:
             layer = None
         base = held
@@ -101,12 +100,6 @@ def layer_width(radius, lattice):
     reaches: the images' and the Neumann links' reach (two supports and two spacings, or the
     ``compact6`` closure's sites)."""
     return max(2.0 * radius + 2.0 * lattice.spacing, (boundary.COMPACT6_SITES + 1.0) * lattice.spacing)
-
-
-def whole_layer(case, cond):
-    """Whether every rank holds the whole layer (:func:`sphpoisson.boundary.gather_layer`'s
-    ``whole``): the ``gmls`` Neumann walls, whose fits need the same layer on every rank."""
-    return case["boundary"]["neumann"] == "gmls" and boundary.has_neumann(cond)
 
 
 def layer_reach(radius, lattice):

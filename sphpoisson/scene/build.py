@@ -193,40 +193,24 @@ GMLS_REACH = 8.0
 
 
 def _neumann_layer(comm, part, dx, near, reach=None):
-    """The unknowns within reach of the MLS probes of the kind 2 particles ``near`` (those this
-    rank holds), in file-id order: the owners' data, so every rank that holds one computes the
-    same links from it.  Collective.
+    """The unknowns within reach of the kind 2 particles ``near`` (those this rank holds), in
+    file-id order: the owners' data, through the halo's point-to-point exchange
+    (:func:`sphpoisson.halo.gather_near`), so every rank that holds one computes the same links
+    from it.  Collective.
 
-    The probes lie ``dx`` and ``2 dx`` inside a particle; the MLS fits use the points within
-    ``MLS_RADIUS * dx`` of them, all of which are held, through the halo's point-to-point
-    exchange (:func:`sphpoisson.halo.gather_near`).  ``reach``: the distance in spacings instead,
-    for the ``gmls`` fits, which take the nearest points of the whole layer (with ties on a
-    lattice, a part of it could give other fits): the unknowns near every kind 2 particle,
-    gathered on every rank.
+    The reach is that of the MLS probes, ``dx`` and ``2 dx`` inside a particle with the points
+    within ``MLS_RADIUS * dx`` of them, or ``reach`` spacings (the ``gmls`` fits, which take the
+    nearest points, ties by file id).
     """
     from scipy.spatial import cKDTree
     from ..boundary import MLS_RADIUS
     p = part.particles
-    rows = np.flatnonzero(p.kind == INTERIOR)
-    if reach is None:
-        within = (2.0 + MLS_RADIUS) * dx * (1 + 1e-9)
-        got = gather_near(comm, part, p.kind == INTERIOR, _cell_boxes(near, 4.0 * within), within)
-        keep = np.zeros(len(got["x"]), dtype=bool)
-        if len(near) and len(keep):
-            keep = np.isfinite(cKDTree(near).query(got["x"], distance_upper_bound=within)[0])
-        return got["x"][keep], got["unknown"][keep]
-    walls = np.concatenate(comm.allgather(p.x[p.kind == NEUMANN]))
-    close = np.zeros(len(rows), dtype=bool)
-    if len(walls) and len(rows):
-        dist, _ = cKDTree(walls).query(p.x[rows], distance_upper_bound=reach * dx * (1 + 1e-9))
-        close = np.isfinite(dist)
-    mine = rows[close]
-    chunks = comm.allgather((p.x[mine], p.gid[mine], part.unknown[mine]))
-    x = np.concatenate([c[0] for c in chunks])
-    gid = np.concatenate([c[1] for c in chunks])
-    unknown = np.concatenate([c[2] for c in chunks])
-    order = np.argsort(gid, kind="stable")
-    return x[order], unknown[order]
+    within = ((2.0 + MLS_RADIUS) if reach is None else reach) * dx * (1 + 1e-9)
+    got = gather_near(comm, part, p.kind == INTERIOR, _cell_boxes(near, 4.0 * within), within)
+    keep = np.zeros(len(got["x"]), dtype=bool)
+    if len(near) and len(keep):
+        keep = np.isfinite(cKDTree(near).query(got["x"], distance_upper_bound=within)[0])
+    return got["x"][keep], got["unknown"][keep]
 
 
 def _cell_boxes(x, side):

@@ -374,3 +374,27 @@ def test_the_shipped_case_from_the_command_line_on_one_and_two_ranks(tmp_path):
         fields[ranks] = arrays["global_id"][order], arrays["u"][order]
     assert np.array_equal(fields[1][0], fields[2][0])
     assert np.max(np.abs(fields[1][1] - fields[2][1])) <= 1e-9 * np.max(np.abs(fields[1][1]))
+
+
+@pytest.mark.mpi
+@pytest.mark.parallel
+def test_the_gmls_neumann_fits_are_the_same_from_a_part_of_the_layer(comm):
+    """A rank holds the near-wall layer within reach of its rows only; the fits take the nearest
+    points with ties by global id, so they are those of the whole layer on one rank."""
+    import sphpoisson
+    exact = "sin(pi*x)*cos(pi*y)"
+    case = {"particles": {"n": [96, 96]},
+            "sph": {"laplacian": "gmls"},
+            "boundary": {"neumann": "gmls", "conditions": {w: {"type": "neumann"} for w in ("xmin", "xmax", "ymin")}},
+            "problem": {"exact": exact, "source": f"-2*pi^2*{exact}"}, "solver": {"rtol": 1e-12},
+            "diagnostics": {"consistency": False}}
+    many = sphpoisson.run(case, comm=comm)
+    world = gather_by_id(comm, many.arrays["global_id"], many.arrays["u"])
+    ok, why = True, ""
+    if comm.Get_rank() == 0:
+        one = sphpoisson.run(case, comm=MPI.COMM_SELF)
+        serial = gather_by_id(MPI.COMM_SELF, one.arrays["global_id"], one.arrays["u"])
+        layer, whole = many.summary["partition"]["layer_per_rank"], one.summary["partition"]["layer_per_rank"][0]
+        gap = np.max(np.abs(world[1] - serial[1])) / np.max(np.abs(serial[1]))
+        ok, why = max(layer) < whole and gap < 1e-9, f"layer {layer} of {whole}, solutions differ by {gap:.2e}"
+    collective_assert(comm, ok, why)
