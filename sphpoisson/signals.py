@@ -32,8 +32,11 @@ import os
 import signal
 import sys
 import threading
+import time
 
 HANDLED = (signal.SIGINT, signal.SIGTERM)
+#: Seconds a rank waits after its line, for the launcher to forward it, before it ends.
+LINE_DRAIN = 0.2
 GRACE = 8.0            # seconds a rank waits for rank 0 to end the job after passing a signal on
 
 _cleanups = []
@@ -165,6 +168,10 @@ def _terminate(signum, where):
     # The line goes first: a launcher that is itself ending may stop forwarding output soon.
     name = signal.Signals(signum).name
     print(f"sphpoisson: interrupted by {name} ({where}); nothing more is written", file=sys.stderr, flush=True)
+    if _launched():
+        # Open MPI's launcher reads a rank's stderr on its own time and tears the job down as
+        # soon as a rank exits: a line written just before os._exit was lost once under load.
+        time.sleep(LINE_DRAIN)
     with _critical:                # a publication under way finishes first
         for cleanup in reversed(_cleanups):
             try:
