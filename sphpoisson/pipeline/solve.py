@@ -10,7 +10,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .. import laplacians, resources, solver
+from .. import boundary, laplacians, resources, solver
 from ..assembly import drop_small_entries, row_diagonal
 from ..diagnostics import relative_errors
 from . import singular
@@ -22,8 +22,6 @@ from .results import error_keys, min_mean_max, on_rows, owned_values, particle_a
 
 #: Fraction of rows above which the MCG fallback of a corrected Laplacian is reported.
 FALLBACK_WARN = 0.01
-#: The treatments whose Neumann walls are a layer of wall particles (docs/results/boundary.md).
-WALL_LAYER_METHODS = ("ghost1", "ghost12")
 
 
 @searching
@@ -347,7 +345,8 @@ def sph_warnings(comm, case, particles, row_neighbours, result):
       (``n < 2 support h/dx + 1`` on some axis): every row is a boundary row;
     * a lattice whose cells are not square (sides differing by more than 1 %: ``particles.n`` not
       in proportion to the box, e.g. a mesh's bounding box);
-    * a wall-layer treatment (:data:`WALL_LAYER_METHODS`) with a pair form on Neumann walls;
+    * a treatment of wall particles on the walls (its spec's ``on_wall``: ``ghost1``, ``ghost12``)
+      with a pair form on Neumann walls;
     * and those of :func:`~sphpoisson.pipeline.trust.stability_warnings`.
 
     ``particles`` is the :class:`~sphpoisson.particle_set.ParticleSet` of the solve.
@@ -378,7 +377,7 @@ def sph_warnings(comm, case, particles, row_neighbours, result):
                             f"the error is the coarser spacing's; particles.n = {square} gives square cells")
     cond = particles.conditions
     neumann_walls = bool(np.any(cond.present & cond.neumann))
-    if case["boundary"]["method"] in WALL_LAYER_METHODS and neumann_walls and laplacians.kind(case["sph"]["laplacian"]) == "pair":
+    if boundary.treatment(case).on_wall and neumann_walls and laplacians.kind(case["sph"]["laplacian"]) == "pair":
         warnings.append(f"boundary.method = {case['boundary']['method']!r} with the pair form sph.laplacian = "
                         f"{case['sph']['laplacian']!r} does not converge on Neumann walls whose flux is not zero (its "
                         f"wall layer carries no flux into the pair sums; measured: relative L2 0.38 at 16^2 to 0.44 "

@@ -2,6 +2,8 @@
 beside its own (:func:`~sphpoisson.pipeline.solve.sph_warnings`), for SPH and FD runs alike.
 Not collective: they read the summary's measures, which are reduced already."""
 
+import numpy as np
+
 #: Fraction of rows with a non-positive or tiny diagonal above which a solve is not trusted.
 #: Measured over 288 direct solves (docs/guide/robustness.md): Fatehi-Manzari and gmls stayed
 #: at or below 2.7 % on every set, where the forms that lose the operator's sign reached 5.5 % and
@@ -14,7 +16,6 @@ ERROR_WARN = 0.5
 def fd_warnings(case, result):
     """The warnings of a finite-difference solve: a grid too small for any cell's stencil to lie
     inside the box, and those of :func:`stability_warnings`."""
-    import numpy as np
     from ..fd import stencil
     order, n = int(case["fd"]["order"]), case["particles"]["n"]
     reach = int(np.abs(stencil(order, np.ones(len(n)))[0]).max())       # cells each way
@@ -26,8 +27,8 @@ def fd_warnings(case, result):
 
 
 def stability_warnings(case, result):
-    """Why a converged solve's result cannot be trusted, from the summary part ``result`` of an
-    SPH solve (its ``stability``, ``ksp`` and ``error``), with or without an exact solution.
+    """Why a converged solve's result cannot be trusted, from the summary part ``result`` of a
+    solve (its ``stability`` for SPH, ``ksp`` and ``error``), with or without an exact solution.
     Not collective (the measures are reduced already).
 
     * more than :data:`UNSTABLE_ROWS_WARN` of the rows with a non-positive or tiny diagonal: the
@@ -37,7 +38,8 @@ def stability_warnings(case, result):
     * a relative error above :data:`ERROR_WARN`.
     """
     out = []
-    remedy = ('sph.laplacian = "fatehi_manzari" or "gmls", a larger sph.h_over_dx or a less disordered set')
+    remedy = ('sph.laplacian = "fatehi_manzari" or "gmls", a larger sph.h_over_dx or a less disordered set'
+              if case["method"] == "sph" else "another fd.order")
     st = result.get("stability")
     if st and st["rows"]:
         bad = st["diagonal"]["nonpositive"] + st["diagonal"]["tiny"]
